@@ -1,0 +1,18 @@
+"""Gymnasium environments of ``hybrid``, registered on import.
+
+``hybrid/DroneAltitude-v0``: the primer's drone altitude hold (:mod:`hybrid.envs.drone`),
+200 steps of 0.05 s per episode.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from hybrid.envs.drone import DroneAltitudeEnv, DroneConfig
+
+DRONE_ENV_ID = "hybrid/DroneAltitude-v0"
+
+if DRONE_ENV_ID not in gym.registry:
+    gym.register(id=DRONE_ENV_ID, entry_point=DroneAltitudeEnv, max_episode_steps=200)
+
+__all__ = ["DRONE_ENV_ID", "DroneAltitudeEnv", "DroneConfig"]

@@ -1,0 +1,826 @@
+"""The primer's condensed linear MPC, solved as a box-constrained QP with ProxSuite.
+
+The model (time-invariant, affine, or time-varying over the horizon)::
+
+    x_{k+1} = A_k x_k + B_k u_k + c_k,        y_k = C x_k + D u_k,        k = 0 .. N-1
+
+and the primer's cost over the outputs ``Y = [y_t, ..., y_{t+N-1}]``::
+
+    J(U) = (Y - R)^T Qbar (Y - R) + (M U - b)^T Sbar (M U - b) + U^T Rbar U
+
+Stacking gives ``Y = Lambda x + Phi U + affine`` and, up to a constant,
+``J(U) = 1/2 U^T H U + U^T f`` with ``H = 2 (Phi^T Qbar Phi + M^T Sbar M + Rbar)`` and
+``f = 2 (Phi^T Qbar a - M^T Sbar b)``, ``a = Lambda x + affine - R``. Bounds on ``u`` go to
+ProxSuite's box interface; bounds on ``du`` and ``y`` become general inequalities.
+
+Numerical limit of condensing. ``Lambda`` and ``Phi`` hold products of ``A`` up to the
+horizon, so for an unstable ``A`` the entries of ``H`` grow like ``rho(A)^(2N)`` and its
+condition number with them. The predictions ``Lambda x + Phi U`` stay accurate to ~1e-15
+relative (measured up to ``rho^N = 2e6``), but the QP's solution degrades. Measured on
+random 2-state systems against an independent solver on the explicit (non-condensed) problem:
+up to ``rho^N ~ 2e2`` (``rho = 1.2, N = 30``; ``rho = 1.1, N = 50``; ``cond(H) <~ 1e7``) the
+condensed solution matches to 1e-9; at ``rho = 1.2, N = 50`` (``rho^N ~ 9e3``,
+``cond(H) ~ 7e9``) ProxSuite ends at its iteration cap, our stationarity check rejects the
+point and the solve falls back (``ok=False``). :class:`LinearMPC` warns
+(:class:`ConditioningWarning`) when ``cond(H) > 1e8``. Keep ``rho(A)^N`` below ~1e2, or
+pre-stabilise the model (``u = K x + v``) before condensing.
+
+ProxSuite facts this module is written around (ProxSuite 0.8, measured here): it never raises
+on NaN or inf and spins for seconds on them, so non-finite data never reaches it; ``max_iter``
+caps only the outer loop (work is ``max_iter * max_iter_in``), so both are always set; its
+default infeasibility tolerance reports feasible MPC problems infeasible, so it is tightened; with box
+constraints, a ``WARM_START`` that passes duals corrupts memory, so warm starts pass ``x`` only;
+``SOLVED`` is not trusted without checking the bounds ourselves.
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from proxsuite import proxqp
+
+from hybrid.errors import ConfigError, InputError
+
+_UNBOUNDED = 1e20
+"""Stand-in for an infinite bound: ProxSuite is never handed ``inf``."""
+
+_WARN_CONDITION = 1e8
+"""Condition number of ``H`` above which :class:`LinearMPC` warns at construction."""
+
+
+class ConditioningWarning(UserWarning):
+    """The condensed Hessian is so ill-conditioned that solves may stop unconverged."""
+
+
+class SolveStatus(enum.Enum):
+    """Outcome of one QP solve, ProxSuite's statuses plus the checks made around it."""
+
+    SOLVED = "solved"
+    """Converged, and the returned ``u`` passed our own bound checks."""
+    MAX_ITER = "max_iter"
+    """Iteration cap reached; ``ok`` only if our own residual and bound checks pass."""
+    TIME_LIMIT = "time_limit"
+    """Iterations were cut to fit the time budget; ``ok`` only if the checks pass."""
+    PRIMAL_INFEASIBLE = "primal_infeasible"
+    """The constraints admit no ``u``; the fallback sequence is returned."""
+    DUAL_INFEASIBLE = "dual_infeasible"
+    """The cost is unbounded below; the fallback sequence is returned."""
+    CLOSEST_FEASIBLE = "closest_feasible"
+    """ProxSuite's closest primal-feasible point: not feasible, so the fallback is returned."""
+    INACCURATE = "inaccurate"
+    """ProxSuite said solved but the point breaks the bounds by more than the tolerance."""
+    NONFINITE = "nonfinite_qp"
+    """``H`` or ``f`` held NaN/inf (e.g. an overflowing model); the solver was not called."""
+    NOT_RUN = "not_run"
+    """ProxSuite reported that it did not run."""
+
+
+_STATUS_FROM_PROXSUITE = {
+    proxqp.PROXQP_SOLVED: SolveStatus.SOLVED,
+    proxqp.PROXQP_MAX_ITER_REACHED: SolveStatus.MAX_ITER,
+    proxqp.PROXQP_PRIMAL_INFEASIBLE: SolveStatus.PRIMAL_INFEASIBLE,
+    proxqp.PROXQP_DUAL_INFEASIBLE: SolveStatus.DUAL_INFEASIBLE,
+    proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: SolveStatus.CLOSEST_FEASIBLE,
+    proxqp.PROXQP_NOT_RUN: SolveStatus.NOT_RUN,
+}
+
+
+def _as_matrix(name: str, value: object, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    array = np.array(value, dtype=np.float64)
+    if shape is not None and array.shape != shape:
+        raise ConfigError(f"{name} must have shape {shape}, got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ConfigError(f"{name} must be finite, got {array!r}")
+    array.setflags(write=False)
+    return array
+
+
+def _sequence_or_constant(name: str, value: object, ndim: int) -> np.ndarray:
+    """A constant matrix/vector (``ndim`` dims) or a sequence of them (``ndim + 1`` dims)."""
+    array = _as_matrix(name, value)
+    if array.ndim not in (ndim, ndim + 1):
+        raise ConfigError(
+            f"{name} must have {ndim} dims (constant) or {ndim + 1} (one per step of the "
+            f"horizon), got shape {array.shape}"
+        )
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class LinearModel:
+    """``x_{k+1} = A_k x_k + B_k u_k + c_k``, ``y_k = C x_k + D u_k``.
+
+    Each of ``A (nx, nx)``, ``B (nx, nu)`` and ``c (nx,)`` may instead be a sequence over the
+    horizon, ``(N, nx, nx)``, ``(N, nx, nu)``, ``(N, nx)``: a time-varying model, such as the
+    linearisation of a neural model along a trajectory. ``C (ny, nx)`` and ``D (ny, nu)`` are
+    constant. ``D`` and ``c`` default to zeros. Every entry must be finite.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray | None = None
+    c: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        A = _sequence_or_constant("A", self.A, 2)
+        B = _sequence_or_constant("B", self.B, 2)
+        C = _as_matrix("C", self.C)
+        if C.ndim != 2:
+            raise ConfigError(f"C must be a (ny, nx) matrix, got shape {C.shape}")
+        nx, nu, ny = A.shape[-1], B.shape[-1], C.shape[0]
+        if A.shape[-2:] != (nx, nx):
+            raise ConfigError(f"A must be square (nx, nx), got shape {A.shape}")
+        if B.shape[-2] != nx:
+            raise ConfigError(f"B must have {nx} rows like A, got shape {B.shape}")
+        if C.shape[1] != nx:
+            raise ConfigError(f"C must have {nx} columns like A, got shape {C.shape}")
+        D = _as_matrix("D", np.zeros((ny, nu)) if self.D is None else self.D, (ny, nu))
+        c = _sequence_or_constant("c", np.zeros(nx) if self.c is None else self.c, 1)
+        if c.shape[-1] != nx:
+            raise ConfigError(f"c must have {nx} entries like A, got shape {c.shape}")
+        lengths = {array.shape[0] for array, ndim in ((A, 3), (B, 3), (c, 2)) if array.ndim == ndim}
+        if len(lengths) > 1:
+            raise ConfigError(f"time-varying A, B and c must share one length, got {sorted(lengths)}")
+        for name, array in (("A", A), ("B", B), ("C", C), ("D", D), ("c", c)):
+            object.__setattr__(self, name, array)
+
+    @property
+    def nx(self) -> int:
+        """State dimension."""
+        return self.A.shape[-1]
+
+    @property
+    def nu(self) -> int:
+        """Control dimension."""
+        return self.B.shape[-1]
+
+    @property
+    def ny(self) -> int:
+        """Output dimension."""
+        return self.C.shape[0]
+
+    @property
+    def horizon(self) -> int | None:
+        """Length of the time-varying sequences, ``None`` for a time-invariant model."""
+        for array, ndim in ((self.A, 3), (self.B, 3), (self.c, 2)):
+            if array.ndim == ndim:
+                return array.shape[0]
+        return None
+
+    def sequences(self, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``A (N, nx, nx)``, ``B (N, nx, nu)``, ``c (N, nx)`` over a horizon of ``N`` steps."""
+        if self.horizon is not None and self.horizon != horizon:
+            raise ConfigError(
+                f"this time-varying model covers {self.horizon} steps, the MPC horizon is {horizon}"
+            )
+        A = np.broadcast_to(self.A, (horizon, self.nx, self.nx))
+        B = np.broadcast_to(self.B, (horizon, self.nx, self.nu))
+        c = np.broadcast_to(self.c, (horizon, self.nx))
+        return A, B, c
+
+    def step(self, x: np.ndarray, u: np.ndarray, k: int = 0) -> np.ndarray:
+        """Next state ``(nx,)`` from state ``x (nx,)`` and control ``u (nu,)`` at step ``k``."""
+        A = self.A[k] if self.A.ndim == 3 else self.A
+        B = self.B[k] if self.B.ndim == 3 else self.B
+        c = self.c[k] if self.c.ndim == 2 else self.c
+        return A @ x + B @ u + c
+
+    def output(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Output ``y (ny,)`` of state ``x (nx,)`` under control ``u (nu,)``."""
+        return self.C @ x + self.D @ u
+
+
+def prediction_matrices(model: LinearModel, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``Lambda (N ny, nx)``, ``Phi (N ny, N nu)``, ``affine (N ny,)``: ``Y = Lambda x + Phi U + affine``.
+
+    One routine for time-invariant and time-varying models: the stacked state map is built
+    step by step (``X_{k+1} = A_k X_k``, then ``B_k`` enters column ``k``), which for a
+    constant ``A`` gives exactly the primer's powers ``C A^k`` and ``C A^(k-j-1) B``.
+    """
+    A, B, c = model.sequences(horizon)
+    nx, nu, ny = model.nx, model.nu, model.ny
+    state_from_x = np.empty((horizon, nx, nx))
+    state_from_u = np.zeros((horizon, nx, horizon * nu))
+    state_affine = np.zeros((horizon, nx))
+    state_from_x[0] = np.eye(nx)
+    for k in range(horizon - 1):
+        state_from_x[k + 1] = A[k] @ state_from_x[k]
+        state_from_u[k + 1] = A[k] @ state_from_u[k]
+        state_from_u[k + 1, :, k * nu : (k + 1) * nu] += B[k]
+        state_affine[k + 1] = A[k] @ state_affine[k] + c[k]
+    Lambda = np.einsum("yx,kxz->kyz", model.C, state_from_x).reshape(horizon * ny, nx)
+    Phi = np.einsum("yx,kxz->kyz", model.C, state_from_u).reshape(horizon * ny, horizon * nu)
+    Phi += np.kron(np.eye(horizon), model.D)
+    affine = (state_affine @ model.C.T).reshape(horizon * ny)
+    return Lambda, Phi, affine
+
+
+def difference_matrix(horizon: int, nu: int) -> np.ndarray:
+    """The primer's ``M (N nu, N nu)``: ``M U - b = [u_t - u_{t-1}, ..., u_{t+N-1} - u_{t+N-2}]``."""
+    return np.kron(np.eye(horizon) - np.eye(horizon, k=-1), np.eye(nu))
+
+
+def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
+    """``(N, d, d)`` blocks -> ``(N d, N d)`` block-diagonal matrix."""
+    n, d, _ = blocks.shape
+    out = np.zeros((n * d, n * d))
+    for k in range(n):
+        out[k * d : (k + 1) * d, k * d : (k + 1) * d] = blocks[k]
+    return out
+
+
+def _check_psd(name: str, matrix: np.ndarray) -> None:
+    if not np.allclose(matrix, np.swapaxes(matrix, -1, -2), rtol=1e-10, atol=1e-12):
+        raise ConfigError(f"{name} must be symmetric, got {matrix!r}")
+    eigenvalues = np.linalg.eigvalsh(matrix)
+    scale = max(1.0, float(np.abs(eigenvalues).max(initial=0.0)))
+    if eigenvalues.min(initial=0.0) < -1e-10 * scale:
+        raise ConfigError(
+            f"{name} must be positive semi-definite, its smallest eigenvalue is "
+            f"{eigenvalues.min():.3g}; use e.g. M @ M.T or a diagonal of non-negative weights"
+        )
+
+
+def _bound_vector(name: str, value: object, size: int, fill: float) -> np.ndarray:
+    """A bound given as ``None``, a scalar or ``(size,)`` -> ``(size,)`` with ``fill`` for ``None``."""
+    if value is None:
+        return np.full(size, fill)
+    array = np.array(value, dtype=np.float64)
+    if array.ndim == 0:
+        array = np.full(size, float(array))
+    if array.shape != (size,):
+        raise ConfigError(f"{name} must be a scalar or have shape ({size},), got {array.shape}")
+    if np.isnan(array).any():
+        raise ConfigError(f"{name} must not contain NaN (use +-inf for no bound), got {array}")
+    return array
+
+
+def _bound_pair(name: str, lower: object, upper: object, size: int) -> tuple[np.ndarray, np.ndarray]:
+    low = _bound_vector(f"{name}_min", lower, size, -np.inf)
+    high = _bound_vector(f"{name}_max", upper, size, np.inf)
+    if (low > high).any():
+        index = int(np.argmax(low > high))
+        raise ConfigError(
+            f"{name}_min must not exceed {name}_max, got {low[index]} > {high[index]} at index {index}"
+        )
+    if np.isposinf(low).any() or np.isneginf(high).any():
+        raise ConfigError(f"{name}_min must be < inf and {name}_max > -inf, got {low}, {high}")
+    return low, high
+
+
+@dataclass(frozen=True)
+class QPSettings:
+    """Solver settings of :class:`LinearMPC`. Both iteration caps are always finite."""
+
+    eps_abs: float = 1e-9
+    """ProxSuite's absolute tolerance on the primal and dual residuals."""
+    eps_rel: float = 0.0
+    """ProxSuite's relative tolerance."""
+    eps_primal_infeasible: float = 1e-8
+    """ProxSuite's primal infeasibility tolerance. Its default, 1e-4, declared feasible MPC QPs
+    infeasible on 10 of 30 steps of a closed loop with ``du`` and ``y`` bounds (measured here)."""
+    max_iter: int = 200
+    """Cap on ProxSuite's outer (proximal) iterations."""
+    max_iter_in: int = 100
+    """Cap on inner (semi-smooth Newton) iterations per outer one: work <= max_iter * max_iter_in."""
+    time_budget_ms: float | None = None
+    """Wall-clock budget of one solve. ProxSuite cannot be interrupted, so the iteration caps
+    are cut to fit from the measured cost of an iteration on this problem; ``None``: no budget."""
+    feasibility_tolerance: float = 1e-6
+    """Our own check after every solve: bounds may be broken by at most this (times 1 + |bound|)."""
+    dual_tolerance: float = 1e-6
+    """When an iteration cap was hit, the point is kept only if ``|H U + f + G^T z_G + z_box|``
+    is at most this (absolute: a relative test passes wrong answers of ill-conditioned QPs)."""
+    warm_start: bool = True
+    """Start each solve from the previous solution shifted by one step (cold after ``reset``)."""
+
+    def __post_init__(self) -> None:
+        for name in ("eps_abs", "eps_primal_infeasible", "feasibility_tolerance", "dual_tolerance"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {value}")
+        if not (np.isfinite(self.eps_rel) and self.eps_rel >= 0):
+            raise ConfigError(f"eps_rel must be finite and >= 0, got {self.eps_rel}")
+        for name in ("max_iter", "max_iter_in"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        budget = self.time_budget_ms
+        if budget is not None and not (np.isfinite(budget) and budget > 0):
+            raise ConfigError(f"time_budget_ms must be positive and finite or None, got {budget}")
+
+
+@dataclass(frozen=True, eq=False)
+class CondensedQP:
+    """The condensed problem at one step, named as in the primer.
+
+    ``N`` is the horizon, ``n = N nu`` the number of decision variables ``U``.
+    """
+
+    Lambda: np.ndarray
+    """``(N ny, nx)``: outputs from the initial state."""
+    Phi: np.ndarray
+    """``(N ny, n)``: outputs from the controls (block lower triangular)."""
+    affine: np.ndarray
+    """``(N ny,)``: outputs from the affine term ``c`` (zero for a linear model)."""
+    M: np.ndarray
+    """``(n, n)``: finite-difference matrix, ``Delta U = M U - b``."""
+    b: np.ndarray
+    """``(n,)``: ``[u_{t-1}, 0, ..., 0]``."""
+    a: np.ndarray
+    """``(N ny,)``: ``Lambda x + affine - R``, the tracking error fixed at time ``t``."""
+    Qbar: np.ndarray
+    """``(N ny, N ny)``: block-diagonal output weights."""
+    Sbar: np.ndarray
+    """``(n, n)``: block-diagonal control-change weights."""
+    Rbar: np.ndarray
+    """``(n, n)``: block-diagonal control weights (zero unless ``R`` is given)."""
+    H: np.ndarray
+    """``(n, n)``: ``2 (Phi^T Qbar Phi + M^T Sbar M + Rbar)``."""
+    f: np.ndarray
+    """``(n,)``: ``2 (Phi^T Qbar a - M^T Sbar b)``."""
+    u_lower: np.ndarray
+    """``(n,)``: box lower bound on ``U`` (``-inf`` where unbounded)."""
+    u_upper: np.ndarray
+    """``(n,)``: box upper bound on ``U``."""
+    constraint_matrix: np.ndarray
+    """``(m, n)``: general inequalities ``lower <= G U <= upper`` (rows of ``M`` and ``Phi``)."""
+    constraint_lower: np.ndarray
+    """``(m,)``: lower bounds of the general inequalities."""
+    constraint_upper: np.ndarray
+    """``(m,)``: upper bounds of the general inequalities."""
+
+    def cost(self, U: np.ndarray) -> float:
+        """The primer's ``J(U)`` including its constant terms, for ``U (n,)``."""
+        error = self.a + self.Phi @ U
+        change = self.M @ U - self.b
+        return float(error @ self.Qbar @ error + change @ self.Sbar @ change + U @ self.Rbar @ U)
+
+
+@dataclass(frozen=True, eq=False)
+class MPCSolution:
+    """Result of :meth:`LinearMPC.solve`. ``u`` is always finite and inside its box."""
+
+    u: np.ndarray
+    """``(N, nu)``: the optimal control sequence, or the fallback sequence when not ``ok``."""
+    y: np.ndarray
+    """``(N, ny)``: outputs predicted under ``u``."""
+    ok: bool
+    """Whether ``u`` is a verified solution of the QP (else it is the fallback)."""
+    status: SolveStatus
+    """What happened; see :class:`SolveStatus`."""
+    reason: str
+    """A sentence saying why the solution is or is not trusted."""
+    iterations: int
+    """ProxSuite's inner iterations (0 when the solver was not called)."""
+    solve_ms: float
+    """Wall time of the whole call in milliseconds."""
+    cost: float
+    """The primer's ``J(u)``, constant terms included."""
+
+
+class _Condensation:
+    """Everything of the QP that depends on the model and the weights but not on ``x``.
+
+    ``f = f_from_x x + f_from_reference R + f_from_u_prev u_prev + f_constant``; the general
+    inequality rows are the ``du`` rows with a finite bound, then the ``y`` rows with a finite
+    bound that the controls can move (a row of ``Phi`` that is all zero is fixed by ``x``).
+    """
+
+    def __init__(self, mpc: LinearMPC, model: LinearModel) -> None:
+        N, nu = mpc.horizon, model.nu
+        self.Lambda, self.Phi, self.affine = prediction_matrices(model, N)
+        weighted_phi = self.Phi.T @ mpc.Qbar
+        self.H = 2.0 * (weighted_phi @ self.Phi + mpc.M.T @ mpc.Sbar @ mpc.M + mpc.Rbar)
+        self.H = 0.5 * (self.H + self.H.T)
+        self.H_finite = bool(np.isfinite(self.H).all())
+        self.f_from_x = 2.0 * weighted_phi @ self.Lambda
+        self.f_from_reference = -2.0 * weighted_phi
+        self.ny = model.ny
+        self.f_from_held_reference = self.f_from_reference.reshape(-1, N, model.ny).sum(axis=1)
+        self.f_constant = 2.0 * weighted_phi @ self.affine
+        self.f_from_u_prev = -2.0 * (mpc.M.T @ mpc.Sbar)[:, :nu]
+
+        du_rows = np.flatnonzero(np.tile(mpc.du_bounded, N))
+        controllable = np.abs(self.Phi).max(axis=1) > 0
+        y_rows = np.flatnonzero(np.tile(mpc.y_bounded, N) & controllable)
+        self.du_rows, self.y_rows = du_rows, y_rows
+        self.constraint_matrix = np.vstack([mpc.M[du_rows], self.Phi[y_rows]])
+        self.du_lower = np.tile(mpc.du_min, N)[du_rows]
+        self.du_upper = np.tile(mpc.du_max, N)[du_rows]
+        self.y_lower = np.tile(mpc.y_min, N)[y_rows]
+        self.y_upper = np.tile(mpc.y_max, N)[y_rows]
+        first_step = du_rows < nu
+        n_du, n_general = len(du_rows), len(du_rows) + len(y_rows)
+        self.dual_blocks = [
+            (slice(start, stop), step)
+            for start, stop, step in (
+                (0, n_du, int(mpc.du_bounded.sum())),
+                (n_du, n_general, int(mpc.y_bounded.sum())),
+                (n_general, n_general + N * nu if mpc.boxed else n_general, nu),
+            )
+            if stop > start
+        ]
+        """Slices of ProxSuite's duals ``z`` (du rows, y rows, box) and their entries per step."""
+        self.first_du_rows, self.first_du_components = np.flatnonzero(first_step), du_rows[first_step]
+
+    def linear_term(self, x: np.ndarray, reference: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """``f (n,)``; ``reference`` is ``(N ny,)``, or ``(ny,)`` for one held over the horizon."""
+        from_reference = self.f_from_reference if len(reference) > self.ny else self.f_from_held_reference
+        return self.f_from_x @ x + from_reference @ reference + self.f_from_u_prev @ u_prev + self.f_constant
+
+    def constraint_bounds(
+        self, free_outputs: np.ndarray, u_prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the general rows given ``Lambda x + affine`` ``(N ny,)`` and ``u_prev``."""
+        du_lower, du_upper = self.du_lower.copy(), self.du_upper.copy()
+        shift = u_prev[self.first_du_components]
+        du_lower[self.first_du_rows] += shift
+        du_upper[self.first_du_rows] += shift
+        fixed = free_outputs[self.y_rows]
+        lower = np.concatenate([du_lower, self.y_lower - fixed])
+        upper = np.concatenate([du_upper, self.y_upper - fixed])
+        return lower, upper
+
+
+class LinearMPC:
+    """The primer's condensed linear MPC on ProxSuite's dense QP.
+
+    Args:
+        model: the linear (affine, or time-varying over exactly ``horizon`` steps) model.
+        horizon: ``N``, the number of controls planned and of outputs costed.
+        Q: output-error weight ``(ny, ny)``, or one per step ``(N, ny, ny)``; PSD.
+        S: control-change weight ``(nu, nu)``; PSD.
+        R: optional control weight ``(nu, nu)``; PSD.
+        u_min, u_max: box on each control, scalar or ``(nu,)``; ``+-inf`` for none.
+        du_min, du_max: bounds on ``u_k - u_{k-1}``, scalar or ``(nu,)``.
+        y_min, y_max: bounds on each output, scalar or ``(ny,)``; imposed on the outputs the
+            controls can move (with ``D = 0``, ``y_t`` is fixed by ``x_t`` and not constrained).
+        settings: solver tolerances, iteration caps, time budget, warm start.
+
+    For a time-invariant model the QP is built once; each :meth:`solve` only updates ``f`` and
+    the bounds and warm-starts from the previous solution shifted by one step.
+    """
+
+    def __init__(
+        self,
+        model: LinearModel,
+        horizon: int,
+        Q: np.ndarray,
+        S: np.ndarray,
+        *,
+        R: np.ndarray | None = None,
+        u_min: object = None,
+        u_max: object = None,
+        du_min: object = None,
+        du_max: object = None,
+        y_min: object = None,
+        y_max: object = None,
+        settings: QPSettings | None = None,
+    ) -> None:
+        if not isinstance(model, LinearModel):
+            raise ConfigError(f"model must be a LinearModel, got {type(model).__name__}")
+        if not (isinstance(horizon, int | np.integer) and horizon >= 1):
+            raise ConfigError(f"horizon must be an integer >= 1, got {horizon!r}")
+        self.model, self.horizon = model, int(horizon)
+        self._state_shape, self._control_shape = (model.nx,), (model.nu,)
+        self.settings = settings if settings is not None else QPSettings()
+        N, nu, ny = self.horizon, model.nu, model.ny
+        Q = _as_matrix("Q", Q)
+        if Q.shape not in ((ny, ny), (N, ny, ny)):
+            raise ConfigError(f"Q must have shape ({ny}, {ny}) or ({N}, {ny}, {ny}), got {Q.shape}")
+        S = _as_matrix("S", S, (nu, nu))
+        R = _as_matrix("R", np.zeros((nu, nu)) if R is None else R, (nu, nu))
+        for name, matrix in (("Q", Q), ("S", S), ("R", R)):
+            _check_psd(name, matrix)
+        self.Q, self.S, self.R = Q, S, R
+        self.Qbar = _block_diagonal(np.broadcast_to(Q, (N, ny, ny)))
+        self.Sbar = np.kron(np.eye(N), S)
+        self.Rbar = np.kron(np.eye(N), R)
+        self.M = difference_matrix(N, nu)
+
+        self.u_min, self.u_max = _bound_pair("u", u_min, u_max, nu)
+        self.du_min, self.du_max = _bound_pair("du", du_min, du_max, nu)
+        self.y_min, self.y_max = _bound_pair("y", y_min, y_max, ny)
+        self.du_bounded = np.isfinite(self.du_min) | np.isfinite(self.du_max)
+        self.y_bounded = np.isfinite(self.y_min) | np.isfinite(self.y_max)
+        self.u_lower, self.u_upper = np.tile(self.u_min, N), np.tile(self.u_max, N)
+        self._box_lower = np.maximum(self.u_lower, -_UNBOUNDED)
+        self._box_upper = np.minimum(self.u_upper, _UNBOUNDED)
+        self.boxed: bool = bool(np.isfinite(self.u_lower).any() or np.isfinite(self.u_upper).any())
+        finite_bounds = np.abs(np.concatenate([self.u_min, self.u_max]))
+        self._box_scale = 1.0 + float(finite_bounds[np.isfinite(finite_bounds)].max(initial=0.0))
+
+        self._fixed = None if model.horizon is not None else _Condensation(self, model)
+        if self._fixed is not None and self._fixed.H_finite:
+            condition = float(np.linalg.cond(self._fixed.H))
+            if condition > _WARN_CONDITION:
+                warnings.warn(
+                    f"cond(H) = {condition:.1e}: condensing over {N} steps with spectral radius "
+                    f"{max(abs(np.linalg.eigvals(model.A))):.3g} makes the QP ill-conditioned; "
+                    "solves may end unconverged and fall back. Shorten the horizon or pre-stabilise "
+                    "the model (see the hybrid.mpc docstring).",
+                    ConditioningWarning,
+                    stacklevel=2,
+                )
+        self._qp: proxqp.dense.QP | None = None
+        self._seconds_per_iteration = 0.0
+        self._previous_u: np.ndarray | None = None
+        self._warm_ready = False
+
+    def reset(self) -> None:
+        """Forget the previous solution (warm start and fallback), e.g. at an episode start."""
+        self._previous_u = None
+        self._warm_ready = False
+
+    def condense(
+        self, x: np.ndarray, reference: object, u_prev: np.ndarray, *, model: LinearModel | None = None
+    ) -> CondensedQP:
+        """The condensed QP at state ``x (nx,)`` with ``reference`` and previous control ``u_prev (nu,)``.
+
+        ``reference`` is a scalar, ``(ny,)`` or ``(N, ny)``. ``model`` replaces the stored model
+        for this call (same dimensions; e.g. a fresh time-varying linearisation).
+        """
+        x, reference_vector, u_prev = self._validated(x, reference, u_prev)
+        reference_vector = np.resize(reference_vector, self.horizon * self.model.ny)
+        condensation = self._condensation(model)
+        lower, upper = condensation.constraint_bounds(condensation.Lambda @ x + condensation.affine, u_prev)
+        b = np.zeros(self.horizon * self.model.nu)
+        b[: self.model.nu] = u_prev
+        return CondensedQP(
+            Lambda=condensation.Lambda,
+            Phi=condensation.Phi,
+            affine=condensation.affine,
+            M=self.M,
+            b=b,
+            a=condensation.Lambda @ x + condensation.affine - reference_vector,
+            Qbar=self.Qbar,
+            Sbar=self.Sbar,
+            Rbar=self.Rbar,
+            H=condensation.H,
+            f=condensation.linear_term(x, reference_vector, u_prev),
+            u_lower=self.u_lower,
+            u_upper=self.u_upper,
+            constraint_matrix=condensation.constraint_matrix,
+            constraint_lower=lower,
+            constraint_upper=upper,
+        )
+
+    def control(self, x: np.ndarray, reference: object, u_prev: np.ndarray) -> np.ndarray:
+        """The first control ``(nu,)`` of :meth:`solve`: what to apply now."""
+        return self.solve(x, reference, u_prev).u[0]
+
+    def solve(
+        self, x: np.ndarray, reference: object, u_prev: np.ndarray, *, model: LinearModel | None = None
+    ) -> MPCSolution:
+        """Solve the MPC problem at state ``x (nx,)``; arguments as in :meth:`condense`.
+
+        Raises :class:`~hybrid.errors.InputError` for a wrong shape or NaN/inf in ``x``,
+        ``reference`` or ``u_prev`` (before ProxSuite is called). Every other failure returns
+        ``ok=False`` with the fallback sequence: the previous solution shifted by one step,
+        else ``u_prev`` held, clipped to the box.
+        """
+        start = time.perf_counter()
+        x, reference_vector, u_prev = self._validated(x, reference, u_prev)
+        condensation = self._condensation(model)
+        free_outputs = condensation.Lambda @ x + condensation.affine
+        f = condensation.linear_term(x, reference_vector, u_prev)
+        if condensation.H_finite and np.isfinite(f).all():
+            U, status, reason, iterations = self._run_proxsuite(
+                condensation, f, free_outputs, u_prev, fresh=condensation is not self._fixed
+            )
+        else:
+            U, status, reason, iterations = None, SolveStatus.NONFINITE, "H or f is not finite", 0
+        ok = U is not None
+        if not ok:
+            self._warm_ready = False
+            U = self._fallback(u_prev)
+        U = np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
+        U.flags.writeable = False
+        self._previous_u = U
+        nu, ny = self.model.nu, self.model.ny
+        outputs = free_outputs + condensation.Phi @ U
+        error = (outputs.reshape(-1, ny) - reference_vector.reshape(-1, ny)).reshape(-1)
+        change = self.M @ U
+        change[:nu] -= u_prev
+        cost = error @ (self.Qbar @ error) + change @ (self.Sbar @ change) + U @ (self.Rbar @ U)
+        return MPCSolution(
+            u=U.reshape(self.horizon, nu),
+            y=outputs.reshape(self.horizon, ny),
+            ok=ok,
+            status=status,
+            reason=reason,
+            iterations=iterations,
+            solve_ms=(time.perf_counter() - start) * 1e3,
+            cost=float(cost),
+        )
+
+    def _validated(
+        self, x: object, reference: object, u_prev: object
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ny, N = self.model.ny, self.horizon
+        x = _finite_vector("x", x, self._state_shape)
+        u_prev = _finite_vector("u_prev", u_prev, self._control_shape)
+        reference = np.asarray(reference, dtype=np.float64)
+        if reference.shape not in ((), (ny,), (N, ny)):
+            raise InputError(
+                f"reference must be a scalar, ({ny},) or ({N}, {ny}), got shape {reference.shape}"
+            )
+        reference = _finite_vector("reference", reference, reference.shape)
+        return x, reference.reshape(-1) if reference.ndim else np.full(ny, reference), u_prev
+
+    def _condensation(self, model: LinearModel | None) -> _Condensation:
+        if model is None:
+            if self._fixed is None:
+                return _Condensation(self, self.model)
+            return self._fixed
+        if (model.nx, model.nu, model.ny) != (self.model.nx, self.model.nu, self.model.ny):
+            raise InputError(
+                f"model must keep (nx, nu, ny) = {(self.model.nx, self.model.nu, self.model.ny)}, "
+                f"got {(model.nx, model.nu, model.ny)}"
+            )
+        return _Condensation(self, model)
+
+    def _run_proxsuite(
+        self,
+        condensation: _Condensation,
+        f: np.ndarray,
+        free_outputs: np.ndarray,
+        u_prev: np.ndarray,
+        *,
+        fresh: bool,
+    ) -> tuple[np.ndarray | None, SolveStatus, str, int]:
+        """Solve and verify; returns ``(U or None, status, reason, iterations)``."""
+        G = condensation.constraint_matrix
+        if len(G):
+            lower, upper = condensation.constraint_bounds(free_outputs, u_prev)
+            lower_finite, upper_finite = np.maximum(lower, -_UNBOUNDED), np.minimum(upper, _UNBOUNDED)
+        else:
+            lower = upper = lower_finite = upper_finite = None
+        if fresh or self._qp is None:
+            self._qp = self._new_qp(condensation, f, lower_finite, upper_finite)
+            self._warm_ready = False
+        else:
+            self._qp.update(g=f, l=lower_finite, u=upper_finite)
+        qp = self._qp
+        budget_limited = self._apply_iteration_caps(qp)
+        self._set_initial_guess(qp, condensation)
+        started = time.perf_counter()
+        if qp.settings.initial_guess is proxqp.InitialGuess.WARM_START:
+            qp.solve(_shifted(self._previous_u, self.model.nu), None, None)
+        else:
+            qp.solve()
+        elapsed = time.perf_counter() - started
+        info = qp.results.info
+        iterations = int(info.iter)
+        self._record_iteration_cost(elapsed, iterations)
+        status = _STATUS_FROM_PROXSUITE[info.status]
+        if status is SolveStatus.MAX_ITER and budget_limited:
+            status = SolveStatus.TIME_LIMIT
+        if status not in (SolveStatus.SOLVED, SolveStatus.MAX_ITER, SolveStatus.TIME_LIMIT):
+            return None, status, f"ProxSuite returned {info.status.name}", iterations
+        U = qp.results.x.copy()
+        violation = self._bound_violation(U, G, lower, upper)
+        if violation is not None:
+            if status is SolveStatus.SOLVED:
+                status = SolveStatus.INACCURATE
+            return None, status, f"{info.status.name} but {violation}", iterations
+        if status is not SolveStatus.SOLVED:
+            stationarity = self._stationarity(condensation.H, f, G, U, qp.results.z)
+            if not stationarity <= self.settings.dual_tolerance:
+                return None, status, f"{status.value}: stationarity residual {stationarity:.2e}", iterations
+        self._warm_ready = True
+        if status is SolveStatus.SOLVED:
+            return U, status, "solved, bounds verified", iterations
+        return U, status, f"{status.value}, but residuals within tolerance", iterations
+
+    def _set_initial_guess(self, qp: proxqp.dense.QP, condensation: _Condensation) -> None:
+        """Warm start from the previous solution shifted by one step, primal and dual.
+
+        On the QP that produced the previous verified solution, its stored ``x`` and ``z`` are
+        shifted in place and reused (``WARM_START_WITH_PREVIOUS_RESULT``). On a freshly built
+        QP only the shifted ``x`` is passed: ProxSuite 0.8 with box constraints corrupts memory
+        when a warm start passes duals, and segfaults on ``WARM_START_WITH_PREVIOUS_RESULT``
+        before its first solve. Without a previous solution (or after ``reset``): cold start.
+        """
+        guess = proxqp.InitialGuess
+        if not self.settings.warm_start or self._previous_u is None:
+            qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        elif not self._warm_ready:
+            qp.settings.initial_guess = guess.WARM_START
+        else:
+            _shift_in_place(qp.results.x, self.model.nu)
+            z = qp.results.z
+            for block, step in condensation.dual_blocks:
+                _shift_in_place(z[block], step)
+            qp.settings.initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT
+
+    def _new_qp(
+        self,
+        condensation: _Condensation,
+        f: np.ndarray,
+        lower: np.ndarray | None,
+        upper: np.ndarray | None,
+    ) -> proxqp.dense.QP:
+        G = condensation.constraint_matrix
+        qp = proxqp.dense.QP(self.horizon * self.model.nu, 0, len(G), self.boxed)
+        qp.settings.max_iter, qp.settings.max_iter_in = self.settings.max_iter, self.settings.max_iter_in
+        qp.settings.eps_abs = self.settings.eps_abs
+        qp.settings.eps_rel = self.settings.eps_rel
+        qp.settings.eps_primal_inf = self.settings.eps_primal_infeasible
+        qp.settings.verbose = False
+        box = {"l_box": self._box_lower, "u_box": self._box_upper} if self.boxed else {}
+        qp.init(H=condensation.H, g=f, A=None, b=None, C=G if len(G) else None, l=lower, u=upper, **box)
+        return qp
+
+    def _apply_iteration_caps(self, qp: proxqp.dense.QP) -> bool:
+        """Set both caps, cut to the time budget if one is set; returns whether it cut them.
+
+        With a budget, the caps are scaled down (keeping their ratio) until their product of
+        inner iterations times the slowest recently measured seconds per iteration fits.
+        """
+        max_iter, max_iter_in = self.settings.max_iter, self.settings.max_iter_in
+        budget_ms = self.settings.time_budget_ms
+        if budget_ms is None:
+            return False
+        limited = False
+        if self._seconds_per_iteration > 0:
+            affordable = budget_ms * 1e-3 / self._seconds_per_iteration
+            scale = np.sqrt(affordable / (max_iter * (max_iter_in + 1)))
+            if scale < 1.0:
+                max_iter = max(1, int(max_iter * scale))
+                max_iter_in = max(1, int(max_iter_in * scale))
+                limited = True
+        if (qp.settings.max_iter, qp.settings.max_iter_in) != (max_iter, max_iter_in):
+            qp.settings.max_iter, qp.settings.max_iter_in = max_iter, max_iter_in
+        return limited
+
+    def _record_iteration_cost(self, elapsed: float, iterations: int) -> None:
+        """Decaying maximum of the seconds per inner iteration: reacts at once to slow ones."""
+        if self.settings.time_budget_ms is not None:
+            per_iteration = elapsed / max(iterations, 1)
+            self._seconds_per_iteration = max(per_iteration, 0.9 * self._seconds_per_iteration)
+
+    def _bound_violation(
+        self, U: np.ndarray, G: np.ndarray, lower: np.ndarray | None, upper: np.ndarray | None
+    ) -> str | None:
+        """``None`` if ``U`` is finite and within all bounds up to the tolerance, else why not.
+
+        The comparisons are written so that NaN or inf in ``U`` fails them.
+        """
+        tolerance = self.settings.feasibility_tolerance
+        box_excess = np.maximum(self.u_lower - U, U - self.u_upper).max()
+        if not box_excess <= tolerance * self._box_scale:
+            return f"u leaves its box by {box_excess:.2e}"
+        if lower is not None:
+            rows = G @ U
+            excess = np.maximum(lower - rows, rows - upper).max()
+            if not excess <= tolerance * (1.0 + np.abs(rows).max()):
+                return f"a du/y bound is broken by {excess:.2e}"
+        return None
+
+    def _stationarity(
+        self, H: np.ndarray, f: np.ndarray, G: np.ndarray, U: np.ndarray, z: np.ndarray
+    ) -> float:
+        """``|H U + f + G^T z_G + z_box|_inf``: ProxSuite's duals, our own residual."""
+        residual = H @ U + f
+        if len(G):
+            residual += G.T @ z[: len(G)]
+        if self.boxed:
+            residual += z[len(G) :]
+        return float(np.abs(residual).max())
+
+    def _fallback(self, u_prev: np.ndarray) -> np.ndarray:
+        if self._previous_u is not None:
+            return _shifted(self._previous_u, self.model.nu)
+        return np.tile(u_prev, self.horizon)
+
+
+def _shifted(U: np.ndarray, nu: int) -> np.ndarray:
+    """``[u_1, ..., u_{N-1}, u_{N-1}]`` from ``U = [u_0, ..., u_{N-1}]`` flattened ``(N nu,)``."""
+    return np.concatenate([U[nu:], U[-nu:]])
+
+
+def _shift_in_place(values: np.ndarray, step: int) -> None:
+    """Move blocks of ``step`` entries one block earlier, repeating the last block."""
+    if 0 < step < len(values):
+        values[:-step] = values[step:]  # numpy buffers overlapping copies
+
+
+def _finite_vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float64 array of ``shape``, all finite, else :class:`InputError`."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be numeric with shape {shape}, got {value!r}") from error
+    if array.shape != shape:
+        raise InputError(f"{name} must have shape {shape}, got {array.shape}")
+    if not np.isfinite(array).all():
+        index = np.unravel_index(int(np.argmin(np.isfinite(array))), shape)
+        raise InputError(f"{name} must be finite, got {array[index]} at index {tuple(map(int, index))}")
+    return array
