@@ -503,6 +503,7 @@ class LinearMPC:
         self.Sbar = np.kron(np.eye(N), S)
         self.Rbar = np.kron(np.eye(N), R)
         self.M = difference_matrix(N, nu)
+        self._weights_u = bool(np.any(R))
 
         self.u_min, self.u_max = _bound_pair("u", u_min, u_max, nu)
         self.du_min, self.du_max = _bound_pair("du", du_min, du_max, nu)
@@ -603,12 +604,14 @@ class LinearMPC:
         U = np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
         U.flags.writeable = False
         self._previous_u = U
-        nu, ny = self.model.nu, self.model.ny
+        nu, ny = self._control_shape[0], self.model.ny
         outputs = free_outputs + condensation.Phi @ U
         error = (outputs.reshape(-1, ny) - reference_vector.reshape(-1, ny)).reshape(-1)
         change = self.M @ U
         change[:nu] -= u_prev
-        cost = error @ (self.Qbar @ error) + change @ (self.Sbar @ change) + U @ (self.Rbar @ U)
+        cost = error @ (self.Qbar @ error) + change @ (self.Sbar @ change)
+        if self._weights_u:
+            cost += U @ (self.Rbar @ U)
         return MPCSolution(
             u=U.reshape(self.horizon, nu),
             y=outputs.reshape(self.horizon, ny),
@@ -631,7 +634,8 @@ class LinearMPC:
             raise InputError(
                 f"reference must be a scalar, ({ny},) or ({N}, {ny}), got shape {reference.shape}"
             )
-        reference = _finite_vector("reference", reference, reference.shape)
+        if not np.isfinite(reference).all():
+            _finite_vector("reference", reference, reference.shape)  # raises, naming the entry
         return x, reference.reshape(-1) if reference.ndim else np.full(ny, reference), u_prev
 
     def _condensation(self, model: LinearModel | None) -> _Condensation:
@@ -714,8 +718,9 @@ class LinearMPC:
         elif not self._warm_ready:
             qp.settings.initial_guess = guess.WARM_START
         else:
-            _shift_in_place(qp.results.x, self.model.nu)
-            z = qp.results.z
+            results = qp.results
+            _shift_in_place(results.x, self._control_shape[0])
+            z = results.z
             for block, step in condensation.dual_blocks:
                 _shift_in_place(z[block], step)
             qp.settings.initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT

@@ -78,27 +78,23 @@ def ours(mpc: LinearMPC) -> Callable[[Problem], object]:
     return solve
 
 
+def boxed_qp(mpc: LinearMPC, problem: Problem) -> proxqp.dense.QP:
+    """A new ProxSuite QP of ``problem`` (box bounds only), with ``mpc``'s settings, solved once."""
+    qp_data = mpc.condense(*problem)
+    qp = proxqp.dense.QP(len(qp_data.f), 0, 0, True)
+    settings = mpc.settings
+    qp.settings.eps_abs, qp.settings.eps_rel = settings.eps_abs, settings.eps_rel
+    qp.settings.eps_primal_inf = settings.eps_primal_infeasible
+    qp.settings.max_iter, qp.settings.max_iter_in = settings.max_iter, settings.max_iter_in
+    qp.init(H=qp_data.H, g=qp_data.f, l_box=qp_data.u_lower, u_box=qp_data.u_upper)
+    qp.solve()
+    return qp
+
+
 def floor(mpc: LinearMPC, first: Problem) -> Callable[[Problem], object]:
-    qp_data = mpc.condense(*first)
-    condensation = mpc._fixed
-    n = mpc.horizon * mpc.model.nu
-    qp = proxqp.dense.QP(n, 0, 0, True)
-    qp.settings.eps_abs, qp.settings.eps_rel = mpc.settings.eps_abs, mpc.settings.eps_rel
-    qp.settings.eps_primal_inf = mpc.settings.eps_primal_infeasible
-    qp.settings.max_iter, qp.settings.max_iter_in = mpc.settings.max_iter, mpc.settings.max_iter_in
-    qp.init(
-        H=qp_data.H,
-        g=qp_data.f,
-        A=None,
-        b=None,
-        C=None,
-        l=None,
-        u=None,
-        l_box=qp_data.u_lower,
-        u_box=qp_data.u_upper,
-    )
-    qp.solve()  # ProxSuite 0.8 segfaults on WARM_START_WITH_PREVIOUS_RESULT before a first solve
+    qp = boxed_qp(mpc, first)  # solved once: ProxSuite 0.8 segfaults on a warm start before that
     qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+    condensation = mpc._fixed
     from_x, from_reference = condensation.f_from_x, condensation.f_from_reference
     from_u, constant = condensation.f_from_u_prev, condensation.f_constant
 
@@ -113,24 +109,7 @@ def floor(mpc: LinearMPC, first: Problem) -> Callable[[Problem], object]:
 
 def fresh(mpc: LinearMPC) -> Callable[[Problem], object]:
     def solve(problem: Problem) -> object:
-        qp_data = mpc.condense(*problem)
-        qp = proxqp.dense.QP(len(qp_data.f), 0, 0, True)
-        qp.settings.eps_abs, qp.settings.eps_rel = mpc.settings.eps_abs, mpc.settings.eps_rel
-        qp.settings.eps_primal_inf = mpc.settings.eps_primal_infeasible
-        qp.settings.max_iter, qp.settings.max_iter_in = mpc.settings.max_iter, mpc.settings.max_iter_in
-        qp.init(
-            H=qp_data.H,
-            g=qp_data.f,
-            A=None,
-            b=None,
-            C=None,
-            l=None,
-            u=None,
-            l_box=qp_data.u_lower,
-            u_box=qp_data.u_upper,
-        )
-        qp.solve()
-        return qp.results.x[0]
+        return boxed_qp(mpc, problem).results.x[0]
 
     return solve
 
