@@ -1,0 +1,107 @@
+"""Known rewards and terminations, as batched torch functions, for the envs where they are exact.
+
+A planner scores imagined transitions with these instead of a learned reward head wherever the
+env's reward is a known function of ``(obs, action, next_obs)``. Every function takes tensors of
+shapes ``obs (..., S)``, ``action (..., A)``, ``next_obs (..., S)`` with any leading batch dims
+(``(B,)``, ``(E, B)``, ...) and returns ``(...)``: a float reward, or a bool "terminated".
+
+``task_for(env)`` returns the :class:`Task` of a gymnasium env; for an env it does not know, both
+functions are ``None`` and the planner uses the model's learned reward and termination heads.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import torch
+from torch import Tensor
+
+from hybrid.envs import DRONE_ENV_ID
+
+TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
+"""``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """What is known about an env's objective."""
+
+    env_id: str
+    """The gymnasium id the functions were built for."""
+    reward: TransitionFunction | None
+    """The env's exact reward, or ``None``: use the model's learned reward."""
+    termination: TransitionFunction | None
+    """The env's exact termination (bool), or ``None``: use the model's learned termination."""
+
+
+def never_terminates(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+    """``False`` for every transition: ``(...)`` bool."""
+    return torch.zeros(obs.shape[:-1], dtype=torch.bool, device=obs.device)
+
+
+def pendulum_task(env: gym.Env) -> Task:
+    """Pendulum-v1: ``-(angle^2 + 0.1 thdot^2 + 0.001 u^2)`` of the state before the step,
+    with the torque clipped to ``[-max_torque, max_torque]``; never terminates."""
+    max_torque = float(env.unwrapped.max_torque)
+
+    def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        angle = torch.atan2(obs[..., 1], obs[..., 0])  # in (-pi, pi]: the env's angle_normalize
+        torque = action[..., 0].clamp(-max_torque, max_torque)
+        return -(angle**2 + 0.1 * obs[..., 2] ** 2 + 0.001 * torque**2)
+
+    return Task("Pendulum-v1", reward, never_terminates)
+
+
+def mountain_car_task(env: gym.Env) -> Task:
+    """MountainCarContinuous-v0: ``-0.1 a^2`` (the action as given, unclipped, as the env does)
+    plus 100 on reaching the goal; terminates when ``position >= 0.45`` and
+    ``velocity >= goal_velocity`` after the step."""
+    goal_position = float(env.unwrapped.goal_position)
+    goal_velocity = float(env.unwrapped.goal_velocity)
+
+    def termination(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        return (next_obs[..., 0] >= goal_position) & (next_obs[..., 1] >= goal_velocity)
+
+    def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        bonus = termination(obs, action, next_obs).to(action.dtype) * 100.0
+        return bonus - 0.1 * action[..., 0] ** 2
+
+    return Task("MountainCarContinuous-v0", reward, termination)
+
+
+def drone_task(env: gym.Env) -> Task:
+    """hybrid/DroneAltitude-v0 (see :mod:`hybrid.envs.drone`): exact when
+    ``measurement_noise = 0`` (the env scores the true state, the functions see the observed one)."""
+    config = env.unwrapped.config
+
+    def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        thrust = action[..., 0].clamp(0.0, config.max_thrust)
+        height_error = obs[..., 0] - obs[..., 2]
+        thrust_error = (thrust - config.hover_thrust) / config.max_thrust
+        return -(
+            height_error**2
+            + config.velocity_weight * obs[..., 1] ** 2
+            + config.thrust_weight * thrust_error**2
+        )
+
+    def termination(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        return (next_obs[..., 0] < 0.0) | (next_obs[..., 0] > config.ceiling)
+
+    return Task(DRONE_ENV_ID, reward, termination)
+
+
+KNOWN_TASKS: dict[str, Callable[[gym.Env], Task]] = {
+    "Pendulum-v1": pendulum_task,
+    "MountainCarContinuous-v0": mountain_car_task,
+    DRONE_ENV_ID: drone_task,
+}
+"""Env id -> builder of its exact :class:`Task` from the (possibly configured) env."""
+
+
+def task_for(env: gym.Env) -> Task:
+    """The known task of ``env`` (read from its spec id and parameters), else a learned one."""
+    env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    builder = KNOWN_TASKS.get(env_id)
+    return builder(env) if builder is not None else Task(env_id, None, None)

@@ -1,0 +1,83 @@
+"""Known rewards and terminations equal what the envs themselves return, batched."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hybrid  # noqa: F401  (registers the drone)
+from hybrid.tasks import never_terminates, task_for
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def rollout(env: gym.Env, steps: int, seed: int, action_scale: float) -> dict[str, np.ndarray]:
+    """Random actions, some beyond the bounds (to test the clipping), resetting at episode ends."""
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    middle, half = (low + high) / 2, (high - low) / 2
+    obs, _ = env.reset(seed=seed)
+    records: dict[str, list] = {"obs": [], "action": [], "next_obs": [], "reward": [], "terminated": []}
+    for _ in range(steps):
+        action = (middle + half * action_scale * rng.uniform(-1, 1, size=low.shape)).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for key, value in zip(records, (obs, action, next_obs, reward, terminated), strict=True):
+            records[key].append(value)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return {key: np.array(value) for key, value in records.items()}
+
+
+def check_against_env(env: gym.Env, data: dict[str, np.ndarray], atol: float) -> None:
+    task = task_for(env)
+    assert task.reward is not None and task.termination is not None
+    obs, action, next_obs = (
+        torch.as_tensor(data[k], dtype=torch.float64) for k in ("obs", "action", "next_obs")
+    )
+    np.testing.assert_allclose(task.reward(obs, action, next_obs).numpy(), data["reward"], atol=atol)
+    np.testing.assert_array_equal(task.termination(obs, action, next_obs).numpy(), data["terminated"])
+    # Leading batch dims (E, B) give the same numbers reshaped.
+    batched = task.reward(
+        obs.reshape(2, -1, obs.shape[-1]), action.reshape(2, -1, 1), next_obs.reshape(2, -1, obs.shape[-1])
+    )
+    np.testing.assert_allclose(batched.reshape(-1).numpy(), data["reward"], atol=atol)
+
+
+def test_pendulum_reward_is_exact() -> None:
+    env = gym.make("Pendulum-v1")
+    check_against_env(env, rollout(env, 400, seed=0, action_scale=1.5), atol=1e-5)
+
+
+def test_drone_reward_and_crash_are_exact() -> None:
+    env = gym.make("hybrid/DroneAltitude-v0")
+    data = rollout(env, 600, seed=1, action_scale=1.3)
+    assert data["terminated"].any()  # random thrust crashes or hits the ceiling at times
+    check_against_env(env, data, atol=1e-4)
+
+
+def test_mountain_car_reward_and_goal_are_exact() -> None:
+    env = gym.make("MountainCarContinuous-v0")
+    data = rollout(env, 300, seed=2, action_scale=1.5)
+    # Start next to the goal, moving right, so the +100 and the termination occur.
+    env.reset(seed=3)
+    extra = {"obs": [], "action": [], "next_obs": [], "reward": [], "terminated": []}
+    for position, velocity in [(0.44, 0.03), (0.449, 0.001), (0.40, 0.01), (0.3, -0.01)]:
+        env.unwrapped.state = np.array([position, velocity])
+        obs = np.array([position, velocity], dtype=np.float32)
+        action = np.array([0.8], dtype=np.float32)
+        next_obs, reward, terminated, *_ = env.step(action)
+        for key, value in zip(extra, (obs, action, next_obs, reward, terminated), strict=True):
+            extra[key].append(value)
+    merged = {key: np.concatenate([data[key], np.array(extra[key])]) for key in data}
+    assert merged["terminated"][-4:].tolist() == [True, True, False, False]
+    check_against_env(env, merged, atol=1e-5)
+
+
+def test_unknown_env_falls_back_to_learned_functions() -> None:
+    task = task_for(gym.make("CartPole-v1"))
+    assert task.reward is None and task.termination is None
+    flags = never_terminates(torch.zeros(3, 4, 2), torch.zeros(3, 4, 1), torch.zeros(3, 4, 2))
+    assert flags.shape == (3, 4) and not flags.any()
