@@ -393,7 +393,7 @@ class _Condensation:
     """
 
     def __init__(self, mpc: LinearMPC, model: LinearModel) -> None:
-        N, nu = mpc.horizon, model.nu
+        N, nu, self.ny = mpc.horizon, model.nu, model.ny
         self.Lambda, self.Phi, self.affine = prediction_matrices(model, N)
         weighted_phi = self.Phi.T @ mpc.Qbar
         self.H = 2.0 * (weighted_phi @ self.Phi + mpc.M.T @ mpc.Sbar @ mpc.M + mpc.Rbar)
@@ -401,7 +401,6 @@ class _Condensation:
         self.H_finite = bool(np.isfinite(self.H).all())
         self.f_from_x = 2.0 * weighted_phi @ self.Lambda
         self.f_from_reference = -2.0 * weighted_phi
-        self.ny = model.ny
         self.f_from_held_reference = self.f_from_reference.reshape(-1, N, model.ny).sum(axis=1)
         self.f_constant = 2.0 * weighted_phi @ self.affine
         self.f_from_u_prev = -2.0 * (mpc.M.T @ mpc.Sbar)[:, :nu]
