@@ -281,6 +281,10 @@ class QPSettings:
     """ProxSuite's absolute tolerance on the primal and dual residuals."""
     eps_rel: float = 0.0
     """ProxSuite's relative tolerance."""
+    duality_gap_tolerance: float | None = 1e-9
+    """Also stop only once the duality gap is below this (ProxSuite's ``check_duality_gap``).
+    Without it ProxSuite stops on residuals alone and can end ~1e-6 inside an active bound
+    at a cost ~1e-8 above the optimum (measured here); ``None`` turns the check off."""
     eps_primal_infeasible: float = 1e-8
     """ProxSuite's primal infeasibility tolerance. Its default, 1e-4, declared feasible MPC QPs
     infeasible on 10 of 30 steps of a closed loop with ``du`` and ``y`` bounds (measured here)."""
@@ -299,6 +303,17 @@ class QPSettings:
     warm_start: bool = True
     """Start each solve from the previous solution shifted by one step (cold after ``reset``)."""
 
+    def configure(self, qp: proxqp.dense.QP) -> None:
+        """Write the tolerances and iteration caps into a ProxSuite QP's settings."""
+        qp.settings.max_iter, qp.settings.max_iter_in = self.max_iter, self.max_iter_in
+        qp.settings.eps_abs, qp.settings.eps_rel = self.eps_abs, self.eps_rel
+        qp.settings.eps_primal_inf = self.eps_primal_infeasible
+        qp.settings.check_duality_gap = self.duality_gap_tolerance is not None
+        if self.duality_gap_tolerance is not None:
+            qp.settings.eps_duality_gap_abs = self.duality_gap_tolerance
+            qp.settings.eps_duality_gap_rel = 0.0
+        qp.settings.verbose = False
+
     def __post_init__(self) -> None:
         for name in ("eps_abs", "eps_primal_infeasible", "feasibility_tolerance", "dual_tolerance"):
             value = getattr(self, name)
@@ -310,9 +325,10 @@ class QPSettings:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        budget = self.time_budget_ms
-        if budget is not None and not (np.isfinite(budget) and budget > 0):
-            raise ConfigError(f"time_budget_ms must be positive and finite or None, got {budget}")
+        for name in ("time_budget_ms", "duality_gap_tolerance"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be positive and finite or None, got {value}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -733,11 +749,7 @@ class LinearMPC:
     ) -> proxqp.dense.QP:
         G = condensation.constraint_matrix
         qp = proxqp.dense.QP(self.horizon * self.model.nu, 0, len(G), self.boxed)
-        qp.settings.max_iter, qp.settings.max_iter_in = self.settings.max_iter, self.settings.max_iter_in
-        qp.settings.eps_abs = self.settings.eps_abs
-        qp.settings.eps_rel = self.settings.eps_rel
-        qp.settings.eps_primal_inf = self.settings.eps_primal_infeasible
-        qp.settings.verbose = False
+        self.settings.configure(qp)
         box = {"l_box": self._box_lower, "u_box": self._box_upper} if self.boxed else {}
         qp.init(H=condensation.H, g=f, A=None, b=None, C=G if len(G) else None, l=lower, u=upper, **box)
         return qp

@@ -29,7 +29,7 @@ def test_random_box_mpc_is_valid_or_a_config_error(
     seed: int, nx: int, nu: int, horizon: int, lower: float | None, upper: float | None
 ) -> None:
     """Inverted, NaN or impossible bounds are refused at construction; every other problem
-    gives a finite ``u`` inside the box that, when ``ok``, is the independent solver's optimum."""
+    gives a finite ``u`` inside the box, at a cost no higher than the independent solver's."""
     rng = np.random.default_rng(seed)
     model = random_model(rng, nx, nu, 1)
     broken = (
@@ -52,5 +52,9 @@ def test_random_box_mpc_is_valid_or_a_config_error(
     assert np.isfinite(solution.u).all()
     assert (solution.u >= mpc.u_min).all() and (solution.u <= mpc.u_max).all()
     assert solution.ok, solution.reason  # a box-only QP with S > 0 is always feasible and convex
-    expected = solve_explicit(mpc, x, reference, u_prev)
-    np.testing.assert_allclose(solution.u, expected, atol=1e-5)
+    # Compared by cost: random problems can be degenerate (a control exactly at its bound with a
+    # zero gradient), where the interior-point reference stops ~1e-5 inside the bound.
+    expected = solve_explicit(mpc, x, reference, u_prev).ravel()
+    condensed = mpc.condense(x, reference, u_prev)
+    assert solution.cost <= condensed.cost(expected) + 1e-9 * (1 + abs(solution.cost))
+    np.testing.assert_allclose(solution.u.ravel(), expected, atol=1e-4)

@@ -82,10 +82,7 @@ def boxed_qp(mpc: LinearMPC, problem: Problem) -> proxqp.dense.QP:
     """A new ProxSuite QP of ``problem`` (box bounds only), with ``mpc``'s settings, solved once."""
     qp_data = mpc.condense(*problem)
     qp = proxqp.dense.QP(len(qp_data.f), 0, 0, True)
-    settings = mpc.settings
-    qp.settings.eps_abs, qp.settings.eps_rel = settings.eps_abs, settings.eps_rel
-    qp.settings.eps_primal_inf = settings.eps_primal_infeasible
-    qp.settings.max_iter, qp.settings.max_iter_in = settings.max_iter, settings.max_iter_in
+    mpc.settings.configure(qp)
     qp.init(H=qp_data.H, g=qp_data.f, l_box=qp_data.u_lower, u_box=qp_data.u_upper)
     qp.solve()
     return qp
