@@ -681,14 +681,19 @@ class LinearMPC:
             lower_finite, upper_finite = np.maximum(lower, -_UNBOUNDED), np.minimum(upper, _UNBOUNDED)
         else:
             lower = upper = lower_finite = upper_finite = None
-        if fresh or self._qp is None:
-            self._qp = self._new_qp(condensation, f, lower_finite, upper_finite)
+        if fresh:  # a model for this call only: its QP is not kept
+            qp = self._new_qp(condensation, f, lower_finite, upper_finite)
             self._warm_ready = False
+        elif self._qp is None or not self._warm_ready:
+            # Rebuilt rather than updated when its stored result is stale (a failure, a reset, a
+            # solve with another model): an updated ProxSuite QP then ran into MAX_ITER far
+            # outside its box from a cold or an x-only warm start, where a new one solved (tested).
+            qp = self._qp = self._new_qp(condensation, f, lower_finite, upper_finite)
         else:
-            self._qp.update(g=f, l=lower_finite, u=upper_finite)
-        qp = self._qp
+            qp = self._qp
+            qp.update(g=f, l=lower_finite, u=upper_finite)
         budget_limited = self._apply_iteration_caps(qp)
-        self._set_initial_guess(qp, condensation)
+        self._set_initial_guess(qp, condensation, fresh=fresh)
         started = time.perf_counter()
         if qp.settings.initial_guess is proxqp.InitialGuess.WARM_START:
             qp.solve(_shifted(self._previous_u, self.model.nu), None, None)
@@ -713,24 +718,24 @@ class LinearMPC:
             stationarity = self._stationarity(condensation.H, f, G, U, qp.results.z)
             if not stationarity <= self.settings.dual_tolerance:
                 return None, status, f"{status.value}: stationarity residual {stationarity:.2e}", iterations
-        self._warm_ready = True
+        self._warm_ready = not fresh  # the kept QP now holds the previous step's solution
         if status is SolveStatus.SOLVED:
             return U, status, "solved, bounds verified", iterations
         return U, status, f"{status.value}, but residuals within tolerance", iterations
 
-    def _set_initial_guess(self, qp: proxqp.dense.QP, condensation: _Condensation) -> None:
+    def _set_initial_guess(self, qp: proxqp.dense.QP, condensation: _Condensation, *, fresh: bool) -> None:
         """Warm start from the previous solution shifted by one step, primal and dual.
 
-        On the QP that produced the previous verified solution, its stored ``x`` and ``z`` are
-        shifted in place and reused (``WARM_START_WITH_PREVIOUS_RESULT``). On a freshly built
+        On the kept QP that produced the previous verified solution, its stored ``x`` and ``z``
+        are shifted in place and reused (``WARM_START_WITH_PREVIOUS_RESULT``). On a newly built
         QP only the shifted ``x`` is passed: ProxSuite 0.8 with box constraints corrupts memory
         when a warm start passes duals, and segfaults on ``WARM_START_WITH_PREVIOUS_RESULT``
-        before its first solve. Without a previous solution (or after ``reset``): cold start.
+        before a first solve. Without a previous solution (or after ``reset``): cold start.
         """
         guess = proxqp.InitialGuess
         if not self.settings.warm_start or self._previous_u is None:
             qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-        elif not self._warm_ready:
+        elif fresh or not self._warm_ready:
             qp.settings.initial_guess = guess.WARM_START
         else:
             results = qp.results

@@ -222,6 +222,25 @@ def test_time_varying_model_solution_equals_explicit_problem() -> None:
     np.testing.assert_allclose(other.solve(x, reference, u_prev, model=model).u, solution.u, atol=1e-8)
 
 
+def test_a_per_call_model_leaves_the_stored_model_untouched() -> None:
+    """LTI solve, a solve with another model, LTI again: the stored QP is not overwritten."""
+    rng = np.random.default_rng(15)
+    stored, other = random_model(rng, 3, 1, 1), random_model(rng, 3, 1, 1)
+    bounds = {"u_min": -0.5, "u_max": 0.5, "du_max": 0.3, "y_max": 2.0}
+    mixed = LinearMPC(stored, 8, np.eye(1), np.eye(1) * 0.1, **bounds)
+    plain = LinearMPC(stored, 8, np.eye(1), np.eye(1) * 0.1, **bounds)
+    x, u = rng.standard_normal(3) * 0.1, np.zeros(1)
+    for step in range(6):
+        expected = plain.solve(x, 1.0, u)
+        if step % 2:
+            mixed.solve(x, 1.0, u, model=other)  # feasible or not, it must not leak
+        got = mixed.solve(x, 1.0, u)
+        assert got.ok and expected.ok
+        np.testing.assert_allclose(got.u[0], expected.u[0], atol=1e-6)
+        u = expected.u[0]
+        x = stored.step(x, u)
+
+
 def test_time_varying_q_matches_explicit_problem() -> None:
     rng = np.random.default_rng(6)
     N = 6
