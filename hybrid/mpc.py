@@ -29,7 +29,8 @@ ProxSuite facts this module is written around (ProxSuite 0.8, measured here): it
 on NaN or inf and spins for seconds on them, so non-finite data never reaches it; ``max_iter``
 caps only the outer loop (work is ``max_iter * max_iter_in``), so both are always set; its
 default infeasibility tolerance reports feasible MPC problems infeasible, so it is tightened; with box
-constraints, a ``WARM_START`` that passes duals corrupts memory, so warm starts pass ``x`` only;
+constraints, a ``WARM_START`` that passes duals corrupts memory, so duals are warm-started only
+by shifting the stored result in place (``WARM_START_WITH_PREVIOUS_RESULT``);
 ``SOLVED`` is not trusted without checking the bounds ourselves.
 """
 
@@ -693,7 +694,7 @@ class LinearMPC:
             qp = self._qp
             qp.update(g=f, l=lower_finite, u=upper_finite)
         budget_limited = self._apply_iteration_caps(qp)
-        self._set_initial_guess(qp, condensation, fresh=fresh)
+        self._set_initial_guess(qp, condensation)
         started = time.perf_counter()
         if qp.settings.initial_guess is proxqp.InitialGuess.WARM_START:
             qp.solve(_shifted(self._previous_u, self.model.nu), None, None)
@@ -723,7 +724,7 @@ class LinearMPC:
             return U, status, "solved, bounds verified", iterations
         return U, status, f"{status.value}, but residuals within tolerance", iterations
 
-    def _set_initial_guess(self, qp: proxqp.dense.QP, condensation: _Condensation, *, fresh: bool) -> None:
+    def _set_initial_guess(self, qp: proxqp.dense.QP, condensation: _Condensation) -> None:
         """Warm start from the previous solution shifted by one step, primal and dual.
 
         On the kept QP that produced the previous verified solution, its stored ``x`` and ``z``
@@ -735,7 +736,7 @@ class LinearMPC:
         guess = proxqp.InitialGuess
         if not self.settings.warm_start or self._previous_u is None:
             qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-        elif fresh or not self._warm_ready:
+        elif not self._warm_ready:  # a newly built QP (the kept one is rebuilt when stale)
             qp.settings.initial_guess = guess.WARM_START
         else:
             results = qp.results
