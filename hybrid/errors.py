@@ -1,21 +1,12 @@
-"""The project's error types.
+"""The project's error types (defined in :mod:`models.errors`, the lowest layer).
 
 Every error ``hybrid`` raises on purpose subclasses :class:`HybridError` and the builtin a
 caller would reach for first (``ValueError`` for bad values, ``TypeError`` for bad types), so
-``except ValueError`` keeps working and ``except HybridError`` catches only ours. Messages say
-what was expected, what came, and what to do.
+``except ValueError`` keeps working and ``except HybridError`` catches only ours.
 """
 
 from __future__ import annotations
 
+from models.errors import ConfigError, HybridError, InputError
 
-class HybridError(Exception):
-    """Base class of every error raised on purpose by ``hybrid``."""
-
-
-class ConfigError(HybridError, ValueError):
-    """A configuration or constructor argument is invalid (shape, bound, definiteness)."""
-
-
-class InputError(HybridError, ValueError):
-    """An argument of a call at run time is invalid: wrong shape, NaN or inf."""
+__all__ = ["ConfigError", "HybridError", "InputError"]

@@ -117,6 +117,17 @@ class DroneAltitudeEnv(gym.Env[np.ndarray, np.ndarray]):
             c=np.array([dt * dt / 2 * acceleration_offset, dt * acceleration_offset]),
         )
 
+    def observation_model(self) -> LinearModel:
+        """The exact dynamics of the noise-free observation ``[p, p_dot, r]`` with the reference
+        held (``r' = r``), ``C = I``: what a model learned from observations should recover."""
+        model = self.linear_model()
+        return LinearModel(
+            A=np.block([[model.A, np.zeros((2, 1))], [np.zeros((1, 2)), np.ones((1, 1))]]),
+            B=np.vstack([model.B, np.zeros((1, 1))]),
+            C=np.eye(3),
+            c=np.append(model.c, 0.0),
+        )
+
     @property
     def state(self) -> np.ndarray:
         """The true state ``[p, p_dot]`` (float64), without measurement noise."""

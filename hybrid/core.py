@@ -1,0 +1,116 @@
+"""The shared vocabulary: the Protocols every part is typed against, and their result objects.
+
+Shapes: ``S`` observation size, ``A`` action size, ``E`` ensemble members, ``B`` batch,
+``H`` planning horizon.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from models.dynamics import Prediction
+
+
+@runtime_checkable
+class Actor(Protocol):
+    """Anything that acts: a policy wrapper, :class:`HybridAgent`, a random actor."""
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """An action of the env's action space for one observation."""
+        ...
+
+    def reset(self) -> None:
+        """Forget per-episode state."""
+        ...
+
+
+@runtime_checkable
+class DynamicsModel(Protocol):
+    """A one-step model: :class:`~models.dynamics.EnsembleDynamics`, or an exact
+    :class:`~hybrid.linear_dynamics.LinearDynamics`."""
+
+    observation_size: int
+    action_size: int
+    ensemble_size: int
+
+    @property
+    def device(self) -> torch.device:
+        """Where inputs must live."""
+        ...
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype inputs are cast to."""
+        ...
+
+    def predict(self, obs: Tensor, action: Tensor) -> Prediction:
+        """``obs (B, S)`` or ``(E, B, S)``, ``action (B, A)`` or ``(E, B, A)`` ->
+        ``Prediction(mean (E, B, S), std (E, B, S), reward (E, B) | None, terminated (E, B) | None)``."""
+        ...
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """The policy's imagined trajectory through the model: the gate's input, CEM's initial mean
+    and policy-seeded samples, the QP planner's linearisation point."""
+
+    actions: Tensor
+    """``(H, A)`` the policy's actions along its own imagined trajectory."""
+    states: Tensor
+    """``(H + 1, S)`` the ensemble-mean states, starting at the current observation."""
+    disagreement: Tensor
+    """``(H,)`` ensemble disagreement at each imagined step."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a planner returns."""
+
+    actions: Tensor
+    """``(H, A)`` planned actions, inside the action bounds; ``actions[0]`` is applied now."""
+    expected_return: float
+    """The model's predicted return of :attr:`actions` (``-inf`` when none could be scored)."""
+    ok: bool
+    """``False`` when the planner failed and :attr:`actions` is a fallback."""
+    reason: str
+    """Why the plan is a fallback (or what ended the search early); ``""`` when all went well."""
+    stats: dict[str, float] = field(default_factory=dict)
+    """``planner/...`` numbers: iterations, time, model calls, ..."""
+
+
+class Planner(Protocol):
+    """System 2: :class:`~hybrid.planners.cem.CEMPlanner`, :class:`~hybrid.planners.qp.QPPlanner`."""
+
+    def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
+        """Plan from ``obs (S,)``, seeded by ``proposal`` when given."""
+        ...
+
+    def reset(self) -> None:
+        """Forget the warm start (previous plan), e.g. at an episode start."""
+        ...
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    """A gate's verdict on a :class:`Proposal`."""
+
+    use_planner: bool
+    """Think (run the planner) rather than act on the policy's proposal."""
+    score: float
+    """The number the decision thresholded (e.g. the disagreement)."""
+
+
+class Gate(Protocol):
+    """When to think."""
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        """Decide from the policy's imagined trajectory."""
+        ...
+
+
+__all__ = ["Actor", "DynamicsModel", "Gate", "GateDecision", "Plan", "Planner", "Prediction", "Proposal"]

@@ -1,0 +1,326 @@
+"""The mission's "ProxSuite QP on a linearisation": sequential QP on the learned model.
+
+Each iteration, around a nominal action sequence ``U_bar (H, A)`` and its ensemble-mean
+trajectory ``x_bar (H + 1, S)``:
+
+1. **Linearise** the ensemble-mean dynamics ``f(x, u) = mean_e f_e(x, u)`` at every
+   ``(x_bar_t, u_bar_t)`` in one batched call (``torch.func.jacrev`` under ``vmap``):
+   ``x_{t+1} ~ A_t x_t + B_t u_t + c_t`` with ``c_t = f(x_bar_t, u_bar_t) - A_t x_bar_t - B_t u_bar_t``.
+2. **Quadratise** the stage cost ``l_t(z) = -discount^t r(x, u, f(x, u))`` in ``z = (x, u)``
+   (``hessian`` under ``vmap``): gradient ``g_t`` and Hessian ``W_t``, projected onto the
+   positive semi-definite cone (negative eigenvalues set to zero) plus ``regularization * I``,
+   a proximal term that keeps the step near the nominal where the model is trusted.
+3. **Solve** the time-varying condensed QP of :class:`~hybrid.mpc.LinearMPC` with outputs
+   ``y_t = z_t`` (``C = [I; 0]``, ``D = [0; I]``), ``Q_t = W_t / 2`` and reference
+   ``r_t = z_bar_t - W_t^{-1} g_t`` (so ``(y - r)^T Q (y - r)`` is the quadratic model up to a
+   constant), action bounds in ProxSuite's box.
+4. **Line search** on the model's predicted return (the
+   :class:`~hybrid.planners.rollout.TrajectoryScorer`): the steps ``U_bar + alpha (U_qp - U_bar)``
+   are scored in one batch; the best is kept if it beats the nominal, else the regularisation
+   grows and the iteration repeats.
+
+The first nominal is the better-scored of the proposal and the previous plan shifted by one.
+When the first QP fails (non-finite linearisation, solver status other than solved) the plan
+falls back like ``LinearMPC``: previous plan shifted, else the proposal, else the box middle,
+with ``ok=False`` and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+from torch.func import jacrev
+
+from hybrid.core import DynamicsModel, Plan, Proposal
+from hybrid.errors import ConfigError
+from hybrid.mpc import LinearModel, LinearMPC, QPSettings
+from hybrid.planners.common import SequenceMemory, validated_obs
+from hybrid.planners.rollout import Propagation, TrajectoryScorer
+from hybrid.spaces import box_bounds
+from hybrid.tasks import Task
+
+
+@dataclass(frozen=True)
+class QPPlannerConfig:
+    """Settings of :class:`QPPlanner`."""
+
+    horizon: int = 15
+    """Planned steps ``H``."""
+    sqp_iterations: int = 3
+    """Linearise-solve-line-search rounds per plan."""
+    step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
+    """Line-search steps ``alpha`` toward the QP solution, scored in one batch."""
+    regularization: float = 1e-6
+    """``rho``: added to the projected stage Hessians (a proximal pull toward the nominal)."""
+    regularization_growth: float = 100.0
+    """``rho`` is multiplied by this when no step improves the predicted return."""
+    relative_tolerance: float = 1e-7
+    """Stop when a step improves the return by less than this times ``1 + |return|``."""
+    propagation: Propagation = "all"
+    """How the line search scores sequences on the ensemble (see ``hybrid.planners.rollout``)."""
+    discount: float = 1.0
+    """Per-step reward discount."""
+    time_budget_ms: float | None = None
+    """Wall-clock budget per plan, checked between iterations and inside the line search."""
+    settings: QPSettings = field(default_factory=QPSettings)
+    """ProxSuite tolerances and iteration caps of each QP."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "sqp_iterations"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"QPPlannerConfig.{name} must be an integer >= 1, got {value!r}")
+        if not self.step_sizes or not all(math.isfinite(a) and 0.0 < a <= 1.0 for a in self.step_sizes):
+            raise ConfigError(
+                f"step_sizes must be a non-empty tuple of values in (0, 1], got {self.step_sizes}"
+            )
+        if not (math.isfinite(self.regularization) and self.regularization > 0.0):
+            raise ConfigError(f"regularization must be finite and > 0, got {self.regularization}")
+        if not (math.isfinite(self.regularization_growth) and self.regularization_growth > 1.0):
+            raise ConfigError(
+                f"regularization_growth must be finite and > 1, got {self.regularization_growth}"
+            )
+        if not (math.isfinite(self.relative_tolerance) and self.relative_tolerance >= 0.0):
+            raise ConfigError(f"relative_tolerance must be finite and >= 0, got {self.relative_tolerance}")
+        if self.time_budget_ms is not None and not (
+            math.isfinite(self.time_budget_ms) and self.time_budget_ms > 0
+        ):
+            raise ConfigError(f"time_budget_ms must be finite and > 0 or None, got {self.time_budget_ms}")
+
+
+@dataclass(frozen=True)
+class LocalModel:
+    """The linear-quadratic model of one SQP iteration, over ``H`` steps."""
+
+    states: np.ndarray
+    """``(H, S)`` the nominal states ``x_bar_0 .. x_bar_{H-1}``."""
+    A: np.ndarray
+    """``(H, S, S)``"""
+    B: np.ndarray
+    """``(H, S, A)``"""
+    c: np.ndarray
+    """``(H, S)``"""
+    hessian: np.ndarray
+    """``(H, S + A, S + A)`` stage-cost Hessians, before the PSD projection."""
+    gradient: np.ndarray
+    """``(H, S + A)`` stage-cost gradients."""
+
+
+def row_jacobians(function: Callable[[Tensor], Tensor], rows: Tensor) -> tuple[Tensor, Tensor]:
+    """Jacobians ``(T, m, n)`` and values ``(T, m)`` of a row-wise ``function: (T, n) -> (T, m)``.
+
+    One reverse-mode call for all ``T`` rows: row ``t`` of the output depends only on row ``t``
+    of the input, so the Jacobian of the sum over rows holds every row's Jacobian. (The same
+    numbers as ``vmap(jacrev(f))`` over single rows, which on an ensemble MLP copies the
+    weights once per row and is ~10x slower on CPU.)
+    """
+
+    def summed(x: Tensor) -> tuple[Tensor, Tensor]:
+        values = function(x)
+        return values.sum(dim=0), values
+
+    jacobian, values = jacrev(summed, has_aux=True)(rows)  # (m, T, n)
+    return jacobian.permute(1, 0, 2), values
+
+
+def row_hessians(cost: Callable[[Tensor], Tensor], rows: Tensor) -> tuple[Tensor, Tensor]:
+    """Hessians ``(T, n, n)`` and gradients ``(T, n)`` of a row-wise scalar ``cost: (T, n) -> (T, 1)``."""
+
+    def gradients(x: Tensor) -> Tensor:
+        return row_jacobians(cost, x)[0][:, 0, :]
+
+    hessians, values = row_jacobians(gradients, rows)
+    return hessians, values
+
+
+class QPPlanner:
+    """Sequential QP on a dynamics model; each QP is ProxSuite through :class:`LinearMPC`.
+
+    Args:
+        model: the dynamics model; its ``predict`` must be differentiable by ``torch.func``.
+        task: known reward and termination (termination only enters the line search).
+        action_space: a Box with finite bounds.
+        config: the SQP settings.
+    """
+
+    def __init__(
+        self, model: DynamicsModel, task: Task, action_space: gym.Space, config: QPPlannerConfig | None = None
+    ) -> None:
+        self.config = config if config is not None else QPPlannerConfig()
+        low, high = box_bounds(action_space)
+        if low.shape != (model.action_size,):
+            raise ConfigError(
+                f"the action space has shape {low.shape}, the model acts in ({model.action_size},)"
+            )
+        self.model, self.task = model, task
+        self.scorer = TrajectoryScorer(model, task, self.config.propagation, self.config.discount)
+        self.low_numpy, self.high_numpy = low, high
+        self.low = torch.as_tensor(low, dtype=model.dtype, device=model.device)
+        self.high = torch.as_tensor(high, dtype=model.dtype, device=model.device)
+        self.memory = SequenceMemory(self.config.horizon, self.low, self.high)
+        S, A = model.observation_size, model.action_size
+        self._output_matrix = np.vstack([np.eye(S), np.zeros((A, S))])
+        self._feedthrough = np.vstack([np.zeros((S, A)), np.eye(A)])
+        discount = torch.tensor(self.config.discount, dtype=model.dtype) ** torch.arange(self.config.horizon)
+        self._discounts = discount.to(model.device)
+
+    def reset(self) -> None:
+        """Forget the previous plan (the warm start)."""
+        self.memory.clear()
+
+    def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
+        """Plan ``H`` actions from ``obs (S,)``, linearising first around the proposal."""
+        start = time.perf_counter()
+        config = self.config
+        deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
+        obs = validated_obs(obs, self.model)
+        prior = self.memory.fit_to_horizon(proposal.actions) if proposal is not None else None
+        nominal, nominal_return = self._first_nominal(obs, prior)
+        stats = {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0}
+        rho, reason = config.regularization, ""
+        for iteration in range(config.sqp_iterations):
+            if deadline is not None and time.perf_counter() > deadline:
+                reason = f"time budget of {config.time_budget_ms} ms reached after {iteration} iterations"
+                break
+            stats["planner/sqp_iterations"] += 1
+            with torch.no_grad():
+                local = self._local_model(obs, nominal)
+            candidate, failure = self._solve(obs, nominal, local, rho, stats)
+            if candidate is None:
+                if iteration == 0:
+                    return self._fallback(prior, failure, stats, start)
+                reason = f"iteration {iteration + 1}: {failure}"
+                break
+            step_return, step = self._line_search(obs, nominal, candidate, deadline)
+            if step is None:
+                reason = f"time budget of {config.time_budget_ms} ms reached in the line search"
+                break
+            gain = step_return - nominal_return
+            if gain > 0:
+                nominal, nominal_return = step, step_return
+            else:
+                rho *= config.regularization_growth
+            if 0 <= gain <= config.relative_tolerance * (1 + abs(nominal_return)):
+                break
+        stats["planner/ms"] = (time.perf_counter() - start) * 1e3
+        stats["planner/regularization"] = rho
+        if nominal_return == -math.inf:
+            return self._fallback(
+                prior, reason or "no action sequence had a finite predicted return", stats, start
+            )
+        self.memory.remember(nominal)
+        return Plan(nominal.clone(), nominal_return, True, reason, stats)
+
+    def _first_nominal(self, obs: Tensor, prior: Tensor | None) -> tuple[Tensor, float]:
+        """The best-scored of the proposal and the shifted previous plan (else the box middle)."""
+        candidates = [c for c in (prior, self.memory.shifted()) if c is not None]
+        if not candidates:
+            candidates = [self.memory.initial_mean(None)]
+        stacked = torch.stack(candidates)
+        with torch.no_grad():
+            scores = self.scorer.score(obs, stacked)
+        assert scores is not None  # no deadline given
+        best = int(torch.argmax(scores.returns))
+        return stacked[best], float(scores.returns[best])
+
+    def _mean_step(self, z: Tensor) -> Tensor:
+        """Ensemble-mean next observations ``(T, S)`` of rows ``z = (x, u)`` ``(T, S + A)``."""
+        S = self.model.observation_size
+        return self.model.predict(z[:, :S], z[:, S:]).mean.mean(dim=0)
+
+    def _stage_costs(self, z: Tensor) -> Tensor:
+        """Learned-reward stage costs ``-mean_e r_e(x, u)`` ``(T, 1)`` of rows ``z (T, S + A)``."""
+        S = self.model.observation_size
+        reward = self.model.predict(z[:, :S], z[:, S:]).reward
+        assert reward is not None  # checked by the scorer at construction
+        return -reward.mean(dim=0)[:, None]
+
+    def _known_stage_costs(self, w: Tensor) -> Tensor:
+        """Known-reward stage costs ``-r(x, u, x')`` ``(T, 1)`` of rows ``w = (x, u, x')``."""
+        S, A = self.model.observation_size, self.model.action_size
+        assert self.task.reward is not None
+        return -self.task.reward(w[:, :S], w[:, S : S + A], w[:, S + A :])[:, None]
+
+    def _local_model(self, obs: Tensor, nominal: Tensor) -> LocalModel:
+        """Roll out ``nominal (H, A)`` on the ensemble mean, then linearise and quadratise.
+
+        With a known reward ``r(x, u, x')`` the cost Hessian is Gauss-Newton through the
+        dynamics (``[I; J]^T hess r [I; J]``, the model's own curvature left out); with a
+        learned reward it is the exact Hessian of the reward head.
+        """
+        S = self.model.observation_size
+        states = [obs]
+        for t in range(len(nominal) - 1):
+            states.append(self._mean_step(torch.cat([states[-1], nominal[t]])[None])[0])
+        z = torch.cat([torch.stack(states), nominal], dim=1)
+        jacobian, next_states = row_jacobians(self._mean_step, z)
+        A, B = jacobian[..., :S], jacobian[..., S:]
+        c = next_states - torch.einsum("tij,tj->ti", jacobian, z)
+        if self.task.reward is not None:
+            w = torch.cat([z, next_states], dim=1)
+            W, g = row_hessians(self._known_stage_costs, w)
+            T, n = z.shape
+            identity = torch.eye(n, dtype=z.dtype, device=z.device).expand(T, n, n)
+            chain = torch.cat([identity, jacobian], dim=1)  # d(x, u, x') / d(x, u): (T, 2S + A, S + A)
+            W = chain.transpose(1, 2) @ W @ chain
+            g = (chain.transpose(1, 2) @ g[..., None])[..., 0]
+        else:
+            W, g = row_hessians(self._stage_costs, z)
+        W = W * self._discounts[:, None, None]
+        g = g * self._discounts[:, None]
+        return LocalModel(*(v.detach().double().cpu().numpy() for v in (z[:, :S], A, B, c, W, g)))
+
+    def _solve(
+        self, obs: Tensor, nominal: Tensor, local: LocalModel, rho: float, stats: dict[str, float]
+    ) -> tuple[Tensor | None, str]:
+        """The QP's action sequence ``(H, A)``, or ``(None, reason)``."""
+        stats["planner/qp_solves"] += 1
+        if not all(np.isfinite(v).all() for v in (local.A, local.B, local.c, local.hessian, local.gradient)):
+            return None, "nonfinite_qp: the linearisation or the cost derivatives are not finite"
+        eigenvalues, vectors = np.linalg.eigh(0.5 * (local.hessian + np.swapaxes(local.hessian, 1, 2)))
+        eigenvalues = np.maximum(eigenvalues, 0.0) + rho
+        weight = np.einsum("tij,tj,tkj->tik", vectors, eigenvalues, vectors)
+        weight = 0.5 * (weight + np.swapaxes(weight, 1, 2))
+        newton = np.einsum("tij,tj,tkj,tk->ti", vectors, 1.0 / eigenvalues, vectors, local.gradient)
+        z_bar = np.concatenate([local.states, nominal.double().cpu().numpy()], axis=1)
+        H = self.config.horizon
+        mpc = LinearMPC(
+            LinearModel(local.A, local.B, self._output_matrix, self._feedthrough, local.c),
+            H,
+            Q=0.5 * weight,
+            S=np.zeros((self.model.action_size, self.model.action_size)),
+            u_min=self.low_numpy,
+            u_max=self.high_numpy,
+            settings=self.config.settings,
+        )
+        solution = mpc.solve(obs.double().cpu().numpy(), z_bar - newton, nominal[0].double().cpu().numpy())
+        stats["planner/qp_ms"] += solution.solve_ms
+        if not solution.ok:
+            return None, f"{solution.status.value}: {solution.reason}"
+        return torch.tensor(solution.u, dtype=self.model.dtype, device=self.model.device), ""
+
+    def _line_search(
+        self, obs: Tensor, nominal: Tensor, candidate: Tensor, deadline: float | None
+    ) -> tuple[float, Tensor | None]:
+        """Best ``(return, actions)`` of the steps toward ``candidate``; ``(-inf, None)`` past the
+        deadline."""
+        alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
+        steps = nominal + alphas[:, None, None] * (candidate - nominal)
+        steps = torch.maximum(torch.minimum(steps, self.high), self.low)
+        with torch.no_grad():
+            scores = self.scorer.score(obs, steps, deadline)
+        if scores is None:
+            return -math.inf, None
+        best = int(torch.argmax(scores.returns))
+        return float(scores.returns[best]), steps[best]
+
+    def _fallback(self, prior: Tensor | None, reason: str, stats: dict[str, float], start: float) -> Plan:
+        stats["planner/ms"] = (time.perf_counter() - start) * 1e3
+        return Plan(self.memory.fallback(prior), -math.inf, False, reason, stats)

@@ -1,0 +1,144 @@
+"""Scoring action sequences by rolling them through a dynamics model: the one place both
+planners turn candidate trajectories into predicted returns.
+
+Propagation (``propagation``):
+
+- ``"split"``: each candidate is rolled out on one member (candidate ``i`` on member
+  ``i mod E``), so ``P`` candidates cost ``P / E`` rows per member: the whole ensemble is
+  used once per step, and model uncertainty shows up as spread across candidates (PETS'
+  TS-inf with mean predictions).
+- ``"all"``: each candidate is rolled out on every member from the same start; its return is
+  the mean over members, and the spread of the members' states is its disagreement. ``E`` times
+  the work; needed for a disagreement penalty.
+
+States follow the members' predicted means (no sampling of the aleatoric noise), so a
+deterministic model gives a deterministic score. The reward and termination come from the
+:class:`~hybrid.tasks.Task` where known, else from the model's heads (a learned termination
+counts when its probability exceeds 0.5). Rewards after a termination count zero. A return that
+is NaN or inf is reported as ``-inf``: it never ranks above a finite one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from hybrid.core import DynamicsModel, Prediction
+from hybrid.errors import ConfigError
+from hybrid.tasks import Task
+
+Propagation = Literal["split", "all"]
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Predicted returns of ``P`` candidates."""
+
+    returns: Tensor
+    """``(P,)`` discounted sum of rewards minus the disagreement penalty; ``-inf`` if not finite."""
+    disagreement: Tensor
+    """``(P,)`` summed over the horizon: the std over members of the predicted states, averaged
+    over state dimensions (zero with ``"split"`` propagation)."""
+
+
+class TrajectoryScorer:
+    """Rolls ``(P, H, A)`` candidates from one observation through ``model`` and scores them.
+
+    Args:
+        model: the dynamics model.
+        task: known reward and termination; ``None`` entries use the model's heads.
+        propagation: ``"split"`` or ``"all"`` (module docstring).
+        discount: per-step discount of the reward.
+        disagreement_penalty: subtracted per unit of summed disagreement (needs ``"all"``).
+    """
+
+    def __init__(
+        self,
+        model: DynamicsModel,
+        task: Task,
+        propagation: Propagation = "split",
+        discount: float = 1.0,
+        disagreement_penalty: float = 0.0,
+    ) -> None:
+        if propagation not in ("split", "all"):
+            raise ConfigError(f"propagation must be 'split' or 'all', got {propagation!r}")
+        if not (math.isfinite(discount) and 0.0 < discount <= 1.0):
+            raise ConfigError(f"discount must be in (0, 1], got {discount}")
+        if not (math.isfinite(disagreement_penalty) and disagreement_penalty >= 0.0):
+            raise ConfigError(f"disagreement_penalty must be finite and >= 0, got {disagreement_penalty}")
+        if disagreement_penalty > 0.0 and propagation != "all":
+            raise ConfigError(
+                "a disagreement penalty needs propagation='all' (every member sees each candidate)"
+            )
+        probe = model.predict(
+            torch.zeros(1, model.observation_size, dtype=model.dtype, device=model.device),
+            torch.zeros(1, model.action_size, dtype=model.dtype, device=model.device),
+        )
+        if task.reward is None and probe.reward is None:
+            raise ConfigError(
+                f"the reward of {task.env_id!r} is not known to hybrid.tasks and the model does not "
+                "learn it: use a model with a reward head (EnsembleConfig(learn_reward=True))"
+            )
+        self.model, self.task, self.propagation = model, task, propagation
+        self.discount, self.disagreement_penalty = discount, disagreement_penalty
+
+    def score(self, obs: Tensor, actions: Tensor, deadline: float | None = None) -> Scores | None:
+        """Score ``actions (P, H, A)`` from ``obs (S,)``; ``None`` if ``deadline``
+        (a ``time.perf_counter()`` value) passes before the last step."""
+        P, H, _ = actions.shape
+        E = self.model.ensemble_size
+        if self.propagation == "split":
+            rows = -(-P // E)
+            padded = (
+                torch.cat([actions, actions[:1].expand(rows * E - P, H, -1)]) if rows * E > P else actions
+            )
+            member_actions = padded.reshape(rows, E, H, -1).transpose(0, 1)  # candidate j*E + e on member e
+        else:
+            rows = P
+            member_actions = actions.expand(E, P, H, -1)
+        state = obs.to(self.model.dtype).expand(E, rows, -1)
+        total = torch.zeros(E, rows, dtype=state.dtype, device=state.device)
+        alive = torch.ones(E, rows, dtype=torch.bool, device=state.device)
+        disagreement = torch.zeros(rows, dtype=state.dtype, device=state.device)
+        weight = 1.0
+        for t in range(H):
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            action = member_actions[:, :, t]
+            prediction = self.model.predict(state, action)
+            reward, terminated = self._reward_and_termination(state, action, prediction)
+            total = total + weight * torch.where(alive, reward, torch.zeros_like(reward))
+            alive = alive & ~terminated
+            if self.propagation == "all" and E > 1:
+                disagreement = disagreement + prediction.mean.std(dim=0).mean(dim=-1)
+            state = prediction.mean
+            weight *= self.discount
+        if self.propagation == "split":
+            returns = total.transpose(0, 1).reshape(-1)[:P]
+        else:
+            returns = total.mean(dim=0) - self.disagreement_penalty * disagreement
+        returns = torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
+        return Scores(returns, disagreement if self.propagation == "all" else torch.zeros_like(returns))
+
+    def _reward_and_termination(
+        self, state: Tensor, action: Tensor, prediction: Prediction
+    ) -> tuple[Tensor, Tensor]:
+        """``(E, rows)`` reward and bool termination of one step."""
+        next_state = prediction.mean
+        if self.task.reward is not None:
+            reward = self.task.reward(state, action, next_state)
+        else:
+            assert prediction.reward is not None  # checked at construction
+            reward = prediction.reward
+        if self.task.termination is not None:
+            terminated = self.task.termination(state, action, next_state)
+        elif prediction.terminated is not None:
+            terminated = prediction.terminated > 0.5
+        else:
+            terminated = torch.zeros_like(reward, dtype=torch.bool)
+        return reward, terminated

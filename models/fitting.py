@@ -1,0 +1,242 @@
+"""Fitting :class:`~models.dynamics.EnsembleDynamics` to transitions.
+
+A held-out validation split shared by all members; each member trains on its own bootstrap
+sample of the rest with the Gaussian negative log-likelihood (plus a small penalty that pulls
+the log-variance bounds together, and a cross-entropy for the termination head); each member
+stops on its own when its validation error has not improved for ``patience`` epochs, and ends
+with the weights of its best epoch.
+
+Refitting a trained model recomputes the normalisers from the new data *without* changing the
+function the ensemble computes (see :meth:`EnsembleDynamics.renormalize`), so a warm start
+starts where the last fit ended.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import torch
+from torch import Tensor
+from torch.nn import functional
+from tqdm.auto import tqdm
+
+from models.errors import ConfigError, InputError
+
+if TYPE_CHECKING:
+    from models.dynamics import EnsembleDynamics
+
+
+class TransitionData(Protocol):
+    """Anything with these array-likes (numpy arrays or tensors) of ``N`` transitions."""
+
+    obs: object
+    """``(N, S)``"""
+    action: object
+    """``(N, A)``"""
+    next_obs: object
+    """``(N, S)``"""
+    reward: object
+    """``(N,)``"""
+    terminated: object
+    """``(N,)`` bool"""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """How :func:`fit_ensemble` trains."""
+
+    max_epochs: int = 200
+    """Upper limit on passes over the training split."""
+    batch_size: int = 256
+    """Transitions per member per gradient step."""
+    learning_rate: float = 1e-3
+    """Adam step size."""
+    weight_decay: float = 1e-5
+    """Adam L2 penalty."""
+    validation_fraction: float = 0.1
+    """Share of transitions held out (at least one)."""
+    patience: int = 5
+    """A member stops after this many epochs without a validation improvement."""
+    bootstrap: bool = True
+    """Each member trains on its own sample (with replacement) of the training split."""
+    log_variance_bound_weight: float = 0.01
+    """Weight of ``sum(max_log_variance - min_log_variance)`` in the loss (PETS)."""
+    seed: int = 0
+    """Seeds the split, the bootstrap and the batch order."""
+    progress: bool = False
+    """Show a tqdm bar over epochs."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_epochs", "batch_size", "patience"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"FitConfig.{name} must be an integer >= 1, got {value!r}")
+        if not 0.0 < self.validation_fraction < 1.0:
+            raise ConfigError(f"validation_fraction must be in (0, 1), got {self.validation_fraction}")
+        for name in ("learning_rate", "weight_decay", "log_variance_bound_weight"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"FitConfig.{name} must be finite and >= 0, got {value}")
+
+
+def _tensors(model: EnsembleDynamics, data: TransitionData) -> tuple[Tensor, Tensor, Tensor]:
+    """``inputs (N, S + A)``, ``targets (N, T)``, ``terminated (N,)`` on the model's device."""
+    S, A = model.observation_size, model.action_size
+
+    def column(name: str, shape: tuple[int, ...]) -> Tensor:
+        value = torch.as_tensor(getattr(data, name), device=model.device)
+        if value.shape[1:] != shape:
+            expected = ", ".join(["N", *map(str, shape)])
+            raise InputError(f"transitions.{name} must have shape ({expected}), got {tuple(value.shape)}")
+        return value
+
+    obs, action = column("obs", (S,)).to(model.dtype), column("action", (A,)).to(model.dtype)
+    next_obs, reward = column("next_obs", (S,)).to(model.dtype), column("reward", ()).to(model.dtype)
+    terminated = column("terminated", ()).to(model.dtype)
+    sizes = {len(obs), len(action), len(next_obs), len(reward), len(terminated)}
+    if len(sizes) != 1:
+        raise InputError(f"transitions fields must share one length N, got lengths {sorted(sizes)}")
+    inputs = torch.cat([obs, action], dim=1)
+    targets = next_obs - obs
+    if model.config.learn_reward:
+        targets = torch.cat([targets, reward[:, None]], dim=1)
+    finite = torch.isfinite(inputs).all(dim=1) & torch.isfinite(targets).all(dim=1)
+    if not bool(finite.all()):
+        row = int((~finite).nonzero()[0])
+        raise InputError(
+            f"transition {row} is not finite ({int((~finite).sum())} rows in all); "
+            "drop non-finite transitions before fitting"
+        )
+    if len(inputs) < 2:
+        raise InputError(f"need at least 2 transitions to fit (one held out), got {len(inputs)}")
+    return inputs, targets, terminated
+
+
+def _loss(
+    model: EnsembleDynamics, inputs: Tensor, targets: Tensor, terminated: Tensor, config: FitConfig
+) -> Tensor:
+    """Summed over members: Gaussian NLL (normalised units) + log-variance bound penalty + BCE.
+
+    ``inputs (E, b, S + A)`` and ``targets (E, b, T)`` normalised, ``terminated (E, b)``.
+    """
+    mean, log_variance, logits = model(inputs)
+    nll = 0.5 * (((mean - targets) ** 2) * torch.exp(-log_variance) + log_variance)
+    loss = nll.mean(dim=(1, 2)).sum()
+    bounds = (model.max_log_variance - model.min_log_variance).sum()
+    loss = loss + config.log_variance_bound_weight * bounds
+    if logits is not None:
+        loss = (
+            loss
+            + functional.binary_cross_entropy_with_logits(logits, terminated, reduction="none").mean(1).sum()
+        )
+    return loss
+
+
+def fit_ensemble(model: EnsembleDynamics, data: TransitionData, config: FitConfig) -> dict[str, float]:
+    """Fit every member; returns ``dynamics/...`` metrics (means over members and per member).
+
+    ``dynamics/val_mse`` is the one-step next-observation error on the held-out split in the
+    observation's own units, ``dynamics/val_mse_no_change`` the same for predicting "no change".
+    """
+    inputs, targets, terminated = _tensors(model, data)
+    generator = torch.Generator(device="cpu").manual_seed(config.seed)
+    input_statistics = model.input_normalizer.statistics(inputs)
+    target_statistics = model.target_normalizer.statistics(targets)
+    model.renormalize(*input_statistics, *target_statistics)
+    inputs_n, targets_n = model.input_normalizer(inputs), model.target_normalizer(targets)
+
+    n = len(inputs)
+    n_validation = max(1, round(config.validation_fraction * n))
+    order = torch.randperm(n, generator=generator).to(model.device)
+    validation, train = order[:n_validation], order[n_validation:]
+    if len(train) == 0:
+        raise InputError(f"{n} transitions leave none to train on after holding out {n_validation}")
+    E, n_train = model.ensemble_size, len(train)
+    if config.bootstrap:
+        member_rows = train[torch.randint(n_train, (E, n_train), generator=generator).to(model.device)]
+    else:
+        member_rows = train.expand(E, n_train)
+
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    best_score = torch.full((E,), math.inf, device=model.device)
+    best_epoch = torch.zeros(E, dtype=torch.long)
+    best_state = {name: value.detach().clone() for name, value in model.named_parameters()}
+    stale = torch.zeros(E, dtype=torch.long)
+    epochs = 0
+    for epoch in tqdm(range(config.max_epochs), desc="dynamics", disable=not config.progress, leave=False):
+        model.train()
+        shuffle = torch.argsort(torch.rand(E, n_train, generator=generator), dim=1).to(model.device)
+        epoch_rows = torch.gather(member_rows, 1, shuffle)
+        for start in range(0, n_train, config.batch_size):
+            rows = epoch_rows[:, start : start + config.batch_size]
+            loss = _loss(model, inputs_n[rows], targets_n[rows], terminated[rows], config)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        epochs = epoch + 1
+        score = _validation_score(model, inputs_n[validation], targets_n[validation])
+        improved = score < best_score
+        best_score = torch.where(improved, score, best_score)
+        best_epoch[improved.cpu()] = epoch
+        stale = torch.where(improved.cpu(), torch.zeros_like(stale), stale + 1)
+        with torch.no_grad():
+            for name, value in model.named_parameters():
+                best_state[name][improved] = value[improved]
+        if bool((stale >= config.patience).all()):
+            break
+    with torch.no_grad():
+        for name, value in model.named_parameters():
+            value.copy_(best_state[name])
+    model.eval()
+    return _metrics(model, inputs_n, targets, train, validation, best_epoch, epochs)
+
+
+def _validation_score(model: EnsembleDynamics, inputs_n: Tensor, targets_n: Tensor) -> Tensor:
+    """``(E,)`` mean squared error of each member's mean over all normalised targets."""
+    model.eval()
+    with torch.no_grad():
+        mean, _, _ = model(inputs_n.expand(model.ensemble_size, *inputs_n.shape))
+        return ((mean - targets_n) ** 2).mean(dim=(1, 2))
+
+
+def _metrics(
+    model: EnsembleDynamics,
+    inputs_n: Tensor,
+    targets: Tensor,
+    train: Tensor,
+    validation: Tensor,
+    best_epoch: Tensor,
+    epochs: int,
+) -> dict[str, float]:
+    """Train NLL (normalised units) and validation errors (the data's units) at the kept weights."""
+    E, S = model.ensemble_size, model.observation_size
+    with torch.no_grad():
+        targets_n = model.target_normalizer(targets)
+        mean, log_variance, _ = model(inputs_n[train].expand(E, len(train), -1))
+        nll = 0.5 * (((mean - targets_n[train]) ** 2) * torch.exp(-log_variance) + log_variance).mean(
+            dim=(1, 2)
+        )
+        mean_v, _, _ = model(inputs_n[validation].expand(E, len(validation), -1))
+        predicted = model.target_normalizer.denormalize(mean_v)
+        error = ((predicted[..., :S] - targets[validation, :S]) ** 2).mean(dim=(1, 2))
+        no_change = float((targets[validation, :S] ** 2).mean())
+    metrics = {
+        "dynamics/train_nll": float(nll.mean()),
+        "dynamics/val_mse": float(error.mean()),
+        "dynamics/val_mse_no_change": no_change,
+        "dynamics/epochs": float(epochs),
+        "dynamics/train_size": float(len(train)),
+        "dynamics/val_size": float(len(validation)),
+    }
+    if model.config.learn_reward:
+        reward_error = ((predicted[..., S] - targets[validation, S]) ** 2).mean(dim=1)
+        metrics["dynamics/val_reward_mse"] = float(reward_error.mean())
+    for e in range(E):
+        metrics[f"dynamics/member_{e}/train_nll"] = float(nll[e])
+        metrics[f"dynamics/member_{e}/val_mse"] = float(error[e])
+        metrics[f"dynamics/member_{e}/best_epoch"] = float(best_epoch[e])
+    return metrics
