@@ -178,7 +178,7 @@ def fit_ensemble(model: EnsembleDynamics, data: TransitionData, config: FitConfi
             loss.backward()
             optimizer.step()
         epochs = epoch + 1
-        score = _validation_score(model, inputs_n[validation], targets_n[validation])
+        score = _validation_score(model, inputs_n[validation], targets_n[validation], terminated[validation])
         improved = score < best_score
         best_score = torch.where(improved, score, best_score)
         best_epoch[improved.cpu()] = epoch
@@ -195,12 +195,20 @@ def fit_ensemble(model: EnsembleDynamics, data: TransitionData, config: FitConfi
     return _metrics(model, inputs_n, targets, train, validation, best_epoch, epochs)
 
 
-def _validation_score(model: EnsembleDynamics, inputs_n: Tensor, targets_n: Tensor) -> Tensor:
-    """``(E,)`` mean squared error of each member's mean over all normalised targets."""
+def _validation_score(
+    model: EnsembleDynamics, inputs_n: Tensor, targets_n: Tensor, terminated: Tensor
+) -> Tensor:
+    """``(E,)`` each member's mean squared error over all normalised targets, plus the
+    termination cross-entropy where the model predicts termination."""
     model.eval()
     with torch.no_grad():
-        mean, _, _ = model(inputs_n.expand(model.ensemble_size, *inputs_n.shape))
-        return ((mean - targets_n) ** 2).mean(dim=(1, 2))
+        mean, _, logits = model(inputs_n.expand(model.ensemble_size, *inputs_n.shape))
+        score = ((mean - targets_n) ** 2).mean(dim=(1, 2))
+        if logits is not None:
+            score = score + functional.binary_cross_entropy_with_logits(
+                logits, terminated.expand_as(logits), reduction="none"
+            ).mean(dim=1)
+        return score
 
 
 def _metrics(

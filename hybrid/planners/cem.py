@@ -151,7 +151,7 @@ class CEMPlanner:
         mean = self.memory.initial_mean(prior)
         std = (config.initial_std * self.half_range).expand_as(mean).clone()
         best_actions, best_return, completed, reason = None, -math.inf, 0, ""
-        finite_share = 0.0
+        finite_share, elite_history = 0.0, []
         for iteration in range(config.iterations):
             population = self._sample(mean, std, prior if iteration == 0 else None)
             scores = self.scorer.score(obs, population, deadline)
@@ -164,22 +164,23 @@ class CEMPlanner:
             finite_share = float(finite.float().mean())
             if not bool(finite.any()):
                 continue
-            best = int(torch.argmax(returns))
-            if float(returns[best]) > best_return:
-                best_actions, best_return = population[best], float(returns[best])
+            top = torch.topk(returns, min(config.elites, int(finite.sum())))  # finite ones only
+            elite_history.append(float(top.values.mean()))
+            if float(top.values[0]) > best_return:
+                best_actions, best_return = population[top.indices[0]], float(top.values[0])
             if config.update != "random_shooting":
-                mean, std = self._update(mean, std, population, returns, finite)
+                mean, std = self._update(mean, std, population[top.indices], population, returns)
         stats = {
             "planner/iterations": float(completed),
             "planner/ms": (time.perf_counter() - start) * 1e3,
             "planner/finite_share": finite_share,
         }
+        if elite_history:
+            stats["planner/elite_return_first"] = elite_history[0]
+            stats["planner/elite_return_last"] = elite_history[-1]
         if best_actions is None:
-            fallback = self.memory.fallback(prior)
-            why = reason or "every sampled trajectory had a non-finite return"
-            if reason:
-                why = f"{reason}: no trajectory was scored"
-            return Plan(fallback, -math.inf, False, why, stats)
+            why = f"{reason}; no trajectory with a finite return" if reason else "every return was non-finite"
+            return Plan(self.memory.fallback(prior), -math.inf, False, why, stats)
         self.memory.remember(best_actions)
         return Plan(best_actions.clone(), best_return, True, reason, stats)
 
@@ -198,13 +199,12 @@ class CEMPlanner:
         return torch.maximum(torch.minimum(samples, self.high), self.low)
 
     def _update(
-        self, mean: Tensor, std: Tensor, population: Tensor, returns: Tensor, finite: Tensor
+        self, mean: Tensor, std: Tensor, elites: Tensor, population: Tensor, returns: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """The new ``(mean, std)`` ``(H, A)`` from a scored population (``-inf`` never counts)."""
+        """The new ``(mean, std)`` ``(H, A)`` from the ``elites (k, H, A)`` (CEM) or the whole
+        scored ``population (P, H, A)`` (MPPI); a ``-inf`` return never counts."""
         config = self.config
         if config.update == "cem":
-            k = min(config.elites, int(finite.sum()))
-            elites = population[torch.topk(returns, k).indices]
             new_mean, new_std = elites.mean(dim=0), elites.std(dim=0, unbiased=False)
         else:
             weights = torch.softmax((returns - returns.max()) / config.temperature, dim=0)  # exp(-inf) = 0

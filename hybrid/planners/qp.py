@@ -182,51 +182,57 @@ class QPPlanner:
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
         obs = validated_obs(obs, self.model)
         prior = self.memory.fit_to_horizon(proposal.actions) if proposal is not None else None
-        nominal, nominal_return = self._first_nominal(obs, prior)
         stats = {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0}
-        rho, reason = config.regularization, ""
+        out_of_time = f"time budget of {config.time_budget_ms} ms reached"
+        first = self._first_nominal(obs, prior, deadline)
+        if first is None:
+            return self._fallback(prior, f"{out_of_time} before any sequence was scored", stats, start)
+        nominal, nominal_return = first
+        rho, reason, solved = config.regularization, "", False
         for iteration in range(config.sqp_iterations):
-            if deadline is not None and time.perf_counter() > deadline:
-                reason = f"time budget of {config.time_budget_ms} ms reached after {iteration} iterations"
+            local = self.local_model(obs, nominal, deadline)
+            if local is None:
+                reason = f"{out_of_time} after {iteration} iterations"
                 break
             stats["planner/sqp_iterations"] += 1
-            with torch.no_grad():
-                local = self._local_model(obs, nominal)
             candidate, failure = self._solve(obs, nominal, local, rho, stats)
             if candidate is None:
-                if iteration == 0:
-                    return self._fallback(prior, failure, stats, start)
-                reason = f"iteration {iteration + 1}: {failure}"
+                reason = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
                 break
-            step_return, step = self._line_search(obs, nominal, candidate, deadline)
+            solved = True
+            step = self._line_search(obs, nominal, candidate, deadline)
             if step is None:
-                reason = f"time budget of {config.time_budget_ms} ms reached in the line search"
+                reason = f"{out_of_time} in the line search of iteration {iteration + 1}"
                 break
-            gain = step_return - nominal_return
+            gain = step[0] - nominal_return
             if gain > 0:
-                nominal, nominal_return = step, step_return
+                nominal_return, nominal = step
             else:
                 rho *= config.regularization_growth
             if 0 <= gain <= config.relative_tolerance * (1 + abs(nominal_return)):
                 break
         stats["planner/ms"] = (time.perf_counter() - start) * 1e3
         stats["planner/regularization"] = rho
-        if nominal_return == -math.inf:
+        if not solved or nominal_return == -math.inf:
             return self._fallback(
                 prior, reason or "no action sequence had a finite predicted return", stats, start
             )
         self.memory.remember(nominal)
         return Plan(nominal.clone(), nominal_return, True, reason, stats)
 
-    def _first_nominal(self, obs: Tensor, prior: Tensor | None) -> tuple[Tensor, float]:
-        """The best-scored of the proposal and the shifted previous plan (else the box middle)."""
+    def _first_nominal(
+        self, obs: Tensor, prior: Tensor | None, deadline: float | None
+    ) -> tuple[Tensor, float] | None:
+        """The best-scored of the proposal and the shifted previous plan (else the box middle);
+        ``None`` past the deadline."""
         candidates = [c for c in (prior, self.memory.shifted()) if c is not None]
         if not candidates:
             candidates = [self.memory.initial_mean(None)]
         stacked = torch.stack(candidates)
         with torch.no_grad():
-            scores = self.scorer.score(obs, stacked)
-        assert scores is not None  # no deadline given
+            scores = self.scorer.score(obs, stacked, deadline)
+        if scores is None:
+            return None
         best = int(torch.argmax(scores.returns))
         return stacked[best], float(scores.returns[best])
 
@@ -248,8 +254,9 @@ class QPPlanner:
         assert self.task.reward is not None
         return -self.task.reward(w[:, :S], w[:, S : S + A], w[:, S + A :])[:, None]
 
-    def _local_model(self, obs: Tensor, nominal: Tensor) -> LocalModel:
-        """Roll out ``nominal (H, A)`` on the ensemble mean, then linearise and quadratise.
+    def local_model(self, obs: Tensor, nominal: Tensor, deadline: float | None = None) -> LocalModel | None:
+        """Roll ``nominal (H, A)`` out from ``obs (S,)`` on the ensemble mean, then linearise the
+        dynamics and quadratise the cost along it; ``None`` if ``deadline`` passes in the rollout.
 
         With a known reward ``r(x, u, x')`` the cost Hessian is Gauss-Newton through the
         dynamics (``[I; J]^T hess r [I; J]``, the model's own curvature left out); with a
@@ -258,7 +265,10 @@ class QPPlanner:
         S = self.model.observation_size
         states = [obs]
         for t in range(len(nominal) - 1):
-            states.append(self._mean_step(torch.cat([states[-1], nominal[t]])[None])[0])
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            with torch.no_grad():
+                states.append(self._mean_step(torch.cat([states[-1], nominal[t]])[None])[0])
         z = torch.cat([torch.stack(states), nominal], dim=1)
         jacobian, next_states = row_jacobians(self._mean_step, z)
         A, B = jacobian[..., :S], jacobian[..., S:]
@@ -308,16 +318,15 @@ class QPPlanner:
 
     def _line_search(
         self, obs: Tensor, nominal: Tensor, candidate: Tensor, deadline: float | None
-    ) -> tuple[float, Tensor | None]:
-        """Best ``(return, actions)`` of the steps toward ``candidate``; ``(-inf, None)`` past the
-        deadline."""
+    ) -> tuple[float, Tensor] | None:
+        """Best ``(return, actions)`` of the steps toward ``candidate``; ``None`` past the deadline."""
         alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
         steps = nominal + alphas[:, None, None] * (candidate - nominal)
         steps = torch.maximum(torch.minimum(steps, self.high), self.low)
         with torch.no_grad():
             scores = self.scorer.score(obs, steps, deadline)
         if scores is None:
-            return -math.inf, None
+            return None
         best = int(torch.argmax(scores.returns))
         return float(scores.returns[best]), steps[best]
 
