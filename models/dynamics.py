@@ -87,7 +87,7 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``x (E, B, in)`` -> ``(E, B, out)``."""
-        return torch.matmul(x, self.weight) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class EnsembleDynamics(nn.Module):

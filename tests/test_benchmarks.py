@@ -1,10 +1,13 @@
-"""The benchmark compares like with like: every variant computes the same control."""
+"""The benchmarks compare like with like and count what they claim to count."""
 
 from __future__ import annotations
 
 import pytest
+import torch
 
+from eval.benchmarks.planners import TimedModel, main
 from eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
+from models import EnsembleConfig, EnsembleDynamics
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -18,3 +21,21 @@ def test_qp_benchmark_variants_agree_on_the_first_control(horizon: int) -> None:
         expected = ours(mpc)(problem).u[0, 0]
         for solve in variants:
             assert solve(problem) == pytest.approx(expected, abs=1e-4)
+
+
+def test_planner_benchmark_counts_the_ensemble_flops_and_passes_predictions_through() -> None:
+    ensemble = EnsembleDynamics(3, 1, EnsembleConfig(ensemble_size=5, hidden_size=200, hidden_layers=3))
+    timed = TimedModel(ensemble)
+    obs, action = torch.randn(5, 80, 3), torch.randn(5, 80, 1)
+    with torch.no_grad():
+        assert torch.equal(timed.predict(obs, action).mean, ensemble.predict(obs, action).mean)
+    # (3 + 1) -> 200 -> 200 -> 200 -> 2 (3 + 1) mean and log-variance outputs, 5 x 80 rows
+    assert timed.flops == 2 * 5 * 80 * (4 * 200 + 200 * 200 + 200 * 200 + 200 * 8)
+    assert timed.seconds > 0
+
+
+def test_planner_benchmark_prints_every_configuration(capsys) -> None:
+    main(["--plans", "1"])
+    out = capsys.readouterr().out
+    for name in ("CEM default", "CEM PETS-like", "QP planner H10", "QP planner H30", "targets:"):
+        assert name in out
