@@ -49,7 +49,7 @@ class FitConfig:
 
     max_epochs: int = 200
     """Upper limit on passes over the training split."""
-    batch_size: int = 256
+    batch_size: int = 64
     """Transitions per member per gradient step."""
     learning_rate: float = 1e-3
     """Adam step size."""
@@ -57,7 +57,7 @@ class FitConfig:
     """Adam L2 penalty."""
     validation_fraction: float = 0.1
     """Share of transitions held out (at least one)."""
-    patience: int = 5
+    patience: int = 10
     """A member stops after this many epochs without a validation improvement."""
     bootstrap: bool = True
     """Each member trains on its own sample (with replacement) of the training split."""
