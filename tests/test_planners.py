@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybrid.core import Proposal
+from hybrid.core import Prediction, Proposal
 from hybrid.errors import ConfigError, InputError
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, SolveStatus
@@ -18,6 +18,18 @@ from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConf
 from hybrid.tasks import Task, drone_task
 from models import EnsembleDynamics
 from tests.fake_models import PoisonedDynamics, RewardingLinearDynamics, ScaledEnsemble, SleepingDynamics
+
+
+class MisshapenEnsemble(ScaledEnsemble):
+    """Claims 3 members but predicts for 2."""
+
+    def __init__(self) -> None:
+        super().__init__(size=2, ensemble_size=3)
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor) -> Prediction:
+        prediction = super().predict(obs, action)
+        return Prediction(prediction.mean[:2], prediction.std[:2], prediction.reward[:2])
+
 
 HORIZON = 15
 
@@ -121,9 +133,12 @@ def test_linearisation_of_the_ensemble_matches_finite_differences(drone) -> None
             shift = np.zeros(4)
             shift[i] = step
             plus, minus = (torch.as_tensor((z + s)[None]) for s in (shift, -shift))
-            columns.append(
-                (planner._mean_step(plus) - planner._mean_step(minus))[0].detach().numpy() / (2 * step)
-            )
+            with torch.no_grad():
+                difference = (
+                    model.predict(plus[:, :3], plus[:, 3:]).mean
+                    - model.predict(minus[:, :3], minus[:, 3:]).mean
+                )
+            columns.append(difference.mean(dim=0)[0].numpy() / (2 * step))
         jacobian = np.stack(columns, axis=1)
         np.testing.assert_allclose(np.hstack([local.A[t], local.B[t]]), jacobian, rtol=1e-6, atol=1e-8)
 
@@ -342,6 +357,8 @@ def test_bad_configs_and_inputs_are_refused(drone, exact) -> None:
             CEMPlanner(exact, task, space)
     with pytest.raises(ConfigError, match="reward"):
         QPPlanner(exact, Task("unknown", None, None), drone.action_space)
+    with pytest.raises(ConfigError, match=r"mean of shape \(3, 1, 2\)"):
+        CEMPlanner(MisshapenEnsemble(), Task("scaled", None, None), gym.spaces.Box(-1, 1, (2,)))
     for bad in ({"step_sizes": ()}, {"step_sizes": (1.5,)}, {"regularization": 0.0}, {"sqp_iterations": 0}):
         with pytest.raises(ConfigError):
             QPPlannerConfig(**bad)

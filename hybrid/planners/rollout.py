@@ -79,6 +79,17 @@ class TrajectoryScorer:
             torch.zeros(1, model.observation_size, dtype=model.dtype, device=model.device),
             torch.zeros(1, model.action_size, dtype=model.dtype, device=model.device),
         )
+        E, S = model.ensemble_size, model.observation_size
+        shapes = {"mean": (probe.mean.shape, (E, 1, S)), "std": (probe.std.shape, (E, 1, S))}
+        for name, value in (("reward", probe.reward), ("terminated", probe.terminated)):
+            if value is not None:
+                shapes[name] = (value.shape, (E, 1))
+        for name, (shape, expected) in shapes.items():
+            if tuple(shape) != expected:
+                raise ConfigError(
+                    f"{type(model).__name__}.predict must return {name} of shape {expected} for one "
+                    f"(obs, action) pair (ensemble_size={E}), got {tuple(shape)}"
+                )
         if task.reward is None and probe.reward is None:
             raise ConfigError(
                 f"the reward of {task.env_id!r} is not known to hybrid.tasks and the model does not "
