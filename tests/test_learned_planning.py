@@ -35,11 +35,16 @@ def test_pendulum_ensemble_from_200_random_steps_plans_like_the_true_model() -> 
     torch.manual_seed(0)
     model = EnsembleDynamics(3, 1)
     model.fit(random_transitions("Pendulum-v1", 200, seed=0), FitConfig())
+    planners = {
+        "CEM": CEMPlanner,
+        "QP": lambda m, t, s: QPPlanner(m, t, s, QPPlannerConfig(sqp_iterations=5)),
+    }
     for seed in (0, 3):  # start angles 0.86 and -2.6 rad
-        for make in (CEMPlanner, lambda m, t, s: QPPlanner(m, t, s, QPPlannerConfig(sqp_iterations=5))):
+        for name, make in planners.items():
             true_return = episode_return(env, make(PendulumDynamics(), task, env.action_space), seed)
             learned_return = episode_return(env, make(model, task, env.action_space), seed)
-            assert learned_return > true_return - 0.05 * abs(true_return) - 2.0, (seed, make)
+            print(f"Pendulum seed {seed} {name}: true model {true_return:.1f}, learned {learned_return:.1f}")
+            assert learned_return > true_return - 0.05 * abs(true_return) - 2.0, (seed, name)
 
 
 def test_drone_ensemble_flies_cem_to_the_reference() -> None:

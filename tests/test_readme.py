@@ -10,7 +10,7 @@ import pytest
 README = Path(__file__).resolve().parent.parent / "README.md"
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_readme_python_example_runs() -> None:
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.DOTALL)
     assert blocks, "the README shows the Python API in a python code block"
@@ -19,3 +19,8 @@ def test_readme_python_example_runs() -> None:
         exec(compile(block, str(README), "exec"), namespace)
     solution = namespace["solution"]
     assert solution.ok and namespace["env"].unwrapped.state[0] == pytest.approx(namespace["obs"][2], abs=1e-3)
+    metrics = namespace["metrics"]
+    assert metrics["dynamics/val_mse"] < 0.01 * metrics["dynamics/val_mse_no_change"]
+    for plan in (namespace["plan"], namespace["qp_plan"]):
+        assert plan.ok and plan.actions.shape == (15, 1)
+        assert float(plan.actions.abs().max()) <= 2.0
