@@ -195,20 +195,35 @@ def fit_ensemble(model: EnsembleDynamics, data: TransitionData, config: FitConfi
     return _metrics(model, inputs_n, targets, train, validation, best_epoch, epochs)
 
 
+_EVALUATION_ROWS = 8192
+"""Rows per forward pass when evaluating a whole split (bounds the activations' memory)."""
+
+
+def _evaluate(model: EnsembleDynamics, inputs_n: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Every member on every row of ``inputs_n (N, S + A)``: ``mean, log_variance (E, N, T)``,
+    ``logits (E, N)`` or ``None``, in chunks of :data:`_EVALUATION_ROWS` rows."""
+    model.eval()
+    E = model.ensemble_size
+    with torch.no_grad():
+        chunks = [model(chunk.expand(E, *chunk.shape)) for chunk in inputs_n.split(_EVALUATION_ROWS)]
+    mean = torch.cat([c[0] for c in chunks], dim=1)
+    log_variance = torch.cat([c[1] for c in chunks], dim=1)
+    logits = torch.cat([c[2] for c in chunks], dim=1) if chunks[0][2] is not None else None
+    return mean, log_variance, logits
+
+
 def _validation_score(
     model: EnsembleDynamics, inputs_n: Tensor, targets_n: Tensor, terminated: Tensor
 ) -> Tensor:
     """``(E,)`` each member's mean squared error over all normalised targets, plus the
     termination cross-entropy where the model predicts termination."""
-    model.eval()
-    with torch.no_grad():
-        mean, _, logits = model(inputs_n.expand(model.ensemble_size, *inputs_n.shape))
-        score = ((mean - targets_n) ** 2).mean(dim=(1, 2))
-        if logits is not None:
-            score = score + functional.binary_cross_entropy_with_logits(
-                logits, terminated.expand_as(logits), reduction="none"
-            ).mean(dim=1)
-        return score
+    mean, _, logits = _evaluate(model, inputs_n)
+    score = ((mean - targets_n) ** 2).mean(dim=(1, 2))
+    if logits is not None:
+        score = score + functional.binary_cross_entropy_with_logits(
+            logits, terminated.expand_as(logits), reduction="none"
+        ).mean(dim=1)
+    return score
 
 
 def _metrics(
@@ -222,16 +237,14 @@ def _metrics(
 ) -> dict[str, float]:
     """Train NLL (normalised units) and validation errors (the data's units) at the kept weights."""
     E, S = model.ensemble_size, model.observation_size
+    targets_n = model.target_normalizer(targets)
+    mean, log_variance, _ = _evaluate(model, inputs_n[train])
+    nll = 0.5 * (((mean - targets_n[train]) ** 2) * torch.exp(-log_variance) + log_variance).mean(dim=(1, 2))
+    mean_v, _, _ = _evaluate(model, inputs_n[validation])
     with torch.no_grad():
-        targets_n = model.target_normalizer(targets)
-        mean, log_variance, _ = model(inputs_n[train].expand(E, len(train), -1))
-        nll = 0.5 * (((mean - targets_n[train]) ** 2) * torch.exp(-log_variance) + log_variance).mean(
-            dim=(1, 2)
-        )
-        mean_v, _, _ = model(inputs_n[validation].expand(E, len(validation), -1))
         predicted = model.target_normalizer.denormalize(mean_v)
-        error = ((predicted[..., :S] - targets[validation, :S]) ** 2).mean(dim=(1, 2))
-        no_change = float((targets[validation, :S] ** 2).mean())
+    error = ((predicted[..., :S] - targets[validation, :S]) ** 2).mean(dim=(1, 2))
+    no_change = float((targets[validation, :S] ** 2).mean())
     metrics = {
         "dynamics/train_nll": float(nll.mean()),
         "dynamics/val_mse": float(error.mean()),

@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from models import ConfigError, EnsembleConfig, EnsembleDynamics, FitConfig, InputError
+from models import ConfigError, EnsembleConfig, EnsembleDynamics, FitConfig, InputError, fitting
 from tests.transitions import RandomTransitions, random_transitions
 
 SMALL = EnsembleConfig(ensemble_size=4, hidden_size=64, hidden_layers=2)
@@ -210,3 +210,18 @@ def test_log_variance_stays_inside_its_soft_bounds() -> None:
     # soft bounds: at most softplus(min - max) ~ 3e-5 beyond them
     assert bool((log_variance <= model.max_log_variance + 1e-3).all())
     assert bool((log_variance >= model.min_log_variance - 1e-3).all())
+
+
+def test_evaluation_in_chunks_gives_the_same_metrics(monkeypatch) -> None:
+    data = random_transitions("Pendulum-v1", 300, seed=8)
+
+    def metrics() -> dict[str, float]:
+        torch.manual_seed(3)
+        return EnsembleDynamics(3, 1, SMALL).fit(data, FitConfig(max_epochs=3))
+
+    whole = metrics()
+    monkeypatch.setattr(fitting, "_EVALUATION_ROWS", 7)
+    chunked = metrics()
+    assert whole.keys() == chunked.keys()
+    for key, value in whole.items():
+        assert chunked[key] == pytest.approx(value, rel=1e-5, abs=1e-9), key
