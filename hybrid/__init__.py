@@ -1,7 +1,8 @@
 """``hybrid``: System 1 / System 2 control.
 
 A fast learned policy acts; when a gate judges it unsure, the agent thinks with model-predictive
-control. This release holds the primer's condensed linear MPC on ProxSuite
+control. This release holds :class:`~hybrid.agent.HybridAgent` and its gates, the primer's
+condensed linear MPC on ProxSuite
 (:class:`~hybrid.mpc.LinearMPC`), the two planners that run on a learned dynamics ensemble
 (:class:`~hybrid.planners.CEMPlanner`, :class:`~hybrid.planners.QPPlanner`), the shared
 vocabulary of :mod:`hybrid.core`, and the primer's drone as a gymnasium env
@@ -10,9 +11,29 @@ vocabulary of :mod:`hybrid.core`, and the primer's drone as a gymnasium env
 
 from __future__ import annotations
 
+from hybrid.agent import AgentConfig, Choice, HybridAgent
 from hybrid.core import Actor, DynamicsModel, Gate, GateDecision, Plan, Planner, Prediction, Proposal
 from hybrid.envs import DRONE_ENV_ID, DroneAltitudeEnv, DroneConfig
-from hybrid.errors import ConfigError, HybridError, InputError
+from hybrid.errors import (
+    CheckpointCorruptError,
+    CheckpointIncompatibleError,
+    CheckpointWriteError,
+    ConfigError,
+    HybridError,
+    InputError,
+    NoValidActionError,
+    ObservationError,
+)
+from hybrid.gates import (
+    AlwaysPlan,
+    DisagreementGate,
+    NeverPlan,
+    PolicyDisagreementGate,
+    RandomGate,
+    calibrate,
+    make_gate,
+)
+from hybrid.imagination import imagine
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
@@ -21,28 +42,44 @@ from hybrid.tasks import Task, task_for
 __all__ = [
     "DRONE_ENV_ID",
     "Actor",
+    "AgentConfig",
+    "AlwaysPlan",
     "CEMPlanner",
+    "CheckpointCorruptError",
+    "CheckpointIncompatibleError",
+    "CheckpointWriteError",
+    "Choice",
     "ConfigError",
+    "DisagreementGate",
     "DroneAltitudeEnv",
     "DroneConfig",
     "DynamicsModel",
     "Gate",
     "GateDecision",
+    "HybridAgent",
     "HybridError",
     "InputError",
     "LinearDynamics",
     "LinearMPC",
     "LinearModel",
     "MPCSolution",
+    "NeverPlan",
+    "NoValidActionError",
+    "ObservationError",
     "Plan",
     "Planner",
+    "PolicyDisagreementGate",
     "Prediction",
     "Proposal",
     "QPPlanner",
     "QPPlannerConfig",
     "QPSettings",
+    "RandomGate",
     "SamplingConfig",
     "SolveStatus",
     "Task",
+    "calibrate",
+    "imagine",
+    "make_gate",
     "task_for",
 ]

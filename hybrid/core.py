@@ -64,7 +64,10 @@ class Proposal:
     states: Tensor
     """``(H + 1, S)`` the ensemble-mean states, starting at the current observation."""
     disagreement: Tensor
-    """``(H,)`` ensemble disagreement at each imagined step."""
+    """``(H,)`` ensemble disagreement at each imagined step: the std over members of the
+    predicted next state, averaged over state dimensions."""
+    action_spread: Tensor | None = None
+    """``(H,)`` the policy heads' spread at each imagined state, ``None`` for a policy without heads."""
 
 
 @dataclass(frozen=True)

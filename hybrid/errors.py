@@ -1,12 +1,35 @@
 """The project's error types (defined in :mod:`models.errors`, the lowest layer).
 
 Every error ``hybrid`` raises on purpose subclasses :class:`HybridError` and the builtin a
-caller would reach for first (``ValueError`` for bad values, ``TypeError`` for bad types), so
-``except ValueError`` keeps working and ``except HybridError`` catches only ours.
+caller would reach for first (``ValueError`` for bad values, ``TypeError`` for bad types,
+``OSError`` for files), so ``except ValueError`` keeps working and ``except HybridError`` catches
+only ours.
 """
 
 from __future__ import annotations
 
-from models.errors import ConfigError, HybridError, InputError
+from models.errors import (
+    CheckpointCorruptError,
+    CheckpointError,
+    CheckpointIncompatibleError,
+    CheckpointWriteError,
+    ConfigError,
+    HybridError,
+    InputError,
+    NoValidActionError,
+    ObservationError,
+    ObservationTypeError,
+)
 
-__all__ = ["ConfigError", "HybridError", "InputError"]
+__all__ = [
+    "CheckpointCorruptError",
+    "CheckpointError",
+    "CheckpointIncompatibleError",
+    "CheckpointWriteError",
+    "ConfigError",
+    "HybridError",
+    "InputError",
+    "NoValidActionError",
+    "ObservationError",
+    "ObservationTypeError",
+]

@@ -1,11 +1,11 @@
-"""Checks at the env boundary: the action box planners sample and clip in."""
+"""Checks at the env boundary: the action box planners sample and clip in, and observations."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
 
-from hybrid.errors import ConfigError
+from hybrid.errors import ConfigError, InputError, ObservationError, ObservationTypeError
 
 
 def box_bounds(action_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
@@ -28,3 +28,31 @@ def box_bounds(action_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
     if (low > high).any():
         raise ConfigError(f"the action bounds have low > high: low={low}, high={high}")
     return low, high
+
+
+def observation_array(obs: object, size: int) -> np.ndarray:
+    """``obs`` as a finite float64 ``(size,)`` array, or a documented error.
+
+    Accepts numpy arrays of any real dtype, lists and torch tensors. Raises
+    :class:`~hybrid.errors.InputError` for a gymnasium ``(obs, info)`` tuple,
+    :class:`~hybrid.errors.ObservationTypeError` for object, string or complex data,
+    :class:`~hybrid.errors.ObservationError` for a wrong shape (never broadcast) or NaN/inf.
+    """
+    if isinstance(obs, tuple) and len(obs) == 2 and isinstance(obs[1], dict):
+        raise InputError("got an (obs, info) tuple: pass the observation alone, e.g. obs, info = env.reset()")
+    if hasattr(obs, "detach") and hasattr(obs, "cpu"):  # a torch tensor
+        obs = obs.detach().cpu().numpy()
+    try:
+        array = np.asarray(obs)
+    except (ValueError, TypeError) as error:
+        raise ObservationTypeError(f"the observation cannot be read as an array: {error}") from error
+    if array.dtype == object or array.dtype.kind in "USVcMm":
+        raise ObservationTypeError(f"the observation must hold real numbers, got dtype {array.dtype}")
+    if array.shape != (size,):
+        raise ObservationError(f"expected an observation of shape ({size},), got shape {array.shape}")
+    array = array.astype(np.float64)
+    bad = ~np.isfinite(array)
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        raise ObservationError(f"observation[{index}] = {array[index]} is not finite")
+    return array

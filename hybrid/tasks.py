@@ -92,7 +92,21 @@ def drone_task(env: gym.Env) -> Task:
     return Task(DRONE_ENV_ID, reward, termination)
 
 
+def inverted_pendulum_task(env: gym.Env) -> Task:
+    """InvertedPendulum-v5 (MuJoCo): reward 1 per step that does not terminate; terminates when
+    the next observation is not finite or the pole angle ``|next_obs[1]|`` exceeds 0.2 rad."""
+
+    def termination(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        return ~torch.isfinite(next_obs).all(dim=-1) | (next_obs[..., 1].abs() > 0.2)
+
+    def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        return (~termination(obs, action, next_obs)).to(next_obs.dtype)
+
+    return Task("InvertedPendulum-v5", reward, termination)
+
+
 KNOWN_TASKS: dict[str, Callable[[gym.Env], Task]] = {
+    "InvertedPendulum-v5": inverted_pendulum_task,
     "Pendulum-v1": pendulum_task,
     "MountainCarContinuous-v0": mountain_car_task,
     DRONE_ENV_ID: drone_task,

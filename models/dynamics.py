@@ -24,6 +24,7 @@ from torch.nn import functional
 from models.device import resolve_device
 from models.errors import ConfigError, InputError
 from models.fitting import FitConfig, TransitionData, fit_ensemble
+from models.layers import EnsembleLinear, refit_input_statistics
 from models.normalizer import Normalizer
 
 
@@ -72,22 +73,6 @@ class EnsembleConfig:
             raise ConfigError(
                 f"need finite initial_min_log_variance < initial_max_log_variance, got {low}, {high}"
             )
-
-
-class EnsembleLinear(nn.Module):
-    """``E`` independent affine maps applied as one batched matmul: ``(E, B, in) -> (E, B, out)``."""
-
-    def __init__(self, ensemble_size: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        bound = 1.0 / math.sqrt(in_features)
-        self.weight = nn.Parameter(
-            torch.empty(ensemble_size, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``x (E, B, in)`` -> ``(E, B, out)``."""
-        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class EnsembleDynamics(nn.Module):
@@ -199,12 +184,8 @@ class EnsembleDynamics(nn.Module):
         Recomputing the statistics of a trained model without this silently breaks its weights
         (and early stopping then keeps the broken ones).
         """
+        refit_input_statistics(self.input_normalizer, self.hidden[0], input_mean, input_std)
         with torch.no_grad():
-            old_mean, old_std = self.input_normalizer.mean, self.input_normalizer.std
-            first = self.hidden[0]
-            first.bias += (((input_mean - old_mean) / old_std) @ first.weight).unsqueeze(1)
-            first.weight *= (input_std / old_std)[None, :, None]
-
             T = self.target_size
             old_target_mean, old_target_std = self.target_normalizer.mean, self.target_normalizer.std
             ratio = old_target_std / target_std
@@ -216,7 +197,6 @@ class EnsembleDynamics(nn.Module):
             self.head.bias[..., T : 2 * T] += shift
             self.min_log_variance += shift
             self.max_log_variance += shift
-        self.input_normalizer.set_statistics(input_mean, input_std)
         self.target_normalizer.set_statistics(target_mean, target_std)
 
     def fit(self, transitions: TransitionData, config: FitConfig | None = None) -> dict[str, float]:

@@ -19,3 +19,31 @@ class ConfigError(HybridError, ValueError):
 
 class InputError(HybridError, ValueError):
     """An argument of a call at run time is invalid: wrong shape, NaN or inf."""
+
+
+class ObservationError(InputError):
+    """An observation is not finite or has the wrong shape."""
+
+
+class ObservationTypeError(HybridError, TypeError):
+    """An observation cannot be read as real numbers (object, string, complex)."""
+
+
+class NoValidActionError(HybridError, RuntimeError):
+    """Neither the planner, the previous plan nor the policy produced a finite action."""
+
+
+class CheckpointError(HybridError, OSError):
+    """Base of the checkpoint errors."""
+
+
+class CheckpointCorruptError(CheckpointError):
+    """A checkpoint file is missing, truncated, altered (sha256 mismatch) or holds non-finite weights."""
+
+
+class CheckpointIncompatibleError(HybridError, ValueError):
+    """A checkpoint belongs to another env or configuration; the message lists the differing fields."""
+
+
+class CheckpointWriteError(CheckpointError):
+    """A checkpoint could not be written; the previous checkpoint is intact."""

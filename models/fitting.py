@@ -44,41 +44,56 @@ class TransitionData(Protocol):
 
 
 @dataclass(frozen=True)
-class FitConfig:
-    """How :func:`fit_ensemble` trains."""
+class FitSchedule:
+    """How a network is fitted: epochs, batches, Adam, the held-out split and early stopping.
+    Used as is by the policy, extended by :class:`FitConfig` for the ensemble."""
 
     max_epochs: int = 200
     """Upper limit on passes over the training split."""
     batch_size: int = 64
-    """Transitions per member per gradient step."""
+    """Rows per member (or head) per gradient step."""
     learning_rate: float = 1e-3
     """Adam step size."""
     weight_decay: float = 1e-5
     """Adam L2 penalty."""
     validation_fraction: float = 0.1
-    """Share of transitions held out (at least one)."""
+    """Share of rows held out for early stopping (at least one)."""
     patience: int = 10
-    """A member stops after this many epochs without a validation improvement."""
+    """Stop after this many epochs without a validation improvement; the best weights are kept."""
     bootstrap: bool = True
-    """Each member trains on its own sample (with replacement) of the training split."""
-    log_variance_bound_weight: float = 0.01
-    """Weight of ``sum(max_log_variance - min_log_variance)`` in the loss (PETS)."""
+    """Each member (or head) trains on its own sample (with replacement) of the training split."""
     seed: int = 0
     """Seeds the split, the bootstrap and the batch order."""
     progress: bool = False
     """Show a tqdm bar over epochs."""
 
     def __post_init__(self) -> None:
-        for name in ("max_epochs", "batch_size", "patience"):
-            value = getattr(self, name)
+        name = type(self).__name__
+        for field_name in ("max_epochs", "batch_size", "patience"):
+            value = getattr(self, field_name)
             if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"FitConfig.{name} must be an integer >= 1, got {value!r}")
+                raise ConfigError(f"{name}.{field_name} must be an integer >= 1, got {value!r}")
         if not 0.0 < self.validation_fraction < 1.0:
-            raise ConfigError(f"validation_fraction must be in (0, 1), got {self.validation_fraction}")
-        for name in ("learning_rate", "weight_decay", "log_variance_bound_weight"):
-            value = getattr(self, name)
+            raise ConfigError(f"{name}.validation_fraction must be in (0, 1), got {self.validation_fraction}")
+        for field_name in ("learning_rate", "weight_decay"):
+            value = getattr(self, field_name)
             if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"FitConfig.{name} must be finite and >= 0, got {value}")
+                raise ConfigError(f"{name}.{field_name} must be finite and >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class FitConfig(FitSchedule):
+    """How :func:`fit_ensemble` trains: the schedule, plus the PETS log-variance penalty.
+    Early stopping is per member."""
+
+    log_variance_bound_weight: float = 0.01
+    """Weight of ``sum(max_log_variance - min_log_variance)`` in the loss (PETS)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        weight = self.log_variance_bound_weight
+        if not (math.isfinite(weight) and weight >= 0.0):
+            raise ConfigError(f"FitConfig.log_variance_bound_weight must be finite and >= 0, got {weight}")
 
 
 def _tensors(model: EnsembleDynamics, data: TransitionData) -> tuple[Tensor, Tensor, Tensor]:

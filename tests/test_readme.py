@@ -24,3 +24,7 @@ def test_readme_python_example_runs() -> None:
     for plan in (namespace["plan"], namespace["qp_plan"]):
         assert plan.ok and plan.actions.shape == (15, 1)
         assert float(plan.actions.abs().max()) <= 2.0
+    choice = namespace["choice"]
+    assert choice.source in ("policy", "planner") and namespace["pendulum"].action_space.contains(
+        choice.action
+    )

@@ -76,6 +76,13 @@ def test_mountain_car_reward_and_goal_are_exact() -> None:
     check_against_env(env, merged, atol=1e-5)
 
 
+def test_inverted_pendulum_reward_and_fall_are_exact() -> None:
+    env = gym.make("InvertedPendulum-v5")
+    data = rollout(env, 300, seed=4, action_scale=1.0)
+    assert data["terminated"].any()  # random forces drop the pole within a few steps
+    check_against_env(env, data, atol=0.0)
+
+
 def test_unknown_env_falls_back_to_learned_functions() -> None:
     task = task_for(gym.make("CartPole-v1"))
     assert task.reward is None and task.termination is None

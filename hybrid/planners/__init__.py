@@ -2,8 +2,42 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
+
+from hybrid.core import DynamicsModel, Planner
+from hybrid.errors import ConfigError
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.planners.qp import QPPlanner, QPPlannerConfig
 from hybrid.planners.rollout import Scores, TrajectoryScorer
+from hybrid.tasks import Task
 
-__all__ = ["CEMPlanner", "QPPlanner", "QPPlannerConfig", "SamplingConfig", "Scores", "TrajectoryScorer"]
+PLANNER_NAMES = ("cem", "qp")
+"""The names :func:`make_planner` (and checkpoints, and the CLIs) know."""
+
+
+def make_planner(
+    name: str,
+    model: DynamicsModel,
+    task: Task,
+    action_space: gym.Space,
+    sampling: SamplingConfig | None = None,
+    qp: QPPlannerConfig | None = None,
+) -> Planner:
+    """``"cem"`` -> :class:`CEMPlanner` with ``sampling``; ``"qp"`` -> :class:`QPPlanner` with ``qp``."""
+    if name == "cem":
+        return CEMPlanner(model, task, action_space, sampling)
+    if name == "qp":
+        return QPPlanner(model, task, action_space, qp)
+    raise ConfigError(f"unknown planner {name!r}; choose one of {', '.join(PLANNER_NAMES)}")
+
+
+__all__ = [
+    "PLANNER_NAMES",
+    "CEMPlanner",
+    "QPPlanner",
+    "QPPlannerConfig",
+    "SamplingConfig",
+    "Scores",
+    "TrajectoryScorer",
+    "make_planner",
+]

@@ -1,0 +1,282 @@
+"""``HybridAgent``: imagine -> gate -> maybe plan -> act, with the fallback chain.
+
+Each step: validate the observation; imagine the policy's ``k``-step trajectory through the
+model (the :class:`~hybrid.core.Proposal`); ask the gate; if it says think, plan from the
+proposal. The action is the plan's first action when the planner succeeded (``source =
+"planner"``), the planner's fallback (its previous plan shifted, else the proposal) when it
+failed or raised (``"fallback"``, with the reason), else the policy's (``"policy"``). Every
+action returned is finite, of the action space's dtype and inside it
+(``action_space.contains(action)``), or :class:`~hybrid.errors.NoValidActionError` is raised.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+
+from hybrid.checkpoint import check_compatible, read_checkpoint
+from hybrid.configs import from_dict
+from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal
+from hybrid.errors import CheckpointCorruptError, ConfigError, NoValidActionError
+from hybrid.gates import calibrate, make_gate
+from hybrid.imagination import ProposalPolicy, imagine
+from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
+from hybrid.spaces import box_bounds, observation_array
+from hybrid.tasks import task_for
+from models.dynamics import EnsembleConfig, EnsembleDynamics
+from models.policy import Policy, PolicyConfig
+
+Source = Literal["policy", "planner", "fallback"]
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Settings of :class:`HybridAgent`."""
+
+    imagination_horizon: int = 15
+    """``k``: steps of the policy's imagined trajectory the gate looks at."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.imagination_horizon, int) and self.imagination_horizon >= 1):
+            raise ConfigError(
+                f"imagination_horizon must be an integer >= 1, got {self.imagination_horizon!r}"
+            )
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What the agent did at one step, and why."""
+
+    action: np.ndarray
+    """``(A,)`` in the action space's dtype, inside the space."""
+    source: Source
+    """``"policy"``, ``"planner"`` or ``"fallback"``."""
+    score: float
+    """The gate's score."""
+    plan: Plan | None
+    """The planner's result when it ran."""
+    planner_ms: float
+    """Wall time spent planning at this step (0 when the gate kept the policy)."""
+    reason: str = ""
+    """Why a fallback was used."""
+    proposal: Proposal | None = None
+    """The policy's imagined trajectory the gate decided on."""
+
+
+def proposal_policy(policy: Policy | Actor, model: DynamicsModel) -> ProposalPolicy:
+    """What :func:`imagine` needs from a :class:`Policy` (heads -> spread) or any :class:`Actor`."""
+    if isinstance(policy, Policy):
+
+        def act_with_heads(state: Tensor) -> tuple[Tensor, Tensor | None]:
+            action, spread = policy(state.to(policy.device, torch.float32)[None])
+            return action[0].to(model.device), spread[0].to(model.device)
+
+        return act_with_heads
+    if isinstance(policy, Actor):
+
+        def act(state: Tensor) -> tuple[Tensor, Tensor | None]:
+            action = np.asarray(policy.act(state.detach().cpu().numpy()), dtype=np.float64)
+            return torch.as_tensor(action, device=model.device).reshape(-1), None
+
+        return act
+    raise ConfigError(
+        f"policy must be a models.Policy or have act(obs) and reset(), got {type(policy).__name__}"
+    )
+
+
+class HybridAgent:
+    """System 1 / System 2 control: a policy that asks a planner when the gate says so.
+
+    Args:
+        policy: a :class:`~models.policy.Policy`, or any :class:`~hybrid.core.Actor`.
+        model: the dynamics model the proposal is imagined on (and the planner plans on).
+        planner: the planner, or ``None`` for a policy-only agent (the gate must never plan).
+        gate: decides from the proposal whether to plan.
+        action_space: the env's action space (a finite 1-D Box).
+        config: the imagination horizon.
+    """
+
+    def __init__(
+        self,
+        policy: Policy | Actor,
+        model: DynamicsModel,
+        planner: Planner | None,
+        gate: Gate,
+        action_space: gym.spaces.Box,
+        config: AgentConfig | None = None,
+    ) -> None:
+        self.config = config if config is not None else AgentConfig()
+        self.low, self.high = box_bounds(action_space)
+        if self.low.shape != (model.action_size,):
+            raise ConfigError(
+                f"the action space has shape {self.low.shape}, the model acts in ({model.action_size},)"
+            )
+        self.policy, self.model, self.planner, self.gate = policy, model, planner, gate
+        self.action_space = action_space
+        self._propose = proposal_policy(policy, model)
+        self._planned_last_step = False
+
+    def reset(self) -> None:
+        """Start an episode: forget the planner's warm start and the policy's state."""
+        if self.planner is not None:
+            self.planner.reset()
+        if not isinstance(self.policy, Policy):
+            self.policy.reset()
+        self._planned_last_step = False
+
+    def act(self, obs: object) -> np.ndarray:
+        """The action for ``obs``: :meth:`choose` ``(obs).action``."""
+        return self.choose(obs).action
+
+    def propose(self, obs: object) -> Proposal:
+        """The policy's imagined trajectory from ``obs`` (what the gate decides on)."""
+        state = torch.as_tensor(observation_array(obs, self.model.observation_size), device=self.model.device)
+        return imagine(self._propose, self.model, state, self.config.imagination_horizon)
+
+    def choose(self, obs: object, *, label: bool = False) -> Choice:
+        """One step of imagine -> gate -> plan; see the module docstring.
+
+        ``label=True`` (training, DAgger) runs the planner even when the gate keeps the policy's
+        action: the action is still the policy's, ``Choice.plan`` holds the planner's label.
+        """
+        state = torch.as_tensor(observation_array(obs, self.model.observation_size), device=self.model.device)
+        proposal = imagine(self._propose, self.model, state, self.config.imagination_horizon)
+        policy_action = proposal.actions[0].detach().cpu().numpy()
+        decision = self.gate.decide(proposal)
+        if not np.isfinite(policy_action).all():
+            if self.planner is None:
+                raise NoValidActionError(
+                    f"the policy's action {policy_action} is not finite and there is no planner"
+                )
+            return self._think(state, None, decision.score, "the policy's action is not finite")
+        if decision.use_planner and self.planner is not None:
+            return self._think(state, proposal, decision.score, "")
+        if label and self.planner is not None:
+            labelled = self._think(state, proposal, decision.score, "")
+            policy_choice = self._valid(policy_action)
+            return dataclasses.replace(labelled, action=policy_choice, source="policy")
+        if self._planned_last_step and self.planner is not None:
+            self.planner.reset()  # its shifted warm start assumes consecutive planning steps
+        self._planned_last_step = False
+        return Choice(self._valid(policy_action), "policy", decision.score, None, 0.0, proposal=proposal)
+
+    def _think(self, state: Tensor, proposal: Proposal | None, score: float, why: str) -> Choice:
+        assert self.planner is not None
+        start = time.perf_counter()
+        try:
+            plan = self.planner.plan(state, proposal)
+        except Exception as error:  # a planner bug must not take the agent down: fall back, say why
+            planner_ms = (time.perf_counter() - start) * 1e3
+            self.planner.reset()
+            self._planned_last_step = False
+            reason = f"the planner raised {type(error).__name__}: {error}"
+            if proposal is None:
+                raise NoValidActionError(f"{why}; {reason}") from error
+            action = self._valid(proposal.actions[0].cpu().numpy())
+            return Choice(action, "fallback", score, None, planner_ms, reason, proposal)
+        planner_ms = (time.perf_counter() - start) * 1e3
+        self._planned_last_step = True
+        action = plan.actions[0].detach().cpu().numpy()
+        if not np.isfinite(action).all():
+            raise NoValidActionError(f"the planner returned a non-finite action ({plan.reason})")
+        source: Source = "planner" if plan.ok and not why else "fallback"
+        return Choice(
+            self._valid(action),
+            source,
+            score,
+            plan,
+            planner_ms,
+            "; ".join(r for r in (why, plan.reason) if r),
+            proposal,
+        )
+
+    def _valid(self, action: np.ndarray) -> np.ndarray:
+        """Clip to the box, cast to the space's dtype, clip again in that dtype, and check."""
+        dtype = self.action_space.dtype
+        clipped = np.clip(np.asarray(action, dtype=np.float64).reshape(self.low.shape), self.low, self.high)
+        typed = np.clip(clipped.astype(dtype), self.action_space.low, self.action_space.high).astype(dtype)
+        if not self.action_space.contains(typed):
+            raise NoValidActionError(f"action {typed} is outside {self.action_space} after clipping")
+        return typed
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        *,
+        planner: str | None = None,
+        gate: str | None = None,
+        threshold: float | None = None,
+        target_rate: float | None = None,
+        device: str = "auto",
+    ) -> HybridAgent:
+        """Rebuild the agent saved in ``path`` (a run directory, or one checkpoint in it).
+
+        With no other argument it is the agent exactly as trained and evaluated (planner, gate
+        and calibrated threshold from the checkpoint's record). ``planner`` (``"cem"`` or
+        ``"qp"``), ``gate`` (:data:`hybrid.gates.GATE_NAMES`), ``threshold``, or ``target_rate``
+        (recalibrated on the gate scores stored with the checkpoint) override it. Raises the
+        :mod:`hybrid.checkpoint` errors for a corrupt or incompatible checkpoint.
+        """
+        checkpoint = read_checkpoint(path)
+        record = checkpoint.record
+        env = gym.make(record["env_id"], **record.get("env_kwargs", {}))
+        check_compatible(record, {"spaces": space_record(env)}, f"checkpoint {checkpoint.directory}")
+        S, A = env.observation_space.shape[0], env.action_space.shape[0]
+        model = EnsembleDynamics(S, A, from_dict(EnsembleConfig, record["dynamics"], device=device))
+        policy = Policy(
+            S,
+            torch.as_tensor(env.action_space.low),
+            torch.as_tensor(env.action_space.high),
+            from_dict(PolicyConfig, record["policy"], device=device),
+        )
+        for module, key in ((model, "dynamics"), (policy, "policy")):
+            if key not in checkpoint.tensors:
+                raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
+            module.load_state_dict(checkpoint.tensors[key])
+            module.eval()
+        planner_record = record["planner"]
+        chosen = make_planner(
+            planner or planner_record["name"],
+            model,
+            task_for(env),
+            env.action_space,
+            from_dict(SamplingConfig, planner_record["sampling"]),
+            from_dict(QPPlannerConfig, planner_record["qp"]),
+        )
+        gate_record = record["gate"]
+        if target_rate is not None and threshold is None:
+            threshold = calibrate(record.get("calibration_scores", []), target_rate)
+        chosen_gate = make_gate(
+            gate or gate_record["name"],
+            threshold if threshold is not None else gate_record.get("threshold"),
+            gate_record.get("rate"),
+            int(gate_record.get("seed", 0)),
+        )
+        return cls(
+            policy, model, chosen, chosen_gate, env.action_space, from_dict(AgentConfig, record["agent"])
+        )
+
+
+def space_record(env: gym.Env) -> dict[str, Any]:
+    """The observation and action spaces of ``env`` as JSON-safe values (shape, bounds, dtype)."""
+
+    def box(space: gym.Space) -> dict[str, Any]:
+        if not isinstance(space, gym.spaces.Box):
+            raise ConfigError(f"hybrid needs Box spaces, got {type(space).__name__}")
+        return {
+            "shape": list(space.shape),
+            "low": [float(v) for v in np.asarray(space.low).reshape(-1)],
+            "high": [float(v) for v in np.asarray(space.high).reshape(-1)],
+            "dtype": str(space.dtype),
+        }
+
+    return {"observation": box(env.observation_space), "action": box(env.action_space)}

@@ -1,0 +1,129 @@
+"""When to think: gates that look at the policy's :class:`~hybrid.core.Proposal`.
+
+Every thresholded gate plans when its score is *strictly above* the threshold; a score equal to
+the threshold keeps the policy's action. Thresholds must be finite and >= 0.
+:func:`calibrate` turns a target share of planned steps into a threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hybrid.core import Gate, GateDecision, Proposal
+from hybrid.errors import ConfigError, InputError
+
+GATE_NAMES = ("disagreement", "policy_disagreement", "random", "always", "never")
+"""The names :func:`make_gate` (and checkpoints, and the CLIs) know."""
+
+
+def checked_threshold(threshold: float) -> float:
+    """``threshold`` as a float, else :class:`ConfigError` for NaN, inf or a negative value."""
+    value = float(threshold)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ConfigError(f"a gate threshold must be finite and >= 0, got {threshold!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class DisagreementGate:
+    """Plans when the dynamics ensemble disagrees along the imagined trajectory: score = the mean
+    over the imagined steps of :attr:`Proposal.disagreement`."""
+
+    threshold: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "threshold", checked_threshold(self.threshold))
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        score = float(proposal.disagreement.mean())
+        return GateDecision(not score <= self.threshold, score)  # a NaN score plans
+
+
+@dataclass(frozen=True)
+class PolicyDisagreementGate:
+    """Plans when the policy's heads disagree along the imagined trajectory: score = the mean of
+    :attr:`Proposal.action_spread` (needs a policy with heads)."""
+
+    threshold: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "threshold", checked_threshold(self.threshold))
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        if proposal.action_spread is None:
+            raise InputError(
+                "PolicyDisagreementGate needs a policy with heads (Proposal.action_spread is None)"
+            )
+        score = float(proposal.action_spread.mean())
+        return GateDecision(not score <= self.threshold, score)
+
+
+@dataclass
+class RandomGate:
+    """Plans on a random share ``rate`` of the steps, whatever the proposal (a matched baseline)."""
+
+    rate: float
+    seed: int = 0
+    _rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate) and 0.0 <= self.rate <= 1.0):
+            raise ConfigError(f"RandomGate.rate must be in [0, 1], got {self.rate!r}")
+        self._rng = np.random.default_rng(self.seed)
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        draw = float(self._rng.random())
+        return GateDecision(draw < self.rate, draw)
+
+
+class AlwaysPlan:
+    """Plans on every step (System 2 only)."""
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        return GateDecision(True, 1.0)
+
+
+class NeverPlan:
+    """Never plans (System 1 only)."""
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        return GateDecision(False, 0.0)
+
+
+def calibrate(scores: Sequence[float] | np.ndarray, target_rate: float) -> float:
+    """The threshold at which a share of at most ``target_rate`` of ``scores`` lies strictly above
+    it (exactly that share, up to one score, when the scores are distinct): the
+    ``floor(target_rate n) + 1``-th largest score. ``target_rate = 1`` gives 0 (every positive
+    score plans)."""
+    values = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if not (math.isfinite(target_rate) and 0.0 <= target_rate <= 1.0):
+        raise ConfigError(f"target_rate must be in [0, 1], got {target_rate!r}")
+    values = values[np.isfinite(values)]
+    if len(values) == 0:
+        raise InputError("calibrate needs at least one finite score")
+    if target_rate >= 1.0:
+        return 0.0
+    descending = np.sort(values)[::-1]
+    return checked_threshold(max(0.0, descending[math.floor(target_rate * len(descending))]))
+
+
+def make_gate(name: str, threshold: float | None = None, rate: float | None = None, seed: int = 0) -> Gate:
+    """A gate by name (:data:`GATE_NAMES`); thresholded gates need ``threshold``, ``random``
+    needs ``rate``."""
+    if name in ("disagreement", "policy_disagreement"):
+        if threshold is None:
+            raise ConfigError(f"the {name!r} gate needs a threshold (or calibrate one with a target rate)")
+        return DisagreementGate(threshold) if name == "disagreement" else PolicyDisagreementGate(threshold)
+    if name == "random":
+        if rate is None:
+            raise ConfigError("the 'random' gate needs a rate")
+        return RandomGate(rate, seed)
+    if name == "always":
+        return AlwaysPlan()
+    if name == "never":
+        return NeverPlan()
+    raise ConfigError(f"unknown gate {name!r}; choose one of {', '.join(GATE_NAMES)}")

@@ -1,0 +1,197 @@
+"""System 1: a fast policy distilled from the planner, with ``K`` heads on a shared trunk.
+
+Each head's output is squashed by ``tanh`` into the action box; the mean of the heads acts,
+their spread (std over heads, as a fraction of the half-range, averaged over action
+dimensions) is a cheap uncertainty. Heads differ by their initialisation and by a bootstrap
+sample of the labels each one is trained on.
+
+Shapes: ``S`` observation size, ``A`` action size, ``K`` heads, ``B`` batch.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional
+from tqdm.auto import tqdm
+
+from models.device import resolve_device
+from models.errors import ConfigError, InputError
+from models.fitting import FitSchedule
+from models.layers import EnsembleLinear, refit_input_statistics
+from models.normalizer import Normalizer
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Architecture of :class:`Policy`."""
+
+    heads: int = 5
+    """Number of heads ``K`` on the shared trunk."""
+    hidden_size: int = 256
+    """Width of the trunk's hidden layers."""
+    hidden_layers: int = 2
+    """Number of trunk layers (SiLU)."""
+    device: str = "auto"
+    """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
+
+    def __post_init__(self) -> None:
+        for name in ("heads", "hidden_size", "hidden_layers"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"PolicyConfig.{name} must be an integer >= 1, got {value!r}")
+
+
+class Policy(nn.Module):
+    """``K`` tanh-squashed heads on a shared MLP trunk.
+
+    Args:
+        observation_size: ``S``.
+        low, high: the action box ``(A,)``, finite, ``low < high``.
+        config: the architecture.
+    """
+
+    low: Tensor
+    high: Tensor
+
+    def __init__(
+        self, observation_size: int, low: Tensor, high: Tensor, config: PolicyConfig | None = None
+    ) -> None:
+        super().__init__()
+        self.config = config if config is not None else PolicyConfig()
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        if (
+            low.ndim != 1
+            or low.shape != high.shape
+            or not bool(torch.isfinite(low).all() & torch.isfinite(high).all())
+        ):
+            raise ConfigError(
+                f"low and high must be finite (A,) bounds, got {low.tolist()} and {high.tolist()}"
+            )
+        if not bool((low < high).all()):
+            raise ConfigError(
+                f"need low < high in every action dimension, got {low.tolist()} and {high.tolist()}"
+            )
+        if not (isinstance(observation_size, int) and observation_size >= 1):
+            raise ConfigError(f"observation_size must be an integer >= 1, got {observation_size!r}")
+        self.observation_size, self.action_size = observation_size, int(low.shape[0])
+        width, K = self.config.hidden_size, self.config.heads
+        sizes = [observation_size] + [width] * self.config.hidden_layers
+        self.trunk = nn.ModuleList(EnsembleLinear(1, a, b) for a, b in itertools.pairwise(sizes))
+        self.heads = EnsembleLinear(K, width, self.action_size)
+        self.input_normalizer = Normalizer(observation_size)
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+        self.to(resolve_device(self.config.device))
+
+    @property
+    def device(self) -> torch.device:
+        """Where the weights live."""
+        return self.heads.weight.device
+
+    def squashed(self, obs: Tensor) -> Tensor:
+        """Every head's action in ``[-1, 1]``: ``obs (B, S)`` -> ``(K, B, A)``."""
+        if obs.ndim != 2 or obs.shape[1] != self.observation_size:
+            raise InputError(f"expected obs of shape (B, {self.observation_size}), got {tuple(obs.shape)}")
+        h = self.input_normalizer(obs.to(self.heads.weight.dtype)).unsqueeze(0)
+        for layer in self.trunk:
+            h = functional.silu(layer(h))
+        return torch.tanh(self.heads(h.expand(self.config.heads, -1, -1)))
+
+    def head_actions(self, obs: Tensor) -> Tensor:
+        """Every head's action in the box: ``obs (B, S)`` -> ``(K, B, A)``."""
+        return self.low + (self.squashed(obs) + 1.0) * (0.5 * (self.high - self.low))
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """``obs (B, S)`` -> the acting action ``(B, A)`` (mean of the heads) and the heads'
+        spread ``(B,)`` (std over heads as a fraction of the half-range, mean over ``A``; 0 for one head)."""
+        squashed = self.squashed(obs)
+        action = self.low + (squashed.mean(dim=0) + 1.0) * (0.5 * (self.high - self.low))
+        return action, squashed.std(dim=0, unbiased=False).mean(dim=-1)
+
+    def fit(self, obs: Tensor, actions: Tensor, config: FitSchedule | None = None) -> dict[str, float]:
+        """Regress every head onto ``actions (N, A)`` (the planner's labels) at ``obs (N, S)``.
+
+        The loss is the squared error in the ``[-1, 1]`` action scale. The input normaliser is
+        refitted to ``obs`` without changing the current function (a warm start stays one).
+        Returns ``policy/...`` metrics.
+        """
+        config = config if config is not None else FitSchedule()
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+        if (
+            obs.ndim != 2
+            or obs.shape[1] != self.observation_size
+            or actions.shape != (len(obs), self.action_size)
+        ):
+            raise InputError(
+                f"expected obs (N, {self.observation_size}) and actions (N, {self.action_size}), "
+                f"got {tuple(obs.shape)} and {tuple(actions.shape)}"
+            )
+        if len(obs) < 2 or not bool(torch.isfinite(obs).all() & torch.isfinite(actions).all()):
+            raise InputError(
+                f"need at least 2 finite labels, got {len(obs)} (non-finite rows must be dropped)"
+            )
+        targets = (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1.0, 1.0)
+        refit_input_statistics(self.input_normalizer, self.trunk[0], *self.input_normalizer.statistics(obs))
+        generator = torch.Generator().manual_seed(config.seed)
+        n = len(obs)
+        order = torch.randperm(n, generator=generator).to(self.device)
+        n_validation = max(1, round(config.validation_fraction * n))
+        validation, train = order[:n_validation], order[n_validation:]
+        if len(train) == 0:
+            raise InputError(f"{n} labels leave none to train on after holding out {n_validation}")
+        K, n_train = self.config.heads, len(train)
+        head_rows = (
+            train[torch.randint(n_train, (K, n_train), generator=generator).to(self.device)]
+            if config.bootstrap
+            else train.expand(K, n_train)
+        )
+        optimizer = torch.optim.Adam(
+            self.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+        )
+        best_score, best_epoch, stale, epochs = (
+            self._validation_mse(obs[validation], targets[validation]),
+            -1,
+            0,
+            0,
+        )
+        best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
+        for epoch in tqdm(range(config.max_epochs), desc="policy", disable=not config.progress, leave=False):
+            shuffle = torch.argsort(torch.rand(K, n_train, generator=generator), dim=1).to(self.device)
+            epoch_rows = torch.gather(head_rows, 1, shuffle)
+            for start in range(0, n_train, config.batch_size):
+                rows = epoch_rows[:, start : start + config.batch_size]  # (K, b)
+                squashed = self.squashed(obs[rows.reshape(-1)])  # (K, K b, A): head k on its own rows
+                own = squashed.reshape(K, K, rows.shape[1], -1)[torch.arange(K), torch.arange(K)]
+                loss = ((own - targets[rows]) ** 2).mean(dim=(1, 2)).sum()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+            epochs = epoch + 1
+            score = self._validation_mse(obs[validation], targets[validation])
+            if score < best_score:
+                best_score, best_epoch, stale = score, epoch, 0
+                best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
+            else:
+                stale += 1
+                if stale >= config.patience:
+                    break
+        with torch.no_grad():
+            for name, value in self.named_parameters():
+                value.copy_(best_state[name])
+        return {
+            "policy/train_mse": self._validation_mse(obs[train], targets[train]),
+            "policy/val_mse": best_score,
+            "policy/epochs": float(epochs),
+            "policy/best_epoch": float(best_epoch),
+            "policy/labels": float(n),
+        }
+
+    def _validation_mse(self, obs: Tensor, targets: Tensor) -> float:
+        """Squared error of the heads' mean in the ``[-1, 1]`` scale."""
+        with torch.no_grad():
+            return float(((self.squashed(obs).mean(dim=0) - targets) ** 2).mean())

@@ -1,0 +1,8 @@
+"""``training``: the outer loop, its data, checkpoints and the ``hybrid-train`` entry point."""
+
+from __future__ import annotations
+
+from training.data import Labels, Transitions
+from training.loop import TrainConfig, Trainer, TrainResult
+
+__all__ = ["Labels", "TrainConfig", "TrainResult", "Trainer", "Transitions"]

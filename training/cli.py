@@ -1,0 +1,91 @@
+"""``hybrid-train``: train a hybrid agent on a gymnasium env, log to TensorBoard, print the result.
+
+    hybrid-train [--env Pendulum-v1] [--out runs/hybrid] [--resume DIR] [--FIELD VALUE ...]
+
+Every field of :class:`~training.loop.TrainConfig` (and of the configs nested in it) is a flag;
+``hybrid-train --help`` lists them with their defaults.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from hybrid.configs import to_dict
+from hybrid.errors import HybridError
+from training.loop import TrainConfig, Trainer, TrainResult
+
+
+def _flatten(values: dict, prefix: str = "") -> dict[str, object]:
+    flat: dict[str, object] = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+class TensorBoardLog:
+    """The run's one ``SummaryWriter``; a failing writer is reported once and training goes on."""
+
+    def __init__(self, directory: Path, config: TrainConfig) -> None:
+        if directory.exists() and not directory.is_dir():
+            raise HybridError(f"the TensorBoard directory {directory} is a file: choose another --out")
+        self.writer: SummaryWriter | None = SummaryWriter(str(directory))
+        table = "\n".join(f"|{k}|{v}|" for k, v in _flatten(to_dict(config)).items())
+        self.writer.add_text("config", "|field|value|\n|-|-|\n" + table)
+
+    def __call__(self, metrics: dict[str, float], step: int) -> None:
+        if self.writer is None:
+            return
+        try:
+            for key, value in metrics.items():
+                self.writer.add_scalar(key, value, step)
+            self.writer.flush()
+        except Exception as error:  # a broken log must not stop training or checkpoints
+            print(f"hybrid-train: TensorBoard logging stopped: {error}", file=sys.stderr)
+            self.writer = None
+
+    def close(self) -> None:
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            except Exception as error:
+                print(f"hybrid-train: TensorBoard writer failed on close: {error}", file=sys.stderr)
+
+
+def report(result: TrainResult) -> str:
+    """The final table: policy alone, planner always, hybrid."""
+    lines = [
+        f"run {result.run}: {result.env_steps} env steps",
+        f"{'agent':<16} {'return mean':>12} {'std':>8} {'planner share':>14} {'ms/step':>9}",
+    ]
+    for name, evaluation in result.evaluations.items():
+        lines.append(
+            f"{name:<16} {evaluation.returns.mean():>12.1f} {evaluation.returns.std():>8.1f} "
+            f"{evaluation.planner_share:>13.0%} {evaluation.ms_per_step:>9.1f}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    config = tyro.cli(TrainConfig, args=argv, description=__doc__.splitlines()[0])
+    run = Path(config.resume or config.out)
+    run.mkdir(parents=True, exist_ok=True)
+    log = TensorBoardLog(run / "tensorboard", config)
+    try:
+        result = Trainer(config, log).train()
+    finally:
+        log.close()
+    text = report(result)
+    (run / "result.txt").write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

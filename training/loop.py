@@ -1,0 +1,456 @@
+"""The outer loop: random seed steps -> fit the ensemble -> act (planning, later gated) with
+DAgger labels from the planner -> refit the ensemble -> distil the labels into the policy ->
+calibrate the gate -> checkpoint -> repeat; then evaluate.
+
+Every iteration is seeded from ``(seed, iteration)`` alone (env resets, fitting, sampling), and
+a checkpoint holds everything the next iteration reads (weights and normalisers, the replay
+data, the labels, the gate scores and threshold, the counters), so ``resume`` continues exactly
+where an interrupted run stopped: a resumed run ends with the same data as an uninterrupted one.
+An iteration interrupted half-way is redone from its start (its partial data is not kept).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import proxsuite
+import torch
+from tqdm.auto import tqdm
+
+import hybrid
+from eval.evaluate import Evaluation, evaluate
+from hybrid.agent import AgentConfig, HybridAgent, space_record
+from hybrid.checkpoint import check_compatible, list_checkpoints, read_checkpoint, write_checkpoint
+from hybrid.configs import to_dict
+from hybrid.core import Gate, Planner
+from hybrid.errors import ConfigError
+from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
+from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
+from hybrid.spaces import box_bounds
+from hybrid.tasks import task_for
+from models.dynamics import EnsembleConfig, EnsembleDynamics
+from models.fitting import FitConfig, FitSchedule
+from models.policy import Policy, PolicyConfig
+from training.data import Labels, Transitions
+
+Logger = Callable[[dict[str, float], int], None]
+"""``(metrics, env_steps)``: where the loop reports (the CLI writes them to TensorBoard)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything ``hybrid-train`` does; every field is a flag."""
+
+    env: str = "Pendulum-v1"
+    """Gymnasium id of a Box-observation, Box-action env."""
+    out: str = "runs/hybrid"
+    """Run directory: checkpoints, TensorBoard logs, the final table."""
+    resume: str | None = None
+    """Continue the run in this directory from its newest checkpoint (replaces ``out``)."""
+    seed: int = 0
+    """Seeds everything (env resets, initialisation, fitting, sampling)."""
+    seed_steps: int = 200
+    """Random-action steps before the first fit."""
+    iterations: int = 6
+    """Act-fit-distil rounds."""
+    steps_per_iteration: int = 400
+    """Env steps acted per round (each round starts a fresh episode)."""
+    always_plan_iterations: int = 2
+    """The first rounds act with the planner on every step; later ones act with the gate."""
+    planner: Literal["cem", "qp"] = "cem"
+    """System 2: CEM/MPPI on the ensemble, or the sequential QP on its linearisation."""
+    gate: Literal["disagreement", "policy_disagreement", "random"] = "disagreement"
+    """When to think once the policy is trained."""
+    target_plan_rate: float = 0.2
+    """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
+    calibration_episodes: int = 2
+    """Policy-only episodes after the last round whose gate scores (under the final models, on
+    states no model was fitted to) calibrate the final threshold; their steps count as data
+    used but are not trained on."""
+    eval_episodes: int = 20
+    """Evaluation episodes per agent at the end (0: skip)."""
+    eval_seed: int = 10_000
+    """Evaluation episode ``j`` resets with seed ``eval_seed + j``."""
+    keep_checkpoints: int = 3
+    """Newest checkpoints kept."""
+    progress: bool = True
+    """Show a tqdm bar."""
+    dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """The dynamics ensemble."""
+    dynamics_fit: FitConfig = field(default_factory=FitConfig)
+    """How the ensemble is fitted (its seed is offset by the iteration)."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """The policy."""
+    policy_fit: FitSchedule = field(default_factory=FitSchedule)
+    """How the policy is distilled (its seed is offset by the iteration)."""
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    """CEM / MPPI settings (its seed is offset by the iteration)."""
+    qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
+    """QP planner settings."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """The hybrid agent (imagination horizon)."""
+
+    def __post_init__(self) -> None:
+        for name in ("seed_steps", "iterations", "steps_per_iteration"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        if not 0.0 <= self.target_plan_rate <= 1.0:
+            raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
+        if self.eval_episodes < 0 or self.keep_checkpoints < 1 or self.always_plan_iterations < 0:
+            raise ConfigError("--eval-episodes >= 0, --keep-checkpoints >= 1, --always-plan-iterations >= 0")
+
+
+@dataclass
+class RunState:
+    """What one iteration hands the next (and a checkpoint stores)."""
+
+    buffer: Transitions
+    labels: Labels
+    scores: np.ndarray
+    """Gate scores at the states of the last round (computed before the model saw them)."""
+    threshold: float | None
+    iteration: int = 0
+    episodes: int = 0
+    calibration_steps: int = 0
+    """Env steps of the final calibration rollouts (0 until they ran)."""
+
+    @property
+    def env_steps(self) -> int:
+        """Every env step taken: training data plus calibration rollouts."""
+        return len(self.buffer) + self.calibration_steps
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """The trained agent's parts and the final evaluation."""
+
+    run: Path
+    agent: HybridAgent
+    env_steps: int
+    evaluations: dict[str, Evaluation]
+
+
+class Trainer:
+    """Composes the env, the models, the planner and the gate of one run (see the module docstring)."""
+
+    def __init__(self, config: TrainConfig, log: Logger | None = None) -> None:
+        self.config, self.log = config, log or (lambda metrics, step: None)
+        self.run = Path(config.resume or config.out)
+        self.env = gym.make(config.env)
+        box_bounds(self.env.action_space)
+        self.spaces = space_record(self.env)
+        self.S, self.A = self.env.observation_space.shape[0], self.env.action_space.shape[0]
+        self.task = task_for(self.env)
+        torch.manual_seed(config.seed)
+        dynamics_config = config.dynamics
+        if self.task.reward is None and not dynamics_config.learn_reward:
+            raise ConfigError(
+                f"{config.env}'s reward is not known to hybrid.tasks: keep --dynamics.learn-reward"
+            )
+        if self.task.termination is None and not dynamics_config.learn_termination:
+            dynamics_config = dataclasses.replace(dynamics_config, learn_termination=True)
+        self.dynamics_config = dynamics_config
+        self.model = EnsembleDynamics(self.S, self.A, dynamics_config)
+        low = torch.as_tensor(self.env.action_space.low)
+        self.policy = Policy(self.S, low, torch.as_tensor(self.env.action_space.high), config.policy)
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def train(self) -> TrainResult:
+        """Run (or resume) every iteration, then evaluate."""
+        config = self.config
+        state = self._resume() if config.resume else None
+        total = config.seed_steps + config.iterations * config.steps_per_iteration
+        bar = tqdm(total=total, desc="hybrid-train", disable=not config.progress)
+        if state is None:
+            buffer = self._collect_random()
+            state = RunState(
+                buffer,
+                Labels(np.zeros((0, self.S), np.float32), np.zeros((0, self.A), np.float32)),
+                np.zeros(0),
+                None,
+                0,
+                1,
+            )
+            self.log(self._fit_dynamics(state, -1), len(buffer))
+        bar.update(len(state.buffer))
+        while state.iteration < config.iterations:
+            self._iterate(state, bar)
+        bar.close()
+        if state.calibration_steps == 0 and config.calibration_episodes and config.gate != "random":
+            self._calibrate(state)
+            self._save(state, suffix="_calibrated")
+        agent = self._agent(self._gate(state), state.iteration)
+        evaluations = self._evaluate(state) if config.eval_episodes else {}
+        return TrainResult(self.run, agent, state.env_steps, evaluations)
+
+    def _scoring_gate(self) -> Gate | None:
+        """The configured gate with threshold 0, to score every state whatever gate acts
+        (``None`` for the random gate, which has no score to calibrate)."""
+        return None if self.config.gate == "random" else make_gate(self.config.gate, threshold=0.0)
+
+    def _calibrate(self, state: RunState) -> None:
+        """The final threshold: a quantile of the gate's scores along policy-only rollouts."""
+        scoring = self._scoring_gate()
+        assert scoring is not None
+        agent = self._agent(NeverPlan(), state.iteration)
+        scores = []
+        for episode in range(self.config.calibration_episodes):
+            obs, _ = self.env.reset(seed=self.config.seed * 1_000_003 + 500_000 + episode)
+            agent.reset()
+            done = False
+            while not done:
+                choice = agent.choose(obs)
+                assert choice.proposal is not None
+                scores.append(scoring.decide(choice.proposal).score)
+                obs, _, terminated, truncated, _ = self.env.step(choice.action)
+                state.calibration_steps += 1
+                done = terminated or truncated
+        state.scores = np.array(scores)
+        state.threshold = calibrate(state.scores, self.config.target_plan_rate)
+        self.log({"gate/threshold": state.threshold}, state.env_steps)
+
+    def _iterate(self, state: RunState, bar: tqdm) -> None:
+        i = state.iteration
+        config = self.config
+        gate = (
+            AlwaysPlan()
+            if i < config.always_plan_iterations or state.threshold is None
+            else self._gate(state)
+        )
+        agent = self._agent(gate, i)
+        transitions, labels, scores, metrics = self._act(agent, state, bar)
+        state.buffer = state.buffer + transitions
+        state.labels = state.labels + labels
+        state.scores = scores
+        metrics.update(self._fit_dynamics(state, i))
+        policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
+        metrics.update(self.policy.fit(state.labels.obs, state.labels.action, policy_fit))
+        state.threshold = calibrate(scores, config.target_plan_rate) if len(scores) else None
+        metrics["gate/threshold"] = state.threshold if state.threshold is not None else float("nan")
+        state.iteration = i + 1
+        self._save(state)
+        self.log(metrics, len(state.buffer))
+
+    def _act(
+        self, agent: HybridAgent, state: RunState, bar: tqdm
+    ) -> tuple[Transitions, Labels, np.ndarray, dict]:
+        """One round of ``steps_per_iteration`` steps; every visited state gets a planner label."""
+        rows: list[tuple] = []
+        label_obs, label_actions, scores, planned, planner_ms, returns = [], [], [], 0, [], []
+        obs, episode_return = self._reset(state), 0.0
+        agent.reset()
+        scoring = self._scoring_gate()
+        for _ in range(self.config.steps_per_iteration):
+            choice = agent.choose(obs, label=True)
+            assert choice.proposal is not None
+            scores.append(scoring.decide(choice.proposal).score if scoring is not None else choice.score)
+            planned += choice.source != "policy"
+            planner_ms.append(choice.planner_ms)
+            if choice.plan is not None and choice.plan.ok:
+                label_obs.append(obs)
+                label_actions.append(choice.plan.actions[0].detach().cpu().float().numpy())
+            next_obs, reward, terminated, truncated, _ = self.env.step(choice.action)
+            if not (np.isfinite(next_obs).all() and np.isfinite(reward)):
+                truncated, terminated = True, False  # a broken step is not learned from
+            else:
+                rows.append((obs, choice.action, next_obs, reward, terminated, truncated))
+                episode_return += float(reward)
+            bar.update(1)
+            if terminated or truncated:
+                returns.append(episode_return)
+                bar.set_postfix(ret=f"{episode_return:.1f}", plan=f"{planned / max(len(scores), 1):.0%}")
+                obs, episode_return = self._reset(state), 0.0
+                agent.reset()
+            else:
+                obs = next_obs
+        if rows:
+            obs_, action, next_, reward_, term, trunc = (np.array(c) for c in zip(*rows, strict=True))
+            trunc[-1] = True  # the round ends the episode
+            transitions = Transitions(
+                obs_.astype(np.float32),
+                action.astype(np.float32),
+                next_.astype(np.float32),
+                reward_.astype(np.float32),
+                term.astype(bool),
+                trunc.astype(bool),
+            )
+        else:
+            transitions = Transitions.empty(self.S, self.A)
+        labels = Labels(
+            np.array(label_obs, np.float32).reshape(-1, self.S),
+            np.array(label_actions, np.float32).reshape(-1, self.A),
+        )
+        metrics = {
+            "rollout/planner_share": planned / len(scores),
+            "rollout/return_mean": float(np.mean(returns)) if returns else float("nan"),
+            "planner/ms": float(np.mean(planner_ms)),
+            "gate/score_mean": float(np.mean(scores)),
+            "policy/label_share": len(labels) / len(scores),
+        }
+        return transitions, labels, np.array(scores, dtype=np.float64), metrics
+
+    def _reset(self, state: RunState) -> np.ndarray:
+        """Reset the env for a new episode, seeded by the run's seed and the episode count."""
+        obs, _ = self.env.reset(seed=self.config.seed * 1_000_003 + state.episodes)
+        state.episodes += 1
+        return obs
+
+    def _collect_random(self) -> Transitions:
+        """``seed_steps`` uniformly random steps."""
+        self.env.action_space.seed(self.config.seed)
+        rows = []
+        obs, _ = self.env.reset(seed=self.config.seed * 1_000_003)
+        for _ in range(self.config.seed_steps):
+            action = self.env.action_space.sample()
+            next_obs, reward, terminated, truncated, _ = self.env.step(action)
+            rows.append((obs, action, next_obs, reward, terminated, truncated))
+            obs = self.env.reset()[0] if terminated or truncated else next_obs
+        columns = [np.array(c) for c in zip(*rows, strict=True)]
+        columns[5][-1] = True
+        return Transitions(
+            *(c.astype(t) for c, t in zip(columns, [np.float32] * 4 + [bool, bool], strict=True))
+        )
+
+    def _fit_dynamics(self, state: RunState, iteration: int) -> dict[str, float]:
+        fit = dataclasses.replace(
+            self.config.dynamics_fit, seed=self.config.dynamics_fit.seed + iteration + 1
+        )
+        metrics = self.model.fit(state.buffer, fit)
+        return {k: v for k, v in metrics.items() if "/member_" not in k}
+
+    # -- parts --------------------------------------------------------------------------------
+
+    def _sampling(self, iteration: int) -> SamplingConfig:
+        """The sampling settings of ``iteration``: its seed offset by the iteration."""
+        return dataclasses.replace(self.config.sampling, seed=self.config.sampling.seed + iteration)
+
+    def _planner(self, iteration: int) -> Planner:
+        return make_planner(
+            self.config.planner,
+            self.model,
+            self.task,
+            self.env.action_space,
+            self._sampling(iteration),
+            self.config.qp,
+        )
+
+    def _gate(self, state: RunState) -> Gate:
+        config = self.config
+        if config.gate == "random":
+            return make_gate("random", rate=config.target_plan_rate, seed=config.seed + state.iteration)
+        return make_gate(config.gate, threshold=state.threshold)
+
+    def _agent(self, gate, iteration: int) -> HybridAgent:
+        return HybridAgent(
+            self.policy, self.model, self._planner(iteration), gate, self.env.action_space, self.config.agent
+        )
+
+    def _evaluate(self, state: RunState) -> dict[str, Evaluation]:
+        config = self.config
+        agents = {
+            "policy alone": self._agent(NeverPlan(), state.iteration),
+            "planner always": self._agent(AlwaysPlan(), state.iteration),
+            "hybrid": self._agent(self._gate(state), state.iteration),
+        }
+        results = {}
+        for name, agent in agents.items():
+            results[name] = evaluate(agent, config.env, config.eval_episodes, config.eval_seed)
+            self.log(results[name].metrics(f"eval/{name.replace(' ', '_')}"), len(state.buffer))
+        (self.run / "evaluation.json").write_text(
+            json.dumps(
+                {name: {**r.metrics(""), "returns": r.returns.tolist()} for name, r in results.items()},
+                indent=1,
+            )
+        )
+        return results
+
+    # -- checkpoints --------------------------------------------------------------------------
+
+    def _record(self, state: RunState) -> dict[str, Any]:
+        config = self.config
+        return {
+            "env_id": config.env,
+            "env_kwargs": {},
+            "spaces": self.spaces,
+            "dynamics": to_dict(self.dynamics_config),
+            "policy": to_dict(config.policy),
+            "planner": {
+                "name": config.planner,
+                "sampling": to_dict(self._sampling(state.iteration)),
+                "qp": to_dict(config.qp),
+            },
+            "gate": {
+                "name": config.gate if state.threshold is not None or config.gate == "random" else "always",
+                "threshold": state.threshold,
+                "rate": config.target_plan_rate if config.gate == "random" else None,
+                "seed": config.seed,
+                "target_rate": config.target_plan_rate,
+            },
+            "agent": to_dict(config.agent),
+            "calibration_scores": [float(s) for s in state.scores],
+            "train": to_dict(config),
+            "counters": {
+                "iteration": state.iteration,
+                "episodes": state.episodes,
+                "calibration_steps": state.calibration_steps,
+                "env_steps": state.env_steps,
+            },
+            "versions": {
+                "hybrid": getattr(hybrid, "__version__", "0.1.0"),
+                "torch": torch.__version__,
+                "gymnasium": gym.__version__,
+                "numpy": np.__version__,
+                "proxsuite": getattr(proxsuite, "__version__", "unknown"),
+                "python": platform.python_version(),
+            },
+        }
+
+    def _save(self, state: RunState, suffix: str = "") -> None:
+        write_checkpoint(
+            self.run,
+            f"iteration_{state.iteration:04d}{suffix}",
+            self._record(state),
+            {"dynamics": self.model.state_dict(), "policy": self.policy.state_dict()},
+            {
+                "buffer": state.buffer.arrays(),
+                "labels": {"obs": state.labels.obs, "action": state.labels.action},
+                "scores": {"scores": state.scores},
+            },
+            keep=self.config.keep_checkpoints,
+        )
+
+    def _resume(self) -> RunState | None:
+        """The state of the newest checkpoint of ``out`` (``None`` if there is none yet)."""
+        if not list_checkpoints(self.run):
+            return None
+        checkpoint = read_checkpoint(self.run)
+        record = checkpoint.record
+        expected: dict[str, Any] = {
+            f"train.{name}": getattr(self.config, name)
+            for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate")
+        }
+        expected["spaces"] = self.spaces
+        check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
+        self.model.load_state_dict(checkpoint.tensors["dynamics"])
+        self.policy.load_state_dict(checkpoint.tensors["policy"])
+        counters = record["counters"]
+        labels = checkpoint.arrays["labels"]
+        return RunState(
+            Transitions.from_arrays(checkpoint.arrays["buffer"]),
+            Labels(labels["obs"], labels["action"]),
+            checkpoint.arrays["scores"]["scores"],
+            record["gate"]["threshold"],
+            int(counters["iteration"]),
+            int(counters["episodes"]),
+            int(counters.get("calibration_steps", 0)),
+        )
