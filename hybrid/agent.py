@@ -26,7 +26,7 @@ from hybrid.checkpoint import check_compatible, read_checkpoint
 from hybrid.configs import from_dict
 from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal
 from hybrid.errors import CheckpointCorruptError, ConfigError, NoValidActionError
-from hybrid.gates import calibrate, make_gate
+from hybrid.gates import PolicyDisagreementGate, calibrate, make_gate
 from hybrid.imagination import ProposalPolicy, imagine
 from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
 from hybrid.spaces import box_bounds, observation_array
@@ -119,6 +119,8 @@ class HybridAgent:
             raise ConfigError(
                 f"the action space has shape {self.low.shape}, the model acts in ({model.action_size},)"
             )
+        if isinstance(gate, PolicyDisagreementGate) and not isinstance(policy, Policy):
+            raise ConfigError("PolicyDisagreementGate needs a models.Policy with heads, got an Actor")
         self.policy, self.model, self.planner, self.gate = policy, model, planner, gate
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
@@ -138,8 +140,11 @@ class HybridAgent:
 
     def propose(self, obs: object) -> Proposal:
         """The policy's imagined trajectory from ``obs`` (what the gate decides on)."""
-        state = torch.as_tensor(observation_array(obs, self.model.observation_size), device=self.model.device)
-        return imagine(self._propose, self.model, state, self.config.imagination_horizon)
+        return imagine(self._propose, self.model, self._state(obs), self.config.imagination_horizon)
+
+    def _state(self, obs: object) -> Tensor:
+        """The validated observation ``(S,)`` on the model's device (errors: :func:`observation_array`)."""
+        return torch.as_tensor(observation_array(obs, self.model.observation_size), device=self.model.device)
 
     def choose(self, obs: object, *, label: bool = False) -> Choice:
         """One step of imagine -> gate -> plan; see the module docstring.
@@ -147,7 +152,7 @@ class HybridAgent:
         ``label=True`` (training, DAgger) runs the planner even when the gate keeps the policy's
         action: the action is still the policy's, ``Choice.plan`` holds the planner's label.
         """
-        state = torch.as_tensor(observation_array(obs, self.model.observation_size), device=self.model.device)
+        state = self._state(obs)
         proposal = imagine(self._propose, self.model, state, self.config.imagination_horizon)
         policy_action = proposal.actions[0].detach().cpu().numpy()
         decision = self.gate.decide(proposal)

@@ -14,8 +14,15 @@ from hypothesis.extra.numpy import arrays
 
 from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.core import GateDecision, Plan, Proposal
-from hybrid.errors import HybridError, InputError, NoValidActionError, ObservationError, ObservationTypeError
-from hybrid.gates import AlwaysPlan, DisagreementGate, NeverPlan
+from hybrid.errors import (
+    ConfigError,
+    HybridError,
+    InputError,
+    NoValidActionError,
+    ObservationError,
+    ObservationTypeError,
+)
+from hybrid.gates import AlwaysPlan, DisagreementGate, NeverPlan, PolicyDisagreementGate
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import drone_task
@@ -159,3 +166,28 @@ def test_act_returns_a_valid_action_or_a_documented_error(drone, obs, plan) -> N
         return
     assert isinstance(action, np.ndarray) and action.dtype == drone.action_space.dtype
     assert np.isfinite(action).all() and drone.action_space.contains(action)
+
+
+class HoverActor:
+    """A policy trained elsewhere: holds the hover thrust."""
+
+    def __init__(self) -> None:
+        self.resets = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.array([9.81], dtype=np.float32)
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def test_any_actor_can_be_the_policy(drone) -> None:
+    actor = HoverActor()
+    agent = make_agent(drone, DisagreementGate(0.0), policy=actor)
+    agent.reset()
+    choice = agent.choose(drone.reset(seed=0)[0])
+    assert actor.resets == 1 and choice.proposal is not None and choice.proposal.action_spread is None
+    torch.testing.assert_close(choice.proposal.actions, torch.full((3, 1), 9.81, dtype=torch.float64))
+    assert choice.source == "policy"  # one exact member: no disagreement, 0 is not above 0
+    with pytest.raises(ConfigError, match="heads"):
+        make_agent(drone, PolicyDisagreementGate(0.1), policy=actor)
