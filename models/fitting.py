@@ -129,6 +129,12 @@ def _tensors(model: EnsembleDynamics, data: TransitionData) -> tuple[Tensor, Ten
     return inputs, targets, terminated
 
 
+def _gaussian_nll(mean: Tensor, log_variance: Tensor, targets: Tensor) -> Tensor:
+    """``(E,)`` Gaussian negative log-likelihood per member (constant dropped), averaged over rows
+    and targets: ``mean, log_variance (E, b, T)``, ``targets (b, T)`` or ``(E, b, T)``."""
+    return 0.5 * (((mean - targets) ** 2) * torch.exp(-log_variance) + log_variance).mean(dim=(1, 2))
+
+
 def _loss(
     model: EnsembleDynamics, inputs: Tensor, targets: Tensor, terminated: Tensor, config: FitConfig
 ) -> Tensor:
@@ -137,8 +143,7 @@ def _loss(
     ``inputs (E, b, S + A)`` and ``targets (E, b, T)`` normalised, ``terminated (E, b)``.
     """
     mean, log_variance, logits = model(inputs)
-    nll = 0.5 * (((mean - targets) ** 2) * torch.exp(-log_variance) + log_variance)
-    loss = nll.mean(dim=(1, 2)).sum()
+    loss = _gaussian_nll(mean, log_variance, targets).sum()
     bounds = (model.max_log_variance - model.min_log_variance).sum()
     loss = loss + config.log_variance_bound_weight * bounds
     if logits is not None:
@@ -254,7 +259,7 @@ def _metrics(
     E, S = model.ensemble_size, model.observation_size
     targets_n = model.target_normalizer(targets)
     mean, log_variance, _ = _evaluate(model, inputs_n[train])
-    nll = 0.5 * (((mean - targets_n[train]) ** 2) * torch.exp(-log_variance) + log_variance).mean(dim=(1, 2))
+    nll = _gaussian_nll(mean, log_variance, targets_n[train])
     mean_v, _, _ = _evaluate(model, inputs_n[validation])
     with torch.no_grad():
         predicted = model.target_normalizer.denormalize(mean_v)
