@@ -231,3 +231,8 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
     assert any(Path(out / "tensorboard").iterdir())
     assert (out / "result.txt").read_text().strip() == text.strip()
     assert json.loads((out / "evaluation.json").read_text())["hybrid"]["returns"]
+
+
+def test_cli_refuses_an_env_without_box_actions(tmp_path) -> None:
+    with pytest.raises(SystemExit, match="must be a gymnasium Box"):
+        main(["--env", "CartPole-v1", "--out", str(tmp_path / "cartpole"), "--no-progress"])

@@ -77,11 +77,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     config = tyro.cli(TrainConfig, args=argv, description=__doc__.splitlines()[0])
     run = Path(config.resume or config.out)
     run.mkdir(parents=True, exist_ok=True)
-    log = TensorBoardLog(run / "tensorboard", config)
     try:
-        result = Trainer(config, log).train()
-    finally:
-        log.close()
+        log = TensorBoardLog(run / "tensorboard", config)
+        try:
+            result = Trainer(config, log).train()
+        finally:
+            log.close()
+    except HybridError as error:
+        sys.exit(f"hybrid-train: {error}")
+    except KeyboardInterrupt:
+        sys.exit(f"hybrid-train: interrupted; the last finished round is saved: hybrid-train --resume {run}")
     text = report(result)
     (run / "result.txt").write_text(text + "\n")
     print(text)
