@@ -1,4 +1,4 @@
-"""Evaluating an agent on fixed start states: returns, planner share, time per step."""
+"""Evaluating an agent on fixed start states: returns, planner share, fallbacks, time per step."""
 
 from __future__ import annotations
 
@@ -14,25 +14,31 @@ from hybrid.core import Actor
 
 
 @dataclass(frozen=True)
-class Evaluation:
-    """Per-episode figures of one agent over the same seeded episodes."""
+class EvalReport:
+    """One agent over the same seeded episodes."""
 
     returns: np.ndarray
     """``(episodes,)`` undiscounted returns."""
     planner_share: float
-    """Share of steps whose action came from the planner (``"planner"`` or ``"fallback"``)."""
+    """Share of steps whose action came from System 2 (``"planner"`` or ``"fallback"``)."""
+    fallback_share: float
+    """Share of steps that used the fallback chain (the planner failed or raised)."""
     ms_per_step: float
-    """Mean wall time of ``choose`` per step."""
+    """Mean wall time of one ``choose`` (or ``act``)."""
+    ms_p95: float
+    """95th percentile of that time."""
     steps: int
     """Env steps taken."""
 
     def metrics(self, prefix: str = "eval") -> dict[str, float]:
-        """``eval/return_mean`` and friends."""
+        """``{prefix}/return_mean`` and friends, for TensorBoard and JSON."""
         return {
             f"{prefix}/return_mean": float(self.returns.mean()),
             f"{prefix}/return_std": float(self.returns.std()),
             f"{prefix}/planner_share": self.planner_share,
+            f"{prefix}/fallback_share": self.fallback_share,
             f"{prefix}/ms_per_step": self.ms_per_step,
+            f"{prefix}/ms_p95": self.ms_p95,
         }
 
 
@@ -42,12 +48,12 @@ def evaluate(
     episodes: int,
     seed: int,
     env_kwargs: dict[str, Any] | None = None,
-) -> Evaluation:
+) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
     never planning."""
     env = gym.make(env_id, **(env_kwargs or {}))
-    returns, planned, steps, seconds = [], 0, 0, 0.0
+    returns, sources, milliseconds = [], [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         agent.reset()
@@ -56,14 +62,22 @@ def evaluate(
             start = time.perf_counter()
             if isinstance(agent, HybridAgent):
                 choice = agent.choose(obs)
-                action, planned = choice.action, planned + (choice.source != "policy")
+                action, source = choice.action, choice.source
             else:
-                action = agent.act(obs)
-            seconds += time.perf_counter() - start
+                action, source = agent.act(obs), "policy"
+            milliseconds.append((time.perf_counter() - start) * 1e3)
+            sources.append(source)
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
-            steps += 1
             done = terminated or truncated
         returns.append(total)
     env.close()
-    return Evaluation(np.array(returns), planned / max(steps, 1), seconds / max(steps, 1) * 1e3, steps)
+    steps = max(len(sources), 1)
+    return EvalReport(
+        returns=np.array(returns),
+        planner_share=sum(s != "policy" for s in sources) / steps,
+        fallback_share=sum(s == "fallback" for s in sources) / steps,
+        ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
+        ms_p95=float(np.percentile(milliseconds, 95)) if milliseconds else 0.0,
+        steps=len(sources),
+    )

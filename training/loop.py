@@ -26,7 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 import hybrid
-from eval.evaluate import Evaluation, evaluate
+from eval.evaluate import EvalReport, evaluate
 from hybrid.agent import AgentConfig, HybridAgent, space_record
 from hybrid.checkpoint import check_compatible, list_checkpoints, read_checkpoint, write_checkpoint
 from hybrid.configs import to_dict
@@ -136,7 +136,7 @@ class TrainResult:
     run: Path
     agent: HybridAgent
     env_steps: int
-    evaluations: dict[str, Evaluation]
+    evaluations: dict[str, EvalReport]
 
 
 class Trainer:
@@ -355,7 +355,7 @@ class Trainer:
             self.policy, self.model, self._planner(iteration), gate, self.env.action_space, self.config.agent
         )
 
-    def _evaluate(self, state: RunState) -> dict[str, Evaluation]:
+    def _evaluate(self, state: RunState) -> dict[str, EvalReport]:
         config = self.config
         agents = {
             "policy alone": self._agent(NeverPlan(), state.iteration),

@@ -1,0 +1,59 @@
+"""evaluate(): the same seeded episodes as a plain loop, and the sources counted right."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from eval.evaluate import evaluate
+from hybrid.agent import AgentConfig, HybridAgent
+from hybrid.gates import AlwaysPlan, NeverPlan
+from hybrid.linear_dynamics import LinearDynamics
+from hybrid.planners import CEMPlanner, SamplingConfig
+from hybrid.tasks import drone_task
+from models import Policy, PolicyConfig
+from tests.test_agent import RaisingPlanner
+
+ENV = "hybrid/DroneAltitude-v0"
+
+
+def agent(gate, planner=None) -> HybridAgent:
+    env = gym.make(ENV)
+    model = LinearDynamics(env.unwrapped.observation_model())
+    torch.manual_seed(0)
+    policy = Policy(3, torch.tensor([0.0]), torch.tensor([20.0]), PolicyConfig(hidden_size=16))
+    planner = planner or CEMPlanner(
+        model,
+        drone_task(env),
+        env.action_space,
+        SamplingConfig(horizon=5, population=16, elites=4, iterations=1),
+    )
+    return HybridAgent(policy, model, planner, gate, env.action_space, AgentConfig(imagination_horizon=2))
+
+
+def test_returns_match_a_plain_loop_on_the_same_seeds() -> None:
+    never = agent(NeverPlan())
+    report = evaluate(never, ENV, episodes=3, seed=7)
+    env = gym.make(ENV)
+    expected, steps = [], 0
+    for episode in range(3):
+        obs, _ = env.reset(seed=7 + episode)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(never.act(obs))
+            total += reward
+            steps += 1
+            done = terminated or truncated
+        expected.append(total)
+    np.testing.assert_allclose(report.returns, expected)
+    assert report.planner_share == 0.0 and report.fallback_share == 0.0
+    assert report.steps == steps and 0 < report.ms_per_step <= report.ms_p95  # an untrained policy crashes
+
+
+def test_planner_and_fallback_shares() -> None:
+    always = evaluate(agent(AlwaysPlan()), ENV, episodes=1, seed=0)
+    assert always.planner_share == 1.0 and always.fallback_share == 0.0
+    broken = evaluate(agent(AlwaysPlan(), RaisingPlanner()), ENV, episodes=1, seed=0)
+    assert broken.planner_share == 1.0 and broken.fallback_share == 1.0
+    assert set(always.metrics("eval/x")) >= {"eval/x/return_mean", "eval/x/ms_p95", "eval/x/fallback_share"}
