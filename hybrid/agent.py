@@ -218,7 +218,7 @@ class HybridAgent:
         path: str | Path,
         *,
         planner: str | None = None,
-        gate: str | None = None,
+        gate: str | Gate | None = None,
         threshold: float | None = None,
         target_rate: float | None = None,
         device: str = "auto",
@@ -227,8 +227,9 @@ class HybridAgent:
 
         With no other argument it is the agent exactly as trained and evaluated (planner, gate
         and calibrated threshold from the checkpoint's record). ``planner`` (``"cem"`` or
-        ``"qp"``), ``gate`` (:data:`hybrid.gates.GATE_NAMES`), ``threshold``, or ``target_rate``
-        (recalibrated on the gate scores stored with the checkpoint) override it. Raises the
+        ``"qp"``), ``gate`` (a name of :data:`hybrid.gates.GATE_NAMES`, or a gate object),
+        ``threshold``, or ``target_rate`` (recalibrated on the gate scores stored with the
+        checkpoint) override it. Raises the
         :mod:`hybrid.checkpoint` errors for a corrupt or incompatible checkpoint.
         """
         checkpoint = read_checkpoint(path)
@@ -260,15 +261,14 @@ class HybridAgent:
         gate_record = record["gate"]
         if target_rate is not None and threshold is None:
             threshold = calibrate(record.get("calibration_scores", []), target_rate)
-        chosen_gate = make_gate(
-            gate or gate_record["name"],
-            threshold if threshold is not None else gate_record.get("threshold"),
-            gate_record.get("rate"),
-            int(gate_record.get("seed", 0)),
-        )
-        return cls(
-            policy, model, chosen, chosen_gate, env.action_space, from_dict(AgentConfig, record["agent"])
-        )
+        if gate is None or isinstance(gate, str):
+            gate = make_gate(
+                gate or gate_record["name"],
+                threshold if threshold is not None else gate_record.get("threshold"),
+                gate_record.get("rate"),
+                int(gate_record.get("seed", 0)),
+            )
+        return cls(policy, model, chosen, gate, env.action_space, from_dict(AgentConfig, record["agent"]))
 
 
 def space_record(env: gym.Env) -> dict[str, Any]:

@@ -16,36 +16,11 @@ from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint, write_checkpoint
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, CheckpointWriteError
-from hybrid.planners import SamplingConfig
-from models.dynamics import EnsembleConfig
-from models.fitting import FitConfig, FitSchedule
-from models.policy import PolicyConfig
+from tests.runs import TINY
 from training.cli import main
-from training.loop import TrainConfig, Trainer, TrainResult
+from training.loop import Trainer
 
 pytestmark = pytest.mark.timeout(300)
-
-TINY = TrainConfig(
-    env="hybrid/DroneAltitude-v0",
-    seed_steps=200,
-    iterations=2,
-    steps_per_iteration=100,
-    always_plan_iterations=1,
-    eval_episodes=0,
-    calibration_episodes=1,
-    progress=False,
-    dynamics=EnsembleConfig(ensemble_size=3, hidden_size=64, hidden_layers=2),
-    dynamics_fit=FitConfig(max_epochs=40),
-    policy=PolicyConfig(heads=3, hidden_size=64),
-    policy_fit=FitSchedule(max_epochs=40),
-    sampling=SamplingConfig(population=100, elites=10, iterations=3),
-)
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> TrainResult:
-    out = tmp_path_factory.mktemp("run")
-    return Trainer(dataclasses.replace(TINY, out=str(out))).train()
 
 
 class RandomActor:

@@ -1,0 +1,159 @@
+"""The oracle: where does thinking actually help, and do the gate signals know?
+
+At sampled states of real policy-driven episodes the env is cloned twice; one copy takes the
+policy's action, the other the planner's, then both continue with the policy for ``horizon - 1``
+steps in the *true* env. The difference of the two returns is the true benefit of thinking at
+that state. For each gate signal we report the AUROC of its score against "thinking helped"
+(benefit > 0; 0.5 is chance) and, at each planner share, the regret of planning on the
+highest-scored states instead of on the states where thinking helps most (the oracle).
+
+Cloning uses ``copy.deepcopy`` of the env (classic control envs and the drone support it).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from eval.sweep import SIGNALS
+from hybrid.agent import HybridAgent
+from hybrid.errors import ConfigError
+from hybrid.gates import AlwaysPlan, NeverPlan, make_gate
+
+ORACLE_SEED_BASE = 700_000
+"""Oracle episodes reset with seeds from here."""
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """What the oracle samples."""
+
+    episodes: int = 3
+    """Policy-driven episodes states are sampled from."""
+    states_per_episode: int = 20
+    """States sampled per episode, evenly spaced."""
+    horizon: int = 20
+    """Steps of true-env return compared after the first action (policy after it)."""
+    rates: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3, 0.5)
+    """Planner shares at which the regret is reported."""
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "states_per_episode", "horizon"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"OracleConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class OracleReport:
+    """Benefits and scores at the sampled states, and what they say about each signal."""
+
+    benefit: np.ndarray
+    """``(n,)`` true return with the planner's first action minus with the policy's."""
+    scores: dict[str, np.ndarray]
+    """Signal name -> ``(n,)`` gate scores at the same states."""
+    auroc: dict[str, float]
+    """Signal name -> AUROC of its score against ``benefit > 0`` (NaN if one class is empty)."""
+    regret: dict[str, dict[float, float]]
+    """Signal name -> planner share -> mean benefit per state that the oracle's choice gains
+    over the signal's (0 is perfect)."""
+
+
+def clone(env: gym.Env) -> gym.Env:
+    """A deep copy of ``env`` (state, RNG and wrappers), else :class:`ConfigError`."""
+    try:
+        return copy.deepcopy(env)
+    except Exception as error:
+        raise ConfigError(f"the oracle cannot clone {env.spec.id if env.spec else env}: {error}") from error
+
+
+def continued_return(env: gym.Env, first_action: np.ndarray, policy: HybridAgent, horizon: int) -> float:
+    """Return of ``first_action`` then ``horizon - 1`` policy steps on ``env`` (mutated)."""
+    total, action = 0.0, first_action
+    for step in range(horizon):
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += float(reward)
+        if terminated or truncated:
+            break
+        if step < horizon - 1:
+            action = policy.act(obs)
+    return total
+
+
+def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores`` for the ``positive`` class (ties count half)."""
+    scores, positive = np.asarray(scores, dtype=np.float64), np.asarray(positive, dtype=bool)
+    n_positive, n_negative = int(positive.sum()), int((~positive).sum())
+    if n_positive == 0 or n_negative == 0:
+        return math.nan
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    i = 0
+    while i < len(scores):  # average ranks over ties
+        j = i
+        while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[positive].sum() - n_positive * (n_positive + 1) / 2) / (n_positive * n_negative))
+
+
+def regret(scores: np.ndarray, benefit: np.ndarray, rate: float) -> float:
+    """Mean benefit per state the oracle gains over planning on the top-``rate`` scores."""
+    count = math.floor(rate * len(benefit))
+    if count == 0:
+        return 0.0
+    best = np.sort(benefit)[::-1][:count].sum()
+    chosen = benefit[np.argsort(-scores, kind="mergesort")[:count]].sum()
+    return float((best - chosen) / len(benefit))
+
+
+def oracle(
+    agent: HybridAgent, env_id: str, config: OracleConfig, signals: Sequence[str] = SIGNALS
+) -> OracleReport:
+    """Sample states along policy-driven episodes of ``env_id`` and measure the benefit of
+    thinking at each (see the module docstring). ``agent`` provides the policy, the model and
+    the planner; its own gate is not used."""
+    policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), agent.action_space, agent.config)
+    thinker = HybridAgent(
+        agent.policy, agent.model, agent.planner, AlwaysPlan(), agent.action_space, agent.config
+    )
+    scorers = {name: make_gate(name, threshold=0.0) for name in signals}
+    env = gym.make(env_id)
+    benefits: list[float] = []
+    scores: dict[str, list[float]] = {name: [] for name in signals}
+    limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 200
+    spacing = max(1, limit // config.states_per_episode)
+    for episode in range(config.episodes):
+        obs, _ = env.reset(seed=ORACLE_SEED_BASE + episode)
+        policy.reset()
+        for step in range(limit):
+            choice = policy.choose(obs)
+            if step % spacing == 0:
+                assert choice.proposal is not None
+                for name, scorer in scorers.items():
+                    scores[name].append(scorer.decide(choice.proposal).score)
+                thinker.reset()
+                planned = thinker.choose(obs).action
+                with_plan = continued_return(clone(env), planned, policy, config.horizon)
+                without = continued_return(clone(env), choice.action, policy, config.horizon)
+                benefits.append(with_plan - without)
+            obs, _, terminated, truncated, _ = env.step(choice.action)
+            if terminated or truncated:
+                break
+    benefit = np.array(benefits)
+    score_arrays = {name: np.array(values) for name, values in scores.items()}
+    return OracleReport(
+        benefit=benefit,
+        scores=score_arrays,
+        auroc={name: auroc(values, benefit > 0) for name, values in score_arrays.items()},
+        regret={
+            name: {r: regret(values, benefit, r) for r in config.rates}
+            for name, values in score_arrays.items()
+        },
+    )

@@ -1,0 +1,87 @@
+"""Plots a person would rather look at than read: the sweep's return-versus-thinking curves."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never a window
+import matplotlib.pyplot as plt
+
+
+def pareto_plot(summary: list[dict[str, object]], path: Path, title: str) -> Path:
+    """``pareto.png``: mean return (95% CI over seeds) against planner share and against ms per
+    step, one line per gate with its random control dashed and planner-never/-always as markers;
+    and each gate's paired advantage over its matched random control against planner share."""
+    figure, (by_share, by_time, paired) = plt.subplots(1, 3, figsize=(16, 4.4))
+    gates = sorted({str(line["gate"]) for line in summary} - {"never", "always"})
+    colours = {g: f"C{i}" for i, g in enumerate(g for g in gates if not g.startswith("random@"))}
+    for gate in gates:
+        lines = sorted((x for x in summary if x["gate"] == gate), key=lambda x: float(x["planner_share"]))
+        style = {
+            "color": colours.get(gate.split("@")[-1], "grey"),
+            "linestyle": "--" if gate.startswith("random@") else "-",
+            "marker": "o",
+            "capsize": 3,
+            "label": gate,
+        }
+        for axis, key in ((by_share, "planner_share"), (by_time, "ms_per_step")):
+            _errorbar(axis, lines, key, "return", "ci_low", "ci_high", style)
+        if not gate.startswith("random@"):
+            with_control = [x for x in lines if not math.isnan(float(x["vs_random"]))]
+            _errorbar(
+                paired, with_control, "planner_share", "vs_random", "vs_random_low", "vs_random_high", style
+            )
+    for name, marker in (("never", "s"), ("always", "^")):
+        for line in (x for x in summary if x["gate"] == name):
+            for axis, key in ((by_share, "planner_share"), (by_time, "ms_per_step")):
+                label = f"planner {name}" if axis is by_share else None
+                axis.plot(
+                    float(line[key]), float(line["return"]), marker, color="black", markersize=8, label=label
+                )
+    by_time.sharey(by_share)
+    by_share.set_xlabel("planner share (realised)")
+    by_time.set_xlabel("ms per step")
+    by_share.set_ylabel("mean return (95% CI over seeds)")
+    paired.axhline(0.0, color="black", linewidth=0.8)
+    paired.set_xlabel("planner share (realised)")
+    paired.set_ylabel("return minus matched random (paired, 95% CI)")
+    for axis in (by_share, by_time, paired):
+        axis.grid(alpha=0.3)
+    by_share.legend(fontsize=8)
+    figure.suptitle(title)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def _errorbar(axis, lines: list[dict[str, object]], x: str, y: str, low: str, high: str, style: dict) -> None:
+    """``lines[x]`` against ``lines[y]`` with asymmetric error bars from ``low`` and ``high``."""
+    ys = [float(line[y]) for line in lines]
+    errors = [
+        [value - float(line[low]) for value, line in zip(ys, lines, strict=True)],
+        [float(line[high]) - value for value, line in zip(ys, lines, strict=True)],
+    ]
+    axis.errorbar([float(line[x]) for line in lines], ys, yerr=errors, **style)
+
+
+def format_table(summary: list[dict[str, object]]) -> str:
+    """The sweep as a terminal table, one line per gate and target."""
+    header = f"{'gate':<22} {'target':>6} {'return':>8} {'95% CI':>18} {'share':>6} {'ms/step':>8}"
+    lines = [f"{header}  vs matched random (paired, 95% CI)"]
+    for line in summary:
+        target = float(line["target"])
+        target_text = "" if math.isnan(target) else f"{target:.3g}"
+        ci = f"[{float(line['ci_low']):.1f}, {float(line['ci_high']):.1f}]"
+        advantage = float(line["vs_random"])
+        low, high = float(line["vs_random_low"]), float(line["vs_random_high"])
+        paired = "" if math.isnan(advantage) else f"{advantage:+.2f} [{low:+.2f}, {high:+.2f}]"
+        lines.append(
+            f"{line['gate']!s:<22} {target_text:>6} {float(line['return']):>8.1f} {ci:>18} "
+            f"{float(line['planner_share']):>5.0%} {float(line['ms_per_step']):>8.1f}  {paired}"
+        )
+    return "\n".join(lines)

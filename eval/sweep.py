@@ -1,0 +1,290 @@
+"""Sweeping the gate of a trained run: return against the share of thinking, with the control.
+
+For every gate signal and every target planner share (or explicit threshold), and every seed,
+the run's agent is evaluated with that gate; then a :class:`~hybrid.gates.RandomGate` planning
+at the *same realised share* is evaluated on the same episodes. If the signal picks the right
+states to think on, the gate beats its random control; if only the amount of thinking matters,
+they tie. Planner-never and planner-always bound the curve.
+
+Thresholds for target shares are calibrated on held-out rollouts: ``calibration_episodes``
+policy-only episodes whose seeds differ from every evaluation seed. Evaluation seed ``s`` runs
+episodes with reset seeds ``EVAL_SEED_BASE + 1000 s + j``; the agent's planner is seeded by ``s``.
+Cells are independent and run on a process pool (``workers``, one per core by default), each on
+one torch thread: a matmul's rounding depends on its thread count, and over hundreds of planning
+steps that changes returns, so one thread per cell is what makes the same seeds give the same
+rows whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from eval.evaluate import EvalReport, evaluate
+from hybrid.agent import HybridAgent
+from hybrid.checkpoint import read_checkpoint
+from hybrid.errors import ConfigError
+from hybrid.gates import calibrate, make_gate
+
+EVAL_SEED_BASE = 20_000
+"""Evaluation episodes reset with seeds from here (training and calibration use others)."""
+CALIBRATION_SEED_BASE = 900_000
+"""Calibration episodes reset with seeds from here."""
+SIGNALS = ("disagreement", "policy_disagreement")
+"""Gate signals a sweep can calibrate."""
+COLUMNS = (
+    "gate",
+    "target",
+    "threshold",
+    "seed",
+    "return_mean",
+    "return_std",
+    "planner_share",
+    "fallback_share",
+    "ms_per_step",
+    "ms_p95",
+    "episodes",
+    "steps",
+)
+"""The columns of ``sweep.csv`` (and the keys of each row of ``sweep.json``)."""
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """One sweep of a trained run's gate."""
+
+    rates: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
+    """Target planner shares, each calibrated to a threshold on held-out rollouts."""
+    thresholds: tuple[float, ...] = ()
+    """Explicit thresholds instead of ``rates`` (when given)."""
+    gates: tuple[str, ...] = ("disagreement",)
+    """Gate signals to sweep: ``disagreement``, ``policy_disagreement``."""
+    planner: str | None = None
+    """``cem`` or ``qp``; ``None``: the planner the run was trained with."""
+    episodes: int = 5
+    """Episodes per cell."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Evaluation seeds (each a different set of start states and planner samples)."""
+    calibration_episodes: int = 3
+    """Policy-only episodes whose gate scores calibrate the thresholds."""
+    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    """Processes evaluating cells in parallel (default: one per core)."""
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.gates) - set(SIGNALS))
+        if unknown or not self.gates:
+            raise ConfigError(f"gates must be a non-empty subset of {SIGNALS}, got {self.gates}")
+        if not self.thresholds and not self.rates:
+            raise ConfigError("give target rates or thresholds")
+        if any(not 0.0 <= r <= 1.0 for r in self.rates):
+            raise ConfigError(f"rates must lie in [0, 1], got {self.rates}")
+        for name in ("episodes", "calibration_episodes", "workers"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.seeds:
+            raise ConfigError("give at least one seed")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One evaluation: a gate at a threshold (or a rate) on one seed's episodes."""
+
+    run: str
+    gate: str
+    target: float
+    """The target share (or the explicit threshold) the cell was asked for; NaN for the bounds."""
+    threshold: float | None
+    rate: float | None
+    seed: int
+    episodes: int
+    planner: str | None
+
+
+def run_cell(cell: Cell) -> dict[str, object]:
+    """Evaluate one cell in this process; returns its row (see :data:`COLUMNS`)."""
+    gate = make_gate(cell.gate.split("@")[0], threshold=cell.threshold, rate=cell.rate, seed=cell.seed)
+    agent = HybridAgent.from_checkpoint(cell.run, planner=cell.planner, gate=gate)
+    _reseed_planner(agent, cell.seed)
+    env_id = read_checkpoint(cell.run).record["env_id"]
+    report = evaluate(agent, env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed)
+    return _row(cell, report)
+
+
+def _reseed_planner(agent: HybridAgent, seed: int) -> None:
+    generator = getattr(agent.planner, "generator", None)
+    if generator is not None:
+        generator.manual_seed(seed)
+
+
+def _row(cell: Cell, report: EvalReport) -> dict[str, object]:
+    return {
+        "gate": cell.gate,
+        "target": cell.target,
+        "threshold": cell.threshold if cell.threshold is not None else float("nan"),
+        "seed": cell.seed,
+        "return_mean": float(report.returns.mean()),
+        "return_std": float(report.returns.std()),
+        "planner_share": report.planner_share,
+        "fallback_share": report.fallback_share,
+        "ms_per_step": report.ms_per_step,
+        "ms_p95": report.ms_p95,
+        "episodes": len(report.returns),
+        "steps": report.steps,
+    }
+
+
+def calibration_scores(run: str | Path, gates: Sequence[str], episodes: int) -> dict[str, np.ndarray]:
+    """Each gate signal's scores along ``episodes`` policy-only episodes (held-out seeds)."""
+    agent = HybridAgent.from_checkpoint(run, gate="never")
+    env = gym.make(read_checkpoint(run).record["env_id"])
+    scorers = {name: make_gate(name, threshold=0.0) for name in gates}
+    scores: dict[str, list[float]] = {name: [] for name in gates}
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=CALIBRATION_SEED_BASE + episode)
+        agent.reset()
+        done = False
+        while not done:
+            choice = agent.choose(obs)
+            assert choice.proposal is not None
+            for name, scorer in scorers.items():
+                scores[name].append(scorer.decide(choice.proposal).score)
+            obs, _, terminated, truncated, _ = env.step(choice.action)
+            done = terminated or truncated
+    return {name: np.array(values) for name, values in scores.items()}
+
+
+def _map(cells: list[Cell], workers: int, progress: Callable[[], None]) -> list[dict[str, object]]:
+    """Rows of ``cells`` in order, each evaluated on one torch thread (in this process when
+    ``workers == 1``, else on a pool of ``workers`` processes)."""
+    if workers == 1:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            rows = []
+            for cell in cells:
+                rows.append(run_cell(cell))
+                progress()
+            return rows
+        finally:
+            torch.set_num_threads(threads)
+    with ProcessPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        rows = []
+        for row in pool.map(run_cell, cells):
+            rows.append(row)
+            progress()
+        return rows
+
+
+def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> list[dict[str, object]]:
+    """All rows of the sweep: gate cells, their matched random controls, never and always."""
+    run = str(run)
+    targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
+    if config.thresholds:
+        targets = [(g, t, t) for g in config.gates for t in config.thresholds]
+    else:
+        scores = calibration_scores(run, config.gates, config.calibration_episodes)
+        targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
+    gate_cells = [
+        Cell(run, g, target, threshold, None, seed, config.episodes, config.planner)
+        for g, target, threshold in targets
+        for seed in config.seeds
+    ]
+    bounds = [
+        Cell(run, name, float("nan"), None, None, seed, config.episodes, config.planner)
+        for name in ("never", "always")
+        for seed in config.seeds
+    ]
+    total = 2 * len(gate_cells) + len(bounds)
+    bar = tqdm(total=total, desc="hybrid-eval", disable=not show_progress)
+    rows = _map(gate_cells + bounds, config.workers, lambda: bar.update(1))
+    controls = [
+        dataclasses.replace(
+            cell, gate=f"random@{cell.gate}", threshold=None, rate=float(row["planner_share"])
+        )
+        for cell, row in zip(gate_cells, rows, strict=False)
+    ]
+    rows += _map(controls, config.workers, lambda: bar.update(1))
+    bar.close()
+    return rows
+
+
+def same_rows(first: dict[str, object], second: dict[str, object], ignore: set[str]) -> bool:
+    """Whether two rows agree on every column but ``ignore`` (NaN equals NaN)."""
+
+    def same(a: object, b: object) -> bool:
+        return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+    return all(same(first[k], second[k]) for k in first if k not in ignore) and first.keys() == second.keys()
+
+
+TIMING_COLUMNS = {"ms_per_step", "ms_p95"}
+"""Columns that depend on the machine, not on the seeds."""
+
+
+def write_rows(rows: list[dict[str, object]], directory: Path) -> None:
+    """``sweep.csv`` and ``sweep.json`` with the :data:`COLUMNS`."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / "sweep.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    (directory / "sweep.json").write_text(json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=1))
+
+
+def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% bootstrap confidence interval of the mean of ``values``."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) < 2:
+        return float(values.mean()), float(values.mean())
+    rng = np.random.default_rng(seed)
+    means = rng.choice(values, size=(resamples, len(values)), replace=True).mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+    """One line per (gate, target) over seeds: mean return and its 95% CI, mean share and ms,
+    and for a gate its paired advantage over its matched random control (the mean over seeds of
+    the per-seed return difference on the same episodes, with its 95% CI; NaN otherwise)."""
+    groups: dict[tuple[str, float | None], list[dict[str, object]]] = {}
+    for row in rows:
+        target = float(row["target"])  # NaN for never / always: grouped under None
+        groups.setdefault((str(row["gate"]), None if math.isnan(target) else target), []).append(row)
+    by_seed = {(str(r["gate"]), float(r["target"]), int(r["seed"])): float(r["return_mean"]) for r in rows}
+    lines = []
+    for (gate, target), group in groups.items():
+        returns = np.array([float(r["return_mean"]) for r in group])
+        low, high = bootstrap_interval(returns)
+        advantage = (math.nan, math.nan, math.nan)
+        controls = [by_seed.get((f"random@{gate}", float(r["target"]), int(r["seed"]))) for r in group]
+        if target is not None and all(c is not None for c in controls):
+            differences = returns - np.array(controls, dtype=np.float64)
+            advantage = (float(differences.mean()), *bootstrap_interval(differences))
+        lines.append(
+            {
+                "gate": gate,
+                "target": float("nan") if target is None else target,
+                "return": float(returns.mean()),
+                "ci_low": low,
+                "ci_high": high,
+                "planner_share": float(np.mean([float(r["planner_share"]) for r in group])),
+                "ms_per_step": float(np.mean([float(r["ms_per_step"]) for r in group])),
+                "seeds": len(group),
+                "vs_random": advantage[0],
+                "vs_random_low": advantage[1],
+                "vs_random_high": advantage[2],
+            }
+        )
+    return lines

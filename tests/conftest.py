@@ -1,0 +1,17 @@
+"""Fixtures shared by test modules: one small trained run, trained once per session."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from tests.runs import TINY
+from training.loop import Trainer, TrainResult
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory) -> TrainResult:
+    """The drone trained with :data:`TINY` (about 5 s)."""
+    out = tmp_path_factory.mktemp("run")
+    return Trainer(dataclasses.replace(TINY, out=str(out))).train()

@@ -1,0 +1,107 @@
+"""hybrid-eval's sweep: matched random controls, the files it writes, and worker-count invariance."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+
+from eval.cli import main
+from eval.sweep import COLUMNS, TIMING_COLUMNS, SweepConfig, bootstrap_interval, same_rows, summarise, sweep
+from hybrid.errors import ConfigError
+
+pytestmark = pytest.mark.timeout(300)
+
+SMALL = SweepConfig(rates=(0.3,), seeds=(0, 1), episodes=1, calibration_episodes=1, workers=1)
+
+
+@pytest.fixture(scope="module")
+def rows(trained) -> list[dict[str, object]]:
+    return sweep(trained.run, SMALL, show_progress=False)
+
+
+def test_every_cell_and_its_random_control_is_there(rows) -> None:
+    gates = [(row["gate"], row["seed"]) for row in rows]
+    for seed in (0, 1):
+        for gate in ("disagreement", "random@disagreement", "never", "always"):
+            assert gates.count((gate, seed)) == 1
+    by_cell = {(row["gate"], row["seed"]): row for row in rows}
+    for seed in (0, 1):
+        assert by_cell[("never", seed)]["planner_share"] == 0.0
+        assert by_cell[("always", seed)]["planner_share"] == 1.0
+        # the control plans at the gate's realised share, up to binomial noise over its steps
+        share = by_cell[("disagreement", seed)]["planner_share"]
+        control = by_cell[("random@disagreement", seed)]
+        noise = 4 * math.sqrt(share * (1 - share) / control["steps"]) + 1 / control["steps"]
+        assert abs(control["planner_share"] - share) <= noise
+
+
+def test_same_seeds_give_the_same_rows_on_two_workers(trained, rows) -> None:
+    parallel = sweep(trained.run, SweepConfig(**{**SMALL.__dict__, "workers": 2}), show_progress=False)
+    assert len(parallel) == len(rows)
+    for one, two in zip(rows, parallel, strict=True):
+        assert same_rows(one, two, TIMING_COLUMNS), (one, two)
+
+
+def test_cli_writes_the_documented_files(trained, tmp_path, capsys) -> None:
+    out = tmp_path / "sweep"
+    main(
+        [
+            "--run",
+            str(trained.run),
+            "--out",
+            str(out),
+            "--rates",
+            "0.3",
+            "--seeds",
+            "0",
+            "--episodes",
+            "1",
+            "--calibration-episodes",
+            "1",
+            "--no-progress",
+        ]
+    )
+    with open(out / "sweep.csv") as handle:
+        reader = csv.DictReader(handle)
+        assert tuple(reader.fieldnames) == COLUMNS
+        assert len(list(reader)) == 4  # gate, never, always, random control
+    document = json.loads((out / "sweep.json").read_text())
+    assert document["columns"] == list(COLUMNS) and all(set(row) == set(COLUMNS) for row in document["rows"])
+    assert (out / "pareto.png").stat().st_size > 10_000
+    assert "random@disagreement" in capsys.readouterr().out
+
+
+def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
+    low, high = bootstrap_interval([1.0, 2.0, 3.0, 4.0])
+    assert 1.0 <= low < 2.5 < high <= 4.0
+
+    def row(gate: str, target: float, seed: int, value: float) -> dict[str, object]:
+        return {
+            "gate": gate,
+            "target": target,
+            "seed": seed,
+            "return_mean": value,
+            "planner_share": 0.2,
+            "ms_per_step": 1.0,
+        }
+
+    never, gate, control = summarise(
+        [
+            row("never", math.nan, 0, -1.0),
+            row("never", math.nan, 1, -3.0),
+            row("g", 0.2, 0, -1.0),
+            row("g", 0.2, 1, -2.0),
+            row("random@g", 0.2, 0, -2.0),
+            row("random@g", 0.2, 1, -2.0),
+        ]
+    )
+    assert never["return"] == -2.0 and never["seeds"] == 2 and math.isnan(never["vs_random"])
+    assert gate["vs_random"] == 0.5  # per seed: (+1.0 + 0.0) / 2
+    assert math.isnan(control["vs_random"])
+    with pytest.raises(ConfigError):
+        SweepConfig(gates=("sometimes",))
+    with pytest.raises(ConfigError):
+        SweepConfig(rates=(1.5,))
