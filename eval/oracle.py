@@ -7,7 +7,10 @@ that state. For each gate signal we report the AUROC of its score against "think
 (benefit > 0; 0.5 is chance) and, at each planner share, the regret of planning on the
 highest-scored states instead of on the states where thinking helps most (the oracle).
 
-Cloning uses ``copy.deepcopy`` of the env (classic control envs and the drone support it).
+Cloning uses ``copy.deepcopy`` of the env, checked first on a throwaway instance: a copy must
+step exactly like the env it was copied from. Classic control envs and the drone pass; a deep
+copy of a MuJoCo env (gymnasium 1.4, mujoco 4) silently steps differently, so the oracle refuses
+MuJoCo envs with a ``ConfigError`` rather than report wrong benefits.
 """
 
 from __future__ import annotations
@@ -71,6 +74,24 @@ def clone(env: gym.Env) -> gym.Env:
         raise ConfigError(f"the oracle cannot clone {env.spec.id if env.spec else env}: {error}") from error
 
 
+def check_cloneable(env_id: str, seed: int = 0) -> None:
+    """Raise :class:`ConfigError` unless a deep copy of ``env_id`` steps exactly like the original."""
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    copied = clone(env)
+    for _ in range(5):
+        action = env.action_space.sample()
+        original, copy_ = env.step(action), copied.step(action)
+        if not (np.array_equal(original[0], copy_[0]) and original[1] == copy_[1]):
+            raise ConfigError(
+                f"the oracle needs exact env clones, but a deep copy of {env_id} steps differently "
+                "from the original (MuJoCo envs do): the oracle cannot be computed for it"
+            )
+        if original[2] or original[3]:
+            break
+
+
 def continued_return(env: gym.Env, first_action: np.ndarray, policy: HybridAgent, horizon: int) -> float:
     """Return of ``first_action`` then ``horizon - 1`` policy steps on ``env`` (mutated)."""
     total, action = 0.0, first_action
@@ -119,6 +140,7 @@ def oracle(
     """Sample states along policy-driven episodes of ``env_id`` and measure the benefit of
     thinking at each (see the module docstring). ``agent`` provides the policy, the model and
     the planner; its own gate is not used."""
+    check_cloneable(env_id)
     policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), agent.action_space, agent.config)
     thinker = HybridAgent(
         agent.policy, agent.model, agent.planner, AlwaysPlan(), agent.action_space, agent.config

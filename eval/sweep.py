@@ -9,7 +9,8 @@ they tie. Planner-never and planner-always bound the curve.
 Thresholds for target shares are calibrated on held-out rollouts: ``calibration_episodes``
 policy-only episodes whose seeds differ from every evaluation seed. Evaluation seed ``s`` runs
 episodes with reset seeds ``EVAL_SEED_BASE + 1000 s + j``; the agent's planner is seeded by ``s``.
-Cells are independent and run on a process pool (``workers``, one per core by default), each on
+Cells are independent and run on a process pool (``workers``, one per core by default) or on
+Ray (``backend="ray"``, ``address`` to join a cluster), each on
 one torch thread: a matmul's rounding depends on its thread count, and over hundreds of planning
 steps that changes returns, so one thread per cell is what makes the same seeds give the same
 rows whatever the number of workers.
@@ -26,6 +27,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -81,6 +83,11 @@ class SweepConfig:
     """Policy-only episodes whose gate scores calibrate the thresholds."""
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     """Processes evaluating cells in parallel (default: one per core)."""
+    backend: Literal["local", "ray"] = "local"
+    """``local``: a process pool on this machine; ``ray``: Ray tasks (``pip install -e ".[ray]"``)."""
+    address: str | None = None
+    """With ``ray``: the address of a running cluster to join; ``None`` starts a local instance
+    with ``workers`` CPUs."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.gates) - set(SIGNALS))
@@ -95,6 +102,8 @@ class SweepConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.seeds:
             raise ConfigError("give at least one seed")
+        if self.backend not in ("local", "ray"):
+            raise ConfigError(f"backend must be 'local' or 'ray', got {self.backend!r}")
 
 
 @dataclass(frozen=True)
@@ -165,26 +174,57 @@ def calibration_scores(run: str | Path, gates: Sequence[str], episodes: int) -> 
     return {name: np.array(values) for name, values in scores.items()}
 
 
-def _map(cells: list[Cell], workers: int, progress: Callable[[], None]) -> list[dict[str, object]]:
-    """Rows of ``cells`` in order, each evaluated on one torch thread (in this process when
-    ``workers == 1``, else on a pool of ``workers`` processes)."""
-    if workers == 1:
+def run_cell_on_one_thread(cell: Cell) -> dict[str, object]:
+    """:func:`run_cell` on one torch thread (what pool and Ray workers run)."""
+    torch.set_num_threads(1)
+    return run_cell(cell)
+
+
+def _map(cells: list[Cell], config: SweepConfig, progress: Callable[[], None]) -> list[dict[str, object]]:
+    """Rows of ``cells`` in order, each evaluated on one torch thread: in this process when
+    ``workers == 1``, else on a pool of ``workers`` processes or on Ray."""
+    if config.backend == "ray":
+        return _map_on_ray(cells, config, progress)
+    if config.workers == 1:
         threads = torch.get_num_threads()
-        torch.set_num_threads(1)
         try:
             rows = []
             for cell in cells:
-                rows.append(run_cell(cell))
+                rows.append(run_cell_on_one_thread(cell))
                 progress()
             return rows
         finally:
             torch.set_num_threads(threads)
-    with ProcessPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+    with ProcessPoolExecutor(config.workers) as pool:
         rows = []
-        for row in pool.map(run_cell, cells):
+        for row in pool.map(run_cell_on_one_thread, cells):
             rows.append(row)
             progress()
         return rows
+
+
+def _map_on_ray(
+    cells: list[Cell], config: SweepConfig, progress: Callable[[], None]
+) -> list[dict[str, object]]:
+    try:
+        import ray
+    except ImportError as error:
+        raise ConfigError('the ray backend needs Ray: pip install -e ".[ray]"') from error
+    started = not ray.is_initialized()
+    if started:
+        resources = {} if config.address else {"num_cpus": config.workers}
+        ray.init(address=config.address, include_dashboard=False, log_to_driver=False, **resources)
+    try:
+        task = ray.remote(num_cpus=1)(run_cell_on_one_thread)
+        refs = [task.remote(cell) for cell in cells]
+        pending = list(refs)
+        while pending:
+            _, pending = ray.wait(pending, num_returns=1)
+            progress()
+        return ray.get(refs)
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> list[dict[str, object]]:
@@ -208,14 +248,14 @@ def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> l
     ]
     total = 2 * len(gate_cells) + len(bounds)
     bar = tqdm(total=total, desc="hybrid-eval", disable=not show_progress)
-    rows = _map(gate_cells + bounds, config.workers, lambda: bar.update(1))
+    rows = _map(gate_cells + bounds, config, lambda: bar.update(1))
     controls = [
         dataclasses.replace(
             cell, gate=f"random@{cell.gate}", threshold=None, rate=float(row["planner_share"])
         )
         for cell, row in zip(gate_cells, rows, strict=False)
     ]
-    rows += _map(controls, config.workers, lambda: bar.update(1))
+    rows += _map(controls, config, lambda: bar.update(1))
     bar.close()
     return rows
 

@@ -7,9 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
-from eval.oracle import OracleConfig, auroc, oracle, regret
+from eval.oracle import OracleConfig, auroc, check_cloneable, oracle, regret
 from hybrid.agent import HybridAgent
 from hybrid.core import Plan
+from hybrid.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -60,3 +61,10 @@ def test_the_real_planner_changes_outcomes(trained) -> None:
     assert np.any(report.benefit != 0.0) and np.isfinite(report.benefit).all()
     for values in report.scores.values():
         assert values.shape == report.benefit.shape and (values >= 0).all()
+
+
+def test_envs_whose_copies_drift_are_refused() -> None:
+    check_cloneable("Pendulum-v1")
+    check_cloneable("hybrid/DroneAltitude-v0")
+    with pytest.raises(ConfigError, match="deep copy"):
+        check_cloneable("InvertedPendulum-v5")

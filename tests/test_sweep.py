@@ -105,3 +105,13 @@ def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
         SweepConfig(gates=("sometimes",))
     with pytest.raises(ConfigError):
         SweepConfig(rates=(1.5,))
+
+
+def test_ray_and_the_local_pool_give_identical_rows(trained, rows) -> None:
+    pytest.importorskip("ray")
+    on_ray = sweep(
+        trained.run, SweepConfig(**{**SMALL.__dict__, "workers": 2, "backend": "ray"}), show_progress=False
+    )
+    assert len(on_ray) == len(rows)
+    for one, two in zip(rows, on_ray, strict=True):
+        assert same_rows(one, two, TIMING_COLUMNS), (one, two)
