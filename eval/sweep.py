@@ -228,7 +228,8 @@ def _map_on_ray(
 
 
 def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> list[dict[str, object]]:
-    """All rows of the sweep: gate cells, their matched random controls, never and always."""
+    """All rows of the sweep: gate cells, never and always, then the gate cells' matched random
+    controls (a control at share 0 or 1 is the never or always row of its seed, reused)."""
     run = str(run)
     targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
     if config.thresholds:
@@ -249,13 +250,25 @@ def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> l
     total = 2 * len(gate_cells) + len(bounds)
     bar = tqdm(total=total, desc="hybrid-eval", disable=not show_progress)
     rows = _map(gate_cells + bounds, config, lambda: bar.update(1))
-    controls = [
-        dataclasses.replace(
-            cell, gate=f"random@{cell.gate}", threshold=None, rate=float(row["planner_share"])
+    bound_rows = {(str(row["gate"]), int(row["seed"])): row for row in rows[len(gate_cells) :]}
+    controls, reused = [], {}
+    for index, (cell, row) in enumerate(zip(gate_cells, rows, strict=False)):
+        share = float(row["planner_share"])
+        control = dataclasses.replace(cell, gate=f"random@{cell.gate}", threshold=None, rate=share)
+        if share in (0.0, 1.0):  # RandomGate(0) is exactly never, RandomGate(1) exactly always
+            bound = bound_rows[("never" if share == 0.0 else "always", cell.seed)]
+            reused[index] = {**bound, "gate": control.gate, "target": cell.target}
+            bar.update(1)
+        else:
+            controls.append((index, control))
+    computed = dict(
+        zip(
+            (i for i, _ in controls),
+            _map([c for _, c in controls], config, lambda: bar.update(1)),
+            strict=True,
         )
-        for cell, row in zip(gate_cells, rows, strict=False)
-    ]
-    rows += _map(controls, config, lambda: bar.update(1))
+    )
+    rows += [reused[i] if i in reused else computed[i] for i in range(len(gate_cells))]
     bar.close()
     return rows
 

@@ -115,3 +115,16 @@ def test_ray_and_the_local_pool_give_identical_rows(trained, rows) -> None:
     assert len(on_ray) == len(rows)
     for one, two in zip(rows, on_ray, strict=True):
         assert same_rows(one, two, TIMING_COLUMNS), (one, two)
+
+
+def test_controls_at_share_one_reuse_the_always_row(trained) -> None:
+    rows = sweep(
+        trained.run,
+        SweepConfig(rates=(1.0,), seeds=(0,), episodes=1, calibration_episodes=1, workers=1),
+        show_progress=False,
+    )
+    by_gate = {row["gate"]: row for row in rows}
+    assert by_gate["disagreement"]["planner_share"] == 1.0
+    control, always = by_gate["random@disagreement"], by_gate["always"]
+    assert control["target"] == 1.0
+    assert same_rows({**control, "gate": "always", "target": always["target"]}, always, set())
