@@ -111,6 +111,7 @@ class Cell:
     """One evaluation: a gate at a threshold (or a rate) on one seed's episodes."""
 
     run: str
+    env_id: str
     gate: str
     target: float
     """The target share (or the explicit threshold) the cell was asked for; NaN for the bounds."""
@@ -126,8 +127,7 @@ def run_cell(cell: Cell) -> dict[str, object]:
     gate = make_gate(cell.gate.split("@")[0], threshold=cell.threshold, rate=cell.rate, seed=cell.seed)
     agent = HybridAgent.from_checkpoint(cell.run, planner=cell.planner, gate=gate)
     _reseed_planner(agent, cell.seed)
-    env_id = read_checkpoint(cell.run).record["env_id"]
-    report = evaluate(agent, env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed)
+    report = evaluate(agent, cell.env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed)
     return _row(cell, report)
 
 
@@ -154,10 +154,12 @@ def _row(cell: Cell, report: EvalReport) -> dict[str, object]:
     }
 
 
-def calibration_scores(run: str | Path, gates: Sequence[str], episodes: int) -> dict[str, np.ndarray]:
+def calibration_scores(
+    run: str | Path, env_id: str, gates: Sequence[str], episodes: int
+) -> dict[str, np.ndarray]:
     """Each gate signal's scores along ``episodes`` policy-only episodes (held-out seeds)."""
     agent = HybridAgent.from_checkpoint(run, gate="never")
-    env = gym.make(read_checkpoint(run).record["env_id"])
+    env = gym.make(env_id)
     scorers = {name: make_gate(name, threshold=0.0) for name in gates}
     scores: dict[str, list[float]] = {name: [] for name in gates}
     for episode in range(episodes):
@@ -231,19 +233,20 @@ def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> l
     """All rows of the sweep: gate cells, never and always, then the gate cells' matched random
     controls (a control at share 0 or 1 is the never or always row of its seed, reused)."""
     run = str(run)
+    env_id = read_checkpoint(run).record["env_id"]
     targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
     if config.thresholds:
         targets = [(g, t, t) for g in config.gates for t in config.thresholds]
     else:
-        scores = calibration_scores(run, config.gates, config.calibration_episodes)
+        scores = calibration_scores(run, env_id, config.gates, config.calibration_episodes)
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
     gate_cells = [
-        Cell(run, g, target, threshold, None, seed, config.episodes, config.planner)
+        Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner)
         for g, target, threshold in targets
         for seed in config.seeds
     ]
     bounds = [
-        Cell(run, name, float("nan"), None, None, seed, config.episodes, config.planner)
+        Cell(run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner)
         for name in ("never", "always")
         for seed in config.seeds
     ]

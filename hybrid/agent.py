@@ -114,11 +114,7 @@ class HybridAgent:
         config: AgentConfig | None = None,
     ) -> None:
         self.config = config if config is not None else AgentConfig()
-        self.low, self.high = box_bounds(action_space)
-        if self.low.shape != (model.action_size,):
-            raise ConfigError(
-                f"the action space has shape {self.low.shape}, the model acts in ({model.action_size},)"
-            )
+        self.low, self.high = box_bounds(action_space, model.action_size)
         if isinstance(gate, PolicyDisagreementGate) and not isinstance(policy, Policy):
             raise ConfigError("PolicyDisagreementGate needs a models.Policy with heads, got an Actor")
         self.policy, self.model, self.planner, self.gate = policy, model, planner, gate

@@ -8,8 +8,9 @@ import numpy as np
 from hybrid.errors import ConfigError, InputError, ObservationError, ObservationTypeError
 
 
-def box_bounds(action_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
-    """``(low (A,), high (A,))`` float64 of a 1-D Box with finite bounds, ``low <= high``.
+def box_bounds(action_space: gym.Space, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(low (A,), high (A,))`` float64 of a 1-D Box with finite bounds, ``low <= high``, and
+    ``A == size`` when ``size`` (the model's action size) is given.
 
     Raises :class:`~hybrid.errors.ConfigError` for any other space: planners need a bounded box
     to sample in and to hand to the QP's box constraints.
@@ -27,6 +28,8 @@ def box_bounds(action_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
         )
     if (low > high).any():
         raise ConfigError(f"the action bounds have low > high: low={low}, high={high}")
+    if size is not None and low.shape != (size,):
+        raise ConfigError(f"the action space has shape {low.shape}, the model acts in ({size},)")
     return low, high
 
 

@@ -38,6 +38,23 @@ class Transitions:
             np.zeros(0, bool),
         )
 
+    @staticmethod
+    def from_steps(steps: list[tuple], observation_size: int, action_size: int) -> Transitions:
+        """Consecutive ``(obs, action, next_obs, reward, terminated, truncated)`` steps; the last
+        is marked truncated (whoever collected them stopped there)."""
+        if not steps:
+            return Transitions.empty(observation_size, action_size)
+        obs, action, next_obs, reward, terminated, truncated = (np.array(c) for c in zip(*steps, strict=True))
+        truncated[-1] = True
+        return Transitions(
+            obs.astype(np.float32).reshape(-1, observation_size),
+            action.astype(np.float32).reshape(-1, action_size),
+            next_obs.astype(np.float32).reshape(-1, observation_size),
+            reward.astype(np.float32),
+            terminated.astype(bool),
+            truncated.astype(bool),
+        )
+
     def __len__(self) -> int:
         return len(self.obs)
 

@@ -273,19 +273,7 @@ class Trainer:
                 agent.reset()
             else:
                 obs = next_obs
-        if rows:
-            obs_, action, next_, reward_, term, trunc = (np.array(c) for c in zip(*rows, strict=True))
-            trunc[-1] = True  # the round ends the episode
-            transitions = Transitions(
-                obs_.astype(np.float32),
-                action.astype(np.float32),
-                next_.astype(np.float32),
-                reward_.astype(np.float32),
-                term.astype(bool),
-                trunc.astype(bool),
-            )
-        else:
-            transitions = Transitions.empty(self.S, self.A)
+        transitions = Transitions.from_steps(rows, self.S, self.A)  # the round ends the episode
         labels = Labels(
             np.array(label_obs, np.float32).reshape(-1, self.S),
             np.array(label_actions, np.float32).reshape(-1, self.A),
@@ -315,11 +303,7 @@ class Trainer:
             next_obs, reward, terminated, truncated, _ = self.env.step(action)
             rows.append((obs, action, next_obs, reward, terminated, truncated))
             obs = self.env.reset()[0] if terminated or truncated else next_obs
-        columns = [np.array(c) for c in zip(*rows, strict=True)]
-        columns[5][-1] = True
-        return Transitions(
-            *(c.astype(t) for c, t in zip(columns, [np.float32] * 4 + [bool, bool], strict=True))
-        )
+        return Transitions.from_steps(rows, self.S, self.A)
 
     def _fit_dynamics(self, state: RunState, iteration: int) -> dict[str, float]:
         fit = dataclasses.replace(

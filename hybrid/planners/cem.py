@@ -121,11 +121,7 @@ class CEMPlanner:
         self, model: DynamicsModel, task: Task, action_space: gym.Space, config: SamplingConfig | None = None
     ) -> None:
         self.config = config if config is not None else SamplingConfig()
-        low, high = box_bounds(action_space)
-        if low.shape != (model.action_size,):
-            raise ConfigError(
-                f"the action space has shape {low.shape}, the model acts in ({model.action_size},)"
-            )
+        low, high = box_bounds(action_space, model.action_size)
         self.model = model
         self.scorer = TrajectoryScorer(
             model, task, self.config.propagation, self.config.discount, self.config.disagreement_penalty

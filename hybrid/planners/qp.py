@@ -154,11 +154,7 @@ class QPPlanner:
         self, model: DynamicsModel, task: Task, action_space: gym.Space, config: QPPlannerConfig | None = None
     ) -> None:
         self.config = config if config is not None else QPPlannerConfig()
-        low, high = box_bounds(action_space)
-        if low.shape != (model.action_size,):
-            raise ConfigError(
-                f"the action space has shape {low.shape}, the model acts in ({model.action_size},)"
-            )
+        low, high = box_bounds(action_space, model.action_size)
         self.model, self.task = model, task
         self.scorer = TrajectoryScorer(model, task, self.config.propagation, self.config.discount)
         self.low_numpy, self.high_numpy = low, high
