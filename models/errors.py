@@ -47,3 +47,7 @@ class CheckpointIncompatibleError(HybridError, ValueError):
 
 class CheckpointWriteError(CheckpointError):
     """A checkpoint could not be written; the previous checkpoint is intact."""
+
+
+class EnvFailureError(HybridError, RuntimeError):
+    """The env raised on too many consecutive steps; training stopped (its last round is saved)."""

@@ -31,7 +31,7 @@ from hybrid.agent import AgentConfig, HybridAgent, space_record
 from hybrid.checkpoint import check_compatible, list_checkpoints, read_checkpoint, write_checkpoint
 from hybrid.configs import to_dict
 from hybrid.core import Gate, Planner
-from hybrid.errors import ConfigError
+from hybrid.errors import ConfigError, EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
 from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
 from hybrid.spaces import box_bounds
@@ -81,6 +81,8 @@ class TrainConfig:
     """Evaluation episode ``j`` resets with seed ``eval_seed + j``."""
     keep_checkpoints: int = 3
     """Newest checkpoints kept."""
+    max_env_failures: int = 3
+    """Consecutive steps on which the env may raise before training stops (each ends its episode)."""
     progress: bool = True
     """Show a tqdm bar."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -139,6 +141,37 @@ class TrainResult:
     evaluations: dict[str, EvalReport]
 
 
+def check_step_api(env_id: str) -> None:
+    """Refuse, up front, an env with the old gym API (4-tuple ``step``, bare ``reset``) or
+    non-bool ``terminated`` / ``truncated`` flags: one probe step on a separate instance."""
+    env = gym.make(env_id, disable_env_checker=True)
+    raw = env.unwrapped  # the wrappers would fail on an old-API env before saying why
+    try:
+        try:
+            reset = raw.reset(seed=0)
+        except TypeError as error:
+            raise ConfigError(f"{env_id}.reset(seed=...) failed ({error}): the old gym API?") from error
+        if not (isinstance(reset, tuple) and len(reset) == 2 and isinstance(reset[1], dict)):
+            raise ConfigError(
+                f"{env_id}.reset() must return (obs, info) as gymnasium envs do, got {type(reset).__name__}"
+            )
+        result = raw.step(env.action_space.sample())
+        if not (isinstance(result, tuple) and len(result) == 5):
+            count = len(result) if isinstance(result, tuple) else type(result).__name__
+            raise ConfigError(
+                f"{env_id}.step() must return (obs, reward, terminated, truncated, info), got "
+                f"{count} values: the old gym API; port the env to gymnasium (or wrap it with shimmy)"
+            )
+        flags = {"terminated": result[2], "truncated": result[3]}
+        for name, flag in flags.items():
+            if not isinstance(flag, bool | np.bool_):
+                raise ConfigError(
+                    f"{env_id}.step() returned {name}={flag!r} ({type(flag).__name__}); it must be a bool"
+                )
+    finally:
+        env.close()
+
+
 class Trainer:
     """Composes the env, the models, the planner and the gate of one run (see the module docstring)."""
 
@@ -147,6 +180,7 @@ class Trainer:
         self.run = Path(config.resume or config.out)
         self.env = gym.make(config.env)
         box_bounds(self.env.action_space)
+        check_step_api(config.env)
         self.spaces = space_record(self.env)
         self.S, self.A = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.task = task_for(self.env)
@@ -250,6 +284,7 @@ class Trainer:
         obs, episode_return = self._reset(state), 0.0
         agent.reset()
         scoring = self._scoring_gate()
+        faults, failures_in_a_row, rejected = 0, 0, 0
         for _ in range(self.config.steps_per_iteration):
             choice = agent.choose(obs, label=True)
             assert choice.proposal is not None
@@ -259,9 +294,27 @@ class Trainer:
             if choice.plan is not None and choice.plan.ok:
                 label_obs.append(obs)
                 label_actions.append(choice.plan.actions[0].detach().cpu().float().numpy())
-            next_obs, reward, terminated, truncated, _ = self.env.step(choice.action)
+            try:
+                next_obs, reward, terminated, truncated, _ = self.env.step(choice.action)
+            except Exception as error:  # an env fault ends the episode, not the run
+                faults += 1
+                failures_in_a_row += 1
+                if failures_in_a_row >= self.config.max_env_failures:
+                    raise EnvFailureError(
+                        f"{self.config.env} raised on {failures_in_a_row} steps in a row (last: "
+                        f"{type(error).__name__}: {error}); the last finished round is saved in "
+                        f"{self.run}: fix the env, then hybrid-train --resume {self.run}"
+                    ) from error
+                if rows:
+                    rows[-1] = (*rows[-1][:5], True)  # the episode so far ends truncated
+                bar.update(1)
+                obs, episode_return = self._reset(state), 0.0
+                agent.reset()
+                continue
+            failures_in_a_row = 0
             if not (np.isfinite(next_obs).all() and np.isfinite(reward)):
                 truncated, terminated = True, False  # a broken step is not learned from
+                rejected += 1
             else:
                 rows.append((obs, choice.action, next_obs, reward, terminated, truncated))
                 episode_return += float(reward)
@@ -284,6 +337,8 @@ class Trainer:
             "planner/ms": float(np.mean(planner_ms)),
             "gate/score_mean": float(np.mean(scores)),
             "policy/label_share": len(labels) / len(scores),
+            "rollout/env_faults": float(faults),
+            "rollout/rejected_steps": float(rejected),
         }
         return transitions, labels, np.array(scores, dtype=np.float64), metrics
 
