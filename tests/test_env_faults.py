@@ -94,3 +94,9 @@ def test_old_api_and_non_bool_flags_are_refused_up_front(tmp_path, env, message)
     env_id = register(env.__name__, env)
     with pytest.raises(ConfigError, match=message):
         train(env_id, tmp_path)
+
+
+def test_a_fault_in_the_random_seed_steps_is_survived_too(tmp_path) -> None:
+    env_id = register("RaisesEarly", FaultyDrone, faults=(50,))
+    result = train(env_id, tmp_path)
+    assert len(read_checkpoint(result.run).arrays["buffer"]["obs"]) == 399

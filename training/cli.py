@@ -36,27 +36,31 @@ class TensorBoardLog:
     def __init__(self, directory: Path, config: TrainConfig) -> None:
         if directory.exists() and not directory.is_dir():
             raise HybridError(f"the TensorBoard directory {directory} is a file: choose another --out")
-        self.writer: SummaryWriter | None = SummaryWriter(str(directory))
+        self.writer = SummaryWriter(str(directory))
+        self.failed = False
         table = "\n".join(f"|{k}|{v}|" for k, v in _flatten(to_dict(config)).items())
         self.writer.add_text("config", "|field|value|\n|-|-|\n" + table)
 
     def __call__(self, metrics: dict[str, float], step: int) -> None:
-        if self.writer is None:
+        if self.failed:
             return
         try:
             for key, value in metrics.items():
                 self.writer.add_scalar(key, value, step)
             self.writer.flush()
         except Exception as error:  # a broken log must not stop training or checkpoints
-            print(f"hybrid-train: TensorBoard logging stopped: {error}", file=sys.stderr)
-            self.writer = None
+            self._report(error)
 
     def close(self) -> None:
-        if self.writer is not None:
-            try:
-                self.writer.close()
-            except Exception as error:
-                print(f"hybrid-train: TensorBoard writer failed on close: {error}", file=sys.stderr)
+        try:
+            self.writer.close()
+        except Exception as error:
+            self._report(error)
+
+    def _report(self, error: Exception) -> None:
+        if not self.failed:
+            print(f"hybrid-train: TensorBoard logging stopped: {error}", file=sys.stderr)
+        self.failed = True
 
 
 def report(result: TrainResult) -> str:

@@ -172,6 +172,43 @@ def check_step_api(env_id: str) -> None:
         env.close()
 
 
+@dataclass
+class EnvFaults:
+    """Steps an env, turning its faults into episode ends, and counts them.
+
+    A step that raises ends the episode (the caller resets); ``limit`` raising steps in a row
+    stop training with :class:`EnvFailureError`. A step with a non-finite observation or reward
+    also ends the episode and is not learned from.
+    """
+
+    env_id: str
+    run: Path
+    limit: int
+    raised: int = 0
+    rejected: int = 0
+    in_a_row: int = 0
+
+    def step(self, env: gym.Env, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, bool] | None:
+        """``(next_obs, reward, terminated, truncated, learnable)``, or ``None`` if the env raised."""
+        try:
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+        except Exception as error:  # an env fault ends the episode, not the run
+            self.raised += 1
+            self.in_a_row += 1
+            if self.in_a_row >= self.limit:
+                raise EnvFailureError(
+                    f"{self.env_id} raised on {self.in_a_row} steps in a row (last: {type(error).__name__}: "
+                    f"{error}); finished rounds are saved in {self.run}: fix the env, then "
+                    f"hybrid-train --resume {self.run}"
+                ) from error
+            return None
+        self.in_a_row = 0
+        if not (np.isfinite(next_obs).all() and np.isfinite(reward)):
+            self.rejected += 1
+            return next_obs, float(reward), False, True, False
+        return next_obs, float(reward), bool(terminated), bool(truncated), True
+
+
 class Trainer:
     """Composes the env, the models, the planner and the gate of one run (see the module docstring)."""
 
@@ -284,7 +321,7 @@ class Trainer:
         obs, episode_return = self._reset(state), 0.0
         agent.reset()
         scoring = self._scoring_gate()
-        faults, failures_in_a_row, rejected = 0, 0, 0
+        faults = EnvFaults(self.config.env, self.run, self.config.max_env_failures)
         for _ in range(self.config.steps_per_iteration):
             choice = agent.choose(obs, label=True)
             assert choice.proposal is not None
@@ -294,30 +331,18 @@ class Trainer:
             if choice.plan is not None and choice.plan.ok:
                 label_obs.append(obs)
                 label_actions.append(choice.plan.actions[0].detach().cpu().float().numpy())
-            try:
-                next_obs, reward, terminated, truncated, _ = self.env.step(choice.action)
-            except Exception as error:  # an env fault ends the episode, not the run
-                faults += 1
-                failures_in_a_row += 1
-                if failures_in_a_row >= self.config.max_env_failures:
-                    raise EnvFailureError(
-                        f"{self.config.env} raised on {failures_in_a_row} steps in a row (last: "
-                        f"{type(error).__name__}: {error}); the last finished round is saved in "
-                        f"{self.run}: fix the env, then hybrid-train --resume {self.run}"
-                    ) from error
+            result = faults.step(self.env, choice.action)
+            if result is None:
                 if rows:
                     rows[-1] = (*rows[-1][:5], True)  # the episode so far ends truncated
                 bar.update(1)
                 obs, episode_return = self._reset(state), 0.0
                 agent.reset()
                 continue
-            failures_in_a_row = 0
-            if not (np.isfinite(next_obs).all() and np.isfinite(reward)):
-                truncated, terminated = True, False  # a broken step is not learned from
-                rejected += 1
-            else:
+            next_obs, reward, terminated, truncated, learnable = result
+            if learnable:
                 rows.append((obs, choice.action, next_obs, reward, terminated, truncated))
-                episode_return += float(reward)
+                episode_return += reward
             bar.update(1)
             if terminated or truncated:
                 returns.append(episode_return)
@@ -337,8 +362,8 @@ class Trainer:
             "planner/ms": float(np.mean(planner_ms)),
             "gate/score_mean": float(np.mean(scores)),
             "policy/label_share": len(labels) / len(scores),
-            "rollout/env_faults": float(faults),
-            "rollout/rejected_steps": float(rejected),
+            "rollout/env_faults": float(faults.raised),
+            "rollout/rejected_steps": float(faults.rejected),
         }
         return transitions, labels, np.array(scores, dtype=np.float64), metrics
 
@@ -353,10 +378,18 @@ class Trainer:
         self.env.action_space.seed(self.config.seed)
         rows = []
         obs, _ = self.env.reset(seed=self.config.seed * 1_000_003)
+        faults = EnvFaults(self.config.env, self.run, self.config.max_env_failures)
         for _ in range(self.config.seed_steps):
             action = self.env.action_space.sample()
-            next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            rows.append((obs, action, next_obs, reward, terminated, truncated))
+            result = faults.step(self.env, action)
+            if result is None:
+                if rows:
+                    rows[-1] = (*rows[-1][:5], True)
+                obs = self.env.reset()[0]
+                continue
+            next_obs, reward, terminated, truncated, learnable = result
+            if learnable:
+                rows.append((obs, action, next_obs, reward, terminated, truncated))
             obs = self.env.reset()[0] if terminated or truncated else next_obs
         return Transitions.from_steps(rows, self.S, self.A)
 

@@ -1,0 +1,68 @@
+"""A TensorBoard directory that breaks, and a pickle payload where weights should be."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import shutil
+import time
+
+import pytest
+
+from hybrid.agent import HybridAgent
+from hybrid.checkpoint import read_checkpoint, write_checkpoint
+from hybrid.errors import CheckpointCorruptError, HybridError
+from tests.runs import TINY
+from training.cli import TensorBoardLog
+
+# tensorboard's own writer thread dies with the deleted directory, whichever test is running then
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+
+
+def test_a_tensorboard_path_that_is_a_file_is_refused_at_start(tmp_path) -> None:
+    path = tmp_path / "tensorboard"
+    path.write_text("not a directory")
+    with pytest.raises(HybridError, match="is a file"):
+        TensorBoardLog(path, TINY)
+
+
+@pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
+)  # tensorboard's own thread
+def test_a_deleted_tensorboard_directory_is_reported_once_and_never_stops_training(tmp_path, capsys) -> None:
+    log = TensorBoardLog(tmp_path / "tensorboard", TINY)
+    shutil.rmtree(tmp_path / "tensorboard")
+    for step in range(50):
+        log({"rollout/return_mean": -1.0 * step}, step)  # must not raise
+        if log.failed:
+            break
+        time.sleep(0.02)  # the writer thread fails asynchronously
+    log.close()
+    assert log.failed
+    assert capsys.readouterr().err.count("TensorBoard logging stopped") == 1
+
+
+class Payload:
+    """Unpickling this creates a file: proof that a pickle ran."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_pickle_payload_in_place_of_weights_never_runs(trained, tmp_path) -> None:
+    state = read_checkpoint(trained.run)
+    path = write_checkpoint(tmp_path, "iteration_0001", state.record, state.tensors)
+    marker = tmp_path / "pwned"
+    (path / "policy.safetensors").write_bytes(pickle.dumps(Payload(str(marker))))
+    manifest = json.loads((path / "manifest.json").read_text())  # an attacker rewrites the hashes too
+    manifest["files"]["policy.safetensors"] = hashlib.sha256(
+        (path / "policy.safetensors").read_bytes()
+    ).hexdigest()
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointCorruptError, match="not a valid safetensors file"):
+        HybridAgent.from_checkpoint(path)
+    assert not marker.exists()
