@@ -31,7 +31,6 @@ from hybrid.core import DynamicsModel, Plan, Proposal
 from hybrid.errors import ConfigError
 from hybrid.planners.common import SequenceMemory, validated_obs
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
-from hybrid.spaces import box_bounds
 from hybrid.tasks import Task
 
 MeanUpdate = Literal["cem", "mppi", "random_shooting"]
@@ -121,15 +120,12 @@ class CEMPlanner:
         self, model: DynamicsModel, task: Task, action_space: gym.Space, config: SamplingConfig | None = None
     ) -> None:
         self.config = config if config is not None else SamplingConfig()
-        low, high = box_bounds(action_space, model.action_size)
         self.model = model
         self.scorer = TrajectoryScorer(
             model, task, self.config.propagation, self.config.discount, self.config.disagreement_penalty
         )
-        self.low = torch.as_tensor(low, dtype=model.dtype, device=model.device)
-        self.high = torch.as_tensor(high, dtype=model.dtype, device=model.device)
-        self.half_range = (self.high - self.low) / 2
-        self.memory = SequenceMemory(self.config.horizon, self.low, self.high)
+        self.memory = SequenceMemory(self.config.horizon, action_space, model)
+        self.half_range = (self.memory.high - self.memory.low) / 2
         self.generator = torch.Generator(device=model.device).manual_seed(self.config.seed)
 
     def reset(self) -> None:
@@ -192,7 +188,7 @@ class CEMPlanner:
             n_prior = min(P - 1, max(1, round(config.prior_fraction * P)))
             samples[1 : 1 + n_prior] = prior + config.prior_std * self.half_range * noise[1 : 1 + n_prior]
             samples[1] = prior
-        return torch.maximum(torch.minimum(samples, self.high), self.low)
+        return self.memory.clip(samples)
 
     def _update(
         self, mean: Tensor, std: Tensor, elites: Tensor, population: Tensor, returns: Tensor

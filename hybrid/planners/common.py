@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import torch
 from torch import Tensor
 
 from hybrid.core import DynamicsModel
 from hybrid.errors import InputError
+from hybrid.spaces import box_bounds
 
 
 def validated_obs(obs: object, model: DynamicsModel) -> Tensor:
@@ -21,18 +23,25 @@ def validated_obs(obs: object, model: DynamicsModel) -> Tensor:
 
 
 class SequenceMemory:
-    """The previous plan, shifted one step per call: the warm start and the first fallback.
+    """The action box, and the previous plan shifted one step per call: the warm start and the
+    first fallback.
 
     It assumes one :meth:`~hybrid.core.Planner.plan` call per env step; whoever skips steps
     (an agent whose gate kept the policy's action) calls ``reset()`` on the planner.
 
     Args:
         horizon: ``H``.
-        low, high: the action box ``(A,)``.
+        action_space: a finite 1-D Box of the model's action size.
+        model: gives the dtype and device of the sequences.
     """
 
-    def __init__(self, horizon: int, low: Tensor, high: Tensor) -> None:
-        self.horizon, self.low, self.high = horizon, low, high
+    def __init__(self, horizon: int, action_space: gym.Space, model: DynamicsModel) -> None:
+        self.horizon = horizon
+        self.low_numpy, self.high_numpy = box_bounds(action_space, model.action_size)
+        self.low = torch.as_tensor(self.low_numpy, dtype=model.dtype, device=model.device)
+        """``(A,)`` lower bounds."""
+        self.high = torch.as_tensor(self.high_numpy, dtype=model.dtype, device=model.device)
+        """``(A,)`` upper bounds."""
         self._previous: Tensor | None = None
 
     def clear(self) -> None:
@@ -53,7 +62,7 @@ class SequenceMemory:
             return None
         if len(actions) < self.horizon:
             actions = torch.cat([actions, actions[-1:].expand(self.horizon - len(actions), -1)])
-        return self._clipped(actions[: self.horizon])
+        return self.clip(actions[: self.horizon])
 
     def shifted(self) -> Tensor | None:
         """The previous plan advanced one step (its last action held), or ``None``."""
@@ -77,5 +86,6 @@ class SequenceMemory:
         self.remember(actions)
         return actions
 
-    def _clipped(self, actions: Tensor) -> Tensor:
+    def clip(self, actions: Tensor) -> Tensor:
+        """``actions (..., A)`` clipped into the box."""
         return torch.maximum(torch.minimum(actions, self.high), self.low)

@@ -43,7 +43,6 @@ from hybrid.errors import ConfigError
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
 from hybrid.planners.common import SequenceMemory, validated_obs
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
-from hybrid.spaces import box_bounds
 from hybrid.tasks import Task
 
 
@@ -154,13 +153,9 @@ class QPPlanner:
         self, model: DynamicsModel, task: Task, action_space: gym.Space, config: QPPlannerConfig | None = None
     ) -> None:
         self.config = config if config is not None else QPPlannerConfig()
-        low, high = box_bounds(action_space, model.action_size)
         self.model, self.task = model, task
         self.scorer = TrajectoryScorer(model, task, self.config.propagation, self.config.discount)
-        self.low_numpy, self.high_numpy = low, high
-        self.low = torch.as_tensor(low, dtype=model.dtype, device=model.device)
-        self.high = torch.as_tensor(high, dtype=model.dtype, device=model.device)
-        self.memory = SequenceMemory(self.config.horizon, self.low, self.high)
+        self.memory = SequenceMemory(self.config.horizon, action_space, model)
         S, A = model.observation_size, model.action_size
         self._output_matrix = np.vstack([np.eye(S), np.zeros((A, S))])
         self._feedthrough = np.vstack([np.zeros((S, A)), np.eye(A)])
@@ -302,8 +297,8 @@ class QPPlanner:
             H,
             Q=0.5 * weight,
             S=np.zeros((self.model.action_size, self.model.action_size)),
-            u_min=self.low_numpy,
-            u_max=self.high_numpy,
+            u_min=self.memory.low_numpy,
+            u_max=self.memory.high_numpy,
             settings=self.config.settings,
         )
         solution = mpc.solve(obs.double().cpu().numpy(), z_bar - newton, nominal[0].double().cpu().numpy())
@@ -318,7 +313,7 @@ class QPPlanner:
         """Best ``(return, actions)`` of the steps toward ``candidate``; ``None`` past the deadline."""
         alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
         steps = nominal + alphas[:, None, None] * (candidate - nominal)
-        steps = torch.maximum(torch.minimum(steps, self.high), self.low)
+        steps = self.memory.clip(steps)
         with torch.no_grad():
             scores = self.scorer.score(obs, steps, deadline)
         if scores is None:
