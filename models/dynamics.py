@@ -120,11 +120,6 @@ class EnsembleDynamics(nn.Module):
         """The weights' dtype (inputs are cast to it)."""
         return self.head.weight.dtype
 
-    @property
-    def learns_termination(self) -> bool:
-        """Whether :attr:`Prediction.terminated` is predicted."""
-        return self.config.learn_termination
-
     def forward(self, normalized_inputs: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """Normalised ``(E, B, S + A)`` -> ``mean (E, B, T)``, ``log_variance (E, B, T)``
         (both in normalised target units) and termination logits ``(E, B)`` or ``None``."""
