@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
+import gymnasium as gym
 import pytest
 
+from hybrid.linear_dynamics import LinearDynamics
 from tests.runs import TINY
 from training.loop import Trainer, TrainResult
 
@@ -15,3 +17,13 @@ def trained(tmp_path_factory) -> TrainResult:
     """The drone trained with :data:`TINY` (about 5 s)."""
     out = tmp_path_factory.mktemp("run")
     return Trainer(dataclasses.replace(TINY, out=str(out))).train()
+
+
+@pytest.fixture(scope="module")
+def drone() -> gym.Env:
+    return gym.make("hybrid/DroneAltitude-v0")
+
+
+@pytest.fixture(scope="module")
+def exact(drone) -> LinearDynamics:
+    return LinearDynamics(drone.unwrapped.observation_model())

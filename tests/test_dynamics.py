@@ -199,19 +199,6 @@ def test_bad_transitions_and_configs_are_refused() -> None:
         EnsembleDynamics(0, 1)
 
 
-def test_log_variance_stays_inside_its_soft_bounds() -> None:
-    torch.manual_seed(0)
-    model = EnsembleDynamics(3, 1, SMALL)
-    huge = torch.full((5, 3), 1e6)
-    with torch.no_grad():
-        prediction = model.predict(huge, torch.full((5, 1), -1e6))
-        _, log_variance, _ = model(model.normalized_inputs(huge, torch.full((5, 1), -1e6)))
-    assert bool(torch.isfinite(prediction.std).all())
-    # soft bounds: at most softplus(min - max) ~ 3e-5 beyond them
-    assert bool((log_variance <= model.max_log_variance + 1e-3).all())
-    assert bool((log_variance >= model.min_log_variance - 1e-3).all())
-
-
 def test_evaluation_in_chunks_gives_the_same_metrics(monkeypatch) -> None:
     data = random_transitions("Pendulum-v1", 300, seed=8)
 

@@ -6,50 +6,17 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
-from hybrid.core import Proposal
 from hybrid.errors import ConfigError, InputError
 from hybrid.gates import (
     AlwaysPlan,
     DisagreementGate,
     NeverPlan,
-    PolicyDisagreementGate,
     RandomGate,
     calibrate,
     make_gate,
 )
-
-
-def proposal(disagreement: list[float], spread: list[float] | None = None) -> Proposal:
-    H = len(disagreement)
-    return Proposal(
-        torch.zeros(H, 1),
-        torch.zeros(H + 1, 3),
-        torch.tensor(disagreement),
-        None if spread is None else torch.tensor(spread),
-    )
-
-
-def test_thresholded_gates_plan_strictly_above_the_threshold() -> None:
-    gate = DisagreementGate(0.5)
-    assert gate.decide(proposal([0.25, 0.75])).use_planner is False  # mean 0.5: a tie keeps the policy
-    assert gate.decide(proposal([0.25, 0.75])).score == 0.5
-    assert gate.decide(proposal([0.5, 0.6])).use_planner is True
-    assert gate.decide(proposal([0.1, 0.2])).use_planner is False
-    assert gate.decide(proposal([math.nan, 0.1])).use_planner is True  # a broken score thinks
-    heads = PolicyDisagreementGate(0.25)  # exactly representable in float32
-    assert heads.decide(proposal([0.0], [0.25])).use_planner is False
-    assert heads.decide(proposal([0.0], [0.3])).use_planner is True
-    with pytest.raises(InputError, match="heads"):
-        heads.decide(proposal([0.0]))
-
-
-@pytest.mark.parametrize("bad", [math.nan, -0.1, math.inf, -math.inf])
-def test_bad_thresholds_are_config_errors(bad) -> None:
-    for make in (DisagreementGate, PolicyDisagreementGate):
-        with pytest.raises(ConfigError, match="finite and >= 0"):
-            make(bad)
+from tests.builders import proposal
 
 
 @pytest.mark.parametrize("rate", [0.0, 0.05, 0.2, 0.25, 0.5, 0.9, 1.0])

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import time
 import warnings
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from proxsuite import proxqp
 
 from hybrid.errors import ConfigError, InputError
 from hybrid.mpc import (
@@ -288,83 +285,6 @@ def test_warm_start_gives_the_same_answers_as_cold_start() -> None:
     assert active > 5  # the bounds bind on many of the steps
 
 
-def test_infeasible_y_bounds_fall_back_within_the_box() -> None:
-    model = LinearModel(
-        A=[[1.0, 0.05], [0.0, 1.0]], B=[[0.00125], [0.05]], C=[[1.0, 0.0]], c=[-0.0123, -0.49]
-    )
-    mpc = LinearMPC(model, 10, np.eye(1), np.eye(1) * 1e-3, u_min=0.0, u_max=20.0, y_max=5.0)
-    u_prev = np.array([9.81])
-    good = mpc.solve(np.array([2.0, 0.0]), 3.0, u_prev)
-    assert good.ok
-    # At 6 m and climbing no thrust in [0, 20] brings the next outputs under 5 m.
-    bad = mpc.solve(np.array([6.0, 2.0]), 3.0, good.u[0])
-    assert not bad.ok
-    assert bad.status in (SolveStatus.PRIMAL_INFEASIBLE, SolveStatus.MAX_ITER, SolveStatus.CLOSEST_FEASIBLE)
-    assert np.isfinite(bad.u).all() and (bad.u >= 0).all() and (bad.u <= 20).all()
-    np.testing.assert_allclose(bad.u[:-1], good.u[1:])  # the previous solution, shifted
-    # Feasible again: the next solve is SOLVED (a stale warm start must not poison it).
-    again = mpc.solve(np.array([2.0, 0.0]), 3.0, u_prev)
-    assert again.ok and again.status is SolveStatus.SOLVED
-    np.testing.assert_allclose(again.u, good.u, atol=1e-6)
-    # Without a previous solution the fallback holds u_prev, clipped to the box.
-    mpc.reset()
-    first = mpc.solve(np.array([6.0, 2.0]), 3.0, np.array([25.0]))
-    assert not first.ok and np.all(first.u == 20.0)
-
-
-@pytest.mark.timeout(5)
-@pytest.mark.parametrize("bad", ["x", "reference", "u_prev"])
-def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    model = LinearModel(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2))
-    mpc = LinearMPC(model, 5, np.eye(2), np.eye(1), u_min=-1, u_max=1)
-
-    def never(*args: object, **kwargs: object) -> None:
-        raise AssertionError("the solver must not be called")
-
-    monkeypatch.setattr(mpc, "_run_proxsuite", never)
-    arguments = {"x": np.zeros(2), "reference": 0.0, "u_prev": np.zeros(1)}
-    for value in (np.nan, np.inf, -np.inf):
-        broken = dict(arguments)
-        broken[bad] = np.full(np.shape(arguments[bad]) or (), value)
-        with pytest.raises(InputError, match=f"{bad} must be finite"):
-            mpc.solve(**broken)
-    with pytest.raises(InputError, match="shape"):
-        mpc.solve(**{**arguments, bad: np.zeros(7)})
-
-
-def test_overflowing_model_is_not_sent_to_the_solver() -> None:
-    model = LinearModel(A=np.eye(1) * 1e200, B=np.ones((1, 1)) * 1e200, C=np.eye(1))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mpc = LinearMPC(model, 4, np.eye(1), np.eye(1), u_min=-1, u_max=1)
-        solution = mpc.solve(np.ones(1), 0.0, np.array([0.5]))
-    assert solution.status is SolveStatus.NONFINITE and not solution.ok
-    np.testing.assert_array_equal(solution.u, 0.5)
-
-
-@pytest.mark.parametrize(
-    ("arguments", "message"),
-    [
-        ({"u_min": 1.0, "u_max": 0.0}, "u_min must not exceed u_max"),
-        ({"du_min": [0.5], "du_max": [0.1]}, "du_min must not exceed du_max"),
-        ({"y_min": np.nan}, "must not contain NaN"),
-        ({"u_min": np.inf}, "u_min must be < inf"),
-        ({"Q": -np.eye(2)}, "Q must be positive semi-definite"),
-        ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "Q must be symmetric"),
-        ({"S": np.eye(2)}, "S must have shape"),
-        ({"R": -np.eye(1)}, "R must be positive semi-definite"),
-        ({"horizon": 0}, "horizon must be an integer >= 1"),
-        ({"u_max": [1.0, 2.0]}, "u_max must be a scalar or have shape"),
-    ],
-)
-def test_bad_configuration_raises_at_construction(arguments: dict, message: str) -> None:
-    model = LinearModel(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2))
-    full = {"horizon": 5, "Q": np.eye(2), "S": np.eye(1), **arguments}
-    horizon, Q, S = full.pop("horizon"), full.pop("Q"), full.pop("S")
-    with pytest.raises(ConfigError, match=message):
-        LinearMPC(model, horizon, Q, S, **full)
-
-
 @pytest.mark.parametrize(
     ("arguments", "message"),
     [
@@ -386,60 +306,6 @@ def test_bad_settings_raise() -> None:
     for arguments in ({"max_iter": 0}, {"max_iter_in": 1.5}, {"eps_abs": np.nan}, {"time_budget_ms": -1.0}):
         with pytest.raises(ConfigError):
             QPSettings(**arguments)
-
-
-class ForcedResult:
-    """Wraps a real ProxSuite QP; after each real solve, reports a chosen status and ``x``."""
-
-    def __init__(self, qp: proxqp.dense.QP, status: object, x: np.ndarray | None) -> None:
-        self._qp, self._status, self._x = qp, status, x
-        self.settings, self.results = qp.settings, qp.results
-
-    def update(self, **kwargs: object) -> None:
-        self._qp.update(**kwargs)
-
-    def solve(self, *args: object) -> None:
-        self._qp.solve(*args)
-        real = self._qp.results
-        x = real.x.copy() if self._x is None else self._x.copy()
-        info = SimpleNamespace(status=self._status, iter=real.info.iter, name="forced")
-        self.results = SimpleNamespace(x=x, z=real.z.copy(), info=info)
-
-
-@pytest.mark.parametrize(
-    ("forced", "x_kind", "expected", "ok"),
-    [
-        (proxqp.PROXQP_PRIMAL_INFEASIBLE, None, SolveStatus.PRIMAL_INFEASIBLE, False),
-        (proxqp.PROXQP_DUAL_INFEASIBLE, None, SolveStatus.DUAL_INFEASIBLE, False),
-        (proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE, None, SolveStatus.CLOSEST_FEASIBLE, False),
-        (proxqp.PROXQP_NOT_RUN, None, SolveStatus.NOT_RUN, False),
-        (proxqp.PROXQP_SOLVED, "outside", SolveStatus.INACCURATE, False),
-        (proxqp.PROXQP_SOLVED, "nan", SolveStatus.INACCURATE, False),
-        (proxqp.PROXQP_MAX_ITER_REACHED, None, SolveStatus.MAX_ITER, True),
-        (proxqp.PROXQP_MAX_ITER_REACHED, "off_optimum", SolveStatus.MAX_ITER, False),
-        (proxqp.PROXQP_SOLVED, "slightly_outside", SolveStatus.SOLVED, True),
-    ],
-)
-def test_each_proxsuite_status_maps_and_falls_back(
-    forced: object, x_kind: str | None, expected: SolveStatus, ok: bool
-) -> None:
-    model = LinearModel(A=[[1.0, 0.1], [0.0, 1.0]], B=[[0.005], [0.1]], C=[[1.0, 0.0]])
-    mpc = LinearMPC(model, 10, np.eye(1), np.eye(1) * 1e-3, u_min=-1.0, u_max=1.0)
-    x, u_prev = np.array([0.0, 0.0]), np.array([0.2])
-    reference = mpc.solve(x, 1.0, u_prev)  # builds the QP; its solution is the baseline
-    forced_x = {
-        None: None,
-        "outside": reference.u.ravel() + 0.5,
-        "nan": np.full(10, np.nan),
-        "off_optimum": np.clip(reference.u.ravel() * 0.5, -1, 1),
-        "slightly_outside": np.clip(reference.u.ravel(), -1, 1) * (1 + 1e-7),
-    }[x_kind]
-    mpc._qp = ForcedResult(mpc._qp, forced, forced_x)
-    solution = mpc.solve(x, 1.0, u_prev)
-    assert solution.status is expected and solution.ok is ok, solution.reason
-    assert np.isfinite(solution.u).all() and (np.abs(solution.u) <= 1.0).all()
-    if not ok:
-        np.testing.assert_allclose(solution.u[:-1], reference.u[1:])
 
 
 def test_condensing_limit_for_unstable_systems() -> None:
@@ -465,24 +331,3 @@ def test_condensing_limit_for_unstable_systems() -> None:
             np.testing.assert_allclose(solution.u, expected, atol=1e-6)
         else:
             assert not solution.ok and solution.status is SolveStatus.MAX_ITER
-
-
-@pytest.mark.timeout(30)
-def test_time_budget_cuts_iterations_on_a_pathological_problem() -> None:
-    """An infeasible problem runs to the iteration caps; a budget of a tenth of that time
-    makes the solve stop early, report TIME_LIMIT and fall back."""
-    rng = np.random.default_rng(9)
-    model = random_model(rng, 4, 2, 2)
-    bounds = {"u_min": -0.1, "u_max": 0.1, "y_min": 50.0, "y_max": 60.0}
-    x, u = np.ones(4), np.zeros(2)
-    unbudgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds)
-    start = time.perf_counter()
-    result = unbudgeted.solve(x, 0.0, u)
-    full_ms = (time.perf_counter() - start) * 1e3
-    assert not result.ok
-    settings = QPSettings(time_budget_ms=full_ms / 10)
-    budgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds, settings=settings)
-    results = [budgeted.solve(x, 0.0, u) for _ in range(6)]
-    assert all(not r.ok for r in results)
-    assert results[-1].status is SolveStatus.TIME_LIMIT
-    assert results[-1].iterations < result.iterations / 4

@@ -2,46 +2,18 @@
 
 from __future__ import annotations
 
-import math
-import time
-
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from hybrid.core import Prediction, Proposal
-from hybrid.errors import ConfigError, InputError
-from hybrid.linear_dynamics import LinearDynamics
-from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, SolveStatus
+from hybrid.core import Proposal
+from hybrid.mpc import LinearModel, LinearMPC, MPCSolution
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig, TrajectoryScorer
 from hybrid.tasks import Task, drone_task
 from models import EnsembleDynamics
-from tests.fake_models import PoisonedDynamics, RewardingLinearDynamics, ScaledEnsemble, SleepingDynamics
-
-
-class MisshapenEnsemble(ScaledEnsemble):
-    """Claims 3 members but predicts for 2."""
-
-    def __init__(self) -> None:
-        super().__init__(size=2, ensemble_size=3)
-
-    def predict(self, obs: torch.Tensor, action: torch.Tensor) -> Prediction:
-        prediction = super().predict(obs, action)
-        return Prediction(prediction.mean[:2], prediction.std[:2], prediction.reward[:2])
-
-
-HORIZON = 15
-
-
-@pytest.fixture(scope="module")
-def drone() -> gym.Env:
-    return gym.make("hybrid/DroneAltitude-v0")
-
-
-@pytest.fixture(scope="module")
-def exact(drone) -> LinearDynamics:
-    return LinearDynamics(drone.unwrapped.observation_model())
+from tests.builders import HORIZON, STATES, cem, qp
+from tests.fake_models import RewardingLinearDynamics, ScaledEnsemble
 
 
 def reference_mpc(drone: gym.Env, horizon: int = HORIZON) -> LinearMPC:
@@ -59,24 +31,6 @@ def optimum(drone: gym.Env, obs: np.ndarray, horizon: int = HORIZON) -> MPCSolut
     return reference_mpc(drone, horizon).solve(
         obs.astype(np.float64), [0.0, 0.0, config.hover_thrust], np.array([config.hover_thrust])
     )
-
-
-def cem(model, drone, **overrides) -> CEMPlanner:
-    return CEMPlanner(
-        model, drone_task(drone), drone.action_space, SamplingConfig(horizon=HORIZON, **overrides)
-    )
-
-
-def qp(model, drone, **overrides) -> QPPlanner:
-    return QPPlanner(
-        model, drone_task(drone), drone.action_space, QPPlannerConfig(horizon=HORIZON, **overrides)
-    )
-
-
-STATES = [
-    np.array(s, dtype=np.float32)
-    for s in ([1.0, 0.0, 2.0], [3.0, 1.0, 1.0], [0.5, -0.5, 4.0], [2.0, 0.0, 2.0])
-]
 
 
 @pytest.mark.parametrize("obs", STATES, ids=["climb", "descend", "falling", "hover"])
@@ -194,20 +148,6 @@ def test_same_seed_same_plan_other_seed_other_plan(drone, exact) -> None:
     assert not torch.equal(first.actions, cem(exact, drone, seed=4).plan(obs).actions)
 
 
-def test_the_previous_plan_shifted_is_the_next_mean_and_reset_clears_it(drone, exact) -> None:
-    planner = cem(exact, drone, population=1, elites=1, iterations=1)  # returns its mean
-    proposal = Proposal(
-        torch.linspace(4.0, 18.0, HORIZON)[:, None], torch.zeros(HORIZON + 1, 3), torch.zeros(HORIZON)
-    )
-    obs = torch.as_tensor(STATES[0])
-    first = planner.plan(obs, proposal).actions
-    torch.testing.assert_close(first, proposal.actions.double())
-    second = planner.plan(obs, proposal).actions
-    torch.testing.assert_close(second, torch.cat([first[1:], first[-1:]]))
-    planner.reset()
-    torch.testing.assert_close(planner.plan(obs).actions, torch.full((HORIZON, 1), 10.0, dtype=torch.float64))
-
-
 def test_a_good_proposal_seeds_the_samples(drone, exact) -> None:
     obs = STATES[0]
     solution = optimum(drone, obs)
@@ -216,67 +156,6 @@ def test_a_good_proposal_seeds_the_samples(drone, exact) -> None:
     unseeded = cem(exact, drone, population=50, elites=5, iterations=1).plan(torch.as_tensor(obs))
     assert seeded.expected_return == pytest.approx(-solution.cost, rel=1e-9)
     assert seeded.expected_return > unseeded.expected_return
-
-
-def test_nan_returns_never_become_the_plan(drone) -> None:
-    model = PoisonedDynamics(drone.unwrapped.observation_model(), threshold=10.0)
-    task = drone_task(drone)
-    for update in ("cem", "mppi", "random_shooting"):
-        planner = CEMPlanner(model, task, drone.action_space, SamplingConfig(horizon=HORIZON, update=update))
-        plan = planner.plan(torch.as_tensor(STATES[0]))
-        assert plan.ok and math.isfinite(plan.expected_return)
-        assert float(plan.actions.max()) <= 10.0 and bool(torch.isfinite(plan.actions).all())
-
-
-def test_all_nan_model_falls_back_to_valid_actions(drone) -> None:
-    model = PoisonedDynamics(drone.unwrapped.observation_model())
-    for planner in (cem(model, drone), qp(model, drone)):
-        plan = planner.plan(torch.as_tensor(STATES[0]))
-        assert not plan.ok and plan.expected_return == -math.inf
-        assert bool(torch.isfinite(plan.actions).all())
-        assert float(plan.actions.min()) >= 0.0 and float(plan.actions.max()) <= 20.0
-    assert plan.reason.startswith("nonfinite_qp")
-
-
-def test_qp_failure_falls_back_to_the_previous_plan_shifted(drone, exact, monkeypatch) -> None:
-    planner = qp(exact, drone)
-    obs = torch.as_tensor(STATES[0])
-    first = planner.plan(obs)
-    assert first.ok
-
-    def failing(self, *args, **kwargs) -> MPCSolution:
-        U = np.zeros((self.horizon, 1))
-        return MPCSolution(
-            U, U, False, SolveStatus.MAX_ITER, "iteration cap, residual too large", 200, 0.1, 0.0
-        )
-
-    monkeypatch.setattr(LinearMPC, "solve", failing)
-    second = planner.plan(obs)
-    assert not second.ok and "max_iter" in second.reason
-    torch.testing.assert_close(second.actions, torch.cat([first.actions[1:], first.actions[-1:]]))
-
-
-@pytest.mark.parametrize("make", ["cem", "qp"])
-def test_a_slow_model_respects_the_time_budget(drone, make) -> None:
-    model = SleepingDynamics(drone.unwrapped.observation_model(), seconds=0.002)
-    for budget in (15.0, 60.0):
-        if make == "cem":
-            planner = cem(model, drone, population=20, elites=4, time_budget_ms=budget)
-        else:
-            planner = qp(model, drone, time_budget_ms=budget)
-        start = time.perf_counter()
-        plan = planner.plan(torch.as_tensor(STATES[0]))
-        elapsed_ms = (time.perf_counter() - start) * 1e3
-        assert elapsed_ms < 2 * budget
-        assert "time budget" in plan.reason
-        assert bool(torch.isfinite(plan.actions).all()) and float(plan.actions.min()) >= 0.0
-        if make == "cem" and budget == 60.0:
-            assert plan.ok and plan.stats["planner/iterations"] >= 1
-
-
-def test_tiny_mppi_temperature_gives_a_finite_plan(drone, exact) -> None:
-    plan = cem(exact, drone, update="mppi", temperature=1e-12).plan(torch.as_tensor(STATES[2]))
-    assert plan.ok and bool(torch.isfinite(plan.actions).all())
 
 
 def test_scorer_matches_step_by_step_simulation() -> None:
@@ -330,40 +209,3 @@ def test_discount_and_termination_are_applied(drone, exact) -> None:
         pytest.fail("the drone should have crashed")
     assert total == pytest.approx(expected, rel=1e-12)
     assert discounted == pytest.approx(expected_discounted, rel=1e-12)
-
-
-def test_bad_configs_and_inputs_are_refused(drone, exact) -> None:
-    task = drone_task(drone)
-    for bad in (
-        {"temperature": 0.0},
-        {"temperature": math.nan},
-        {"elites": 500},
-        {"min_std": 0.0},
-        {"momentum": 1.0},
-        {"update": "gradient"},
-        {"time_budget_ms": -1.0},
-        {"initial_std": 2.0},
-    ):
-        with pytest.raises(ConfigError):
-            SamplingConfig(**bad)
-    with pytest.raises(ConfigError, match="propagation='all'"):
-        CEMPlanner(exact, task, drone.action_space, SamplingConfig(disagreement_penalty=1.0))
-    for space in (
-        gym.spaces.Box(-np.inf, np.inf, shape=(1,)),
-        gym.spaces.Discrete(3),
-        gym.spaces.Box(0.0, 1.0, shape=(2,)),
-    ):
-        with pytest.raises(ConfigError):
-            CEMPlanner(exact, task, space)
-    with pytest.raises(ConfigError, match="reward"):
-        QPPlanner(exact, Task("unknown", None, None), drone.action_space)
-    with pytest.raises(ConfigError, match=r"mean of shape \(3, 1, 2\)"):
-        CEMPlanner(MisshapenEnsemble(), Task("scaled", None, None), gym.spaces.Box(-1, 1, (2,)))
-    for bad in ({"step_sizes": ()}, {"step_sizes": (1.5,)}, {"regularization": 0.0}, {"sqp_iterations": 0}):
-        with pytest.raises(ConfigError):
-            QPPlannerConfig(**bad)
-    for planner in (cem(exact, drone), qp(exact, drone)):
-        with pytest.raises(InputError, match="not finite"):
-            planner.plan(torch.tensor([1.0, math.nan, 2.0]))
-        with pytest.raises(InputError, match="shape"):
-            planner.plan(torch.zeros(4))

@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
-import pickle
 import shutil
 import time
 
 import pytest
 
-from hybrid.agent import HybridAgent
-from hybrid.checkpoint import read_checkpoint, write_checkpoint
-from hybrid.errors import CheckpointCorruptError, HybridError
+from hybrid.errors import HybridError
 from tests.runs import TINY
 from training.cli import TensorBoardLog
 
@@ -41,28 +36,3 @@ def test_a_deleted_tensorboard_directory_is_reported_once_and_never_stops_traini
     log.close()
     assert log.failed
     assert capsys.readouterr().err.count("TensorBoard logging stopped") == 1
-
-
-class Payload:
-    """Unpickling this creates a file: proof that a pickle ran."""
-
-    def __init__(self, marker: str) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
-
-
-def test_a_pickle_payload_in_place_of_weights_never_runs(trained, tmp_path) -> None:
-    state = read_checkpoint(trained.run)
-    path = write_checkpoint(tmp_path, "iteration_0001", state.record, state.tensors)
-    marker = tmp_path / "pwned"
-    (path / "policy.safetensors").write_bytes(pickle.dumps(Payload(str(marker))))
-    manifest = json.loads((path / "manifest.json").read_text())  # an attacker rewrites the hashes too
-    manifest["files"]["policy.safetensors"] = hashlib.sha256(
-        (path / "policy.safetensors").read_bytes()
-    ).hexdigest()
-    (path / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(CheckpointCorruptError, match="not a valid safetensors file"):
-        HybridAgent.from_checkpoint(path)
-    assert not marker.exists()

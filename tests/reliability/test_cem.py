@@ -1,0 +1,113 @@
+"""Rows 12, 13, 15 and 16: sampling planners on models that fail, stall or mislead."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from hybrid.core import Prediction, Proposal
+from hybrid.errors import ConfigError, InputError
+from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.tasks import Task, drone_task
+from tests.builders import HORIZON, STATES, cem, qp
+from tests.fake_models import PoisonedDynamics, ScaledEnsemble, SleepingDynamics
+
+
+class MisshapenEnsemble(ScaledEnsemble):
+    """Claims 3 members but predicts for 2."""
+
+    def __init__(self) -> None:
+        super().__init__(size=2, ensemble_size=3)
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor) -> Prediction:
+        prediction = super().predict(obs, action)
+        return Prediction(prediction.mean[:2], prediction.std[:2], prediction.reward[:2])
+
+
+def test_nan_returns_never_become_the_plan(drone) -> None:
+    model = PoisonedDynamics(drone.unwrapped.observation_model(), threshold=10.0)
+    task = drone_task(drone)
+    for update in ("cem", "mppi", "random_shooting"):
+        planner = CEMPlanner(model, task, drone.action_space, SamplingConfig(horizon=HORIZON, update=update))
+        plan = planner.plan(torch.as_tensor(STATES[0]))
+        assert plan.ok and math.isfinite(plan.expected_return)
+        assert float(plan.actions.max()) <= 10.0 and bool(torch.isfinite(plan.actions).all())
+
+
+@pytest.mark.parametrize("make", ["cem", "qp"])
+def test_a_slow_model_respects_the_time_budget(drone, make) -> None:
+    model = SleepingDynamics(drone.unwrapped.observation_model(), seconds=0.002)
+    for budget in (15.0, 60.0):
+        if make == "cem":
+            planner = cem(model, drone, population=20, elites=4, time_budget_ms=budget)
+        else:
+            planner = qp(model, drone, time_budget_ms=budget)
+        start = time.perf_counter()
+        plan = planner.plan(torch.as_tensor(STATES[0]))
+        elapsed_ms = (time.perf_counter() - start) * 1e3
+        assert elapsed_ms < 2 * budget
+        assert "time budget" in plan.reason
+        assert bool(torch.isfinite(plan.actions).all()) and float(plan.actions.min()) >= 0.0
+        if make == "cem" and budget == 60.0:
+            assert plan.ok and plan.stats["planner/iterations"] >= 1
+
+
+def test_tiny_mppi_temperature_gives_a_finite_plan(drone, exact) -> None:
+    plan = cem(exact, drone, update="mppi", temperature=1e-12).plan(torch.as_tensor(STATES[2]))
+    assert plan.ok and bool(torch.isfinite(plan.actions).all())
+
+
+def test_the_previous_plan_shifted_is_the_next_mean_and_reset_clears_it(drone, exact) -> None:
+    planner = cem(exact, drone, population=1, elites=1, iterations=1)  # returns its mean
+    proposal = Proposal(
+        torch.linspace(4.0, 18.0, HORIZON)[:, None], torch.zeros(HORIZON + 1, 3), torch.zeros(HORIZON)
+    )
+    obs = torch.as_tensor(STATES[0])
+    first = planner.plan(obs, proposal).actions
+    torch.testing.assert_close(first, proposal.actions.double())
+    second = planner.plan(obs, proposal).actions
+    torch.testing.assert_close(second, torch.cat([first[1:], first[-1:]]))
+    planner.reset()
+    torch.testing.assert_close(planner.plan(obs).actions, torch.full((HORIZON, 1), 10.0, dtype=torch.float64))
+
+
+def test_bad_configs_and_inputs_are_refused(drone, exact) -> None:
+    task = drone_task(drone)
+    for bad in (
+        {"temperature": 0.0},
+        {"temperature": math.nan},
+        {"elites": 500},
+        {"min_std": 0.0},
+        {"momentum": 1.0},
+        {"update": "gradient"},
+        {"time_budget_ms": -1.0},
+        {"initial_std": 2.0},
+    ):
+        with pytest.raises(ConfigError):
+            SamplingConfig(**bad)
+    with pytest.raises(ConfigError, match="propagation='all'"):
+        CEMPlanner(exact, task, drone.action_space, SamplingConfig(disagreement_penalty=1.0))
+    for space in (
+        gym.spaces.Box(-np.inf, np.inf, shape=(1,)),
+        gym.spaces.Discrete(3),
+        gym.spaces.Box(0.0, 1.0, shape=(2,)),
+    ):
+        with pytest.raises(ConfigError):
+            CEMPlanner(exact, task, space)
+    with pytest.raises(ConfigError, match="reward"):
+        QPPlanner(exact, Task("unknown", None, None), drone.action_space)
+    with pytest.raises(ConfigError, match=r"mean of shape \(3, 1, 2\)"):
+        CEMPlanner(MisshapenEnsemble(), Task("scaled", None, None), gym.spaces.Box(-1, 1, (2,)))
+    for bad in ({"step_sizes": ()}, {"step_sizes": (1.5,)}, {"regularization": 0.0}, {"sqp_iterations": 0}):
+        with pytest.raises(ConfigError):
+            QPPlannerConfig(**bad)
+    for planner in (cem(exact, drone), qp(exact, drone)):
+        with pytest.raises(InputError, match="not finite"):
+            planner.plan(torch.tensor([1.0, math.nan, 2.0]))
+        with pytest.raises(InputError, match="shape"):
+            planner.plan(torch.zeros(4))

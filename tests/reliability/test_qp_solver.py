@@ -1,0 +1,256 @@
+"""Rows 6-11, 13 and 14: LinearMPC and the QP planner when ProxSuite or the linearisation fails."""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from proxsuite import proxqp
+
+from hybrid.errors import ConfigError, InputError
+from hybrid.mpc import (
+    LinearModel,
+    LinearMPC,
+    MPCSolution,
+    QPSettings,
+    SolveStatus,
+)
+from tests.builders import STATES, cem, qp
+from tests.explicit_mpc import solve_explicit
+from tests.fake_models import PoisonedDynamics
+from tests.test_mpc import random_model
+
+
+def test_infeasible_y_bounds_fall_back_within_the_box() -> None:
+    model = LinearModel(
+        A=[[1.0, 0.05], [0.0, 1.0]], B=[[0.00125], [0.05]], C=[[1.0, 0.0]], c=[-0.0123, -0.49]
+    )
+    mpc = LinearMPC(model, 10, np.eye(1), np.eye(1) * 1e-3, u_min=0.0, u_max=20.0, y_max=5.0)
+    u_prev = np.array([9.81])
+    good = mpc.solve(np.array([2.0, 0.0]), 3.0, u_prev)
+    assert good.ok
+    # At 6 m and climbing no thrust in [0, 20] brings the next outputs under 5 m.
+    bad = mpc.solve(np.array([6.0, 2.0]), 3.0, good.u[0])
+    assert not bad.ok
+    assert bad.status in (SolveStatus.PRIMAL_INFEASIBLE, SolveStatus.MAX_ITER, SolveStatus.CLOSEST_FEASIBLE)
+    assert np.isfinite(bad.u).all() and (bad.u >= 0).all() and (bad.u <= 20).all()
+    np.testing.assert_allclose(bad.u[:-1], good.u[1:])  # the previous solution, shifted
+    # Feasible again: the next solve is SOLVED (a stale warm start must not poison it).
+    again = mpc.solve(np.array([2.0, 0.0]), 3.0, u_prev)
+    assert again.ok and again.status is SolveStatus.SOLVED
+    np.testing.assert_allclose(again.u, good.u, atol=1e-6)
+    # Without a previous solution the fallback holds u_prev, clipped to the box.
+    mpc.reset()
+    first = mpc.solve(np.array([6.0, 2.0]), 3.0, np.array([25.0]))
+    assert not first.ok and np.all(first.u == 20.0)
+
+
+@pytest.mark.timeout(5)
+@pytest.mark.parametrize("bad", ["x", "reference", "u_prev"])
+def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = LinearModel(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2))
+    mpc = LinearMPC(model, 5, np.eye(2), np.eye(1), u_min=-1, u_max=1)
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the solver must not be called")
+
+    monkeypatch.setattr(mpc, "_run_proxsuite", never)
+    arguments = {"x": np.zeros(2), "reference": 0.0, "u_prev": np.zeros(1)}
+    for value in (np.nan, np.inf, -np.inf):
+        broken = dict(arguments)
+        broken[bad] = np.full(np.shape(arguments[bad]) or (), value)
+        with pytest.raises(InputError, match=f"{bad} must be finite"):
+            mpc.solve(**broken)
+    with pytest.raises(InputError, match="shape"):
+        mpc.solve(**{**arguments, bad: np.zeros(7)})
+
+
+def test_overflowing_model_is_not_sent_to_the_solver() -> None:
+    model = LinearModel(A=np.eye(1) * 1e200, B=np.ones((1, 1)) * 1e200, C=np.eye(1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mpc = LinearMPC(model, 4, np.eye(1), np.eye(1), u_min=-1, u_max=1)
+        solution = mpc.solve(np.ones(1), 0.0, np.array([0.5]))
+    assert solution.status is SolveStatus.NONFINITE and not solution.ok
+    np.testing.assert_array_equal(solution.u, 0.5)
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        ({"u_min": 1.0, "u_max": 0.0}, "u_min must not exceed u_max"),
+        ({"du_min": [0.5], "du_max": [0.1]}, "du_min must not exceed du_max"),
+        ({"y_min": np.nan}, "must not contain NaN"),
+        ({"u_min": np.inf}, "u_min must be < inf"),
+        ({"Q": -np.eye(2)}, "Q must be positive semi-definite"),
+        ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "Q must be symmetric"),
+        ({"S": np.eye(2)}, "S must have shape"),
+        ({"R": -np.eye(1)}, "R must be positive semi-definite"),
+        ({"horizon": 0}, "horizon must be an integer >= 1"),
+        ({"u_max": [1.0, 2.0]}, "u_max must be a scalar or have shape"),
+    ],
+)
+def test_bad_configuration_raises_at_construction(arguments: dict, message: str) -> None:
+    model = LinearModel(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2))
+    full = {"horizon": 5, "Q": np.eye(2), "S": np.eye(1), **arguments}
+    horizon, Q, S = full.pop("horizon"), full.pop("Q"), full.pop("S")
+    with pytest.raises(ConfigError, match=message):
+        LinearMPC(model, horizon, Q, S, **full)
+
+
+class ForcedResult:
+    """Wraps a real ProxSuite QP; after each real solve, reports a chosen status and ``x``."""
+
+    def __init__(self, qp: proxqp.dense.QP, status: object, x: np.ndarray | None) -> None:
+        self._qp, self._status, self._x = qp, status, x
+        self.settings, self.results = qp.settings, qp.results
+
+    def update(self, **kwargs: object) -> None:
+        self._qp.update(**kwargs)
+
+    def solve(self, *args: object) -> None:
+        self._qp.solve(*args)
+        real = self._qp.results
+        x = real.x.copy() if self._x is None else self._x.copy()
+        info = SimpleNamespace(status=self._status, iter=real.info.iter, name="forced")
+        self.results = SimpleNamespace(x=x, z=real.z.copy(), info=info)
+
+
+@pytest.mark.parametrize(
+    ("forced", "x_kind", "expected", "ok"),
+    [
+        (proxqp.PROXQP_PRIMAL_INFEASIBLE, None, SolveStatus.PRIMAL_INFEASIBLE, False),
+        (proxqp.PROXQP_DUAL_INFEASIBLE, None, SolveStatus.DUAL_INFEASIBLE, False),
+        (proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE, None, SolveStatus.CLOSEST_FEASIBLE, False),
+        (proxqp.PROXQP_NOT_RUN, None, SolveStatus.NOT_RUN, False),
+        (proxqp.PROXQP_SOLVED, "outside", SolveStatus.INACCURATE, False),
+        (proxqp.PROXQP_SOLVED, "nan", SolveStatus.INACCURATE, False),
+        (proxqp.PROXQP_MAX_ITER_REACHED, None, SolveStatus.MAX_ITER, True),
+        (proxqp.PROXQP_MAX_ITER_REACHED, "off_optimum", SolveStatus.MAX_ITER, False),
+        (proxqp.PROXQP_SOLVED, "slightly_outside", SolveStatus.SOLVED, True),
+    ],
+)
+def test_each_proxsuite_status_maps_and_falls_back(
+    forced: object, x_kind: str | None, expected: SolveStatus, ok: bool
+) -> None:
+    model = LinearModel(A=[[1.0, 0.1], [0.0, 1.0]], B=[[0.005], [0.1]], C=[[1.0, 0.0]])
+    mpc = LinearMPC(model, 10, np.eye(1), np.eye(1) * 1e-3, u_min=-1.0, u_max=1.0)
+    x, u_prev = np.array([0.0, 0.0]), np.array([0.2])
+    reference = mpc.solve(x, 1.0, u_prev)  # builds the QP; its solution is the baseline
+    forced_x = {
+        None: None,
+        "outside": reference.u.ravel() + 0.5,
+        "nan": np.full(10, np.nan),
+        "off_optimum": np.clip(reference.u.ravel() * 0.5, -1, 1),
+        "slightly_outside": np.clip(reference.u.ravel(), -1, 1) * (1 + 1e-7),
+    }[x_kind]
+    mpc._qp = ForcedResult(mpc._qp, forced, forced_x)
+    solution = mpc.solve(x, 1.0, u_prev)
+    assert solution.status is expected and solution.ok is ok, solution.reason
+    assert np.isfinite(solution.u).all() and (np.abs(solution.u) <= 1.0).all()
+    if not ok:
+        np.testing.assert_allclose(solution.u[:-1], reference.u[1:])
+
+
+@pytest.mark.timeout(30)
+def test_time_budget_cuts_iterations_on_a_pathological_problem() -> None:
+    """An infeasible problem runs to the iteration caps; a budget of a tenth of that time
+    makes the solve stop early, report TIME_LIMIT and fall back."""
+    rng = np.random.default_rng(9)
+    model = random_model(rng, 4, 2, 2)
+    bounds = {"u_min": -0.1, "u_max": 0.1, "y_min": 50.0, "y_max": 60.0}
+    x, u = np.ones(4), np.zeros(2)
+    unbudgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds)
+    start = time.perf_counter()
+    result = unbudgeted.solve(x, 0.0, u)
+    full_ms = (time.perf_counter() - start) * 1e3
+    assert not result.ok
+    settings = QPSettings(time_budget_ms=full_ms / 10)
+    budgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds, settings=settings)
+    results = [budgeted.solve(x, 0.0, u) for _ in range(6)]
+    assert all(not r.ok for r in results)
+    assert results[-1].status is SolveStatus.TIME_LIMIT
+    assert results[-1].iterations < result.iterations / 4
+
+
+bound_values = st.one_of(st.floats(-2.0, 2.0), st.just(np.nan), st.just(np.inf), st.just(-np.inf), st.none())
+
+
+@pytest.mark.timeout(120)
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    nx=st.integers(1, 4),
+    nu=st.integers(1, 2),
+    horizon=st.integers(1, 8),
+    lower=bound_values,
+    upper=bound_values,
+)
+def test_random_box_mpc_is_valid_or_a_config_error(
+    seed: int, nx: int, nu: int, horizon: int, lower: float | None, upper: float | None
+) -> None:
+    """Inverted, NaN or impossible bounds are refused at construction; every other problem
+    gives a finite ``u`` inside the box, at a cost no higher than the independent solver's."""
+    rng = np.random.default_rng(seed)
+    model = random_model(rng, nx, nu, 1)
+    broken = (
+        any(v is not None and np.isnan(v) for v in (lower, upper))
+        or lower == np.inf
+        or upper == -np.inf
+        or (lower is not None and upper is not None and lower > upper)
+    )
+    if broken:
+        with pytest.raises(ConfigError):
+            LinearMPC(model, horizon, np.eye(1), np.eye(nu) * 0.1, u_min=lower, u_max=upper)
+        return
+    mpc = LinearMPC(model, horizon, np.eye(1), np.eye(nu) * 0.1, u_min=lower, u_max=upper)
+    x, u_prev, reference = (
+        rng.standard_normal(nx),
+        rng.standard_normal(nu) * 0.1,
+        rng.standard_normal((horizon, 1)),
+    )
+    solution = mpc.solve(x, reference, u_prev)
+    assert np.isfinite(solution.u).all()
+    assert (solution.u >= mpc.u_min).all() and (solution.u <= mpc.u_max).all()
+    assert solution.ok, solution.reason  # a box-only QP with S > 0 is always feasible and convex
+    # Compared by cost: random problems can be degenerate (a control exactly at its bound with a
+    # zero gradient), where the interior-point reference stops ~1e-5 inside the bound.
+    expected = solve_explicit(mpc, x, reference, u_prev).ravel()
+    condensed = mpc.condense(x, reference, u_prev)
+    assert solution.cost <= condensed.cost(expected) + 1e-9 * (1 + abs(solution.cost))
+    np.testing.assert_allclose(solution.u.ravel(), expected, atol=1e-4)
+
+
+def test_qp_failure_falls_back_to_the_previous_plan_shifted(drone, exact, monkeypatch) -> None:
+    planner = qp(exact, drone)
+    obs = torch.as_tensor(STATES[0])
+    first = planner.plan(obs)
+    assert first.ok
+
+    def failing(self, *args, **kwargs) -> MPCSolution:
+        U = np.zeros((self.horizon, 1))
+        return MPCSolution(
+            U, U, False, SolveStatus.MAX_ITER, "iteration cap, residual too large", 200, 0.1, 0.0
+        )
+
+    monkeypatch.setattr(LinearMPC, "solve", failing)
+    second = planner.plan(obs)
+    assert not second.ok and "max_iter" in second.reason
+    torch.testing.assert_close(second.actions, torch.cat([first.actions[1:], first.actions[-1:]]))
+
+
+def test_all_nan_model_falls_back_to_valid_actions(drone) -> None:
+    model = PoisonedDynamics(drone.unwrapped.observation_model())
+    for planner in (cem(model, drone), qp(model, drone)):
+        plan = planner.plan(torch.as_tensor(STATES[0]))
+        assert not plan.ok and plan.expected_return == -math.inf
+        assert bool(torch.isfinite(plan.actions).all())
+        assert float(plan.actions.min()) >= 0.0 and float(plan.actions.max()) <= 20.0
+    assert plan.reason.startswith("nonfinite_qp")
