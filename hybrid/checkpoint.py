@@ -9,10 +9,15 @@ Layout of a run directory::
         manifest.json        {"files": {name: sha256}, "format_version": 1}, written last
 
 A checkpoint is written into a fresh temporary directory beside the others, every file
-flushed and fsynced, then renamed into place in one ``os.replace`` and the parent fsynced: a
-crash or a full disk leaves the previous checkpoints intact (the temporary directory is
-removed). The newest ``keep`` are kept. Reading verifies every file against the manifest
-before anything is parsed; nothing is ever unpickled.
+flushed and fsynced, then renamed into place in one ``os.replace`` and the parent fsynced. A
+checkpoint that is replaced or pruned is first renamed out of the listing (``.replaced-*``,
+``.trash-*``) and only then deleted. So a full disk leaves the previous checkpoints intact and
+no temporary directory, and a process killed at any point of a save (SIGKILL, power loss)
+leaves every listed checkpoint complete: the old newest or the new one loads. The next save
+clears what a killed one left: a replaced checkpoint whose replacement never arrived goes back
+in place, temporary and half-deleted directories are removed. The newest ``keep`` are kept.
+Reading verifies every file against the manifest before anything is parsed; nothing is ever
+unpickled.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +47,9 @@ FORMAT_VERSION = 1
 CHECKPOINTS = "checkpoints"
 MANIFEST = "manifest.json"
 RECORD = "record.json"
+_TEMPORARY, _REPLACED, _TRASH = ".tmp-", ".replaced-", ".trash-"
+"""Name prefixes (never listed) of a save in progress, of the checkpoint it replaces, and of a
+checkpoint being deleted."""
 
 
 @dataclass(frozen=True)
@@ -109,36 +118,85 @@ def write_checkpoint(
         "files": {file: _sha256(data) for file, data in files.items()},
     }
     temporary: Path | None = None
+    replaced: Path | None = None
     try:
         root.mkdir(parents=True, exist_ok=True)
-        temporary = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
+        _remove_leftovers(root)
+        temporary = Path(tempfile.mkdtemp(prefix=f"{_TEMPORARY}{name}-", dir=root))
         for file, data in files.items():
             _write_file(temporary / file, data)
         _write_file(temporary / MANIFEST, json.dumps(manifest, indent=1).encode())
         _fsync_directory(temporary)
-        if final.exists():
-            shutil.rmtree(final)
+        replaced = _unlist(final, _REPLACED) if final.exists() else None
         os.replace(temporary, final)
         temporary = None
         _fsync_directory(root)
-    except OSError as error:
+    except BaseException as error:  # also KeyboardInterrupt: the same name goes back in place
+        if replaced is not None and not final.exists():
+            os.replace(replaced, final)
+        if not isinstance(error, OSError):
+            raise
         raise CheckpointWriteError(
             f"could not write checkpoint {final}: {error}; the previous checkpoints are intact"
         ) from error
     finally:
         if temporary is not None:
             shutil.rmtree(temporary, ignore_errors=True)
+    if replaced is not None:
+        shutil.rmtree(replaced, ignore_errors=True)
     for old in list_checkpoints(run)[:-keep] if keep > 0 else []:
-        shutil.rmtree(old, ignore_errors=True)
+        try:
+            shutil.rmtree(_unlist(old, _TRASH), ignore_errors=True)
+        except OSError as error:  # the new checkpoint is in place: an old one left is no failure
+            warnings.warn(f"could not delete the old checkpoint {old}: {error}", stacklevel=2)
     return final
 
 
+def _unlist(checkpoint: Path, prefix: str) -> Path:
+    """Rename ``checkpoint`` out of the listing (one atomic rename) before it is deleted, so
+    that a save killed half-way through a deletion never leaves a half-deleted checkpoint listed."""
+    unlisted = Path(tempfile.mkdtemp(prefix=f"{prefix}{checkpoint.name}-", dir=checkpoint.parent))
+    os.replace(checkpoint, unlisted)
+    return unlisted
+
+
+def _remove_leftovers(root: Path) -> None:
+    """Clear what a killed save left behind: a checkpoint it was replacing goes back in place
+    if its replacement never arrived (it was complete: nothing is deleted before the rename);
+    temporary and half-deleted directories are removed."""
+    for path in root.iterdir():
+        if not path.is_dir():
+            continue
+        original = _replaced_name(path)
+        if original is not None and not (root / original).exists():
+            os.replace(path, root / original)
+        elif path.name.startswith((_TEMPORARY, _REPLACED, _TRASH)):
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _replaced_name(path: Path) -> str | None:
+    """The checkpoint name of a ``.replaced-NAME-XXXXXXXX`` directory (else ``None``)."""
+    if not path.name.startswith(_REPLACED):
+        return None
+    return path.name[len(_REPLACED) :].rsplit("-", 1)[0]
+
+
 def list_checkpoints(run: str | Path) -> list[Path]:
-    """The checkpoints of ``run``, oldest first (by name; temporary directories excluded)."""
+    """The checkpoints of ``run``, oldest first (by name; temporary directories excluded).
+
+    A checkpoint that a killed save was replacing is listed from where it waits
+    (``.replaced-NAME-*``) until the next save puts it back.
+    """
     root = Path(run) / CHECKPOINTS
     if not root.is_dir():
         return []
-    return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    directories = [p for p in root.iterdir() if p.is_dir()]
+    listed = {p.name: p for p in directories if not p.name.startswith(".")}
+    for path in directories:
+        original = _replaced_name(path)
+        if original is not None:
+            listed.setdefault(original, path)
+    return [listed[name] for name in sorted(listed)]
 
 
 def resolve(path: str | Path) -> Path:

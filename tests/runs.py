@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from hybrid.configs import to_dict
 from hybrid.planners import SamplingConfig
 from models.dynamics import EnsembleConfig
 from models.fitting import FitConfig, FitSchedule
 from models.policy import PolicyConfig
+from training.cli import flatten_fields
 from training.loop import TrainConfig
 
 TINY = TrainConfig(
@@ -23,3 +25,18 @@ TINY = TrainConfig(
     policy_fit=FitSchedule(max_epochs=40),
     sampling=SamplingConfig(population=100, elites=10, iterations=3),
 )
+
+
+def tiny_flags(out: str) -> list[str]:
+    """``hybrid-train`` flags that give :data:`TINY` (the fields that differ from the defaults)."""
+    values, defaults = flatten_fields(to_dict(TINY)), flatten_fields(to_dict(TrainConfig()))
+    flags = ["--out", out]
+    for key, value in values.items():
+        if key in ("out", "resume") or value == defaults[key]:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(flag if value else "--no-" + flag[2:])
+        else:
+            flags += [flag, str(value)]
+    return flags

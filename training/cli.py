@@ -8,7 +8,9 @@ Every field of :class:`~training.loop.TrainConfig` (and of the configs nested in
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,11 +22,12 @@ from hybrid.errors import HybridError
 from training.loop import TrainConfig, Trainer, TrainResult
 
 
-def _flatten(values: dict, prefix: str = "") -> dict[str, object]:
+def flatten_fields(values: dict, prefix: str = "") -> dict[str, object]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: a config's fields by their dotted flag names."""
     flat: dict[str, object] = {}
     for key, value in values.items():
         if isinstance(value, dict):
-            flat.update(_flatten(value, f"{prefix}{key}."))
+            flat.update(flatten_fields(value, f"{prefix}{key}."))
         else:
             flat[f"{prefix}{key}"] = value
     return flat
@@ -38,7 +41,7 @@ class TensorBoardLog:
             raise HybridError(f"the TensorBoard directory {directory} is a file: choose another --out")
         self.writer = SummaryWriter(str(directory))
         self.failed = False
-        table = "\n".join(f"|{k}|{v}|" for k, v in _flatten(to_dict(config)).items())
+        table = "\n".join(f"|{k}|{v}|" for k, v in flatten_fields(to_dict(config)).items())
         self.writer.add_text("config", "|field|value|\n|-|-|\n" + table)
 
     def __call__(self, metrics: dict[str, float], step: int) -> None:
@@ -77,10 +80,17 @@ def report(result: TrainResult) -> str:
     return "\n".join(lines)
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
+    """Train; on SIGINT or SIGTERM stop with the last finished round saved (exit 130 / 143)."""
     config = tyro.cli(TrainConfig, args=argv, description=__doc__.splitlines()[0])
     run = Path(config.resume or config.out)
     run.mkdir(parents=True, exist_ok=True)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if in_main_thread else None
     try:
         log = TensorBoardLog(run / "tensorboard", config)
         try:
@@ -89,8 +99,17 @@ def main(argv: Sequence[str] | None = None) -> None:
             log.close()
     except HybridError as error:
         sys.exit(f"hybrid-train: {error}")
-    except KeyboardInterrupt:
-        sys.exit(f"hybrid-train: interrupted; the last finished round is saved: hybrid-train --resume {run}")
+    except KeyboardInterrupt as interruption:
+        received = signal.Signals.__members__.get(str(interruption), signal.SIGINT)
+        print(
+            f"hybrid-train: interrupted ({received.name}); every finished round is saved: "
+            f"hybrid-train --resume {run}",
+            file=sys.stderr,
+        )
+        sys.exit(128 + received.value)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     text = report(result)
     (run / "result.txt").write_text(text + "\n")
     print(text)
