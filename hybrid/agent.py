@@ -175,19 +175,14 @@ class HybridAgent:
         try:
             plan = self.planner.plan(state, proposal)
         except Exception as error:  # a planner bug must not take the agent down: fall back, say why
-            planner_ms = (time.perf_counter() - start) * 1e3
-            self.planner.reset()
-            self._planned_last_step = False
             reason = f"the planner raised {type(error).__name__}: {error}"
-            if proposal is None:
-                raise NoValidActionError(f"{why}; {reason}") from error
-            action = self._valid(proposal.actions[0].cpu().numpy())
-            return Choice(action, "fallback", score, None, planner_ms, reason, proposal)
+            return self._policy_fallback(proposal, score, None, start, why, reason, error)
         planner_ms = (time.perf_counter() - start) * 1e3
         self._planned_last_step = True
         action = plan.actions[0].detach().cpu().numpy()
         if not np.isfinite(action).all():
-            raise NoValidActionError(f"the planner returned a non-finite action ({plan.reason})")
+            reason = f"the planner returned a non-finite action ({plan.reason})"
+            return self._policy_fallback(proposal, score, plan, start, why, reason)
         source: Source = "planner" if plan.ok and not why else "fallback"
         return Choice(
             self._valid(action),
@@ -198,6 +193,27 @@ class HybridAgent:
             "; ".join(r for r in (why, plan.reason) if r),
             proposal,
         )
+
+    def _policy_fallback(
+        self,
+        proposal: Proposal | None,
+        score: float,
+        plan: Plan | None,
+        start: float,
+        why: str,
+        reason: str,
+        error: Exception | None = None,
+    ) -> Choice:
+        """The last link of the chain: the policy's action, the planner's state cleared; with no
+        finite policy action either, :class:`NoValidActionError`."""
+        assert self.planner is not None
+        planner_ms = (time.perf_counter() - start) * 1e3
+        self.planner.reset()
+        self._planned_last_step = False
+        if proposal is None:
+            raise NoValidActionError(f"{why}; {reason}") from error
+        action = self._valid(proposal.actions[0].cpu().numpy())
+        return Choice(action, "fallback", score, plan, planner_ms, reason, proposal)
 
     def _valid(self, action: np.ndarray) -> np.ndarray:
         """Clip to the box, cast to the space's dtype, clip again in that dtype, and check."""

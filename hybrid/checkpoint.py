@@ -42,7 +42,8 @@ from safetensors.torch import save as save_tensors
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, CheckpointWriteError
 
 FORMAT_VERSION = 1
-"""Bumped when the layout or the record changes; older versions are migrated on read."""
+"""Bumped when the layout or the record changes. Version 1 is the first: when there is a
+version 2, :func:`read_checkpoint` migrates version 1 records on read; newer ones are refused."""
 
 CHECKPOINTS = "checkpoints"
 MANIFEST = "manifest.json"
@@ -222,10 +223,15 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
     directory = resolve(path)
     manifest = _json(directory / MANIFEST)
     version = manifest.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
+    if isinstance(version, int) and version > FORMAT_VERSION:
         raise CheckpointIncompatibleError(
-            f"{directory} has format version {version!r}; this hybrid reads up to "
+            f"{directory} has format version {version}; this hybrid reads up to "
             f"{FORMAT_VERSION}: upgrade hybrid"
+        )
+    if not isinstance(version, int) or version < 1:
+        raise CheckpointIncompatibleError(
+            f"{directory} has format version {version!r}, which no hybrid ever wrote "
+            f"(versions 1 to {FORMAT_VERSION} are read)"
         )
     contents: dict[str, bytes] = {}
     for file, expected in manifest.get("files", {}).items():

@@ -49,7 +49,12 @@ class SequenceMemory:
         self._previous = None
 
     def remember(self, actions: Tensor) -> None:
-        """Keep ``actions (H, A)`` for the next call."""
+        """Keep ``actions (H, A)`` for the next call; a sequence of another shape or with NaN/inf
+        is not a warm start: the memory is cleared instead (the next call starts cold)."""
+        shape = (self.horizon, *self.low.shape)
+        if tuple(actions.shape) != shape or not bool(torch.isfinite(actions).all()):
+            self._previous = None
+            return
         self._previous = actions.detach().clone()
 
     def fit_to_horizon(self, actions: Tensor) -> Tensor | None:

@@ -15,7 +15,9 @@ States follow the members' predicted means (no sampling of the aleatoric noise),
 deterministic model gives a deterministic score. The reward and termination come from the
 :class:`~hybrid.tasks.Task` where known, else from the model's heads (a learned termination
 counts when its probability exceeds 0.5). Rewards after a termination count zero. A return that
-is NaN or inf is reported as ``-inf``: it never ranks above a finite one.
+is NaN or inf, or whose rollout predicted a NaN or inf state before it terminated (a model
+failure, though a termination rule such as "height < 0" would read it as a crash), is reported
+as ``-inf``: it never ranks above a finite one.
 """
 
 from __future__ import annotations
@@ -115,6 +117,7 @@ class TrajectoryScorer:
         state = obs.to(self.model.dtype).expand(E, rows, -1)
         total = torch.zeros(E, rows, dtype=state.dtype, device=state.device)
         alive = torch.ones(E, rows, dtype=torch.bool, device=state.device)
+        broken = torch.zeros(E, rows, dtype=torch.bool, device=state.device)
         disagreement = torch.zeros(rows, dtype=state.dtype, device=state.device)
         weight = 1.0
         for t in range(H):
@@ -124,11 +127,14 @@ class TrajectoryScorer:
             prediction = self.model.predict(state, action)
             reward, terminated = self._reward_and_termination(state, action, prediction)
             total = total + weight * torch.where(alive, reward, torch.zeros_like(reward))
+            # A non-finite prediction is the model failing, never a termination that ends the costs.
+            broken = broken | (alive & ~torch.isfinite(prediction.mean).all(dim=-1))
             alive = alive & ~terminated
             if self.propagation == "all" and E > 1:
                 disagreement = disagreement + prediction.mean.std(dim=0).mean(dim=-1)
             state = prediction.mean
             weight *= self.discount
+        total = torch.where(broken, torch.full_like(total, -math.inf), total)
         if self.propagation == "split":
             returns = total.transpose(0, 1).reshape(-1)[:P]
         else:

@@ -6,13 +6,15 @@ import math
 import time
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hybrid.core import Prediction, Proposal
 from hybrid.errors import ConfigError, InputError
-from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.linear_dynamics import LinearDynamics
+from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig, TrajectoryScorer
 from hybrid.tasks import Task, drone_task
 from tests.builders import HORIZON, STATES, cem, qp
 from tests.fake_models import PoisonedDynamics, ScaledEnsemble, SleepingDynamics
@@ -29,6 +31,7 @@ class MisshapenEnsemble(ScaledEnsemble):
         return Prediction(prediction.mean[:2], prediction.std[:2], prediction.reward[:2])
 
 
+@pytest.mark.reliability(15)
 def test_nan_returns_never_become_the_plan(drone) -> None:
     model = PoisonedDynamics(drone.unwrapped.observation_model(), threshold=10.0)
     task = drone_task(drone)
@@ -39,6 +42,7 @@ def test_nan_returns_never_become_the_plan(drone) -> None:
         assert float(plan.actions.max()) <= 10.0 and bool(torch.isfinite(plan.actions).all())
 
 
+@pytest.mark.reliability(12)
 @pytest.mark.parametrize("make", ["cem", "qp"])
 def test_a_slow_model_respects_the_time_budget(drone, make) -> None:
     model = SleepingDynamics(drone.unwrapped.observation_model(), seconds=0.002)
@@ -57,11 +61,13 @@ def test_a_slow_model_respects_the_time_budget(drone, make) -> None:
             assert plan.ok and plan.stats["planner/iterations"] >= 1
 
 
+@pytest.mark.reliability(16)
 def test_tiny_mppi_temperature_gives_a_finite_plan(drone, exact) -> None:
     plan = cem(exact, drone, update="mppi", temperature=1e-12).plan(torch.as_tensor(STATES[2]))
     assert plan.ok and bool(torch.isfinite(plan.actions).all())
 
 
+@pytest.mark.reliability(13)
 def test_the_previous_plan_shifted_is_the_next_mean_and_reset_clears_it(drone, exact) -> None:
     planner = cem(exact, drone, population=1, elites=1, iterations=1)  # returns its mean
     proposal = Proposal(
@@ -76,6 +82,7 @@ def test_the_previous_plan_shifted_is_the_next_mean_and_reset_clears_it(drone, e
     torch.testing.assert_close(planner.plan(obs).actions, torch.full((HORIZON, 1), 10.0, dtype=torch.float64))
 
 
+@pytest.mark.reliability(15, 16)
 def test_bad_configs_and_inputs_are_refused(drone, exact) -> None:
     task = drone_task(drone)
     for bad in (
@@ -92,13 +99,6 @@ def test_bad_configs_and_inputs_are_refused(drone, exact) -> None:
             SamplingConfig(**bad)
     with pytest.raises(ConfigError, match="propagation='all'"):
         CEMPlanner(exact, task, drone.action_space, SamplingConfig(disagreement_penalty=1.0))
-    for space in (
-        gym.spaces.Box(-np.inf, np.inf, shape=(1,)),
-        gym.spaces.Discrete(3),
-        gym.spaces.Box(0.0, 1.0, shape=(2,)),
-    ):
-        with pytest.raises(ConfigError):
-            CEMPlanner(exact, task, space)
     with pytest.raises(ConfigError, match="reward"):
         QPPlanner(exact, Task("unknown", None, None), drone.action_space)
     with pytest.raises(ConfigError, match=r"mean of shape \(3, 1, 2\)"):
@@ -111,3 +111,63 @@ def test_bad_configs_and_inputs_are_refused(drone, exact) -> None:
             planner.plan(torch.tensor([1.0, math.nan, 2.0]))
         with pytest.raises(InputError, match="shape"):
             planner.plan(torch.zeros(4))
+
+
+@pytest.mark.reliability(13)
+@pytest.mark.parametrize("make", [cem, qp])
+def test_a_poisoned_or_misshapen_warm_start_is_a_cold_start(drone, exact, make) -> None:
+    obs = torch.as_tensor(STATES[1])
+    cold = make(exact, drone).plan(obs)
+    for stale in (torch.full((HORIZON, 1), math.nan), torch.zeros(HORIZON + 3, 1), torch.zeros(HORIZON, 2)):
+        planner = make(exact, drone)
+        planner.memory.remember(stale)
+        assert planner.memory.shifted() is None
+        plan = planner.plan(obs)
+        assert plan.ok  # the same plan as a fresh planner with the same seed: a cold start
+        torch.testing.assert_close(plan.actions, cold.actions, rtol=0, atol=1e-9)
+    planner = make(exact, drone)
+    planner.plan(obs)
+    assert planner.memory.shifted() is not None
+    planner.reset()  # a new episode
+    assert planner.memory.shifted() is None
+
+
+class RandomlyBrokenDynamics(PoisonedDynamics):
+    """The exact drone model, but each predicted row is NaN, +inf or -inf with probability ``p``."""
+
+    def __init__(self, model, p: float, seed: int) -> None:
+        super().__init__(model)
+        self.p, self.generator = p, torch.Generator().manual_seed(seed)
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor) -> Prediction:
+        prediction = super(PoisonedDynamics, self).predict(obs, action)
+        rows = prediction.mean.shape[:-1]
+        broken = torch.rand(rows, generator=self.generator, dtype=torch.float64) < self.p
+        kinds = torch.tensor([math.nan, math.inf, -math.inf], dtype=torch.float64)
+        values = kinds[torch.randint(3, rows, generator=self.generator)]
+        mean = torch.where(broken[..., None], values[..., None], prediction.mean)
+        return Prediction(mean, prediction.std, None)
+
+
+@pytest.mark.reliability(15)
+@pytest.mark.timeout(120)
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    p=st.sampled_from([0.0, 0.001, 0.01, 0.1, 0.5, 1.0]),
+    seed=st.integers(0, 2**16),
+    update=st.sampled_from(["cem", "mppi", "random_shooting"]),
+    state=st.sampled_from(range(len(STATES))),
+)
+def test_random_nan_and_inf_predictions_never_become_the_plan(drone, p, seed, update, state) -> None:
+    model = RandomlyBrokenDynamics(drone.unwrapped.observation_model(), p, seed)
+    planner = cem(model, drone, update=update, population=64, elites=8, iterations=3, seed=seed)
+    plan = planner.plan(torch.as_tensor(STATES[state]))
+    assert bool(torch.isfinite(plan.actions).all())
+    assert float(plan.actions.min()) >= 0.0 and float(plan.actions.max()) <= 20.0
+    assert plan.ok == math.isfinite(plan.expected_return)
+    if p == 1.0:
+        assert not plan.ok and "finite" in plan.reason
+    if plan.ok:  # the winner's return is what the exact model gives it: no broken rollout won
+        exact = TrajectoryScorer(LinearDynamics(drone.unwrapped.observation_model()), drone_task(drone))
+        clean = exact.score(torch.as_tensor(STATES[state]), plan.actions[None]).returns.item()
+        assert plan.expected_return == pytest.approx(clean, rel=1e-9, abs=1e-9)

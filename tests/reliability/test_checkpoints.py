@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import os
 import pickle
+import resource
+import signal
+from pathlib import Path
 
 import pytest
 import torch
@@ -22,6 +27,7 @@ from tests.runs import TINY
 from training.loop import Trainer
 
 
+@pytest.mark.reliability(22, 23)
 def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained, tmp_path) -> None:
     source = list_checkpoints(trained.run)[-1]
     for damage in ("truncate", "flip", "empty", "missing"):
@@ -50,15 +56,22 @@ def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained, tmp_pa
         HybridAgent.from_checkpoint(tmp_path / "nan")
 
 
-def test_a_newer_format_is_refused(trained, tmp_path) -> None:
+@pytest.mark.reliability(25)
+@pytest.mark.parametrize(
+    ("version", "message"),
+    [(99, "reads up to 1: upgrade hybrid"), (0, "no hybrid ever wrote"), ("1", "ever wrote")],
+)
+def test_a_newer_or_unknown_format_is_refused(trained, tmp_path, version, message) -> None:
+    """Version 1 is the only format so far: there is no older one to migrate."""
     state = read_checkpoint(trained.run)
     path = write_checkpoint(tmp_path, "iteration_0001", state.record, state.tensors)
     manifest = json.loads((path / "manifest.json").read_text())
-    (path / "manifest.json").write_text(json.dumps({**manifest, "format_version": 99}))
-    with pytest.raises(CheckpointIncompatibleError, match="upgrade hybrid"):
+    (path / "manifest.json").write_text(json.dumps({**manifest, "format_version": version}))
+    with pytest.raises(CheckpointIncompatibleError, match=message):
         HybridAgent.from_checkpoint(path)
 
 
+@pytest.mark.reliability(26)
 def test_weights_are_never_unpickled(trained, monkeypatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError("torch.load must not be used")
@@ -67,28 +80,71 @@ def test_weights_are_never_unpickled(trained, monkeypatch) -> None:
     HybridAgent.from_checkpoint(trained.run)
 
 
-def test_a_failed_write_leaves_the_previous_checkpoint_and_no_temporary(
-    trained, tmp_path, monkeypatch
+@contextlib.contextmanager
+def file_size_limit(limit: int):
+    """Files may grow to ``limit`` bytes (``RLIMIT_FSIZE``): a write past it fails with EFBIG,
+    as on a full disk (SIGXFSZ ignored, as a process that handles the error would)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
+
+
+@pytest.mark.reliability(27)
+@pytest.mark.parametrize("fault", ["file size limit", "rename fails"])
+def test_a_full_disk_leaves_the_previous_checkpoint_and_no_temporary(
+    trained, tmp_path, monkeypatch, fault
 ) -> None:
     state = read_checkpoint(trained.run)
     write_checkpoint(tmp_path, "iteration_0001", state.record, state.tensors)
+    for name in ("iteration_0002", "iteration_0001"):  # a new name, and overwriting the old one
+        with pytest.raises(CheckpointWriteError, match="previous checkpoints are intact"):
+            if fault == "file size limit":
+                with file_size_limit(4096):  # the policy weights are larger
+                    write_checkpoint(tmp_path, name, state.record, state.tensors)
+            else:
+                with monkeypatch.context() as patch:
+                    patch.setattr(os, "replace", full_disk_replace(os.replace))
+                    write_checkpoint(tmp_path, name, state.record, state.tensors)
+        assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["iteration_0001"]
+        loaded = read_checkpoint(tmp_path)
+        assert loaded.record == state.record
+        HybridAgent.from_checkpoint(tmp_path)
 
-    def full_disk(*args, **kwargs):
-        raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(os, "replace", full_disk)
-    with pytest.raises(CheckpointWriteError, match="previous checkpoints are intact"):
-        write_checkpoint(tmp_path, "iteration_0002", state.record, state.tensors)
-    monkeypatch.undo()
-    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["iteration_0001"]
-    HybridAgent.from_checkpoint(tmp_path)
+def full_disk_replace(replace):
+    """``os.replace`` that fails with ENOSPC when it would move a new checkpoint into place."""
+
+    def replacing(source, target) -> None:
+        if Path(source).name.startswith(".tmp-"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        replace(source, target)
+
+    return replacing
 
 
-def test_resume_refuses_a_run_of_another_env(trained) -> None:
+@pytest.mark.reliability(24)
+def test_another_env_or_config_is_refused_before_any_weights_load(trained, tmp_path, monkeypatch) -> None:
+    def never(*args, **kwargs):
+        raise AssertionError("load_state_dict ran before the compatibility check")
+
+    monkeypatch.setattr(torch.nn.Module, "load_state_dict", never)
     other = dataclasses.replace(TINY, env="Pendulum-v1", resume=str(trained.run))
     with pytest.raises(CheckpointIncompatibleError, match=r"train\.env") as raised:
         Trainer(other).train()
     assert "spaces" in str(raised.value)
+    reseeded = dataclasses.replace(TINY, seed=7, steps_per_iteration=50, resume=str(trained.run))
+    with pytest.raises(CheckpointIncompatibleError, match=r"train\.seed: .*train\.steps_per_iteration"):
+        Trainer(reseeded).train()
+    state = read_checkpoint(trained.run)
+    record = {**state.record, "spaces": {**state.record["spaces"], "action": {"shape": [2]}}}
+    write_checkpoint(tmp_path, "iteration_0001", record, state.tensors)
+    with pytest.raises(CheckpointIncompatibleError, match="spaces: checkpoint has"):
+        HybridAgent.from_checkpoint(tmp_path)
 
 
 class Payload:
@@ -101,6 +157,7 @@ class Payload:
         return (open, (self.marker, "w"))
 
 
+@pytest.mark.reliability(26)
 def test_a_pickle_payload_in_place_of_weights_never_runs(trained, tmp_path) -> None:
     state = read_checkpoint(trained.run)
     path = write_checkpoint(tmp_path, "iteration_0001", state.record, state.tensors)

@@ -61,6 +61,7 @@ def train(env_id: str, tmp_path, metrics: list | None = None):
     return Trainer(config, log).train()
 
 
+@pytest.mark.reliability(19)
 def test_an_env_that_raises_once_ends_that_episode_and_training_goes_on(tmp_path) -> None:
     env_id = register("RaisesOnce", FaultyDrone, faults=(260,))  # inside the first round
     metrics: list[dict[str, float]] = []
@@ -72,6 +73,7 @@ def test_an_env_that_raises_once_ends_that_episode_and_training_goes_on(tmp_path
     assert buffer["truncated"][259 - 1] or buffer["terminated"][259 - 1]
 
 
+@pytest.mark.reliability(19)
 def test_an_env_that_keeps_raising_stops_training_after_the_last_saved_round(tmp_path) -> None:
     env_id = register("RaisesForever", FaultyDrone, first_fault=320)  # from the second round on
     with pytest.raises(EnvFailureError, match=r"3 steps in a row.*--resume"):
@@ -80,6 +82,7 @@ def test_an_env_that_keeps_raising_stops_training_after_the_last_saved_round(tmp
     assert [p.name for p in list_checkpoints(run)] == ["iteration_0001"]
 
 
+@pytest.mark.reliability(20)
 def test_nan_observations_are_rejected_and_counted(tmp_path) -> None:
     env_id = register("NaNOnce", FaultyDrone, faults=(250, 280), mode="nan")
     metrics: list[dict[str, float]] = []
@@ -89,6 +92,7 @@ def test_nan_observations_are_rejected_and_counted(tmp_path) -> None:
     assert np.isfinite(buffer["obs"]).all() and np.isfinite(buffer["next_obs"]).all()
 
 
+@pytest.mark.reliability(21)
 @pytest.mark.parametrize(("env", "message"), [(OldApiDrone, "old gym API"), (IntFlagDrone, "must be a bool")])
 def test_old_api_and_non_bool_flags_are_refused_up_front(tmp_path, env, message) -> None:
     env_id = register(env.__name__, env)
@@ -96,6 +100,7 @@ def test_old_api_and_non_bool_flags_are_refused_up_front(tmp_path, env, message)
         train(env_id, tmp_path)
 
 
+@pytest.mark.reliability(19)
 def test_a_fault_in_the_random_seed_steps_is_survived_too(tmp_path) -> None:
     env_id = register("RaisesEarly", FaultyDrone, faults=(50,))
     result = train(env_id, tmp_path)

@@ -15,6 +15,7 @@ from training.cli import TensorBoardLog
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 
 
+@pytest.mark.reliability(30)
 def test_a_tensorboard_path_that_is_a_file_is_refused_at_start(tmp_path) -> None:
     path = tmp_path / "tensorboard"
     path.write_text("not a directory")
@@ -22,11 +23,13 @@ def test_a_tensorboard_path_that_is_a_file_is_refused_at_start(tmp_path) -> None
         TensorBoardLog(path, TINY)
 
 
+@pytest.mark.reliability(30)
 @pytest.mark.filterwarnings(
     "ignore::pytest.PytestUnhandledThreadExceptionWarning"
 )  # tensorboard's own thread
 def test_a_deleted_tensorboard_directory_is_reported_once_and_never_stops_training(tmp_path, capsys) -> None:
     log = TensorBoardLog(tmp_path / "tensorboard", TINY)
+    log.writer.flush()  # the writer thread has created its file: rmtree does not race with it
     shutil.rmtree(tmp_path / "tensorboard")
     for step in range(50):
         log({"rollout/return_mean": -1.0 * step}, step)  # must not raise

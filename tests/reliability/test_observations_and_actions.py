@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -14,6 +15,7 @@ from hypothesis.extra.numpy import arrays
 from hybrid.agent import HybridAgent
 from hybrid.core import Plan
 from hybrid.errors import (
+    ConfigError,
     HybridError,
     InputError,
     NoValidActionError,
@@ -22,8 +24,10 @@ from hybrid.errors import (
 )
 from hybrid.gates import AlwaysPlan, DisagreementGate, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.tasks import drone_task
 from models.policy import Policy, PolicyConfig
-from tests.builders import RaisingPlanner, make_agent
+from tests.builders import HORIZON, RaisingPlanner, make_agent
 
 
 class OutOfBoxPlanner:
@@ -36,6 +40,7 @@ class OutOfBoxPlanner:
         pass
 
 
+@pytest.mark.reliability("invariant")
 def test_a_raising_planner_falls_back_to_the_policy_and_says_why(drone) -> None:
     agent = make_agent(drone, AlwaysPlan(), planner=RaisingPlanner())
     choice = agent.choose(drone.reset(seed=0)[0])
@@ -43,12 +48,14 @@ def test_a_raising_planner_falls_back_to_the_policy_and_says_why(drone) -> None:
     assert drone.action_space.contains(choice.action)
 
 
+@pytest.mark.reliability("invariant", 11)
 def test_actions_are_clipped_and_cast_into_the_space(drone) -> None:
     choice = make_agent(drone, AlwaysPlan(), planner=OutOfBoxPlanner()).choose(drone.reset(seed=0)[0])
     assert choice.action.dtype == np.float32 and choice.action[0] == np.float32(20.0)
     assert drone.action_space.contains(choice.action)
 
 
+@pytest.mark.reliability("invariant")
 def test_a_non_finite_policy_asks_the_planner_or_raises(drone) -> None:
     broken = Policy(3, torch.tensor([0.0]), torch.tensor([20.0]), PolicyConfig(hidden_size=16))
     with torch.no_grad():
@@ -62,6 +69,7 @@ def test_a_non_finite_policy_asks_the_planner_or_raises(drone) -> None:
         ).choose(drone.reset(seed=0)[0])
 
 
+@pytest.mark.reliability(1, 2, 3, 4)
 def test_documented_errors_for_bad_observations(drone) -> None:
     agent = make_agent(drone, DisagreementGate(0.1))
     obs, info = drone.reset(seed=0)
@@ -82,6 +90,7 @@ def test_documented_errors_for_bad_observations(drone) -> None:
 finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
+@pytest.mark.reliability("invariant", 1, 2, 3)
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     obs=st.one_of(
@@ -101,3 +110,61 @@ def test_act_returns_a_valid_action_or_a_documented_error(drone, obs, plan) -> N
         return
     assert isinstance(action, np.ndarray) and action.dtype == drone.action_space.dtype
     assert np.isfinite(action).all() and drone.action_space.contains(action)
+
+
+class NaNPlanner:
+    """Claims success with a NaN plan (a planner bug)."""
+
+    def __init__(self) -> None:
+        self.resets = 0
+
+    def plan(self, obs, proposal=None) -> Plan:
+        return Plan(torch.full((5, 1), math.nan, dtype=torch.float64), 0.0, True, "looked fine")
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+@pytest.mark.reliability("invariant")
+def test_a_non_finite_plan_falls_back_to_the_policy_and_clears_the_planner(drone) -> None:
+    planner = NaNPlanner()
+    agent = make_agent(drone, AlwaysPlan(), planner=planner)
+    obs = drone.reset(seed=0)[0]
+    choice = agent.choose(obs)
+    assert choice.source == "fallback" and "non-finite action (looked fine)" in choice.reason
+    assert planner.resets == 1 and drone.action_space.contains(choice.action)
+    np.testing.assert_array_equal(choice.action, agent.propose(obs).actions[0].numpy().astype(np.float32))
+
+
+def box_with(low: float, high: float, shape: tuple[int, ...] = (1,)) -> gym.spaces.Box:
+    """A Box whose bounds are set after construction (gymnasium itself refuses some of these)."""
+    space = gym.spaces.Box(0.0, 20.0, shape=shape, dtype=np.float32)
+    space.low, space.high = np.full(shape, low, np.float32), np.full(shape, high, np.float32)
+    return space
+
+
+@pytest.mark.reliability(5)
+@pytest.mark.parametrize(
+    ("space", "message"),
+    [
+        (gym.spaces.Box(-np.inf, np.inf, (1,), np.float32), "must be finite"),
+        (box_with(0.0, np.inf), "must be finite"),
+        (box_with(np.nan, 20.0), "must be finite"),
+        (box_with(20.0, 0.0), "low > high"),
+        (gym.spaces.Box(0.0, 20.0, (2,), np.float32), r"the model acts in \(1,\)"),
+        (gym.spaces.Box(0.0, 20.0, (1, 1), np.float32), "must be 1-D"),
+        (gym.spaces.Discrete(3), "must be a gymnasium Box"),
+    ],
+    ids=["unbounded", "inf", "nan", "inverted", "shape", "2-D", "discrete"],
+)
+def test_bad_action_spaces_are_config_errors_at_construction(drone, exact, space, message) -> None:
+    task = drone_task(drone)
+    policy = Policy(3, torch.tensor([0.0]), torch.tensor([20.0]), PolicyConfig(hidden_size=8))
+    builders = {
+        "agent": lambda: HybridAgent(policy, exact, None, NeverPlan(), space),
+        "cem": lambda: CEMPlanner(exact, task, space, SamplingConfig(horizon=HORIZON)),
+        "qp": lambda: QPPlanner(exact, task, space, QPPlannerConfig(horizon=HORIZON)),
+    }
+    for build in builders.values():
+        with pytest.raises(ConfigError, match=message):
+            build()

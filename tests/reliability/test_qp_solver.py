@@ -7,6 +7,8 @@ import time
 import warnings
 from types import SimpleNamespace
 
+import cvxpy as cp
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -15,6 +17,7 @@ from hypothesis import strategies as st
 from proxsuite import proxqp
 
 from hybrid.errors import ConfigError, InputError
+from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import (
     LinearModel,
     LinearMPC,
@@ -22,12 +25,15 @@ from hybrid.mpc import (
     QPSettings,
     SolveStatus,
 )
+from hybrid.planners import QPPlanner, QPPlannerConfig
+from hybrid.tasks import Task
 from tests.builders import STATES, cem, qp
 from tests.explicit_mpc import solve_explicit
 from tests.fake_models import PoisonedDynamics
 from tests.test_mpc import random_model
 
 
+@pytest.mark.reliability(8, 14)
 def test_infeasible_y_bounds_fall_back_within_the_box() -> None:
     model = LinearModel(
         A=[[1.0, 0.05], [0.0, 1.0]], B=[[0.00125], [0.05]], C=[[1.0, 0.0]], c=[-0.0123, -0.49]
@@ -52,6 +58,7 @@ def test_infeasible_y_bounds_fall_back_within_the_box() -> None:
     assert not first.ok and np.all(first.u == 20.0)
 
 
+@pytest.mark.reliability(6)
 @pytest.mark.timeout(5)
 @pytest.mark.parametrize("bad", ["x", "reference", "u_prev"])
 def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -72,6 +79,7 @@ def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.
         mpc.solve(**{**arguments, bad: np.zeros(7)})
 
 
+@pytest.mark.reliability(6)
 def test_overflowing_model_is_not_sent_to_the_solver() -> None:
     model = LinearModel(A=np.eye(1) * 1e200, B=np.ones((1, 1)) * 1e200, C=np.eye(1))
     with warnings.catch_warnings():
@@ -82,6 +90,7 @@ def test_overflowing_model_is_not_sent_to_the_solver() -> None:
     np.testing.assert_array_equal(solution.u, 0.5)
 
 
+@pytest.mark.reliability(5, 7)
 @pytest.mark.parametrize(
     ("arguments", "message"),
     [
@@ -123,6 +132,7 @@ class ForcedResult:
         self.results = SimpleNamespace(x=x, z=real.z.copy(), info=info)
 
 
+@pytest.mark.reliability(7, 8, 9, 10, 11)
 @pytest.mark.parametrize(
     ("forced", "x_kind", "expected", "ok"),
     [
@@ -159,6 +169,7 @@ def test_each_proxsuite_status_maps_and_falls_back(
         np.testing.assert_allclose(solution.u[:-1], reference.u[1:])
 
 
+@pytest.mark.reliability(9, 12)
 @pytest.mark.timeout(30)
 def test_time_budget_cuts_iterations_on_a_pathological_problem() -> None:
     """An infeasible problem runs to the iteration caps; a budget of a tenth of that time
@@ -183,6 +194,7 @@ def test_time_budget_cuts_iterations_on_a_pathological_problem() -> None:
 bound_values = st.one_of(st.floats(-2.0, 2.0), st.just(np.nan), st.just(np.inf), st.just(-np.inf), st.none())
 
 
+@pytest.mark.reliability(5, 11)
 @pytest.mark.timeout(120)
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
@@ -228,6 +240,7 @@ def test_random_box_mpc_is_valid_or_a_config_error(
     np.testing.assert_allclose(solution.u.ravel(), expected, atol=1e-4)
 
 
+@pytest.mark.reliability("invariant", 9)
 def test_qp_failure_falls_back_to_the_previous_plan_shifted(drone, exact, monkeypatch) -> None:
     planner = qp(exact, drone)
     obs = torch.as_tensor(STATES[0])
@@ -246,6 +259,7 @@ def test_qp_failure_falls_back_to_the_previous_plan_shifted(drone, exact, monkey
     torch.testing.assert_close(second.actions, torch.cat([first.actions[1:], first.actions[-1:]]))
 
 
+@pytest.mark.reliability(6, 15)
 def test_all_nan_model_falls_back_to_valid_actions(drone) -> None:
     model = PoisonedDynamics(drone.unwrapped.observation_model())
     for planner in (cem(model, drone), qp(model, drone)):
@@ -254,3 +268,106 @@ def test_all_nan_model_falls_back_to_valid_actions(drone) -> None:
         assert bool(torch.isfinite(plan.actions).all())
         assert float(plan.actions.min()) >= 0.0 and float(plan.actions.max()) <= 20.0
     assert plan.reason.startswith("nonfinite_qp")
+
+
+@pytest.mark.reliability(9)
+def test_both_iteration_caps_reach_proxsuite() -> None:
+    model = LinearModel(A=[[1.0, 0.1], [0.0, 1.0]], B=[[0.005], [0.1]], C=[[1.0, 0.0]])
+    settings_ = QPSettings(max_iter=37, max_iter_in=11)
+    mpc = LinearMPC(model, 10, np.eye(1), np.eye(1), u_min=-1.0, u_max=1.0, settings=settings_)
+    assert mpc.solve(np.zeros(2), 1.0, np.zeros(1)).ok
+    assert (mpc._qp.settings.max_iter, mpc._qp.settings.max_iter_in) == (37, 11)
+
+
+@pytest.mark.reliability(7)
+def test_a_non_convex_cost_is_convexified_before_it_reaches_proxsuite(drone, exact, monkeypatch) -> None:
+    """Reward +height^2 (the planner would climb forever): the stage Hessians are indefinite,
+    the QP ProxSuite gets is convex, and the plan is valid."""
+    task = Task("climb", lambda obs, action, next_obs: next_obs[..., 0] ** 2 - action[..., 0] ** 2, None)
+    planner = QPPlanner(exact, task, drone.action_space, QPPlannerConfig(horizon=10))
+    weights: list[np.ndarray] = []
+    original = LinearMPC.__init__
+
+    def recording(self, *args, **kwargs) -> None:
+        original(self, *args, **kwargs)
+        weights.append(self.Q)
+
+    monkeypatch.setattr(LinearMPC, "__init__", recording)
+    obs = torch.tensor([2.0, 0.0, 2.0], dtype=torch.float64)
+    local = planner.local_model(obs, torch.full((10, 1), 10.0, dtype=torch.float64))
+    assert np.linalg.eigvalsh(local.hessian).min() < -0.5  # the raw cost is not convex
+    plan = planner.plan(obs)
+    assert weights and all(np.linalg.eigvalsh(Q).min() >= 0.0 for Q in weights)
+    assert plan.ok and bool(torch.isfinite(plan.actions).all())
+    assert float(plan.actions.min()) >= 0.0 and float(plan.actions.max()) <= 20.0
+
+
+def explicit_plan(model: LinearModel, Q: np.ndarray, R: np.ndarray, x0, low, high, horizon: int):
+    """``max sum_t -(x_{t+1}^T Q x_{t+1} + u_t^T R u_t)`` over the box, states as variables
+    (cvxpy and Clarabel, no code shared with the planner): ``(U (H, A), optimal return)``."""
+    X = cp.Variable((horizon + 1, model.nx))
+    U = cp.Variable((horizon, model.nu))
+    constraints = [X[0] == x0, low <= U, high >= U]
+    cost = 0
+    for t in range(horizon):
+        constraints.append(X[t + 1] == model.A @ X[t] + model.B @ U[t] + model.c)
+        cost += cp.quad_form(X[t + 1], Q) + cp.quad_form(U[t], R)
+    problem = cp.Problem(cp.Minimize(cost), constraints)
+    problem.solve(solver=cp.CLARABEL)
+    return U.value, -problem.value
+
+
+@pytest.mark.reliability(5, 11)
+@pytest.mark.timeout(120)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    nx=st.integers(1, 3),
+    nu=st.integers(1, 2),
+    horizon=st.integers(1, 6),
+    lower=st.floats(-2.0, 0.5),
+    width=st.floats(0.0, 3.0),
+    fault=st.sampled_from([None, None, None, None, "nan", "inf", "inverted"]),
+)
+def test_qp_planner_on_random_linear_quadratic_problems_matches_an_independent_solver(
+    seed: int, nx: int, nu: int, horizon: int, lower: float, width: float, fault: str | None
+) -> None:
+    """A box with NaN, infinite or inverted bounds is refused at construction; on every other
+    problem the planner's first plan is the explicit problem's optimum (one Gauss-Newton step is
+    exact on a linear model with a quadratic reward)."""
+    rng = np.random.default_rng(seed)
+    linear = random_model(rng, nx, nu, nx)
+    model = LinearModel(linear.A, linear.B, np.eye(nx), c=rng.standard_normal(nx) * 0.1)
+    M = rng.standard_normal((nx, nx))
+    Q, R = M @ M.T + 0.1 * np.eye(nx), np.diag(rng.uniform(0.05, 1.0, nu))
+    Qt, Rt = torch.as_tensor(Q), torch.as_tensor(R)
+
+    def reward(obs, action, next_obs):
+        return -(
+            torch.einsum("...i,ij,...j->...", next_obs, Qt, next_obs)
+            + torch.einsum("...i,ij,...j->...", action, Rt, action)
+        )
+
+    space = gym.spaces.Box(-1.0, 1.0, (nu,), np.float64)
+    low, high = np.full(nu, lower), np.full(nu, lower + width)
+    if fault == "nan":
+        low[-1] = np.nan
+    elif fault == "inf":
+        high[0] = np.inf
+    elif fault == "inverted":
+        low, high = high + 0.1, low
+    space.low, space.high = low, high
+    task = Task("lq", reward, None)
+    config = QPPlannerConfig(horizon=horizon)
+    if fault is not None:
+        with pytest.raises(ConfigError):
+            QPPlanner(LinearDynamics(model), task, space, config)
+        return
+    planner = QPPlanner(LinearDynamics(model), task, space, config)
+    x0 = rng.standard_normal(nx)
+    plan = planner.plan(torch.as_tensor(x0))
+    assert plan.ok, plan.reason
+    assert bool((plan.actions >= lower).all()) and bool((plan.actions <= lower + width).all())
+    expected, optimum = explicit_plan(model, Q, R, x0, lower, lower + width, horizon)
+    assert plan.expected_return >= optimum - 1e-6 * (1 + abs(optimum))
+    np.testing.assert_allclose(plan.actions.numpy(), expected, atol=1e-3)
