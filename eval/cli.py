@@ -5,7 +5,9 @@
 
 Writes ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars into ``--out``
 and prints the table. ``--oracle`` instead measures the true benefit of thinking at sampled
-states and prints each signal's AUROC and regret (``oracle.json``).
+states and prints each signal's AUROC and regret (``oracle.json``). ``--perturb ENV_ID`` runs
+the sweep in a changed world of :mod:`hybrid.envs.perturb` (thresholds calibrated in the
+nominal one), then the change-point study (``perturb.json``, ``perturb.png``).
 """
 
 from __future__ import annotations
@@ -20,10 +22,12 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 from eval.oracle import OracleConfig, oracle
-from eval.plots import format_table, pareto_plot
+from eval.perturbation import change_point_study, check_variant, format_study
+from eval.plots import change_point_plot, format_table, pareto_plot
 from eval.sweep import SweepConfig, summarise, sweep, write_rows
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import read_checkpoint
+from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError
 
 
@@ -41,23 +45,39 @@ class EvalArgs:
     """Run the oracle analysis (true benefit of thinking at sampled states) instead of the sweep."""
     oracle_config: OracleConfig = field(default_factory=OracleConfig)
     """What the oracle samples."""
+    perturb: str | None = None
+    """Evaluate in this changed world instead of the run's (a registered id of
+    ``hybrid.envs.perturb.VARIANTS``, e.g. ``hybrid/DroneAltitudePayload-v0``); default ``--out``:
+    ``RUN/perturb/<id>``."""
+    study_episodes: int = 10
+    """With ``--perturb``: episodes of the change-point study (per agent and world)."""
     progress: bool = True
     """Show a tqdm bar."""
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = tyro.cli(EvalArgs, args=argv, description=__doc__.splitlines()[0])
-    out = Path(args.out or Path(args.run) / "sweep")
+    if args.perturb:
+        default = Path(args.run) / "perturb" / args.perturb.replace("/", "_")
+    else:
+        default = Path(args.run) / "sweep"
+    out = Path(args.out or default)
+    if args.study_episodes < 1:
+        sys.exit(f"hybrid-eval: --study-episodes must be >= 1, got {args.study_episodes}")
     if args.oracle:
         report_oracle(args, out)
         return
     try:
-        rows = sweep(args.run, args.sweep, show_progress=args.progress)
+        world = variant(args.perturb) if args.perturb else None
+        if world is not None:
+            check_variant(args.run, world)
+        rows = sweep(args.run, args.sweep, args.progress, world.env_id if world else None)
     except HybridError as error:
         sys.exit(f"hybrid-eval: {error}")
     write_rows(rows, out)
     summary = summarise(rows)
-    pareto_plot(summary, out / "pareto.png", f"gate sweep of {args.run}")
+    where = f" in {world.env_id}" if world else ""
+    pareto_plot(summary, out / "pareto.png", f"gate sweep of {args.run}{where}")
     writer = SummaryWriter(str(out / "tensorboard"))
     for line in summary:
         tag = f"eval/{line['gate']}".replace("@", "_vs_")
@@ -66,6 +86,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     writer.close()
     print(format_table(summary))
     print(f"wrote {out / 'sweep.csv'}, {out / 'sweep.json'}, {out / 'pareto.png'}")
+    if world is not None:
+        study = change_point_study(args.run, world, args.study_episodes, planner=args.sweep.planner)
+        (out / "perturb.json").write_text(json.dumps(study, indent=1))
+        change_point_plot(study, out / "perturb.png")
+        print(format_study(study))
+        print(f"wrote {out / 'perturb.json'}, {out / 'perturb.png'}")
 
 
 def report_oracle(args: EvalArgs, out: Path) -> None:

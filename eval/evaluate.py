@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,6 +12,7 @@ import numpy as np
 
 from hybrid.agent import HybridAgent
 from hybrid.core import Actor
+from hybrid.gates import make_gate
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,11 @@ class EvalReport:
     """95th percentile of that time."""
     steps: int
     """Env steps taken."""
+    trace: dict[str, np.ndarray] | None = None
+    """With ``evaluate(..., trace=True)``: one entry per step, ``(steps,)`` arrays ``episode``,
+    ``step`` (within its episode), ``reward``, ``score`` (the gate's), ``system2`` (the action
+    came from the planner or its fallback), ``terminated`` (the step ended its episode by
+    termination, not by the time limit), and ``score_<signal>`` for each of ``signals``."""
 
     def metrics(self, prefix: str = "eval") -> dict[str, float]:
         """``{prefix}/return_mean`` and friends, for TensorBoard and JSON."""
@@ -48,31 +55,63 @@ def evaluate(
     episodes: int,
     seed: int,
     env_kwargs: dict[str, Any] | None = None,
+    trace: bool = False,
+    signals: Sequence[str] = (),
 ) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
-    never planning."""
+    never planning (scores NaN in the trace). With ``trace``, every step is recorded, with the
+    score each gate signal of ``signals`` (names of :func:`hybrid.gates.make_gate`) gives it,
+    whatever gate acts."""
     env = gym.make(env_id, **(env_kwargs or {}))
+    scorers = {name: make_gate(name, threshold=0.0) for name in signals}
     returns, sources, milliseconds = [], [], []
+    rows: list[tuple] = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         agent.reset()
-        total, done = 0.0, False
+        total, done, step = 0.0, False, 0
         while not done:
             start = time.perf_counter()
+            signal_scores = [float("nan")] * len(scorers)
             if isinstance(agent, HybridAgent):
                 choice = agent.choose(obs)
-                action, source = choice.action, choice.source
+                action, source, score = choice.action, choice.source, choice.score
+                if choice.proposal is not None:
+                    signal_scores = [s.decide(choice.proposal).score for s in scorers.values()]
             else:
-                action, source = agent.act(obs), "policy"
+                action, source, score = agent.act(obs), "policy", float("nan")
             milliseconds.append((time.perf_counter() - start) * 1e3)
             sources.append(source)
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             done = terminated or truncated
+            if trace:
+                rows.append(
+                    (
+                        episode,
+                        step,
+                        float(reward),
+                        score,
+                        source != "policy",
+                        bool(terminated),
+                        *signal_scores,
+                    )
+                )
+            step += 1
         returns.append(total)
     env.close()
     steps = max(len(sources), 1)
+    columns = (
+        "episode",
+        "step",
+        "reward",
+        "score",
+        "system2",
+        "terminated",
+        *(f"score_{n}" for n in scorers),
+    )
+    traced = {name: np.array([row[i] for row in rows]) for i, name in enumerate(columns)} if trace else None
     return EvalReport(
         returns=np.array(returns),
         planner_share=sum(s != "policy" for s in sources) / steps,
@@ -80,4 +119,5 @@ def evaluate(
         ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
         ms_p95=float(np.percentile(milliseconds, 95)) if milliseconds else 0.0,
         steps=len(sources),
+        trace=traced,
     )

@@ -142,6 +142,8 @@ def oracle(
     the planner; its own gate is not used."""
     check_cloneable(env_id)
     policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), agent.action_space, agent.config)
+    # plays the cloned continuations, so that ``policy`` only ever sees consecutive real steps
+    continuer = HybridAgent(agent.policy, agent.model, None, NeverPlan(), agent.action_space, agent.config)
     thinker = HybridAgent(
         agent.policy, agent.model, agent.planner, AlwaysPlan(), agent.action_space, agent.config
     )
@@ -162,8 +164,8 @@ def oracle(
                     scores[name].append(scorer.decide(choice.proposal).score)
                 thinker.reset()
                 planned = thinker.choose(obs).action
-                with_plan = continued_return(clone(env), planned, policy, config.horizon)
-                without = continued_return(clone(env), choice.action, policy, config.horizon)
+                with_plan = continued_return(clone(env), planned, continuer, config.horizon)
+                without = continued_return(clone(env), choice.action, continuer, config.horizon)
                 benefits.append(with_plan - without)
             obs, _, terminated, truncated, _ = env.step(choice.action)
             if terminated or truncated:

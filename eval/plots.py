@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only; never a window
 import matplotlib.pyplot as plt
+import numpy as np
+
+STUDY_AGENTS = ("policy alone", "hybrid", "planner always")
+"""The agents of the change-point study (:mod:`eval.perturbation`), in plotting order."""
 
 
 def pareto_plot(summary: list[dict[str, object]], path: Path, title: str) -> Path:
@@ -85,3 +90,41 @@ def format_table(summary: list[dict[str, object]]) -> str:
             f"{float(line['planner_share']):>5.0%} {float(line['ms_per_step']):>8.1f}  {paired}"
         )
     return "\n".join(lines)
+
+
+def change_point_plot(study: dict[str, Any], path: Path) -> Path:
+    """Gate signals, planner use and reward per step, aligned on the change (:mod:`eval.perturbation`):
+    ``path`` (PNG). Each signal is shown relative to its mean in the nominal world before the
+    change, so that disagreement and surprise share one log axis."""
+    curves = {name: np.array(values, dtype=np.float64) for name, values in study["curves"].items()}
+    offset, change = curves["offset"], int(study["change_step"])
+    figure, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    for signal, color in zip(study["notice"], ("C0", "C3"), strict=False):
+        nominal = curves[f"score {signal} nominal"]
+        baseline = np.nanmean(nominal[:change]) if np.isfinite(nominal[:change]).any() else np.nan
+        axes[0].plot(offset, nominal / baseline, color=color, alpha=0.35, label=f"{signal}, nominal world")
+        axes[0].plot(
+            offset, curves[f"score {signal} changed"] / baseline, color=color, label=f"{signal}, changed"
+        )
+    axes[0].set_ylabel("signal / its nominal mean")
+    axes[0].set_yscale("log")
+    axes[1].plot(offset, curves["planned nominal"], color="0.6", label="nominal world")
+    axes[1].plot(offset, curves["planned changed"], color="C3", label="changed world")
+    axes[1].set_ylabel("hybrid: planner use")
+    axes[1].set_ylim(-0.05, 1.05)
+    for name, color in zip(STUDY_AGENTS, ("C0", "C3", "C2"), strict=True):
+        axes[2].plot(offset, curves[f"reward {name}"], color=color, label=name)
+    axes[2].plot(
+        offset, curves["reward hybrid, nominal world"], color="0.6", ls="--", label="hybrid, nominal"
+    )
+    axes[2].set_ylabel("reward (mean)")
+    axes[2].set_xlabel(f"steps after the change (step {change})")
+    for axis in axes:
+        axis.axvline(0, color="k", lw=0.8)
+        axis.legend(fontsize=8)
+    figure.suptitle(f"{study['variant']}: {study['episodes']} episodes per agent", fontsize=10)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path

@@ -44,7 +44,7 @@ EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""
 CALIBRATION_SEED_BASE = 900_000
 """Calibration episodes reset with seeds from here."""
-SIGNALS = ("disagreement", "policy_disagreement")
+SIGNALS = ("disagreement", "policy_disagreement", "surprise")
 """Gate signals a sweep can calibrate."""
 COLUMNS = (
     "gate",
@@ -72,7 +72,7 @@ class SweepConfig:
     thresholds: tuple[float, ...] = ()
     """Explicit thresholds instead of ``rates`` (when given)."""
     gates: tuple[str, ...] = ("disagreement",)
-    """Gate signals to sweep: ``disagreement``, ``policy_disagreement``."""
+    """Gate signals to sweep: ``disagreement``, ``policy_disagreement``, ``surprise``."""
     planner: str | None = None
     """``cem`` or ``qp``; ``None``: the planner the run was trained with."""
     episodes: int = 5
@@ -229,16 +229,23 @@ def _map_on_ray(
             ray.shutdown()
 
 
-def sweep(run: str | Path, config: SweepConfig, show_progress: bool = True) -> list[dict[str, object]]:
+def sweep(
+    run: str | Path, config: SweepConfig, show_progress: bool = True, env_id: str | None = None
+) -> list[dict[str, object]]:
     """All rows of the sweep: gate cells, never and always, then the gate cells' matched random
-    controls (a control at share 0 or 1 is the never or always row of its seed, reused)."""
+    controls (a control at share 0 or 1 is the never or always row of its seed, reused).
+
+    ``env_id`` evaluates in another world with the same spaces (a changed world of
+    :mod:`hybrid.envs.perturb`); the thresholds are still calibrated in the run's own env, the
+    only world the agent knows."""
     run = str(run)
-    env_id = read_checkpoint(run).record["env_id"]
+    trained_on = read_checkpoint(run).record["env_id"]
+    env_id = env_id or trained_on
     targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
     if config.thresholds:
         targets = [(g, t, t) for g in config.gates for t in config.thresholds]
     else:
-        scores = calibration_scores(run, env_id, config.gates, config.calibration_episodes)
+        scores = calibration_scores(run, trained_on, config.gates, config.calibration_episodes)
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
     gate_cells = [
         Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner)

@@ -36,6 +36,9 @@ from models.policy import Policy, PolicyConfig
 
 Source = Literal["policy", "planner", "fallback"]
 
+_SURPRISE_FLOOR = 1e-6
+"""Added to the predictive std in :attr:`Proposal.surprise` (an exact model predicts std 0)."""
+
 
 @dataclass(frozen=True)
 class AgentConfig:
@@ -121,6 +124,7 @@ class HybridAgent:
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
         self._planned_last_step = False
+        self._previous_step: tuple[Tensor, Tensor] | None = None
 
     def reset(self) -> None:
         """Start an episode: forget the planner's warm start and the policy's state."""
@@ -129,6 +133,7 @@ class HybridAgent:
         if not isinstance(self.policy, Policy):
             self.policy.reset()
         self._planned_last_step = False
+        self._previous_step = None
 
     def act(self, obs: object) -> np.ndarray:
         """The action for ``obs``: :meth:`choose` ``(obs).action``."""
@@ -147,9 +152,30 @@ class HybridAgent:
 
         ``label=True`` (training, DAgger) runs the planner even when the gate keeps the policy's
         action: the action is still the policy's, ``Choice.plan`` holds the planner's label.
+        Consecutive calls are taken to be consecutive env steps (the proposal's ``surprise``
+        compares this observation with the model's prediction from the previous call's);
+        :meth:`reset` starts a new episode.
         """
         state = self._state(obs)
+        choice = self._choose(state, label)
+        self._previous_step = (state, torch.as_tensor(choice.action, device=state.device))
+        return choice
+
+    def _surprise(self, state: Tensor) -> Tensor | None:
+        """:attr:`Proposal.surprise` of ``state (S,)`` after the previous step (``None`` if none)."""
+        if self._previous_step is None:
+            return None
+        previous_state, previous_action = self._previous_step
+        with torch.no_grad():
+            prediction = self.model.predict(previous_state[None], previous_action.to(self.model.dtype)[None])
+            means, stds = prediction.mean[:, 0], prediction.std[:, 0]  # (E, S)
+            spread = means.var(dim=0, unbiased=False) + (stds**2).mean(dim=0)
+            error = (state.to(self.model.dtype) - means.mean(dim=0)).abs()
+            return (error / (spread.sqrt() + _SURPRISE_FLOOR)).mean()
+
+    def _choose(self, state: Tensor, label: bool) -> Choice:
         proposal = imagine(self._propose, self.model, state, self.config.imagination_horizon)
+        proposal = dataclasses.replace(proposal, surprise=self._surprise(state))
         policy_action = proposal.actions[0].detach().cpu().numpy()
         decision = self.gate.decide(proposal)
         if not np.isfinite(policy_action).all():

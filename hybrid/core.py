@@ -68,6 +68,12 @@ class Proposal:
     predicted next state, averaged over state dimensions."""
     action_spread: Tensor | None = None
     """``(H,)`` the policy heads' spread at each imagined state, ``None`` for a policy without heads."""
+    surprise: Tensor | None = None
+    """``()`` how badly the model predicted the transition that led to the current observation:
+    the mean over state dimensions of ``|s_t - mean_e mu_e| / sigma`` for the previous step's
+    ``(s_{t-1}, a_{t-1})``, ``sigma`` the ensemble's predictive std (members' spread and their
+    predicted noise); ``None`` at an episode's first step. It sees a change of the world on the
+    first transition after it, where disagreement sees it only once the states drift."""
 
 
 @dataclass(frozen=True)

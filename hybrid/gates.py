@@ -16,7 +16,7 @@ import numpy as np
 from hybrid.core import Gate, GateDecision, Proposal
 from hybrid.errors import ConfigError, InputError
 
-GATE_NAMES = ("disagreement", "policy_disagreement", "random", "always", "never")
+GATE_NAMES = ("disagreement", "policy_disagreement", "surprise", "random", "always", "never")
 """The names :func:`make_gate` (and checkpoints, and the CLIs) know."""
 
 
@@ -60,6 +60,29 @@ class PolicyDisagreementGate:
             )
         score = float(proposal.action_spread.mean())
         return GateDecision(not score <= self.threshold, score)
+
+
+@dataclass(frozen=True)
+class SurpriseGate:
+    """Plans when the model mispredicted the last real transition: score =
+    :attr:`Proposal.surprise` (0 at an episode's first step, where there is none)."""
+
+    threshold: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "threshold", checked_threshold(self.threshold))
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        score = 0.0 if proposal.surprise is None else float(proposal.surprise)
+        return GateDecision(not score <= self.threshold, score)
+
+
+THRESHOLDED = {
+    "disagreement": DisagreementGate,
+    "policy_disagreement": PolicyDisagreementGate,
+    "surprise": SurpriseGate,
+}
+"""The gates that plan above a threshold, by name."""
 
 
 @dataclass
@@ -114,10 +137,10 @@ def calibrate(scores: Sequence[float] | np.ndarray, target_rate: float) -> float
 def make_gate(name: str, threshold: float | None = None, rate: float | None = None, seed: int = 0) -> Gate:
     """A gate by name (:data:`GATE_NAMES`); thresholded gates need ``threshold``, ``random``
     needs ``rate``."""
-    if name in ("disagreement", "policy_disagreement"):
+    if name in THRESHOLDED:
         if threshold is None:
             raise ConfigError(f"the {name!r} gate needs a threshold (or calibrate one with a target rate)")
-        return DisagreementGate(threshold) if name == "disagreement" else PolicyDisagreementGate(threshold)
+        return THRESHOLDED[name](threshold)
     if name == "random":
         if rate is None:
             raise ConfigError("the 'random' gate needs a rate")

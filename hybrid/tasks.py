@@ -18,7 +18,7 @@ import gymnasium as gym
 import torch
 from torch import Tensor
 
-from hybrid.envs import DRONE_ENV_ID
+from hybrid.envs import DRONE_ENV_ID, perturb
 
 TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
 """``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""
@@ -115,7 +115,11 @@ KNOWN_TASKS: dict[str, Callable[[gym.Env], Task]] = {
 
 
 def task_for(env: gym.Env) -> Task:
-    """The known task of ``env`` (read from its spec id and parameters), else a learned one."""
+    """The known task of ``env`` (read from its spec id and parameters), else a learned one.
+    A changed world of :mod:`hybrid.envs.perturb` has its nominal env's task (the objective
+    stays, the dynamics change)."""
     env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    if env_id in perturb.VARIANTS:
+        env_id = perturb.VARIANTS[env_id].nominal
     builder = KNOWN_TASKS.get(env_id)
     return builder(env) if builder is not None else Task(env_id, None, None)

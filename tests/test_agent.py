@@ -7,10 +7,12 @@ import pytest
 import torch
 
 from hybrid.core import GateDecision, Proposal
+from hybrid.envs.drone import DroneAltitudeEnv
+from hybrid.envs.perturb import MassScale
 from hybrid.errors import (
     ConfigError,
 )
-from hybrid.gates import AlwaysPlan, DisagreementGate, NeverPlan, PolicyDisagreementGate
+from hybrid.gates import AlwaysPlan, DisagreementGate, NeverPlan, PolicyDisagreementGate, SurpriseGate
 from tests.builders import RaisingPlanner, make_agent
 
 
@@ -74,3 +76,22 @@ def test_any_actor_can_be_the_policy(drone) -> None:
     assert choice.source == "policy"  # one exact member: no disagreement, 0 is not above 0
     with pytest.raises(ConfigError, match="heads"):
         make_agent(drone, PolicyDisagreementGate(0.1), policy=actor)
+
+
+def test_surprise_is_the_models_miss_on_the_last_real_transition() -> None:
+    """On the exact model the surprise stays at float32 rounding; a payload picked up at step 5
+    makes the next transitions miss by orders of magnitude; reset forgets the last step."""
+    world = MassScale(DroneAltitudeEnv(), 1.5, at_step=5)
+    agent = make_agent(world, NeverPlan(), policy=HoverActor())
+    obs, _ = world.reset(seed=0, options={"height": 3.0, "reference": 3.0})
+    surprises = []
+    for _ in range(10):
+        choice = agent.choose(obs)
+        surprises.append(choice.proposal.surprise)
+        obs, *_ = world.step(choice.action)
+    assert surprises[0] is None
+    nominal, changed = [float(s) for s in surprises[1:6]], [float(s) for s in surprises[6:]]
+    assert max(nominal) < 1.0 and min(changed) > 1e3
+    assert SurpriseGate(1.0).decide(agent.propose(obs)).use_planner is False  # no last step in propose
+    agent.reset()
+    assert agent.choose(obs).proposal.surprise is None

@@ -67,7 +67,7 @@ class TrainConfig:
     """The first rounds act with the planner on every step; later ones act with the gate."""
     planner: Literal["cem", "qp"] = "cem"
     """System 2: CEM/MPPI on the ensemble, or the sequential QP on its linearisation."""
-    gate: Literal["disagreement", "policy_disagreement", "random"] = "disagreement"
+    gate: Literal["disagreement", "policy_disagreement", "surprise", "random"] = "disagreement"
     """When to think once the policy is trained."""
     target_plan_rate: float = 0.2
     """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""

@@ -1,15 +1,18 @@
 """The primer's drone: altitude hold with one thrust knob, as a gymnasium env.
 
 State ``x = [p, p_dot]`` (height in m, vertical velocity in m/s), control ``u`` = thrust in N,
-``0 <= u <= max_thrust``. With mass ``m``, gravity ``g`` and a constant external force ``d``
-the acceleration is ``(u + d) / m - g``, held constant over a step of ``dt`` seconds, so the
-discrete dynamics are exact (zero-order hold)::
+``0 <= u <= max_thrust``. With the drone's mass ``m`` plus a carried ``payload`` (together
+``M = m + payload``), gravity ``g`` and a constant external force ``d`` the acceleration is
+``(u + d) / M - g``, held constant over a step of ``dt`` seconds, so the discrete dynamics are
+exact (zero-order hold)::
 
-    p'     = p + dt p_dot + dt^2 / 2 ((u + d) / m - g)
-    p_dot' = p_dot + dt ((u + d) / m - g)
+    p'     = p + dt p_dot + dt^2 / 2 ((u + d) / M - g)
+    p_dot' = p_dot + dt ((u + d) / M - g)
 
 which is :meth:`DroneAltitudeEnv.linear_model`: ``A = [[1, dt], [0, 1]]``,
-``B = [dt^2 / (2m), dt / m]``, gravity and ``d`` in the affine term ``c``, ``C = [1, 0]``.
+``B = [dt^2 / (2M), dt / M]``, gravity and ``d`` in the affine term ``c``, ``C = [1, 0]``.
+:meth:`DroneAltitudeEnv.change_physics` changes ``payload`` and ``d`` mid-episode (what the
+wrappers of :mod:`hybrid.envs.perturb` do).
 
 The commanded thrust is clipped to its bounds before it acts.
 Observation ``[p, p_dot, r]`` with the reference height ``r`` (float32; optional Gaussian noise
@@ -17,12 +20,16 @@ on ``p`` and ``p_dot``). Reward at each step, from the observation and the actio
 
     -((p - r)^2 + velocity_weight p_dot^2 + thrust_weight ((u - m g) / max_thrust)^2)
 
+(``m g``: the drone's own hover thrust, whatever it carries: the task does not change with the
+world.)
+
 The episode terminates when the drone leaves ``[0, ceiling]`` (a crash) and is truncated by the
 registered time limit.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -47,6 +54,9 @@ class DroneConfig:
     """Upper thrust bound in N (the lower bound is 0)."""
     disturbance: float = 0.0
     """Constant external vertical force in N (e.g. a wind gust or an unmodelled payload)."""
+    payload: float = 0.0
+    """Carried mass in kg, added to ``mass`` in the dynamics (not in the reward's hover thrust);
+    ``> -mass``."""
     measurement_noise: float = 0.0
     """Standard deviation of Gaussian noise added to the observed ``p`` and ``p_dot``."""
     ceiling: float = 10.0
@@ -70,6 +80,8 @@ class DroneConfig:
         for name in ("disturbance", "measurement_noise", "velocity_weight", "thrust_weight"):
             if not np.isfinite(getattr(self, name)):
                 raise ConfigError(f"{name} must be finite, got {getattr(self, name)}")
+        if not (np.isfinite(self.payload) and self.mass + self.payload > 0):
+            raise ConfigError(f"payload must be finite and > -mass, got {self.payload}")
         if self.measurement_noise < 0:
             raise ConfigError(f"measurement_noise must be >= 0, got {self.measurement_noise}")
         for name in ("reference_range", "start_height_range"):
@@ -108,7 +120,7 @@ class DroneAltitudeEnv(gym.Env[np.ndarray, np.ndarray]):
     def linear_model(self) -> LinearModel:
         """The exact discrete dynamics, gravity and the disturbance in the affine term."""
         config = self.config
-        dt, m = config.dt, config.mass
+        dt, m = config.dt, config.mass + config.payload
         acceleration_offset = config.disturbance / m - config.gravity
         return LinearModel(
             A=np.array([[1.0, dt], [0.0, 1.0]]),
@@ -127,6 +139,14 @@ class DroneAltitudeEnv(gym.Env[np.ndarray, np.ndarray]):
             C=np.eye(3),
             c=np.append(model.c, 0.0),
         )
+
+    def change_physics(self, *, payload: float | None = None, disturbance: float | None = None) -> None:
+        """Carry ``payload`` kg and feel the external force ``disturbance`` N from the next step on
+        (``None`` keeps the current value). Raises :class:`~hybrid.errors.ConfigError` like
+        :class:`DroneConfig`."""
+        changes = {"payload": payload, "disturbance": disturbance}
+        self.config = dataclasses.replace(self.config, **{k: v for k, v in changes.items() if v is not None})
+        self._model = self.linear_model()
 
     @property
     def state(self) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -14,6 +15,7 @@ from hybrid.errors import ConfigError, InputError
 from hybrid.gates import (
     DisagreementGate,
     PolicyDisagreementGate,
+    SurpriseGate,
 )
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import Task
@@ -36,12 +38,19 @@ def test_thresholded_gates_plan_strictly_above_the_threshold() -> None:
     assert heads.decide(proposal([0.0], [0.3])).use_planner is True
     with pytest.raises(InputError, match="heads"):
         heads.decide(proposal([0.0]))
+    surprised = SurpriseGate(0.5)
+    at = dataclasses.replace(proposal([0.0]), surprise=torch.tensor(0.5))
+    assert surprised.decide(at).use_planner is False and surprised.decide(at).score == 0.5
+    above = dataclasses.replace(at, surprise=torch.tensor(0.51))
+    assert surprised.decide(above).use_planner is True
+    assert surprised.decide(proposal([9.0])).score == 0.0  # an episode's first step: no surprise
+    assert surprised.decide(dataclasses.replace(at, surprise=torch.tensor(math.nan))).use_planner is True
 
 
 @pytest.mark.reliability(18)
 @pytest.mark.parametrize("bad", [math.nan, -0.1, math.inf, -math.inf])
 def test_bad_thresholds_are_config_errors(bad) -> None:
-    for make in (DisagreementGate, PolicyDisagreementGate):
+    for make in (DisagreementGate, PolicyDisagreementGate, SurpriseGate):
         with pytest.raises(ConfigError, match="finite and >= 0"):
             make(bad)
 

@@ -1,0 +1,174 @@
+"""The change-point study: an agent trained in the nominal world meets a changed one mid-episode.
+
+Three agents rebuilt from one run (policy alone, the hybrid as trained, planner always) play the
+same seeded episodes in the changed world of a :class:`~hybrid.envs.perturb.Variant`, and the
+hybrid also in the nominal world. Before the change step both worlds are the same, so the
+nominal episodes are the baseline the changed ones are read against:
+
+- the return of each agent before and after the change (the after part over the steps the
+  episode lasted), and the share of episodes that terminated after it;
+- per step, aligned on the change (offset 0 is the first step in the changed world): the mean
+  gate score and the hybrid's planner use in both worlds, and each agent's mean reward. How fast
+  and how far the score rises after offset 0 is how fast the gate notices.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval.evaluate import EvalReport, evaluate
+from eval.plots import STUDY_AGENTS as AGENTS
+from hybrid.agent import HybridAgent
+from hybrid.checkpoint import read_checkpoint
+from hybrid.envs.perturb import Variant
+from hybrid.errors import ConfigError
+
+GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
+"""Each agent's gate override of the checkpoint (``None``: the trained gate and threshold)."""
+
+
+def check_variant(run: str | Path, variant: Variant) -> None:
+    """Refuse a changed world of another env than the run's."""
+    trained_on = read_checkpoint(run).record["env_id"]
+    if trained_on != variant.nominal:
+        raise ConfigError(
+            f"{variant.env_id} changes {variant.nominal}, but the run in {run} was trained on {trained_on}"
+        )
+
+
+SIGNALS = ("disagreement", "surprise")
+"""The gate signals the study records on every step (whatever gate acts)."""
+
+
+def _mean(values: np.ndarray) -> float:
+    """Mean of the finite entries; NaN (quietly) when there are none."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if len(finite) else float("nan")
+
+
+def _per_step(report: EvalReport, column: str, steps: int) -> np.ndarray:
+    """``(steps,)`` mean of a trace column at each step of the episodes (NaN where none lasted)."""
+    assert report.trace is not None
+    step, values = report.trace["step"], report.trace[column].astype(np.float64)
+    counts = np.bincount(step, minlength=steps)[:steps]
+    sums = np.bincount(step, weights=np.nan_to_num(values), minlength=steps)[:steps]
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+
+def _split(report: EvalReport, change_step: int) -> dict[str, float]:
+    """Returns before and after the change, and what happened after it."""
+    assert report.trace is not None
+    trace = report.trace
+    episodes = len(report.returns)
+    after = trace["step"] >= change_step
+    before_returns = np.bincount(trace["episode"], weights=trace["reward"] * ~after, minlength=episodes)
+    after_returns = np.bincount(trace["episode"], weights=trace["reward"] * after, minlength=episodes)
+    reached = np.unique(trace["episode"][after])
+    return {
+        "return_before": float(before_returns.mean()),
+        "return_after": float(after_returns[reached].mean()) if len(reached) else float("nan"),
+        "return": float(report.returns.mean()),
+        "episodes_reaching_change": len(reached),
+        "terminated_after": (
+            float(trace["terminated"][after].sum() / len(reached)) if len(reached) else float("nan")
+        ),
+        "planner_share_before": _mean(trace["system2"][~after].astype(np.float64)),
+        "planner_share_after": _mean(trace["system2"][after].astype(np.float64)),
+    }
+
+
+def change_point_study(
+    run: str | Path,
+    variant: Variant,
+    episodes: int = 10,
+    seed: int = 20_000,
+    planner: str | None = None,
+) -> dict[str, Any]:
+    """Play the study's episodes (see the module docstring); returns a JSON-safe dict:
+    ``agents`` (per agent: returns before / after, terminations, planner shares), ``curves``
+    (per-step lists, ``offset`` relative to the change step; ``score <signal> changed`` and
+    ``... nominal`` along the hybrid's episodes) and ``notice`` (per signal, see :func:`notice`)."""
+    check_variant(run, variant)
+    steps = variant.max_episode_steps
+    reports: dict[str, EvalReport] = {}
+    for name in AGENTS:
+        agent = HybridAgent.from_checkpoint(run, planner=planner, gate=GATES[name])
+        reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
+    nominal_agent = HybridAgent.from_checkpoint(run, planner=planner)
+    nominal = evaluate(nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS)
+    curves: dict[str, np.ndarray] = {"offset": np.arange(steps) - variant.change_step}
+    for signal in SIGNALS:
+        curves[f"score {signal} changed"] = _per_step(reports["hybrid"], f"score_{signal}", steps)
+        curves[f"score {signal} nominal"] = _per_step(nominal, f"score_{signal}", steps)
+    curves["planned changed"] = _per_step(reports["hybrid"], "system2", steps)
+    curves["planned nominal"] = _per_step(nominal, "system2", steps)
+    for name in AGENTS:
+        curves[f"reward {name}"] = _per_step(reports[name], "reward", steps)
+    curves["reward hybrid, nominal world"] = _per_step(nominal, "reward", steps)
+    agents = {name: _split(report, variant.change_step) for name, report in reports.items()}
+    agents["hybrid, nominal world"] = _split(nominal, variant.change_step)
+    return {
+        "variant": variant.env_id,
+        "nominal": variant.nominal,
+        "change_step": variant.change_step,
+        "description": variant.description,
+        "episodes": episodes,
+        "seed": seed,
+        "agents": agents,
+        "curves": {
+            name: [None if np.isnan(v) else float(v) for v in curve] for name, curve in curves.items()
+        },
+        "notice": {signal: notice(curves, signal, variant.change_step) for signal in SIGNALS},
+    }
+
+
+def notice(
+    curves: dict[str, np.ndarray], signal: str, change_step: int, window: int = 20
+) -> dict[str, float]:
+    """How ``signal`` moves at the change along the hybrid's episodes: its mean over the
+    ``window`` steps before and after the change in the changed world and after it in the
+    nominal one, and the first offset at which the changed world's score exceeds every score
+    of the nominal world (NaN: never)."""
+    changed = np.asarray(curves[f"score {signal} changed"], dtype=np.float64)
+    nominal = np.asarray(curves[f"score {signal} nominal"], dtype=np.float64)
+    before = slice(max(change_step - window, 0), change_step)
+    after = slice(change_step, change_step + window)
+    finite = nominal[np.isfinite(nominal)]
+    above = np.flatnonzero(changed[change_step:] > finite.max()) if len(finite) else np.array([])
+    return {
+        "before": _mean(changed[before]),
+        "after": _mean(changed[after]),
+        "nominal_after": _mean(nominal[after]),
+        "first_offset_above_nominal_max": float(above[0]) if len(above) else float("nan"),
+    }
+
+
+def _percent(value: float) -> str:
+    return "-" if np.isnan(value) else f"{value:.0%}"
+
+
+def format_study(study: dict[str, Any]) -> str:
+    """The study's table: each agent's return before and after the change, and each signal's move."""
+    lines = [
+        f"{study['variant']} (change at step {study['change_step']}, {study['episodes']} episodes)",
+        f"{'agent':<24} {'before':>9} {'after':>9} {'return':>9} {'ended after':>12} "
+        f"{'plan before':>12} {'plan after':>11}",
+    ]
+    for name, row in study["agents"].items():
+        lines.append(
+            f"{name:<24} {row['return_before']:>9.1f} {row['return_after']:>9.1f} {row['return']:>9.1f} "
+            f"{_percent(row['terminated_after']):>12} {_percent(row['planner_share_before']):>12} "
+            f"{_percent(row['planner_share_after']):>11}"
+        )
+    lines.append(
+        f"{'signal (hybrid episodes)':<24} {'before':>9} {'after':>9} {'nominal':>9} {'first above':>12}"
+    )
+    for signal, seen in study["notice"].items():
+        lines.append(
+            f"{signal:<24} {seen['before']:>9.3g} {seen['after']:>9.3g} {seen['nominal_after']:>9.3g} "
+            f"{seen['first_offset_above_nominal_max']:>12g}"
+        )
+    return "\n".join(lines)

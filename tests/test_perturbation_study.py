@@ -1,0 +1,73 @@
+"""The gate's response to a changed world, and ``hybrid-eval --perturb``, on a short trained agent."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eval.cli import main
+from hybrid.agent import HybridAgent
+from hybrid.envs.drone import DroneAltitudeEnv
+from hybrid.envs.perturb import MassScale
+from hybrid.gates import DisagreementGate, SurpriseGate
+
+pytestmark = pytest.mark.timeout(300)
+
+CHANGE = 30
+
+
+def signals_around_the_change(agent: HybridAgent, scale: float) -> dict[str, tuple[float, float]]:
+    """Mean disagreement and surprise over the 15 steps before and after step ``CHANGE`` of four
+    episodes that start hovering at the reference, in a world whose mass is scaled then."""
+    world = MassScale(DroneAltitudeEnv(), scale, at_step=CHANGE)
+    gates = {"disagreement": DisagreementGate(0.0), "surprise": SurpriseGate(0.0)}
+    before: dict[str, list[float]] = {name: [] for name in gates}
+    after: dict[str, list[float]] = {name: [] for name in gates}
+    for episode in range(4):
+        obs, _ = world.reset(seed=episode, options={"height": 3.0, "reference": 3.0})
+        agent.reset()
+        for step in range(CHANGE + 15):
+            choice = agent.choose(obs)
+            if step >= CHANGE - 15:
+                for name, gate in gates.items():
+                    (before if step < CHANGE else after)[name].append(gate.decide(choice.proposal).score)
+            obs, _, terminated, _, _ = world.step(choice.action)
+            assert not terminated  # thinking on every step, the short agent holds its height
+    return {name: (float(np.mean(before[name])), float(np.mean(after[name]))) for name in gates}
+
+
+def test_a_payload_makes_surprise_jump_while_disagreement_stays_blind(trained) -> None:
+    """The model's miss on the last transition (surprise) rises at once when a 50% payload is
+    picked up; the ensemble's disagreement along the imagined trajectory does not move, because
+    the states it is asked about are still the familiar ones. (Measured: surprise ~9x, on the
+    3000-step drone run ~800x; disagreement -7% and 0%.)"""
+    agent = HybridAgent.from_checkpoint(trained.run, gate="always")
+    changed = signals_around_the_change(agent, 1.5)
+    nominal = signals_around_the_change(agent, 1.0)
+    surprise_before, surprise_after = changed["surprise"]
+    assert surprise_after > 5 * surprise_before and surprise_after > 5 * nominal["surprise"][1]
+    disagreement_before, disagreement_after = changed["disagreement"]
+    assert disagreement_after < 1.5 * disagreement_before
+
+
+def test_hybrid_eval_perturb_writes_the_sweep_and_the_study(trained, tmp_path, capsys) -> None:
+    out = tmp_path / "perturbed"
+    flags = ["--run", str(trained.run), "--out", str(out), "--perturb", "hybrid/DroneAltitudePayload-v0"]
+    flags += ["--rates", "0.5", "--gates", "surprise", "--seeds", "0", "--episodes", "1"]
+    flags += ["--workers", "1", "--calibration-episodes", "1", "--study-episodes", "1", "--no-progress"]
+    main(flags)
+    printed = capsys.readouterr().out
+    assert "random@surprise" in printed and "planner always" in printed
+    for name in ("sweep.csv", "sweep.json", "pareto.png", "perturb.json", "perturb.png"):
+        assert (out / name).is_file(), name
+    study = json.loads((out / "perturb.json").read_text())
+    assert set(study["agents"]) == {"policy alone", "hybrid", "planner always", "hybrid, nominal world"}
+    assert study["change_step"] == 100 and len(study["curves"]["offset"]) == 200
+    assert study["curves"]["offset"][100] == 0 and set(study["notice"]) == {"disagreement", "surprise"}
+    for name, row in study["agents"].items():  # before and after add up to the episode's return
+        after = 0.0 if row["episodes_reaching_change"] == 0 else row["return_after"]
+        assert row["return_before"] + after == pytest.approx(row["return"], abs=1e-6), name
+    with pytest.raises(SystemExit, match="changes Pendulum-v1"):
+        main(["--run", str(trained.run), "--perturb", "hybrid/PendulumHeavy-v1", "--no-progress"])
