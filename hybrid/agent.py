@@ -167,7 +167,8 @@ class HybridAgent:
             return None
         previous_state, previous_action = self._previous_step
         with torch.no_grad():
-            prediction = self.model.predict(previous_state[None], previous_action.to(self.model.dtype)[None])
+            dtype = self.model.dtype
+            prediction = self.model.predict(previous_state.to(dtype)[None], previous_action.to(dtype)[None])
             means, stds = prediction.mean[:, 0], prediction.std[:, 0]  # (E, S)
             spread = means.var(dim=0, unbiased=False) + (stds**2).mean(dim=0)
             error = (state.to(self.model.dtype) - means.mean(dim=0)).abs()

@@ -351,8 +351,8 @@ def _drone_payload(at_step: int, **kwargs: Any) -> gym.Env:
 
 
 def _heavy_pendulum(at_step: int, **kwargs: Any) -> gym.Env:
-    """Pendulum-v1 whose bob becomes 1.5 times heavier at step 100 of 200 (its torque moves it
-    2/3 as much; gravity's pull on the angle is unchanged)."""
+    """Pendulum-v1 whose bob becomes 1.5 times heavier at step 20 of 200, in the middle of the
+    swing-up (its torque moves it 2/3 as much; gravity's pull on the angle is unchanged)."""
     return MassScale(PendulumEnv(**kwargs), 1.5, at_step=at_step)
 
 
@@ -366,7 +366,7 @@ def _heavy_pole(at_step: int, **kwargs: Any) -> gym.Env:
 
 _BUILDERS = (
     (_drone_payload, "hybrid/DroneAltitudePayload-v0", "hybrid/DroneAltitude-v0", 100, 200),
-    (_heavy_pendulum, "hybrid/PendulumHeavy-v1", "Pendulum-v1", 100, 200),
+    (_heavy_pendulum, "hybrid/PendulumHeavy-v1", "Pendulum-v1", 20, 200),
     (_heavy_pole, "hybrid/InvertedPendulumHeavyPole-v5", "InvertedPendulum-v5", 20, 1000),
 )
 
