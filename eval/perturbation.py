@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 
 from eval.evaluate import EvalReport, evaluate
-from eval.plots import STUDY_AGENTS as AGENTS
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import read_checkpoint
 from hybrid.envs.perturb import Variant
 from hybrid.errors import ConfigError
 
+AGENTS = ("policy alone", "hybrid", "planner always")
 GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
 """Each agent's gate override of the checkpoint (``None``: the trained gate and threshold)."""
 

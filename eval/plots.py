@@ -12,9 +12,6 @@ matplotlib.use("Agg")  # files only; never a window
 import matplotlib.pyplot as plt
 import numpy as np
 
-STUDY_AGENTS = ("policy alone", "hybrid", "planner always")
-"""The agents of the change-point study (:mod:`eval.perturbation`), in plotting order."""
-
 
 def pareto_plot(summary: list[dict[str, object]], path: Path, title: str) -> Path:
     """``pareto.png``: mean return (95% CI over seeds) against planner share and against ms per
@@ -112,7 +109,8 @@ def change_point_plot(study: dict[str, Any], path: Path) -> Path:
     axes[1].plot(offset, curves["planned changed"], color="C3", label="changed world")
     axes[1].set_ylabel("hybrid: planner use")
     axes[1].set_ylim(-0.05, 1.05)
-    for name, color in zip(STUDY_AGENTS, ("C0", "C3", "C2"), strict=True):
+    agents = [name for name in study["agents"] if name != "hybrid, nominal world"]
+    for name, color in zip(agents, ("C0", "C3", "C2"), strict=True):
         axes[2].plot(offset, curves[f"reward {name}"], color=color, label=name)
     axes[2].plot(
         offset, curves["reward hybrid, nominal world"], color="0.6", ls="--", label="hybrid, nominal"
