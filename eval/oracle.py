@@ -135,18 +135,20 @@ def regret(scores: np.ndarray, benefit: np.ndarray, rate: float) -> float:
 
 
 def oracle(
-    agent: HybridAgent, env_id: str, config: OracleConfig, signals: Sequence[str] = SIGNALS
+    agent: HybridAgent, env_id: str, config: OracleConfig, signals: Sequence[str] | None = None
 ) -> OracleReport:
     """Sample states along policy-driven episodes of ``env_id`` and measure the benefit of
-    thinking at each (see the module docstring). ``agent`` provides the policy, the model and
-    the planner; its own gate is not used."""
+    thinking at each (see the module docstring). ``agent`` provides the policy, the model, the
+    value and the planner; its own gate is not used. ``signals`` defaults to every signal of
+    :data:`~eval.sweep.SIGNALS` the agent has (``value_disagreement`` needs a value)."""
+    if signals is None:
+        signals = [name for name in SIGNALS if name != "value_disagreement" or agent.value is not None]
     check_cloneable(env_id)
-    policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), agent.action_space, agent.config)
+    parts = (agent.action_space, agent.config, agent.value)
+    policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
     # plays the cloned continuations, so that ``policy`` only ever sees consecutive real steps
-    continuer = HybridAgent(agent.policy, agent.model, None, NeverPlan(), agent.action_space, agent.config)
-    thinker = HybridAgent(
-        agent.policy, agent.model, agent.planner, AlwaysPlan(), agent.action_space, agent.config
-    )
+    continuer = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
+    thinker = HybridAgent(agent.policy, agent.model, agent.planner, AlwaysPlan(), *parts)
     scorers = {name: make_gate(name, threshold=0.0) for name in signals}
     env = gym.make(env_id)
     benefits: list[float] = []

@@ -44,7 +44,7 @@ EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""
 CALIBRATION_SEED_BASE = 900_000
 """Calibration episodes reset with seeds from here."""
-SIGNALS = ("disagreement", "policy_disagreement", "surprise")
+SIGNALS = ("disagreement", "policy_disagreement", "surprise", "value_disagreement")
 """Gate signals a sweep can calibrate."""
 COLUMNS = (
     "gate",

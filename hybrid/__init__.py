@@ -4,7 +4,8 @@ A fast learned policy acts; when a gate judges it unsure, the agent thinks with 
 control. This release holds :class:`~hybrid.agent.HybridAgent` and its gates, the primer's
 condensed linear MPC on ProxSuite
 (:class:`~hybrid.mpc.LinearMPC`), the two planners that run on a learned dynamics ensemble
-(:class:`~hybrid.planners.CEMPlanner`, :class:`~hybrid.planners.QPPlanner`), the shared
+(:class:`~hybrid.planners.CEMPlanner`, :class:`~hybrid.planners.QPPlanner`), optionally with a
+learned terminal value (:class:`~hybrid.core.ValueFunction`, ``models.ValueEnsemble``), the shared
 vocabulary of :mod:`hybrid.core`, and the primer's drone as a gymnasium env
 (``hybrid/DroneAltitude-v0``, registered on import).
 """
@@ -12,7 +13,17 @@ vocabulary of :mod:`hybrid.core`, and the primer's drone as a gymnasium env
 from __future__ import annotations
 
 from hybrid.agent import AgentConfig, Choice, HybridAgent
-from hybrid.core import Actor, DynamicsModel, Gate, GateDecision, Plan, Planner, Prediction, Proposal
+from hybrid.core import (
+    Actor,
+    DynamicsModel,
+    Gate,
+    GateDecision,
+    Plan,
+    Planner,
+    Prediction,
+    Proposal,
+    ValueFunction,
+)
 from hybrid.envs import DRONE_ENV_ID, DroneAltitudeEnv, DroneConfig
 from hybrid.errors import (
     CheckpointCorruptError,
@@ -30,6 +41,8 @@ from hybrid.gates import (
     NeverPlan,
     PolicyDisagreementGate,
     RandomGate,
+    SurpriseGate,
+    ValueDisagreementGate,
     calibrate,
     make_gate,
 )
@@ -77,7 +90,10 @@ __all__ = [
     "RandomGate",
     "SamplingConfig",
     "SolveStatus",
+    "SurpriseGate",
     "Task",
+    "ValueDisagreementGate",
+    "ValueFunction",
     "calibrate",
     "imagine",
     "make_gate",

@@ -24,15 +24,16 @@ from torch import Tensor
 
 from hybrid.checkpoint import check_compatible, read_checkpoint
 from hybrid.configs import from_dict
-from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal
+from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
 from hybrid.errors import CheckpointCorruptError, ConfigError, NoValidActionError
-from hybrid.gates import PolicyDisagreementGate, calibrate, make_gate
+from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
 from hybrid.imagination import ProposalPolicy, imagine
 from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
 from hybrid.spaces import box_bounds, observation_array
 from hybrid.tasks import task_for
 from models.dynamics import EnsembleConfig, EnsembleDynamics
 from models.policy import Policy, PolicyConfig
+from models.value import ValueConfig, ValueEnsemble
 
 Source = Literal["policy", "planner", "fallback"]
 
@@ -105,6 +106,9 @@ class HybridAgent:
         gate: decides from the proposal whether to plan.
         action_space: the env's action space (a finite 1-D Box).
         config: the imagination horizon.
+        value: a learned value; the proposal then carries its members' estimates along the
+            imagined trajectory (:attr:`Proposal.values`, what ``ValueDisagreementGate`` reads).
+            The planner gets its own (``make_planner(..., value=...)``).
     """
 
     def __init__(
@@ -115,12 +119,18 @@ class HybridAgent:
         gate: Gate,
         action_space: gym.spaces.Box,
         config: AgentConfig | None = None,
+        value: ValueFunction | None = None,
     ) -> None:
         self.config = config if config is not None else AgentConfig()
         self.low, self.high = box_bounds(action_space, model.action_size)
         if isinstance(gate, PolicyDisagreementGate) and not isinstance(policy, Policy):
             raise ConfigError("PolicyDisagreementGate needs a models.Policy with heads, got an Actor")
+        if isinstance(gate, ValueDisagreementGate) and value is None:
+            raise ConfigError("ValueDisagreementGate needs the agent's value: HybridAgent(..., value=...)")
+        if value is not None and not isinstance(value, ValueFunction):
+            raise ConfigError(f"value must be a hybrid.core.ValueFunction, got {type(value).__name__}")
         self.policy, self.model, self.planner, self.gate = policy, model, planner, gate
+        self.value = value
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
         self._planned_last_step = False
@@ -141,7 +151,9 @@ class HybridAgent:
 
     def propose(self, obs: object) -> Proposal:
         """The policy's imagined trajectory from ``obs`` (what the gate decides on)."""
-        return imagine(self._propose, self.model, self._state(obs), self.config.imagination_horizon)
+        return imagine(
+            self._propose, self.model, self._state(obs), self.config.imagination_horizon, self.value
+        )
 
     def _state(self, obs: object) -> Tensor:
         """The validated observation ``(S,)`` on the model's device (errors: :func:`observation_array`)."""
@@ -175,7 +187,7 @@ class HybridAgent:
             return (error / (spread.sqrt() + _SURPRISE_FLOOR)).mean()
 
     def _choose(self, state: Tensor, label: bool) -> Choice:
-        proposal = imagine(self._propose, self.model, state, self.config.imagination_horizon)
+        proposal = imagine(self._propose, self.model, state, self.config.imagination_horizon, self.value)
         proposal = dataclasses.replace(proposal, surprise=self._surprise(state))
         policy_action = proposal.actions[0].detach().cpu().numpy()
         decision = self.gate.decide(proposal)
@@ -283,7 +295,15 @@ class HybridAgent:
             torch.as_tensor(env.action_space.high),
             from_dict(PolicyConfig, record["policy"], device=device),
         )
-        for module, key in ((model, "dynamics"), (policy, "policy")):
+        value = (
+            ValueEnsemble(S, from_dict(ValueConfig, record["value"], device=device))
+            if record.get("value") is not None
+            else None
+        )
+        modules = [(model, "dynamics"), (policy, "policy")] + (
+            [(value, "value")] if value is not None else []
+        )
+        for module, key in modules:
             if key not in checkpoint.tensors:
                 raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
             module.load_state_dict(checkpoint.tensors[key])
@@ -296,6 +316,7 @@ class HybridAgent:
             env.action_space,
             from_dict(SamplingConfig, planner_record["sampling"]),
             from_dict(QPPlannerConfig, planner_record["qp"]),
+            value,
         )
         gate_record = record["gate"]
         if target_rate is not None and threshold is None:
@@ -307,7 +328,9 @@ class HybridAgent:
                 gate_record.get("rate"),
                 int(gate_record.get("seed", 0)),
             )
-        return cls(policy, model, chosen, gate, env.action_space, from_dict(AgentConfig, record["agent"]))
+        return cls(
+            policy, model, chosen, gate, env.action_space, from_dict(AgentConfig, record["agent"]), value
+        )
 
 
 def space_record(env: gym.Env) -> dict[str, Any]:

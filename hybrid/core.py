@@ -54,6 +54,20 @@ class DynamicsModel(Protocol):
         ...
 
 
+@runtime_checkable
+class ValueFunction(Protocol):
+    """A learned state value: :class:`~models.value.ValueEnsemble`, or a known one in tests."""
+
+    observation_size: int
+    ensemble_size: int
+    discount: float
+    """``gamma``: the value is of ``sum_k gamma^k r_{t+k}``."""
+
+    def values(self, obs: Tensor) -> Tensor:
+        """Every member's value: ``obs (..., S)`` -> ``(E_v, ...)``; differentiable by ``torch.func``."""
+        ...
+
+
 @dataclass(frozen=True)
 class Proposal:
     """The policy's imagined trajectory through the model: the gate's input, CEM's initial mean
@@ -74,6 +88,9 @@ class Proposal:
     ``(s_{t-1}, a_{t-1})``, ``sigma`` the ensemble's predictive std (members' spread and their
     predicted noise); ``None`` at an episode's first step. It sees a change of the world on the
     first transition after it, where disagreement sees it only once the states drift."""
+    values: Tensor | None = None
+    """``(H + 1, E_v)`` every value member's estimate at each imagined state, ``None`` for an
+    agent without a value; their spread is :class:`~hybrid.gates.ValueDisagreementGate`'s score."""
 
 
 @dataclass(frozen=True)
@@ -122,4 +139,14 @@ class Gate(Protocol):
         ...
 
 
-__all__ = ["Actor", "DynamicsModel", "Gate", "GateDecision", "Plan", "Planner", "Prediction", "Proposal"]
+__all__ = [
+    "Actor",
+    "DynamicsModel",
+    "Gate",
+    "GateDecision",
+    "Plan",
+    "Planner",
+    "Prediction",
+    "Proposal",
+    "ValueFunction",
+]

@@ -16,7 +16,15 @@ import numpy as np
 from hybrid.core import Gate, GateDecision, Proposal
 from hybrid.errors import ConfigError, InputError
 
-GATE_NAMES = ("disagreement", "policy_disagreement", "surprise", "random", "always", "never")
+GATE_NAMES = (
+    "disagreement",
+    "policy_disagreement",
+    "surprise",
+    "value_disagreement",
+    "random",
+    "always",
+    "never",
+)
 """The names :func:`make_gate` (and checkpoints, and the CLIs) know."""
 
 
@@ -77,10 +85,29 @@ class SurpriseGate:
         return GateDecision(not score <= self.threshold, score)
 
 
+@dataclass(frozen=True)
+class ValueDisagreementGate:
+    """Plans when the value members disagree along the imagined trajectory (AOP's signal:
+    where the value is unsure, the policy's long-term outcome is): score = the mean over the
+    imagined states of the std over members of :attr:`Proposal.values` (needs a value)."""
+
+    threshold: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "threshold", checked_threshold(self.threshold))
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        if proposal.values is None:
+            raise InputError("ValueDisagreementGate needs an agent with a value (Proposal.values is None)")
+        score = float(proposal.values.std(dim=1, unbiased=False).mean())
+        return GateDecision(not score <= self.threshold, score)  # a NaN score plans
+
+
 THRESHOLDED = {
     "disagreement": DisagreementGate,
     "policy_disagreement": PolicyDisagreementGate,
     "surprise": SurpriseGate,
+    "value_disagreement": ValueDisagreementGate,
 }
 """The gates that plan above a threshold, by name."""
 

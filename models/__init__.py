@@ -1,5 +1,5 @@
 """``models``: torch modules only (no gymnasium): the dynamics ensemble and its fitting, the policy,
-normalisers, and the project's error types."""
+the value ensemble, normalisers, and the project's error types."""
 
 from __future__ import annotations
 
@@ -9,9 +9,11 @@ from models.errors import ConfigError, HybridError, InputError
 from models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
 from models.layers import EnsembleLinear
 from models.normalizer import Normalizer
-from models.policy import Policy, PolicyConfig
+from models.policy import ActionObjective, Policy, PolicyConfig, PolicyFitConfig
+from models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 
 __all__ = [
+    "ActionObjective",
     "ConfigError",
     "EnsembleConfig",
     "EnsembleDynamics",
@@ -23,8 +25,12 @@ __all__ = [
     "Normalizer",
     "Policy",
     "PolicyConfig",
+    "PolicyFitConfig",
     "Prediction",
     "TransitionData",
+    "ValueConfig",
+    "ValueEnsemble",
+    "ValueFitConfig",
     "fit_ensemble",
     "resolve_device",
 ]

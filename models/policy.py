@@ -11,6 +11,8 @@ Shapes: ``S`` observation size, ``A`` action size, ``K`` heads, ``B`` batch.
 from __future__ import annotations
 
 import itertools
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -43,6 +45,28 @@ class PolicyConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"PolicyConfig.{name} must be an integer >= 1, got {value!r}")
+
+
+ActionObjective = Callable[[Tensor, Tensor], Tensor]
+"""``(obs (B, S), action (B, A)) -> (B,)``: a differentiable estimate of the return of taking
+``action`` at ``obs`` (e.g. ``r + gamma V(f(s, a))`` on a model), which the policy ascends."""
+
+
+@dataclass(frozen=True)
+class PolicyFitConfig(FitSchedule):
+    """How :meth:`Policy.fit` trains: the schedule, plus the weight of an action objective."""
+
+    value_weight: float = 0.0
+    """``alpha``: with an objective ``Q``, the loss is the labels' squared error minus
+    ``alpha Q(s, pi(s)) / |Q|`` (``|Q|`` the mean magnitude at the labels: scale-free, as in
+    TD-MPC2); 0 is pure imitation of the planner."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (math.isfinite(self.value_weight) and self.value_weight >= 0.0):
+            raise ConfigError(
+                f"PolicyFitConfig.value_weight must be finite and >= 0, got {self.value_weight}"
+            )
 
 
 class Policy(nn.Module):
@@ -112,14 +136,24 @@ class Policy(nn.Module):
         action = self.low + (squashed.mean(dim=0) + 1.0) * (0.5 * (self.high - self.low))
         return action, squashed.std(dim=0, unbiased=False).mean(dim=-1)
 
-    def fit(self, obs: Tensor, actions: Tensor, config: FitSchedule | None = None) -> dict[str, float]:
+    def fit(
+        self,
+        obs: Tensor,
+        actions: Tensor,
+        config: FitSchedule | None = None,
+        objective: ActionObjective | None = None,
+    ) -> dict[str, float]:
         """Regress every head onto ``actions (N, A)`` (the planner's labels) at ``obs (N, S)``.
 
-        The loss is the squared error in the ``[-1, 1]`` action scale. The input normaliser is
-        refitted to ``obs`` without changing the current function (a warm start stays one).
-        Returns ``policy/...`` metrics.
+        The loss is the squared error in the ``[-1, 1]`` action scale; with an ``objective`` and a
+        :class:`PolicyFitConfig` whose ``value_weight`` is > 0, minus that weight times the
+        objective of each head's actions, relative to its mean magnitude at the labels (the
+        objective's own parameters are not trained). Early stopping reads the same loss on the
+        held-out rows. The input normaliser is refitted to ``obs`` without changing the current
+        function (a warm start stays one). Returns ``policy/...`` metrics.
         """
         config = config if config is not None else FitSchedule()
+        weight = config.value_weight if isinstance(config, PolicyFitConfig) and objective is not None else 0.0
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         actions = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
         if (
@@ -153,12 +187,32 @@ class Policy(nn.Module):
         optimizer = torch.optim.Adam(
             self.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )
-        best_score, best_epoch, stale, epochs = (
-            self._validation_mse(obs[validation], targets[validation]),
-            -1,
-            0,
-            0,
-        )
+        scale = 1.0
+        if weight > 0.0:
+            assert objective is not None
+            with torch.no_grad():
+                scale = float(objective(obs[train], actions[train]).abs().mean().clamp_min(1e-6))
+
+        def objective_term(rows_obs: Tensor, squashed_actions: Tensor) -> Tensor:
+            """``-weight Q(s, a) / scale`` summed over heads, mean over rows: ``(K, b, A)`` actions."""
+            if weight == 0.0:
+                return squashed_actions.new_zeros(())
+            assert objective is not None
+            acting = self.low + (squashed_actions + 1.0) * (0.5 * (self.high - self.low))
+            K, b = acting.shape[:2]
+            q = objective(rows_obs.reshape(K * b, -1), acting.reshape(K * b, -1)).reshape(K, b)
+            return -weight * (q / scale).mean(dim=1).sum()
+
+        def validation_score() -> float:
+            score = self._validation_mse(obs[validation], targets[validation])
+            if weight > 0.0:
+                with torch.no_grad():
+                    squashed = self.squashed(obs[validation])
+                    rows_obs = obs[validation].expand(self.config.heads, -1, -1)
+                    score += float(objective_term(rows_obs, squashed)) / self.config.heads
+            return score
+
+        best_score, best_epoch, stale, epochs = validation_score(), -1, 0, 0
         best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
         for epoch in tqdm(range(config.max_epochs), desc="policy", disable=not config.progress, leave=False):
             shuffle = torch.argsort(torch.rand(K, n_train, generator=generator), dim=1).to(self.device)
@@ -167,12 +221,12 @@ class Policy(nn.Module):
                 rows = epoch_rows[:, start : start + config.batch_size]  # (K, b)
                 squashed = self.squashed(obs[rows.reshape(-1)])  # (K, K b, A): head k on its own rows
                 own = squashed.reshape(K, K, rows.shape[1], -1)[torch.arange(K), torch.arange(K)]
-                loss = ((own - targets[rows]) ** 2).mean(dim=(1, 2)).sum()
+                loss = ((own - targets[rows]) ** 2).mean(dim=(1, 2)).sum() + objective_term(obs[rows], own)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
             epochs = epoch + 1
-            score = self._validation_mse(obs[validation], targets[validation])
+            score = validation_score()
             if score < best_score:
                 best_score, best_epoch, stale = score, epoch, 0
                 best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
@@ -185,7 +239,8 @@ class Policy(nn.Module):
                 value.copy_(best_state[name])
         return {
             "policy/train_mse": self._validation_mse(obs[train], targets[train]),
-            "policy/val_mse": best_score,
+            "policy/val_mse": self._validation_mse(obs[validation], targets[validation]),
+            "policy/val_loss": best_score,
             "policy/epochs": float(epochs),
             "policy/best_epoch": float(best_epoch),
             "policy/labels": float(n),

@@ -94,3 +94,18 @@ class PendulumDynamics:
         if mean.ndim == 2:
             mean = mean.unsqueeze(0)
         return Prediction(mean, torch.zeros_like(mean), None)
+
+
+class KnownValue:
+    """A value with known members: member ``e`` is ``function(obs) + offsets[e]``; ``discount``
+    may be 1 (nothing the learned ``ValueEnsemble`` allows, but a test of "adds nothing")."""
+
+    def __init__(self, observation_size: int, function, discount: float = 0.9, offsets=(0.0,)) -> None:
+        self.observation_size, self.discount = observation_size, discount
+        self.function = function
+        self.offsets = torch.as_tensor(offsets, dtype=torch.float64)
+        self.ensemble_size = len(self.offsets)
+
+    def values(self, obs: Tensor) -> Tensor:
+        base = self.function(obs.to(torch.float64))
+        return base.unsqueeze(0) + self.offsets.reshape(-1, *([1] * base.ndim))

@@ -5,8 +5,9 @@ from __future__ import annotations
 from hybrid.configs import to_dict
 from hybrid.planners import SamplingConfig
 from models.dynamics import EnsembleConfig
-from models.fitting import FitConfig, FitSchedule
-from models.policy import PolicyConfig
+from models.fitting import FitConfig
+from models.policy import PolicyConfig, PolicyFitConfig
+from models.value import ValueConfig, ValueFitConfig
 from training.cli import flatten_fields
 from training.loop import TrainConfig
 
@@ -22,8 +23,10 @@ TINY = TrainConfig(
     dynamics=EnsembleConfig(ensemble_size=3, hidden_size=64, hidden_layers=2),
     dynamics_fit=FitConfig(max_epochs=40),
     policy=PolicyConfig(heads=3, hidden_size=64),
-    policy_fit=FitSchedule(max_epochs=40),
+    policy_fit=PolicyFitConfig(max_epochs=40),
     sampling=SamplingConfig(population=100, elites=10, iterations=3),
+    value=ValueConfig(ensemble_size=3, hidden_size=32),
+    value_fit=ValueFitConfig(target_updates=4, max_epochs=3),
 )
 
 

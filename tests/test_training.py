@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent
@@ -45,8 +46,12 @@ def test_checkpoint_rebuilds_the_agent_exactly(trained) -> None:
     env = gym.make("hybrid/DroneAltitude-v0")
     obs, _ = env.reset(seed=5)
     trained.agent.reset()
+    assert loaded.value is not None and trained.agent.value is not None
+    probe = torch.as_tensor(np.stack([env.observation_space.sample() for _ in range(8)]))
+    assert torch.equal(loaded.value.values(probe), trained.agent.value.values(probe))
     for _ in range(30):
         expected, actual = trained.agent.choose(obs), loaded.choose(obs)
+        torch.testing.assert_close(expected.proposal.values, actual.proposal.values, rtol=0, atol=0)
         assert expected.source == actual.source and expected.score == actual.score
         np.testing.assert_array_equal(expected.action, actual.action)
         obs, *_ = env.step(expected.action)
@@ -63,6 +68,12 @@ def test_a_run_stores_what_it_promises(trained) -> None:
     assert counters["env_steps"] == 400 + counters["calibration_steps"] == trained.env_steps
     assert len(checkpoint.arrays["buffer"]["obs"]) == 400
     assert set(record["versions"]) >= {"torch", "gymnasium", "proxsuite", "numpy"}
+    assert record["value"]["ensemble_size"] == 3 and set(checkpoint.tensors) == {
+        "dynamics",
+        "policy",
+        "value",
+    }
+    assert record["preset"] == {"name": "none", "overrides": {}}  # the drone has no preset row
     assert (trained.run / "tensorboard").exists() is False  # only the CLI owns a writer
 
 
@@ -99,10 +110,14 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
             "4",
         ]
     )
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    assert "preset: none" in captured.err  # the drone has no row: the run says so
     for row in ("policy alone", "planner always", "hybrid"):
         assert row in text
-    assert any(Path(out / "tensorboard").iterdir())
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    assert {"value/td_error", "value/mean", "dynamics/val_mse"} <= set(events.Tags()["scalars"])
     assert (out / "result.txt").read_text().strip() == text.strip()
     assert json.loads((out / "evaluation.json").read_text())["hybrid"]["returns"]
 

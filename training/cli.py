@@ -8,6 +8,8 @@ Every field of :class:`~training.loop.TrainConfig` (and of the configs nested in
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import signal
 import sys
 import threading
@@ -20,6 +22,7 @@ from torch.utils.tensorboard import SummaryWriter
 from hybrid.configs import to_dict
 from hybrid.errors import HybridError
 from training.loop import TrainConfig, Trainer, TrainResult
+from training.presets import describe, with_preset
 
 
 def flatten_fields(values: dict, prefix: str = "") -> dict[str, object]:
@@ -84,9 +87,23 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
+def parse(argv: Sequence[str] | None) -> TrainConfig:
+    """The flags read over the defaults of the ``--env``'s preset (``training.presets``): a flag
+    given overrides the preset's value."""
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    early = argparse.ArgumentParser(add_help=False)
+    early.add_argument("--env", default=TrainConfig.env)
+    early.add_argument("--preset", default="auto", choices=("auto", "none"))
+    known, _ = early.parse_known_args(arguments)
+    defaults = with_preset(TrainConfig(env=known.env, preset=known.preset))
+    config = tyro.cli(TrainConfig, args=arguments, default=defaults, description=__doc__.splitlines()[0])
+    return dataclasses.replace(config, preset=defaults.preset)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Train; on SIGINT or SIGTERM stop with the last finished round saved (exit 130 / 143)."""
-    config = tyro.cli(TrainConfig, args=argv, description=__doc__.splitlines()[0])
+    config = parse(argv)
+    print(f"hybrid-train: {describe(config)}", file=sys.stderr)
     run = Path(config.resume or config.out)
     run.mkdir(parents=True, exist_ok=True)
     in_main_thread = threading.current_thread() is threading.main_thread()

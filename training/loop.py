@@ -1,6 +1,10 @@
-"""The outer loop: random seed steps -> fit the ensemble -> act (planning, later gated) with
-DAgger labels from the planner -> refit the ensemble -> distil the labels into the policy ->
-calibrate the gate -> checkpoint -> repeat; then evaluate.
+"""The outer loop: random seed steps -> fit the ensemble and the value -> act (planning, later
+gated) with DAgger labels from the planner -> refit the ensemble and the value -> distil the
+labels into the policy -> calibrate the gate -> checkpoint -> repeat; then evaluate.
+
+The value (:class:`~models.value.ValueEnsemble`, ``--use-value``, on by default) is fitted to
+lambda-returns of the whole replay buffer every round; the planners add ``gamma^H V(s_H)`` to
+every candidate, so a short horizon sees past itself.
 
 Every iteration is seeded from ``(seed, iteration)`` alone (env resets, fitting, sampling), and
 a checkpoint holds everything the next iteration reads (weights and normalisers, the replay
@@ -31,15 +35,17 @@ from hybrid.agent import AgentConfig, HybridAgent, space_record
 from hybrid.checkpoint import check_compatible, list_checkpoints, read_checkpoint, write_checkpoint
 from hybrid.configs import to_dict
 from hybrid.core import Gate, Planner
-from hybrid.errors import ConfigError, EnvFailureError
+from hybrid.errors import CheckpointCorruptError, ConfigError, EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
-from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
+from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
 from models.dynamics import EnsembleConfig, EnsembleDynamics
-from models.fitting import FitConfig, FitSchedule
-from models.policy import Policy, PolicyConfig
+from models.fitting import FitConfig
+from models.policy import Policy, PolicyConfig, PolicyFitConfig
+from models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 from training.data import Labels, Transitions
+from training.presets import PRESETS, with_preset
 
 Logger = Callable[[dict[str, float], int], None]
 """``(metrics, env_steps)``: where the loop reports (the CLI writes them to TensorBoard)."""
@@ -67,7 +73,9 @@ class TrainConfig:
     """The first rounds act with the planner on every step; later ones act with the gate."""
     planner: Literal["cem", "qp"] = "cem"
     """System 2: CEM/MPPI on the ensemble, or the sequential QP on its linearisation."""
-    gate: Literal["disagreement", "policy_disagreement", "surprise", "random"] = "disagreement"
+    gate: Literal["disagreement", "policy_disagreement", "surprise", "value_disagreement", "random"] = (
+        "disagreement"
+    )
     """When to think once the policy is trained."""
     target_plan_rate: float = 0.2
     """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
@@ -85,20 +93,30 @@ class TrainConfig:
     """Consecutive steps on which the env may raise before training stops (each ends its episode)."""
     progress: bool = True
     """Show a tqdm bar."""
+    preset: str = "auto"
+    """Per-env defaults (``training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
+    (flags override it), ``none`` keeps the plain defaults. Once applied it holds the row's name."""
+    use_value: bool = True
+    """Learn a value and give the planners the terminal value ``gamma^H V(s_H)``."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
     """The dynamics ensemble."""
     dynamics_fit: FitConfig = field(default_factory=FitConfig)
     """How the ensemble is fitted (its seed is offset by the iteration)."""
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     """The policy."""
-    policy_fit: FitSchedule = field(default_factory=FitSchedule)
-    """How the policy is distilled (its seed is offset by the iteration)."""
+    policy_fit: PolicyFitConfig = field(default_factory=PolicyFitConfig)
+    """How the policy is distilled (its seed is offset by the iteration); ``value_weight`` > 0
+    (with the value) also lets it ascend ``r + gamma V(f(s, a))`` on the model."""
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     """CEM / MPPI settings (its seed is offset by the iteration)."""
     qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
     """QP planner settings."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """The hybrid agent (imagination horizon)."""
+    value: ValueConfig = field(default_factory=ValueConfig)
+    """The value ensemble (with ``use_value``)."""
+    value_fit: ValueFitConfig = field(default_factory=ValueFitConfig)
+    """How the value is fitted (its seed is offset by the iteration)."""
 
     def __post_init__(self) -> None:
         for name in ("seed_steps", "iterations", "steps_per_iteration"):
@@ -109,6 +127,8 @@ class TrainConfig:
             raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
         if self.eval_episodes < 0 or self.keep_checkpoints < 1 or self.always_plan_iterations < 0:
             raise ConfigError("--eval-episodes >= 0, --keep-checkpoints >= 1, --always-plan-iterations >= 0")
+        if self.gate == "value_disagreement" and not self.use_value:
+            raise ConfigError("--gate value_disagreement needs the value: drop --no-use-value")
 
 
 @dataclass
@@ -213,6 +233,7 @@ class Trainer:
     """Composes the env, the models, the planner and the gate of one run (see the module docstring)."""
 
     def __init__(self, config: TrainConfig, log: Logger | None = None) -> None:
+        config = with_preset(config)
         self.config, self.log = config, log or (lambda metrics, step: None)
         self.run = Path(config.resume or config.out)
         self.env = gym.make(config.env)
@@ -233,6 +254,7 @@ class Trainer:
         self.model = EnsembleDynamics(self.S, self.A, dynamics_config)
         low = torch.as_tensor(self.env.action_space.low)
         self.policy = Policy(self.S, low, torch.as_tensor(self.env.action_space.high), config.policy)
+        self.value = ValueEnsemble(self.S, config.value) if config.use_value else None
 
     # -- the loop -----------------------------------------------------------------------------
 
@@ -252,7 +274,7 @@ class Trainer:
                 0,
                 1,
             )
-            self.log(self._fit_dynamics(state, -1), len(buffer))
+            self.log({**self._fit_dynamics(state, -1), **self._fit_value(state, -1)}, len(buffer))
         bar.update(len(state.buffer))
         while state.iteration < config.iterations:
             self._iterate(state, bar)
@@ -304,8 +326,9 @@ class Trainer:
         state.labels = state.labels + labels
         state.scores = scores
         metrics.update(self._fit_dynamics(state, i))
+        metrics.update(self._fit_value(state, i))
         policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
-        metrics.update(self.policy.fit(state.labels.obs, state.labels.action, policy_fit))
+        metrics.update(self._fit_policy(state, policy_fit))
         state.threshold = calibrate(scores, config.target_plan_rate) if len(scores) else None
         metrics["gate/threshold"] = state.threshold if state.threshold is not None else float("nan")
         state.iteration = i + 1
@@ -400,6 +423,28 @@ class Trainer:
         metrics = self.model.fit(state.buffer, fit)
         return {k: v for k, v in metrics.items() if "/member_" not in k}
 
+    def _fit_policy(self, state: RunState, config: PolicyFitConfig) -> dict[str, float]:
+        """Distil the labels into the policy; with a value and ``value_weight`` > 0 it also
+        ascends the one-step model return ``r + gamma V(s')`` (model and value held fixed)."""
+        if self.value is None or config.value_weight == 0.0:
+            return self.policy.fit(state.labels.obs, state.labels.action, config)
+        scorer = TrajectoryScorer(self.model, self.task, value=self.value)
+        held = [p for p in (*self.model.parameters(), *self.value.parameters()) if p.requires_grad]
+        for parameter in held:
+            parameter.requires_grad_(False)
+        try:
+            return self.policy.fit(state.labels.obs, state.labels.action, config, scorer.action_values)
+        finally:
+            for parameter in held:
+                parameter.requires_grad_(True)
+
+    def _fit_value(self, state: RunState, iteration: int) -> dict[str, float]:
+        """Refit the value (warm start) on the whole buffer; ``{}`` without a value."""
+        if self.value is None:
+            return {}
+        fit = dataclasses.replace(self.config.value_fit, seed=self.config.value_fit.seed + iteration + 1)
+        return self.value.fit(state.buffer, fit)
+
     # -- parts --------------------------------------------------------------------------------
 
     def _sampling(self, iteration: int) -> SamplingConfig:
@@ -414,6 +459,7 @@ class Trainer:
             self.env.action_space,
             self._sampling(iteration),
             self.config.qp,
+            self.value,
         )
 
     def _gate(self, state: RunState) -> Gate:
@@ -424,7 +470,13 @@ class Trainer:
 
     def _agent(self, gate, iteration: int) -> HybridAgent:
         return HybridAgent(
-            self.policy, self.model, self._planner(iteration), gate, self.env.action_space, self.config.agent
+            self.policy,
+            self.model,
+            self._planner(iteration),
+            gate,
+            self.env.action_space,
+            self.config.agent,
+            self.value,
         )
 
     def _evaluate(self, state: RunState) -> dict[str, EvalReport]:
@@ -469,6 +521,8 @@ class Trainer:
                 "target_rate": config.target_plan_rate,
             },
             "agent": to_dict(config.agent),
+            "value": to_dict(config.value) if self.value is not None else None,
+            "preset": {"name": config.preset, "overrides": PRESETS.get(config.preset, {})},
             "calibration_scores": [float(s) for s in state.scores],
             "train": to_dict(config),
             "counters": {
@@ -492,7 +546,11 @@ class Trainer:
             self.run,
             f"iteration_{state.iteration:04d}{suffix}",
             self._record(state),
-            {"dynamics": self.model.state_dict(), "policy": self.policy.state_dict()},
+            {
+                "dynamics": self.model.state_dict(),
+                "policy": self.policy.state_dict(),
+                **({"value": self.value.state_dict()} if self.value is not None else {}),
+            },
             {
                 "buffer": state.buffer.arrays(),
                 "labels": {"obs": state.labels.obs, "action": state.labels.action},
@@ -509,12 +567,16 @@ class Trainer:
         record = checkpoint.record
         expected: dict[str, Any] = {
             f"train.{name}": getattr(self.config, name)
-            for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate")
+            for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate", "use_value")
         }
         expected["spaces"] = self.spaces
         check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
         self.model.load_state_dict(checkpoint.tensors["dynamics"])
         self.policy.load_state_dict(checkpoint.tensors["policy"])
+        if self.value is not None:
+            if "value" not in checkpoint.tensors:
+                raise CheckpointCorruptError(f"{checkpoint.directory}: no value.safetensors")
+            self.value.load_state_dict(checkpoint.tensors["value"])
         counters = record["counters"]
         labels = checkpoint.arrays["labels"]
         return RunState(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from hybrid.core import DynamicsModel, Planner
+from hybrid.core import DynamicsModel, Planner, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.planners.qp import QPPlanner, QPPlannerConfig
@@ -22,12 +22,14 @@ def make_planner(
     action_space: gym.Space,
     sampling: SamplingConfig | None = None,
     qp: QPPlannerConfig | None = None,
+    value: ValueFunction | None = None,
 ) -> Planner:
-    """``"cem"`` -> :class:`CEMPlanner` with ``sampling``; ``"qp"`` -> :class:`QPPlanner` with ``qp``."""
+    """``"cem"`` -> :class:`CEMPlanner` with ``sampling``; ``"qp"`` -> :class:`QPPlanner` with ``qp``;
+    either with the terminal ``value`` when given."""
     if name == "cem":
-        return CEMPlanner(model, task, action_space, sampling)
+        return CEMPlanner(model, task, action_space, sampling, value)
     if name == "qp":
-        return QPPlanner(model, task, action_space, qp)
+        return QPPlanner(model, task, action_space, qp, value)
     raise ConfigError(f"unknown planner {name!r}; choose one of {', '.join(PLANNER_NAMES)}")
 
 

@@ -9,11 +9,16 @@ Gaussian. The three methods differ only in that update (``SamplingConfig.update`
 - ``"random_shooting"``: no update: every iteration samples around the initial mean again.
 
 Mean and std are blended with the previous ones by ``momentum`` and the std kept in
-``[min_std, max_std]`` (fractions of the action half-range). The plan returned is the best-scored
-sequence seen in any iteration, so its predicted return is known and a time budget can stop
-after any iteration. The first iteration is seeded: its mean is the previous plan shifted by one
-step (else the proposal, else the middle of the box), and it contains the proposal itself and a
-``prior_fraction`` of samples around it (the policy prior, as in TD-MPC2).
+``[min_std, max_std]`` (fractions of the action half-range). The plan returned (``choose``) is the
+best-scored sequence seen in any iteration (``"best_sample"``), so its predicted return is known
+and a time budget can stop after any iteration; or the final sampling mean (``"final_mean"``,
+scored once more; the best sample where its return is not finite or time ran out): where many
+sequences score alike (an alive bonus, a flat value), the best sample's first action is close
+to random from seed to seed while the mean is steady, which is what a policy distilled from the
+labels needs (TD-MPC2 and MPPI act on the mean too). The first iteration is seeded: its mean
+is the previous plan shifted by one step (else the proposal, else the middle of the box), and
+it contains the proposal itself and a ``prior_fraction`` of samples around it (the policy
+prior, as in TD-MPC2).
 """
 
 from __future__ import annotations
@@ -27,13 +32,14 @@ import gymnasium as gym
 import torch
 from torch import Tensor
 
-from hybrid.core import DynamicsModel, Plan, Proposal
+from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.planners.common import SequenceMemory, validated_obs
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 from hybrid.tasks import Task
 
 MeanUpdate = Literal["cem", "mppi", "random_shooting"]
+PlanChoice = Literal["best_sample", "final_mean"]
 
 
 @dataclass(frozen=True)
@@ -69,7 +75,11 @@ class SamplingConfig:
     disagreement_penalty: float = 0.0
     """Return penalty per unit of summed ensemble disagreement (needs ``propagation="all"``)."""
     discount: float = 1.0
-    """Per-step reward discount."""
+    """Per-step reward discount (with a value: its ``gamma``, see ``hybrid.planners.rollout``)."""
+    value_pessimism: float = 0.0
+    """``kappa``: the terminal value is the value members' ``mean - kappa std`` (with a value)."""
+    choose: PlanChoice = "best_sample"
+    """The plan: the best-scored sequence, or the final sampling mean (module docstring)."""
     time_budget_ms: float | None = None
     """Wall-clock budget per plan; the best sequence so far is returned when it runs out."""
     seed: int = 0
@@ -82,12 +92,16 @@ class SamplingConfig:
                 raise ConfigError(f"SamplingConfig.{name} must be an integer >= 1, got {value!r}")
         if self.elites > self.population:
             raise ConfigError(f"elites ({self.elites}) must not exceed population ({self.population})")
+        if self.choose not in ("best_sample", "final_mean"):
+            raise ConfigError(f"choose must be 'best_sample' or 'final_mean', got {self.choose!r}")
         if self.update not in ("cem", "mppi", "random_shooting"):
             raise ConfigError(f"update must be 'cem', 'mppi' or 'random_shooting', got {self.update!r}")
         if not (math.isfinite(self.momentum) and 0.0 <= self.momentum < 1.0):
             raise ConfigError(f"momentum must be in [0, 1), got {self.momentum}")
         if not (math.isfinite(self.temperature) and self.temperature > 0.0):
             raise ConfigError(f"temperature must be finite and > 0, got {self.temperature}")
+        if not (math.isfinite(self.value_pessimism) and self.value_pessimism >= 0.0):
+            raise ConfigError(f"value_pessimism must be finite and >= 0, got {self.value_pessimism}")
         stds = (self.min_std, self.initial_std, self.max_std)
         if not (all(math.isfinite(s) for s in stds) and 0.0 < self.min_std <= self.max_std):
             raise ConfigError(f"need finite 0 < min_std <= max_std, got {self.min_std}, {self.max_std}")
@@ -114,15 +128,29 @@ class CEMPlanner:
         task: known reward and termination (``hybrid.tasks.task_for(env)``).
         action_space: a Box with finite bounds.
         config: the sampling settings.
+        value: a terminal value ``gamma^H V(s_H)`` for every candidate alive at the horizon, or
+            ``None`` (the horizon's rewards alone, as without one).
     """
 
     def __init__(
-        self, model: DynamicsModel, task: Task, action_space: gym.Space, config: SamplingConfig | None = None
+        self,
+        model: DynamicsModel,
+        task: Task,
+        action_space: gym.Space,
+        config: SamplingConfig | None = None,
+        value: ValueFunction | None = None,
     ) -> None:
         self.config = config if config is not None else SamplingConfig()
         self.model = model
+        config = self.config
         self.scorer = TrajectoryScorer(
-            model, task, self.config.propagation, self.config.discount, self.config.disagreement_penalty
+            model,
+            task,
+            config.propagation,
+            config.discount,
+            config.disagreement_penalty,
+            value,
+            config.value_pessimism,
         )
         self.memory = SequenceMemory(self.config.horizon, action_space, model)
         self.half_range = (self.memory.high - self.memory.low) / 2
@@ -173,6 +201,11 @@ class CEMPlanner:
         if best_actions is None:
             why = f"{reason}; no trajectory with a finite return" if reason else "every return was non-finite"
             return Plan(self.memory.fallback(prior), -math.inf, False, why, stats)
+        if config.choose == "final_mean" and not reason:
+            final = self.memory.clip(mean)
+            scored = self.scorer.score(obs, final[None], deadline)
+            if scored is not None and bool(torch.isfinite(scored.returns[0])):
+                best_actions, best_return = final, float(scored.returns[0])
         self.memory.remember(best_actions)
         return Plan(best_actions.clone(), best_return, True, reason, stats)
 

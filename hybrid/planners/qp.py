@@ -19,6 +19,12 @@ trajectory ``x_bar (H + 1, S)``:
    are scored in one batch; the best is kept if it beats the nominal, else the regularisation
    grows and the iteration repeats.
 
+With a value ``V`` (:class:`~hybrid.core.ValueFunction`), the terminal cost ``-gamma^H V(x_H)``
+is quadratised at the nominal ``x_bar_H`` (its gradient and Hessian by ``torch.func``, the
+Hessian projected onto the PSD cone) and carried onto the last stage's ``z_{H-1}`` through
+``x_H ~ J_{H-1} z_{H-1} + c``: ``W_{H-1} += J^T W_V J``, ``g_{H-1} += J^T g_V``. The line search
+scores with the same terminal value (``hybrid.planners.rollout``).
+
 The first nominal is the better-scored of the proposal and the previous plan shifted by one.
 When the first QP fails (non-finite linearisation, solver status other than solved) the plan
 falls back like ``LinearMPC``: previous plan shifted, else the proposal, else the box middle,
@@ -38,7 +44,7 @@ import torch
 from torch import Tensor
 from torch.func import jacrev
 
-from hybrid.core import DynamicsModel, Plan, Proposal
+from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
 from hybrid.planners.common import SequenceMemory, validated_obs
@@ -65,7 +71,9 @@ class QPPlannerConfig:
     propagation: Propagation = "all"
     """How the line search scores sequences on the ensemble (see ``hybrid.planners.rollout``)."""
     discount: float = 1.0
-    """Per-step reward discount."""
+    """Per-step reward discount (with a value: its ``gamma``, see ``hybrid.planners.rollout``)."""
+    value_pessimism: float = 0.0
+    """``kappa``: the terminal value is the value members' ``mean - kappa std`` (with a value)."""
     time_budget_ms: float | None = None
     """Wall-clock budget per plan, checked between iterations and inside the line search."""
     settings: QPSettings = field(default_factory=QPSettings)
@@ -88,6 +96,8 @@ class QPPlannerConfig:
             )
         if not (math.isfinite(self.relative_tolerance) and self.relative_tolerance >= 0.0):
             raise ConfigError(f"relative_tolerance must be finite and >= 0, got {self.relative_tolerance}")
+        if not (math.isfinite(self.value_pessimism) and self.value_pessimism >= 0.0):
+            raise ConfigError(f"value_pessimism must be finite and >= 0, got {self.value_pessimism}")
         if self.time_budget_ms is not None and not (
             math.isfinite(self.time_budget_ms) and self.time_budget_ms > 0
         ):
@@ -147,20 +157,37 @@ class QPPlanner:
         task: known reward and termination (termination only enters the line search).
         action_space: a Box with finite bounds.
         config: the SQP settings.
+        value: a terminal value (module docstring), or ``None``.
     """
 
     def __init__(
-        self, model: DynamicsModel, task: Task, action_space: gym.Space, config: QPPlannerConfig | None = None
+        self,
+        model: DynamicsModel,
+        task: Task,
+        action_space: gym.Space,
+        config: QPPlannerConfig | None = None,
+        value: ValueFunction | None = None,
     ) -> None:
         self.config = config if config is not None else QPPlannerConfig()
         self.model, self.task = model, task
-        self.scorer = TrajectoryScorer(model, task, self.config.propagation, self.config.discount)
+        config = self.config
+        self.scorer = TrajectoryScorer(
+            model,
+            task,
+            config.propagation,
+            config.discount,
+            value=value,
+            value_pessimism=config.value_pessimism,
+        )
         self.memory = SequenceMemory(self.config.horizon, action_space, model)
         S, A = model.observation_size, model.action_size
         self._output_matrix = np.vstack([np.eye(S), np.zeros((A, S))])
         self._feedthrough = np.vstack([np.zeros((S, A)), np.eye(A)])
-        discount = torch.tensor(self.config.discount, dtype=model.dtype) ** torch.arange(self.config.horizon)
+        discount = torch.tensor(self.scorer.discount, dtype=model.dtype) ** torch.arange(
+            self.config.horizon + 1
+        )
         self._discounts = discount.to(model.device)
+        """``(H + 1,)`` ``gamma^t``: the stages' weights, then the terminal value's."""
 
     def reset(self) -> None:
         """Forget the previous plan (the warm start)."""
@@ -274,9 +301,29 @@ class QPPlanner:
             g = (chain.transpose(1, 2) @ g[..., None])[..., 0]
         else:
             W, g = row_hessians(self._stage_costs, z)
-        W = W * self._discounts[:, None, None]
-        g = g * self._discounts[:, None]
+        H = len(nominal)
+        W = W * self._discounts[:H, None, None]
+        g = g * self._discounts[:H, None]
+        if self.scorer.value is not None:
+            W_V, g_V = self._terminal_cost(next_states[-1].detach())
+            last = jacobian[-1]  # d x_H / d z_{H-1}: (S, S + A)
+            W[-1] = W[-1] + self._discounts[H] * last.T @ W_V @ last
+            g[-1] = g[-1] + self._discounts[H] * last.T @ g_V
         return LocalModel(*(v.detach().double().cpu().numpy() for v in (z[:, :S], A, B, c, W, g)))
+
+    def _terminal_cost(self, terminal_state: Tensor) -> tuple[Tensor, Tensor]:
+        """The terminal cost ``-V(x)`` at ``terminal_state (S,)``: its Hessian ``(S, S)`` projected
+        onto the PSD cone and its gradient ``(S,)``."""
+
+        def cost(x: Tensor) -> Tensor:
+            return -self.scorer.terminal_value(x)[:, None]
+
+        hessian, gradient = row_hessians(cost, terminal_state[None])
+        symmetric = 0.5 * (hessian[0] + hessian[0].T)
+        if not bool(torch.isfinite(symmetric).all()):
+            return symmetric, gradient[0]  # _solve reports the non-finite QP
+        eigenvalues, vectors = torch.linalg.eigh(symmetric)
+        return (vectors * eigenvalues.clamp_min(0.0)) @ vectors.T, gradient[0]
 
     def _solve(
         self, obs: Tensor, nominal: Tensor, local: LocalModel, rho: float, stats: dict[str, float]

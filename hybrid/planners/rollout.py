@@ -18,6 +18,15 @@ counts when its probability exceeds 0.5). Rewards after a termination count zero
 is NaN or inf, or whose rollout predicted a NaN or inf state before it terminated (a model
 failure, though a termination rule such as "height < 0" would read it as a crash), is reported
 as ``-inf``: it never ranks above a finite one.
+
+**Terminal value.** Given a :class:`~hybrid.core.ValueFunction` ``V``, a candidate that is still
+alive after the ``H`` steps gets ``gamma^H V(s_H)`` on top of its discounted rewards (the
+``H``-step backup of ``V``: the candidate's estimated return to infinity, not just to the
+horizon), where ``V`` is the members' mean, or the pessimistic ``mean - kappa std`` over members
+with ``value_pessimism = kappa``. A value fixes the discount: rewards are discounted by its
+``gamma`` (a planner ``discount`` other than 1 or ``gamma`` is refused). A non-finite terminal
+value of an alive candidate makes its return ``-inf``, like a non-finite state. Without a
+value, nothing changes.
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from hybrid.core import DynamicsModel, Prediction
+from hybrid.core import DynamicsModel, Prediction, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.tasks import Task
 
@@ -55,8 +64,10 @@ class TrajectoryScorer:
         model: the dynamics model.
         task: known reward and termination; ``None`` entries use the model's heads.
         propagation: ``"split"`` or ``"all"`` (module docstring).
-        discount: per-step discount of the reward.
+        discount: per-step discount of the reward (with a value: 1 or the value's ``gamma``).
         disagreement_penalty: subtracted per unit of summed disagreement (needs ``"all"``).
+        value: the terminal value, or ``None`` (the horizon's rewards alone).
+        value_pessimism: ``kappa`` of the terminal value ``mean - kappa std`` over its members.
     """
 
     def __init__(
@@ -66,6 +77,8 @@ class TrajectoryScorer:
         propagation: Propagation = "split",
         discount: float = 1.0,
         disagreement_penalty: float = 0.0,
+        value: ValueFunction | None = None,
+        value_pessimism: float = 0.0,
     ) -> None:
         if propagation not in ("split", "all"):
             raise ConfigError(f"propagation must be 'split' or 'all', got {propagation!r}")
@@ -83,9 +96,9 @@ class TrajectoryScorer:
         )
         E, S = model.ensemble_size, model.observation_size
         shapes = {"mean": (probe.mean.shape, (E, 1, S)), "std": (probe.std.shape, (E, 1, S))}
-        for name, value in (("reward", probe.reward), ("terminated", probe.terminated)):
-            if value is not None:
-                shapes[name] = (value.shape, (E, 1))
+        for name, head in (("reward", probe.reward), ("terminated", probe.terminated)):
+            if head is not None:
+                shapes[name] = (head.shape, (E, 1))
         for name, (shape, expected) in shapes.items():
             if tuple(shape) != expected:
                 raise ConfigError(
@@ -97,8 +110,56 @@ class TrajectoryScorer:
                 f"the reward of {task.env_id!r} is not known to hybrid.tasks and the model does not "
                 "learn it: use a model with a reward head (EnsembleConfig(learn_reward=True))"
             )
+        if value is not None:
+            discount = self._value_discount(value, model, discount)
+        if not (math.isfinite(value_pessimism) and value_pessimism >= 0.0):
+            raise ConfigError(f"value_pessimism must be finite and >= 0, got {value_pessimism}")
         self.model, self.task, self.propagation = model, task, propagation
         self.discount, self.disagreement_penalty = discount, disagreement_penalty
+        self.value, self.value_pessimism = value, value_pessimism
+
+    @staticmethod
+    def _value_discount(value: ValueFunction, model: DynamicsModel, discount: float) -> float:
+        """The value's ``gamma``, after checking that the value fits the model and the discount."""
+        if not isinstance(value, ValueFunction):
+            raise ConfigError(
+                f"value must have values(obs), observation_size, ensemble_size and discount, "
+                f"got {type(value).__name__}"
+            )
+        if value.observation_size != model.observation_size:
+            raise ConfigError(
+                f"the value reads observations of size {value.observation_size}, the model predicts "
+                f"{model.observation_size}"
+            )
+        if discount not in (1.0, value.discount):
+            raise ConfigError(
+                f"a planner with a value discounts by the value's gamma ({value.discount}); "
+                f"got discount={discount}: leave it at 1.0"
+            )
+        return float(value.discount)
+
+    def terminal_value(self, states: Tensor) -> Tensor:
+        """``V(s)`` of ``states (..., S)`` -> ``(...)``: the value members' mean, minus
+        ``value_pessimism`` times their std (differentiable; needs a value)."""
+        assert self.value is not None
+        members = self.value.values(states)
+        estimate = members.mean(dim=0)
+        if self.value_pessimism > 0.0 and members.shape[0] > 1:
+            estimate = estimate - self.value_pessimism * members.std(dim=0, unbiased=False)
+        return estimate.to(states.dtype)
+
+    def action_values(self, obs: Tensor, action: Tensor) -> Tensor:
+        """``Q(s, a) = r(s, a, s') + gamma (1 - d) V(s')`` of ``obs (B, S)``, ``action (B, A)``
+        -> ``(B,)``, ``s'`` each dynamics member's mean prediction, averaged over members;
+        differentiable in ``action`` (what a policy can ascend). Needs a value."""
+        assert self.value is not None
+        prediction = self.model.predict(obs, action)
+        E = prediction.mean.shape[0]
+        reward, terminated = self._reward_and_termination(
+            obs.expand(E, *obs.shape), action.expand(E, *action.shape), prediction
+        )
+        alive = (~terminated).to(prediction.mean.dtype)
+        return (reward + self.discount * alive * self.terminal_value(prediction.mean)).mean(dim=0)
 
     def score(self, obs: Tensor, actions: Tensor, deadline: float | None = None) -> Scores | None:
         """Score ``actions (P, H, A)`` from ``obs (S,)``; ``None`` if ``deadline``
@@ -134,6 +195,10 @@ class TrajectoryScorer:
                 disagreement = disagreement + prediction.mean.std(dim=0).mean(dim=-1)
             state = prediction.mean
             weight *= self.discount
+        if self.value is not None:
+            terminal = self.terminal_value(state)
+            broken = broken | (alive & ~torch.isfinite(terminal))
+            total = total + weight * torch.where(alive, terminal, torch.zeros_like(terminal))
         total = torch.where(broken, torch.full_like(total, -math.inf), total)
         if self.propagation == "split":
             returns = total.transpose(0, 1).reshape(-1)[:P]

@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import errno
 import hashlib
+import itertools
 import json
 import os
 import pickle
@@ -30,12 +31,12 @@ from training.loop import Trainer
 @pytest.mark.reliability(22, 23)
 def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained, tmp_path) -> None:
     source = list_checkpoints(trained.run)[-1]
-    for damage in ("truncate", "flip", "empty", "missing"):
-        copy = tmp_path / damage
+    for damage, name in itertools.product(("truncate", "flip", "empty", "missing"), ("policy", "value")):
+        copy = tmp_path / f"{damage}_{name}"
         copy.mkdir()
         for file in source.iterdir():
             (copy / file.name).write_bytes(file.read_bytes())
-        target = copy / "policy.safetensors"
+        target = copy / f"{name}.safetensors"
         data = target.read_bytes()
         if damage == "truncate":
             target.write_bytes(data[: len(data) // 2])
@@ -46,7 +47,7 @@ def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained, tmp_pa
             target.write_bytes(b"")
         else:
             target.unlink()
-        with pytest.raises(CheckpointCorruptError, match=r"policy\.safetensors"):
+        with pytest.raises(CheckpointCorruptError, match=rf"{name}\.safetensors"):
             HybridAgent.from_checkpoint(copy)
     state = read_checkpoint(source)
     poisoned = {k: v.clone() for k, v in state.tensors["policy"].items()}

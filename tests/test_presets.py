@@ -1,0 +1,46 @@
+"""Per-env presets: applied under the flags, printed, recorded, idempotent."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from hybrid.errors import ConfigError
+from training.cli import parse
+from training.loop import TrainConfig
+from training.presets import PRESETS, describe, with_preset
+
+pytestmark = pytest.mark.timeout(30)
+
+ROW = PRESETS["InvertedPendulum-v5"]
+
+
+def test_the_envs_row_sets_the_defaults_and_every_flag_overrides_it() -> None:
+    config = parse(["--env", "InvertedPendulum-v5"])
+    assert config.preset == "InvertedPendulum-v5"
+    assert (config.seed_steps, config.iterations, config.sampling.horizon) == (
+        ROW["seed_steps"],
+        ROW["iterations"],
+        ROW["sampling.horizon"],
+    )
+    flagged = parse(["--env", "InvertedPendulum-v5", "--seed-steps", "7", "--sampling.horizon", "12"])
+    assert (flagged.seed_steps, flagged.sampling.horizon) == (7, 12)
+    assert flagged.iterations == ROW["iterations"] and flagged.sampling.population == 400  # the rest stays
+    assert with_preset(flagged) == flagged  # the trainer applies nothing twice
+
+
+def test_none_keeps_the_plain_defaults_and_an_env_without_a_row_says_none() -> None:
+    plain = parse(["--env", "InvertedPendulum-v5", "--preset", "none"])
+    assert dataclasses.replace(plain, env="Pendulum-v1") == dataclasses.replace(TrainConfig(), preset="none")
+    assert parse([]).preset == "none" and describe(parse([])).startswith("preset: none")
+    assert "--seed-steps 500" in describe(parse(["--env", "InvertedPendulum-v5"]))
+
+
+def test_the_library_gets_the_row_too_and_unknown_names_are_refused() -> None:
+    applied = with_preset(TrainConfig(env="InvertedPendulum-v5"))
+    assert applied.seed_steps == ROW["seed_steps"] and applied.preset == "InvertedPendulum-v5"
+    with pytest.raises(ConfigError, match="unknown preset"):
+        with_preset(TrainConfig(preset="fast"))
+    with pytest.raises(SystemExit):
+        parse(["--preset", "fast"])

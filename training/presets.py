@@ -1,0 +1,73 @@
+"""Per-env defaults of ``hybrid-train``, as rl-baselines3-zoo keeps hyperparameters per env.
+
+Each row of :data:`PRESETS` maps dotted :class:`~training.loop.TrainConfig` fields to the values
+that env needs; :func:`with_preset` applies the row of ``config.preset`` (``"auto"``: the row of
+``config.env``). ``hybrid-train`` applies it *before* reading the flags, so every flag overrides
+the preset; it prints the row it used, and the run's record stores it (``record["preset"]``).
+An env without a row trains with the plain defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING, Any
+
+from hybrid.errors import ConfigError
+
+if TYPE_CHECKING:
+    from training.loop import TrainConfig
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "InvertedPendulum-v5": {
+        # Alive reward: every 15-step future looks the same until the cart meets its rail, so
+        # the learned value does the seeing; a 10-step horizon plus V plans at 2/3 of the cost.
+        "seed_steps": 500,
+        "iterations": 8,
+        "steps_per_iteration": 1000,
+        "calibration_episodes": 1,
+        "sampling.horizon": 10,
+        "sampling.choose": "final_mean",
+        "qp.horizon": 10,
+        "agent.imagination_horizon": 10,
+    },
+}
+"""Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""
+
+
+def with_preset(config: TrainConfig) -> TrainConfig:
+    """``config`` with its env's row applied when ``config.preset == "auto"``, and ``preset`` set
+    to the row's name (``"none"`` where the env has none). A config whose preset is already a
+    row's name (its values are in the config) or ``"none"`` is returned as it is, so applying
+    twice changes nothing."""
+    if config.preset != "auto":
+        if config.preset != "none" and config.preset not in PRESETS:
+            raise ConfigError(
+                f"unknown preset {config.preset!r}; use auto or none (rows: {', '.join(PRESETS)})"
+            )
+        return config
+    if config.env not in PRESETS:
+        return dataclasses.replace(config, preset="none")
+    return dataclasses.replace(_applied(config, PRESETS[config.env]), preset=config.env)
+
+
+def describe(config: TrainConfig) -> str:
+    """One line: the preset ``config`` started from and its values."""
+    row = PRESETS.get(config.preset)
+    if not row:
+        return "preset: none (the plain defaults)"
+    return f"preset {config.preset}: " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in row.items())
+
+
+def _applied(config: Any, row: dict[str, Any]) -> Any:
+    """``config`` (a dataclass) with the dotted fields of ``row`` replaced."""
+    nested: dict[str, dict[str, Any]] = {}
+    direct: dict[str, Any] = {}
+    for key, value in row.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[key] = value
+    for head, inner in nested.items():
+        direct[head] = _applied(getattr(config, head), inner)
+    return dataclasses.replace(config, **direct)
