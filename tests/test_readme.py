@@ -24,6 +24,8 @@ def test_readme_python_example_runs() -> None:
     for plan in (namespace["plan"], namespace["qp_plan"]):
         assert plan.ok and plan.actions.shape == (15, 1)
         assert float(plan.actions.abs().max()) <= 2.0
+    value_plan = namespace["value_plan"]
+    assert value_plan.ok and value_plan.actions.shape == (5, 1) and value_plan.expected_return < 0
     choice = namespace["choice"]
     assert choice.source in ("policy", "planner") and namespace["pendulum"].action_space.contains(
         choice.action

@@ -19,16 +19,20 @@ if TYPE_CHECKING:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "InvertedPendulum-v5": {
-        # Alive reward: every 15-step future looks the same until the cart meets its rail, so
-        # the learned value does the seeing; a 10-step horizon plus V plans at 2/3 of the cost.
+        # Alive reward: every short future looks the same until the cart meets its rail, so the
+        # learned value does the seeing. Five steps plus V (200 samples, 3 iterations) plan at
+        # a quarter of the default's cost; the final CEM mean gives the policy steady labels.
         "seed_steps": 500,
         "iterations": 8,
         "steps_per_iteration": 1000,
         "calibration_episodes": 1,
-        "sampling.horizon": 10,
+        "sampling.horizon": 5,
+        "sampling.population": 200,
+        "sampling.elites": 20,
+        "sampling.iterations": 3,
         "sampling.choose": "final_mean",
-        "qp.horizon": 10,
-        "agent.imagination_horizon": 10,
+        "qp.horizon": 5,
+        "agent.imagination_horizon": 5,
     },
 }
 """Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""

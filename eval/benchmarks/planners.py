@@ -2,6 +2,7 @@
 against torch's matmul throughput measured in the same run.
 
     python -m eval.benchmarks.planners [--plans 5] [--threads N]
+    python -m eval.benchmarks.planners --run DIR [--episodes 10] [--max-steps 300]
 
 The ensemble (Pendulum-v1 sizes: 3 observations, 1 action; untrained weights, which cost the
 same as trained ones) is wrapped so that every ``predict`` call is timed and its FLOPs counted
@@ -11,19 +12,30 @@ matmul and (b) a batched matmul of the ensemble's own layer shape, and the share
 spent outside the model (sampling, ranking, updates, bookkeeping; for the QP planner also
 ProxSuite and the condensing). Targets: model evaluation >= 50% of the measured matmul
 throughput; everything in CEM that is not the model forward < 20% of its time.
+
+``--run DIR`` asks instead what a learned value buys: on a trained run's model and value, CEM
+(and the QP planner) plan on every step of ``--episodes`` episodes (the same start states for
+every configuration, at most ``--max-steps`` steps each): 15 steps without a value (today's
+default), 15 with the value, and 5 with the value, a third of the model evaluations. Printed:
+mean return with a 95% bootstrap CI over the episodes (n printed), model rows per plan and ms
+per plan, both as ratios to the 15-step plan without a value measured in the same run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gymnasium as gym
+import numpy as np
 import torch
 from torch import Tensor
 
+from hybrid.agent import HybridAgent
+from hybrid.checkpoint import read_checkpoint
 from hybrid.core import DynamicsModel, Prediction
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.tasks import task_for
@@ -139,13 +151,96 @@ def run(plans: int) -> tuple[float, float, list[Timing]]:
     return square, layer, timings
 
 
+HORIZON_SEED = 30_000
+"""Episode ``j`` of the value study resets with seed ``HORIZON_SEED + j``."""
+
+
+def closed_loop(
+    planner: CEMPlanner | QPPlanner, model: TimedModel, env_id: str, episodes: int, max_steps: int
+) -> tuple[np.ndarray, float, float]:
+    """Planner-always returns ``(episodes,)``, model rows per plan and ms per plan."""
+    env = gym.make(env_id, max_episode_steps=max_steps)
+    returns, plans, seconds = [], 0, 0.0
+    model.clear()
+    rows = 0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=HORIZON_SEED + episode)
+        planner.reset()
+        total, done = 0.0, False
+        while not done:
+            start = time.perf_counter()
+            flops = model.flops
+            action = planner.plan(torch.as_tensor(obs)).actions[0].detach().float().numpy()
+            seconds += time.perf_counter() - start
+            rows += (model.flops - flops) // model.flops_per_row
+            plans += 1
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return np.array(returns), rows / plans, seconds / plans * 1e3
+
+
+def bootstrap_interval(values: np.ndarray, draws: int = 10_000) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean of ``values``."""
+    generator = np.random.default_rng(0)
+    means = generator.choice(values, (draws, len(values))).mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
+    """The table of ``--run`` (module docstring), one line per configuration."""
+    agent = HybridAgent.from_checkpoint(run_dir)
+    if agent.value is None:
+        raise SystemExit(f"{run_dir} was trained without a value (--no-use-value): nothing to compare")
+    env_id = read_checkpoint(run_dir).record["env_id"]
+    env = gym.make(env_id)
+    task, model = task_for(env), TimedModel(agent.model)  # type: ignore[arg-type]
+    sampling = SamplingConfig(choose="final_mean")
+    configs = [
+        ("CEM H15, no value", CEMPlanner(model, task, env.action_space, sampling)),
+        ("CEM H15 + V", CEMPlanner(model, task, env.action_space, sampling, agent.value)),
+        (
+            "CEM H5 + V",
+            CEMPlanner(model, task, env.action_space, dataclasses.replace(sampling, horizon=5), agent.value),
+        ),
+        ("QP H15, no value", QPPlanner(model, task, env.action_space, QPPlannerConfig())),
+        ("QP H5 + V", QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=5), agent.value)),
+    ]
+    lines = [
+        f"{env_id}, {run_dir}: planner on every step, {episodes} episodes (n = {episodes}, the same start "
+        f"states), at most {max_steps} steps",
+        f"{'configuration':<20} {'return':>8} {'95% CI':>18} {'rows/plan':>10} {'ratio':>6} {'ms/plan':>8} "
+        f"{'ratio':>6}",
+    ]
+    baseline: dict[str, tuple[float, float]] = {}
+    for name, planner in configs:
+        returns, rows, ms = closed_loop(planner, model, env_id, episodes, max_steps)
+        low, high = bootstrap_interval(returns)
+        base_rows, base_ms = baseline.setdefault(name.split()[0], (rows, ms))
+        lines.append(
+            f"{name:<20} {returns.mean():>8.1f} [{low:>7.1f}, {high:>7.1f}] {rows:>10.0f} "
+            f"{rows / base_rows:>5.2f}x {ms:>8.1f} {ms / base_ms:>5.2f}x"
+        )
+    return lines
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plans", type=int, default=5, help="plans timed per configuration")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument(
+        "--run", default=None, help="a trained run: compare horizons with and without its value"
+    )
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per configuration (with --run)")
+    parser.add_argument("--max-steps", type=int, default=300, help="steps per episode at most (with --run)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    if args.run is not None:
+        with torch.no_grad():
+            print("\n".join(value_study(args.run, args.episodes, args.max_steps)))
+        return
     square, layer, timings = run(args.plans)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(
