@@ -25,6 +25,7 @@ TINY = TrainConfig(
     policy=PolicyConfig(heads=3, hidden_size=64),
     policy_fit=PolicyFitConfig(max_epochs=40),
     sampling=SamplingConfig(population=100, elites=10, iterations=3),
+    use_value=True,
     value=ValueConfig(ensemble_size=3, hidden_size=32),
     value_fit=ValueFitConfig(target_updates=4, max_epochs=3),
 )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -13,7 +14,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
+from tests.runs import TINY
 from training.cli import main
+from training.loop import Trainer
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -96,6 +99,7 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
             "--calibration-episodes",
             "1",
             "--no-progress",
+            "--use-value",
             "--dynamics.hidden-size",
             "32",
             "--policy.hidden-size",
@@ -125,3 +129,24 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
 def test_cli_refuses_an_env_without_box_actions(tmp_path) -> None:
     with pytest.raises(SystemExit, match="must be a gymnasium Box"):
         main(["--env", "CartPole-v1", "--out", str(tmp_path / "cartpole"), "--no-progress"])
+
+
+def test_hybrid_calibration_bisects_to_the_lowest_threshold_that_keeps_the_share(tmp_path) -> None:
+    logged: list[dict[str, float]] = []
+    config = dataclasses.replace(
+        TINY,
+        out=str(tmp_path),
+        hybrid_calibration_rounds=3,
+        hybrid_calibration_steps=40,
+        target_plan_rate=0.3,
+    )
+    result = Trainer(config, lambda metrics, step: logged.append(metrics)).train()
+    tried = [m for m in logged if "gate/hybrid_calibration_share" in m]
+    assert len(tried) == 3
+    thresholds = [m["gate/hybrid_calibration_threshold"] for m in tried]
+    kept = [t for t, m in zip(thresholds, tried, strict=True) if m["gate/hybrid_calibration_share"] <= 0.3]
+    final = read_checkpoint(result.run).record["gate"]["threshold"]
+    assert final == (min(kept) if kept else 2.0 * thresholds[-1])
+    counters = read_checkpoint(result.run).record["counters"]
+    assert counters["env_steps"] == 400 + counters["calibration_steps"]
+    assert counters["calibration_steps"] <= 200 + 3 * 40

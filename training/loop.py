@@ -2,7 +2,8 @@
 gated) with DAgger labels from the planner -> refit the ensemble and the value -> distil the
 labels into the policy -> calibrate the gate -> checkpoint -> repeat; then evaluate.
 
-The value (:class:`~models.value.ValueEnsemble`, ``--use-value``, on by default) is fitted to
+The value (:class:`~models.value.ValueEnsemble`, ``--use-value``; the InvertedPendulum-v5 preset
+turns it on) is fitted to
 lambda-returns of the whole replay buffer every round; the planners add ``gamma^H V(s_H)`` to
 every candidate, so a short horizon sees past itself.
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import platform
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -83,6 +85,14 @@ class TrainConfig:
     """Policy-only episodes after the last round whose gate scores (under the final models, on
     states no model was fitted to) calibrate the final threshold; their steps count as data
     used but are not trained on."""
+    hybrid_calibration_rounds: int = 0
+    """Then this many episodes of the hybrid agent itself (at most ``hybrid_calibration_steps``
+    steps each) move the threshold by bisection until the hybrid's own planner share is at
+    most ``target_plan_rate``: planning moves the env to states the policy alone never
+    visits, so a threshold calibrated on policy-only states can plan far more often
+    (InvertedPendulum: 81% for a 20% target). Their steps count as env steps too."""
+    hybrid_calibration_steps: int = 200
+    """Steps per hybrid calibration episode at most."""
     eval_episodes: int = 20
     """Evaluation episodes per agent at the end (0: skip)."""
     eval_seed: int = 10_000
@@ -96,8 +106,10 @@ class TrainConfig:
     preset: str = "auto"
     """Per-env defaults (``training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
     (flags override it), ``none`` keeps the plain defaults. Once applied it holds the row's name."""
-    use_value: bool = True
-    """Learn a value and give the planners the terminal value ``gamma^H V(s_H)``."""
+    use_value: bool = False
+    """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
+    presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed
+    steps misled the first round's planner, see docs/value.md)."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
     """The dynamics ensemble."""
     dynamics_fit: FitConfig = field(default_factory=FitConfig)
@@ -123,12 +135,14 @@ class TrainConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        if self.hybrid_calibration_rounds < 0 or self.hybrid_calibration_steps < 1:
+            raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
         if not 0.0 <= self.target_plan_rate <= 1.0:
             raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
         if self.eval_episodes < 0 or self.keep_checkpoints < 1 or self.always_plan_iterations < 0:
             raise ConfigError("--eval-episodes >= 0, --keep-checkpoints >= 1, --always-plan-iterations >= 0")
         if self.gate == "value_disagreement" and not self.use_value:
-            raise ConfigError("--gate value_disagreement needs the value: drop --no-use-value")
+            raise ConfigError("--gate value_disagreement needs the value: add --use-value")
 
 
 @dataclass
@@ -310,7 +324,44 @@ class Trainer:
                 done = terminated or truncated
         state.scores = np.array(scores)
         state.threshold = calibrate(state.scores, self.config.target_plan_rate)
+        if self.config.hybrid_calibration_rounds:
+            self._calibrate_on_the_hybrid(state)
         self.log({"gate/threshold": state.threshold}, state.env_steps)
+
+    def _calibrate_on_the_hybrid(self, state: RunState) -> None:
+        """Bisect the threshold on the hybrid's own episodes (``hybrid_calibration_rounds``):
+        the final threshold is the lowest tried at which the hybrid planned on at most
+        ``target_plan_rate`` of its steps (else the highest tried, doubled)."""
+        config = self.config
+        assert state.threshold is not None
+        threshold, too_low, enough = state.threshold, 0.0, None
+        for episode in range(config.hybrid_calibration_rounds):
+            agent = self._agent(make_gate(config.gate, threshold=threshold), state.iteration)
+            obs, _ = self.env.reset(seed=config.seed * 1_000_003 + 600_000 + episode)
+            agent.reset()
+            planned = steps = 0
+            done = False
+            while not done and steps < config.hybrid_calibration_steps:
+                choice = agent.choose(obs)
+                planned += choice.source != "policy"
+                obs, _, terminated, truncated, _ = self.env.step(choice.action)
+                steps += 1
+                done = terminated or truncated
+            state.calibration_steps += steps
+            share = planned / steps
+            self.log(
+                {"gate/hybrid_calibration_share": share, "gate/hybrid_calibration_threshold": threshold},
+                state.env_steps,
+            )
+            if share <= config.target_plan_rate:
+                enough = threshold if enough is None else min(enough, threshold)
+            else:
+                too_low = max(too_low, threshold)
+            if enough is None:
+                threshold = 2.0 * max(threshold, 1e-12)
+            else:
+                threshold = math.sqrt(too_low * enough) if too_low > 0.0 else enough / 2.0
+        state.threshold = enough if enough is not None else threshold
 
     def _iterate(self, state: RunState, bar: tqdm) -> None:
         i = state.iteration

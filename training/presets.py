@@ -22,10 +22,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         # Alive reward: every short future looks the same until the cart meets its rail, so the
         # learned value does the seeing. Five steps plus V (200 samples, 3 iterations) plan at
         # a quarter of the default's cost; the final CEM mean gives the policy steady labels.
+        "use_value": True,
         "seed_steps": 500,
         "iterations": 8,
         "steps_per_iteration": 1000,
         "calibration_episodes": 1,
+        "hybrid_calibration_rounds": 4,
+        "hybrid_calibration_steps": 100,
         "sampling.horizon": 5,
         "sampling.population": 200,
         "sampling.elites": 20,
@@ -59,7 +62,16 @@ def describe(config: TrainConfig) -> str:
     row = PRESETS.get(config.preset)
     if not row:
         return "preset: none (the plain defaults)"
-    return f"preset {config.preset}: " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in row.items())
+    return f"preset {config.preset}: " + ", ".join(_flag(key, value) for key, value in row.items())
+
+
+def _flag(key: str, value: Any) -> str:
+    """``hybrid-train``'s flag for one preset entry (``--use-value``, ``--seed-steps 500``)."""
+    name = key.replace("_", "-")
+    if isinstance(value, bool):
+        head, _, tail = name.rpartition(".")
+        return f"--{head + '.' if head else ''}{tail if value else 'no-' + tail}"
+    return f"--{name} {value}"
 
 
 def _applied(config: Any, row: dict[str, Any]) -> Any:

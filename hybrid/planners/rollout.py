@@ -25,7 +25,9 @@ alive after the ``H`` steps gets ``gamma^H V(s_H)`` on top of its discounted rew
 horizon), where ``V`` is the members' mean, or the pessimistic ``mean - kappa std`` over members
 with ``value_pessimism = kappa``. A value fixes the discount: rewards are discounted by its
 ``gamma`` (a planner ``discount`` other than 1 or ``gamma`` is refused). A non-finite terminal
-value of an alive candidate makes its return ``-inf``, like a non-finite state. Without a
+value makes the return ``-inf``, like a non-finite state: for an alive candidate, and for one
+that terminated earlier but ended on a finite state (the value failed on a valid input; else
+a broken value would make crashing the best plan). Without a
 value, nothing changes.
 """
 
@@ -197,7 +199,10 @@ class TrajectoryScorer:
             weight *= self.discount
         if self.value is not None:
             terminal = self.terminal_value(state)
-            broken = broken | (alive & ~torch.isfinite(terminal))
+            # A value that fails on a finite state is broken, even where the candidate ended
+            # earlier: else a broken value would make crashing the best plan.
+            valid = alive | torch.isfinite(state).all(dim=-1)
+            broken = broken | (valid & ~torch.isfinite(terminal))
             total = total + weight * torch.where(alive, terminal, torch.zeros_like(terminal))
         total = torch.where(broken, torch.full_like(total, -math.inf), total)
         if self.propagation == "split":

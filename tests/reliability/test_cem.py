@@ -171,3 +171,45 @@ def test_random_nan_and_inf_predictions_never_become_the_plan(drone, p, seed, up
         exact = TrajectoryScorer(LinearDynamics(drone.unwrapped.observation_model()), drone_task(drone))
         clean = exact.score(torch.as_tensor(STATES[state]), plan.actions[None]).returns.item()
         assert plan.expected_return == pytest.approx(clean, rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.reliability(15)
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_terminal_values_are_minus_inf_and_never_the_plan(drone, exact, bad) -> None:
+    """A value that is NaN/inf wherever the drone ends above 1.5 m: those candidates score
+    -inf in CEM and in the QP planner's line search, the plan is one that ends below; a value
+    that is non-finite everywhere leaves every planner on its fallback (ok=False)."""
+    from tests.fake_models import KnownValue
+
+    def partly(obs):
+        return torch.where(obs[..., 0] > 1.5, bad, -(obs[..., 0] ** 2))
+
+    obs = torch.tensor([1.0, 0.0, 2.0], dtype=torch.float64)  # 1 m up, reference 2 m
+    for planner in (
+        CEMPlanner(
+            exact,
+            drone_task(drone),
+            drone.action_space,
+            SamplingConfig(horizon=HORIZON),
+            KnownValue(3, partly),
+        ),
+        QPPlanner(
+            exact,
+            drone_task(drone),
+            drone.action_space,
+            QPPlannerConfig(horizon=HORIZON),
+            KnownValue(3, partly),
+        ),
+    ):
+        plan = planner.plan(obs)
+        assert plan.ok and math.isfinite(plan.expected_return)
+        final = planner.scorer.model.predict(obs[None], plan.actions[:1]).mean  # first step only
+        assert bool(torch.isfinite(final).all())
+    everywhere = KnownValue(3, lambda o: torch.full(o.shape[:-1], bad, dtype=torch.float64))
+    for planner in (
+        CEMPlanner(exact, drone_task(drone), drone.action_space, SamplingConfig(horizon=HORIZON), everywhere),
+        QPPlanner(exact, drone_task(drone), drone.action_space, QPPlannerConfig(horizon=HORIZON), everywhere),
+    ):
+        plan = planner.plan(obs)
+        assert not plan.ok and plan.expected_return == -math.inf
+        assert drone.action_space.contains(plan.actions[0].float().numpy())
