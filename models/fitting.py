@@ -96,6 +96,44 @@ class FitConfig(FitSchedule):
             raise ConfigError(f"FitConfig.log_variance_bound_weight must be finite and >= 0, got {weight}")
 
 
+class MemberEarlyStopping:
+    """Early stopping for each of ``E`` members trained together: each member's best parameters
+    (its entries along the first dimension of every parameter) are kept, and training is over
+    once every member has gone ``patience`` epochs without improving.
+
+    Args:
+        module: the ensemble; every parameter's first dimension is the member.
+        best_score: ``(E,)`` the score to beat (``inf``: the first epoch always improves).
+        patience: epochs without an improvement after which a member is done.
+    """
+
+    def __init__(self, module: torch.nn.Module, best_score: Tensor, patience: int) -> None:
+        self.module, self.best_score, self.patience = module, best_score, patience
+        self.best_state = {name: value.detach().clone() for name, value in module.named_parameters()}
+        self.stale = torch.zeros(len(best_score), dtype=torch.long)
+
+    def update(self, score: Tensor) -> Tensor:
+        """Record one epoch's ``score (E,)``; returns the ``(E,)`` mask of members that improved."""
+        improved = score < self.best_score
+        self.best_score = torch.where(improved, score, self.best_score)
+        self.stale = torch.where(improved.cpu(), torch.zeros_like(self.stale), self.stale + 1)
+        with torch.no_grad():
+            for name, value in self.module.named_parameters():
+                self.best_state[name][improved] = value[improved]
+        return improved
+
+    @property
+    def done(self) -> bool:
+        """Every member has run out of patience."""
+        return bool((self.stale >= self.patience).all())
+
+    def restore(self) -> None:
+        """Put every member's best parameters back."""
+        with torch.no_grad():
+            for name, value in self.module.named_parameters():
+                value.copy_(self.best_state[name])
+
+
 def _tensors(model: EnsembleDynamics, data: TransitionData) -> tuple[Tensor, Tensor, Tensor]:
     """``inputs (N, S + A)``, ``targets (N, T)``, ``terminated (N,)`` on the model's device."""
     S, A = model.observation_size, model.action_size
@@ -182,10 +220,8 @@ def fit_ensemble(model: EnsembleDynamics, data: TransitionData, config: FitConfi
     optimizer = torch.optim.Adam(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
-    best_score = torch.full((E,), math.inf, device=model.device)
+    stopping = MemberEarlyStopping(model, torch.full((E,), math.inf, device=model.device), config.patience)
     best_epoch = torch.zeros(E, dtype=torch.long)
-    best_state = {name: value.detach().clone() for name, value in model.named_parameters()}
-    stale = torch.zeros(E, dtype=torch.long)
     epochs = 0
     for epoch in tqdm(range(config.max_epochs), desc="dynamics", disable=not config.progress, leave=False):
         model.train()
@@ -199,18 +235,10 @@ def fit_ensemble(model: EnsembleDynamics, data: TransitionData, config: FitConfi
             optimizer.step()
         epochs = epoch + 1
         score = _validation_score(model, inputs_n[validation], targets_n[validation], terminated[validation])
-        improved = score < best_score
-        best_score = torch.where(improved, score, best_score)
-        best_epoch[improved.cpu()] = epoch
-        stale = torch.where(improved.cpu(), torch.zeros_like(stale), stale + 1)
-        with torch.no_grad():
-            for name, value in model.named_parameters():
-                best_state[name][improved] = value[improved]
-        if bool((stale >= config.patience).all()):
+        best_epoch[stopping.update(score).cpu()] = epoch
+        if stopping.done:
             break
-    with torch.no_grad():
-        for name, value in model.named_parameters():
-            value.copy_(best_state[name])
+    stopping.restore()
     model.eval()
     return _metrics(model, inputs_n, targets, train, validation, best_epoch, epochs)
 

@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 
 from models.device import resolve_device
 from models.errors import ConfigError, InputError
-from models.fitting import FitSchedule, TransitionData
+from models.fitting import FitSchedule, MemberEarlyStopping, TransitionData
 from models.layers import EnsembleLinear, refit_input_statistics
 from models.normalizer import Normalizer
 
@@ -272,9 +272,7 @@ class ValueEnsemble(nn.Module):
             with torch.no_grad():
                 return ((self._normalized(obs[validation]) - scaled[:, validation]) ** 2).mean(dim=1)
 
-        best_score = validation_error()
-        best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
-        stale = torch.zeros(E, dtype=torch.long)
+        stopping = MemberEarlyStopping(self, validation_error(), config.patience)
         epochs = 0
         for _ in range(config.max_epochs):
             self.train()
@@ -290,18 +288,10 @@ class ValueEnsemble(nn.Module):
                 loss.backward()
                 optimizer.step()
             epochs += 1
-            score = validation_error()
-            improved = score < best_score
-            best_score = torch.where(improved, score, best_score)
-            stale = torch.where(improved.cpu(), torch.zeros_like(stale), stale + 1)
-            with torch.no_grad():
-                for name, value in self.named_parameters():
-                    best_state[name][improved] = value[improved]
-            if bool((stale >= config.patience).all()):
+            stopping.update(validation_error())
+            if stopping.done:
                 break
-        with torch.no_grad():
-            for name, value in self.named_parameters():
-                value.copy_(best_state[name])
+        stopping.restore()
         return epochs
 
     def _metrics(
