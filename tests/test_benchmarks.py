@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
-from eval.benchmarks.planners import TimedModel, main
+from eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
+from eval.benchmarks.planners import TimedModel, main, value_study
 from eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
+from eval.evaluate import evaluate
 from models import EnsembleConfig, EnsembleDynamics
 
 pytestmark = pytest.mark.timeout(60)
@@ -39,3 +42,25 @@ def test_planner_benchmark_prints_every_configuration(capsys) -> None:
     out = capsys.readouterr().out
     for name in ("CEM default", "CEM PETS-like", "QP planner H10", "QP planner H30", "targets:"):
         assert name in out
+
+
+@pytest.mark.timeout(300)  # the session's trained run may be built here
+def test_the_value_study_compares_every_configuration_on_the_same_episodes(trained) -> None:
+    lines = value_study(str(trained.run), episodes=1, max_steps=5)
+    rows = {line.split("  ")[0].strip(): line for line in lines[2:]}
+    assert set(rows) == {"CEM H15, no value", "CEM H15 + V", "CEM H5 + V", "QP H15, no value", "QP H5 + V"}
+    assert "1.00x" in rows["CEM H15, no value"] and "0.33x" in rows["CEM H5 + V"]  # a third of the rows
+
+
+def test_the_learning_benchmark_scores_policies_on_the_evaluation_start_states() -> None:
+    class Constant:
+        def act(self, obs):
+            return np.array([0.5], np.float32)
+
+        def reset(self) -> None:
+            pass
+
+    returns = episode_returns(Constant().act, "Pendulum-v1", 2)
+    np.testing.assert_allclose(returns, evaluate(Constant(), "Pendulum-v1", 2, EVAL_SEED).returns)
+    mean, low, high = summary(np.array([[[1.0, 3.0], [0.0, 0.0]], [[5.0, 5.0], [2.0, 4.0]]]))
+    np.testing.assert_allclose([mean, low, high], [[3.5, 1.5], [2.0, 0.0], [5.0, 3.0]])
