@@ -32,9 +32,7 @@ SHORT = TrainConfig(
     dynamics_fit=FitConfig(max_epochs=60),
     policy=PolicyConfig(heads=3, hidden_size=64),
     policy_fit=PolicyFitConfig(max_epochs=60),
-    sampling=SamplingConfig(
-        horizon=5, population=100, elites=10, iterations=3, choose="final_mean", value_pessimism=1.0
-    ),
+    sampling=SamplingConfig(horizon=5, population=100, elites=10, iterations=3, choose="final_mean"),
     value=ValueConfig(ensemble_size=3, hidden_size=64),
     value_fit=ValueFitConfig(target_updates=10),
 )
