@@ -60,11 +60,11 @@ class ValueConfig:
     """Number of hidden layers (SiLU activations)."""
     discount: float = 0.99
     """``gamma``: the value is of ``sum_k gamma^k r_{t+k}``; the planners use it for ``gamma^H``."""
-    clamp_to_data: bool = True
+    clamp_to_data: bool = False
     """Evaluate a state outside the box of the observations fitted on at its nearest point in
-    the box: the value never extrapolates, so a planner cannot chase a value that grows off the
-    data (a short InvertedPendulum run's value rose with the cart's speed and drove it into the
-    rail)."""
+    the box, so the value never extrapolates. Measured on short InvertedPendulum runs, whose
+    value rose with the cart's speed and drove it into the rail: once 300 of 300 steps instead
+    of 36, once 38 instead of 36 (docs/value.md); off until it is shown to help."""
     device: str = "auto"
     """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
 

@@ -132,7 +132,7 @@ def test_the_value_does_not_extrapolate_beyond_the_states_it_was_fitted_on() -> 
     torch.manual_seed(3)
     obs = rng.uniform(-1, 1, (101, 2))
     data = chain(obs[:-1], obs[1:], obs[:-1, 0], np.zeros(100, bool), np.zeros(100, bool))
-    value = ValueEnsemble(2, ValueConfig(ensemble_size=2, hidden_size=16, device="cpu"))
+    value = ValueEnsemble(2, ValueConfig(ensemble_size=2, hidden_size=16, clamp_to_data=True, device="cpu"))
     value.fit(data, ValueFitConfig(target_updates=2, seed=0))
     high = torch.as_tensor(obs.max(axis=0), dtype=torch.float32)
     far = torch.stack([high + torch.tensor([5.0, 0.0]), high + torch.tensor([50.0, 3.0])])
