@@ -60,11 +60,6 @@ class ValueConfig:
     """Number of hidden layers (SiLU activations)."""
     discount: float = 0.99
     """``gamma``: the value is of ``sum_k gamma^k r_{t+k}``; the planners use it for ``gamma^H``."""
-    clamp_to_data: bool = False
-    """Evaluate a state outside the box of the observations fitted on at its nearest point in
-    the box, so the value never extrapolates. Measured on short InvertedPendulum runs, whose
-    value rose with the cart's speed and drove it into the rail: once 300 of 300 steps instead
-    of 36, once 38 instead of 36 (docs/value.md); off until it is shown to help."""
     device: str = "auto"
     """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
 
@@ -150,8 +145,6 @@ class ValueEnsemble(nn.Module):
 
     output_mean: Tensor
     output_std: Tensor
-    observed_low: Tensor
-    observed_high: Tensor
 
     def __init__(self, observation_size: int, config: ValueConfig | None = None) -> None:
         super().__init__()
@@ -168,8 +161,6 @@ class ValueEnsemble(nn.Module):
         self.input_normalizer = Normalizer(observation_size)
         self.register_buffer("output_mean", torch.zeros(()))
         self.register_buffer("output_std", torch.ones(()))
-        self.register_buffer("observed_low", torch.full((observation_size,), -math.inf))
-        self.register_buffer("observed_high", torch.full((observation_size,), math.inf))
         self.to(resolve_device(self.config.device))
 
     @property
@@ -194,9 +185,7 @@ class ValueEnsemble(nn.Module):
         if obs.shape[-1:] != (self.observation_size,):
             raise InputError(f"expected obs (..., {self.observation_size}), got {tuple(obs.shape)}")
         batch = obs.shape[:-1]
-        flat = obs.reshape(-1, self.observation_size).to(self.dtype)
-        if self.config.clamp_to_data:
-            flat = torch.maximum(torch.minimum(flat, self.observed_high), self.observed_low)
+        flat = obs.reshape(-1, self.observation_size)
         return (self._normalized(flat) * self.output_std + self.output_mean).reshape(
             self.ensemble_size, *batch
         )
@@ -255,9 +244,6 @@ class ValueEnsemble(nn.Module):
             targets = torch.as_tensor(targets_numpy, dtype=self.dtype, device=self.device)
             if update == 0:
                 self._renormalize(obs_t, targets)
-                seen = torch.cat([obs_t, next_t])
-                self.observed_low.copy_(seen.min(dim=0).values)
-                self.observed_high.copy_(seen.max(dim=0).values)
             epochs += self._regress(
                 obs_t, targets, member_rows, validation.to(self.device), config, generator
             )

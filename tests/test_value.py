@@ -125,21 +125,3 @@ def test_bad_configs_and_data_are_refused() -> None:
         value.fit(chain(np.zeros((3, 2)), np.zeros((3, 2)), 1.0, np.zeros(3, bool), np.zeros(3, bool)))
     with pytest.raises(InputError):
         value.values(torch.zeros(2, 5))
-
-
-def test_the_value_does_not_extrapolate_beyond_the_states_it_was_fitted_on() -> None:
-    rng = np.random.default_rng(3)
-    torch.manual_seed(3)
-    obs = rng.uniform(-1, 1, (101, 2))
-    data = chain(obs[:-1], obs[1:], obs[:-1, 0], np.zeros(100, bool), np.zeros(100, bool))
-    value = ValueEnsemble(2, ValueConfig(ensemble_size=2, hidden_size=16, clamp_to_data=True, device="cpu"))
-    value.fit(data, ValueFitConfig(target_updates=2, seed=0))
-    high = torch.as_tensor(obs.max(axis=0), dtype=torch.float32)
-    far = torch.stack([high + torch.tensor([5.0, 0.0]), high + torch.tensor([50.0, 3.0])])
-    with torch.no_grad():
-        torch.testing.assert_close(value.values(far), value.values(high.expand(2, 2)))
-        free = ValueEnsemble(
-            2, ValueConfig(ensemble_size=2, hidden_size=16, clamp_to_data=False, device="cpu")
-        )
-        free.load_state_dict(value.state_dict())
-        assert not torch.equal(free.values(far), value.values(far))
