@@ -2,10 +2,9 @@
 gated) with DAgger labels from the planner -> refit the ensemble and the value -> distil the
 labels into the policy -> calibrate the gate -> checkpoint -> repeat; then evaluate.
 
-The value (:class:`~models.value.ValueEnsemble`, ``--use-value``; the InvertedPendulum-v5 preset
-turns it on) is fitted to
-lambda-returns of the whole replay buffer every round; the planners add ``gamma^H V(s_H)`` to
-every candidate, so a short horizon sees past itself.
+The value (:class:`~models.value.ValueEnsemble`, ``--use-value``; the InvertedPendulum-v5
+preset turns it on) is fitted to lambda-returns of the whole replay buffer every round; the
+planners add ``gamma^H V(s_H)`` to every candidate, so a short horizon sees past itself.
 
 Every iteration is seeded from ``(seed, iteration)`` alone (env resets, fitting, sampling), and
 a checkpoint holds everything the next iteration reads (weights and normalisers, the replay
@@ -618,8 +617,11 @@ class Trainer:
         record = checkpoint.record
         expected: dict[str, Any] = {
             f"train.{name}": getattr(self.config, name)
-            for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate", "use_value")
+            for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate")
         }
+        # a run from before the value has no use_value: it trained without one
+        record.setdefault("train", {}).setdefault("use_value", False)
+        expected["train.use_value"] = self.config.use_value
         expected["spaces"] = self.spaces
         check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
         self.model.load_state_dict(checkpoint.tensors["dynamics"])

@@ -27,8 +27,7 @@ with ``value_pessimism = kappa``. A value fixes the discount: rewards are discou
 ``gamma`` (a planner ``discount`` other than 1 or ``gamma`` is refused). A non-finite terminal
 value makes the return ``-inf``, like a non-finite state: for an alive candidate, and for one
 that terminated earlier but ended on a finite state (the value failed on a valid input; else
-a broken value would make crashing the best plan). Without a
-value, nothing changes.
+a broken value would make crashing the best plan). Without a value, nothing changes.
 """
 
 from __future__ import annotations
