@@ -8,7 +8,7 @@ import gymnasium as gym
 import pytest
 
 from hybrid.linear_dynamics import LinearDynamics
-from tests.runs import TINY
+from tests.runs import TINY, TINY_VALUE
 from training.loop import Trainer, TrainResult
 
 
@@ -17,6 +17,13 @@ def trained(tmp_path_factory) -> TrainResult:
     """The drone trained with :data:`TINY` (about 5 s)."""
     out = tmp_path_factory.mktemp("run")
     return Trainer(dataclasses.replace(TINY, out=str(out))).train()
+
+
+@pytest.fixture(scope="session")
+def trained_with_value(tmp_path_factory) -> TrainResult:
+    """The drone trained with :data:`TINY_VALUE`: the same, with the learned value."""
+    out = tmp_path_factory.mktemp("run_with_value")
+    return Trainer(dataclasses.replace(TINY_VALUE, out=str(out))).train()
 
 
 @pytest.fixture(scope="module")

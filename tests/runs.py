@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from hybrid.configs import to_dict
 from hybrid.planners import SamplingConfig
 from models.dynamics import EnsembleConfig
@@ -25,15 +27,18 @@ TINY = TrainConfig(
     policy=PolicyConfig(heads=3, hidden_size=64),
     policy_fit=PolicyFitConfig(max_epochs=40),
     sampling=SamplingConfig(population=100, elites=10, iterations=3),
-    use_value=True,
     value=ValueConfig(ensemble_size=3, hidden_size=32),
     value_fit=ValueFitConfig(target_updates=4, max_epochs=3),
 )
 
 
-def tiny_flags(out: str) -> list[str]:
-    """``hybrid-train`` flags that give :data:`TINY` (the fields that differ from the defaults)."""
-    values, defaults = flatten_fields(to_dict(TINY)), flatten_fields(to_dict(TrainConfig()))
+TINY_VALUE = dataclasses.replace(TINY, use_value=True)
+""":data:`TINY` with the learned value (its checkpoints hold ``value.safetensors``)."""
+
+
+def tiny_flags(out: str, config: TrainConfig = TINY) -> list[str]:
+    """``hybrid-train`` flags that give ``config`` (the fields that differ from the defaults)."""
+    values, defaults = flatten_fields(to_dict(config)), flatten_fields(to_dict(TrainConfig()))
     flags = ["--out", out]
     for key, value in values.items():
         if key in ("out", "resume") or value == defaults[key]:

@@ -45,8 +45,8 @@ def test_planner_benchmark_prints_every_configuration(capsys) -> None:
 
 
 @pytest.mark.timeout(300)  # the session's trained run may be built here
-def test_the_value_study_compares_every_configuration_on_the_same_episodes(trained) -> None:
-    lines = value_study(str(trained.run), episodes=1, max_steps=5)
+def test_the_value_study_compares_every_configuration_on_the_same_episodes(trained_with_value) -> None:
+    lines = value_study(str(trained_with_value.run), episodes=1, max_steps=5)
     rows = {line.split("  ")[0].strip(): line for line in lines[2:]}
     assert set(rows) == {"CEM H15, no value", "CEM H15 + V", "CEM H5 + V", "QP H15, no value", "QP H5 + V"}
     assert "1.00x" in rows["CEM H15, no value"] and "0.33x" in rows["CEM H5 + V"]  # a third of the rows

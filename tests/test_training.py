@@ -44,7 +44,8 @@ def test_trained_drone_agent_beats_a_random_policy_by_a_wide_margin(trained) -> 
     assert trained.env_steps == 200 + 2 * 100 + calibration  # seed steps, two rounds, calibration
 
 
-def test_checkpoint_rebuilds_the_agent_exactly(trained) -> None:
+def test_checkpoint_rebuilds_the_agent_exactly(trained_with_value) -> None:
+    trained = trained_with_value
     loaded = HybridAgent.from_checkpoint(trained.run)
     env = gym.make("hybrid/DroneAltitude-v0")
     obs, _ = env.reset(seed=5)
@@ -71,13 +72,15 @@ def test_a_run_stores_what_it_promises(trained) -> None:
     assert counters["env_steps"] == 400 + counters["calibration_steps"] == trained.env_steps
     assert len(checkpoint.arrays["buffer"]["obs"]) == 400
     assert set(record["versions"]) >= {"torch", "gymnasium", "proxsuite", "numpy"}
-    assert record["value"]["ensemble_size"] == 3 and set(checkpoint.tensors) == {
-        "dynamics",
-        "policy",
-        "value",
-    }
+    assert record["value"] is None and set(checkpoint.tensors) == {"dynamics", "policy"}
     assert record["preset"] == {"name": "none", "overrides": {}}  # the drone has no preset row
     assert (trained.run / "tensorboard").exists() is False  # only the CLI owns a writer
+
+
+def test_a_run_with_the_value_stores_it(trained_with_value) -> None:
+    checkpoint = read_checkpoint(trained_with_value.run)
+    assert checkpoint.record["value"]["ensemble_size"] == 3 and checkpoint.record["train"]["use_value"]
+    assert set(checkpoint.tensors) == {"dynamics", "policy", "value"}
 
 
 def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:

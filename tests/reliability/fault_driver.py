@@ -2,7 +2,7 @@
 
 Modes:
 
-- ``train``: ``hybrid-train`` with the flags of :data:`tests.runs.TINY`, undisturbed.
+- ``train``: ``hybrid-train`` with the flags of :data:`tests.runs.TINY_VALUE`, undisturbed.
 - ``resume``: the same flags with ``--resume RUN``.
 - ``train-SIGINT`` / ``train-SIGTERM``: training that sends itself the signal in the middle
   of the dynamics fit of the second round (after the first round's checkpoint is on disk).
@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 import hybrid.checkpoint as checkpoint
-from tests.runs import tiny_flags
+from tests.runs import TINY_VALUE, tiny_flags
 from training import cli
 
 CHECKPOINT_TENSORS = {"weights": {"w": torch.arange(6.0).reshape(2, 3)}}
@@ -106,7 +106,7 @@ def main(mode: str, run: Path) -> None:
         _kill_while_writing("buffer.npz", 2)
     elif mode not in ("train", "resume"):
         raise SystemExit(f"unknown mode {mode!r}")
-    flags = tiny_flags(str(run))
+    flags = tiny_flags(str(run), TINY_VALUE)
     cli.main([*flags, "--resume", str(run)] if mode == "resume" else flags)
 
 

@@ -29,8 +29,8 @@ from training.loop import Trainer
 
 
 @pytest.mark.reliability(22, 23)
-def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained, tmp_path) -> None:
-    source = list_checkpoints(trained.run)[-1]
+def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained_with_value, tmp_path) -> None:
+    source = list_checkpoints(trained_with_value.run)[-1]
     for damage, name in itertools.product(("truncate", "flip", "empty", "missing"), ("policy", "value")):
         copy = tmp_path / f"{damage}_{name}"
         copy.mkdir()
