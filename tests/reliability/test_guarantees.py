@@ -1,4 +1,4 @@
-"""The README's Guarantees table and the tests agree: every row of RELIABILITY.md (1-30) and the
+"""The Guarantees table (docs/guarantees.md) and the tests agree: every row of RELIABILITY.md (1-30) and the
 ``act()`` invariant has a test marked ``@pytest.mark.reliability(row)``, and every test the
 table names exists and carries that row's marker."""
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 HERE = Path(__file__).resolve().parent
-README = HERE.parents[1] / "README.md"
+README = HERE.parents[1] / "docs" / "guarantees.md"
 ROWS: list[int | str] = ["invariant", *range(1, 31)]
 
 
@@ -32,7 +32,7 @@ def marked_tests() -> dict[int | str, set[str]]:
 
 
 def readme_table() -> dict[int | str, set[str]]:
-    """``{row: {"module.py::test_name", ...}}`` from the README's Guarantees table."""
+    """``{row: {"module.py::test_name", ...}}`` from the Guarantees table of docs/guarantees.md."""
     section = README.read_text().split("## Guarantees", 1)[1].split("\n## ", 1)[0]
     rows: dict[int | str, set[str]] = {}
     for line in section.splitlines():
