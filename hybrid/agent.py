@@ -32,6 +32,7 @@ from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
 from hybrid.spaces import box_bounds, observation_array
 from hybrid.tasks import task_for
 from models.dynamics import EnsembleConfig, EnsembleDynamics
+from models.limits import MAX_HORIZON, check_count
 from models.policy import Policy, PolicyConfig
 from models.value import ValueConfig, ValueEnsemble
 
@@ -49,10 +50,7 @@ class AgentConfig:
     """``k``: steps of the policy's imagined trajectory the gate looks at."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.imagination_horizon, int) and self.imagination_horizon >= 1):
-            raise ConfigError(
-                f"imagination_horizon must be an integer >= 1, got {self.imagination_horizon!r}"
-            )
+        check_count("AgentConfig", "imagination_horizon", self.imagination_horizon, MAX_HORIZON)
 
 
 @dataclass(frozen=True)

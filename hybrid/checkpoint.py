@@ -18,6 +18,17 @@ clears what a killed one left: a replaced checkpoint whose replacement never arr
 in place, temporary and half-deleted directories are removed. The newest ``keep`` are kept.
 Reading verifies every file against the manifest before anything is parsed; nothing is ever
 unpickled.
+
+A checkpoint hybrid did not write is untrusted input (docs/guarantees.md, "Trust"). The
+manifest's sha256 sums prove *integrity* (every file is the one the manifest lists: no torn
+write, no bit rot), not *authenticity*: whoever can write the folder can rewrite the manifest.
+So reading trusts nothing it reads: manifest names must be plain file names of the layout
+above; only regular files are opened (never a symlink, a FIFO or a device), each size-checked
+against :class:`ReadLimits` before it is read or hashed; ``.npz`` members must be stored
+(uncompressed) ``.npy`` arrays whose headers match their sizes (no decompression bomb, no huge
+shape); JSON nesting is bounded; only the parts the caller asks for are read (an agent never
+reads the replay buffer). Listing sees only directories named like a checkpoint, not
+symlinked, holding a manifest: nothing else under ``checkpoints/`` is loaded or pruned.
 """
 
 from __future__ import annotations
@@ -25,10 +36,15 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
+import re
 import shutil
+import stat
 import tempfile
 import warnings
+import zipfile
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +55,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
-from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, CheckpointWriteError
+from hybrid.errors import (
+    CheckpointCorruptError,
+    CheckpointIncompatibleError,
+    CheckpointWriteError,
+    ConfigError,
+)
 
 FORMAT_VERSION = 1
 """Bumped when the layout or the record changes. Version 1 is the first: when there is a
@@ -51,6 +72,35 @@ RECORD = "record.json"
 _TEMPORARY, _REPLACED, _TRASH = ".tmp-", ".replaced-", ".trash-"
 """Name prefixes (never listed) of a save in progress, of the checkpoint it replaces, and of a
 checkpoint being deleted."""
+CHECKPOINT_NAME = re.compile(r"iteration_[0-9]{4,}(?:_[a-z]+)?")
+"""The names hybrid gives checkpoints (``iteration_0003``, ``iteration_0006_calibrated``)."""
+_UNLISTED_NAME = re.compile(r"\.(tmp|replaced|trash)-(" + CHECKPOINT_NAME.pattern + r")-[a-z0-9_]{8}")
+"""A save in progress, a replaced or a half-deleted checkpoint (``tempfile.mkdtemp`` suffix)."""
+_FILE_NAME = re.compile(r"[a-z][a-z0-9_]{0,63}\.(?:json|safetensors|npz)")
+"""A file of a checkpoint: a plain name (no separator, no ``..``) of a kind hybrid writes."""
+_MAX_FILES = 64
+_MAX_JSON_DEPTH = 32
+
+
+@dataclass(frozen=True)
+class ReadLimits:
+    """The largest file of each kind a checkpoint may hold (bytes); larger ones are refused
+    from their size before they are read or hashed. Raise them for a run that needs it."""
+
+    manifest: int = 1 << 20
+    record: int = 64 << 20
+    weights: int = 2 << 30
+    """One ``.safetensors`` file."""
+    arrays: int = 8 << 30
+    """One ``.npz`` file (stored uncompressed, so also its arrays' total size)."""
+
+    def of(self, file: str) -> int:
+        """The limit of checkpoint file ``file``."""
+        if file.endswith(".safetensors"):
+            return self.weights
+        if file.endswith(".npz"):
+            return self.arrays
+        return self.manifest if file == MANIFEST else self.record
 
 
 @dataclass(frozen=True)
@@ -103,6 +153,8 @@ def write_checkpoint(
     Raises :class:`CheckpointWriteError` (an ``OSError``) when anything fails; the previous
     checkpoints are then untouched and no temporary directory is left.
     """
+    if not CHECKPOINT_NAME.fullmatch(name):
+        raise ConfigError(f"checkpoint name {name!r} must match {CHECKPOINT_NAME.pattern}")
     root = Path(run) / CHECKPOINTS
     final = root / name
     files: dict[str, bytes] = {
@@ -164,46 +216,64 @@ def _unlist(checkpoint: Path, prefix: str) -> Path:
 def _remove_leftovers(root: Path) -> None:
     """Clear what a killed save left behind: a checkpoint it was replacing goes back in place
     if its replacement never arrived (it was complete: nothing is deleted before the rename);
-    temporary and half-deleted directories are removed."""
+    temporary and half-deleted directories are removed. Only directories named as hybrid names
+    them are touched."""
     for path in root.iterdir():
-        if not path.is_dir():
+        match = _UNLISTED_NAME.fullmatch(path.name)
+        if match is None or path.is_symlink() or not path.is_dir():
             continue
-        original = _replaced_name(path)
-        if original is not None and not (root / original).exists():
+        original = match.group(2)
+        if match.group(1) == "replaced" and not os.path.lexists(root / original):
             os.replace(path, root / original)
-        elif path.name.startswith((_TEMPORARY, _REPLACED, _TRASH)):
+        else:
             shutil.rmtree(path, ignore_errors=True)
 
 
-def _replaced_name(path: Path) -> str | None:
-    """The checkpoint name of a ``.replaced-NAME-XXXXXXXX`` directory (else ``None``)."""
-    if not path.name.startswith(_REPLACED):
-        return None
-    return path.name[len(_REPLACED) :].rsplit("-", 1)[0]
+def _is_checkpoint(path: Path) -> bool:
+    """A real directory (not a symlink) holding a regular ``manifest.json``."""
+    try:
+        return stat.S_ISDIR(os.lstat(path).st_mode) and stat.S_ISREG(os.lstat(path / MANIFEST).st_mode)
+    except OSError:
+        return False
 
 
 def list_checkpoints(run: str | Path) -> list[Path]:
-    """The checkpoints of ``run``, oldest first (by name; temporary directories excluded).
+    """The checkpoints of ``run``, oldest first (by name).
 
-    A checkpoint that a killed save was replacing is listed from where it waits
-    (``.replaced-NAME-*``) until the next save puts it back.
+    Only directories named like a checkpoint (:data:`CHECKPOINT_NAME`), not symlinks, holding a
+    manifest are listed: other folders a user keeps under ``checkpoints/`` are never loaded as
+    the newest and never pruned. A checkpoint that a killed save was replacing is listed from
+    where it waits (``.replaced-NAME-*``) until the next save puts it back.
     """
     root = Path(run) / CHECKPOINTS
     if not root.is_dir():
         return []
-    directories = [p for p in root.iterdir() if p.is_dir()]
-    listed = {p.name: p for p in directories if not p.name.startswith(".")}
-    for path in directories:
-        original = _replaced_name(path)
-        if original is not None:
-            listed.setdefault(original, path)
+    listed: dict[str, Path] = {}
+    waiting: dict[str, Path] = {}
+    for path in root.iterdir():
+        if not _is_checkpoint(path):
+            continue
+        if CHECKPOINT_NAME.fullmatch(path.name):
+            listed[path.name] = path
+        else:
+            match = _UNLISTED_NAME.fullmatch(path.name)
+            if match is not None and match.group(1) == "replaced":
+                waiting[match.group(2)] = path
+    for name, path in waiting.items():
+        listed.setdefault(name, path)
     return [listed[name] for name in sorted(listed)]
 
 
 def resolve(path: str | Path) -> Path:
-    """A checkpoint directory: ``path`` itself if it holds a manifest, else the newest in the run."""
+    """A checkpoint directory: ``path`` itself if it holds a manifest, else the newest in the run.
+
+    A symlinked checkpoint directory is refused (:class:`CheckpointCorruptError`)."""
     path = Path(path)
-    if (path / MANIFEST).exists():
+    if os.path.lexists(path / MANIFEST):
+        if path.is_symlink():
+            raise CheckpointCorruptError(
+                f"{path} is a symlink to {os.readlink(path)}: pass the checkpoint folder itself"
+            )
         return path
     found = list_checkpoints(path)
     if not found:
@@ -213,67 +283,137 @@ def resolve(path: str | Path) -> Path:
     return found[-1]
 
 
-def read_checkpoint(path: str | Path) -> Checkpoint:
+def read_checkpoint(
+    path: str | Path, parts: Collection[str] | None = None, limits: ReadLimits | None = None
+) -> Checkpoint:
     """Read and verify a checkpoint (or the newest of a run directory).
 
-    Raises :class:`CheckpointCorruptError` naming the file for a missing or unreadable file, a
-    sha256 mismatch, unparsable JSON or non-finite weights, and
-    :class:`CheckpointIncompatibleError` for a checkpoint written by a newer format.
+    Args:
+        path: a checkpoint folder, or a run folder (its newest checkpoint).
+        parts: the file stems to read besides the record (``{"dynamics", "policy"}``);
+            ``None`` reads every file. A listed part the manifest lacks is an error.
+        limits: the largest file of each kind (:class:`ReadLimits`).
+
+    Raises :class:`CheckpointCorruptError` naming the file for a manifest entry that is not a
+    plain file name of the layout, a file that is missing, not a regular file, over its limit,
+    unreadable or not matching its sha256, unparsable or too deeply nested JSON, a malformed
+    or compressed ``.npz`` and non-finite weights; :class:`CheckpointIncompatibleError` for a
+    checkpoint written by a newer format.
     """
+    limits = limits or ReadLimits()
     directory = resolve(path)
-    manifest = _json(directory / MANIFEST)
+    manifest = _json_bytes(directory / MANIFEST, _read_regular(directory / MANIFEST, limits.manifest))
     version = manifest.get("format_version")
-    if isinstance(version, int) and version > FORMAT_VERSION:
+    known = isinstance(version, int) and not isinstance(version, bool)
+    if known and version > FORMAT_VERSION:
         raise CheckpointIncompatibleError(
             f"{directory} has format version {version}; this hybrid reads up to "
             f"{FORMAT_VERSION}: upgrade hybrid"
         )
-    if not isinstance(version, int) or version < 1:
+    if not known or version < 1:
         raise CheckpointIncompatibleError(
             f"{directory} has format version {version!r}, which no hybrid ever wrote "
             f"(versions 1 to {FORMAT_VERSION} are read)"
         )
+    listed = _manifest_files(directory, manifest)
+    if RECORD not in listed:
+        raise CheckpointCorruptError(f"{directory}: the manifest lists no {RECORD}")
+    wanted = [RECORD] + [
+        file for file in listed if file != RECORD and (parts is None or _stem(file) in parts)
+    ]
+    missing = sorted(set(parts or ()) - {_stem(file) for file in wanted})
+    if missing:
+        raise CheckpointCorruptError(f"{directory}: the manifest lists no {', '.join(missing)} file")
     contents: dict[str, bytes] = {}
-    for file, expected in manifest.get("files", {}).items():
-        try:
-            data = (directory / file).read_bytes()
-        except OSError as error:
-            raise CheckpointCorruptError(f"{directory / file}: cannot be read ({error})") from error
-        actual = _sha256(data)
+    for file in wanted:
+        data = _read_regular(directory / file, limits.of(file))
+        actual, expected = _sha256(data), listed[file]
         if actual != expected:
             raise CheckpointCorruptError(
                 f"{directory / file}: sha256 {actual} does not match the manifest's {expected}"
             )
         contents[file] = data
-    if RECORD not in contents:
-        raise CheckpointCorruptError(f"{directory}: the manifest lists no {RECORD}")
     record = _json_bytes(directory / RECORD, contents[RECORD])
     tensors, arrays = {}, {}
     for file, data in contents.items():
-        stem = file.rsplit(".", 1)[0]
         if file.endswith(".safetensors"):
-            tensors[stem] = _tensors(directory / file, data)
+            tensors[_stem(file)] = _tensors(directory / file, data)
         elif file.endswith(".npz"):
-            arrays[stem] = _arrays(directory / file, data)
+            arrays[_stem(file)] = _arrays(directory / file, data)
     return Checkpoint(directory, record, tensors, arrays)
 
 
-def _json(path: Path) -> dict[str, Any]:
+def _stem(file: str) -> str:
+    return file.rsplit(".", 1)[0]
+
+
+def _manifest_files(directory: Path, manifest: dict[str, Any]) -> dict[str, str]:
+    """The manifest's ``{file name: sha256}``, every name a plain file name of the layout."""
+    files = manifest.get("files")
+    if not isinstance(files, dict) or len(files) > _MAX_FILES:
+        raise CheckpointCorruptError(
+            f"{directory / MANIFEST}: 'files' must map at most {_MAX_FILES} file names to sha256 sums"
+        )
+    for name, digest in files.items():
+        if not (isinstance(name, str) and _FILE_NAME.fullmatch(name)) or name == MANIFEST:
+            raise CheckpointCorruptError(
+                f"{directory / MANIFEST}: {name!r} is not a checkpoint file name (a plain name "
+                "ending .json, .safetensors or .npz; no path separators, no '..')"
+            )
+        if not (isinstance(digest, str) and re.fullmatch(r"[0-9a-f]{64}", digest)):
+            raise CheckpointCorruptError(f"{directory / MANIFEST}: the sha256 of {name} is {digest!r}")
+    return files
+
+
+def _read_regular(path: Path, limit: int) -> bytes:
+    """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes; never follows
+    a symlink, never blocks on a FIFO, never reads a device."""
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
     try:
-        data = path.read_bytes()
+        descriptor = os.open(path, flags | getattr(os, "O_CLOEXEC", 0))
     except OSError as error:
-        raise CheckpointCorruptError(f"{path}: cannot be read ({error})") from error
-    return _json_bytes(path, data)
+        kind = "a symlink" if os.path.islink(path) else "unreadable"
+        raise CheckpointCorruptError(f"{path}: cannot be read ({kind}: {error})") from error
+    with os.fdopen(descriptor, "rb") as handle:
+        info = os.fstat(handle.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise CheckpointCorruptError(f"{path}: not a regular file (a FIFO, a device or a folder)")
+        if info.st_size > limit:
+            raise CheckpointCorruptError(
+                f"{path}: {info.st_size} bytes, over the {limit}-byte limit for this file "
+                "(hybrid.checkpoint.ReadLimits)"
+            )
+        try:
+            data = handle.read(limit + 1)
+        except OSError as error:
+            raise CheckpointCorruptError(f"{path}: cannot be read ({error})") from error
+    if len(data) > limit:
+        raise CheckpointCorruptError(f"{path}: grew past its {limit}-byte limit while read")
+    return data
 
 
 def _json_bytes(path: Path, data: bytes) -> dict[str, Any]:
     try:
         value = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise CheckpointCorruptError(f"{path}: not valid JSON ({error})") from error
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
+        raise CheckpointCorruptError(f"{path}: not valid JSON ({type(error).__name__}: {error})") from error
     if not isinstance(value, dict):
         raise CheckpointCorruptError(f"{path}: expected a JSON object")
+    if _depth(value) > _MAX_JSON_DEPTH:
+        raise CheckpointCorruptError(f"{path}: nested deeper than {_MAX_JSON_DEPTH} levels")
     return value
+
+
+def _depth(value: object) -> int:
+    """Nesting depth of parsed JSON (iterative: no recursion limit), counted up to the cap."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        deepest = max(deepest, depth)
+        if depth <= _MAX_JSON_DEPTH:
+            children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else ()
+            stack.extend((child, depth + 1) for child in children if isinstance(child, dict | list))
+    return deepest
 
 
 def _tensors(path: Path, data: bytes) -> dict[str, torch.Tensor]:
@@ -288,11 +428,45 @@ def _tensors(path: Path, data: bytes) -> dict[str, torch.Tensor]:
 
 
 def _arrays(path: Path, data: bytes) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` as ``np.savez`` writes it: stored (uncompressed) ``.npy``
+    members, each header checked against the member's size before an array is allocated."""
+    arrays = {}
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            return {name: npz[name] for name in npz.files}
-    except (ValueError, OSError) as error:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            members = archive.infolist()
+            if len(members) > _MAX_FILES:
+                raise CheckpointCorruptError(f"{path}: {len(members)} arrays, at most {_MAX_FILES}")
+            for member in members:
+                name = member.filename.removesuffix(".npy")
+                if member.compress_type != zipfile.ZIP_STORED or not member.filename.endswith(".npy"):
+                    raise CheckpointCorruptError(
+                        f"{path}: member {member.filename!r} is not a stored .npy array (hybrid "
+                        "never compresses; a compressed member could be a decompression bomb)"
+                    )
+                with archive.open(member) as handle:
+                    version = np.lib.format.read_magic(handle)
+                    read_header = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
+                    shape, _, dtype = read_header(handle)
+                    if dtype.hasobject:
+                        raise CheckpointCorruptError(f"{path}: array {name!r} holds Python objects")
+                    size = math.prod(shape) * dtype.itemsize
+                    stored = member.file_size - handle.tell()
+                    if size != stored:
+                        raise CheckpointCorruptError(
+                            f"{path}: array {name!r} declares shape {shape} ({size} bytes) but "
+                            f"holds {stored} bytes"
+                        )
+                    handle.seek(0)
+                    arrays[name] = np.lib.format.read_array(handle, allow_pickle=False)
+    except CheckpointCorruptError:
+        raise
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as error:
         raise CheckpointCorruptError(f"{path}: not a valid pickle-free .npz ({error})") from error
+    return arrays
 
 
 def check_compatible(record: dict[str, Any], expected: dict[str, Any], where: str) -> None:

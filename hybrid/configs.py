@@ -27,33 +27,76 @@ def _plain(value: object) -> object:
     return value
 
 
-def from_dict(cls: type[T], data: dict[str, Any], **overrides: object) -> T:
-    """Rebuild ``cls`` from :func:`to_dict`'s output; missing fields take their defaults,
-    unknown ones raise :class:`ConfigError`. ``overrides`` replace top-level fields."""
+def from_dict(cls: type[T], data: object, **overrides: object) -> T:
+    """Rebuild ``cls`` from :func:`to_dict`'s output; missing fields take their defaults.
+
+    ``data`` may come from a file hybrid did not write, so it is checked against the field
+    types before ``cls`` is built: unknown fields, a field of the wrong type (an int where a
+    bool is expected, a string where a number is), a value outside a ``Literal`` all raise
+    :class:`ConfigError` naming the field. ``overrides`` replace top-level fields.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{cls.__name__} must be a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {field.name for field in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(data) - names)
+    unknown = sorted(str(name) for name in set(data) - names)
     if unknown:
         raise ConfigError(f"{cls.__name__} has no field(s) {', '.join(unknown)}")
-    values = {name: _typed(hints[name], value) for name, value in data.items()}
+    values = {name: _typed(hints[name], value, f"{cls.__name__}.{name}") for name, value in data.items()}
     values.update(overrides)
-    return cls(**values)
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError, OverflowError) as error:  # a config's own checks on odd values
+        raise ConfigError(f"{cls.__name__}: {error}") from error
 
 
-def _typed(hint: object, value: object) -> object:
-    """``value`` read as ``hint``: nested dataclasses and tuples rebuilt, everything else as is."""
-    if value is None:
-        return None
+def _typed(hint: object, value: object, where: str) -> object:
+    """``value`` read as ``hint`` (nested dataclasses and tuples rebuilt), else ConfigError."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
-        candidates = [arg for arg in typing.get_args(hint) if arg is not type(None)]
-        return _typed(candidates[0], value) if len(candidates) == 1 else value
-    if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        candidates = typing.get_args(hint)
+        if value is None and type(None) in candidates:
+            return None
+        errors = []
+        for candidate in (arg for arg in candidates if arg is not type(None)):
+            try:
+                return _typed(candidate, value, where)
+            except ConfigError as error:
+                errors.append(str(error))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: {value!r} fits none of {hint}")
+    if origin is typing.Literal:
+        if value not in typing.get_args(hint) or isinstance(value, bool) != any(
+            isinstance(arg, bool) for arg in typing.get_args(hint)
+        ):
+            raise ConfigError(f"{where} must be one of {typing.get_args(hint)}, got {value!r}")
+        return value
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return from_dict(hint, value)
-    if origin is tuple and isinstance(value, list):
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where} must be a list, got {type(value).__name__}")
         args = typing.get_args(hint)
-        inner = args[0] if len(args) == 2 and args[1] is Ellipsis else None
-        if inner is not None:
-            return tuple(_typed(inner, v) for v in value)
-        return tuple(_typed(a, v) for a, v in zip(args, value, strict=False)) if args else tuple(value)
-    return value
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_typed(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where} must have {len(args)} entries, got {len(value)}")
+        return tuple(_typed(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: hybrid cannot read a field of type {hint} from a record")

@@ -45,9 +45,14 @@ import numpy as np
 from proxsuite import proxqp
 
 from hybrid.errors import ConfigError, InputError
+from models.limits import MAX_HORIZON
 
 _UNBOUNDED = 1e20
 """Stand-in for an infinite bound: ProxSuite is never handed ``inf``."""
+
+MAX_CONDENSED_SIZE = 20_000
+"""Most rows of Phi (horizon x outputs) or columns (horizon x controls): Phi^T Phi of that size
+is 3.2 GB in float64."""
 
 _WARN_CONDITION = 1e8
 """Condition number of ``H`` above which :class:`LinearMPC` warns at construction."""
@@ -501,8 +506,13 @@ class LinearMPC:
     ) -> None:
         if not isinstance(model, LinearModel):
             raise ConfigError(f"model must be a LinearModel, got {type(model).__name__}")
-        if not (isinstance(horizon, int | np.integer) and horizon >= 1):
-            raise ConfigError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if not (isinstance(horizon, int | np.integer) and 1 <= horizon <= MAX_HORIZON):
+            raise ConfigError(f"horizon must be an integer >= 1 and <= {MAX_HORIZON}, got {horizon!r}")
+        if int(horizon) * max(model.nu, model.ny) > MAX_CONDENSED_SIZE:
+            raise ConfigError(
+                f"horizon {horizon} x {max(model.nu, model.ny)} (controls or outputs per step) exceeds "
+                f"{MAX_CONDENSED_SIZE}: the dense condensed matrices would not fit in memory"
+            )
         self.model, self.horizon = model, int(horizon)
         self._state_shape, self._control_shape = (model.nx,), (model.nu,)
         self.settings = settings if settings is not None else QPSettings()
@@ -547,6 +557,8 @@ class LinearMPC:
                 )
         self._qp: proxqp.dense.QP | None = None
         self._seconds_per_iteration = 0.0
+        self._factorisation_seconds: tuple[int, float] | None = None
+        """``(size, seconds)`` of one timed factorisation of the condensed Hessian (with a budget)."""
         self._previous_u: np.ndarray | None = None
         self._warm_ready = False
 
@@ -682,6 +694,10 @@ class LinearMPC:
             lower_finite, upper_finite = np.maximum(lower, -_UNBOUNDED), np.minimum(upper, _UNBOUNDED)
         else:
             lower = upper = lower_finite = upper_finite = None
+        builds = fresh or self._qp is None or not self._warm_ready
+        refusal = self._build_refusal(condensation) if builds else ""
+        if refusal:
+            return None, SolveStatus.TIME_LIMIT, refusal, 0
         if fresh:  # a model for this call only: its QP is not kept
             qp = self._new_qp(condensation, f, lower_finite, upper_finite)
             self._warm_ready = False
@@ -781,6 +797,30 @@ class LinearMPC:
         if (qp.settings.max_iter, qp.settings.max_iter_in) != (max_iter, max_iter_in):
             qp.settings.max_iter, qp.settings.max_iter_in = max_iter, max_iter_in
         return limited
+
+    def _build_refusal(self, condensation: _Condensation) -> str:
+        """Under a time budget, before a QP is built: ProxSuite factorises a matrix of the
+        condensed Hessian's size when it builds the QP and again as it iterates, so one timed
+        Cholesky factorisation of it (once per problem size) is the estimate of an iteration's
+        cost until solves are measured; the caps then bound the first solve too. Returns why
+        the solve is skipped when building and one iteration would overrun the budget, else ``""``."""
+        budget_ms = self.settings.time_budget_ms
+        if budget_ms is None:
+            return ""
+        H = condensation.H
+        if self._factorisation_seconds is None or self._factorisation_seconds[0] != len(H):
+            shifted = H + (1.0 + float(np.abs(H).max())) * np.eye(len(H))  # definite, same cost
+            started = time.perf_counter()
+            np.linalg.cholesky(shifted)
+            self._factorisation_seconds = (len(H), time.perf_counter() - started)
+            self._seconds_per_iteration = max(self._seconds_per_iteration, self._factorisation_seconds[1])
+        estimate_ms = 2e3 * self._factorisation_seconds[1]
+        if estimate_ms <= budget_ms:
+            return ""
+        return (
+            f"time budget {budget_ms:g} ms: building the {len(H)}-variable QP and one iteration "
+            f"take about {estimate_ms:.1f} ms (two factorisations of its Hessian)"
+        )
 
     def _record_iteration_cost(self, elapsed: float, iterations: int) -> None:
         """Decaying maximum of the seconds per inner iteration: reacts at once to slow ones."""

@@ -25,6 +25,7 @@ from models.device import resolve_device
 from models.errors import ConfigError, InputError
 from models.fitting import FitConfig, TransitionData, fit_ensemble
 from models.layers import EnsembleLinear, refit_input_statistics
+from models.limits import check_network
 from models.normalizer import Normalizer
 
 
@@ -64,10 +65,7 @@ class EnsembleConfig:
     """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
 
     def __post_init__(self) -> None:
-        for name in ("ensemble_size", "hidden_size", "hidden_layers"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"EnsembleConfig.{name} must be an integer >= 1, got {value!r}")
+        check_network(self, "ensemble_size")
         low, high = self.initial_min_log_variance, self.initial_max_log_variance
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
             raise ConfigError(

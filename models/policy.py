@@ -24,6 +24,7 @@ from models.device import resolve_device
 from models.errors import ConfigError, InputError
 from models.fitting import FitSchedule
 from models.layers import EnsembleLinear, refit_input_statistics
+from models.limits import check_network
 from models.normalizer import Normalizer
 
 
@@ -41,10 +42,7 @@ class PolicyConfig:
     """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
 
     def __post_init__(self) -> None:
-        for name in ("heads", "hidden_size", "hidden_layers"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"PolicyConfig.{name} must be an integer >= 1, got {value!r}")
+        check_network(self, "heads")
 
 
 ActionObjective = Callable[[Tensor, Tensor], Tensor]

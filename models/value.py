@@ -45,6 +45,7 @@ from models.device import resolve_device
 from models.errors import ConfigError, InputError
 from models.fitting import FitSchedule, MemberEarlyStopping, TransitionData
 from models.layers import EnsembleLinear, refit_input_statistics
+from models.limits import check_network
 from models.normalizer import Normalizer
 
 
@@ -64,10 +65,7 @@ class ValueConfig:
     """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
 
     def __post_init__(self) -> None:
-        for name in ("ensemble_size", "hidden_size", "hidden_layers"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"ValueConfig.{name} must be an integer >= 1, got {value!r}")
+        check_network(self, "ensemble_size")
         if not (math.isfinite(self.discount) and 0.0 < self.discount < 1.0):
             raise ConfigError(f"ValueConfig.discount must be in (0, 1), got {self.discount}")
 

@@ -37,6 +37,7 @@ from hybrid.errors import ConfigError
 from hybrid.planners.common import SequenceMemory, validated_obs
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 from hybrid.tasks import Task
+from models.limits import MAX_HORIZON, MAX_ITERATIONS, MAX_POPULATION, check_count
 
 MeanUpdate = Literal["cem", "mppi", "random_shooting"]
 PlanChoice = Literal["best_sample", "final_mean"]
@@ -86,10 +87,14 @@ class SamplingConfig:
     """Seeds the sampling: the same seed, model and inputs give the same plan."""
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "population", "elites", "iterations"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"SamplingConfig.{name} must be an integer >= 1, got {value!r}")
+        limits = (
+            ("horizon", MAX_HORIZON),
+            ("population", MAX_POPULATION),
+            ("elites", MAX_POPULATION),
+            ("iterations", MAX_ITERATIONS),
+        )
+        for name, maximum in limits:
+            check_count("SamplingConfig", name, getattr(self, name), maximum)
         if self.elites > self.population:
             raise ConfigError(f"elites ({self.elites}) must not exceed population ({self.population})")
         if self.choose not in ("best_sample", "final_mean"):

@@ -50,6 +50,7 @@ from hybrid.mpc import LinearModel, LinearMPC, QPSettings
 from hybrid.planners.common import SequenceMemory, validated_obs
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 from hybrid.tasks import Task
+from models.limits import MAX_HORIZON, MAX_ITERATIONS, check_count
 
 
 @dataclass(frozen=True)
@@ -80,10 +81,8 @@ class QPPlannerConfig:
     """ProxSuite tolerances and iteration caps of each QP."""
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "sqp_iterations"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"QPPlannerConfig.{name} must be an integer >= 1, got {value!r}")
+        for name, maximum in (("horizon", MAX_HORIZON), ("sqp_iterations", MAX_ITERATIONS)):
+            check_count("QPPlannerConfig", name, getattr(self, name), maximum)
         if not self.step_sizes or not all(math.isfinite(a) and 0.0 < a <= 1.0 for a in self.step_sizes):
             raise ConfigError(
                 f"step_sizes must be a non-empty tuple of values in (0, 1], got {self.step_sizes}"

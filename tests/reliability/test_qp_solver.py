@@ -371,3 +371,39 @@ def test_qp_planner_on_random_linear_quadratic_problems_matches_an_independent_s
     expected, optimum = explicit_plan(model, Q, R, x0, lower, lower + width, horizon)
     assert plan.expected_return >= optimum - 1e-6 * (1 + abs(optimum))
     np.testing.assert_allclose(plan.actions.numpy(), expected, atol=1e-3)
+
+
+@pytest.mark.reliability(44)
+@pytest.mark.timeout(60)
+def test_a_time_budget_bounds_the_first_solve_of_a_fresh_qp() -> None:
+    """A long horizon (N = 600): unbudgeted, the first solve builds the QP and iterates to
+    convergence; under a budget of a tenth of that it never runs ProxSuite's full solve: it
+    reports TIME_LIMIT with the reason, falls back inside the box, and so do later solves."""
+    model = LinearModel(A=np.array([[1.0, 0.1], [0.0, 1.0]]), B=np.array([[0.005], [0.1]]), C=np.eye(2))
+    x, u = np.array([1.0, 0.0]), np.zeros(1)
+    bounds = {"u_min": -1.0, "u_max": 1.0}
+    unbudgeted = LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds)
+    start = time.perf_counter()
+    full = unbudgeted.solve(x, 0.0, u)
+    full_ms = (time.perf_counter() - start) * 1e3
+    assert full.ok and full.iterations >= 1
+    budgeted = LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds, settings=QPSettings(
+        time_budget_ms=full_ms / 10
+    ))
+    for _ in range(3):
+        result = budgeted.solve(x, 0.0, u)
+        assert not result.ok and result.status is SolveStatus.TIME_LIMIT
+        assert result.iterations < full.iterations
+        assert np.all(np.abs(result.u) <= 1.0)
+    assert "time budget" in result.reason
+
+
+@pytest.mark.reliability(32)
+@pytest.mark.timeout(10)
+def test_a_huge_mpc_horizon_is_a_config_error_not_a_memory_error() -> None:
+    model = LinearModel(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2))
+    with pytest.raises(ConfigError, match="horizon"):
+        LinearMPC(model, 10**6, np.eye(2), np.eye(1))
+    wide = LinearModel(A=np.eye(40), B=np.ones((40, 40)), C=np.eye(40))
+    with pytest.raises(ConfigError, match="would not fit in memory"):
+        LinearMPC(wide, 1000, np.eye(40), np.eye(40))
