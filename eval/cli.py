@@ -25,10 +25,14 @@ from eval.oracle import OracleConfig, oracle
 from eval.perturbation import change_point_study, check_variant, format_study
 from eval.plots import change_point_plot, format_table, pareto_plot
 from eval.sweep import SweepConfig, summarise, sweep, write_rows
-from hybrid.agent import HybridAgent
-from hybrid.checkpoint import read_checkpoint
+from hybrid.agent import HybridAgent, stored_env_id
 from hybrid.envs.perturb import variant
-from hybrid.errors import HybridError
+from hybrid.errors import HybridError, OutputError
+from hybrid.outputs import append_line, check_writable, write_atomic
+
+PARTIAL_ROWS = "sweep.rows.jsonl"
+"""Finished sweep rows, one JSON object per line, appended as each cell finishes; removed once
+``sweep.csv`` and ``sweep.json`` are written."""
 
 
 @dataclass(frozen=True)
@@ -64,45 +68,68 @@ def main(argv: Sequence[str] | None = None) -> None:
     out = Path(args.out or default)
     if args.study_episodes < 1:
         sys.exit(f"hybrid-eval: --study-episodes must be >= 1, got {args.study_episodes}")
-    if args.oracle:
-        report_oracle(args, out)
-        return
     try:
-        world = variant(args.perturb) if args.perturb else None
-        if world is not None:
-            check_variant(args.run, world)
-        rows = sweep(args.run, args.sweep, args.progress, world.env_id if world else None)
+        check_writable(out)  # before the work: a sweep that cannot be saved is not started
+        if args.oracle:
+            report_oracle(args, out)
+        else:
+            report_sweep(args, out)
     except HybridError as error:
         sys.exit(f"hybrid-eval: {error}")
-    write_rows(rows, out)
+
+
+def report_sweep(args: EvalArgs, out: Path) -> None:
+    """Run the sweep, appending each finished row to ``sweep.rows.jsonl``; print the table,
+    then write ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars."""
+    world = variant(args.perturb) if args.perturb else None
+    if world is not None:
+        check_variant(args.run, world)
+    partial = out / PARTIAL_ROWS
+    partial.unlink(missing_ok=True)
+
+    def keep(row: dict[str, object]) -> None:
+        append_line(partial, json.dumps(row))
+
+    rows = sweep(args.run, args.sweep, args.progress, world.env_id if world else None, keep)
     summary = summarise(rows)
-    where = f" in {world.env_id}" if world else ""
-    pareto_plot(summary, out / "pareto.png", f"gate sweep of {args.run}{where}")
-    writer = SummaryWriter(str(out / "tensorboard"))
-    for line in summary:
-        tag = f"eval/{line['gate']}".replace("@", "_vs_")
-        writer.add_scalar(f"{tag}/return", float(line["return"]), round(1000 * float(line["planner_share"])))
-    writer.add_text("sweep", "```\n" + format_table(summary) + "\n```")
-    writer.close()
     print(format_table(summary))
+    where = f" in {world.env_id}" if world else ""
+    try:
+        write_rows(rows, out)
+        pareto_plot(summary, out / "pareto.png", f"gate sweep of {args.run}{where}")
+        writer = SummaryWriter(str(out / "tensorboard"))
+        for line in summary:
+            tag = f"eval/{line['gate']}".replace("@", "_vs_")
+            share = round(1000 * float(line["planner_share"]))
+            writer.add_scalar(f"{tag}/return", float(line["return"]), share)
+        writer.add_text("sweep", "```\n" + format_table(summary) + "\n```")
+        writer.close()
+    except OSError as error:
+        raise OutputError(
+            f"the table above is the sweep's result, but writing {out} failed ({error}); every "
+            f"finished row is in {partial}"
+        ) from error
+    partial.unlink(missing_ok=True)
     print(f"wrote {out / 'sweep.csv'}, {out / 'sweep.json'}, {out / 'pareto.png'}")
     if world is not None:
-        study = change_point_study(args.run, world, args.study_episodes, planner=args.sweep.planner)
-        (out / "perturb.json").write_text(json.dumps(study, indent=1))
-        change_point_plot(study, out / "perturb.png")
+        study = change_point_study(
+            args.run,
+            world,
+            args.study_episodes,
+            planner=args.sweep.planner,
+            trust_env_module=args.sweep.trust_env_module,
+        )
         print(format_study(study))
+        write_atomic(out / "perturb.json", json.dumps(study, indent=1))
+        change_point_plot(study, out / "perturb.png")
         print(f"wrote {out / 'perturb.json'}, {out / 'perturb.png'}")
 
 
 def report_oracle(args: EvalArgs, out: Path) -> None:
-    """Run the oracle, write ``oracle.json`` and print AUROC and regret per signal."""
-    try:
-        agent = HybridAgent.from_checkpoint(args.run, planner=args.sweep.planner)
-        env_id = read_checkpoint(args.run).record["env_id"]
-        report = oracle(agent, env_id, args.oracle_config, args.sweep.gates)
-    except HybridError as error:
-        sys.exit(f"hybrid-eval: {error}")
-    out.mkdir(parents=True, exist_ok=True)
+    """Run the oracle, print AUROC and regret per signal, then write ``oracle.json``."""
+    trust = args.sweep.trust_env_module
+    agent = HybridAgent.from_checkpoint(args.run, planner=args.sweep.planner, trust_env_module=trust)
+    report = oracle(agent, stored_env_id(args.run, trust), args.oracle_config, args.sweep.gates)
     document = {
         "states": len(report.benefit),
         "helped_share": float((report.benefit > 0).mean()),
@@ -115,7 +142,6 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
         "benefit": report.benefit.tolist(),
         "scores": {name: values.tolist() for name, values in report.scores.items()},
     }
-    (out / "oracle.json").write_text(json.dumps(document, indent=1))
     print(
         f"{len(report.benefit)} states; thinking helped at {document['helped_share']:.0%}, "
         f"mean benefit {document['benefit_mean']:.3f}"
@@ -127,6 +153,12 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
             f"{name:<22} {report.auroc[name]:>6.3f} "
             + " ".join(f"{report.regret[name][r]:>11.4f}" for r in rates)
         )
+    try:
+        write_atomic(out / "oracle.json", json.dumps(document, indent=1))
+    except OSError as error:
+        raise OutputError(
+            f"the table above is the result; writing {out / 'oracle.json'} failed: {error}"
+        ) from error
     print(f"wrote {out / 'oracle.json'}")
 
 

@@ -12,6 +12,8 @@ import numpy as np
 
 from hybrid.agent import HybridAgent
 from hybrid.core import Actor
+from hybrid.env_faults import EnvFaults
+from hybrid.errors import EnvFailureError
 from hybrid.gates import make_gate
 
 
@@ -20,7 +22,7 @@ class EvalReport:
     """One agent over the same seeded episodes."""
 
     returns: np.ndarray
-    """``(episodes,)`` undiscounted returns."""
+    """``(episodes - faults,)`` undiscounted returns of the episodes the env did not fault in."""
     planner_share: float
     """Share of steps whose action came from System 2 (``"planner"`` or ``"fallback"``)."""
     fallback_share: float
@@ -31,6 +33,9 @@ class EvalReport:
     """95th percentile of that time."""
     steps: int
     """Env steps taken."""
+    faults: int = 0
+    """Episodes that ended in an env fault (a raising step, a NaN or inf observation or
+    reward): their returns are left out of :attr:`returns`, never averaged into a table."""
     trace: dict[str, np.ndarray] | None = None
     """With ``evaluate(..., trace=True)``: one entry per step, ``(steps,)`` arrays ``episode``,
     ``step`` (within its episode), ``reward``, ``score`` (the gate's), ``system2`` (the action
@@ -46,6 +51,7 @@ class EvalReport:
             f"{prefix}/fallback_share": self.fallback_share,
             f"{prefix}/ms_per_step": self.ms_per_step,
             f"{prefix}/ms_p95": self.ms_p95,
+            f"{prefix}/faults": float(self.faults),
         }
 
 
@@ -57,13 +63,21 @@ def evaluate(
     env_kwargs: dict[str, Any] | None = None,
     trace: bool = False,
     signals: Sequence[str] = (),
+    max_env_failures: int = 3,
 ) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
     never planning (scores NaN in the trace). With ``trace``, every step is recorded, with the
     score each gate signal of ``signals`` (names of :func:`hybrid.gates.make_gate`) gives it,
-    whatever gate acts."""
+    whatever gate acts.
+
+    Env faults follow training's rule (:class:`~hybrid.env_faults.EnvFaults`): a step that
+    raises or returns a non-finite observation or reward ends its episode, which counts in
+    :attr:`EvalReport.faults` and not in the returns; ``max_env_failures`` raising steps in a
+    row, or every episode faulting, raise :class:`~hybrid.errors.EnvFailureError`."""
     env = gym.make(env_id, **(env_kwargs or {}))
+    faults = EnvFaults(env_id, max_env_failures, "; the evaluation stopped")
+    faulted = 0
     scorers = {name: make_gate(name, threshold=0.0) for name in signals}
     returns, sources, milliseconds = [], [], []
     rows: list[tuple] = []
@@ -83,8 +97,12 @@ def evaluate(
                 action, source, score = agent.act(obs), "policy", float("nan")
             milliseconds.append((time.perf_counter() - start) * 1e3)
             sources.append(source)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
+            result = faults.step(env, action)
+            if result is None or not result[4]:  # raised, or NaN/inf: the episode is a fault
+                faulted += 1
+                break
+            obs, reward, terminated, truncated, _ = result
+            total += reward
             done = terminated or truncated
             if trace:
                 rows.append(
@@ -99,8 +117,13 @@ def evaluate(
                     )
                 )
             step += 1
-        returns.append(total)
+        else:
+            returns.append(total)
     env.close()
+    if episodes and faulted == episodes:
+        raise EnvFailureError(
+            f"{env_id} faulted in all {episodes} evaluation episodes (NaN or inf, or raising steps)"
+        )
     steps = max(len(sources), 1)
     columns = (
         "episode",
@@ -119,5 +142,6 @@ def evaluate(
         ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
         ms_p95=float(np.percentile(milliseconds, 95)) if milliseconds else 0.0,
         steps=len(sources),
+        faults=faulted,
         trace=traced,
     )

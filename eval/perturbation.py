@@ -20,8 +20,7 @@ from typing import Any
 import numpy as np
 
 from eval.evaluate import EvalReport, evaluate
-from hybrid.agent import HybridAgent
-from hybrid.checkpoint import read_checkpoint
+from hybrid.agent import HybridAgent, stored_env_id
 from hybrid.envs.perturb import Variant
 from hybrid.errors import ConfigError
 
@@ -32,7 +31,7 @@ GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
 
 def check_variant(run: str | Path, variant: Variant) -> None:
     """Refuse a changed world of another env than the run's."""
-    trained_on = read_checkpoint(run).record["env_id"]
+    trained_on = stored_env_id(run, trust_env_module=True)  # compared only, never made
     if trained_on != variant.nominal:
         raise ConfigError(
             f"{variant.env_id} changes {variant.nominal}, but the run in {run} was trained on {trained_on}"
@@ -86,6 +85,7 @@ def change_point_study(
     episodes: int = 10,
     seed: int = 20_000,
     planner: str | None = None,
+    trust_env_module: bool = False,
 ) -> dict[str, Any]:
     """Play the study's episodes (see the module docstring); returns a JSON-safe dict:
     ``agents`` (per agent: returns before / after, terminations, planner shares), ``curves``
@@ -95,9 +95,11 @@ def change_point_study(
     steps = variant.max_episode_steps
     reports: dict[str, EvalReport] = {}
     for name in AGENTS:
-        agent = HybridAgent.from_checkpoint(run, planner=planner, gate=GATES[name])
+        agent = HybridAgent.from_checkpoint(
+            run, planner=planner, gate=GATES[name], trust_env_module=trust_env_module
+        )
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
-    nominal_agent = HybridAgent.from_checkpoint(run, planner=planner)
+    nominal_agent = HybridAgent.from_checkpoint(run, planner=planner, trust_env_module=trust_env_module)
     nominal = evaluate(nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS)
     curves: dict[str, np.ndarray] = {"offset": np.arange(steps) - variant.change_step}
     for signal in SIGNALS:

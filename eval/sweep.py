@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -35,10 +36,10 @@ import torch
 from tqdm.auto import tqdm
 
 from eval.evaluate import EvalReport, evaluate
-from hybrid.agent import HybridAgent
-from hybrid.checkpoint import read_checkpoint
+from hybrid.agent import HybridAgent, stored_env_id
 from hybrid.errors import ConfigError
 from hybrid.gates import calibrate, make_gate
+from hybrid.outputs import write_atomic
 
 EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""
@@ -58,6 +59,7 @@ COLUMNS = (
     "ms_per_step",
     "ms_p95",
     "episodes",
+    "faults",
     "steps",
 )
 """The columns of ``sweep.csv`` (and the keys of each row of ``sweep.json``)."""
@@ -88,6 +90,9 @@ class SweepConfig:
     address: str | None = None
     """With ``ray``: the address of a running cluster to join; ``None`` starts a local instance
     with ``workers`` CPUs."""
+    trust_env_module: bool = False
+    """Allow a run whose env id names a module (``module:EnvId``), which gymnasium imports:
+    only for a run folder whose code you trust (a checkpoint is untrusted input)."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.gates) - set(SIGNALS))
@@ -102,6 +107,12 @@ class SweepConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.seeds:
             raise ConfigError("give at least one seed")
+        repeated = sorted({seed for seed in self.seeds if self.seeds.count(seed) > 1})
+        if repeated:
+            raise ConfigError(
+                f"seeds {repeated} are repeated: a repeated seed replays the same episodes and "
+                "fakes statistical power; give distinct seeds"
+            )
         if self.backend not in ("local", "ray"):
             raise ConfigError(f"backend must be 'local' or 'ray', got {self.backend!r}")
 
@@ -120,12 +131,15 @@ class Cell:
     seed: int
     episodes: int
     planner: str | None
+    trust_env_module: bool = False
 
 
 def run_cell(cell: Cell) -> dict[str, object]:
     """Evaluate one cell in this process; returns its row (see :data:`COLUMNS`)."""
     gate = make_gate(cell.gate.split("@")[0], threshold=cell.threshold, rate=cell.rate, seed=cell.seed)
-    agent = HybridAgent.from_checkpoint(cell.run, planner=cell.planner, gate=gate)
+    agent = HybridAgent.from_checkpoint(
+        cell.run, planner=cell.planner, gate=gate, trust_env_module=cell.trust_env_module
+    )
     _reseed_planner(agent, cell.seed)
     report = evaluate(agent, cell.env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed)
     return _row(cell, report)
@@ -150,15 +164,16 @@ def _row(cell: Cell, report: EvalReport) -> dict[str, object]:
         "ms_per_step": report.ms_per_step,
         "ms_p95": report.ms_p95,
         "episodes": len(report.returns),
+        "faults": report.faults,
         "steps": report.steps,
     }
 
 
 def calibration_scores(
-    run: str | Path, env_id: str, gates: Sequence[str], episodes: int
+    run: str | Path, env_id: str, gates: Sequence[str], episodes: int, trust_env_module: bool = False
 ) -> dict[str, np.ndarray]:
     """Each gate signal's scores along ``episodes`` policy-only episodes (held-out seeds)."""
-    agent = HybridAgent.from_checkpoint(run, gate="never")
+    agent = HybridAgent.from_checkpoint(run, gate="never", trust_env_module=trust_env_module)
     env = gym.make(env_id)
     scorers = {name: make_gate(name, threshold=0.0) for name in gates}
     scores: dict[str, list[float]] = {name: [] for name in gates}
@@ -182,9 +197,13 @@ def run_cell_on_one_thread(cell: Cell) -> dict[str, object]:
     return run_cell(cell)
 
 
-def _map(cells: list[Cell], config: SweepConfig, progress: Callable[[], None]) -> list[dict[str, object]]:
+Row = dict[str, object]
+
+
+def _map(cells: list[Cell], config: SweepConfig, progress: Callable[[Row], None]) -> list[Row]:
     """Rows of ``cells`` in order, each evaluated on one torch thread: in this process when
-    ``workers == 1``, else on a pool of ``workers`` processes or on Ray."""
+    ``workers == 1``, else on a pool of ``workers`` processes or on Ray. ``progress`` gets
+    each row as it finishes."""
     if config.backend == "ray":
         return _map_on_ray(cells, config, progress)
     if config.workers == 1:
@@ -193,7 +212,7 @@ def _map(cells: list[Cell], config: SweepConfig, progress: Callable[[], None]) -
             rows = []
             for cell in cells:
                 rows.append(run_cell_on_one_thread(cell))
-                progress()
+                progress(rows[-1])
             return rows
         finally:
             torch.set_num_threads(threads)
@@ -201,13 +220,11 @@ def _map(cells: list[Cell], config: SweepConfig, progress: Callable[[], None]) -
         rows = []
         for row in pool.map(run_cell_on_one_thread, cells):
             rows.append(row)
-            progress()
+            progress(row)
         return rows
 
 
-def _map_on_ray(
-    cells: list[Cell], config: SweepConfig, progress: Callable[[], None]
-) -> list[dict[str, object]]:
+def _map_on_ray(cells: list[Cell], config: SweepConfig, progress: Callable[[Row], None]) -> list[Row]:
     try:
         import ray
     except ImportError as error:
@@ -221,8 +238,8 @@ def _map_on_ray(
         refs = [task.remote(cell) for cell in cells]
         pending = list(refs)
         while pending:
-            _, pending = ray.wait(pending, num_returns=1)
-            progress()
+            done, pending = ray.wait(pending, num_returns=1)
+            progress(ray.get(done[0]))
         return ray.get(refs)
     finally:
         if started:
@@ -230,36 +247,50 @@ def _map_on_ray(
 
 
 def sweep(
-    run: str | Path, config: SweepConfig, show_progress: bool = True, env_id: str | None = None
+    run: str | Path,
+    config: SweepConfig,
+    show_progress: bool = True,
+    env_id: str | None = None,
+    on_row: Callable[[Row], None] | None = None,
 ) -> list[dict[str, object]]:
     """All rows of the sweep: gate cells, never and always, then the gate cells' matched random
     controls (a control at share 0 or 1 is the never or always row of its seed, reused).
+    ``on_row`` gets each row as it finishes (``hybrid-eval`` appends it to a file at once, so
+    a crash keeps the finished cells).
 
     ``env_id`` evaluates in another world with the same spaces (a changed world of
     :mod:`hybrid.envs.perturb`); the thresholds are still calibrated in the run's own env, the
     only world the agent knows."""
     run = str(run)
-    trained_on = read_checkpoint(run).record["env_id"]
+    trained_on = stored_env_id(run, config.trust_env_module)
     env_id = env_id or trained_on
+    trust = config.trust_env_module
     targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
     if config.thresholds:
         targets = [(g, t, t) for g in config.gates for t in config.thresholds]
     else:
-        scores = calibration_scores(run, trained_on, config.gates, config.calibration_episodes)
+        scores = calibration_scores(
+            run, trained_on, config.gates, config.calibration_episodes, config.trust_env_module
+        )
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
     gate_cells = [
-        Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner)
+        Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner, trust)
         for g, target, threshold in targets
         for seed in config.seeds
     ]
     bounds = [
-        Cell(run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner)
+        Cell(run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner, trust)
         for name in ("never", "always")
         for seed in config.seeds
     ]
     total = 2 * len(gate_cells) + len(bounds)
     bar = tqdm(total=total, desc="hybrid-eval", disable=not show_progress)
-    rows = _map(gate_cells + bounds, config, lambda: bar.update(1))
+    def finished(row: Row) -> None:
+        bar.update(1)
+        if on_row is not None:
+            on_row(row)
+
+    rows = _map(gate_cells + bounds, config, finished)
     bound_rows = {(str(row["gate"]), int(row["seed"])): row for row in rows[len(gate_cells) :]}
     controls, reused = [], {}
     for index, (cell, row) in enumerate(zip(gate_cells, rows, strict=False)):
@@ -268,13 +299,13 @@ def sweep(
         if share in (0.0, 1.0):  # RandomGate(0) is exactly never, RandomGate(1) exactly always
             bound = bound_rows[("never" if share == 0.0 else "always", cell.seed)]
             reused[index] = {**bound, "gate": control.gate, "target": cell.target}
-            bar.update(1)
+            finished(reused[index])
         else:
             controls.append((index, control))
     computed = dict(
         zip(
             (i for i, _ in controls),
-            _map([c for _, c in controls], config, lambda: bar.update(1)),
+            _map([c for _, c in controls], config, finished),
             strict=True,
         )
     )
@@ -297,13 +328,14 @@ TIMING_COLUMNS = {"ms_per_step", "ms_p95"}
 
 
 def write_rows(rows: list[dict[str, object]], directory: Path) -> None:
-    """``sweep.csv`` and ``sweep.json`` with the :data:`COLUMNS`."""
+    """``sweep.csv`` and ``sweep.json`` with the :data:`COLUMNS`, each written atomically."""
     directory.mkdir(parents=True, exist_ok=True)
-    with open(directory / "sweep.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
-    (directory / "sweep.json").write_text(json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=1))
+    table = io.StringIO(newline="")
+    writer = csv.DictWriter(table, fieldnames=COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(directory / "sweep.csv", table.getvalue())
+    write_atomic(directory / "sweep.json", json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=1))
 
 
 def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:

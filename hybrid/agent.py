@@ -12,7 +12,9 @@ action returned is finite, of the action space's dtype and inside it
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -22,15 +24,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hybrid.checkpoint import check_compatible, read_checkpoint
+from hybrid.checkpoint import Checkpoint, check_compatible, read_checkpoint
 from hybrid.configs import from_dict
 from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
-from hybrid.errors import CheckpointCorruptError, ConfigError, NoValidActionError
+from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, NoValidActionError
 from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
 from hybrid.imagination import ProposalPolicy, imagine
 from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
 from hybrid.spaces import box_bounds, observation_array
 from hybrid.tasks import task_for
+from models.device import resolve_device
 from models.dynamics import EnsembleConfig, EnsembleDynamics
 from models.limits import MAX_HORIZON, check_count
 from models.policy import Policy, PolicyConfig
@@ -271,6 +274,7 @@ class HybridAgent:
         threshold: float | None = None,
         target_rate: float | None = None,
         device: str = "auto",
+        trust_env_module: bool = False,
     ) -> HybridAgent:
         """Rebuild the agent saved in ``path`` (a run directory, or one checkpoint in it).
 
@@ -278,57 +282,192 @@ class HybridAgent:
         and calibrated threshold from the checkpoint's record). ``planner`` (``"cem"`` or
         ``"qp"``), ``gate`` (a name of :data:`hybrid.gates.GATE_NAMES`, or a gate object),
         ``threshold``, or ``target_rate`` (recalibrated on the gate scores stored with the
-        checkpoint) override it. Raises the
-        :mod:`hybrid.checkpoint` errors for a corrupt or incompatible checkpoint.
+        checkpoint) override it.
+
+        A checkpoint is untrusted input: the record is checked field by field (types, limits)
+        before anything is built, each network is built on the ``meta`` device and its shapes
+        compared with the stored weights before memory is allocated, and only the weights are
+        read (never the replay buffer). An env id with a module part (``module:EnvId``, which
+        gymnasium would import) is refused unless ``trust_env_module=True``. Raises
+        :class:`~hybrid.errors.CheckpointCorruptError` for a corrupt or malformed checkpoint,
+        :class:`~hybrid.errors.CheckpointIncompatibleError` for one whose architecture or env
+        does not match, :class:`~hybrid.errors.ConfigError` for an unavailable ``device``.
         """
-        checkpoint = read_checkpoint(path)
+        resolve_device(device)  # an unavailable device fails before anything is read
+        checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value"))
+        where = f"checkpoint {checkpoint.directory}"
         record = checkpoint.record
-        env = gym.make(record["env_id"], **record.get("env_kwargs", {}))
-        check_compatible(record, {"spaces": space_record(env)}, f"checkpoint {checkpoint.directory}")
+        stored = stored_agent(record, where)
+        env = make_stored_env(record, where, trust_env_module)
+        check_compatible(record, {"spaces": space_record(env)}, where)
         S, A = env.observation_space.shape[0], env.action_space.shape[0]
-        model = EnsembleDynamics(S, A, from_dict(EnsembleConfig, record["dynamics"], device=device))
-        policy = Policy(
-            S,
-            torch.as_tensor(env.action_space.low),
-            torch.as_tensor(env.action_space.high),
-            from_dict(PolicyConfig, record["policy"], device=device),
-        )
-        value = (
-            ValueEnsemble(S, from_dict(ValueConfig, record["value"], device=device))
-            if record.get("value") is not None
-            else None
-        )
-        modules = [(model, "dynamics"), (policy, "policy")] + (
-            [(value, "value")] if value is not None else []
-        )
-        for module, key in modules:
-            if key not in checkpoint.tensors:
-                raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
-            module.load_state_dict(checkpoint.tensors[key])
-            module.eval()
-        planner_record = record["planner"]
-        chosen = make_planner(
-            planner or planner_record["name"],
-            model,
-            task_for(env),
-            env.action_space,
-            from_dict(SamplingConfig, planner_record["sampling"]),
-            from_dict(QPPlannerConfig, planner_record["qp"]),
-            value,
-        )
-        gate_record = record["gate"]
-        if target_rate is not None and threshold is None:
-            threshold = calibrate(record.get("calibration_scores", []), target_rate)
-        if gate is None or isinstance(gate, str):
-            gate = make_gate(
-                gate or gate_record["name"],
-                threshold if threshold is not None else gate_record.get("threshold"),
-                gate_record.get("rate"),
-                int(gate_record.get("seed", 0)),
+        low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
+        builders: dict[str, Callable[[str], torch.nn.Module]] = {
+            "dynamics": lambda on: EnsembleDynamics(S, A, dataclasses.replace(stored.dynamics, device=on)),
+            "policy": lambda on: Policy(S, low, high, dataclasses.replace(stored.policy, device=on)),
+        }
+        if stored.value is not None:
+            value_config = stored.value
+            builders["value"] = lambda on: ValueEnsemble(S, dataclasses.replace(value_config, device=on))
+        modules = {key: _load_module(build, checkpoint, key, device) for key, build in builders.items()}
+        model, policy, value = modules["dynamics"], modules["policy"], modules.get("value")
+        try:
+            chosen = make_planner(
+                planner or stored.planner.name,
+                model,
+                task_for(env),
+                env.action_space,
+                stored.planner.sampling,
+                stored.planner.qp,
+                value,
             )
-        return cls(
-            policy, model, chosen, gate, env.action_space, from_dict(AgentConfig, record["agent"]), value
+            if target_rate is not None and threshold is None:
+                threshold = calibrate(np.asarray(stored.calibration_scores), target_rate)
+            if gate is None or isinstance(gate, str):
+                gate = make_gate(
+                    gate or stored.gate.name,
+                    threshold if threshold is not None else stored.gate.threshold,
+                    stored.gate.rate,
+                    stored.gate.seed,
+                )
+            return cls(policy, model, chosen, gate, env.action_space, stored.agent, value)
+        except ConfigError as error:
+            if planner is not None or gate is not None or threshold is not None or target_rate is not None:
+                raise
+            raise CheckpointCorruptError(f"{where}/record.json: {error}") from error
+
+
+@dataclass(frozen=True)
+class StoredPlanner:
+    """The planner a checkpoint's record names."""
+
+    name: Literal["cem", "qp"]
+    sampling: SamplingConfig
+    qp: QPPlannerConfig
+
+
+@dataclass(frozen=True)
+class StoredGate:
+    """The gate a checkpoint's record names (``threshold`` is the calibrated one)."""
+
+    name: str
+    threshold: float | None = None
+    rate: float | None = None
+    seed: int = 0
+    target_rate: float | None = None
+
+
+@dataclass(frozen=True)
+class StoredAgent:
+    """The fields of a checkpoint's record that rebuild its agent, typed and checked."""
+
+    env_id: str
+    dynamics: EnsembleConfig
+    policy: PolicyConfig
+    planner: StoredPlanner
+    gate: StoredGate
+    agent: AgentConfig
+    value: ValueConfig | None = None
+    calibration_scores: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        numbers = [self.gate.threshold, self.gate.rate, self.gate.target_rate]
+        if not all(x is None or math.isfinite(x) for x in [*numbers, *self.calibration_scores]):
+            raise ConfigError("the gate's threshold, rate and calibration scores must be finite")
+        if len(self.calibration_scores) > MAX_CALIBRATION_SCORES:
+            raise ConfigError(f"calibration_scores holds more than {MAX_CALIBRATION_SCORES} entries")
+
+
+MAX_CALIBRATION_SCORES = 10_000_000
+"""Most gate scores a record may store (one per step of a round)."""
+
+
+def stored_agent(record: dict[str, Any], where: str) -> StoredAgent:
+    """The agent's fields of ``record``, each checked for type and limits (nothing is built),
+    else :class:`~hybrid.errors.CheckpointCorruptError` naming the field."""
+    names = {field.name for field in dataclasses.fields(StoredAgent)}
+    try:
+        return from_dict(StoredAgent, {key: value for key, value in record.items() if key in names})
+    except ConfigError as error:
+        missing = sorted(
+            field.name
+            for field in dataclasses.fields(StoredAgent)
+            if field.name not in record and field.default is dataclasses.MISSING
         )
+        why = f"missing field(s) {', '.join(missing)}" if missing else str(error)
+        raise CheckpointCorruptError(f"{where}/record.json: {why}") from error
+
+
+def checked_env_id(env_id: object, where: str, trust_env_module: bool = False) -> str:
+    """``env_id`` of a record, refused when it names a module for gymnasium to import
+    (``module:EnvId``) unless ``trust_env_module``, or is not a registered id."""
+    if not isinstance(env_id, str) or not env_id or len(env_id) > 200:
+        raise CheckpointCorruptError(f"{where}: env_id must be a non-empty string, got {env_id!r}")
+    if ":" in env_id and not trust_env_module:
+        raise CheckpointIncompatibleError(
+            f"{where} names the env {env_id!r}, and gymnasium would import the module "
+            f"{env_id.split(':', 1)[0]!r} to make it: code from a file hybrid did not write. Refused; "
+            "if you trust that module, pass trust_env_module=True (hybrid-eval --trust-env-module)"
+        )
+    if ":" not in env_id and env_id not in gym.registry:
+        raise CheckpointIncompatibleError(
+            f"{where} was trained on {env_id!r}, which is not a registered gymnasium id here "
+            "(register it, e.g. by importing the package that defines it, before loading)"
+        )
+    return env_id
+
+
+def stored_env_id(path: str | Path, trust_env_module: bool = False) -> str:
+    """The env id a checkpoint (or a run's newest) was trained on, read from its record alone
+    and checked by :func:`checked_env_id`: safe to hand to ``gym.make``."""
+    checkpoint = read_checkpoint(path, parts=())
+    where = f"checkpoint {checkpoint.directory}"
+    return checked_env_id(checkpoint.record.get("env_id"), where, trust_env_module)
+
+
+def make_stored_env(record: dict[str, Any], where: str, trust_env_module: bool = False) -> gym.Env:
+    """The env a record was trained on, made without importing anything the record names
+    (see :func:`checked_env_id`); its ``env_kwargs`` must be JSON scalars."""
+    env_id = checked_env_id(record.get("env_id"), where, trust_env_module)
+    kwargs = record.get("env_kwargs", {})
+    scalars = (bool, int, float, str, type(None))
+    if not isinstance(kwargs, dict) or not all(
+        isinstance(k, str) and isinstance(v, scalars) for k, v in kwargs.items()
+    ):
+        raise CheckpointCorruptError(f"{where}: env_kwargs must map names to numbers or strings")
+    try:
+        return gym.make(env_id, **kwargs)
+    except Exception as error:  # gymnasium raises many types for a bad id or kwargs
+        raise CheckpointIncompatibleError(f"{where}: cannot make {env_id!r} here ({error})") from error
+
+
+def _load_module(
+    build: Callable[[str], torch.nn.Module], checkpoint: Checkpoint, key: str, device: str
+) -> Any:
+    """``build(device)`` with the checkpoint's ``key`` weights, after ``build("meta")`` (no
+    memory) showed that the record's architecture has exactly the stored tensors' shapes."""
+    where = f"{checkpoint.directory / key}.safetensors"
+    if key not in checkpoint.tensors:
+        raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
+    stored = checkpoint.tensors[key]
+    with torch.device("meta"):
+        expected = {name: tuple(t.shape) for name, t in build("meta").state_dict().items()}
+    found = {name: tuple(t.shape) for name, t in stored.items()}
+    problems = [f"{name} missing" for name in sorted(set(expected) - set(found))]
+    problems += [f"unexpected {name}" for name in sorted(set(found) - set(expected))]
+    problems += [
+        f"{name} has shape {found[name]}, the record's architecture needs {shape}"
+        for name, shape in expected.items()
+        if name in found and found[name] != shape
+    ]
+    if problems:
+        raise CheckpointIncompatibleError(
+            f"{where} does not fit the record's {key} architecture: " + "; ".join(problems[:4])
+        )
+    module = build(device)
+    module.load_state_dict(stored)
+    module.eval()
+    return module
 
 
 def space_record(env: gym.Env) -> dict[str, Any]:

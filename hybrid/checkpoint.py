@@ -174,7 +174,7 @@ def write_checkpoint(
     replaced: Path | None = None
     try:
         root.mkdir(parents=True, exist_ok=True)
-        _remove_leftovers(root)
+        clear_leftovers(root)
         temporary = Path(tempfile.mkdtemp(prefix=f"{_TEMPORARY}{name}-", dir=root))
         for file, data in files.items():
             _write_file(temporary / file, data)
@@ -213,7 +213,7 @@ def _unlist(checkpoint: Path, prefix: str) -> Path:
     return unlisted
 
 
-def _remove_leftovers(root: Path) -> None:
+def clear_leftovers(root: Path) -> None:
     """Clear what a killed save left behind: a checkpoint it was replacing goes back in place
     if its replacement never arrived (it was complete: nothing is deleted before the rename);
     temporary and half-deleted directories are removed. Only directories named as hybrid names
@@ -290,8 +290,9 @@ def read_checkpoint(
 
     Args:
         path: a checkpoint folder, or a run folder (its newest checkpoint).
-        parts: the file stems to read besides the record (``{"dynamics", "policy"}``);
-            ``None`` reads every file. A listed part the manifest lacks is an error.
+        parts: the file stems to read besides the record where the manifest lists them
+            (``("dynamics", "policy")``); ``None`` reads every file. The caller checks that
+            the parts it needs are in :attr:`Checkpoint.tensors` / :attr:`Checkpoint.arrays`.
         limits: the largest file of each kind (:class:`ReadLimits`).
 
     Raises :class:`CheckpointCorruptError` naming the file for a manifest entry that is not a
@@ -321,9 +322,6 @@ def read_checkpoint(
     wanted = [RECORD] + [
         file for file in listed if file != RECORD and (parts is None or _stem(file) in parts)
     ]
-    missing = sorted(set(parts or ()) - {_stem(file) for file in wanted})
-    if missing:
-        raise CheckpointCorruptError(f"{directory}: the manifest lists no {', '.join(missing)} file")
     contents: dict[str, bytes] = {}
     for file in wanted:
         data = _read_regular(directory / file, limits.of(file))

@@ -27,6 +27,17 @@ def _plain(value: object) -> object:
     return value
 
 
+def flatten_fields(values: dict, prefix: str = "") -> dict[str, object]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: a config's fields by their dotted flag names."""
+    flat: dict[str, object] = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            flat.update(flatten_fields(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
 def from_dict(cls: type[T], data: object, **overrides: object) -> T:
     """Rebuild ``cls`` from :func:`to_dict`'s output; missing fields take their defaults.
 

@@ -13,6 +13,7 @@ from models.errors import (
     CheckpointError,
     CheckpointIncompatibleError,
     CheckpointWriteError,
+    ConcurrentUseError,
     ConfigError,
     EnvFailureError,
     HybridError,
@@ -20,6 +21,8 @@ from models.errors import (
     NoValidActionError,
     ObservationError,
     ObservationTypeError,
+    OutputError,
+    RunFolderError,
 )
 
 __all__ = [
@@ -27,6 +30,7 @@ __all__ = [
     "CheckpointError",
     "CheckpointIncompatibleError",
     "CheckpointWriteError",
+    "ConcurrentUseError",
     "ConfigError",
     "EnvFailureError",
     "HybridError",
@@ -34,4 +38,6 @@ __all__ = [
     "NoValidActionError",
     "ObservationError",
     "ObservationTypeError",
+    "OutputError",
+    "RunFolderError",
 ]

@@ -8,10 +8,24 @@ from models.errors import ConfigError
 
 
 def resolve_device(device: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU; any other string as torch reads it."""
+    """``"auto"`` -> CUDA when available, else CPU; any other string as torch reads it.
+
+    Raises :class:`ConfigError` (one line) for a string torch cannot read and for a CUDA or
+    MPS device this machine does not have.
+    """
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
-        return torch.device(device)
+        chosen = torch.device(device)
     except (RuntimeError, TypeError) as error:
         raise ConfigError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}") from error
+    if chosen.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if (chosen.index is not None and chosen.index >= count) or count == 0:
+            raise ConfigError(
+                f"device {device!r} is not available: this machine has {count} CUDA device(s) "
+                f"(torch {torch.__version__}); use device='auto' or 'cpu'"
+            )
+    if chosen.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device {device!r} is not available on this machine; use 'auto' or 'cpu'")
+    return chosen

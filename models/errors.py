@@ -51,3 +51,17 @@ class CheckpointWriteError(CheckpointError):
 
 class EnvFailureError(HybridError, RuntimeError):
     """The env raised on too many consecutive steps; training stopped (its last round is saved)."""
+
+
+class OutputError(HybridError, OSError):
+    """An output folder or file cannot be written (checked before the work starts)."""
+
+
+class RunFolderError(HybridError, OSError):
+    """A run folder is locked by another process, holds another run or other files, or is not
+    a run where one is expected (``--resume``)."""
+
+
+class ConcurrentUseError(HybridError, RuntimeError):
+    """One ``HybridAgent`` was called from a second thread during an episode (it holds one
+    episode's state: make one agent per thread)."""

@@ -84,7 +84,8 @@ class Policy(nn.Module):
     ) -> None:
         super().__init__()
         self.config = config if config is not None else PolicyConfig()
-        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        low = torch.as_tensor(low, dtype=torch.float32, device="cpu")  # checked on the CPU, moved below
+        high = torch.as_tensor(high, dtype=torch.float32, device="cpu")
         if (
             low.ndim != 1
             or low.shape != high.shape

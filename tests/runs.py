@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
-from hybrid.configs import to_dict
+from hybrid.configs import flatten_fields, to_dict
 from hybrid.planners import SamplingConfig
 from models.dynamics import EnsembleConfig
 from models.fitting import FitConfig
 from models.policy import PolicyConfig, PolicyFitConfig
 from models.value import ValueConfig, ValueFitConfig
-from training.cli import flatten_fields
 from training.loop import TrainConfig
 
 TINY = TrainConfig(

@@ -19,21 +19,12 @@ from pathlib import Path
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from hybrid.configs import to_dict
-from hybrid.errors import HybridError
-from training.loop import TrainConfig, Trainer, TrainResult
+from hybrid.checkpoint import list_checkpoints
+from hybrid.configs import flatten_fields, to_dict
+from hybrid.errors import HybridError, OutputError
+from training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
 from training.presets import describe, with_preset
-
-
-def flatten_fields(values: dict, prefix: str = "") -> dict[str, object]:
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: a config's fields by their dotted flag names."""
-    flat: dict[str, object] = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            flat.update(flatten_fields(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat
+from training.run_folder import RunFolder
 
 
 class TensorBoardLog:
@@ -73,12 +64,12 @@ def report(result: TrainResult) -> str:
     """The final table: policy alone, planner always, hybrid."""
     lines = [
         f"run {result.run}: {result.env_steps} env steps",
-        f"{'agent':<16} {'return mean':>12} {'std':>8} {'planner share':>14} {'ms/step':>9}",
+        f"{'agent':<16} {'return mean':>12} {'std':>8} {'planner share':>14} {'ms/step':>9} {'faults':>7}",
     ]
     for name, evaluation in result.evaluations.items():
         lines.append(
             f"{name:<16} {evaluation.returns.mean():>12.1f} {evaluation.returns.std():>8.1f} "
-            f"{evaluation.planner_share:>13.0%} {evaluation.ms_per_step:>9.1f}"
+            f"{evaluation.planner_share:>13.0%} {evaluation.ms_per_step:>9.1f} {evaluation.faults:>7d}"
         )
     return "\n".join(lines)
 
@@ -89,31 +80,59 @@ def _interrupt(signum: int, frame: object) -> None:
 
 def parse(argv: Sequence[str] | None) -> TrainConfig:
     """The flags read over the defaults of the ``--env``'s preset (``training.presets``): a flag
-    given overrides the preset's value."""
+    given overrides the preset's value. With ``--resume DIR`` the defaults are the settings
+    stored in DIR's newest checkpoint instead, so a resume needs no other flag."""
     arguments = list(sys.argv[1:] if argv is None else argv)
     early = argparse.ArgumentParser(add_help=False)
     early.add_argument("--env", default=TrainConfig.env)
     early.add_argument("--preset", default="auto", choices=("auto", "none"))
+    early.add_argument("--resume", default=None)
+    early.add_argument("--trust-env-module", action="store_true")
     known, _ = early.parse_known_args(arguments)
-    defaults = with_preset(TrainConfig(env=known.env, preset=known.preset))
+    arguments = [a for a in arguments if a != "--trust-env-module"]
+    if known.resume is not None and list_checkpoints(known.resume):
+        defaults = stored_config(known.resume, known.trust_env_module)
+    else:  # a run to resume that is not there is refused by RunFolder, with the reason
+        defaults = with_preset(TrainConfig(env=known.env, preset=known.preset))
     config = tyro.cli(TrainConfig, args=arguments, default=defaults, description=__doc__.splitlines()[0])
     return dataclasses.replace(config, preset=defaults.preset)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Train; on SIGINT or SIGTERM stop with the last finished round saved (exit 130 / 143)."""
-    config = parse(argv)
+    """Train; on SIGINT or SIGTERM stop with the last finished round saved (exit 130 / 143).
+
+    ``--trust-env-module`` (with ``--resume``) allows a stored env id that names a module.
+    """
+    try:
+        config = parse(argv)
+    except HybridError as error:
+        sys.exit(f"hybrid-train: {error}")
     print(f"hybrid-train: {describe(config)}", file=sys.stderr)
     run = Path(config.resume or config.out)
-    run.mkdir(parents=True, exist_ok=True)
+    mode = "resume" if config.resume else "overwrite" if config.overwrite else "new"
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupt) if in_main_thread else None
     try:
-        log = TensorBoardLog(run / "tensorboard", config)
-        try:
-            result = Trainer(config, log).train()
-        finally:
-            log.close()
+        with RunFolder(run, mode) as folder:
+            if config.resume:
+                for key, (before, after) in config_changes(stored_config(run, True), config).items():
+                    print(
+                        f"hybrid-train: resuming with {key} = {after!r} (the run had {before!r})",
+                        file=sys.stderr,
+                    )
+            log = TensorBoardLog(run / "tensorboard", config)
+            try:
+                result = Trainer(config, log, folder).train()
+            finally:
+                log.close()
+            text = report(result)
+            print(text)
+            try:
+                result.save(text)
+            except OSError as error:
+                raise OutputError(
+                    f"the table above is the result; writing it into {run} failed: {error}"
+                ) from error
     except HybridError as error:
         sys.exit(f"hybrid-train: {error}")
     except KeyboardInterrupt as interruption:
@@ -127,9 +146,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    text = report(result)
-    (run / "result.txt").write_text(text + "\n")
-    print(text)
 
 
 if __name__ == "__main__":

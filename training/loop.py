@@ -32,12 +32,14 @@ from tqdm.auto import tqdm
 
 import hybrid
 from eval.evaluate import EvalReport, evaluate
-from hybrid.agent import AgentConfig, HybridAgent, space_record
-from hybrid.checkpoint import check_compatible, list_checkpoints, read_checkpoint, write_checkpoint
-from hybrid.configs import to_dict
+from hybrid.agent import AgentConfig, HybridAgent, checked_env_id, space_record
+from hybrid.checkpoint import check_compatible, read_checkpoint, write_checkpoint
+from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
-from hybrid.errors import CheckpointCorruptError, ConfigError, EnvFailureError
+from hybrid.env_faults import EnvFaults
+from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
+from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
@@ -47,6 +49,7 @@ from models.policy import Policy, PolicyConfig, PolicyFitConfig
 from models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 from training.data import Labels, Transitions
 from training.presets import PRESETS, with_preset
+from training.run_folder import RunFolder
 
 Logger = Callable[[dict[str, float], int], None]
 """``(metrics, env_steps)``: where the loop reports (the CLI writes them to TensorBoard)."""
@@ -61,7 +64,17 @@ class TrainConfig:
     out: str = "runs/hybrid"
     """Run directory: checkpoints, TensorBoard logs, the final table."""
     resume: str | None = None
-    """Continue the run in this directory from its newest checkpoint (replaces ``out``)."""
+    """Continue the run in this directory from its newest checkpoint (replaces ``out``). The
+    CLI takes every setting from the checkpoint; flags given override it (see
+    ``allow_changes``)."""
+    overwrite: bool = False
+    """Train into a non-empty ``out``: removes only what hybrid wrote there (checkpoints,
+    TensorBoard event files, result files); other files stay. Without it a non-empty ``out``
+    is refused."""
+    allow_changes: bool = False
+    """With ``resume``: accept settings that differ from the checkpoint's and change what the
+    remaining rounds do (the bit-for-bit resume guarantee then no longer holds); each change
+    is recorded in the record's ``changes``."""
     seed: int = 0
     """Seeds everything (env resets, initialisation, fitting, sampling)."""
     seed_steps: int = 200
@@ -173,6 +186,16 @@ class TrainResult:
     env_steps: int
     evaluations: dict[str, EvalReport]
 
+    def save(self, table: str) -> None:
+        """Write ``evaluation.json`` (every agent's metrics and returns) and ``result.txt``
+        (``table``) into the run folder, each atomically."""
+        evaluation = {
+            name: {**report.metrics(""), "returns": report.returns.tolist()}
+            for name, report in self.evaluations.items()
+        }
+        write_atomic(self.run / "evaluation.json", json.dumps(evaluation, indent=1))
+        write_atomic(self.run / "result.txt", table + "\n")
+
 
 def check_step_api(env_id: str) -> None:
     """Refuse, up front, an env with the old gym API (4-tuple ``step``, bare ``reset``) or
@@ -205,50 +228,55 @@ def check_step_api(env_id: str) -> None:
         env.close()
 
 
-@dataclass
-class EnvFaults:
-    """Steps an env, turning its faults into episode ends, and counts them.
+HARMLESS_CHANGES = frozenset(
+    {"progress", "keep_checkpoints", "eval_episodes", "eval_seed", "max_env_failures"}
+)
+"""Settings a resume may change freely: the remaining rounds do not read them."""
+_BOOKKEEPING = frozenset({"resume", "out", "overwrite", "allow_changes"})
+"""Fields that say where and how to run, never compared on resume."""
 
-    A step that raises ends the episode (the caller resets); ``limit`` raising steps in a row
-    stop training with :class:`EnvFailureError`. A step with a non-finite observation or reward
-    also ends the episode and is not learned from.
-    """
 
-    env_id: str
-    run: Path
-    limit: int
-    raised: int = 0
-    rejected: int = 0
-    in_a_row: int = 0
+def stored_config(run: str | Path, trust_env_module: bool = False) -> TrainConfig:
+    """The :class:`TrainConfig` of the newest checkpoint of ``run`` (what ``--resume`` starts
+    from), with ``resume`` set to ``run``. Its env id is checked like any id read from a file
+    (:func:`~hybrid.agent.checked_env_id`: no ``module:`` import unless ``trust_env_module``)."""
+    checkpoint = read_checkpoint(run, parts=())
+    where = f"checkpoint {checkpoint.directory}"
+    try:
+        config = from_dict(TrainConfig, checkpoint.record.get("train"))
+    except ConfigError as error:
+        raise CheckpointCorruptError(f"{where}/record.json: train: {error}") from error
+    checked_env_id(config.env, where, trust_env_module)
+    return dataclasses.replace(config, resume=str(run))
 
-    def step(self, env: gym.Env, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, bool] | None:
-        """``(next_obs, reward, terminated, truncated, learnable)``, or ``None`` if the env raised."""
-        try:
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-        except Exception as error:  # an env fault ends the episode, not the run
-            self.raised += 1
-            self.in_a_row += 1
-            if self.in_a_row >= self.limit:
-                raise EnvFailureError(
-                    f"{self.env_id} raised on {self.in_a_row} steps in a row (last: {type(error).__name__}: "
-                    f"{error}); finished rounds are saved in {self.run}: fix the env, then "
-                    f"hybrid-train --resume {self.run}"
-                ) from error
-            return None
-        self.in_a_row = 0
-        if not (np.isfinite(next_obs).all() and np.isfinite(reward)):
-            self.rejected += 1
-            return next_obs, float(reward), False, True, False
-        return next_obs, float(reward), bool(terminated), bool(truncated), True
+
+def config_changes(before: TrainConfig, after: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """``{dotted field: (before, after)}`` for every setting that differs (bookkeeping
+    fields such as ``out`` and ``resume`` excluded)."""
+    old, new = flatten_fields(to_dict(before)), flatten_fields(to_dict(after))
+    return {
+        key: (old.get(key), value)
+        for key, value in new.items()
+        if key.split(".")[0] not in _BOOKKEEPING and old.get(key) != value
+    }
 
 
 class Trainer:
-    """Composes the env, the models, the planner and the gate of one run (see the module docstring)."""
+    """Composes the env, the models, the planner and the gate of one run (see the module docstring).
 
-    def __init__(self, config: TrainConfig, log: Logger | None = None) -> None:
+    ``folder``: the :class:`~training.run_folder.RunFolder` the caller already holds (the CLI
+    takes it before it opens TensorBoard); without one, :meth:`train` takes it itself.
+    """
+
+    def __init__(
+        self, config: TrainConfig, log: Logger | None = None, folder: RunFolder | None = None
+    ) -> None:
         config = with_preset(config)
         self.config, self.log = config, log or (lambda metrics, step: None)
         self.run = Path(config.resume or config.out)
+        self.folder = folder
+        self.changes: list[dict[str, Any]] = []
+        """Settings changed by resumes: ``{"iteration", "field", "from", "to"}``, oldest first."""
         self.env = gym.make(config.env)
         box_bounds(self.env.action_space)
         check_step_api(config.env)
@@ -272,7 +300,16 @@ class Trainer:
     # -- the loop -----------------------------------------------------------------------------
 
     def train(self) -> TrainResult:
-        """Run (or resume) every iteration, then evaluate."""
+        """Run (or resume) every iteration, then evaluate; holds the run folder throughout
+        (:class:`~training.run_folder.RunFolder`). The result is not written: call
+        :meth:`TrainResult.save` (``hybrid-train`` prints the table first)."""
+        if self.folder is not None and self.folder.held:
+            return self._train()
+        mode = "resume" if self.config.resume else "overwrite" if self.config.overwrite else "new"
+        with RunFolder(self.run, mode):
+            return self._train()
+
+    def _train(self) -> TrainResult:
         config = self.config
         state = self._resume() if config.resume else None
         total = config.seed_steps + config.iterations * config.steps_per_iteration
@@ -310,6 +347,7 @@ class Trainer:
         assert scoring is not None
         agent = self._agent(NeverPlan(), state.iteration)
         scores = []
+        faults = self._env_faults()
         for episode in range(self.config.calibration_episodes):
             obs, _ = self.env.reset(seed=self.config.seed * 1_000_003 + 500_000 + episode)
             agent.reset()
@@ -318,8 +356,11 @@ class Trainer:
                 choice = agent.choose(obs)
                 assert choice.proposal is not None
                 scores.append(scoring.decide(choice.proposal).score)
-                obs, _, terminated, truncated, _ = self.env.step(choice.action)
+                result = faults.step(self.env, choice.action)
                 state.calibration_steps += 1
+                if result is None:  # the env raised: the episode ends (the fault rule)
+                    break
+                obs, _, terminated, truncated, _ = result
                 done = terminated or truncated
         state.scores = np.array(scores)
         state.threshold = calibrate(state.scores, self.config.target_plan_rate)
@@ -334,6 +375,7 @@ class Trainer:
         config = self.config
         assert state.threshold is not None
         threshold, too_low, enough = state.threshold, 0.0, None
+        faults = self._env_faults()
         for episode in range(config.hybrid_calibration_rounds):
             agent = self._agent(make_gate(config.gate, threshold=threshold), state.iteration)
             obs, _ = self.env.reset(seed=config.seed * 1_000_003 + 600_000 + episode)
@@ -343,8 +385,11 @@ class Trainer:
             while not done and steps < config.hybrid_calibration_steps:
                 choice = agent.choose(obs)
                 planned += choice.source != "policy"
-                obs, _, terminated, truncated, _ = self.env.step(choice.action)
+                result = faults.step(self.env, choice.action)
                 steps += 1
+                if result is None:
+                    break
+                obs, _, terminated, truncated, _ = result
                 done = terminated or truncated
             state.calibration_steps += steps
             share = planned / steps
@@ -394,7 +439,7 @@ class Trainer:
         obs, episode_return = self._reset(state), 0.0
         agent.reset()
         scoring = self._scoring_gate()
-        faults = EnvFaults(self.config.env, self.run, self.config.max_env_failures)
+        faults = self._env_faults()
         for _ in range(self.config.steps_per_iteration):
             choice = agent.choose(obs, label=True)
             assert choice.proposal is not None
@@ -451,7 +496,7 @@ class Trainer:
         self.env.action_space.seed(self.config.seed)
         rows = []
         obs, _ = self.env.reset(seed=self.config.seed * 1_000_003)
-        faults = EnvFaults(self.config.env, self.run, self.config.max_env_failures)
+        faults = self._env_faults()
         for _ in range(self.config.seed_steps):
             action = self.env.action_space.sample()
             result = faults.step(self.env, action)
@@ -465,6 +510,13 @@ class Trainer:
                 rows.append((obs, action, next_obs, reward, terminated, truncated))
             obs = self.env.reset()[0] if terminated or truncated else next_obs
         return Transitions.from_steps(rows, self.S, self.A)
+
+    def _env_faults(self) -> EnvFaults:
+        """The env-fault rule for one loop over the env (a round, the seed steps, calibration)."""
+        advice = (
+            f"; finished rounds are saved in {self.run}: fix the env, then hybrid-train --resume {self.run}"
+        )
+        return EnvFaults(self.config.env, self.config.max_env_failures, advice)
 
     def _fit_dynamics(self, state: RunState, iteration: int) -> dict[str, float]:
         fit = dataclasses.replace(
@@ -540,12 +592,6 @@ class Trainer:
         for name, agent in agents.items():
             results[name] = evaluate(agent, config.env, config.eval_episodes, config.eval_seed)
             self.log(results[name].metrics(f"eval/{name.replace(' ', '_')}"), len(state.buffer))
-        (self.run / "evaluation.json").write_text(
-            json.dumps(
-                {name: {**r.metrics(""), "returns": r.returns.tolist()} for name, r in results.items()},
-                indent=1,
-            )
-        )
         return results
 
     # -- checkpoints --------------------------------------------------------------------------
@@ -573,6 +619,7 @@ class Trainer:
             "agent": to_dict(config.agent),
             "value": to_dict(config.value) if self.value is not None else None,
             "preset": {"name": config.preset, "overrides": PRESETS.get(config.preset, {})},
+            "changes": self.changes,
             "calibration_scores": [float(s) for s in state.scores],
             "train": to_dict(config),
             "counters": {
@@ -609,10 +656,33 @@ class Trainer:
             keep=self.config.keep_checkpoints,
         )
 
-    def _resume(self) -> RunState | None:
-        """The state of the newest checkpoint of ``out`` (``None`` if there is none yet)."""
-        if not list_checkpoints(self.run):
-            return None
+    def _accept_changes(self, directory: Path, record: dict[str, Any]) -> None:
+        """Refuse settings that differ from the checkpoint's and change the remaining rounds
+        (unless ``allow_changes``); record every difference as a change at this iteration."""
+        try:
+            before = from_dict(TrainConfig, record.get("train"))
+        except ConfigError as error:
+            raise CheckpointCorruptError(f"{directory}/record.json: train: {error}") from error
+        changes = config_changes(before, self.config)
+        breaking = sorted(key for key in changes if key not in HARMLESS_CHANGES)
+        if breaking and not self.config.allow_changes:
+            listed = "; ".join(f"{key}: {changes[key][0]!r} -> {changes[key][1]!r}" for key in breaking)
+            raise CheckpointIncompatibleError(
+                f"resuming {self.run} with settings that differ from its checkpoint ({listed}): the "
+                "remaining rounds would not be those of the run. Drop those flags, or pass "
+                "--allow-changes to accept them (recorded in the record's changes)"
+            )
+        iteration = int(record.get("counters", {}).get("iteration", 0))
+        self.changes = [
+            *record.get("changes", []),
+            *(
+                {"iteration": iteration, "field": key, "from": old, "to": new}
+                for key, (old, new) in changes.items()
+            ),
+        ]
+
+    def _resume(self) -> RunState:
+        """The state of the newest checkpoint of the run being resumed."""
         checkpoint = read_checkpoint(self.run)
         record = checkpoint.record
         expected: dict[str, Any] = {
@@ -624,6 +694,7 @@ class Trainer:
         expected["train.use_value"] = self.config.use_value
         expected["spaces"] = self.spaces
         check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
+        self._accept_changes(checkpoint.directory, record)
         self.model.load_state_dict(checkpoint.tensors["dynamics"])
         self.policy.load_state_dict(checkpoint.tensors["policy"])
         if self.value is not None:

@@ -86,10 +86,10 @@ def hybrid_curve(env_id: str, seed: int, episodes: int) -> dict[str, Any]:
         for checkpoint in checkpoints:
             if checkpoint.name.endswith("_calibrated"):
                 continue
-            steps.append(int(read_checkpoint(checkpoint).record["counters"]["env_steps"]))
+            steps.append(int(read_checkpoint(checkpoint, parts=()).record["counters"]["env_steps"]))
             policy = HybridAgent.from_checkpoint(checkpoint, gate="never").policy
             policy_returns.append(episode_returns(PolicyActor(policy).act, env_id, episodes))
-        final = read_checkpoint(checkpoints[-1]).record["counters"]["env_steps"]
+        final = read_checkpoint(checkpoints[-1], parts=()).record["counters"]["env_steps"]
         hybrid = evaluate(HybridAgent.from_checkpoint(checkpoints[-1]), env_id, episodes, EVAL_SEED)
     return {
         "steps": steps,

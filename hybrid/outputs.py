@@ -1,0 +1,48 @@
+"""Result files that are either complete or absent: checked before the work, written atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from hybrid.errors import OutputError
+
+
+def check_writable(directory: str | Path) -> Path:
+    """Create ``directory`` (and its parents) and prove a file can be written in it, before
+    any work whose results go there; else :class:`OutputError` naming the folder."""
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        descriptor, probe = tempfile.mkstemp(prefix=".write-check-", dir=directory)
+        os.close(descriptor)
+        os.unlink(probe)
+    except OSError as error:
+        raise OutputError(f"cannot write into {directory}: {error}; choose another --out") from error
+    return directory
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Write ``path`` complete or not at all: a temporary file beside it, flushed and fsynced,
+    then renamed over it (a full disk or a kill leaves the old file, or none, never a part)."""
+    path = Path(path)
+    payload = data.encode() if isinstance(data, str) else data
+    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
+    try:
+        with os.fdopen(descriptor, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def append_line(path: str | Path, line: str) -> None:
+    """Append one line to ``path`` and fsync it (rows of a sweep kept as each finishes)."""
+    with open(path, "a") as handle:
+        handle.write(line.rstrip("\n") + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
