@@ -11,10 +11,12 @@ action returned is finite, of the action space's dtype and inside it
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -27,7 +29,13 @@ from torch import Tensor
 from hybrid.checkpoint import Checkpoint, check_compatible, read_checkpoint
 from hybrid.configs import from_dict
 from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
-from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, NoValidActionError
+from hybrid.errors import (
+    CheckpointCorruptError,
+    CheckpointIncompatibleError,
+    ConcurrentUseError,
+    ConfigError,
+    NoValidActionError,
+)
 from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
 from hybrid.imagination import ProposalPolicy, imagine
 from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
@@ -110,6 +118,11 @@ class HybridAgent:
         value: a learned value; the proposal then carries its members' estimates along the
             imagined trajectory (:attr:`Proposal.values`, what ``ValueDisagreementGate`` reads).
             The planner gets its own (``make_planner(..., value=...)``).
+
+    Threads: an agent holds one episode's state (the planner's warm start, the previous step
+    for ``surprise``), so it is not shared between threads. A call while another thread is
+    inside one, or a :meth:`choose` from another thread during an episode (before it calls
+    :meth:`reset`), raises :class:`~hybrid.errors.ConcurrentUseError`; make one agent per thread.
     """
 
     def __init__(
@@ -136,15 +149,53 @@ class HybridAgent:
         self._propose = proposal_policy(policy, model)
         self._planned_last_step = False
         self._previous_step: tuple[Tensor, Tensor] | None = None
+        self._calls = threading.Lock()
+        self._episode_thread: int | None = None
+        """The thread whose episode is in progress (``None`` after :meth:`reset`)."""
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_calls"] = None  # a lock cannot be copied; a copy gets its own
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._calls = threading.Lock()
+
+    @contextlib.contextmanager
+    def _one_thread(self, starts_episode: bool = False) -> Iterator[None]:
+        """Refuse a call from a second thread: during another call, or during an episode that
+        another thread is playing (the agent holds one episode's warm start and last step)."""
+        caller = threading.get_ident()
+        if not self._calls.acquire(blocking=False):
+            raise ConcurrentUseError(
+                "HybridAgent called from two threads at once: it holds one episode's state, so "
+                "make one agent per thread (HybridAgent.from_checkpoint, or copy.deepcopy)"
+            )
+        try:
+            if starts_episode:
+                self._episode_thread = None
+            elif self._episode_thread not in (None, caller):
+                raise ConcurrentUseError(
+                    "HybridAgent called from a second thread during an episode another thread is "
+                    "playing; make one agent per thread, or call reset() in the new thread first"
+                )
+            yield
+            if not starts_episode:
+                self._episode_thread = caller
+        finally:
+            self._calls.release()
 
     def reset(self) -> None:
-        """Start an episode: forget the planner's warm start and the policy's state."""
-        if self.planner is not None:
-            self.planner.reset()
-        if not isinstance(self.policy, Policy):
-            self.policy.reset()
-        self._planned_last_step = False
-        self._previous_step = None
+        """Start an episode: forget the planner's warm start and the policy's state. The
+        thread that calls :meth:`choose` next owns the episode (see the class docstring)."""
+        with self._one_thread(starts_episode=True):
+            if self.planner is not None:
+                self.planner.reset()
+            if not isinstance(self.policy, Policy):
+                self.policy.reset()
+            self._planned_last_step = False
+            self._previous_step = None
 
     def act(self, obs: object) -> np.ndarray:
         """The action for ``obs``: :meth:`choose` ``(obs).action``."""
@@ -169,10 +220,11 @@ class HybridAgent:
         compares this observation with the model's prediction from the previous call's);
         :meth:`reset` starts a new episode.
         """
-        state = self._state(obs)
-        choice = self._choose(state, label)
-        self._previous_step = (state, torch.as_tensor(choice.action, device=state.device))
-        return choice
+        with self._one_thread():
+            state = self._state(obs)
+            choice = self._choose(state, label)
+            self._previous_step = (state, torch.as_tensor(choice.action, device=state.device))
+            return choice
 
     def _surprise(self, state: Tensor) -> Tensor | None:
         """:attr:`Proposal.surprise` of ``state (S,)`` after the previous step (``None`` if none)."""
@@ -387,7 +439,7 @@ def stored_agent(record: dict[str, Any], where: str) -> StoredAgent:
     else :class:`~hybrid.errors.CheckpointCorruptError` naming the field."""
     names = {field.name for field in dataclasses.fields(StoredAgent)}
     try:
-        return from_dict(StoredAgent, {key: value for key, value in record.items() if key in names})
+        return from_dict(StoredAgent, {key: value for key, value in record.items() if key in names}, "record")
     except ConfigError as error:
         missing = sorted(
             field.name

@@ -372,15 +372,16 @@ def _read_regular(path: Path, limit: int) -> bytes:
     except OSError as error:
         kind = "a symlink" if os.path.islink(path) else "unreadable"
         raise CheckpointCorruptError(f"{path}: cannot be read ({kind}: {error})") from error
-    with os.fdopen(descriptor, "rb") as handle:
-        info = os.fstat(handle.fileno())
+    info = os.fstat(descriptor)
+    if not stat.S_ISREG(info.st_mode) or info.st_size > limit:
+        os.close(descriptor)
         if not stat.S_ISREG(info.st_mode):
             raise CheckpointCorruptError(f"{path}: not a regular file (a FIFO, a device or a folder)")
-        if info.st_size > limit:
-            raise CheckpointCorruptError(
-                f"{path}: {info.st_size} bytes, over the {limit}-byte limit for this file "
-                "(hybrid.checkpoint.ReadLimits)"
-            )
+        raise CheckpointCorruptError(
+            f"{path}: {info.st_size} bytes, over the {limit}-byte limit for this file "
+            "(hybrid.checkpoint.ReadLimits)"
+        )
+    with os.fdopen(descriptor, "rb") as handle:
         try:
             data = handle.read(limit + 1)
         except OSError as error:

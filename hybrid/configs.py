@@ -38,29 +38,31 @@ def flatten_fields(values: dict, prefix: str = "") -> dict[str, object]:
     return flat
 
 
-def from_dict(cls: type[T], data: object, **overrides: object) -> T:
+def from_dict(cls: type[T], data: object, where: str | None = None, **overrides: object) -> T:
     """Rebuild ``cls`` from :func:`to_dict`'s output; missing fields take their defaults.
 
     ``data`` may come from a file hybrid did not write, so it is checked against the field
     types before ``cls`` is built: unknown fields, a field of the wrong type (an int where a
     bool is expected, a string where a number is), a value outside a ``Literal`` all raise
-    :class:`ConfigError` naming the field. ``overrides`` replace top-level fields.
+    :class:`ConfigError` naming the field by its dotted path from ``where`` (default: the class
+    name). ``overrides`` replace top-level fields.
     """
+    where = where or cls.__name__
     if not isinstance(data, dict):
-        raise ConfigError(f"{cls.__name__} must be a JSON object, got {type(data).__name__}")
+        raise ConfigError(f"{where} must be a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {field.name for field in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(str(name) for name in set(data) - names)
     if unknown:
-        raise ConfigError(f"{cls.__name__} has no field(s) {', '.join(unknown)}")
-    values = {name: _typed(hints[name], value, f"{cls.__name__}.{name}") for name, value in data.items()}
+        raise ConfigError(f"{where} ({cls.__name__}) has no field(s) {', '.join(unknown)}")
+    values = {name: _typed(hints[name], value, f"{where}.{name}") for name, value in data.items()}
     values.update(overrides)
     try:
         return cls(**values)
     except ConfigError:
         raise
     except (TypeError, ValueError, OverflowError) as error:  # a config's own checks on odd values
-        raise ConfigError(f"{cls.__name__}: {error}") from error
+        raise ConfigError(f"{where}: {error}") from error
 
 
 def _typed(hint: object, value: object, where: str) -> object:
@@ -84,7 +86,7 @@ def _typed(hint: object, value: object, where: str) -> object:
             raise ConfigError(f"{where} must be one of {typing.get_args(hint)}, got {value!r}")
         return value
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-        return from_dict(hint, value)
+        return from_dict(hint, value, where)
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where} must be a list, got {type(value).__name__}")

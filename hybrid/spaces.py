@@ -7,6 +7,8 @@ import numpy as np
 
 from hybrid.errors import ConfigError, InputError, ObservationError, ObservationTypeError
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
 
 def box_bounds(action_space: gym.Space, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(low (A,), high (A,))`` float64 of a 1-D Box with finite bounds, ``low <= high``, and
@@ -36,15 +38,20 @@ def box_bounds(action_space: gym.Space, size: int | None = None) -> tuple[np.nda
 def observation_array(obs: object, size: int) -> np.ndarray:
     """``obs`` as a finite float64 ``(size,)`` array, or a documented error.
 
-    Accepts numpy arrays of any real dtype, lists and torch tensors. Raises
+    Accepts numpy arrays of any real dtype, lists and torch tensors (bfloat16 and float16
+    ones too, read as float32). Raises
     :class:`~hybrid.errors.InputError` for a gymnasium ``(obs, info)`` tuple,
     :class:`~hybrid.errors.ObservationTypeError` for object, string or complex data,
-    :class:`~hybrid.errors.ObservationError` for a wrong shape (never broadcast) or NaN/inf.
+    :class:`~hybrid.errors.ObservationError` for a wrong shape (never broadcast), NaN/inf, or a
+    value beyond float32's range (the models compute in float32), naming the index.
     """
     if isinstance(obs, tuple) and len(obs) == 2 and isinstance(obs[1], dict):
         raise InputError("got an (obs, info) tuple: pass the observation alone, e.g. obs, info = env.reset()")
     if hasattr(obs, "detach") and hasattr(obs, "cpu"):  # a torch tensor
-        obs = obs.detach().cpu().numpy()
+        tensor = obs.detach().cpu()
+        if tensor.is_floating_point() and tensor.element_size() < 4:  # bfloat16, float16: no numpy dtype
+            tensor = tensor.float()
+        obs = tensor.numpy()
     try:
         array = np.asarray(obs)
     except (ValueError, TypeError) as error:
@@ -58,4 +65,11 @@ def observation_array(obs: object, size: int) -> np.ndarray:
     if bad.any():
         index = int(np.flatnonzero(bad)[0])
         raise ObservationError(f"observation[{index}] = {array[index]} is not finite")
+    beyond = np.abs(array) > _FLOAT32_MAX
+    if beyond.any():
+        index = int(np.flatnonzero(beyond)[0])
+        raise ObservationError(
+            f"observation[{index}] = {array[index]:g} is beyond float32's range (|x| <= 3.4e38), "
+            "in which the models compute"
+        )
     return array
