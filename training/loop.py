@@ -32,12 +32,12 @@ from tqdm.auto import tqdm
 
 import hybrid
 from eval.evaluate import EvalReport, evaluate
-from hybrid.agent import AgentConfig, HybridAgent, checked_env_id, space_record
+from hybrid.agent import AgentConfig, Choice, HybridAgent, checked_env_id, space_record
 from hybrid.checkpoint import check_compatible, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
-from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
+from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
 from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner
@@ -346,27 +346,49 @@ class Trainer:
         scoring = self._scoring_gate()
         assert scoring is not None
         agent = self._agent(NeverPlan(), state.iteration)
-        scores = []
-        faults = self._env_faults()
-        for episode in range(self.config.calibration_episodes):
-            obs, _ = self.env.reset(seed=self.config.seed * 1_000_003 + 500_000 + episode)
-            agent.reset()
-            done = False
-            while not done:
-                choice = agent.choose(obs)
-                assert choice.proposal is not None
-                scores.append(scoring.decide(choice.proposal).score)
-                result = faults.step(self.env, choice.action)
-                state.calibration_steps += 1
-                if result is None:  # the env raised: the episode ends (the fault rule)
-                    break
-                obs, _, terminated, truncated, _ = result
-                done = terminated or truncated
+        scores: list[float] = []
+        seed = self.config.seed * 1_000_003 + 500_000
+        for _ in range(self.config.calibration_episodes):
+            seed, steps, choices = self._clean_episode(agent, seed, None)
+            state.calibration_steps += steps
+            scores += [scoring.decide(choice.proposal).score for choice in choices if choice.proposal]
         state.scores = np.array(scores)
         state.threshold = calibrate(state.scores, self.config.target_plan_rate)
         if self.config.hybrid_calibration_rounds:
             self._calibrate_on_the_hybrid(state)
         self.log({"gate/threshold": state.threshold}, state.env_steps)
+
+    def _clean_episode(
+        self, agent: HybridAgent, seed: int, max_steps: int | None
+    ) -> tuple[int, int, list[Choice]]:
+        """Play ``agent`` from reset seed ``seed`` (at most ``max_steps`` steps) under the
+        env-fault rule: an episode that faults (the env raised, or gave NaN or inf) ends and is
+        replaced by one from the next seed; ``max_env_failures`` faulted episodes in a row raise
+        :class:`EnvFailureError`. Returns ``(next seed, env steps taken in all, the choices of
+        the episode that ended cleanly)``."""
+        faults, taken = self._env_faults(), 0
+        for _ in range(self.config.max_env_failures):
+            obs, _ = self.env.reset(seed=seed)
+            seed += 1
+            agent.reset()
+            choices: list[Choice] = []
+            faulted, done = False, False
+            while not done and (max_steps is None or len(choices) < max_steps):
+                choice = agent.choose(obs)
+                choices.append(choice)
+                result = faults.step(self.env, choice.action)
+                if result is None or not result[4]:
+                    faulted = True
+                    break
+                obs, _, terminated, truncated, _ = result
+                done = terminated or truncated
+            taken += len(choices)
+            if not faulted:
+                return seed, taken, choices
+        raise EnvFailureError(
+            f"{self.config.env} faulted in {self.config.max_env_failures} calibration episodes in a "
+            f"row (raising steps, or NaN or inf){faults.advice}"
+        )
 
     def _calibrate_on_the_hybrid(self, state: RunState) -> None:
         """Bisect the threshold on the hybrid's own episodes (``hybrid_calibration_rounds``):
@@ -375,24 +397,12 @@ class Trainer:
         config = self.config
         assert state.threshold is not None
         threshold, too_low, enough = state.threshold, 0.0, None
-        faults = self._env_faults()
-        for episode in range(config.hybrid_calibration_rounds):
+        seed = config.seed * 1_000_003 + 600_000
+        for _ in range(config.hybrid_calibration_rounds):
             agent = self._agent(make_gate(config.gate, threshold=threshold), state.iteration)
-            obs, _ = self.env.reset(seed=config.seed * 1_000_003 + 600_000 + episode)
-            agent.reset()
-            planned = steps = 0
-            done = False
-            while not done and steps < config.hybrid_calibration_steps:
-                choice = agent.choose(obs)
-                planned += choice.source != "policy"
-                result = faults.step(self.env, choice.action)
-                steps += 1
-                if result is None:
-                    break
-                obs, _, terminated, truncated, _ = result
-                done = terminated or truncated
+            seed, steps, choices = self._clean_episode(agent, seed, config.hybrid_calibration_steps)
             state.calibration_steps += steps
-            share = planned / steps
+            share = sum(choice.source != "policy" for choice in choices) / len(choices)
             self.log(
                 {"gate/hybrid_calibration_share": share, "gate/hybrid_calibration_threshold": threshold},
                 state.env_steps,
