@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from hybrid.agent import HybridAgent
 from hybrid.core import GateDecision, Proposal
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.perturb import MassScale
@@ -95,3 +96,12 @@ def test_surprise_is_the_models_miss_on_the_last_real_transition() -> None:
     assert SurpriseGate(1.0).decide(agent.propose(obs)).use_planner is False  # no last step in propose
     agent.reset()
     assert agent.choose(obs).proposal.surprise is None
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_an_unavailable_device_is_a_one_line_config_error(trained) -> None:
+    with pytest.raises(ConfigError, match=r"'cuda' is not available: this machine has 0 CUDA") as raised:
+        HybridAgent.from_checkpoint(trained.run, device="cuda")
+    assert "\n" not in str(raised.value)
+    with pytest.raises(ConfigError, match="device must be"):
+        HybridAgent.from_checkpoint(trained.run, device="gpu7")

@@ -87,6 +87,16 @@ def test_documented_errors_for_bad_observations(drone) -> None:
         assert drone.action_space.contains(agent.act(fine))
 
 
+@pytest.mark.reliability(1, 3)
+def test_float64_beyond_float32_is_an_observation_error_and_half_precision_is_read(drone) -> None:
+    agent = make_agent(drone, DisagreementGate(0.1))
+    with pytest.raises(ObservationError, match=r"observation\[2\] = 1e\+300 is beyond float32's range"):
+        agent.act(np.array([1.0, 0.0, np.float64(1e300)]))
+    for dtype in (torch.bfloat16, torch.float16):
+        action = agent.act(torch.tensor([1.0, 0.0, 2.0], dtype=dtype))
+        assert drone.action_space.contains(action)
+
+
 finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
