@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hybrid.checkpoint import Checkpoint, check_compatible, read_checkpoint
+from hybrid.checkpoint import Checkpoint, check_compatible, check_weights_fit, read_checkpoint
 from hybrid.configs import from_dict
 from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
 from hybrid.errors import (
@@ -503,19 +503,7 @@ def _load_module(
         raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
     stored = checkpoint.tensors[key]
     with torch.device("meta"):
-        expected = {name: tuple(t.shape) for name, t in build("meta").state_dict().items()}
-    found = {name: tuple(t.shape) for name, t in stored.items()}
-    problems = [f"{name} missing" for name in sorted(set(expected) - set(found))]
-    problems += [f"unexpected {name}" for name in sorted(set(found) - set(expected))]
-    problems += [
-        f"{name} has shape {found[name]}, the record's architecture needs {shape}"
-        for name, shape in expected.items()
-        if name in found and found[name] != shape
-    ]
-    if problems:
-        raise CheckpointIncompatibleError(
-            f"{where} does not fit the record's {key} architecture: " + "; ".join(problems[:4])
-        )
+        check_weights_fit(build("meta").state_dict(), stored, f"{where} (the record's {key})")
     module = build(device)
     module.load_state_dict(stored)
     module.eval()

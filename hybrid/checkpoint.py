@@ -468,6 +468,25 @@ def _arrays(path: Path, data: bytes) -> dict[str, np.ndarray]:
     return arrays
 
 
+def check_weights_fit(expected: dict[str, torch.Tensor], stored: dict[str, torch.Tensor], where: str) -> None:
+    """Raise :class:`CheckpointIncompatibleError` unless ``stored`` has exactly the tensor names
+    and shapes of ``expected`` (a module's ``state_dict()``, e.g. built on the ``meta`` device),
+    listing the first differences."""
+    shapes = {name: tuple(tensor.shape) for name, tensor in expected.items()}
+    found = {name: tuple(tensor.shape) for name, tensor in stored.items()}
+    problems = [f"{name} missing" for name in sorted(set(shapes) - set(found))]
+    problems += [f"unexpected {name}" for name in sorted(set(found) - set(shapes))]
+    problems += [
+        f"{name} has shape {found[name]}, the architecture needs {shape}"
+        for name, shape in shapes.items()
+        if name in found and found[name] != shape
+    ]
+    if problems:
+        raise CheckpointIncompatibleError(
+            f"{where} does not fit the architecture: " + "; ".join(problems[:4])
+        )
+
+
 def check_compatible(record: dict[str, Any], expected: dict[str, Any], where: str) -> None:
     """Raise :class:`CheckpointIncompatibleError` listing every ``expected`` field (dotted paths
     into the record) whose value differs in ``record``."""

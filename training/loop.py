@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 import hybrid
 from eval.evaluate import EvalReport, evaluate
 from hybrid.agent import AgentConfig, Choice, HybridAgent, checked_env_id, space_record
-from hybrid.checkpoint import check_compatible, read_checkpoint, write_checkpoint
+from hybrid.checkpoint import check_compatible, check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
@@ -705,20 +705,28 @@ class Trainer:
         expected["spaces"] = self.spaces
         check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
         self._accept_changes(checkpoint.directory, record)
-        self.model.load_state_dict(checkpoint.tensors["dynamics"])
-        self.policy.load_state_dict(checkpoint.tensors["policy"])
-        if self.value is not None:
-            if "value" not in checkpoint.tensors:
-                raise CheckpointCorruptError(f"{checkpoint.directory}: no value.safetensors")
-            self.value.load_state_dict(checkpoint.tensors["value"])
-        counters = record["counters"]
-        labels = checkpoint.arrays["labels"]
-        return RunState(
-            Transitions.from_arrays(checkpoint.arrays["buffer"]),
-            Labels(labels["obs"], labels["action"]),
-            checkpoint.arrays["scores"]["scores"],
-            record["gate"]["threshold"],
-            int(counters["iteration"]),
-            int(counters["episodes"]),
-            int(counters.get("calibration_steps", 0)),
-        )
+        modules = [(self.model, "dynamics"), (self.policy, "policy")]
+        modules += [(self.value, "value")] if self.value is not None else []
+        for module, key in modules:
+            if key not in checkpoint.tensors:
+                raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
+            where = f"{checkpoint.directory / key}.safetensors"
+            check_weights_fit(module.state_dict(), checkpoint.tensors[key], where)
+            module.load_state_dict(checkpoint.tensors[key])
+        try:
+            counters, labels = record["counters"], checkpoint.arrays["labels"]
+            threshold = record["gate"]["threshold"]
+            state = RunState(
+                Transitions.from_arrays(checkpoint.arrays["buffer"]),
+                Labels(labels["obs"], labels["action"]),
+                checkpoint.arrays["scores"]["scores"],
+                None if threshold is None else float(threshold),
+                int(counters["iteration"]),
+                int(counters["episodes"]),
+                int(counters.get("calibration_steps", 0)),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            raise CheckpointCorruptError(
+                f"{checkpoint.directory}: the record or arrays lack what a resume needs ({error!r})"
+            ) from error
+        return state

@@ -158,7 +158,10 @@ def test_malformed_records_raise_project_errors_naming_the_field(trained, tmp_pa
 @pytest.mark.reliability(33, 24)
 def test_a_changed_architecture_is_incompatible_before_any_weight_is_allocated(trained, tmp_path) -> None:
     with_record(copied(trained.run, tmp_path), lambda r: r["dynamics"].update(hidden_size=65))
-    with pytest.raises(CheckpointIncompatibleError, match=r"dynamics.safetensors does not fit .*needs"):
+    with pytest.raises(
+        CheckpointIncompatibleError,
+        match=r"dynamics.safetensors \(the record.s dynamics\) does not fit .*needs",
+    ):
         HybridAgent.from_checkpoint(tmp_path)
     with_record(resolve(tmp_path), lambda r: r["dynamics"].update(hidden_size=64, hidden_layers=3))
     with pytest.raises(CheckpointIncompatibleError, match="missing"):
