@@ -285,6 +285,7 @@ def sweep(
     ]
     total = 2 * len(gate_cells) + len(bounds)
     bar = tqdm(total=total, desc="hybrid-eval", disable=not show_progress)
+
     def finished(row: Row) -> None:
         bar.update(1)
         if on_row is not None:

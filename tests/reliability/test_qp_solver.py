@@ -387,9 +387,9 @@ def test_a_time_budget_bounds_the_first_solve_of_a_fresh_qp() -> None:
     full = unbudgeted.solve(x, 0.0, u)
     full_ms = (time.perf_counter() - start) * 1e3
     assert full.ok and full.iterations >= 1
-    budgeted = LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds, settings=QPSettings(
-        time_budget_ms=full_ms / 10
-    ))
+    budgeted = LinearMPC(
+        model, 600, np.eye(2), 0.1 * np.eye(1), **bounds, settings=QPSettings(time_budget_ms=full_ms / 10)
+    )
     for _ in range(3):
         result = budgeted.solve(x, 0.0, u)
         assert not result.ok and result.status is SolveStatus.TIME_LIMIT
