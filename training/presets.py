@@ -17,26 +17,31 @@ from hybrid.errors import ConfigError
 if TYPE_CHECKING:
     from training.loop import TrainConfig
 
+_BALANCING: dict[str, Any] = {
+    # Alive reward: every short future looks the same until the cart meets its rail, so the
+    # learned value does the seeing. Five steps plus V (200 samples, 3 iterations) plan at
+    # a quarter of the default's cost; the final CEM mean gives the policy steady labels.
+    "use_value": True,
+    "seed_steps": 500,
+    "iterations": 8,
+    "steps_per_iteration": 1000,
+    "calibration_episodes": 1,
+    "hybrid_calibration_rounds": 4,
+    "hybrid_calibration_steps": 100,
+    "sampling.horizon": 5,
+    "sampling.population": 200,
+    "sampling.elites": 20,
+    "sampling.iterations": 3,
+    "sampling.choose": "final_mean",
+    "qp.horizon": 5,
+    "agent.imagination_horizon": 5,
+}
+"""The row of the MuJoCo balancing tasks (alive bonus, termination when the pole falls)."""
+
 PRESETS: dict[str, dict[str, Any]] = {
-    "InvertedPendulum-v5": {
-        # Alive reward: every short future looks the same until the cart meets its rail, so the
-        # learned value does the seeing. Five steps plus V (200 samples, 3 iterations) plan at
-        # a quarter of the default's cost; the final CEM mean gives the policy steady labels.
-        "use_value": True,
-        "seed_steps": 500,
-        "iterations": 8,
-        "steps_per_iteration": 1000,
-        "calibration_episodes": 1,
-        "hybrid_calibration_rounds": 4,
-        "hybrid_calibration_steps": 100,
-        "sampling.horizon": 5,
-        "sampling.population": 200,
-        "sampling.elites": 20,
-        "sampling.iterations": 3,
-        "sampling.choose": "final_mean",
-        "qp.horizon": 5,
-        "agent.imagination_horizon": 5,
-    },
+    "InvertedPendulum-v5": _BALANCING,
+    # the same kind of task: measured only by eval/benchmarks/learning.py (docs/results.md)
+    "InvertedDoublePendulum-v5": _BALANCING,
 }
 """Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""
 
