@@ -29,6 +29,7 @@ from hybrid.agent import HybridAgent, stored_env_id
 from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError, OutputError
 from hybrid.outputs import append_line, check_writable, write_atomic
+from models.device import set_threads
 
 PARTIAL_ROWS = "sweep.rows.jsonl"
 """Finished sweep rows, one JSON object per line, appended as each cell finishes; removed once
@@ -57,6 +58,8 @@ class EvalArgs:
     """With ``--perturb``: episodes of the change-point study (per agent and world)."""
     progress: bool = True
     """Show a tqdm bar."""
+    threads: int = 1
+    """torch threads of this process (cells on workers always use one each)."""
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -69,6 +72,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.study_episodes < 1:
         sys.exit(f"hybrid-eval: --study-episodes must be >= 1, got {args.study_episodes}")
     try:
+        set_threads(args.threads)
         check_writable(out)  # before the work: a sweep that cannot be saved is not started
         if args.oracle:
             report_oracle(args, out)

@@ -27,13 +27,19 @@ from hybrid.core import (
 from hybrid.envs import DRONE_ENV_ID, DroneAltitudeEnv, DroneConfig
 from hybrid.errors import (
     CheckpointCorruptError,
+    CheckpointError,
     CheckpointIncompatibleError,
     CheckpointWriteError,
+    ConcurrentUseError,
     ConfigError,
+    EnvFailureError,
     HybridError,
     InputError,
     NoValidActionError,
     ObservationError,
+    ObservationTypeError,
+    OutputError,
+    RunFolderError,
 )
 from hybrid.gates import (
     AlwaysPlan,
@@ -51,6 +57,7 @@ from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.tasks import Task, task_for
+from models.device import set_threads
 
 __all__ = [
     "DRONE_ENV_ID",
@@ -59,14 +66,17 @@ __all__ = [
     "AlwaysPlan",
     "CEMPlanner",
     "CheckpointCorruptError",
+    "CheckpointError",
     "CheckpointIncompatibleError",
     "CheckpointWriteError",
     "Choice",
+    "ConcurrentUseError",
     "ConfigError",
     "DisagreementGate",
     "DroneAltitudeEnv",
     "DroneConfig",
     "DynamicsModel",
+    "EnvFailureError",
     "Gate",
     "GateDecision",
     "HybridAgent",
@@ -79,6 +89,8 @@ __all__ = [
     "NeverPlan",
     "NoValidActionError",
     "ObservationError",
+    "ObservationTypeError",
+    "OutputError",
     "Plan",
     "Planner",
     "PolicyDisagreementGate",
@@ -88,6 +100,7 @@ __all__ = [
     "QPPlannerConfig",
     "QPSettings",
     "RandomGate",
+    "RunFolderError",
     "SamplingConfig",
     "SolveStatus",
     "SurpriseGate",
@@ -97,5 +110,6 @@ __all__ = [
     "calibrate",
     "imagine",
     "make_gate",
+    "set_threads",
     "task_for",
 ]

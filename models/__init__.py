@@ -3,7 +3,7 @@ the value ensemble, normalisers, and the project's error types."""
 
 from __future__ import annotations
 
-from models.device import resolve_device
+from models.device import resolve_device, set_threads
 from models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction
 from models.errors import ConfigError, HybridError, InputError
 from models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
@@ -33,4 +33,5 @@ __all__ = [
     "ValueFitConfig",
     "fit_ensemble",
     "resolve_device",
+    "set_threads",
 ]

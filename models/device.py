@@ -29,3 +29,18 @@ def resolve_device(device: str) -> torch.device:
     if chosen.type == "mps" and not torch.backends.mps.is_available():
         raise ConfigError(f"device {device!r} is not available on this machine; use 'auto' or 'cpu'")
     return chosen
+
+
+def set_threads(count: int) -> int:
+    """Run torch's intra-op work on ``count`` threads in this process (the CLIs' ``--threads``,
+    default 1) and return the count now in force.
+
+    One thread per process is hybrid's default: on a shared machine torch's default of one
+    thread per core made a CEM plan 40x slower whenever another process ran, and results
+    differ with the thread count (floating-point sums are split differently), so a run records
+    the count it used. Call this once, before the work, from Python (``hybrid.set_threads(1)``).
+    """
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ConfigError(f"threads must be an integer >= 1, got {count!r}")
+    torch.set_num_threads(count)
+    return torch.get_num_threads()

@@ -19,6 +19,7 @@ import dataclasses
 import json
 import math
 import platform
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,7 @@ from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
+from models.device import set_threads
 from models.dynamics import EnsembleConfig, EnsembleDynamics
 from models.fitting import FitConfig
 from models.policy import Policy, PolicyConfig, PolicyFitConfig
@@ -115,6 +117,10 @@ class TrainConfig:
     """Consecutive steps on which the env may raise before training stops (each ends its episode)."""
     progress: bool = True
     """Show a tqdm bar."""
+    threads: int = 1
+    """torch threads of this process, set when training starts (``hybrid.set_threads``) and
+    recorded: one per process is fastest on a shared machine, and results differ with the
+    count (a resume with another count warns)."""
     preset: str = "auto"
     """Per-env defaults (``training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
     (flags override it), ``none`` keeps the plain defaults. Once applied it holds the row's name."""
@@ -229,9 +235,10 @@ def check_step_api(env_id: str) -> None:
 
 
 HARMLESS_CHANGES = frozenset(
-    {"progress", "keep_checkpoints", "eval_episodes", "eval_seed", "max_env_failures"}
+    {"progress", "keep_checkpoints", "eval_episodes", "eval_seed", "max_env_failures", "threads"}
 )
-"""Settings a resume may change freely: the remaining rounds do not read them."""
+"""Settings a resume may change freely: the remaining rounds do not read them (``threads``
+changes floating-point sums, so a resume with another count warns)."""
 _BOOKKEEPING = frozenset({"resume", "out", "overwrite", "allow_changes"})
 """Fields that say where and how to run, never compared on resume."""
 
@@ -303,6 +310,7 @@ class Trainer:
         """Run (or resume) every iteration, then evaluate; holds the run folder throughout
         (:class:`~training.run_folder.RunFolder`). The result is not written: call
         :meth:`TrainResult.save` (``hybrid-train`` prints the table first)."""
+        set_threads(self.config.threads)
         if self.folder is not None and self.folder.held:
             return self._train()
         mode = "resume" if self.config.resume else "overwrite" if self.config.overwrite else "new"
@@ -630,6 +638,7 @@ class Trainer:
             "value": to_dict(config.value) if self.value is not None else None,
             "preset": {"name": config.preset, "overrides": PRESETS.get(config.preset, {})},
             "changes": self.changes,
+            "threads": torch.get_num_threads(),
             "calibration_scores": [float(s) for s in state.scores],
             "train": to_dict(config),
             "counters": {
@@ -681,6 +690,12 @@ class Trainer:
                 f"resuming {self.run} with settings that differ from its checkpoint ({listed}): the "
                 "remaining rounds would not be those of the run. Drop those flags, or pass "
                 "--allow-changes to accept them (recorded in the record's changes)"
+            )
+        if "threads" in changes:
+            warnings.warn(
+                f"resuming {self.run} on {self.config.threads} torch thread(s), the run used "
+                f"{changes['threads'][0]}: results will differ from an uninterrupted run",
+                stacklevel=3,
             )
         iteration = int(record.get("counters", {}).get("iteration", 0))
         self.changes = [

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.errors import RunFolderError
@@ -143,3 +144,17 @@ def test_resume_takes_the_stored_settings_and_refuses_or_records_changes(tmp_pat
     assert {"iteration": 1, "field": "sampling.population", "from": 100, "to": 50} in record["changes"]
     assert {"iteration": 1, "field": "iterations", "from": 1, "to": 2} in record["changes"]
     assert record["train"]["sampling"]["population"] == 50
+
+
+@pytest.mark.reliability(39)
+def test_the_thread_count_is_recorded_and_a_resume_with_another_warns(tmp_path) -> None:
+    threads = torch.get_num_threads()
+    run = tmp_path / "run"
+    try:
+        Trainer(dataclasses.replace(ONE_ROUND, out=str(run), calibration_episodes=0)).train()
+        assert read_checkpoint(run, parts=()).record["threads"] == 1
+        resumed = dataclasses.replace(ONE_ROUND, resume=str(run), calibration_episodes=0, threads=2)
+        with pytest.warns(UserWarning, match="on 2 torch thread.*results will differ"):
+            Trainer(resumed).train()
+    finally:
+        torch.set_num_threads(threads)
