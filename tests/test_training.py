@@ -14,7 +14,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
-from tests.runs import TINY
+from hybrid.errors import ConfigError
+from tests.runs import TINY, TINY_VALUE
 from training.cli import main
 from training.loop import Trainer
 
@@ -153,3 +154,29 @@ def test_hybrid_calibration_bisects_to_the_lowest_threshold_that_keeps_the_share
     counters = read_checkpoint(result.run).record["counters"]
     assert counters["env_steps"] == 400 + counters["calibration_steps"]
     assert counters["calibration_steps"] <= 200 + 3 * 40
+
+
+@pytest.mark.timeout(120)
+def test_the_planner_adds_the_value_from_value_from_iteration_on(tmp_path, monkeypatch) -> None:
+    """Rounds before ``value_from_iteration`` plan on the reward alone; later rounds, the
+    calibration, the evaluation and the saved agent plan with the value."""
+    import training.loop as loop
+
+    given: list[tuple[int, bool]] = []
+    make = loop.make_planner
+
+    def recording(name, model, task, space, sampling, qp, value):
+        given.append((sampling.seed - TINY_VALUE.sampling.seed, value is not None))
+        return make(name, model, task, space, sampling, qp, value)
+
+    monkeypatch.setattr(loop, "make_planner", recording)
+    config = dataclasses.replace(
+        TINY_VALUE, out=str(tmp_path), iterations=3, value_from_iteration=2, eval_episodes=1
+    )
+    result = Trainer(config).train()
+    by_round = {round_: with_value for round_, with_value in given}
+    assert [by_round[i] for i in range(3)] == [False, False, True]
+    assert by_round[3] is True  # the final agent's planner, as from_checkpoint rebuilds it
+    assert result.agent.planner.scorer.value is not None
+    with pytest.raises(ConfigError, match="value-from-iteration"):
+        dataclasses.replace(TINY_VALUE, value_from_iteration=-1)

@@ -128,6 +128,13 @@ class TrainConfig:
     """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
     presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed
     steps misled the first round's planner, see docs/value.md)."""
+    value_from_iteration: int = 0
+    """With ``use_value``: the first round whose planner adds the terminal value (it is fitted
+    from the start, and the final agent always plans with it). Earlier rounds plan on the
+    reward alone: a value fitted to short random episodes can reward a behaviour that merely
+    outlasts them (InvertedPendulum: leaning and running into the rail), and a planner that
+    maximises it collects only that behaviour; fitted to the value-free planner's longer
+    episodes instead, it learns what keeps the pole up (docs/value.md)."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
     """The dynamics ensemble."""
     dynamics_fit: FitConfig = field(default_factory=FitConfig)
@@ -157,8 +164,12 @@ class TrainConfig:
             raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
         if not 0.0 <= self.target_plan_rate <= 1.0:
             raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
-        if self.eval_episodes < 0 or self.keep_checkpoints < 1 or self.always_plan_iterations < 0:
-            raise ConfigError("--eval-episodes >= 0, --keep-checkpoints >= 1, --always-plan-iterations >= 0")
+        counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
+        if min(counts) < 0 or self.keep_checkpoints < 1:
+            raise ConfigError(
+                "--eval-episodes, --always-plan-iterations and --value-from-iteration >= 0, "
+                "--keep-checkpoints >= 1"
+            )
         if self.gate == "value_disagreement" and not self.use_value:
             raise ConfigError("--gate value_disagreement needs the value: add --use-value")
 
@@ -572,6 +583,9 @@ class Trainer:
         return dataclasses.replace(self.config.sampling, seed=self.config.sampling.seed + iteration)
 
     def _planner(self, iteration: int) -> Planner:
+        """Round ``iteration``'s planner (``iteration == iterations``: the final agent's), with
+        the terminal value from round ``value_from_iteration`` on."""
+        planning_value = min(self.config.value_from_iteration, self.config.iterations) <= iteration
         return make_planner(
             self.config.planner,
             self.model,
@@ -579,7 +593,7 @@ class Trainer:
             self.env.action_space,
             self._sampling(iteration),
             self.config.qp,
-            self.value,
+            self.value if planning_value else None,
         )
 
     def _gate(self, state: RunState) -> Gate:

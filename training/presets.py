@@ -19,9 +19,11 @@ if TYPE_CHECKING:
 
 _BALANCING: dict[str, Any] = {
     # Alive reward: every short future looks the same until the cart meets its rail, so the
-    # learned value does the seeing. Five steps plus V (200 samples, 3 iterations) plan at
-    # a quarter of the default's cost; the final CEM mean gives the policy steady labels.
+    # learned value does the seeing, from round 2 on (fitted first to the value-free planner's
+    # episodes, not only to short random ones). Five steps plus V (200 samples, 3 iterations)
+    # plan at a quarter of the default's cost; the final CEM mean gives steady labels.
     "use_value": True,
+    "value_from_iteration": 2,
     "seed_steps": 500,
     "iterations": 8,
     "steps_per_iteration": 1000,
