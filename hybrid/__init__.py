@@ -59,6 +59,9 @@ from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConf
 from hybrid.tasks import Task, task_for
 from models.device import set_threads
 
+__version__ = "0.2.0"
+"""The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
+
 __all__ = [
     "DRONE_ENV_ID",
     "Actor",
@@ -107,6 +110,7 @@ __all__ = [
     "Task",
     "ValueDisagreementGate",
     "ValueFunction",
+    "__version__",
     "calibrate",
     "imagine",
     "make_gate",

@@ -662,7 +662,7 @@ class Trainer:
                 "env_steps": state.env_steps,
             },
             "versions": {
-                "hybrid": getattr(hybrid, "__version__", "0.1.0"),
+                "hybrid": hybrid.__version__,
                 "torch": torch.__version__,
                 "gymnasium": gym.__version__,
                 "numpy": np.__version__,

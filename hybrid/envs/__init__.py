@@ -15,7 +15,7 @@ from hybrid.envs.drone import DroneAltitudeEnv, DroneConfig
 DRONE_ENV_ID = "hybrid/DroneAltitude-v0"
 
 if DRONE_ENV_ID not in gym.registry:
-    gym.register(id=DRONE_ENV_ID, entry_point=DroneAltitudeEnv, max_episode_steps=200)
+    gym.register(id=DRONE_ENV_ID, entry_point="hybrid.envs.drone:DroneAltitudeEnv", max_episode_steps=200)
 
 from hybrid.envs import perturb  # noqa: E402  (registers the changed worlds; needs the drone)
 

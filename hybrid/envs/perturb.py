@@ -30,7 +30,6 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import partial
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -377,8 +376,13 @@ VARIANTS: dict[str, Variant] = {
 """The changed worlds of the studies, by gymnasium id."""
 
 for _build, _env_id, _, _change_step, _steps in _BUILDERS:
-    if _env_id not in gym.registry:
-        gym.register(id=_env_id, entry_point=partial(_build, _change_step), max_episode_steps=_steps)
+    if _env_id not in gym.registry:  # string entry points: the specs serialise (EnvSpec.to_json)
+        gym.register(
+            id=_env_id,
+            entry_point=f"{__name__}:{_build.__name__}",
+            max_episode_steps=_steps,
+            kwargs={"at_step": _change_step},
+        )
 
 
 def variant(name: str) -> Variant:
