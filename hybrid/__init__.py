@@ -56,7 +56,7 @@ from hybrid.imagination import imagine
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
-from hybrid.tasks import Task, task_for
+from hybrid.tasks import Task, register_task, task_for
 from models.device import set_threads
 
 __version__ = "0.2.0"
@@ -114,6 +114,7 @@ __all__ = [
     "calibrate",
     "imagine",
     "make_gate",
+    "register_task",
     "set_threads",
     "task_for",
 ]

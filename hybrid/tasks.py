@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from hybrid.envs import DRONE_ENV_ID, perturb
+from hybrid.errors import ConfigError
 
 TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
 """``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""
@@ -112,6 +113,26 @@ KNOWN_TASKS: dict[str, Callable[[gym.Env], Task]] = {
     DRONE_ENV_ID: drone_task,
 }
 """Env id -> builder of its exact :class:`Task` from the (possibly configured) env."""
+
+
+def register_task(
+    env_id: str, reward: TransitionFunction | None, termination: TransitionFunction | None
+) -> None:
+    """Give hybrid the exact ``reward`` and ``termination`` of your own env ``env_id`` (batched
+    torch functions of ``(obs, action, next_obs)``, see the module docstring; ``None`` keeps
+    the model's learned head for that part). Planners, training and loaded agents then score
+    imagined steps with them; ``hybrid-train`` stops learning a termination it is given.
+    Registering an id again replaces its task."""
+    if not isinstance(env_id, str) or not env_id:
+        raise ConfigError(f"env_id must be a non-empty string, got {env_id!r}")
+    for name, function in (("reward", reward), ("termination", termination)):
+        if function is not None and not callable(function):
+            raise ConfigError(f"{name} must be a function of (obs, action, next_obs) or None")
+
+    def build(env: gym.Env) -> Task:
+        return Task(env_id, reward, termination)
+
+    KNOWN_TASKS[env_id] = build
 
 
 def task_for(env: gym.Env) -> Task:

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 import hybrid  # noqa: F401  (registers the drone)
-from hybrid.tasks import never_terminates, task_for
+from hybrid.errors import ConfigError
+from hybrid.tasks import never_terminates, register_task, task_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -88,3 +89,21 @@ def test_unknown_env_falls_back_to_learned_functions() -> None:
     assert task.reward is None and task.termination is None
     flags = never_terminates(torch.zeros(3, 4, 2), torch.zeros(3, 4, 1), torch.zeros(3, 4, 2))
     assert flags.shape == (3, 4) and not flags.any()
+
+
+def test_a_registered_task_is_what_task_for_gives_the_planners() -> None:
+    gym.register(
+        id="hybrid-test/PendulumOwnReward-v1", entry_point="gymnasium.envs.classic_control:PendulumEnv"
+    )
+    env = gym.make("hybrid-test/PendulumOwnReward-v1")
+    assert task_for(env).reward is None  # unknown: the learned reward
+
+    def upright(obs, action, next_obs):
+        return next_obs[..., 0]
+
+    register_task("hybrid-test/PendulumOwnReward-v1", upright, never_terminates)
+    task = task_for(env)
+    obs = torch.tensor([[1.0, 0.0, 0.0]])
+    assert task.reward(obs, torch.zeros(1, 1), obs).item() == 1.0 and task.termination is never_terminates
+    with pytest.raises(ConfigError, match="reward must be a function"):
+        register_task("hybrid-test/PendulumOwnReward-v1", 3.0, None)
