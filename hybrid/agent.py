@@ -389,6 +389,10 @@ class HybridAgent:
             raise CheckpointCorruptError(f"{where}/record.json: {error}") from error
 
 
+MAX_CALIBRATION_SCORES = 10_000_000
+"""Most gate scores a record may store (one per step of a round)."""
+
+
 @dataclass(frozen=True)
 class StoredPlanner:
     """The planner a checkpoint's record names."""
@@ -428,10 +432,6 @@ class StoredAgent:
             raise ConfigError("the gate's threshold, rate and calibration scores must be finite")
         if len(self.calibration_scores) > MAX_CALIBRATION_SCORES:
             raise ConfigError(f"calibration_scores holds more than {MAX_CALIBRATION_SCORES} entries")
-
-
-MAX_CALIBRATION_SCORES = 10_000_000
-"""Most gate scores a record may store (one per step of a round)."""
 
 
 def stored_agent(record: dict[str, Any], where: str) -> StoredAgent:
