@@ -180,3 +180,19 @@ def test_the_planner_adds_the_value_from_value_from_iteration_on(tmp_path, monke
     assert result.agent.planner.scorer.value is not None
     with pytest.raises(ConfigError, match="value-from-iteration"):
         dataclasses.replace(TINY_VALUE, value_from_iteration=-1)
+
+
+def test_setup_errors_are_one_line_and_leave_the_folder_reusable(tmp_path, monkeypatch) -> None:
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exited:
+        main(["--env", "NoSuchEnv-v0", "--out", str(out), "--no-progress"])
+    message = str(exited.value.code)
+    assert "not a registered gymnasium env" in message and "\n" not in message
+    assert [p.name for p in out.iterdir()] == [".hybrid-train.lock"]  # a new run may use it
+
+    def no_mujoco(*args, **kwargs):
+        raise gym.error.DependencyNotInstalled("MuJoCo is not installed")
+
+    monkeypatch.setattr(gym, "make", no_mujoco)
+    with pytest.raises(SystemExit, match=r'pip install -e "\.\[mujoco\]"'):
+        main(["--env", "InvertedPendulum-v5", "--out", str(out), "--no-progress"])

@@ -120,9 +120,15 @@ def main(argv: Sequence[str] | None = None) -> None:
                         f"hybrid-train: resuming with {key} = {after!r} (the run had {before!r})",
                         file=sys.stderr,
                     )
-            log = TensorBoardLog(run / "tensorboard", config)
+            trainer = Trainer(config, folder=folder)  # a bad env or config fails before any file
+            trainer.log = log = TensorBoardLog(run / "tensorboard", trainer.config)
+            print(
+                f"hybrid-train: checkpoints in {run / 'checkpoints'}; "
+                f"TensorBoard: tensorboard --logdir {run / 'tensorboard'}",
+                file=sys.stderr,
+            )
             try:
-                result = Trainer(config, log, folder).train()
+                result = trainer.train()
             finally:
                 log.close()
             text = report(result)

@@ -38,6 +38,7 @@ from hybrid.checkpoint import check_compatible, check_weights_fit, read_checkpoi
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
+from hybrid.envs import make_env
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
 from hybrid.outputs import write_atomic
@@ -217,7 +218,7 @@ class TrainResult:
 def check_step_api(env_id: str) -> None:
     """Refuse, up front, an env with the old gym API (4-tuple ``step``, bare ``reset``) or
     non-bool ``terminated`` / ``truncated`` flags: one probe step on a separate instance."""
-    env = gym.make(env_id, disable_env_checker=True)
+    env = make_env(env_id, disable_env_checker=True)
     raw = env.unwrapped  # the wrappers would fail on an old-API env before saying why
     try:
         try:
@@ -295,7 +296,7 @@ class Trainer:
         self.folder = folder
         self.changes: list[dict[str, Any]] = []
         """Settings changed by resumes: ``{"iteration", "field", "from", "to"}``, oldest first."""
-        self.env = gym.make(config.env)
+        self.env = make_env(config.env)
         box_bounds(self.env.action_space)
         check_step_api(config.env)
         self.spaces = space_record(self.env)
