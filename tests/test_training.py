@@ -128,6 +128,9 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
     assert {"value/td_error", "value/mean", "dynamics/val_mse"} <= set(events.Tags()["scalars"])
     assert (out / "result.txt").read_text().strip() == text.strip()
     assert json.loads((out / "evaluation.json").read_text())["hybrid"]["returns"]
+    assert json.loads((out / "config.json").read_text())["use_value"] is True
+    assert "final/hybrid" in events.Tags()["scalars"]  # the hparams beside the final returns
+    assert f"checkpoints in {out / 'checkpoints'}" in captured.err
 
 
 def test_cli_refuses_an_env_without_box_actions(tmp_path) -> None:

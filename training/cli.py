@@ -48,6 +48,24 @@ class TensorBoardLog:
         except Exception as error:  # a broken log must not stop training or checkpoints
             self._report(error)
 
+    def hparams(self, config: TrainConfig, result: TrainResult) -> None:
+        """The run's scalar settings beside its final returns (TensorBoard's HPARAMS tab)."""
+        settings = {
+            key: value
+            for key, value in flatten_fields(to_dict(config)).items()
+            if isinstance(value, bool | int | float | str)
+        }
+        finals = {
+            f"final/{name.replace(' ', '_')}": float(report.returns.mean())
+            for name, report in result.evaluations.items()
+            if len(report.returns)
+        }
+        if finals and not self.failed:
+            try:
+                self.writer.add_hparams(settings, finals, run_name=".")
+            except Exception as error:
+                self._report(error)
+
     def close(self) -> None:
         try:
             self.writer.close()
@@ -129,6 +147,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             )
             try:
                 result = trainer.train()
+                log.hparams(trainer.config, result)
             finally:
                 log.close()
             text = report(result)

@@ -331,6 +331,7 @@ class Trainer:
 
     def _train(self) -> TrainResult:
         config = self.config
+        write_atomic(self.run / "config.json", json.dumps(to_dict(config), indent=1))
         state = self._resume() if config.resume else None
         total = config.seed_steps + config.iterations * config.steps_per_iteration
         bar = tqdm(total=total, desc="hybrid-train", disable=not config.progress)

@@ -24,8 +24,8 @@ from hybrid.checkpoint import CHECKPOINTS, clear_leftovers, list_checkpoints
 from hybrid.errors import RunFolderError
 
 LOCK = ".hybrid-train.lock"
-RESULT_FILES = ("result.txt", "evaluation.json")
-"""What a finished run writes beside its checkpoints."""
+RESULT_FILES = ("config.json", "result.txt", "evaluation.json")
+"""What a run writes beside its checkpoints (the settings at its start, its final table)."""
 TENSORBOARD = "tensorboard"
 _EVENTS_PREFIX = "events.out.tfevents."
 
