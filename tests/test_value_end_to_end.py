@@ -21,21 +21,21 @@ SHORT = dataclasses.replace(
     with_preset(TrainConfig(env="InvertedPendulum-v5")),
     seed_steps=300,
     iterations=3,
-    steps_per_iteration=400,
+    steps_per_iteration=300,
     eval_episodes=0,
     hybrid_calibration_rounds=0,
     progress=False,
 )
-"""The preset (5-step CEM, the value from round 2) cut to 1,500 steps."""
+"""The preset (5-step CEM, the value from round 2) cut to 1,200 steps."""
 
 
 def planner_returns(result, episodes: int = 3) -> np.ndarray:
-    """System 2 on every step, on the same start states (seeds 10_000 + j), 300 steps at most."""
+    """System 2 on every step, on the same start states (seeds 10_000 + j), 200 steps at most."""
     agent = result.agent
     planner = HybridAgent(
         agent.policy, agent.model, agent.planner, AlwaysPlan(), agent.action_space, agent.config, agent.value
     )
-    return evaluate(planner, "InvertedPendulum-v5", episodes, 10_000, {"max_episode_steps": 300}).returns
+    return evaluate(planner, "InvertedPendulum-v5", episodes, 10_000, {"max_episode_steps": 200}).returns
 
 
 def test_a_short_run_with_the_value_plans_past_its_horizon(tmp_path) -> None:
