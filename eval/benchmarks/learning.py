@@ -137,7 +137,7 @@ def plot(path: Path, env_id: str, steps: list[int], series: dict[str, np.ndarray
         axes.fill_between(steps, low, high, alpha=0.2)
     axes.set_xlabel("env steps")
     axes.set_ylabel(f"return (mean of {curves.shape[2]} episodes)")
-    axes.set_title(f"{env_id}: mean and min-max over {seeds} training seeds")
+    axes.set_title(f"{env_id}\nmean and min-max over n = {seeds} training seeds", fontsize=10)
     axes.legend()
     figure.tight_layout()
     figure.savefig(path, dpi=120)
