@@ -25,7 +25,7 @@ from eval.oracle import OracleConfig, oracle
 from eval.perturbation import change_point_study, check_variant, format_study
 from eval.plots import change_point_plot, format_table, pareto_plot
 from eval.sweep import SweepConfig, summarise, sweep, write_rows
-from hybrid.agent import HybridAgent, stored_env_id
+from hybrid.agent import HybridAgent, stored_env
 from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError, OutputError
 from hybrid.outputs import append_line, check_writable, write_atomic
@@ -133,7 +133,8 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
     """Run the oracle, print AUROC and regret per signal, then write ``oracle.json``."""
     trust = args.sweep.trust_env_module
     agent = HybridAgent.from_checkpoint(args.run, planner=args.sweep.planner, trust_env_module=trust)
-    report = oracle(agent, stored_env_id(args.run, trust), args.oracle_config, args.sweep.gates)
+    env_id, env_kwargs = stored_env(args.run, trust)
+    report = oracle(agent, env_id, args.oracle_config, args.sweep.gates, env_kwargs)
     document = {
         "states": len(report.benefit),
         "helped_share": float((report.benefit > 0).mean()),

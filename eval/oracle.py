@@ -19,6 +19,7 @@ import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -74,9 +75,9 @@ def clone(env: gym.Env) -> gym.Env:
         raise ConfigError(f"the oracle cannot clone {env.spec.id if env.spec else env}: {error}") from error
 
 
-def check_cloneable(env_id: str, seed: int = 0) -> None:
+def check_cloneable(env_id: str, seed: int = 0, env_kwargs: dict[str, Any] | None = None) -> None:
     """Raise :class:`ConfigError` unless a deep copy of ``env_id`` steps exactly like the original."""
-    env = gym.make(env_id)
+    env = gym.make(env_id, **(env_kwargs or {}))
     env.reset(seed=seed)
     env.action_space.seed(seed)
     copied = clone(env)
@@ -135,7 +136,11 @@ def regret(scores: np.ndarray, benefit: np.ndarray, rate: float) -> float:
 
 
 def oracle(
-    agent: HybridAgent, env_id: str, config: OracleConfig, signals: Sequence[str] | None = None
+    agent: HybridAgent,
+    env_id: str,
+    config: OracleConfig,
+    signals: Sequence[str] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> OracleReport:
     """Sample states along policy-driven episodes of ``env_id`` and measure the benefit of
     thinking at each (see the module docstring). ``agent`` provides the policy, the model, the
@@ -143,14 +148,14 @@ def oracle(
     :data:`~eval.sweep.SIGNALS` the agent has (``value_disagreement`` needs a value)."""
     if signals is None:
         signals = [name for name in SIGNALS if name != "value_disagreement" or agent.value is not None]
-    check_cloneable(env_id)
+    check_cloneable(env_id, env_kwargs=env_kwargs)
     parts = (agent.action_space, agent.config, agent.value)
     policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
     # plays the cloned continuations, so that ``policy`` only ever sees consecutive real steps
     continuer = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
     thinker = HybridAgent(agent.policy, agent.model, agent.planner, AlwaysPlan(), *parts)
     scorers = {name: make_gate(name, threshold=0.0) for name in signals}
-    env = gym.make(env_id)
+    env = gym.make(env_id, **(env_kwargs or {}))
     benefits: list[float] = []
     scores: dict[str, list[float]] = {name: [] for name in signals}
     limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 200

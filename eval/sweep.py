@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -36,7 +36,7 @@ import torch
 from tqdm.auto import tqdm
 
 from eval.evaluate import EvalReport, evaluate
-from hybrid.agent import HybridAgent, stored_env_id
+from hybrid.agent import HybridAgent, stored_env
 from hybrid.errors import ConfigError
 from hybrid.gates import calibrate, make_gate
 from hybrid.outputs import write_atomic
@@ -132,6 +132,8 @@ class Cell:
     episodes: int
     planner: str | None
     trust_env_module: bool = False
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """``gym.make`` keyword arguments of the run (its record's ``env_kwargs``)."""
 
 
 def run_cell(cell: Cell) -> dict[str, object]:
@@ -141,7 +143,7 @@ def run_cell(cell: Cell) -> dict[str, object]:
         cell.run, planner=cell.planner, gate=gate, trust_env_module=cell.trust_env_module
     )
     _reseed_planner(agent, cell.seed)
-    report = evaluate(agent, cell.env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed)
+    report = evaluate(agent, cell.env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed, cell.env_kwargs)
     return _row(cell, report)
 
 
@@ -170,11 +172,16 @@ def _row(cell: Cell, report: EvalReport) -> dict[str, object]:
 
 
 def calibration_scores(
-    run: str | Path, env_id: str, gates: Sequence[str], episodes: int, trust_env_module: bool = False
+    run: str | Path,
+    env_id: str,
+    gates: Sequence[str],
+    episodes: int,
+    trust_env_module: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, np.ndarray]:
     """Each gate signal's scores along ``episodes`` policy-only episodes (held-out seeds)."""
     agent = HybridAgent.from_checkpoint(run, gate="never", trust_env_module=trust_env_module)
-    env = gym.make(env_id)
+    env = gym.make(env_id, **(env_kwargs or {}))
     scorers = {name: make_gate(name, threshold=0.0) for name in gates}
     scores: dict[str, list[float]] = {name: [] for name in gates}
     for episode in range(episodes):
@@ -262,7 +269,8 @@ def sweep(
     :mod:`hybrid.envs.perturb`); the thresholds are still calibrated in the run's own env, the
     only world the agent knows."""
     run = str(run)
-    trained_on = stored_env_id(run, config.trust_env_module)
+    trained_on, trained_kwargs = stored_env(run, config.trust_env_module)
+    kwargs = trained_kwargs if env_id is None else {}  # a changed world keeps its own settings
     env_id = env_id or trained_on
     trust = config.trust_env_module
     targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
@@ -270,16 +278,18 @@ def sweep(
         targets = [(g, t, t) for g in config.gates for t in config.thresholds]
     else:
         scores = calibration_scores(
-            run, trained_on, config.gates, config.calibration_episodes, config.trust_env_module
+            run, trained_on, config.gates, config.calibration_episodes, trust, trained_kwargs
         )
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
     gate_cells = [
-        Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner, trust)
+        Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner, trust, kwargs)
         for g, target, threshold in targets
         for seed in config.seeds
     ]
     bounds = [
-        Cell(run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner, trust)
+        Cell(
+            run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner, trust, kwargs
+        )
         for name in ("never", "always")
         for seed in config.seeds
     ]

@@ -470,23 +470,49 @@ def checked_env_id(env_id: object, where: str, trust_env_module: bool = False) -
 
 
 def stored_env_id(path: str | Path, trust_env_module: bool = False) -> str:
-    """The env id a checkpoint (or a run's newest) was trained on, read from its record alone
-    and checked by :func:`checked_env_id`: safe to hand to ``gym.make``."""
+    """The env id of :func:`stored_env`."""
+    return stored_env(path, trust_env_module)[0]
+
+
+def checked_env_kwargs(kwargs: object, where: str) -> dict[str, Any]:
+    """``env_kwargs`` read from a record or a flag: a JSON object of numbers, strings, booleans
+    and nulls (nothing that could name code or grow without bound), else :class:`ConfigError`."""
+    scalars = (bool, int, float, str, type(None))
+    if (
+        not isinstance(kwargs, dict)
+        or len(kwargs) > 64
+        or not all(
+            isinstance(k, str) and isinstance(v, scalars) and (not isinstance(v, str) or len(v) < 1000)
+            for k, v in kwargs.items()
+        )
+    ):
+        raise ConfigError(
+            f"{where}: env_kwargs must map names to numbers, strings or booleans, got {kwargs!r}"
+        )
+    return dict(kwargs)
+
+
+def stored_env(path: str | Path, trust_env_module: bool = False) -> tuple[str, dict[str, Any]]:
+    """``(env id, env kwargs)`` a checkpoint (or a run's newest) was trained on, from its record
+    alone, checked (:func:`checked_env_id`, :func:`checked_env_kwargs`): safe for ``gym.make``."""
     checkpoint = read_checkpoint(path, parts=())
     where = f"checkpoint {checkpoint.directory}"
-    return checked_env_id(checkpoint.record.get("env_id"), where, trust_env_module)
+    env_id = checked_env_id(checkpoint.record.get("env_id"), where, trust_env_module)
+    try:
+        kwargs = checked_env_kwargs(checkpoint.record.get("env_kwargs", {}), where)
+    except ConfigError as error:
+        raise CheckpointCorruptError(str(error)) from error
+    return env_id, kwargs
 
 
 def make_stored_env(record: dict[str, Any], where: str, trust_env_module: bool = False) -> gym.Env:
     """The env a record was trained on, made without importing anything the record names
-    (see :func:`checked_env_id`); its ``env_kwargs`` must be JSON scalars."""
+    (see :func:`checked_env_id`) with its checked ``env_kwargs``."""
     env_id = checked_env_id(record.get("env_id"), where, trust_env_module)
-    kwargs = record.get("env_kwargs", {})
-    scalars = (bool, int, float, str, type(None))
-    if not isinstance(kwargs, dict) or not all(
-        isinstance(k, str) and isinstance(v, scalars) for k, v in kwargs.items()
-    ):
-        raise CheckpointCorruptError(f"{where}: env_kwargs must map names to numbers or strings")
+    try:
+        kwargs = checked_env_kwargs(record.get("env_kwargs", {}), where)
+    except ConfigError as error:
+        raise CheckpointCorruptError(str(error)) from error
     try:
         return gym.make(env_id, **kwargs)
     except Exception as error:  # gymnasium raises many types for a bad id or kwargs

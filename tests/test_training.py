@@ -12,7 +12,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from eval.evaluate import evaluate
-from hybrid.agent import HybridAgent
+from hybrid.agent import HybridAgent, stored_env
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.errors import ConfigError
 from tests.runs import TINY, TINY_VALUE
@@ -199,3 +199,18 @@ def test_setup_errors_are_one_line_and_leave_the_folder_reusable(tmp_path, monke
     monkeypatch.setattr(gym, "make", no_mujoco)
     with pytest.raises(SystemExit, match=r'pip install -e "\.\[mujoco\]"'):
         main(["--env", "InvertedPendulum-v5", "--out", str(out), "--no-progress"])
+
+
+def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None:
+    config = dataclasses.replace(
+        TINY, out=str(tmp_path), iterations=1, eval_episodes=1, env_kwargs='{"max_episode_steps": 40}'
+    )
+    result = Trainer(config).train()
+    assert result.evaluations["hybrid"].steps == 40  # the drone never ends early when hovering
+    record = read_checkpoint(tmp_path, parts=()).record
+    assert record["env_kwargs"] == {"max_episode_steps": 40}
+
+    assert stored_env(tmp_path) == ("hybrid/DroneAltitude-v0", {"max_episode_steps": 40})
+    for bad in ('{"entry_point": ["os:system"]}', "[1, 2]", "not json"):
+        with pytest.raises(ConfigError, match=r"env.kwargs"):
+            dataclasses.replace(TINY, env_kwargs=bad)

@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 import hybrid
 from eval.evaluate import EvalReport, evaluate
-from hybrid.agent import AgentConfig, Choice, HybridAgent, checked_env_id, space_record
+from hybrid.agent import AgentConfig, Choice, HybridAgent, checked_env_id, checked_env_kwargs, space_record
 from hybrid.checkpoint import check_compatible, check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
@@ -63,7 +63,11 @@ class TrainConfig:
     """Everything ``hybrid-train`` does; every field is a flag."""
 
     env: str = "Pendulum-v1"
-    """Gymnasium id of a Box-observation, Box-action env."""
+    """Gymnasium id of a Box-observation, Box-action env (``your_module:YourEnv-v0`` imports
+    ``your_module`` first)."""
+    env_kwargs: str = "{}"
+    """Keyword arguments for ``gym.make`` as a JSON object of numbers, strings and booleans
+    (e.g. ``'{"max_episode_steps": 500}'``); recorded and reapplied when the run is loaded."""
     out: str = "runs/hybrid"
     """Run directory: checkpoints, TensorBoard logs, the final table."""
     resume: str | None = None
@@ -171,6 +175,10 @@ class TrainConfig:
                 "--eval-episodes, --always-plan-iterations and --value-from-iteration >= 0, "
                 "--keep-checkpoints >= 1"
             )
+        try:
+            checked_env_kwargs(json.loads(self.env_kwargs), "--env-kwargs")
+        except (json.JSONDecodeError, TypeError) as error:
+            raise ConfigError(f"--env-kwargs must be a JSON object, got {self.env_kwargs!r}") from error
         if self.gate == "value_disagreement" and not self.use_value:
             raise ConfigError("--gate value_disagreement needs the value: add --use-value")
 
@@ -215,10 +223,10 @@ class TrainResult:
         write_atomic(self.run / "result.txt", table + "\n")
 
 
-def check_step_api(env_id: str) -> None:
+def check_step_api(env_id: str, env_kwargs: dict[str, Any] | None = None) -> None:
     """Refuse, up front, an env with the old gym API (4-tuple ``step``, bare ``reset``) or
     non-bool ``terminated`` / ``truncated`` flags: one probe step on a separate instance."""
-    env = make_env(env_id, disable_env_checker=True)
+    env = make_env(env_id, disable_env_checker=True, **(env_kwargs or {}))
     raw = env.unwrapped  # the wrappers would fail on an old-API env before saying why
     try:
         try:
@@ -296,9 +304,10 @@ class Trainer:
         self.folder = folder
         self.changes: list[dict[str, Any]] = []
         """Settings changed by resumes: ``{"iteration", "field", "from", "to"}``, oldest first."""
-        self.env = make_env(config.env)
+        self.env_kwargs: dict[str, Any] = json.loads(config.env_kwargs)
+        self.env = make_env(config.env, **self.env_kwargs)
         box_bounds(self.env.action_space)
-        check_step_api(config.env)
+        check_step_api(config.env, self.env_kwargs)
         self.spaces = space_record(self.env)
         self.S, self.A = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.task = task_for(self.env)
@@ -624,7 +633,9 @@ class Trainer:
         }
         results = {}
         for name, agent in agents.items():
-            results[name] = evaluate(agent, config.env, config.eval_episodes, config.eval_seed)
+            results[name] = evaluate(
+                agent, config.env, config.eval_episodes, config.eval_seed, self.env_kwargs
+            )
             self.log(results[name].metrics(f"eval/{name.replace(' ', '_')}"), len(state.buffer))
         return results
 
@@ -634,7 +645,7 @@ class Trainer:
         config = self.config
         return {
             "env_id": config.env,
-            "env_kwargs": {},
+            "env_kwargs": self.env_kwargs,
             "spaces": self.spaces,
             "dynamics": to_dict(self.dynamics_config),
             "policy": to_dict(config.policy),
