@@ -724,9 +724,15 @@ class Trainer:
                 f"{changes['threads'][0]}: results will differ from an uninterrupted run",
                 stacklevel=3,
             )
-        iteration = int(record.get("counters", {}).get("iteration", 0))
+        counters = record.get("counters")
+        iteration = counters.get("iteration", 0) if isinstance(counters, dict) else 0
+        if not isinstance(iteration, int):
+            raise CheckpointCorruptError(f"{directory}/record.json: counters.iteration must be an integer")
+        earlier = record.get("changes", [])
+        if not (isinstance(earlier, list) and all(isinstance(change, dict) for change in earlier)):
+            raise CheckpointCorruptError(f"{directory}/record.json: changes must be a list of objects")
         self.changes = [
-            *record.get("changes", []),
+            *earlier,
             *(
                 {"iteration": iteration, "field": key, "from": old, "to": new}
                 for key, (old, new) in changes.items()
@@ -742,7 +748,9 @@ class Trainer:
             for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate")
         }
         # a run from before the value has no use_value: it trained without one
-        record.setdefault("train", {}).setdefault("use_value", False)
+        if not isinstance(record.get("train"), dict):
+            raise CheckpointCorruptError(f"{checkpoint.directory}/record.json: no train settings to resume")
+        record["train"].setdefault("use_value", False)
         expected["train.use_value"] = self.config.use_value
         expected["spaces"] = self.spaces
         check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
