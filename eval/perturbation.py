@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from eval.evaluate import EvalReport, evaluate
 from hybrid.agent import HybridAgent, stored_env_id
 from hybrid.envs.perturb import Variant
+from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 
 AGENTS = ("policy alone", "hybrid", "planner always")

@@ -35,8 +35,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from eval.evaluate import EvalReport, evaluate
 from hybrid.agent import HybridAgent, stored_env
+from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.gates import calibrate, make_gate
 from hybrid.outputs import write_atomic

@@ -496,23 +496,22 @@ def stored_env(path: str | Path, trust_env_module: bool = False) -> tuple[str, d
     """``(env id, env kwargs)`` a checkpoint (or a run's newest) was trained on, from its record
     alone, checked (:func:`checked_env_id`, :func:`checked_env_kwargs`): safe for ``gym.make``."""
     checkpoint = read_checkpoint(path, parts=())
-    where = f"checkpoint {checkpoint.directory}"
-    env_id = checked_env_id(checkpoint.record.get("env_id"), where, trust_env_module)
+    return _record_env(checkpoint.record, f"checkpoint {checkpoint.directory}", trust_env_module)
+
+
+def _record_env(record: dict[str, Any], where: str, trust_env_module: bool) -> tuple[str, dict[str, Any]]:
+    """The checked env id and kwargs of ``record``."""
+    env_id = checked_env_id(record.get("env_id"), where, trust_env_module)
     try:
-        kwargs = checked_env_kwargs(checkpoint.record.get("env_kwargs", {}), where)
+        return env_id, checked_env_kwargs(record.get("env_kwargs", {}), where)
     except ConfigError as error:
         raise CheckpointCorruptError(str(error)) from error
-    return env_id, kwargs
 
 
 def make_stored_env(record: dict[str, Any], where: str, trust_env_module: bool = False) -> gym.Env:
     """The env a record was trained on, made without importing anything the record names
     (see :func:`checked_env_id`) with its checked ``env_kwargs``."""
-    env_id = checked_env_id(record.get("env_id"), where, trust_env_module)
-    try:
-        kwargs = checked_env_kwargs(record.get("env_kwargs", {}), where)
-    except ConfigError as error:
-        raise CheckpointCorruptError(str(error)) from error
+    env_id, kwargs = _record_env(record, where, trust_env_module)
     try:
         return gym.make(env_id, **kwargs)
     except Exception as error:  # gymnasium raises many types for a bad id or kwargs

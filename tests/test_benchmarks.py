@@ -9,7 +9,7 @@ import torch
 from eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
 from eval.benchmarks.planners import TimedModel, main, value_study
 from eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
-from eval.evaluate import evaluate
+from hybrid.episodes import evaluate
 from models import EnsembleConfig, EnsembleDynamics
 
 pytestmark = pytest.mark.timeout(60)

@@ -6,8 +6,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from eval.evaluate import evaluate
 from hybrid.agent import AgentConfig, HybridAgent
+from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.planners import CEMPlanner, SamplingConfig

@@ -11,9 +11,9 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent, stored_env
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
+from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from tests.runs import TINY, TINY_VALUE
 from training.cli import main

@@ -9,8 +9,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent
+from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan
 from training.loop import TrainConfig, Trainer
 from training.presets import with_preset

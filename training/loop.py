@@ -32,13 +32,13 @@ import torch
 from tqdm.auto import tqdm
 
 import hybrid
-from eval.evaluate import EvalReport, evaluate
 from hybrid.agent import AgentConfig, Choice, HybridAgent, checked_env_id, checked_env_kwargs, space_record
 from hybrid.checkpoint import check_compatible, check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
+from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
 from hybrid.outputs import write_atomic

@@ -35,9 +35,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from eval.evaluate import evaluate
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
+from hybrid.episodes import evaluate
 
 EVAL_SEED = 10_000
 """Evaluation episode ``j`` resets with seed ``EVAL_SEED + j`` (the training runs use others)."""

@@ -19,10 +19,10 @@ import eval.cli as hybrid_eval
 import eval.sweep as sweep_module
 import hybrid.outputs as outputs
 import training.cli as hybrid_train
-from eval.evaluate import evaluate
 from eval.sweep import SweepConfig
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import read_checkpoint
+from hybrid.episodes import evaluate
 from hybrid.errors import ConcurrentUseError, ConfigError, EnvFailureError, HybridError
 from tests.reliability.test_env_faults import FaultyDrone, register
 from tests.runs import TINY

@@ -1,4 +1,6 @@
-"""Evaluating an agent on fixed start states: returns, planner share, fallbacks, time per step."""
+"""The episode runner: an agent on fixed, seeded start states under the env-fault rule; returns,
+planner share, fallbacks, time per step. Training (its final table), the sweep, the perturbation
+study and the benchmarks all run episodes through :func:`evaluate`."""
 
 from __future__ import annotations
 
