@@ -148,9 +148,9 @@ def run_cell(cell: Cell) -> dict[str, object]:
 
 
 def _reseed_planner(agent: HybridAgent, seed: int) -> None:
-    generator = getattr(agent.planner, "generator", None)
-    if generator is not None:
-        generator.manual_seed(seed)
+    reseed = getattr(agent.planner, "reseed", None)  # CEM's random streams; the QP has none
+    if reseed is not None:
+        reseed(seed)
 
 
 def _row(cell: Cell, report: EvalReport) -> dict[str, object]:

@@ -16,7 +16,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -34,12 +34,14 @@ from hybrid.errors import (
     CheckpointIncompatibleError,
     ConcurrentUseError,
     ConfigError,
+    InputError,
     NoValidActionError,
 )
 from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
-from hybrid.imagination import ProposalPolicy, imagine
+from hybrid.imagination import ProposalPolicy, imagine, imagine_batch
 from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
-from hybrid.spaces import box_bounds, observation_array
+from hybrid.planners.common import batch_rows
+from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import task_for
 from models.device import resolve_device
 from models.dynamics import EnsembleConfig, EnsembleDynamics
@@ -85,19 +87,21 @@ class Choice:
 
 
 def proposal_policy(policy: Policy | Actor, model: DynamicsModel) -> ProposalPolicy:
-    """What :func:`imagine` needs from a :class:`Policy` (heads -> spread) or any :class:`Actor`."""
+    """What :func:`imagine` needs from a :class:`Policy` (heads -> spread) or any :class:`Actor`
+    (asked row by row: an ``Actor`` acts on one observation)."""
     if isinstance(policy, Policy):
 
-        def act_with_heads(state: Tensor) -> tuple[Tensor, Tensor | None]:
-            action, spread = policy(state.to(policy.device, torch.float32)[None])
-            return action[0].to(model.device), spread[0].to(model.device)
+        def act_with_heads(states: Tensor) -> tuple[Tensor, Tensor | None]:
+            actions, spreads = policy(states.to(policy.device, torch.float32))
+            return actions.to(model.device), spreads.to(model.device)
 
         return act_with_heads
     if isinstance(policy, Actor):
 
-        def act(state: Tensor) -> tuple[Tensor, Tensor | None]:
-            action = np.asarray(policy.act(state.detach().cpu().numpy()), dtype=np.float64)
-            return torch.as_tensor(action, device=model.device).reshape(-1), None
+        def act(states: Tensor) -> tuple[Tensor, Tensor | None]:
+            rows = states.detach().cpu().numpy()
+            actions = [np.asarray(policy.act(row), dtype=np.float64).reshape(-1) for row in rows]
+            return torch.as_tensor(np.stack(actions), device=model.device), None
 
         return act
     raise ConfigError(
@@ -147,8 +151,10 @@ class HybridAgent:
         self.value = value
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
-        self._planned_last_step = False
-        self._previous_step: tuple[Tensor, Tensor] | None = None
+        self._planned_last_step: set[int] = set()
+        """The rows whose previous step was planned (their warm start is current)."""
+        self._previous_step: dict[int, tuple[Tensor, Tensor]] = {}
+        """Per row, the previous step's ``(state (S,), action (A,))`` (for ``surprise``)."""
         self._calls = threading.Lock()
         self._episode_thread: int | None = None
         """The thread whose episode is in progress (``None`` after :meth:`reset`)."""
@@ -186,19 +192,39 @@ class HybridAgent:
         finally:
             self._calls.release()
 
-    def reset(self) -> None:
-        """Start an episode: forget the planner's warm start and the policy's state. The
-        thread that calls :meth:`choose` next owns the episode (see the class docstring)."""
-        with self._one_thread(starts_episode=True):
-            if self.planner is not None:
-                self.planner.reset()
-            if not isinstance(self.policy, Policy):
-                self.policy.reset()
-            self._planned_last_step = False
-            self._previous_step = None
+    def reset(self, mask: object = None) -> None:
+        """Start an episode: forget the planner's warm start and the previous step (and the
+        policy's state). ``mask``, a boolean ``(N,)`` array, resets only the rows where it is
+        true (a vector env's autoreset); ``None`` resets every row. The thread that calls
+        :meth:`choose` next owns the episode (see the class docstring)."""
+        rows = None if mask is None else _masked_rows(mask)
+        with self._one_thread(starts_episode=rows is None):
+            if rows is None:
+                self._planned_last_step.clear()
+                self._previous_step.clear()
+                if not isinstance(self.policy, Policy):
+                    self.policy.reset()
+            for row in rows or ():
+                self._planned_last_step.discard(row)
+                self._previous_step.pop(row, None)
+            if rows is None or rows:
+                self._reset_planner(rows)
+
+    def _reset_planner(self, rows: list[int] | None) -> None:
+        """Clear the warm start of ``rows`` (all when ``None``); a planner without ``plan_batch``
+        has one slot, so any reset clears it."""
+        if self.planner is None:
+            return
+        if rows is None or not hasattr(self.planner, "plan_batch"):
+            self.planner.reset()
+        else:
+            self.planner.reset(rows)
 
     def act(self, obs: object) -> np.ndarray:
-        """The action for ``obs``: :meth:`choose` ``(obs).action``."""
+        """The action for ``obs``: :meth:`choose` ``(obs).action`` for one observation ``(S,)``;
+        for a batch ``(N, S)`` the ``(N, A)`` actions of :meth:`choose_batch`."""
+        if _is_batch(obs):
+            return np.stack([choice.action for choice in self.choose_batch(obs)])
         return self.choose(obs).action
 
     def propose(self, obs: object) -> Proposal:
@@ -212,7 +238,8 @@ class HybridAgent:
         return torch.as_tensor(observation_array(obs, self.model.observation_size), device=self.model.device)
 
     def choose(self, obs: object, *, label: bool = False) -> Choice:
-        """One step of imagine -> gate -> plan; see the module docstring.
+        """One step of imagine -> gate -> plan for one observation ``(S,)`` (row 0 of the
+        agent's rows); see the module docstring.
 
         ``label=True`` (training, DAgger) runs the planner even when the gate keeps the policy's
         action: the action is still the policy's, ``Choice.plan`` holds the planner's label.
@@ -221,87 +248,159 @@ class HybridAgent:
         :meth:`reset` starts a new episode.
         """
         with self._one_thread():
-            state = self._state(obs)
-            choice = self._choose(state, label)
-            self._previous_step = (state, torch.as_tensor(choice.action, device=state.device))
-            return choice
+            states = self._state(obs)[None]
+            return self._choose_rows(states, label, [0])[0]
 
-    def _surprise(self, state: Tensor) -> Tensor | None:
-        """:attr:`Proposal.surprise` of ``state (S,)`` after the previous step (``None`` if none)."""
-        if self._previous_step is None:
-            return None
-        previous_state, previous_action = self._previous_step
-        with torch.no_grad():
-            dtype = self.model.dtype
-            prediction = self.model.predict(previous_state.to(dtype)[None], previous_action.to(dtype)[None])
-            means, stds = prediction.mean[:, 0], prediction.std[:, 0]  # (E, S)
-            spread = means.var(dim=0, unbiased=False) + (stds**2).mean(dim=0)
-            error = (state.to(self.model.dtype) - means.mean(dim=0)).abs()
-            return (error / (spread.sqrt() + _SURPRISE_FLOOR)).mean()
+    def choose_batch(
+        self, obs: object, *, label: bool = False, rows: Sequence[int] | None = None
+    ) -> list[Choice]:
+        """:meth:`choose` for ``N`` envs at once: ``obs (N, S)``, row ``n`` is env ``rows[n]``
+        (default ``n``), which has its own warm start, previous step and surprise (:meth:`reset`
+        with a mask resets single envs). ``rows`` lets a runner pass only the envs still playing.
 
-    def _choose(self, state: Tensor, label: bool) -> Choice:
-        proposal = imagine(self._propose, self.model, state, self.config.imagination_horizon, self.value)
-        proposal = dataclasses.replace(proposal, surprise=self._surprise(state))
-        policy_action = proposal.actions[0].detach().cpu().numpy()
-        decision = self.gate.decide(proposal)
-        if not np.isfinite(policy_action).all():
-            if self.planner is None:
-                raise NoValidActionError(
-                    f"the policy's action {policy_action} is not finite and there is no planner"
+        The policy, the model and the value see all rows in one call per imagined step; the gate
+        decides per row; the rows that think are planned together in one ``plan_batch`` call.
+        Each row's choice is the one :meth:`choose` would make for it alone (with the planner's
+        random stream of that row's slot). A bad row (NaN, wrong shape) raises
+        :class:`~hybrid.errors.ObservationError` naming it before any row's state changes; a
+        row whose plan fails falls back alone. A planner that raises falls back every row it
+        was planning, each saying why.
+        """
+        with self._one_thread():
+            states = torch.as_tensor(
+                observation_batch(obs, self.model.observation_size), device=self.model.device
+            )
+            if len(states) > 1 and self.planner is not None and not hasattr(self.planner, "plan_batch"):
+                raise ConfigError(
+                    f"{type(self.planner).__name__} has no plan_batch(obs, proposals, rows): it cannot "
+                    "plan for several envs (call choose() per env, one agent each)"
                 )
-            return self._think(state, None, decision.score, "the policy's action is not finite")
-        if decision.use_planner and self.planner is not None:
-            return self._think(state, proposal, decision.score, "")
-        if label and self.planner is not None:
-            labelled = self._think(state, proposal, decision.score, "")
-            policy_choice = self._valid(policy_action)
-            return dataclasses.replace(labelled, action=policy_choice, source="policy")
-        if self._planned_last_step and self.planner is not None:
-            self.planner.reset()  # its shifted warm start assumes consecutive planning steps
-        self._planned_last_step = False
-        return Choice(self._valid(policy_action), "policy", decision.score, None, 0.0, proposal=proposal)
+            slots = batch_rows(len(states), rows)
+            return self._choose_rows(states, label, slots)
 
-    def _think(self, state: Tensor, proposal: Proposal | None, score: float, why: str) -> Choice:
+    def _surprise(self, states: Tensor, slots: list[int]) -> list[Tensor | None]:
+        """:attr:`Proposal.surprise` of each row of ``states (N, S)`` after its env's previous
+        step (``None`` for a row without one); one model call for all rows that have one."""
+        known = [n for n, slot in enumerate(slots) if slot in self._previous_step]
+        surprises: list[Tensor | None] = [None] * len(states)
+        if not known:
+            return surprises
+        dtype = self.model.dtype
+        previous_states = torch.stack([self._previous_step[slots[n]][0] for n in known]).to(dtype)
+        previous_actions = torch.stack([self._previous_step[slots[n]][1] for n in known]).to(dtype)
+        with torch.no_grad():
+            prediction = self.model.predict(previous_states, previous_actions)
+            means, stds = prediction.mean, prediction.std  # (E, R, S)
+            spread = means.var(dim=0, unbiased=False) + (stds**2).mean(dim=0)
+            error = (states[known].to(dtype) - means.mean(dim=0)).abs()
+            values = (error / (spread.sqrt() + _SURPRISE_FLOOR)).mean(dim=-1)
+        for index, n in enumerate(known):
+            surprises[n] = values[index]
+        return surprises
+
+    def _choose_rows(self, states: Tensor, label: bool, slots: list[int]) -> list[Choice]:
+        """Imagine, gate and plan for ``states (N, S)``, row ``n`` the env ``slots[n]``."""
+        proposals = imagine_batch(
+            self._propose, self.model, states, self.config.imagination_horizon, self.value
+        )
+        proposals = [
+            dataclasses.replace(proposal, surprise=surprise)
+            for proposal, surprise in zip(proposals, self._surprise(states, slots), strict=True)
+        ]
+        decisions = [self.gate.decide(proposal) for proposal in proposals]
+        policy_actions = [proposal.actions[0].detach().cpu().numpy() for proposal in proposals]
+        choices: list[Choice | None] = [None] * len(states)
+        planning: dict[int, tuple[Proposal | None, str]] = {}
+        for n, (proposal, decision, action) in enumerate(
+            zip(proposals, decisions, policy_actions, strict=True)
+        ):
+            if not np.isfinite(action).all():
+                if self.planner is None:
+                    raise NoValidActionError(
+                        f"the policy's action {action} for row {n} is not finite and there is no planner"
+                    )
+                planning[n] = (None, "the policy's action is not finite")
+            elif self.planner is not None and (decision.use_planner or label):
+                planning[n] = (proposal, "")
+            else:
+                if slots[n] in self._planned_last_step:
+                    self._reset_planner([slots[n]])  # its warm start assumes consecutive planning steps
+                self._planned_last_step.discard(slots[n])
+                choices[n] = Choice(
+                    self._valid(action), "policy", decision.score, None, 0.0, proposal=proposal
+                )
+        if planning:
+            planned = self._think(states, slots, planning, [decisions[n].score for n in planning])
+            for n, choice in planned.items():
+                if not decisions[n].use_planner and planning[n][0] is not None:  # a DAgger label only
+                    choice = dataclasses.replace(
+                        choice, action=self._valid(policy_actions[n]), source="policy"
+                    )
+                choices[n] = choice
+        done = [choice for choice in choices if choice is not None]
+        for n, choice in enumerate(done):
+            self._previous_step[slots[n]] = (states[n], torch.as_tensor(choice.action, device=states.device))
+        return done
+
+    def _think(
+        self,
+        states: Tensor,
+        slots: list[int],
+        planning: dict[int, tuple[Proposal | None, str]],
+        scores: list[float],
+    ) -> dict[int, Choice]:
+        """Plan the rows of ``planning`` (row -> (proposal, why it plans without one)) in one
+        call, row ``n`` in the planner's slot ``slots[n]``; each row's choice with the fallback
+        chain. ``Choice.planner_ms`` is the call's time shared equally among its rows."""
         assert self.planner is not None
+        rows = list(planning)
         start = time.perf_counter()
         try:
-            plan = self.planner.plan(state, proposal)
+            if slots == [0]:
+                plans = [self.planner.plan(states[0], planning[0][0])]
+            else:
+                plans = self.planner.plan_batch(
+                    states[rows], [planning[n][0] for n in rows], [slots[n] for n in rows]
+                )
         except Exception as error:  # a planner bug must not take the agent down: fall back, say why
             reason = f"the planner raised {type(error).__name__}: {error}"
-            return self._policy_fallback(proposal, score, None, start, why, reason, error)
-        planner_ms = (time.perf_counter() - start) * 1e3
-        self._planned_last_step = True
-        action = plan.actions[0].detach().cpu().numpy()
-        if not np.isfinite(action).all():
-            reason = f"the planner returned a non-finite action ({plan.reason})"
-            return self._policy_fallback(proposal, score, plan, start, why, reason)
-        source: Source = "planner" if plan.ok and not why else "fallback"
-        return Choice(
-            self._valid(action),
-            source,
-            score,
-            plan,
-            planner_ms,
-            "; ".join(r for r in (why, plan.reason) if r),
-            proposal,
-        )
+            milliseconds = (time.perf_counter() - start) * 1e3 / len(rows)
+            return {
+                n: self._policy_fallback(
+                    slots[n], planning[n][0], score, None, milliseconds, planning[n][1], reason, error
+                )
+                for n, score in zip(rows, scores, strict=True)
+            }
+        planner_ms = (time.perf_counter() - start) * 1e3 / len(rows)
+        choices = {}
+        for n, plan, score in zip(rows, plans, scores, strict=True):
+            proposal, why = planning[n]
+            self._planned_last_step.add(slots[n])
+            action = plan.actions[0].detach().cpu().numpy()
+            if not np.isfinite(action).all():
+                reason = f"the planner returned a non-finite action ({plan.reason})"
+                choices[n] = self._policy_fallback(slots[n], proposal, score, plan, planner_ms, why, reason)
+                continue
+            source: Source = "planner" if plan.ok and not why else "fallback"
+            reasons = "; ".join(r for r in (why, plan.reason) if r)
+            choices[n] = Choice(self._valid(action), source, score, plan, planner_ms, reasons, proposal)
+        return choices
 
     def _policy_fallback(
         self,
+        row: int,
         proposal: Proposal | None,
         score: float,
         plan: Plan | None,
-        start: float,
+        planner_ms: float,
         why: str,
         reason: str,
         error: Exception | None = None,
     ) -> Choice:
-        """The last link of the chain: the policy's action, the planner's state cleared; with no
-        finite policy action either, :class:`NoValidActionError`."""
-        assert self.planner is not None
-        planner_ms = (time.perf_counter() - start) * 1e3
-        self.planner.reset()
-        self._planned_last_step = False
+        """The last link of the chain: the policy's action, the row's planner state cleared; with
+        no finite policy action either, :class:`NoValidActionError`."""
+        self._reset_planner([row])
+        self._planned_last_step.discard(row)
         if proposal is None:
             raise NoValidActionError(f"{why}; {reason}") from error
         action = self._valid(proposal.actions[0].cpu().numpy())
@@ -533,6 +632,25 @@ def _load_module(
     module.load_state_dict(stored)
     module.eval()
     return module
+
+
+def _is_batch(obs: object) -> bool:
+    """Whether ``obs`` is a 2-D batch (anything else, an ``(obs, info)`` tuple included, goes to
+    the one-observation checks and their errors)."""
+    if isinstance(obs, tuple):
+        return False
+    try:
+        return np.ndim(obs) == 2  # type: ignore[arg-type]
+    except (ValueError, TypeError):
+        return False
+
+
+def _masked_rows(mask: object) -> list[int]:
+    """The rows where a boolean ``(N,)`` reset mask is true, else :class:`InputError`."""
+    array = np.asarray(mask)
+    if array.ndim != 1 or array.dtype != np.bool_:
+        raise InputError(f"reset(mask) needs a boolean (N,) array, got {array.dtype} of shape {array.shape}")
+    return [int(n) for n in np.flatnonzero(array)]
 
 
 def space_record(env: gym.Env) -> dict[str, Any]:

@@ -6,6 +6,7 @@ Shapes: ``S`` observation size, ``A`` action size, ``E`` ensemble members, ``B``
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -110,14 +111,27 @@ class Plan:
 
 
 class Planner(Protocol):
-    """System 2: :class:`~hybrid.planners.cem.CEMPlanner`, :class:`~hybrid.planners.qp.QPPlanner`."""
+    """System 2: :class:`~hybrid.planners.cem.CEMPlanner`, :class:`~hybrid.planners.qp.QPPlanner`.
+
+    A planner keeps a warm start per batch *slot*: a one-observation :meth:`plan` uses slot 0,
+    row ``b`` of :meth:`plan_batch` slot ``rows[b]``. A planner with only ``plan`` and
+    ``reset`` serves an agent that acts on one observation at a time."""
 
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
         """Plan from ``obs (S,)``, seeded by ``proposal`` when given."""
         ...
 
-    def reset(self) -> None:
-        """Forget the warm start (previous plan), e.g. at an episode start."""
+    def plan_batch(
+        self,
+        obs: Tensor,
+        proposals: Sequence[Proposal | None] | None = None,
+        rows: Sequence[int] | None = None,
+    ) -> list[Plan]:
+        """Plan from each row of ``obs (B, S)`` (slot ``rows[b]``, default ``b``): ``B`` plans."""
+        ...
+
+    def reset(self, rows: Sequence[int] | None = None) -> None:
+        """Forget the warm start (previous plan) of the slots ``rows``, of all when ``None``."""
         ...
 
 

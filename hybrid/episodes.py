@@ -1,6 +1,12 @@
-"""The episode runner: an agent on fixed, seeded start states under the env-fault rule; returns,
-planner share, fallbacks, time per step. Training (its final table), the sweep, the perturbation
-study and the benchmarks all run episodes through :func:`evaluate`."""
+"""The episode runner: an agent on fixed, seeded start states under the env-fault rule, many envs
+in lockstep; returns, planner share, fallbacks, time per step. Training (its final table), the
+sweep, the perturbation study and the benchmarks all run episodes through :func:`evaluate`.
+
+Why not ``gymnasium.vector``: its autoreset draws the next start state from the env's own
+generator, not from ``seed + j`` (the paired start states every comparison here rests on), and a
+sub-env that raises takes the whole vector env down, where the fault rule ends only that env's
+episode. The runner steps a list of envs itself; the agent's batched ``act`` and ``reset(mask)``
+also work in a ``gymnasium.vector`` loop (tests/test_batched_agent.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +21,7 @@ import numpy as np
 from hybrid.agent import HybridAgent
 from hybrid.core import Actor
 from hybrid.env_faults import EnvFaults
-from hybrid.errors import EnvFailureError
+from hybrid.errors import ConfigError, EnvFailureError
 from hybrid.gates import make_gate
 
 
@@ -66,6 +72,7 @@ def evaluate(
     trace: bool = False,
     signals: Sequence[str] = (),
     max_env_failures: int = 3,
+    lockstep: int | None = None,
 ) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
@@ -73,77 +80,182 @@ def evaluate(
     score each gate signal of ``signals`` (names of :func:`hybrid.gates.make_gate`) gives it,
     whatever gate acts.
 
-    Env faults follow training's rule (:class:`~hybrid.env_faults.EnvFaults`): a step that
-    raises or returns a non-finite observation or reward ends its episode, which counts in
+    ``lockstep`` envs play at once, one :meth:`HybridAgent.choose_batch` call per step for all
+    of them (the policy, model and planner each see every playing env in one call); an env
+    whose episode ends starts the next unplayed one. The default is every episode at once for
+    a :class:`HybridAgent` whose planner has ``plan_batch`` (or none), else 1 (one episode
+    after another, one ``act`` per step). Each env keeps its own warm start and random stream,
+    so returns match a sequential run's within noise, not bit for bit.
+    :attr:`EvalReport.ms_per_step` is then a batched call's time shared among its envs.
+
+    Env faults follow training's rule (:class:`~hybrid.env_faults.EnvFaults`), per env: a step
+    that raises or returns a non-finite observation or reward ends its episode, which counts in
     :attr:`EvalReport.faults` and not in the returns; ``max_env_failures`` raising steps in a
     row, or every episode faulting, raise :class:`~hybrid.errors.EnvFailureError`."""
-    env = gym.make(env_id, **(env_kwargs or {}))
-    faults = EnvFaults(env_id, max_env_failures, "; the evaluation stopped")
-    faulted = 0
-    scorers = {name: make_gate(name, threshold=0.0) for name in signals}
-    returns, sources, milliseconds = [], [], []
-    rows: list[tuple] = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        agent.reset()
-        total, done, step = 0.0, False, 0
-        while not done:
-            start = time.perf_counter()
-            signal_scores = [float("nan")] * len(scorers)
-            if isinstance(agent, HybridAgent):
-                choice = agent.choose(obs)
-                action, source, score = choice.action, choice.source, choice.score
-                if choice.proposal is not None:
-                    signal_scores = [s.decide(choice.proposal).score for s in scorers.values()]
-            else:
-                action, source, score = agent.act(obs), "policy", float("nan")
-            milliseconds.append((time.perf_counter() - start) * 1e3)
-            sources.append(source)
-            result = faults.step(env, action)
-            if result is None or not result[4]:  # raised, or NaN/inf: the episode is a fault
-                faulted += 1
-                break
-            obs, reward, terminated, truncated, _ = result
-            total += reward
-            done = terminated or truncated
-            if trace:
-                rows.append(
-                    (
-                        episode,
-                        step,
-                        float(reward),
-                        score,
-                        source != "policy",
-                        bool(terminated),
-                        *signal_scores,
-                    )
-                )
-            step += 1
-        else:
-            returns.append(total)
-    env.close()
-    if episodes and faulted == episodes:
+    if lockstep is None:
+        lockstep = max(1, min(episodes, 64)) if _can_batch(agent) else 1
+    if lockstep < 1 or (lockstep > 1 and not _can_batch(agent)):
+        raise ConfigError(
+            f"lockstep={lockstep}: needs >= 1, and > 1 needs a HybridAgent whose planner has plan_batch"
+        )
+    runner = _Lockstep(agent, env_id, episodes, seed, env_kwargs, signals, max_env_failures, lockstep)
+    try:
+        runner.run()
+    finally:
+        runner.close()
+    if episodes and runner.faulted == episodes:
         raise EnvFailureError(
             f"{env_id} faulted in all {episodes} evaluation episodes (NaN or inf, or raising steps)"
         )
-    steps = max(len(sources), 1)
-    columns = (
-        "episode",
-        "step",
-        "reward",
-        "score",
-        "system2",
-        "terminated",
-        *(f"score_{n}" for n in scorers),
-    )
-    traced = {name: np.array([row[i] for row in rows]) for i, name in enumerate(columns)} if trace else None
-    return EvalReport(
-        returns=np.array(returns),
-        planner_share=sum(s != "policy" for s in sources) / steps,
-        fallback_share=sum(s == "fallback" for s in sources) / steps,
-        ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
-        ms_p95=float(np.percentile(milliseconds, 95)) if milliseconds else 0.0,
-        steps=len(sources),
-        faults=faulted,
-        trace=traced,
-    )
+    return runner.report(trace)
+
+
+def _can_batch(agent: HybridAgent | Actor) -> bool:
+    """Whether ``agent`` acts on a batch: a :class:`HybridAgent` whose planner plans one."""
+    return isinstance(agent, HybridAgent) and (agent.planner is None or hasattr(agent.planner, "plan_batch"))
+
+
+class _Lockstep:
+    """The state of :func:`evaluate`: ``width`` envs, each playing its next episode."""
+
+    def __init__(
+        self,
+        agent: HybridAgent | Actor,
+        env_id: str,
+        episodes: int,
+        seed: int,
+        env_kwargs: dict[str, Any] | None,
+        signals: Sequence[str],
+        max_env_failures: int,
+        width: int,
+    ) -> None:
+        self.agent, self.episodes, self.seed = agent, episodes, seed
+        width = max(1, min(width, episodes))
+        self.envs: list[gym.Env] = []
+        for _ in range(width):
+            self.envs.append(gym.make(env_id, **(env_kwargs or {})))
+        self.faults = [EnvFaults(env_id, max_env_failures, "; the evaluation stopped") for _ in range(width)]
+        self.scorers = {name: make_gate(name, threshold=0.0) for name in signals}
+        self.obs: list[np.ndarray | None] = [None] * width
+        self.episode: list[int | None] = [None] * width
+        self.total = [0.0] * width
+        self.step_in_episode = [0] * width
+        self.next_episode, self.faulted = 0, 0
+        self.returns: dict[int, float] = {}
+        self.sources: list[str] = []
+        self.milliseconds: list[float] = []
+        self.rows: list[tuple] = []
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def _start(self, slot: int) -> None:
+        """Env ``slot`` starts the next unplayed episode (or stops when none is left)."""
+        if self.next_episode >= self.episodes:
+            self.episode[slot] = None
+            return
+        episode = self.next_episode
+        self.next_episode += 1
+        self.obs[slot] = self.envs[slot].reset(seed=self.seed + episode)[0]
+        self.episode[slot], self.total[slot], self.step_in_episode[slot] = episode, 0.0, 0
+
+    def run(self) -> None:
+        for slot in range(len(self.envs)):
+            self._start(slot)
+        self.agent.reset()
+        while True:
+            playing = [slot for slot, episode in enumerate(self.episode) if episode is not None]
+            if not playing:
+                return
+            start = time.perf_counter()
+            decided = self._decide(playing)
+            share = (time.perf_counter() - start) * 1e3 / len(playing)
+            ended = np.zeros(len(self.envs), dtype=bool)
+            for slot, (action, source, score, signal_scores) in zip(playing, decided, strict=True):
+                self.milliseconds.append(share)
+                self.sources.append(source)
+                if self._step(slot, action, source, score, signal_scores):
+                    ended[slot] = True
+            if ended.any():
+                if isinstance(self.agent, HybridAgent):
+                    self.agent.reset(ended)
+                else:
+                    self.agent.reset()
+                for slot in np.flatnonzero(ended):
+                    self._start(int(slot))
+
+    def _decide(self, playing: list[int]) -> list[tuple[np.ndarray, str, float, list[float]]]:
+        """Each playing env's ``(action, source, gate score, signal scores)``."""
+        none = [float("nan")] * len(self.scorers)
+        if not isinstance(self.agent, HybridAgent):
+            obs = self.obs[playing[0]]
+            return [(self.agent.act(obs), "policy", float("nan"), none)]
+        if len(self.envs) == 1:
+            choices = [self.agent.choose(self.obs[0])]
+        else:
+            choices = self.agent.choose_batch(np.stack([self.obs[slot] for slot in playing]), rows=playing)
+        return [
+            (
+                choice.action,
+                choice.source,
+                choice.score,
+                [s.decide(choice.proposal).score for s in self.scorers.values()] if choice.proposal else none,
+            )
+            for choice in choices
+        ]
+
+    def _step(
+        self, slot: int, action: np.ndarray, source: str, score: float, signal_scores: list[float]
+    ) -> bool:
+        """Step env ``slot``; whether its episode ended (cleanly, or in a fault)."""
+        episode = self.episode[slot]
+        assert episode is not None
+        result = self.faults[slot].step(self.envs[slot], action)
+        if result is None or not result[4]:  # raised, or NaN/inf: the episode is a fault
+            self.faulted += 1
+            return True
+        obs, reward, terminated, truncated, _ = result
+        self.total[slot] += reward
+        row = (
+            episode,
+            self.step_in_episode[slot],
+            float(reward),
+            score,
+            source != "policy",
+            bool(terminated),
+        )
+        self.rows.append((*row, *signal_scores))
+        self.step_in_episode[slot] += 1
+        self.obs[slot] = obs
+        if terminated or truncated:
+            self.returns[episode] = self.total[slot]
+            return True
+        return False
+
+    def report(self, trace: bool) -> EvalReport:
+        steps = max(len(self.sources), 1)
+        columns = (
+            "episode",
+            "step",
+            "reward",
+            "score",
+            "system2",
+            "terminated",
+            *(f"score_{n}" for n in self.scorers),
+        )
+        rows = sorted(self.rows, key=lambda row: (row[0], row[1]))  # episode by episode
+        traced = (
+            {name: np.array([row[i] for row in rows]) for i, name in enumerate(columns)} if trace else None
+        )
+        milliseconds = self.milliseconds
+        return EvalReport(
+            returns=np.array([self.returns[episode] for episode in sorted(self.returns)]),
+            planner_share=sum(s != "policy" for s in self.sources) / steps,
+            fallback_share=sum(s == "fallback" for s in self.sources) / steps,
+            ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
+            ms_p95=float(np.percentile(milliseconds, 95)) if milliseconds else 0.0,
+            steps=len(self.sources),
+            faults=self.faulted,
+            trace=traced,
+        )

@@ -10,7 +10,8 @@ from torch import Tensor
 from hybrid.core import DynamicsModel, Proposal, ValueFunction
 
 ProposalPolicy = Callable[[Tensor], tuple[Tensor, Tensor | None]]
-"""``state (S,) -> (action (A,), head spread () or None)``: what :func:`imagine` asks of a policy."""
+"""``states (N, S) -> (actions (N, A), head spreads (N,) or None)``: what :func:`imagine` asks of
+a policy."""
 
 
 @torch.no_grad()
@@ -28,18 +29,44 @@ def imagine(
     mean is ``s_{t+1}``. Costs ``horizon`` policy calls and ``horizon`` one-row model calls, plus
     one value call on all ``horizon + 1`` states when a ``value`` is given.
     """
+    return imagine_batch(policy, model, obs[None], horizon, value)[0]
+
+
+@torch.no_grad()
+def imagine_batch(
+    policy: ProposalPolicy,
+    model: DynamicsModel,
+    obs: Tensor,
+    horizon: int,
+    value: ValueFunction | None = None,
+) -> list[Proposal]:
+    """:func:`imagine` from each row of ``obs (N, S)``, all rows in one policy call and one model
+    call per imagined step (and one value call): ``N`` proposals."""
     state = obs.to(model.dtype)
     states, actions, disagreement, spreads = [state], [], [], []
     for _ in range(horizon):
         action, spread = policy(state)
-        prediction = model.predict(state[None], action.to(model.dtype)[None])
-        members = prediction.mean[:, 0]  # (E, S)
-        disagreement.append(members.std(dim=0).mean() if len(members) > 1 else members.new_zeros(()))
+        action = action.to(model.dtype)
+        members = model.predict(state, action).mean  # (E, N, S)
+        if len(members) > 1:
+            disagreement.append(members.std(dim=0).mean(dim=-1))
+        else:
+            disagreement.append(members.new_zeros(members.shape[1]))
         spreads.append(spread)
-        actions.append(action.to(model.dtype))
+        actions.append(action)
         state = members.mean(dim=0)
         states.append(state)
-    action_spread = None if any(s is None for s in spreads) else torch.stack(spreads).to(model.dtype)
-    imagined = torch.stack(states)
-    values = None if value is None else value.values(imagined).T.to(model.dtype)
-    return Proposal(torch.stack(actions), imagined, torch.stack(disagreement), action_spread, values=values)
+    imagined = torch.stack(states, dim=1)  # (N, H + 1, S)
+    action_spread = None if any(s is None for s in spreads) else torch.stack(spreads, dim=1).to(model.dtype)
+    values = None if value is None else value.values(imagined).permute(1, 2, 0).to(model.dtype)
+    planned_actions, steps_disagreement = torch.stack(actions, dim=1), torch.stack(disagreement, dim=1)
+    return [
+        Proposal(
+            planned_actions[n],
+            imagined[n],
+            steps_disagreement[n],
+            None if action_spread is None else action_spread[n],
+            values=None if values is None else values[n],
+        )
+        for n in range(len(obs))
+    ]

@@ -45,6 +45,16 @@ def observation_array(obs: object, size: int) -> np.ndarray:
     :class:`~hybrid.errors.ObservationError` for a wrong shape (never broadcast), NaN/inf, or a
     value beyond float32's range (the models compute in float32), naming the index.
     """
+    return _checked(obs, (size,))
+
+
+def observation_batch(obs: object, size: int) -> np.ndarray:
+    """``obs`` as a finite float64 ``(N, size)`` array, ``N >= 1``: :func:`observation_array`'s
+    checks, the errors naming the row and column (``observation[3, 1] = nan``)."""
+    return _checked(obs, None, size)
+
+
+def _checked(obs: object, shape: tuple[int] | None, size: int | None = None) -> np.ndarray:
     if isinstance(obs, tuple) and len(obs) == 2 and isinstance(obs[1], dict):
         raise InputError("got an (obs, info) tuple: pass the observation alone, e.g. obs, info = env.reset()")
     if hasattr(obs, "detach") and hasattr(obs, "cpu"):  # a torch tensor
@@ -58,18 +68,31 @@ def observation_array(obs: object, size: int) -> np.ndarray:
         raise ObservationTypeError(f"the observation cannot be read as an array: {error}") from error
     if array.dtype == object or array.dtype.kind in "USVcMm":
         raise ObservationTypeError(f"the observation must hold real numbers, got dtype {array.dtype}")
-    if array.shape != (size,):
-        raise ObservationError(f"expected an observation of shape ({size},), got shape {array.shape}")
+    if shape is not None and array.shape != shape:
+        raise ObservationError(f"expected an observation of shape {shape}, got shape {array.shape}")
+    if shape is None and (array.ndim != 2 or array.shape[0] == 0 or array.shape[1] != size):
+        raise ObservationError(
+            f"expected a batch of observations of shape (N, {size}), got shape {array.shape}"
+        )
     array = array.astype(np.float64)
     bad = ~np.isfinite(array)
     if bad.any():
-        index = int(np.flatnonzero(bad)[0])
-        raise ObservationError(f"observation[{index}] = {array[index]} is not finite")
+        index = _first(bad)
+        raise ObservationError(f"observation[{_name(index)}] = {array[index]} is not finite")
     beyond = np.abs(array) > _FLOAT32_MAX
     if beyond.any():
-        index = int(np.flatnonzero(beyond)[0])
+        index = _first(beyond)
         raise ObservationError(
-            f"observation[{index}] = {array[index]:g} is beyond float32's range (|x| <= 3.4e38), "
+            f"observation[{_name(index)}] = {array[index]:g} is beyond float32's range (|x| <= 3.4e38), "
             "in which the models compute"
         )
     return array
+
+
+def _first(mask: np.ndarray) -> tuple[int, ...]:
+    """The index of the first ``True`` of ``mask``."""
+    return tuple(int(i) for i in np.argwhere(mask)[0])
+
+
+def _name(index: tuple[int, ...]) -> str:
+    return ", ".join(map(str, index))

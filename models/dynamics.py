@@ -122,8 +122,9 @@ class EnsembleDynamics(nn.Module):
         """Normalised ``(E, B, S + A)`` -> ``mean (E, B, T)``, ``log_variance (E, B, T)``
         (both in normalised target units) and termination logits ``(E, B)`` or ``None``."""
         h = normalized_inputs
+        in_place = not torch.is_grad_enabled()  # planning: no new activation buffer per layer
         for layer in self.hidden:
-            h = functional.silu(layer(h))
+            h = functional.silu(layer(h), inplace=in_place)
         out = self.head(h)
         T = self.target_size
         mean, raw_log_variance = out[..., :T], out[..., T : 2 * T]

@@ -49,9 +49,9 @@ def test_skipping_planning_clears_the_warm_start(drone) -> None:
     agent = make_agent(drone, Scripted([True, False, True]))
     obs = drone.reset(seed=0)[0]
     agent.choose(obs)
-    assert agent.planner.memory.shifted() is not None
+    assert agent.planner.memory.shifted(0) is not None
     agent.choose(obs)
-    assert agent.planner.memory.shifted() is None  # the policy acted: the plan is stale
+    assert agent.planner.memory.shifted(0) is None  # the policy acted: the plan is stale
 
 
 class HoverActor:

@@ -46,7 +46,11 @@ def test_returns_match_a_plain_loop_on_the_same_seeds() -> None:
             steps += 1
             done = terminated or truncated
         expected.append(total)
-    np.testing.assert_allclose(report.returns, expected)
+    # Envs in lockstep: the policy sees all rows in one float32 matmul, whose rounding differs
+    # from one row's by ~1e-7 relative; over 200 steps of a chaotic drone that grows to ~1e-6.
+    np.testing.assert_allclose(report.returns, expected, rtol=1e-5)
+    one_by_one = evaluate(never, ENV, episodes=3, seed=7, lockstep=1)
+    np.testing.assert_array_equal(one_by_one.returns, expected)  # the plain loop, bit for bit
     assert report.planner_share == 0.0 and report.fallback_share == 0.0
     assert report.steps == steps and 0 < report.ms_per_step <= report.ms_p95  # an untrained policy crashes
 

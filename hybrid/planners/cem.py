@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,7 +35,14 @@ from torch import Tensor
 
 from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
 from hybrid.errors import ConfigError
-from hybrid.planners.common import SequenceMemory, validated_obs
+from hybrid.planners.common import (
+    RowGenerators,
+    SequenceMemory,
+    batch_proposals,
+    batch_rows,
+    validated_batch,
+    validated_obs,
+)
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 from hybrid.tasks import Task
 from models.limits import MAX_HORIZON, MAX_ITERATIONS, MAX_POPULATION, check_count
@@ -159,87 +167,155 @@ class CEMPlanner:
         )
         self.memory = SequenceMemory(self.config.horizon, action_space, model)
         self.half_range = (self.memory.high - self.memory.low) / 2
-        self.generator = torch.Generator(device=model.device).manual_seed(self.config.seed)
+        self.generators = RowGenerators(self.config.seed, model.device)
+        """Slot ``r``'s random stream, seeded ``row_seed(config.seed, r)`` (slot 0: ``config.seed``)."""
 
-    def reset(self) -> None:
-        """Forget the previous plan (the warm start)."""
-        self.memory.clear()
+    def reset(self, rows: Sequence[int] | None = None) -> None:
+        """Forget the previous plan (the warm start) of ``rows``, of every slot when ``None``."""
+        self.memory.clear(rows)
+
+    def reseed(self, seed: int) -> None:
+        """Restart every slot's random stream as if the planner had been made with ``seed``."""
+        self.generators.reseed(seed)
 
     @torch.no_grad()
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
-        """Plan ``H`` actions from ``obs (S,)``; see the module docstring for the seeding."""
+        """Plan ``H`` actions from ``obs (S,)`` with slot 0's warm start and random stream; see the
+        module docstring for the seeding."""
+        return self.plan_batch(validated_obs(obs, self.model)[None], [proposal], [0])[0]
+
+    @torch.no_grad()
+    def plan_batch(
+        self,
+        obs: Tensor,
+        proposals: Sequence[Proposal | None] | None = None,
+        rows: Sequence[int] | None = None,
+    ) -> list[Plan]:
+        """Plan from each of ``obs (B, S)`` in one model call per horizon step and iteration.
+
+        Row ``b`` uses warm-start slot ``rows[b]`` (default ``b``), that slot's random stream and
+        ``proposals[b]``: its plan is the one :meth:`plan` gives from ``obs[b]`` with a planner
+        seeded ``row_seed(seed, rows[b])``, up to the float rounding of the larger model call.
+        The time budget is for the whole batch.
+        """
         start = time.perf_counter()
         config = self.config
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
-        obs = validated_obs(obs, self.model)
-        prior = self.memory.fit_to_horizon(proposal.actions) if proposal is not None else None
-        mean = self.memory.initial_mean(prior)
+        obs = validated_batch(obs, self.model)
+        B = obs.shape[0]
+        slots = batch_rows(B, rows)
+        priors = [self.memory.prior(proposal) for proposal in batch_proposals(B, proposals)]
+        mean = torch.stack(
+            [self.memory.initial_mean(prior, row) for prior, row in zip(priors, slots, strict=True)]
+        )
         std = (config.initial_std * self.half_range).expand_as(mean).clone()
-        best_actions, best_return, completed, reason = None, -math.inf, 0, ""
-        finite_share, elite_history = 0.0, []
+        best_actions, best_return = mean.clone(), mean.new_full((B,), -math.inf)
+        completed, reason = 0, ""
+        finite_share = torch.zeros(B)
+        elite_history: list[Tensor] = []
         for iteration in range(config.iterations):
-            population = self._sample(mean, std, prior if iteration == 0 else None)
-            scores = self.scorer.score(obs, population, deadline)
+            population = self._sample(mean, std, priors if iteration == 0 else [None] * B, slots)
+            scores = self.scorer.score_batch(obs, population, deadline)
             if scores is None:
                 reason = f"time budget of {config.time_budget_ms} ms: stopped after {completed} iterations"
                 break
             completed += 1
             returns = scores.returns
             finite = torch.isfinite(returns)
-            finite_share = float(finite.float().mean())
-            if not bool(finite.any()):
-                continue
-            top = torch.topk(returns, min(config.elites, int(finite.sum())))  # finite ones only
-            elite_history.append(float(top.values.mean()))
-            if float(top.values[0]) > best_return:
-                best_actions, best_return = population[top.indices[0]], float(top.values[0])
+            finite_share = finite.float().mean(dim=1).cpu()
+            top = torch.topk(returns, config.elites, dim=1)  # -inf ranks last
+            elite_history.append(self._elite_means(top.values))
+            improved = top.values[:, 0] > best_return
+            chosen = population[torch.arange(B), top.indices[:, 0]]
+            best_actions = torch.where(improved[:, None, None], chosen, best_actions)
+            best_return = torch.where(improved, top.values[:, 0], best_return)
             if config.update != "random_shooting":
-                mean, std = self._update(mean, std, population[top.indices], population, returns)
-        stats = {
-            "planner/iterations": float(completed),
-            "planner/ms": (time.perf_counter() - start) * 1e3,
-            "planner/finite_share": finite_share,
-        }
-        if elite_history:
-            stats["planner/elite_return_first"] = elite_history[0]
-            stats["planner/elite_return_last"] = elite_history[-1]
-        if best_actions is None:
-            why = f"{reason}; no trajectory with a finite return" if reason else "every return was non-finite"
-            return Plan(self.memory.fallback(prior), -math.inf, False, why, stats)
+                mean, std = self._update(mean, std, population, returns, top.indices, finite.sum(dim=1))
         if config.choose == "final_mean" and not reason:
             final = self.memory.clip(mean)
-            scored = self.scorer.score(obs, final[None], deadline)
-            if scored is not None and bool(torch.isfinite(scored.returns[0])):
-                best_actions, best_return = final, float(scored.returns[0])
-        self.memory.remember(best_actions)
-        return Plan(best_actions.clone(), best_return, True, reason, stats)
+            scored = self.scorer.score_batch(obs, final[:, None], deadline)
+            if scored is not None:
+                better = torch.isfinite(scored.returns[:, 0]) & torch.isfinite(best_return)
+                best_actions = torch.where(better[:, None, None], final, best_actions)
+                best_return = torch.where(better, scored.returns[:, 0], best_return)
+        milliseconds = (time.perf_counter() - start) * 1e3
+        plans = []
+        for b, (prior, row) in enumerate(zip(priors, slots, strict=True)):
+            stats = {
+                "planner/iterations": float(completed),
+                "planner/ms": milliseconds,
+                "planner/batch": float(B),
+                "planner/finite_share": float(finite_share[b]),
+            }
+            firsts = [float(h[b]) for h in elite_history if math.isfinite(float(h[b]))]
+            if firsts:
+                stats["planner/elite_return_first"] = firsts[0]
+                stats["planner/elite_return_last"] = firsts[-1]
+            if not math.isfinite(float(best_return[b])):
+                why = (
+                    f"{reason}; no trajectory with a finite return"
+                    if reason
+                    else "every return was non-finite"
+                )
+                plans.append(Plan(self.memory.fallback(prior, row), -math.inf, False, why, stats))
+                continue
+            self.memory.remember(best_actions[b], row)
+            plans.append(Plan(best_actions[b].clone(), float(best_return[b]), True, reason, stats))
+        return plans
 
-    def _sample(self, mean: Tensor, std: Tensor, prior: Tensor | None) -> Tensor:
-        """``(P, H, A)``: the mean, then (first iteration) the prior and samples around it, then
-        Gaussian samples around the mean; all clipped to the box."""
+    def _sample(self, mean: Tensor, std: Tensor, priors: Sequence[Tensor | None], rows: list[int]) -> Tensor:
+        """``(B, P, H, A)``: per row the mean, then (first iteration) the prior and samples around
+        it, then Gaussian samples around the mean, each row from its slot's stream; all clipped."""
         config = self.config
         P = config.population
-        noise = torch.randn((P, *mean.shape), generator=self.generator, dtype=mean.dtype, device=mean.device)
-        samples = mean + std * noise
-        samples[0] = mean
-        if prior is not None and P > 1:
-            n_prior = min(P - 1, max(1, round(config.prior_fraction * P)))
-            samples[1 : 1 + n_prior] = prior + config.prior_std * self.half_range * noise[1 : 1 + n_prior]
-            samples[1] = prior
+        noise = torch.stack(
+            [
+                torch.randn(
+                    (P, *mean.shape[1:]), generator=self.generators[row], dtype=mean.dtype, device=mean.device
+                )
+                for row in rows
+            ]
+        )
+        samples = mean[:, None] + std[:, None] * noise
+        samples[:, 0] = mean
+        n_prior = min(P - 1, max(1, round(config.prior_fraction * P)))
+        for b, prior in enumerate(priors):
+            if prior is not None and P > 1:
+                samples[b, 1 : 1 + n_prior] = (
+                    prior + config.prior_std * self.half_range * noise[b, 1 : 1 + n_prior]
+                )
+                samples[b, 1] = prior
         return self.memory.clip(samples)
 
+    @staticmethod
+    def _elite_means(values: Tensor) -> Tensor:
+        """``(B,)`` the mean of each row's finite elite returns (NaN for a row with none)."""
+        finite = torch.isfinite(values)
+        total = torch.where(finite, values, torch.zeros_like(values)).sum(dim=1)
+        return total / finite.sum(dim=1)
+
     def _update(
-        self, mean: Tensor, std: Tensor, elites: Tensor, population: Tensor, returns: Tensor
+        self, mean: Tensor, std: Tensor, population: Tensor, returns: Tensor, top: Tensor, finite: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """The new ``(mean, std)`` ``(H, A)`` from the ``elites (k, H, A)`` (CEM) or the whole
-        scored ``population (P, H, A)`` (MPPI); a ``-inf`` return never counts."""
+        """The new ``(mean, std)`` ``(B, H, A)`` from each row's ``elites`` best of the
+        ``population (B, P, H, A)`` (``top (B, elites)`` their indices; CEM) or its whole scored
+        population (MPPI); a ``-inf`` return never counts, and a row with no finite return
+        (``finite (B,)`` counts them) keeps its distribution."""
         config = self.config
+        B = population.shape[0]
         if config.update == "cem":
-            new_mean, new_std = elites.mean(dim=0), elites.std(dim=0, unbiased=False)
+            elites = population[torch.arange(B)[:, None], top]  # (B, elites, H, A)
+            new_mean, new_std = elites.mean(dim=1), elites.std(dim=1, unbiased=False)
+            for b in torch.nonzero((finite > 0) & (finite < config.elites)).flatten().tolist():
+                few = elites[b, : int(finite[b])]  # only the finite ones
+                new_mean[b], new_std[b] = few.mean(dim=0), few.std(dim=0, unbiased=False)
         else:
-            weights = torch.softmax((returns - returns.max()) / config.temperature, dim=0)  # exp(-inf) = 0
-            new_mean = torch.einsum("p,pha->ha", weights, population)
-            new_std = torch.einsum("p,pha->ha", weights, (population - new_mean) ** 2).sqrt()
+            shifted = returns - returns.max(dim=1, keepdim=True).values  # exp(-inf) = 0
+            weights = torch.softmax(shifted / config.temperature, dim=1)
+            new_mean = torch.einsum("bp,bpha->bha", weights, population)
+            new_std = torch.einsum("bp,bpha->bha", weights, (population - new_mean[:, None]) ** 2).sqrt()
+        keep = (finite == 0)[:, None, None]
+        new_mean, new_std = torch.where(keep, mean, new_mean), torch.where(keep, std, new_std)
         mean = config.momentum * mean + (1 - config.momentum) * new_mean
         std = config.momentum * std + (1 - config.momentum) * new_std
         return mean, std.clamp(config.min_std * self.half_range, config.max_std * self.half_range)

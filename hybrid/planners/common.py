@@ -1,12 +1,16 @@
-"""What both planners share: the observation check and the memory of the previous plan."""
+"""What the planners share: the observation check, the per-row memory of the previous plan, and
+the per-row random streams of a batch."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import gymnasium as gym
+import numpy as np
 import torch
 from torch import Tensor
 
-from hybrid.core import DynamicsModel
+from hybrid.core import DynamicsModel, Proposal
 from hybrid.errors import InputError
 from hybrid.spaces import box_bounds
 
@@ -16,18 +20,78 @@ def validated_obs(obs: object, model: DynamicsModel) -> Tensor:
     obs = torch.as_tensor(obs, dtype=model.dtype, device=model.device)
     if obs.shape != (model.observation_size,):
         raise InputError(f"obs must have shape ({model.observation_size},), got {tuple(obs.shape)}")
+    return _finite(obs)
+
+
+def validated_batch(obs: object, model: DynamicsModel) -> Tensor:
+    """``obs`` as a finite ``(B, S)`` tensor (``B >= 1``) of the model's dtype and device, else
+    :class:`InputError` naming the first bad row and column."""
+    obs = torch.as_tensor(obs, dtype=model.dtype, device=model.device)
+    if obs.ndim != 2 or obs.shape[0] == 0 or obs.shape[1] != model.observation_size:
+        raise InputError(f"obs must have shape (B, {model.observation_size}), got {tuple(obs.shape)}")
+    return _finite(obs)
+
+
+def _finite(obs: Tensor) -> Tensor:
     if not bool(torch.isfinite(obs).all()):
-        index = int((~torch.isfinite(obs)).nonzero()[0])
-        raise InputError(f"obs[{index}] = {float(obs[index])} is not finite")
+        index = tuple(int(i) for i in (~torch.isfinite(obs)).nonzero()[0])
+        where = ", ".join(map(str, index))
+        raise InputError(f"obs[{where}] = {float(obs[index])} is not finite")
     return obs
 
 
-class SequenceMemory:
-    """The action box, and the previous plan shifted one step per call: the warm start and the
-    first fallback.
+def batch_rows(batch: int, rows: Sequence[int] | None) -> list[int]:
+    """The warm-start slots of a batch of ``batch`` observations: ``rows``, else ``0 .. B-1``;
+    :class:`InputError` for a wrong count, a negative or a repeated slot."""
+    slots = list(range(batch)) if rows is None else [int(r) for r in rows]
+    if len(slots) != batch or len(set(slots)) != batch or any(r < 0 for r in slots):
+        raise InputError(f"rows must be {batch} distinct slots >= 0, one per observation, got {rows!r}")
+    return slots
 
-    It assumes one :meth:`~hybrid.core.Planner.plan` call per env step; whoever skips steps
-    (an agent whose gate kept the policy's action) calls ``reset()`` on the planner.
+
+def batch_proposals(batch: int, proposals: Sequence[Proposal | None] | None) -> list[Proposal | None]:
+    """One proposal (or ``None``) per observation."""
+    if proposals is None:
+        return [None] * batch
+    if len(proposals) != batch:
+        raise InputError(f"got {len(proposals)} proposals for {batch} observations")
+    return list(proposals)
+
+
+def row_seed(seed: int, row: int) -> int:
+    """The seed of batch slot ``row``'s random stream: ``seed`` itself for slot 0 (a
+    one-observation planner), a stream of its own for every other slot. A planner seeded with
+    ``row_seed(seed, r)`` plans row ``r`` of a batch planned with ``seed`` from slot ``r``."""
+    if row == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed) % 2**63, row]).generate_state(1, np.uint64)[0] % 2**63)
+
+
+class RowGenerators:
+    """One ``torch.Generator`` per batch slot, seeded by :func:`row_seed`, made when first used."""
+
+    def __init__(self, seed: int, device: torch.device) -> None:
+        self.seed, self.device = seed, device
+        self._streams: dict[int, torch.Generator] = {}
+
+    def __getitem__(self, row: int) -> torch.Generator:
+        if row not in self._streams:
+            self._streams[row] = torch.Generator(device=self.device).manual_seed(row_seed(self.seed, row))
+        return self._streams[row]
+
+    def reseed(self, seed: int) -> None:
+        """Restart every slot's stream from ``seed`` (as if the planner had been made with it)."""
+        self.seed = seed
+        self._streams.clear()
+
+
+class SequenceMemory:
+    """The action box, and per batch slot the previous plan shifted one step per call: the warm
+    start and the first fallback.
+
+    It assumes one :meth:`~hybrid.core.Planner.plan` call per env step for each slot; whoever
+    skips steps (an agent whose gate kept the policy's action) resets that slot. A
+    one-observation plan uses slot 0.
 
     Args:
         horizon: ``H``.
@@ -42,20 +106,23 @@ class SequenceMemory:
         """``(A,)`` lower bounds."""
         self.high = torch.as_tensor(self.high_numpy, dtype=model.dtype, device=model.device)
         """``(A,)`` upper bounds."""
-        self._previous: Tensor | None = None
+        self._previous: dict[int, Tensor] = {}
 
-    def clear(self) -> None:
-        """Forget the previous plan."""
-        self._previous = None
+    def clear(self, rows: Sequence[int] | None = None) -> None:
+        """Forget the previous plan of ``rows`` (of every slot when ``None``)."""
+        if rows is None:
+            self._previous.clear()
+        for row in rows or ():
+            self._previous.pop(int(row), None)
 
-    def remember(self, actions: Tensor) -> None:
-        """Keep ``actions (H, A)`` for the next call; a sequence of another shape or with NaN/inf
-        is not a warm start: the memory is cleared instead (the next call starts cold)."""
+    def remember(self, actions: Tensor, row: int) -> None:
+        """Keep ``actions (H, A)`` for slot ``row``'s next call; a sequence of another shape or with
+        NaN/inf is not a warm start: the slot is cleared instead (the next call starts cold)."""
         shape = (self.horizon, *self.low.shape)
         if tuple(actions.shape) != shape or not bool(torch.isfinite(actions).all()):
-            self._previous = None
+            self._previous.pop(row, None)
             return
-        self._previous = actions.detach().clone()
+        self._previous[row] = actions.detach().clone()
 
     def fit_to_horizon(self, actions: Tensor) -> Tensor | None:
         """``actions (h, A)`` truncated or padded (last action held) to ``(H, A)`` and clipped to
@@ -69,26 +136,31 @@ class SequenceMemory:
             actions = torch.cat([actions, actions[-1:].expand(self.horizon - len(actions), -1)])
         return self.clip(actions[: self.horizon])
 
-    def shifted(self) -> Tensor | None:
-        """The previous plan advanced one step (its last action held), or ``None``."""
-        if self._previous is None:
-            return None
-        return torch.cat([self._previous[1:], self._previous[-1:]])
+    def prior(self, proposal: Proposal | None) -> Tensor | None:
+        """The proposal's actions fitted to the horizon, or ``None``."""
+        return None if proposal is None else self.fit_to_horizon(proposal.actions)
 
-    def initial_mean(self, prior: Tensor | None) -> Tensor:
+    def shifted(self, row: int) -> Tensor | None:
+        """Slot ``row``'s previous plan advanced one step (its last action held), or ``None``."""
+        previous = self._previous.get(row)
+        if previous is None:
+            return None
+        return torch.cat([previous[1:], previous[-1:]])
+
+    def initial_mean(self, prior: Tensor | None, row: int) -> Tensor:
         """``(H, A)``: the shifted previous plan, else ``prior``, else the middle of the box."""
-        shifted = self.shifted()
+        shifted = self.shifted(row)
         if shifted is not None:
             return shifted
         if prior is not None:
             return prior.clone()
         return ((self.low + self.high) / 2).expand(self.horizon, -1).clone()
 
-    def fallback(self, prior: Tensor | None) -> Tensor:
+    def fallback(self, prior: Tensor | None, row: int) -> Tensor:
         """``(H, A)`` to return when planning failed: same order as :meth:`initial_mean`; it is
         remembered, so the next call shifts it again."""
-        actions = self.initial_mean(prior)
-        self.remember(actions)
+        actions = self.initial_mean(prior, row)
+        self.remember(actions, row)
         return actions
 
     def clip(self, actions: Tensor) -> Tensor:

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -47,7 +47,13 @@ from torch.func import jacrev
 from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
-from hybrid.planners.common import SequenceMemory, validated_obs
+from hybrid.planners.common import (
+    SequenceMemory,
+    batch_proposals,
+    batch_rows,
+    validated_batch,
+    validated_obs,
+)
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 from hybrid.tasks import Task
 from models.limits import MAX_HORIZON, MAX_ITERATIONS, check_count
@@ -188,22 +194,41 @@ class QPPlanner:
         self._discounts = discount.to(model.device)
         """``(H + 1,)`` ``gamma^t``: the stages' weights, then the terminal value's."""
 
-    def reset(self) -> None:
-        """Forget the previous plan (the warm start)."""
-        self.memory.clear()
+    def reset(self, rows: Sequence[int] | None = None) -> None:
+        """Forget the previous plan (the warm start) of ``rows``, of every slot when ``None``."""
+        self.memory.clear(rows)
 
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
-        """Plan ``H`` actions from ``obs (S,)``, linearising first around the proposal."""
+        """Plan ``H`` actions from ``obs (S,)`` with slot 0's warm start, linearising first
+        around the proposal."""
+        return self._plan_row(validated_obs(obs, self.model), proposal, 0)
+
+    def plan_batch(
+        self,
+        obs: Tensor,
+        proposals: Sequence[Proposal | None] | None = None,
+        rows: Sequence[int] | None = None,
+    ) -> list[Plan]:
+        """Plan from each of ``obs (B, S)``, row ``b`` with warm-start slot ``rows[b]`` (default
+        ``b``) and ``proposals[b]``: the plans :meth:`plan` gives row by row. The SQP iterations
+        run row by row (each row's QP and line search depend on its own previous iterate); the
+        time budget is per row."""
+        obs = validated_batch(obs, self.model)
+        slots = batch_rows(obs.shape[0], rows)
+        pairs = zip(obs, batch_proposals(obs.shape[0], proposals), slots, strict=True)
+        return [self._plan_row(row_obs, proposal, row) for row_obs, proposal, row in pairs]
+
+    def _plan_row(self, obs: Tensor, proposal: Proposal | None, row: int) -> Plan:
+        """One row's plan from a validated ``obs (S,)``, with slot ``row``'s warm start."""
         start = time.perf_counter()
         config = self.config
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
-        obs = validated_obs(obs, self.model)
-        prior = self.memory.fit_to_horizon(proposal.actions) if proposal is not None else None
+        prior = self.memory.prior(proposal)
         stats = {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0}
         out_of_time = f"time budget of {config.time_budget_ms} ms reached"
-        first = self._first_nominal(obs, prior, deadline)
+        first = self._first_nominal(obs, prior, row, deadline)
         if first is None:
-            return self._fallback(prior, f"{out_of_time} before any sequence was scored", stats, start)
+            return self._fallback(prior, row, f"{out_of_time} before any sequence was scored", stats, start)
         nominal, nominal_return = first
         rho, reason, solved = config.regularization, "", False
         for iteration in range(config.sqp_iterations):
@@ -232,19 +257,19 @@ class QPPlanner:
         stats["planner/regularization"] = rho
         if not solved or nominal_return == -math.inf:
             return self._fallback(
-                prior, reason or "no action sequence had a finite predicted return", stats, start
+                prior, row, reason or "no action sequence had a finite predicted return", stats, start
             )
-        self.memory.remember(nominal)
+        self.memory.remember(nominal, row)
         return Plan(nominal.clone(), nominal_return, True, reason, stats)
 
     def _first_nominal(
-        self, obs: Tensor, prior: Tensor | None, deadline: float | None
+        self, obs: Tensor, prior: Tensor | None, row: int, deadline: float | None
     ) -> tuple[Tensor, float] | None:
         """The best-scored of the proposal and the shifted previous plan (else the box middle);
         ``None`` past the deadline."""
-        candidates = [c for c in (prior, self.memory.shifted()) if c is not None]
+        candidates = [c for c in (prior, self.memory.shifted(row)) if c is not None]
         if not candidates:
-            candidates = [self.memory.initial_mean(None)]
+            candidates = [self.memory.initial_mean(None, row)]
         stacked = torch.stack(candidates)
         with torch.no_grad():
             scores = self.scorer.score(obs, stacked, deadline)
@@ -367,6 +392,8 @@ class QPPlanner:
         best = int(torch.argmax(scores.returns))
         return float(scores.returns[best]), steps[best]
 
-    def _fallback(self, prior: Tensor | None, reason: str, stats: dict[str, float], start: float) -> Plan:
+    def _fallback(
+        self, prior: Tensor | None, row: int, reason: str, stats: dict[str, float], start: float
+    ) -> Plan:
         stats["planner/ms"] = (time.perf_counter() - start) * 1e3
-        return Plan(self.memory.fallback(prior), -math.inf, False, reason, stats)
+        return Plan(self.memory.fallback(prior, row), -math.inf, False, reason, stats)

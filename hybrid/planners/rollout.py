@@ -52,14 +52,16 @@ class Scores:
     """Predicted returns of ``P`` candidates."""
 
     returns: Tensor
-    """``(P,)`` discounted sum of rewards minus the disagreement penalty; ``-inf`` if not finite."""
+    """``(P,)`` (``(B, P)`` from :meth:`TrajectoryScorer.score_batch`) discounted sum of rewards
+    minus the disagreement penalty; ``-inf`` if not finite."""
     disagreement: Tensor
     """``(P,)`` summed over the horizon: the std over members of the predicted states, averaged
     over state dimensions (zero with ``"split"`` propagation)."""
 
 
 class TrajectoryScorer:
-    """Rolls ``(P, H, A)`` candidates from one observation through ``model`` and scores them.
+    """Rolls ``(P, H, A)`` candidates from one observation (or ``(B, P, H, A)`` from ``B``) through
+    ``model`` and scores them.
 
     Args:
         model: the dynamics model.
@@ -165,22 +167,32 @@ class TrajectoryScorer:
     def score(self, obs: Tensor, actions: Tensor, deadline: float | None = None) -> Scores | None:
         """Score ``actions (P, H, A)`` from ``obs (S,)``; ``None`` if ``deadline``
         (a ``time.perf_counter()`` value) passes before the last step."""
-        P, H, _ = actions.shape
+        scores = self.score_batch(obs[None], actions[None], deadline)
+        return None if scores is None else Scores(scores.returns[0], scores.disagreement[0])
+
+    def score_batch(self, obs: Tensor, actions: Tensor, deadline: float | None = None) -> Scores | None:
+        """Score ``actions (B, P, H, A)``, row ``b``'s candidates from ``obs[b]`` (``obs (B, S)``),
+        in one model call per horizon step -> :class:`Scores` of shape ``(B, P)``; ``None`` if
+        ``deadline`` passes before the last step. Row ``b``'s scores are those of
+        :meth:`score` on ``obs[b]`` alone (up to the float rounding of a larger matmul)."""
+        B, P, H, A = actions.shape
         E = self.model.ensemble_size
         if self.propagation == "split":
-            rows = -(-P // E)
-            padded = (
-                torch.cat([actions, actions[:1].expand(rows * E - P, H, -1)]) if rows * E > P else actions
+            rows = -(-P // E)  # per observation
+            if rows * E > P:
+                actions = torch.cat([actions, actions[:, :1].expand(B, rows * E - P, H, A)], dim=1)
+            # candidate j * E + e of row b on member e, at row b * rows + j of the member's batch
+            member_actions = (
+                actions.reshape(B, rows, E, H, A).permute(2, 0, 1, 3, 4).reshape(E, B * rows, H, A)
             )
-            member_actions = padded.reshape(rows, E, H, -1).transpose(0, 1)  # candidate j*E + e on member e
         else:
             rows = P
-            member_actions = actions.expand(E, P, H, -1)
-        state = obs.to(self.model.dtype).expand(E, rows, -1)
-        total = torch.zeros(E, rows, dtype=state.dtype, device=state.device)
-        alive = torch.ones(E, rows, dtype=torch.bool, device=state.device)
-        broken = torch.zeros(E, rows, dtype=torch.bool, device=state.device)
-        disagreement = torch.zeros(rows, dtype=state.dtype, device=state.device)
+            member_actions = actions.reshape(B * P, H, A).expand(E, B * P, H, A)
+        state = obs.to(self.model.dtype)[:, None].expand(B, rows, -1).reshape(B * rows, -1).expand(E, -1, -1)
+        total = torch.zeros(E, B * rows, dtype=state.dtype, device=state.device)
+        alive = torch.ones(E, B * rows, dtype=torch.bool, device=state.device)
+        broken = torch.zeros(E, B * rows, dtype=torch.bool, device=state.device)
+        disagreement = torch.zeros(B * rows, dtype=state.dtype, device=state.device)
         weight = 1.0
         for t in range(H):
             if deadline is not None and time.perf_counter() > deadline:
@@ -205,11 +217,13 @@ class TrajectoryScorer:
             total = total + weight * torch.where(alive, terminal, torch.zeros_like(terminal))
         total = torch.where(broken, torch.full_like(total, -math.inf), total)
         if self.propagation == "split":
-            returns = total.transpose(0, 1).reshape(-1)[:P]
+            returns = total.reshape(E, B, rows).permute(1, 2, 0).reshape(B, rows * E)[:, :P]
+            disagreement = torch.zeros_like(returns)
         else:
-            returns = total.mean(dim=0) - self.disagreement_penalty * disagreement
+            disagreement = disagreement.reshape(B, P)
+            returns = total.mean(dim=0).reshape(B, P) - self.disagreement_penalty * disagreement
         returns = torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
-        return Scores(returns, disagreement if self.propagation == "all" else torch.zeros_like(returns))
+        return Scores(returns, disagreement)
 
     def _reward_and_termination(
         self, state: Tensor, action: Tensor, prediction: Prediction

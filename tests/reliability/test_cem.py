@@ -120,16 +120,16 @@ def test_a_poisoned_or_misshapen_warm_start_is_a_cold_start(drone, exact, make) 
     cold = make(exact, drone).plan(obs)
     for stale in (torch.full((HORIZON, 1), math.nan), torch.zeros(HORIZON + 3, 1), torch.zeros(HORIZON, 2)):
         planner = make(exact, drone)
-        planner.memory.remember(stale)
-        assert planner.memory.shifted() is None
+        planner.memory.remember(stale, 0)
+        assert planner.memory.shifted(0) is None
         plan = planner.plan(obs)
         assert plan.ok  # the same plan as a fresh planner with the same seed: a cold start
         torch.testing.assert_close(plan.actions, cold.actions, rtol=0, atol=1e-9)
     planner = make(exact, drone)
     planner.plan(obs)
-    assert planner.memory.shifted() is not None
+    assert planner.memory.shifted(0) is not None
     planner.reset()  # a new episode
-    assert planner.memory.shifted() is None
+    assert planner.memory.shifted(0) is None
 
 
 class RandomlyBrokenDynamics(PoisonedDynamics):

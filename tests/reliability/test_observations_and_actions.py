@@ -78,7 +78,12 @@ def test_documented_errors_for_bad_observations(drone) -> None:
     with pytest.raises(ObservationError, match=r"observation\[1\] = nan"):
         agent.act(np.array([1.0, np.nan, 2.0]))
     with pytest.raises(ObservationError, match=r"shape \(3,\)"):
-        agent.act(np.ones((1, 3)))  # batched: never broadcast
+        agent.choose(np.ones((1, 3)))  # one observation: a batch is never broadcast
+    assert agent.act(np.ones((1, 3))).shape == (1, 1)  # act takes a batch (N, S) -> (N, A)
+    with pytest.raises(ObservationError, match=r"shape \(N, 3\)"):
+        agent.act(np.ones((2, 4)))
+    with pytest.raises(ObservationError, match=r"observation\[1, 2\] = nan"):
+        agent.act(np.array([[1.0, 0.0, 2.0], [1.0, 0.0, np.nan]]))  # the row and column named
     with pytest.raises(ObservationTypeError):
         agent.act(np.array(["a", "b", "c"]))
     with pytest.raises(ObservationTypeError):
@@ -119,7 +124,9 @@ def test_act_returns_a_valid_action_or_a_documented_error(drone, obs, plan) -> N
         assert isinstance(error, InputError | ObservationTypeError)
         return
     assert isinstance(action, np.ndarray) and action.dtype == drone.action_space.dtype
-    assert np.isfinite(action).all() and drone.action_space.contains(action)
+    rows = action if np.ndim(obs) == 2 else action[None]  # a batch (N, S) acts row by row
+    assert len(rows) == (len(obs) if np.ndim(obs) == 2 else 1)
+    assert all(np.isfinite(row).all() and drone.action_space.contains(row) for row in rows)
 
 
 class NaNPlanner:

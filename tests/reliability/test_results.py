@@ -121,10 +121,10 @@ class NanRewardDrone(FaultyDrone):
 def test_a_nan_reward_in_evaluation_is_a_fault_never_averaged(trained) -> None:
     agent = HybridAgent.from_checkpoint(trained.run, gate="never")
     once = register("NanRewardOnce", NanRewardDrone, faults=(5,))
-    report = evaluate(agent, once, 3, seed=0)
+    report = evaluate(agent, once, 3, seed=0, lockstep=1)  # one env instance: its 5th step is NaN
     assert report.faults == 1 and len(report.returns) == 2
     assert np.isfinite(report.returns).all() and report.metrics()["eval/faults"] == 1.0
-    clean = evaluate(agent, "hybrid/DroneAltitude-v0", 3, seed=0)
+    clean = evaluate(agent, "hybrid/DroneAltitude-v0", 3, seed=0, lockstep=1)
     assert np.allclose(report.returns, clean.returns[1:])  # the same start states, the faulted one left out
     always = register("NanRewardAlways", NanRewardDrone, first_fault=1)
     with pytest.raises(EnvFailureError, match="faulted in all 3 evaluation episodes"):
