@@ -1,7 +1,7 @@
 """``hybrid-eval``: sweep the gate of a trained run against its matched random control.
 
     hybrid-eval --run DIR [--rates 0 0.05 0.1 0.2 0.3 0.5 1] [--thresholds ...] [--gates ...]
-                [--planner cem|qp] [--episodes 5] [--seeds 0 1 2] [--workers 1] [--out DIR/sweep]
+                [--planner cem|qp] [--episodes 5] [--seeds 0 1 ... 9] [--workers 1] [--out DIR/sweep]
 
 Writes ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars into ``--out``
 and prints the table. ``--oracle`` instead measures the true benefit of thinking at sampled

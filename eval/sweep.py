@@ -79,8 +79,9 @@ class SweepConfig:
     """``cem`` or ``qp``; ``None``: the planner the run was trained with."""
     episodes: int = 5
     """Episodes per cell."""
-    seeds: tuple[int, ...] = (0, 1, 2)
-    """Evaluation seeds (each a different set of start states and planner samples)."""
+    seeds: tuple[int, ...] = tuple(range(10))
+    """Evaluation seeds (each a different set of start states and planner samples); ten by
+    default, the fewest whose 95% interval is more than the seeds' [min, max]."""
     calibration_episodes: int = 3
     """Policy-only episodes whose gate scores calibrate the thresholds."""
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)

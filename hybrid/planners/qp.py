@@ -201,7 +201,7 @@ class QPPlanner:
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
         """Plan ``H`` actions from ``obs (S,)`` with slot 0's warm start, linearising first
         around the proposal."""
-        return self._plan_row(validated_obs(obs, self.model), proposal, 0)
+        return self.plan_batch(validated_obs(obs, self.model)[None], [proposal], [0])[0]
 
     def plan_batch(
         self,
@@ -210,73 +210,98 @@ class QPPlanner:
         rows: Sequence[int] | None = None,
     ) -> list[Plan]:
         """Plan from each of ``obs (B, S)``, row ``b`` with warm-start slot ``rows[b]`` (default
-        ``b``) and ``proposals[b]``: the plans :meth:`plan` gives row by row. The SQP iterations
-        run row by row (each row's QP and line search depend on its own previous iterate); the
-        time budget is per row."""
-        obs = validated_batch(obs, self.model)
-        slots = batch_rows(obs.shape[0], rows)
-        pairs = zip(obs, batch_proposals(obs.shape[0], proposals), slots, strict=True)
-        return [self._plan_row(row_obs, proposal, row) for row_obs, proposal, row in pairs]
-
-    def _plan_row(self, obs: Tensor, proposal: Proposal | None, row: int) -> Plan:
-        """One row's plan from a validated ``obs (S,)``, with slot ``row``'s warm start."""
+        ``b``) and ``proposals[b]``: the plans :meth:`plan` gives row by row (up to the rounding
+        of larger model calls). The rows' SQP iterations run in lockstep: one rollout, one
+        linearisation and one line search for all rows still iterating, one ProxSuite QP per
+        row. A row stops on its own convergence or failure; the time budget is the batch's.
+        """
         start = time.perf_counter()
         config = self.config
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
-        prior = self.memory.prior(proposal)
-        stats = {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0}
+        obs = validated_batch(obs, self.model)
+        B = obs.shape[0]
+        slots = batch_rows(B, rows)
+        priors = [self.memory.prior(proposal) for proposal in batch_proposals(B, proposals)]
+        stats = [
+            {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0} for _ in range(B)
+        ]
         out_of_time = f"time budget of {config.time_budget_ms} ms reached"
-        first = self._first_nominal(obs, prior, row, deadline)
+        first = self._first_nominals(obs, priors, slots, deadline)
         if first is None:
-            return self._fallback(prior, row, f"{out_of_time} before any sequence was scored", stats, start)
-        nominal, nominal_return = first
-        rho, reason, solved = config.regularization, "", False
+            why = f"{out_of_time} before any sequence was scored"
+            return [self._fallback(priors[b], slots[b], why, stats[b], start) for b in range(B)]
+        nominal, returns = first
+        rho = [config.regularization] * B
+        reasons, solved, iterating = [""] * B, [False] * B, list(range(B))
         for iteration in range(config.sqp_iterations):
-            local = self.local_model(obs, nominal, deadline)
+            if not iterating:
+                break
+            local = self.local_models(obs[iterating], nominal[iterating], deadline)
             if local is None:
-                reason = f"{out_of_time} after {iteration} iterations"
+                for b in iterating:
+                    reasons[b] = f"{out_of_time} after {iteration} iterations"
                 break
-            stats["planner/sqp_iterations"] += 1
-            candidate, failure = self._solve(obs, nominal, local, rho, stats)
-            if candidate is None:
-                reason = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
+            candidates: dict[int, Tensor] = {}
+            for b, row_model in zip(iterating, local, strict=True):
+                stats[b]["planner/sqp_iterations"] += 1
+                candidate, failure = self._solve(obs[b], nominal[b], row_model, rho[b], stats[b])
+                if candidate is None:
+                    reasons[b] = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
+                else:
+                    solved[b], candidates[b] = True, candidate
+            searched = list(candidates)
+            iterating = []
+            if not searched:
                 break
-            solved = True
-            step = self._line_search(obs, nominal, candidate, deadline)
-            if step is None:
-                reason = f"{out_of_time} in the line search of iteration {iteration + 1}"
-                break
-            gain = step[0] - nominal_return
-            if gain > 0:
-                nominal_return, nominal = step
-            else:
-                rho *= config.regularization_growth
-            if 0 <= gain <= config.relative_tolerance * (1 + abs(nominal_return)):
-                break
-        stats["planner/ms"] = (time.perf_counter() - start) * 1e3
-        stats["planner/regularization"] = rho
-        if not solved or nominal_return == -math.inf:
-            return self._fallback(
-                prior, row, reason or "no action sequence had a finite predicted return", stats, start
+            steps = self._line_search(
+                obs[searched], nominal[searched], torch.stack(list(candidates.values())), deadline
             )
-        self.memory.remember(nominal, row)
-        return Plan(nominal.clone(), nominal_return, True, reason, stats)
+            if steps is None:
+                for b in searched:
+                    reasons[b] = f"{out_of_time} in the line search of iteration {iteration + 1}"
+                break
+            for b, (step_return, step) in zip(searched, steps, strict=True):
+                gain = step_return - returns[b]
+                if gain > 0:
+                    returns[b] = step_return
+                    nominal[b] = step
+                else:
+                    rho[b] *= config.regularization_growth
+                if not 0 <= gain <= config.relative_tolerance * (1 + abs(returns[b])):
+                    iterating.append(b)
+        plans = []
+        for b in range(B):
+            stats[b]["planner/ms"] = (time.perf_counter() - start) * 1e3
+            stats[b]["planner/regularization"] = rho[b]
+            stats[b]["planner/batch"] = float(B)
+            if not solved[b] or returns[b] == -math.inf:
+                why = reasons[b] or "no action sequence had a finite predicted return"
+                plans.append(self._fallback(priors[b], slots[b], why, stats[b], start))
+                continue
+            self.memory.remember(nominal[b], slots[b])
+            plans.append(Plan(nominal[b].clone(), returns[b], True, reasons[b], stats[b]))
+        return plans
 
-    def _first_nominal(
-        self, obs: Tensor, prior: Tensor | None, row: int, deadline: float | None
-    ) -> tuple[Tensor, float] | None:
-        """The best-scored of the proposal and the shifted previous plan (else the box middle);
-        ``None`` past the deadline."""
-        candidates = [c for c in (prior, self.memory.shifted(row)) if c is not None]
-        if not candidates:
-            candidates = [self.memory.initial_mean(None, row)]
-        stacked = torch.stack(candidates)
+    def _first_nominals(
+        self, obs: Tensor, priors: list[Tensor | None], slots: list[int], deadline: float | None
+    ) -> tuple[Tensor, list[float]] | None:
+        """Per row the best-scored of its proposal and its shifted previous plan (else the box
+        middle), all rows scored in one call: ``(nominals (B, H, A), returns)``; ``None`` past
+        the deadline."""
+        rows = []
+        for prior, slot in zip(priors, slots, strict=True):
+            candidates = [c for c in (prior, self.memory.shifted(slot)) if c is not None]
+            rows.append(candidates or [self.memory.initial_mean(None, slot)])
+        width = max(len(candidates) for candidates in rows)
+        # a row with fewer candidates repeats its first: argmax keeps the first of equal returns
+        stacked = torch.stack([torch.stack(c + c[:1] * (width - len(c))) for c in rows])
         with torch.no_grad():
-            scores = self.scorer.score(obs, stacked, deadline)
+            scores = self.scorer.score_batch(obs, stacked, deadline)
         if scores is None:
             return None
-        best = int(torch.argmax(scores.returns))
-        return stacked[best], float(scores.returns[best])
+        best = torch.argmax(scores.returns, dim=1)
+        picked = stacked[torch.arange(len(rows)), best].clone()
+        return picked, [float(scores.returns[b, int(best[b])]) for b in range(len(rows))]
 
     def _mean_step(self, z: Tensor) -> Tensor:
         """Ensemble-mean next observations ``(T, S)`` of rows ``z = (x, u)`` ``(T, S + A)``."""
@@ -304,14 +329,24 @@ class QPPlanner:
         dynamics (``[I; J]^T hess r [I; J]``, the model's own curvature left out); with a
         learned reward it is the exact Hessian of the reward head.
         """
+        local = self.local_models(obs[None], nominal[None], deadline)
+        return None if local is None else local[0]
+
+    def local_models(
+        self, obs: Tensor, nominal: Tensor, deadline: float | None = None
+    ) -> list[LocalModel] | None:
+        """:meth:`local_model` for each row of ``obs (L, S)`` and ``nominal (L, H, A)``: one
+        model call per rollout step, one linearisation and one quadratisation for all ``L H``
+        stages."""
         S = self.model.observation_size
+        L, H = nominal.shape[:2]
         states = [obs]
-        for t in range(len(nominal) - 1):
+        for t in range(H - 1):
             if deadline is not None and time.perf_counter() > deadline:
                 return None
             with torch.no_grad():
-                states.append(self._mean_step(torch.cat([states[-1], nominal[t]])[None])[0])
-        z = torch.cat([torch.stack(states), nominal], dim=1)
+                states.append(self._mean_step(torch.cat([states[-1], nominal[:, t]], dim=1)))
+        z = torch.cat([torch.stack(states, dim=1), nominal], dim=2).reshape(L * H, -1)
         jacobian, next_states = row_jacobians(self._mean_step, z)
         A, B = jacobian[..., :S], jacobian[..., S:]
         c = next_states - torch.einsum("tij,tj->ti", jacobian, z)
@@ -325,29 +360,43 @@ class QPPlanner:
             g = (chain.transpose(1, 2) @ g[..., None])[..., 0]
         else:
             W, g = row_hessians(self._stage_costs, z)
-        H = len(nominal)
-        W = W * self._discounts[:H, None, None]
-        g = g * self._discounts[:H, None]
+        n = z.shape[1]
+        W = W.reshape(L, H, n, n) * self._discounts[:H, None, None]
+        g = g.reshape(L, H, n) * self._discounts[:H, None]
+        jacobian = jacobian.reshape(L, H, S, n)
         if self.scorer.value is not None:
-            W_V, g_V = self._terminal_cost(next_states[-1].detach())
-            last = jacobian[-1]  # d x_H / d z_{H-1}: (S, S + A)
-            W[-1] = W[-1] + self._discounts[H] * last.T @ W_V @ last
-            g[-1] = g[-1] + self._discounts[H] * last.T @ g_V
-        return LocalModel(*(v.detach().double().cpu().numpy() for v in (z[:, :S], A, B, c, W, g)))
+            W_V, g_V = self._terminal_costs(next_states.reshape(L, H, S)[:, -1].detach())
+            last = jacobian[:, -1]  # d x_H / d z_{H-1}: (L, S, S + A)
+            W[:, -1] = W[:, -1] + self._discounts[H] * last.transpose(1, 2) @ W_V @ last
+            g[:, -1] = g[:, -1] + self._discounts[H] * (last.transpose(1, 2) @ g_V[..., None])[..., 0]
+        parts = (
+            z.reshape(L, H, n)[..., :S],
+            A.reshape(L, H, S, S),
+            B.reshape(L, H, S, n - S),
+            c.reshape(L, H, S),
+            W,
+            g,
+        )
+        arrays = [v.detach().double().cpu().numpy() for v in parts]
+        return [LocalModel(*(array[row] for array in arrays)) for row in range(L)]
 
-    def _terminal_cost(self, terminal_state: Tensor) -> tuple[Tensor, Tensor]:
-        """The terminal cost ``-V(x)`` at ``terminal_state (S,)``: its Hessian ``(S, S)`` projected
-        onto the PSD cone and its gradient ``(S,)``."""
+    def _terminal_costs(self, terminal_states: Tensor) -> tuple[Tensor, Tensor]:
+        """The terminal cost ``-V(x)`` at ``terminal_states (L, S)``: its Hessians ``(L, S, S)``
+        projected onto the PSD cone (left as they are where not finite: ``_solve`` reports the
+        non-finite QP) and its gradients ``(L, S)``."""
 
         def cost(x: Tensor) -> Tensor:
             return -self.scorer.terminal_value(x)[:, None]
 
-        hessian, gradient = row_hessians(cost, terminal_state[None])
-        symmetric = 0.5 * (hessian[0] + hessian[0].T)
-        if not bool(torch.isfinite(symmetric).all()):
-            return symmetric, gradient[0]  # _solve reports the non-finite QP
-        eigenvalues, vectors = torch.linalg.eigh(symmetric)
-        return (vectors * eigenvalues.clamp_min(0.0)) @ vectors.T, gradient[0]
+        hessians, gradients = row_hessians(cost, terminal_states)
+        symmetric = 0.5 * (hessians + hessians.transpose(1, 2))
+        finite = torch.isfinite(symmetric).flatten(1).all(dim=1)
+        if bool(finite.any()):
+            eigenvalues, vectors = torch.linalg.eigh(symmetric[finite])
+            projected = (vectors * eigenvalues.clamp_min(0.0)[:, None, :]) @ vectors.transpose(1, 2)
+            symmetric = symmetric.clone()
+            symmetric[finite] = projected
+        return symmetric, gradients
 
     def _solve(
         self, obs: Tensor, nominal: Tensor, local: LocalModel, rho: float, stats: dict[str, float]
@@ -380,17 +429,19 @@ class QPPlanner:
 
     def _line_search(
         self, obs: Tensor, nominal: Tensor, candidate: Tensor, deadline: float | None
-    ) -> tuple[float, Tensor] | None:
-        """Best ``(return, actions)`` of the steps toward ``candidate``; ``None`` past the deadline."""
+    ) -> list[tuple[float, Tensor]] | None:
+        """Per row of ``obs (L, S)`` the best ``(return, actions)`` of the steps from
+        ``nominal (L, H, A)`` toward ``candidate (L, H, A)``, all scored in one call; ``None``
+        past the deadline."""
         alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
-        steps = nominal + alphas[:, None, None] * (candidate - nominal)
+        steps = nominal[:, None] + alphas[None, :, None, None] * (candidate - nominal)[:, None]
         steps = self.memory.clip(steps)
         with torch.no_grad():
-            scores = self.scorer.score(obs, steps, deadline)
+            scores = self.scorer.score_batch(obs, steps, deadline)
         if scores is None:
             return None
-        best = int(torch.argmax(scores.returns))
-        return float(scores.returns[best]), steps[best]
+        best = torch.argmax(scores.returns, dim=1)
+        return [(float(scores.returns[row, i]), steps[row, i]) for row, i in enumerate(best.tolist())]
 
     def _fallback(
         self, prior: Tensor | None, row: int, reason: str, stats: dict[str, float], start: float

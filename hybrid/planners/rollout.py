@@ -46,6 +46,11 @@ from hybrid.tasks import Task
 
 Propagation = Literal["split", "all"]
 
+CHUNK_ROWS = 1024
+"""Most rows per member in one model call of a batch: larger activations leave the CPU's cache
+and the matmul slows (measured by ``eval.benchmarks.batched``: 5 x 2,560 rows ran at 0.7x the
+GFLOP/s of 5 x 80); a batch beyond it is scored in chunks, each row's result unchanged."""
+
 
 @dataclass(frozen=True)
 class Scores:
@@ -175,6 +180,21 @@ class TrajectoryScorer:
         in one model call per horizon step -> :class:`Scores` of shape ``(B, P)``; ``None`` if
         ``deadline`` passes before the last step. Row ``b``'s scores are those of
         :meth:`score` on ``obs[b]`` alone (up to the float rounding of a larger matmul)."""
+        batch, population = actions.shape[:2]
+        per_member = -(-population // self.model.ensemble_size) if self.propagation == "split" else population
+        chunk = max(1, CHUNK_ROWS // per_member)  # observations whose rollouts share a model call
+        if batch <= chunk:
+            return self._score_rows(obs, actions, deadline)
+        parts = []
+        for first in range(0, batch, chunk):
+            part = self._score_rows(obs[first : first + chunk], actions[first : first + chunk], deadline)
+            if part is None:
+                return None
+            parts.append(part)
+        return Scores(torch.cat([p.returns for p in parts]), torch.cat([p.disagreement for p in parts]))
+
+    def _score_rows(self, obs: Tensor, actions: Tensor, deadline: float | None) -> Scores | None:
+        """:meth:`score_batch` in one model call per step."""
         B, P, H, A = actions.shape
         E = self.model.ensemble_size
         if self.propagation == "split":
