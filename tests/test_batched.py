@@ -4,6 +4,7 @@ runner; each checked against the one-row path it must reproduce."""
 from __future__ import annotations
 
 import copy
+import math
 import subprocess
 import sys
 
@@ -16,7 +17,7 @@ from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.core import GateDecision, Proposal
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.episodes import evaluate
-from hybrid.errors import EnvFailureError, InputError, ObservationError
+from hybrid.errors import ConfigError, EnvFailureError, InputError, ObservationError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
@@ -261,3 +262,49 @@ def test_training_never_imports_eval() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     assert result.stdout.strip() == "[]"
+
+
+def test_a_batch_scored_in_chunks_gives_every_row_its_one_row_scores(drone, monkeypatch) -> None:
+    scorer = CEMPlanner(exact(drone), drone_task(drone), drone.action_space, CEM).scorer
+    actions = torch.rand(4, 10, 6, 1, dtype=torch.float64) * 20
+    whole = scorer.score_batch(STATES, actions)
+    monkeypatch.setattr("hybrid.planners.rollout.CHUNK_ROWS", 10)  # one observation per chunk
+    chunked = scorer.score_batch(STATES, actions)
+    for r in range(4):
+        alone = scorer.score(STATES[r], actions[r]).returns
+        torch.testing.assert_close(chunked.returns[r], alone)
+        torch.testing.assert_close(whole.returns[r], alone)
+
+
+def test_a_qp_row_whose_terminal_value_is_not_finite_falls_back_alone() -> None:
+    from tests.fake_models import KnownValue
+    from tests.test_value_planning import ACTIONS, integrator, zero_reward
+
+    # NaN value right of x = 5: the row starting at 10 cannot reach a finite terminal value
+    value = KnownValue(
+        1, lambda obs: torch.where(obs[..., 0] > 5.0, math.nan, -((obs[..., 0] - 1) ** 2)), 0.9
+    )
+    planner = QPPlanner(integrator(), zero_reward(), ACTIONS, QPPlannerConfig(horizon=3), value)
+    obs = torch.tensor([[0.0], [10.0], [2.0]], dtype=torch.float64)
+    plans = planner.plan_batch(obs)
+    assert [p.ok for p in plans] == [True, False, True]
+    for r in (0, 2):
+        single = QPPlanner(integrator(), zero_reward(), ACTIONS, QPPlannerConfig(horizon=3), value).plan(
+            obs[r]
+        )
+        torch.testing.assert_close(plans[r].actions, single.actions)
+    assert all(ACTIONS.contains(p.actions[0].numpy().astype(np.float32)) for p in plans)
+
+
+def test_evaluate_plays_an_actor_one_episode_after_another(drone) -> None:
+    class Hover:
+        def act(self, obs):
+            return np.array([9.81], np.float32)
+
+        def reset(self):
+            pass
+
+    report = evaluate(Hover(), ENV, episodes=2, seed=0)
+    assert report.planner_share == 0.0 and len(report.returns) == 2
+    with pytest.raises(ConfigError, match="lockstep"):
+        evaluate(Hover(), ENV, episodes=2, seed=0, lockstep=2)

@@ -214,3 +214,24 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
     for bad in ('{"entry_point": ["os:system"]}', "[1, 2]", "not json"):
         with pytest.raises(ConfigError, match=r"env.kwargs"):
             dataclasses.replace(TINY, env_kwargs=bad)
+
+
+def test_reanalyse_relabels_every_state_with_the_final_planner(tmp_path) -> None:
+    """With ``reanalyse`` the stored labels after the last round are the final agent's planner
+    on every label state (cold, ``label_batch`` per call), not each round's own planner."""
+    config = dataclasses.replace(TINY_VALUE, out=str(tmp_path), reanalyse=True, label_batch=32)
+    Trainer(config).train()
+    checkpoint = read_checkpoint(list_checkpoints(tmp_path)[-1])
+    obs, stored = checkpoint.arrays["labels"]["obs"], checkpoint.arrays["labels"]["action"]
+    planner = HybridAgent.from_checkpoint(tmp_path).planner
+    expected = []
+    for first in range(0, len(obs), 32):
+        planner.reset()
+        plans = planner.plan_batch(torch.as_tensor(obs[first : first + 32], dtype=torch.float64))
+        expected += [plan.actions[0].float().numpy() for plan in plans]
+    assert len(obs) == config.iterations * config.steps_per_iteration  # every visited state
+    np.testing.assert_allclose(stored, np.stack(expected), rtol=1e-5, atol=1e-5)
+    Trainer(dataclasses.replace(config, out=str(tmp_path / "plain"), reanalyse=False)).train()
+    assert not np.allclose(
+        read_checkpoint(list_checkpoints(tmp_path / "plain")[-1]).arrays["labels"]["action"], stored
+    )

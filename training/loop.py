@@ -19,6 +19,7 @@ import dataclasses
 import json
 import math
 import platform
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -140,6 +141,13 @@ class TrainConfig:
     outlasts them (InvertedPendulum: leaning and running into the rail), and a planner that
     maximises it collects only that behaviour; fitted to the value-free planner's longer
     episodes instead, it learns what keeps the pole up (docs/value.md)."""
+    reanalyse: bool = False
+    """Relabel every stored DAgger state each round with the planner on the freshly fitted
+    model and value (EfficientZero's and BMPC's reanalyse), in batched cold-started plans of
+    ``label_batch`` states, before the policy is distilled: the policy then imitates one
+    planner, not the mixture of every round's (off: labels keep the planner that made them)."""
+    label_batch: int = 64
+    """States per batched planner call of ``reanalyse``."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
     """The dynamics ensemble."""
     dynamics_fit: FitConfig = field(default_factory=FitConfig)
@@ -169,6 +177,8 @@ class TrainConfig:
             raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
         if not 0.0 <= self.target_plan_rate <= 1.0:
             raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
+        if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
+            raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
         counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
         if min(counts) < 0 or self.keep_checkpoints < 1:
             raise ConfigError(
@@ -462,6 +472,8 @@ class Trainer:
         state.scores = scores
         metrics.update(self._fit_dynamics(state, i))
         metrics.update(self._fit_value(state, i))
+        if config.reanalyse:
+            state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
         policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
         metrics.update(self._fit_policy(state, policy_fit))
         state.threshold = calibrate(scores, config.target_plan_rate) if len(scores) else None
@@ -564,6 +576,23 @@ class Trainer:
         )
         metrics = self.model.fit(state.buffer, fit)
         return {k: v for k, v in metrics.items() if "/member_" not in k}
+
+    def _reanalyse(self, labels: Labels, iteration: int) -> tuple[Labels, float]:
+        """Every label state's action from round ``iteration``'s planner (the freshly fitted
+        model and value), ``label_batch`` states per cold-started ``plan_batch`` call; a state
+        whose plan failed keeps its old label. Returns the labels and ms per state."""
+        planner = self._planner(iteration)
+        actions = labels.action.copy()
+        start = time.perf_counter()
+        batch = self.config.label_batch
+        for first in range(0, len(labels), batch):
+            rows = torch.as_tensor(labels.obs[first : first + batch], dtype=torch.float64)
+            planner.reset()
+            for offset, plan in enumerate(planner.plan_batch(rows)):
+                if plan.ok:
+                    actions[first + offset] = plan.actions[0].detach().cpu().float().numpy()
+        milliseconds = (time.perf_counter() - start) * 1e3 / max(len(labels), 1)
+        return Labels(labels.obs, actions), milliseconds
 
     def _fit_policy(self, state: RunState, config: PolicyFitConfig) -> dict[str, float]:
         """Distil the labels into the policy; with a value and ``value_weight`` > 0 it also
