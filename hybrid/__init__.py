@@ -25,6 +25,7 @@ from hybrid.core import (
     ValueFunction,
 )
 from hybrid.envs import DRONE_ENV_ID, DroneAltitudeEnv, DroneConfig
+from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import (
     CheckpointCorruptError,
     CheckpointError,
@@ -52,7 +53,7 @@ from hybrid.gates import (
     calibrate,
     make_gate,
 )
-from hybrid.imagination import imagine
+from hybrid.imagination import imagine, imagine_batch
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
@@ -80,6 +81,7 @@ __all__ = [
     "DroneConfig",
     "DynamicsModel",
     "EnvFailureError",
+    "EvalReport",
     "Gate",
     "GateDecision",
     "HybridAgent",
@@ -112,7 +114,9 @@ __all__ = [
     "ValueFunction",
     "__version__",
     "calibrate",
+    "evaluate",
     "imagine",
+    "imagine_batch",
     "make_gate",
     "register_task",
     "set_threads",

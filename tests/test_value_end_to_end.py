@@ -1,6 +1,6 @@
 """End to end (slow): on InvertedPendulum-v5, whose failures lie past a 5-step horizon (the cart
-meets its rail), a short run with the learned value plans past its horizon; the same run
-without the value does not."""
+meets its rail), a short run with the learned value plans past its horizon, and its hybrid
+agent outlasts the hybrid of the same run without the value, on the same start states."""
 
 from __future__ import annotations
 
@@ -24,23 +24,31 @@ SHORT = dataclasses.replace(
     steps_per_iteration=300,
     eval_episodes=0,
     hybrid_calibration_rounds=0,
+    reanalyse=True,
     progress=False,
 )
-"""The preset (5-step CEM, the value from round 2) cut to 1,200 steps."""
+"""The preset (5-step CEM, the value from round 2) cut to 1,200 steps, with every label
+relabelled by the last planner (``reanalyse``): without it the policy of so short a run imitates
+mostly value-free labels of rounds 0 and 1, and the value run's hybrid fell after ~54 steps."""
 
 
-def planner_returns(result, episodes: int = 3) -> np.ndarray:
-    """System 2 on every step, on the same start states (seeds 10_000 + j), 200 steps at most."""
-    agent = result.agent
-    planner = HybridAgent(
+def returns(agent: HybridAgent, steps: int, episodes: int = 3) -> np.ndarray:
+    """``agent`` on the same start states (seeds 10_000 + j), ``steps`` steps at most."""
+    return evaluate(agent, "InvertedPendulum-v5", episodes, 10_000, {"max_episode_steps": steps}).returns
+
+
+def always_planning(agent: HybridAgent) -> HybridAgent:
+    return HybridAgent(
         agent.policy, agent.model, agent.planner, AlwaysPlan(), agent.action_space, agent.config, agent.value
     )
-    return evaluate(planner, "InvertedPendulum-v5", episodes, 10_000, {"max_episode_steps": 200}).returns
 
 
-def test_a_short_run_with_the_value_plans_past_its_horizon(tmp_path) -> None:
-    with_value = planner_returns(Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "value"))).train())
-    without = Trainer(dataclasses.replace(SHORT, use_value=False, out=str(tmp_path / "none"))).train()
-    without_value = planner_returns(without)
-    print(f"planner always, 3 start states: value {with_value}, none {without_value}")
-    assert with_value.mean() > without_value.mean() + 50
+def test_a_short_run_with_the_value_plans_and_acts_past_its_horizon(tmp_path) -> None:
+    valued = Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "value"))).train().agent
+    blind = Trainer(dataclasses.replace(SHORT, use_value=False, out=str(tmp_path / "none"))).train().agent
+    planned, planned_blind = returns(always_planning(valued), 500), returns(always_planning(blind), 500)
+    hybrid, hybrid_blind = returns(valued, 500), returns(blind, 500)
+    print(f"planner always (500 steps): value {planned}, none {planned_blind}")
+    print(f"hybrid, calibrated gate (500 steps): value {hybrid}, none {hybrid_blind}")
+    assert planned.mean() > planned_blind.mean() + 50
+    assert hybrid.mean() > hybrid_blind.mean() + 50  # the same seeds, paired start states
