@@ -219,7 +219,7 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
 def test_reanalyse_relabels_every_state_with_the_final_planner(tmp_path) -> None:
     """With ``reanalyse`` the stored labels after the last round are the final agent's planner
     on every label state (cold, ``label_batch`` per call), not each round's own planner."""
-    config = dataclasses.replace(TINY_VALUE, out=str(tmp_path), reanalyse=True, label_batch=32)
+    config = dataclasses.replace(TINY_VALUE, out=str(tmp_path), reanalyse="every_round", label_batch=32)
     Trainer(config).train()
     checkpoint = read_checkpoint(list_checkpoints(tmp_path)[-1])
     obs, stored = checkpoint.arrays["labels"]["obs"], checkpoint.arrays["labels"]["action"]
@@ -231,7 +231,18 @@ def test_reanalyse_relabels_every_state_with_the_final_planner(tmp_path) -> None
         expected += [plan.actions[0].float().numpy() for plan in plans]
     assert len(obs) == config.iterations * config.steps_per_iteration  # every visited state
     np.testing.assert_allclose(stored, np.stack(expected), rtol=1e-5, atol=1e-5)
-    Trainer(dataclasses.replace(config, out=str(tmp_path / "plain"), reanalyse=False)).train()
+    Trainer(dataclasses.replace(config, out=str(tmp_path / "plain"), reanalyse="off")).train()
     assert not np.allclose(
         read_checkpoint(list_checkpoints(tmp_path / "plain")[-1]).arrays["labels"]["action"], stored
     )
+
+
+def test_reanalyse_on_value_relabels_once_when_the_value_joins_the_planner(tmp_path) -> None:
+    config = dataclasses.replace(
+        TINY_VALUE, out=str(tmp_path), iterations=4, value_from_iteration=2, reanalyse="on_value"
+    )
+    assert [Trainer(config)._relabels(i) for i in range(4)] == [False, True, False, False]
+    every = dataclasses.replace(config, reanalyse="every_round")
+    assert [Trainer(every)._relabels(i) for i in range(4)] == [True] * 4
+    blind = dataclasses.replace(config, use_value=False)
+    assert not any(Trainer(blind)._relabels(i) for i in range(4))

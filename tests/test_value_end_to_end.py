@@ -24,12 +24,12 @@ SHORT = dataclasses.replace(
     steps_per_iteration=300,
     eval_episodes=0,
     hybrid_calibration_rounds=0,
-    reanalyse=True,
     progress=False,
 )
-"""The preset (5-step CEM, the value from round 2) cut to 1,200 steps, with every label
-relabelled by the last planner (``reanalyse``): without it the policy of so short a run imitates
-mostly value-free labels of rounds 0 and 1, and the value run's hybrid fell after ~54 steps."""
+"""The preset (5-step CEM, the value from round 2, the value-free labels of rounds 0-1
+relabelled when it joins: ``reanalyse="on_value"``) cut to 1,200 steps. Without the relabelling
+the policy of so short a run imitates mostly value-free labels and the value run's hybrid fell
+after ~54 steps (docs/value.md)."""
 
 
 def returns(agent: HybridAgent, steps: int, episodes: int = 3) -> np.ndarray:

@@ -141,11 +141,13 @@ class TrainConfig:
     outlasts them (InvertedPendulum: leaning and running into the rail), and a planner that
     maximises it collects only that behaviour; fitted to the value-free planner's longer
     episodes instead, it learns what keeps the pole up (docs/value.md)."""
-    reanalyse: bool = False
-    """Relabel every stored DAgger state each round with the planner on the freshly fitted
-    model and value (EfficientZero's and BMPC's reanalyse), in batched cold-started plans of
-    ``label_batch`` states, before the policy is distilled: the policy then imitates one
-    planner, not the mixture of every round's (off: labels keep the planner that made them)."""
+    reanalyse: Literal["off", "on_value", "every_round"] = "off"
+    """Relabel stored DAgger states with the planner on the freshly fitted model and value
+    (EfficientZero's and BMPC's reanalyse), in batched cold-started plans of ``label_batch``
+    states, before the policy is distilled. ``"every_round"``: every state, every round (the
+    policy imitates one planner; costs a plan per stored state per round); ``"on_value"``:
+    once, when the planner first adds the value (round ``value_from_iteration``), so no label of
+    the value-free planner stays; ``"off"``: labels keep the planner that made them."""
     label_batch: int = 64
     """States per batched planner call of ``reanalyse``."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -472,7 +474,7 @@ class Trainer:
         state.scores = scores
         metrics.update(self._fit_dynamics(state, i))
         metrics.update(self._fit_value(state, i))
-        if config.reanalyse:
+        if self._relabels(i):
             state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
         policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
         metrics.update(self._fit_policy(state, policy_fit))
@@ -576,6 +578,18 @@ class Trainer:
         )
         metrics = self.model.fit(state.buffer, fit)
         return {k: v for k, v in metrics.items() if "/member_" not in k}
+
+    def _relabels(self, iteration: int) -> bool:
+        """Whether round ``iteration`` relabels its stored states (``reanalyse``) for the next
+        round's planner."""
+        config = self.config
+        if config.reanalyse == "every_round":
+            return True
+        return (
+            config.reanalyse == "on_value"
+            and config.use_value
+            and iteration + 1 == config.value_from_iteration
+        )
 
     def _reanalyse(self, labels: Labels, iteration: int) -> tuple[Labels, float]:
         """Every label state's action from round ``iteration``'s planner (the freshly fitted

@@ -22,11 +22,12 @@ _BALANCING: dict[str, Any] = {
     # learned value does the seeing, from round 2 on (fitted first to the value-free planner's
     # episodes, not only to short random ones). Five steps plus V (200 samples, 3 iterations)
     # plan at a quarter of the default's cost; the final CEM mean gives steady labels, and
-    # reanalyse makes them all the last planner's (the policy of rounds 0-1's value-free labels
-    # over-planned: training seed 2 planned on 82.9% of its steps, 1% with reanalyse).
+    # when the value joins the planner the value-free labels of rounds 0-1 are relabelled
+    # (a policy that also imitated them over-planned: training seed 2 planned on 82.9% of its
+    # steps without, 1% with every label relabelled every round).
     "use_value": True,
     "value_from_iteration": 2,
-    "reanalyse": True,
+    "reanalyse": "on_value",
     "seed_steps": 500,
     "iterations": 8,
     "steps_per_iteration": 1000,
