@@ -270,12 +270,12 @@ class HybridAgent:
             states = torch.as_tensor(
                 observation_batch(obs, self.model.observation_size), device=self.model.device
             )
-            if len(states) > 1 and self.planner is not None and not hasattr(self.planner, "plan_batch"):
+            slots = batch_rows(len(states), rows)
+            if slots != [0] and self.planner is not None and not hasattr(self.planner, "plan_batch"):
                 raise ConfigError(
                     f"{type(self.planner).__name__} has no plan_batch(obs, proposals, rows): it cannot "
                     "plan for several envs (call choose() per env, one agent each)"
                 )
-            slots = batch_rows(len(states), rows)
             return self._choose_rows(states, label, slots)
 
     def _surprise(self, states: Tensor, slots: list[int]) -> list[Tensor | None]:

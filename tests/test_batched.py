@@ -308,3 +308,15 @@ def test_evaluate_plays_an_actor_one_episode_after_another(drone) -> None:
     assert report.planner_share == 0.0 and len(report.returns) == 2
     with pytest.raises(ConfigError, match="lockstep"):
         evaluate(Hover(), ENV, episodes=2, seed=0, lockstep=2)
+
+
+def test_a_planner_without_plan_batch_serves_one_observation_and_refuses_a_batch(drone) -> None:
+    from tests.builders import RaisingPlanner
+
+    hybrid = agent(drone, AlwaysPlan())
+    hybrid.planner = RaisingPlanner()  # plan() and reset() only
+    assert hybrid.choose(STATES[0].numpy()).source == "fallback"  # one observation: as before
+    with pytest.raises(ConfigError, match="no plan_batch"):
+        hybrid.choose_batch(STATES.numpy())
+    with pytest.raises(ConfigError, match="no plan_batch"):
+        hybrid.choose_batch(STATES[:1].numpy(), rows=[2])
