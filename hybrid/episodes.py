@@ -82,11 +82,13 @@ def evaluate(
 
     ``lockstep`` envs play at once, one :meth:`HybridAgent.choose_batch` call per step for all
     of them (the policy, model and planner each see every playing env in one call); an env
-    whose episode ends starts the next unplayed one. The default is every episode at once for
-    a :class:`HybridAgent` whose planner has ``plan_batch`` (or none), else 1 (one episode
-    after another, one ``act`` per step). Each env keeps its own warm start and random stream,
-    so returns match a sequential run's within noise, not bit for bit.
-    :attr:`EvalReport.ms_per_step` is then a batched call's time shared among its envs.
+    whose episode ends starts the next unplayed one. The default is every episode at once (at
+    most 64 envs) for a :class:`HybridAgent` whose planner has ``plan_batch`` (or none), else 1
+    (one episode after another, one ``act`` per step, ``reset()`` between episodes). Each env
+    keeps its own warm start and random stream, so returns match a sequential run's within
+    noise, not bit for bit. :attr:`EvalReport.ms_per_step` is then a batched call's time shared
+    among its envs. (An ``Actor`` policy inside a ``HybridAgent`` serves every env; its own
+    state, if any, is reset only when every env's is.)
 
     Env faults follow training's rule (:class:`~hybrid.env_faults.EnvFaults`), per env: a step
     that raises or returns a non-finite observation or reward ends its episode, which counts in
@@ -178,9 +180,9 @@ class _Lockstep:
                 if self._step(slot, action, source, score, signal_scores):
                     ended[slot] = True
             if ended.any():
-                if isinstance(self.agent, HybridAgent):
+                if isinstance(self.agent, HybridAgent) and len(self.envs) > 1:
                     self.agent.reset(ended)
-                else:
+                else:  # one env: the whole agent starts an episode, as in a plain loop
                     self.agent.reset()
                 for slot in np.flatnonzero(ended):
                     self._start(int(slot))
