@@ -44,7 +44,12 @@ def _kill() -> None:
 
 
 def _signal_during_second_fit(run: Path, received: signal.Signals) -> None:
-    """Send ``received`` from inside an optimiser step once the first round is saved."""
+    """Send ``received`` from inside an optimiser step once the first round is saved. SIGINT
+    gets Python's default handler first: a process started in the background by a
+    non-interactive shell inherits SIGINT as ignored, and would never see the Ctrl-C this stands
+    for."""
+    if received == signal.SIGINT:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     step, steps_after_save = torch.optim.Adam.step, [0]
 
     def stepping(self, *args, **kwargs):
