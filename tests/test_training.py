@@ -246,3 +246,7 @@ def test_reanalyse_on_value_relabels_once_when_the_value_joins_the_planner(tmp_p
     assert [Trainer(every)._relabels(i) for i in range(4)] == [True] * 4
     blind = dataclasses.replace(config, use_value=False)
     assert not any(Trainer(blind)._relabels(i) for i in range(4))
+    with pytest.raises(ConfigError, match="reanalyse"):
+        dataclasses.replace(config, reanalyse="always")
+    with pytest.raises(ConfigError, match="label-batch"):
+        dataclasses.replace(config, label_batch=0)

@@ -179,6 +179,8 @@ class TrainConfig:
             raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
         if not 0.0 <= self.target_plan_rate <= 1.0:
             raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
+        if self.reanalyse not in ("off", "on_value", "every_round"):
+            raise ConfigError(f"--reanalyse must be off, on_value or every_round, got {self.reanalyse!r}")
         if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
             raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
         counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
