@@ -182,7 +182,7 @@ class CEMPlanner:
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
         """Plan ``H`` actions from ``obs (S,)`` with slot 0's warm start and random stream; see the
         module docstring for the seeding."""
-        return self.plan_batch(validated_obs(obs, self.model)[None], [proposal], [0])[0]
+        return self._plan_rows(validated_obs(obs, self.model)[None], [proposal], [0])[0]
 
     @torch.no_grad()
     def plan_batch(
@@ -198,13 +198,16 @@ class CEMPlanner:
         seeded ``row_seed(seed, rows[b])``, up to the float rounding of the larger model call.
         The time budget is for the whole batch.
         """
+        obs = validated_batch(obs, self.model)
+        return self._plan_rows(obs, batch_proposals(len(obs), proposals), batch_rows(len(obs), rows))
+
+    def _plan_rows(self, obs: Tensor, proposals: list[Proposal | None], slots: list[int]) -> list[Plan]:
+        """:meth:`plan_batch` of validated ``obs (B, S)``, one proposal and one slot per row."""
         start = time.perf_counter()
         config = self.config
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
-        obs = validated_batch(obs, self.model)
         B = obs.shape[0]
-        slots = batch_rows(B, rows)
-        priors = [self.memory.prior(proposal) for proposal in batch_proposals(B, proposals)]
+        priors = [self.memory.prior(proposal) for proposal in proposals]
         mean = torch.stack(
             [self.memory.initial_mean(prior, row) for prior, row in zip(priors, slots, strict=True)]
         )

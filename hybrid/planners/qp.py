@@ -201,7 +201,7 @@ class QPPlanner:
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
         """Plan ``H`` actions from ``obs (S,)`` with slot 0's warm start, linearising first
         around the proposal."""
-        return self.plan_batch(validated_obs(obs, self.model)[None], [proposal], [0])[0]
+        return self._plan_rows(validated_obs(obs, self.model)[None], [proposal], [0])[0]
 
     def plan_batch(
         self,
@@ -215,13 +215,16 @@ class QPPlanner:
         linearisation and one line search for all rows still iterating, one ProxSuite QP per
         row. A row stops on its own convergence or failure; the time budget is the batch's.
         """
+        obs = validated_batch(obs, self.model)
+        return self._plan_rows(obs, batch_proposals(len(obs), proposals), batch_rows(len(obs), rows))
+
+    def _plan_rows(self, obs: Tensor, proposals: list[Proposal | None], slots: list[int]) -> list[Plan]:
+        """:meth:`plan_batch` of validated ``obs (B, S)``, one proposal and one slot per row."""
         start = time.perf_counter()
         config = self.config
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
-        obs = validated_batch(obs, self.model)
         B = obs.shape[0]
-        slots = batch_rows(B, rows)
-        priors = [self.memory.prior(proposal) for proposal in batch_proposals(B, proposals)]
+        priors = [self.memory.prior(proposal) for proposal in proposals]
         stats = [
             {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0} for _ in range(B)
         ]
