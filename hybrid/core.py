@@ -65,7 +65,7 @@ class ValueFunction(Protocol):
     """``gamma``: the value is of ``sum_k gamma^k r_{t+k}``."""
 
     def values(self, obs: Tensor) -> Tensor:
-        """Every member's value: ``obs (..., S)`` -> ``(E_v, ...)``; differentiable by ``torch.func``."""
+        """Every member's value: ``obs (..., S)`` -> ``(E_v, ...)``; differentiable by autograd."""
         ...
 
 

@@ -37,9 +37,11 @@ by shifting the stored result in place (``WARM_START_WITH_PREVIOUS_RESULT``);
 from __future__ import annotations
 
 import enum
+import functools
 import time
 import warnings
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 from proxsuite import proxqp
@@ -386,12 +388,14 @@ class CondensedQP:
 
 @dataclass(frozen=True, eq=False)
 class MPCSolution:
-    """Result of :meth:`LinearMPC.solve`. ``u`` is always finite and inside its box."""
+    """Result of :meth:`LinearMPC.solve`. ``u`` is always finite and inside its box.
+
+    The predicted outputs ``y`` and the cost are computed when first read (the closed loop
+    that only applies ``u[0]`` never pays for them).
+    """
 
     u: np.ndarray
     """``(N, nu)``: the optimal control sequence, or the fallback sequence when not ``ok``."""
-    y: np.ndarray
-    """``(N, ny)``: outputs predicted under ``u``."""
     ok: bool
     """Whether ``u`` is a verified solution of the QP (else it is the fallback)."""
     status: SolveStatus
@@ -402,8 +406,22 @@ class MPCSolution:
     """ProxSuite's inner iterations (0 when the solver was not called)."""
     solve_ms: float
     """Wall time of the whole call in milliseconds."""
-    cost: float
-    """The primer's ``J(u)``, constant terms included."""
+    evaluate: Callable[[], tuple[np.ndarray, float]] = field(repr=False)
+    """``() -> (y, cost)`` of ``u``: what :attr:`y` and :attr:`cost` read, once."""
+
+    @functools.cached_property
+    def _outputs_and_cost(self) -> tuple[np.ndarray, float]:
+        return self.evaluate()
+
+    @property
+    def y(self) -> np.ndarray:
+        """``(N, ny)``: outputs predicted under ``u``."""
+        return self._outputs_and_cost[0]
+
+    @property
+    def cost(self) -> float:
+        """The primer's ``J(u)``, constant terms included."""
+        return self._outputs_and_cost[1]
 
 
 class _Condensation:
@@ -633,22 +651,26 @@ class LinearMPC:
         U.flags.writeable = False
         self._previous_u = U
         nu, ny = self._control_shape[0], self.model.ny
-        outputs = free_outputs + condensation.Phi @ U
-        error = (outputs.reshape(-1, ny) - reference_vector.reshape(-1, ny)).reshape(-1)
-        change = self.M @ U
-        change[:nu] -= u_prev
-        cost = error @ (self.Qbar @ error) + change @ (self.Sbar @ change)
-        if self._weights_u:
-            cost += U @ (self.Rbar @ U)
+        reference_vector, u_prev = reference_vector.copy(), u_prev.copy()  # the caller's may change
+
+        def evaluate() -> tuple[np.ndarray, float]:
+            outputs = free_outputs + condensation.Phi @ U
+            error = (outputs.reshape(-1, ny) - reference_vector.reshape(-1, ny)).reshape(-1)
+            change = self.M @ U
+            change[:nu] -= u_prev
+            cost = error @ (self.Qbar @ error) + change @ (self.Sbar @ change)
+            if self._weights_u:
+                cost += U @ (self.Rbar @ U)
+            return outputs.reshape(self.horizon, ny), float(cost)
+
         return MPCSolution(
             u=U.reshape(self.horizon, nu),
-            y=outputs.reshape(self.horizon, ny),
             ok=ok,
             status=status,
             reason=reason,
             iterations=iterations,
             solve_ms=(time.perf_counter() - start) * 1e3,
-            cost=float(cost),
+            evaluate=evaluate,
         )
 
     def _validated(
@@ -876,12 +898,15 @@ def _shift_in_place(values: np.ndarray, step: int) -> None:
 
 def _finite_vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
     """``value`` as a float64 array of ``shape``, all finite, else :class:`InputError`."""
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise InputError(f"{name} must be numeric with shape {shape}, got {value!r}") from error
-    if array.shape != shape:
-        raise InputError(f"{name} must have shape {shape}, got {array.shape}")
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape:
+        array = value  # the closed loop's case: no conversion
+    else:
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise InputError(f"{name} must be numeric with shape {shape}, got {value!r}") from error
+        if array.shape != shape:
+            raise InputError(f"{name} must have shape {shape}, got {array.shape}")
     if not np.isfinite(array).all():
         index = np.unravel_index(int(np.argmin(np.isfinite(array))), shape)
         raise InputError(f"{name} must be finite, got {array[index]} at index {tuple(map(int, index))}")

@@ -4,10 +4,10 @@ Each iteration, around a nominal action sequence ``U_bar (H, A)`` and its ensemb
 trajectory ``x_bar (H + 1, S)``:
 
 1. **Linearise** the ensemble-mean dynamics ``f(x, u) = mean_e f_e(x, u)`` at every
-   ``(x_bar_t, u_bar_t)`` in one batched call (``torch.func.jacrev`` under ``vmap``):
+   ``(x_bar_t, u_bar_t)`` in one batched call (one reverse pass per state dimension):
    ``x_{t+1} ~ A_t x_t + B_t u_t + c_t`` with ``c_t = f(x_bar_t, u_bar_t) - A_t x_bar_t - B_t u_bar_t``.
 2. **Quadratise** the stage cost ``l_t(z) = -discount^t r(x, u, f(x, u))`` in ``z = (x, u)``
-   (``hessian`` under ``vmap``): gradient ``g_t`` and Hessian ``W_t``, projected onto the
+   (two reverse passes per row dimension): gradient ``g_t`` and Hessian ``W_t``, projected onto the
    positive semi-definite cone (negative eigenvalues set to zero) plus ``regularization * I``,
    a proximal term that keeps the step near the nominal where the model is trusted.
 3. **Solve** the time-varying condensed QP of :class:`~hybrid.mpc.LinearMPC` with outputs
@@ -20,7 +20,7 @@ trajectory ``x_bar (H + 1, S)``:
    grows and the iteration repeats.
 
 With a value ``V`` (:class:`~hybrid.core.ValueFunction`), the terminal cost ``-gamma^H V(x_H)``
-is quadratised at the nominal ``x_bar_H`` (its gradient and Hessian by ``torch.func``, the
+is quadratised at the nominal ``x_bar_H`` (its gradient and Hessian by autograd, the
 Hessian projected onto the PSD cone) and carried onto the last stage's ``z_{H-1}`` through
 ``x_H ~ J_{H-1} z_{H-1} + c``: ``W_{H-1} += J^T W_V J``, ``g_{H-1} += J^T g_V``. The line search
 scores with the same terminal value (``hybrid.planners.rollout``).
@@ -42,7 +42,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor
-from torch.func import jacrev
 
 from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
 from hybrid.errors import ConfigError
@@ -127,38 +126,52 @@ class LocalModel:
     """``(H, S + A)`` stage-cost gradients."""
 
 
-def row_jacobians(function: Callable[[Tensor], Tensor], rows: Tensor) -> tuple[Tensor, Tensor]:
+def row_jacobians(
+    function: Callable[[Tensor], Tensor], rows: Tensor, create_graph: bool = False
+) -> tuple[Tensor, Tensor]:
     """Jacobians ``(T, m, n)`` and values ``(T, m)`` of a row-wise ``function: (T, n) -> (T, m)``.
 
-    One reverse-mode call for all ``T`` rows: row ``t`` of the output depends only on row ``t``
-    of the input, so the Jacobian of the sum over rows holds every row's Jacobian. (The same
-    numbers as ``vmap(jacrev(f))`` over single rows, which on an ensemble MLP copies the
-    weights once per row and is ~10x slower on CPU.)
+    One forward call for all ``T`` rows, then one reverse pass per output ``j``: row ``t`` of
+    the output depends only on row ``t`` of the input, so the gradient of output ``j`` summed
+    over the rows holds every row's ``j``-th Jacobian row. (The same numbers as
+    ``torch.func.jacrev`` of the summed function, which vmaps the ``m`` reverse passes: 2.5x
+    slower on the planner's ensemble at ``T = 10``, and ``vmap(jacrev(f))`` over single rows
+    copies the weights once per row and is ~10x slower on CPU.) With ``create_graph`` the
+    result is differentiable again (for :func:`row_hessians`). Works inside ``torch.no_grad``.
     """
-
-    def summed(x: Tensor) -> tuple[Tensor, Tensor]:
-        values = function(x)
-        return values.sum(dim=0), values
-
-    jacobian, values = jacrev(summed, has_aux=True)(rows)  # (m, T, n)
-    return jacobian.permute(1, 0, 2), values
+    with torch.enable_grad():
+        probe = rows if create_graph and rows.requires_grad else rows.detach().requires_grad_(True)
+        values = function(probe)
+        m = values.shape[1]
+        if not values.requires_grad:  # constant in the rows (e.g. the gradient of a linear cost)
+            return torch.zeros(*values.shape, probe.shape[1], dtype=values.dtype), values.detach()
+        columns = [
+            torch.autograd.grad(
+                values[:, j].sum(),
+                probe,
+                retain_graph=create_graph or j < m - 1,
+                create_graph=create_graph,
+                materialize_grads=True,
+            )[0]
+            for j in range(m)
+        ]
+    return torch.stack(columns, dim=1), values if create_graph else values.detach()
 
 
 def row_hessians(cost: Callable[[Tensor], Tensor], rows: Tensor) -> tuple[Tensor, Tensor]:
     """Hessians ``(T, n, n)`` and gradients ``(T, n)`` of a row-wise scalar ``cost: (T, n) -> (T, 1)``."""
 
     def gradients(x: Tensor) -> Tensor:
-        return row_jacobians(cost, x)[0][:, 0, :]
+        return row_jacobians(cost, x, create_graph=True)[0][:, 0, :]
 
-    hessians, values = row_jacobians(gradients, rows)
-    return hessians, values
+    return row_jacobians(gradients, rows)
 
 
 class QPPlanner:
     """Sequential QP on a dynamics model; each QP is ProxSuite through :class:`LinearMPC`.
 
     Args:
-        model: the dynamics model; its ``predict`` must be differentiable by ``torch.func``.
+        model: the dynamics model; its ``predict`` must be differentiable by autograd.
         task: known reward and termination (termination only enters the line search).
         action_space: a Box with finite bounds.
         config: the SQP settings.

@@ -250,7 +250,7 @@ def test_qp_failure_falls_back_to_the_previous_plan_shifted(drone, exact, monkey
     def failing(self, *args, **kwargs) -> MPCSolution:
         U = np.zeros((self.horizon, 1))
         return MPCSolution(
-            U, U, False, SolveStatus.MAX_ITER, "iteration cap, residual too large", 200, 0.1, 0.0
+            U, False, SolveStatus.MAX_ITER, "iteration cap, residual too large", 200, 0.1, lambda: (U, 0.0)
         )
 
     monkeypatch.setattr(LinearMPC, "solve", failing)
