@@ -432,10 +432,11 @@ class _Condensation:
     bound that the controls can move (a row of ``Phi`` that is all zero is fixed by ``x``).
     """
 
-    def __init__(self, mpc: LinearMPC, model: LinearModel) -> None:
+    def __init__(self, mpc: LinearMPC, model: LinearModel, Qbar: np.ndarray) -> None:
         N, nu, self.ny = mpc.horizon, model.nu, model.ny
+        self.Qbar = Qbar
         self.Lambda, self.Phi, self.affine = prediction_matrices(model, N)
-        weighted_phi = self.Phi.T @ mpc.Qbar
+        weighted_phi = self.Phi.T @ Qbar
         self.H = 2.0 * (weighted_phi @ self.Phi + mpc.M.T @ mpc.Sbar @ mpc.M + mpc.Rbar)
         self.H = 0.5 * (self.H + self.H.T)
         self.H_finite = bool(np.isfinite(self.H).all())
@@ -502,8 +503,10 @@ class LinearMPC:
             controls can move (with ``D = 0``, ``y_t`` is fixed by ``x_t`` and not constrained).
         settings: solver tolerances, iteration caps, time budget, warm start.
 
-    For a time-invariant model the QP is built once; each :meth:`solve` only updates ``f`` and
-    the bounds and warm-starts from the previous solution shifted by one step.
+    The ProxSuite QP is built once and kept: for a time-invariant model each :meth:`solve` only
+    updates ``f`` and the bounds and warm-starts from the previous solution shifted by one
+    step; a solve with a new ``model`` or ``Q`` also updates ``H`` (sequential QP re-solves the
+    same step with ``advance=False``, unshifted).
     """
 
     def __init__(
@@ -535,15 +538,12 @@ class LinearMPC:
         self._state_shape, self._control_shape = (model.nx,), (model.nu,)
         self.settings = settings if settings is not None else QPSettings()
         N, nu, ny = self.horizon, model.nu, model.ny
-        Q = _as_matrix("Q", Q)
-        if Q.shape not in ((ny, ny), (N, ny, ny)):
-            raise ConfigError(f"Q must have shape ({ny}, {ny}) or ({N}, {ny}, {ny}), got {Q.shape}")
         S = _as_matrix("S", S, (nu, nu))
         R = _as_matrix("R", np.zeros((nu, nu)) if R is None else R, (nu, nu))
-        for name, matrix in (("Q", Q), ("S", S), ("R", R)):
+        for name, matrix in (("S", S), ("R", R)):
             _check_psd(name, matrix)
-        self.Q, self.S, self.R = Q, S, R
-        self.Qbar = _block_diagonal(np.broadcast_to(Q, (N, ny, ny)))
+        self.Q, self.S, self.R = self._checked_weights(Q), S, R
+        self.Qbar = _block_diagonal(np.broadcast_to(self.Q, (N, ny, ny)))
         self.Sbar = np.kron(np.eye(N), S)
         self.Rbar = np.kron(np.eye(N), R)
         self.M = difference_matrix(N, nu)
@@ -561,7 +561,7 @@ class LinearMPC:
         finite_bounds = np.abs(np.concatenate([self.u_min, self.u_max]))
         self._box_scale = 1.0 + float(finite_bounds[np.isfinite(finite_bounds)].max(initial=0.0))
 
-        self._fixed = None if model.horizon is not None else _Condensation(self, model)
+        self._fixed = None if model.horizon is not None else _Condensation(self, model, self.Qbar)
         if self._fixed is not None and self._fixed.H_finite:
             condition = float(np.linalg.cond(self._fixed.H))
             if condition > _WARN_CONDITION:
@@ -574,11 +574,24 @@ class LinearMPC:
                     stacklevel=2,
                 )
         self._qp: proxqp.dense.QP | None = None
+        self._qp_condensation: _Condensation | None = None
+        """The condensation whose ``H`` (and constraint rows) the kept QP holds."""
+        self._qp_rows = 0
+        """Its number of general constraint rows."""
         self._seconds_per_iteration = 0.0
         self._factorisation_seconds: tuple[int, float] | None = None
         """``(size, seconds)`` of one timed factorisation of the condensed Hessian (with a budget)."""
         self._previous_u: np.ndarray | None = None
         self._warm_ready = False
+
+    def _checked_weights(self, Q: object) -> np.ndarray:
+        """``Q`` as ``(ny, ny)`` or ``(N, ny, ny)``, PSD, else :class:`ConfigError`."""
+        ny, N = self.model.ny, self.horizon
+        Q = _as_matrix("Q", Q)
+        if Q.shape not in ((ny, ny), (N, ny, ny)):
+            raise ConfigError(f"Q must have shape ({ny}, {ny}) or ({N}, {ny}, {ny}), got {Q.shape}")
+        _check_psd("Q", Q)
+        return Q
 
     def reset(self) -> None:
         """Forget the previous solution (warm start and fallback), e.g. at an episode start."""
@@ -586,16 +599,23 @@ class LinearMPC:
         self._warm_ready = False
 
     def condense(
-        self, x: np.ndarray, reference: object, u_prev: np.ndarray, *, model: LinearModel | None = None
+        self,
+        x: np.ndarray,
+        reference: object,
+        u_prev: np.ndarray,
+        *,
+        model: LinearModel | None = None,
+        Q: np.ndarray | None = None,
     ) -> CondensedQP:
         """The condensed QP at state ``x (nx,)`` with ``reference`` and previous control ``u_prev (nu,)``.
 
-        ``reference`` is a scalar, ``(ny,)`` or ``(N, ny)``. ``model`` replaces the stored model
-        for this call (same dimensions; e.g. a fresh time-varying linearisation).
+        ``reference`` is a scalar, ``(ny,)`` or ``(N, ny)``. ``model`` and ``Q`` replace the
+        stored model and output weight for this call (same dimensions; e.g. a fresh
+        time-varying linearisation and its local cost, as in sequential QP).
         """
         x, reference_vector, u_prev = self._validated(x, reference, u_prev)
         reference_vector = np.resize(reference_vector, self.horizon * self.model.ny)
-        condensation = self._condensation(model)
+        condensation = self._condensation(model, Q)
         lower, upper = condensation.constraint_bounds(condensation.Lambda @ x + condensation.affine, u_prev)
         b = np.zeros(self.horizon * self.model.nu)
         b[: self.model.nu] = u_prev
@@ -606,7 +626,7 @@ class LinearMPC:
             M=self.M,
             b=b,
             a=condensation.Lambda @ x + condensation.affine - reference_vector,
-            Qbar=self.Qbar,
+            Qbar=condensation.Qbar,
             Sbar=self.Sbar,
             Rbar=self.Rbar,
             H=condensation.H,
@@ -623,30 +643,45 @@ class LinearMPC:
         return self.solve(x, reference, u_prev).u[0]
 
     def solve(
-        self, x: np.ndarray, reference: object, u_prev: np.ndarray, *, model: LinearModel | None = None
+        self,
+        x: np.ndarray,
+        reference: object,
+        u_prev: np.ndarray,
+        *,
+        model: LinearModel | None = None,
+        Q: np.ndarray | None = None,
+        advance: bool = True,
     ) -> MPCSolution:
         """Solve the MPC problem at state ``x (nx,)``; arguments as in :meth:`condense`.
 
+        ``advance``: this call is one step after the previous one (receding horizon: the warm
+        start and the fallback are the previous solution shifted by one step), or, when
+        ``False``, the same step solved again with a new ``model`` or ``Q`` (sequential QP: the
+        previous solution unshifted). The ProxSuite QP is built once and kept: a later call
+        updates it in place (``H`` only when ``model`` or ``Q`` is given) and warm-starts it from
+        its own previous result; it is rebuilt after a failure or a :meth:`reset`.
+
         Raises :class:`~hybrid.errors.InputError` for a wrong shape or NaN/inf in ``x``,
-        ``reference`` or ``u_prev`` (before ProxSuite is called). Every other failure returns
-        ``ok=False`` with the fallback sequence: the previous solution shifted by one step,
-        else ``u_prev`` held, clipped to the box.
+        ``reference`` or ``u_prev`` (before ProxSuite is called), and
+        :class:`~hybrid.errors.ConfigError` for a ``Q`` of the wrong shape or not PSD. Every
+        other failure returns ``ok=False`` with the fallback sequence: the previous solution
+        (shifted by one step when ``advance``), else ``u_prev`` held, clipped to the box.
         """
         start = time.perf_counter()
         x, reference_vector, u_prev = self._validated(x, reference, u_prev)
-        condensation = self._condensation(model)
+        condensation = self._condensation(model, Q)
         free_outputs = condensation.Lambda @ x + condensation.affine
         f = condensation.linear_term(x, reference_vector, u_prev)
         if condensation.H_finite and np.isfinite(f).all():
             U, status, reason, iterations = self._run_proxsuite(
-                condensation, f, free_outputs, u_prev, fresh=condensation is not self._fixed
+                condensation, f, free_outputs, u_prev, advance
             )
         else:
             U, status, reason, iterations = None, SolveStatus.NONFINITE, "H or f is not finite", 0
         ok = U is not None
         if not ok:
             self._warm_ready = False
-            U = self._fallback(u_prev)
+            U = self._fallback(u_prev, advance)
         U = np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
         U.flags.writeable = False
         self._previous_u = U
@@ -658,7 +693,7 @@ class LinearMPC:
             error = (outputs.reshape(-1, ny) - reference_vector.reshape(-1, ny)).reshape(-1)
             change = self.M @ U
             change[:nu] -= u_prev
-            cost = error @ (self.Qbar @ error) + change @ (self.Sbar @ change)
+            cost = error @ (condensation.Qbar @ error) + change @ (self.Sbar @ change)
             if self._weights_u:
                 cost += U @ (self.Rbar @ U)
             return outputs.reshape(self.horizon, ny), float(cost)
@@ -688,17 +723,23 @@ class LinearMPC:
             _finite_vector("reference", reference, reference.shape)  # raises, naming the entry
         return x, reference.reshape(-1) if reference.ndim else np.full(ny, reference), u_prev
 
-    def _condensation(self, model: LinearModel | None) -> _Condensation:
-        if model is None:
-            if self._fixed is None:
-                return _Condensation(self, self.model)
+    def _condensation(self, model: LinearModel | None, Q: np.ndarray | None) -> _Condensation:
+        if model is None and Q is None and self._fixed is not None:
             return self._fixed
-        if (model.nx, model.nu, model.ny) != (self.model.nx, self.model.nu, self.model.ny):
+        if model is not None and (model.nx, model.nu, model.ny) != (
+            self.model.nx,
+            self.model.nu,
+            self.model.ny,
+        ):
             raise InputError(
                 f"model must keep (nx, nu, ny) = {(self.model.nx, self.model.nu, self.model.ny)}, "
                 f"got {(model.nx, model.nu, model.ny)}"
             )
-        return _Condensation(self, model)
+        Qbar = self.Qbar
+        if Q is not None:
+            weights = np.broadcast_to(self._checked_weights(Q), (self.horizon, self.model.ny, self.model.ny))
+            Qbar = _block_diagonal(weights)
+        return _Condensation(self, self.model if model is None else model, Qbar)
 
     def _run_proxsuite(
         self,
@@ -706,8 +747,7 @@ class LinearMPC:
         f: np.ndarray,
         free_outputs: np.ndarray,
         u_prev: np.ndarray,
-        *,
-        fresh: bool,
+        advance: bool,
     ) -> tuple[np.ndarray | None, SolveStatus, str, int]:
         """Solve and verify; returns ``(U or None, status, reason, iterations)``."""
         G = condensation.constraint_matrix
@@ -716,26 +756,32 @@ class LinearMPC:
             lower_finite, upper_finite = np.maximum(lower, -_UNBOUNDED), np.minimum(upper, _UNBOUNDED)
         else:
             lower = upper = lower_finite = upper_finite = None
-        builds = fresh or self._qp is None or not self._warm_ready
+        # Rebuilt rather than updated when its stored result is stale (a failure, a reset) or
+        # its constraint rows changed: an updated ProxSuite QP then ran into MAX_ITER far
+        # outside its box from a cold or an x-only warm start, where a new one solved (tested).
+        builds = self._qp is None or not self._warm_ready or self._qp_rows != len(G)
         refusal = self._build_refusal(condensation) if builds else ""
         if refusal:
             return None, SolveStatus.TIME_LIMIT, refusal, 0
-        if fresh:  # a model for this call only: its QP is not kept
-            qp = self._new_qp(condensation, f, lower_finite, upper_finite)
-            self._warm_ready = False
-        elif self._qp is None or not self._warm_ready:
-            # Rebuilt rather than updated when its stored result is stale (a failure, a reset, a
-            # solve with another model): an updated ProxSuite QP then ran into MAX_ITER far
-            # outside its box from a cold or an x-only warm start, where a new one solved (tested).
+        if builds:
             qp = self._qp = self._new_qp(condensation, f, lower_finite, upper_finite)
-        else:
+            self._qp_rows = len(G)
+        elif condensation is self._qp_condensation:
             qp = self._qp
             qp.update(g=f, l=lower_finite, u=upper_finite)
+        else:  # a new model or weights: the same QP object, a new Hessian
+            qp = self._qp
+            constraints = {"C": G, "l": lower_finite, "u": upper_finite} if len(G) else {}
+            qp.update(H=condensation.H, g=f, update_preconditioner=True, **constraints)
+        new_hessian = builds or condensation is not self._qp_condensation
+        self._qp_condensation = condensation
         budget_limited = self._apply_iteration_caps(qp)
-        self._set_initial_guess(qp, condensation)
+        self._set_initial_guess(qp, condensation, advance, x_only=new_hessian)
         started = time.perf_counter()
         if qp.settings.initial_guess is proxqp.InitialGuess.WARM_START:
-            qp.solve(_shifted(self._previous_u, self.model.nu), None, None)
+            previous = self._previous_u
+            assert previous is not None
+            qp.solve(_shifted(previous, self.model.nu) if advance else previous, None, None)
         else:
             qp.solve()
         elapsed = time.perf_counter() - started
@@ -757,31 +803,37 @@ class LinearMPC:
             stationarity = self._stationarity(condensation.H, f, G, U, qp.results.z)
             if not stationarity <= self.settings.dual_tolerance:
                 return None, status, f"{status.value}: stationarity residual {stationarity:.2e}", iterations
-        self._warm_ready = not fresh  # the kept QP now holds the previous step's solution
+        self._warm_ready = True  # the kept QP now holds the previous solution
         if status is SolveStatus.SOLVED:
             return U, status, "solved, bounds verified", iterations
         return U, status, f"{status.value}, but residuals within tolerance", iterations
 
-    def _set_initial_guess(self, qp: proxqp.dense.QP, condensation: _Condensation) -> None:
-        """Warm start from the previous solution shifted by one step, primal and dual.
+    def _set_initial_guess(
+        self, qp: proxqp.dense.QP, condensation: _Condensation, advance: bool, x_only: bool
+    ) -> None:
+        """Warm start from the previous solution, shifted by one step when ``advance``.
 
-        On the kept QP that produced the previous verified solution, its stored ``x`` and ``z``
-        are shifted in place and reused (``WARM_START_WITH_PREVIOUS_RESULT``). On a newly built
-        QP only the shifted ``x`` is passed: ProxSuite 0.8 with box constraints corrupts memory
-        when a warm start passes duals, and segfaults on ``WARM_START_WITH_PREVIOUS_RESULT``
-        before a first solve. Without a previous solution (or after ``reset``): cold start.
+        On the kept QP that produced the previous verified solution with the same ``H``, its
+        stored ``x`` and ``z`` are reused (``WARM_START_WITH_PREVIOUS_RESULT``), shifted in place
+        when ``advance``. On a newly built QP, or one whose ``H`` was just updated (``x_only``),
+        only ``x`` is passed: ProxSuite 0.8 with box constraints corrupts memory when a warm
+        start passes duals, segfaults on ``WARM_START_WITH_PREVIOUS_RESULT`` before a first
+        solve, and after an ``H`` update that warm start ran into MAX_ITER (20,200 iterations,
+        50 ms instead of 0.4) on 64 of 200 drone SQP plans, where an ``x`` warm start solved
+        them all. Without a previous solution (or after ``reset``): cold start.
         """
         guess = proxqp.InitialGuess
         if not self.settings.warm_start or self._previous_u is None:
             qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-        elif not self._warm_ready:  # a newly built QP (the kept one is rebuilt when stale)
+        elif x_only:
             qp.settings.initial_guess = guess.WARM_START
         else:
-            results = qp.results
-            _shift_in_place(results.x, self._control_shape[0])
-            z = results.z
-            for block, step in condensation.dual_blocks:
-                _shift_in_place(z[block], step)
+            if advance:
+                results = qp.results
+                _shift_in_place(results.x, self._control_shape[0])
+                z = results.z
+                for block, step in condensation.dual_blocks:
+                    _shift_in_place(z[block], step)
             qp.settings.initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT
 
     def _new_qp(
@@ -879,9 +931,9 @@ class LinearMPC:
             residual += z[len(G) :]
         return float(np.abs(residual).max())
 
-    def _fallback(self, u_prev: np.ndarray) -> np.ndarray:
+    def _fallback(self, u_prev: np.ndarray, advance: bool) -> np.ndarray:
         if self._previous_u is not None:
-            return _shifted(self._previous_u, self.model.nu)
+            return _shifted(self._previous_u, self.model.nu) if advance else self._previous_u.copy()
         return np.tile(u_prev, self.horizon)
 
 

@@ -249,6 +249,30 @@ def test_time_varying_q_matches_explicit_problem() -> None:
     np.testing.assert_allclose(solution.u, solve_explicit(mpc, x, reference, u_prev), atol=1e-5)
 
 
+def test_re_solving_a_step_with_new_models_and_weights_matches_fresh_problems() -> None:
+    """Sequential QP's use: the same step solved again with a new linearisation and ``Q``
+    (``advance=False``). The kept ProxSuite QP is updated, not rebuilt, and each answer is the
+    explicit problem's with that model and weight; a bad ``Q`` is refused."""
+    rng = np.random.default_rng(16)
+    N = 7
+    bounds = {"u_min": -0.5, "u_max": 0.5, "du_min": -0.3, "du_max": 0.3}
+    kept = LinearMPC(random_model(rng, 3, 2, 2, time_varying=N), N, np.eye(2), np.eye(2) * 0.1, **bounds)
+    x, u_prev, reference = rng.standard_normal(3), np.zeros(2), rng.standard_normal((N, 2))
+    assert kept.solve(x, reference, u_prev).ok
+    qp = kept._qp
+    for _ in range(4):
+        model = random_model(rng, 3, 2, 2, time_varying=N)
+        weights = np.stack([np.diag(rng.uniform(0.1, 2.0, 2)) for _ in range(N)])
+        solution = kept.solve(x, reference, u_prev, model=model, Q=weights, advance=False)
+        fresh = LinearMPC(model, N, weights, np.eye(2) * 0.1, **bounds)
+        assert solution.ok, solution.reason
+        np.testing.assert_allclose(solution.u, solve_explicit(fresh, x, reference, u_prev), atol=1e-5)
+        assert solution.cost == pytest.approx(fresh.condense(x, reference, u_prev).cost(solution.u.ravel()))
+        assert kept._qp is qp  # updated in place
+    with pytest.raises(ConfigError, match="Q must be"):
+        kept.solve(x, reference, u_prev, Q=-np.eye(2), advance=False)
+
+
 def test_reference_shapes_scalar_per_output_and_per_step_agree() -> None:
     rng = np.random.default_rng(7)
     model = random_model(rng, 3, 1, 2)

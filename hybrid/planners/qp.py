@@ -249,6 +249,8 @@ class QPPlanner:
         nominal, returns = first
         rho = [config.regularization] * B
         reasons, solved, iterating = [""] * B, [False] * B, list(range(B))
+        programs: dict[int, LinearMPC] = {}
+        """Row ``b``'s QP: built at its first iteration, updated (new ``H``, warm start) after."""
         for iteration in range(config.sqp_iterations):
             if not iterating:
                 break
@@ -260,7 +262,7 @@ class QPPlanner:
             candidates: dict[int, Tensor] = {}
             for b, row_model in zip(iterating, local, strict=True):
                 stats[b]["planner/sqp_iterations"] += 1
-                candidate, failure = self._solve(obs[b], nominal[b], row_model, rho[b], stats[b])
+                candidate, failure = self._solve(obs[b], nominal[b], row_model, rho[b], stats[b], programs, b)
                 if candidate is None:
                     reasons[b] = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
                 else:
@@ -415,9 +417,19 @@ class QPPlanner:
         return symmetric, gradients
 
     def _solve(
-        self, obs: Tensor, nominal: Tensor, local: LocalModel, rho: float, stats: dict[str, float]
+        self,
+        obs: Tensor,
+        nominal: Tensor,
+        local: LocalModel,
+        rho: float,
+        stats: dict[str, float],
+        programs: dict[int, LinearMPC],
+        row: int,
     ) -> tuple[Tensor | None, str]:
-        """The QP's action sequence ``(H, A)``, or ``(None, reason)``."""
+        """The QP's action sequence ``(H, A)``, or ``(None, reason)``. Row ``row``'s QP is
+        ``programs[row]``: built on its first call, then re-solved at the same step with the
+        new linearisation and weights (one ProxSuite QP per row and plan, warm-started from
+        the previous iteration's solution, under one time budget)."""
         stats["planner/qp_solves"] += 1
         if not all(np.isfinite(v).all() for v in (local.A, local.B, local.c, local.hessian, local.gradient)):
             return None, "nonfinite_qp: the linearisation or the cost derivatives are not finite"
@@ -427,17 +439,29 @@ class QPPlanner:
         weight = 0.5 * (weight + np.swapaxes(weight, 1, 2))
         newton = np.einsum("tij,tj,tkj,tk->ti", vectors, 1.0 / eigenvalues, vectors, local.gradient)
         z_bar = np.concatenate([local.states, nominal.double().cpu().numpy()], axis=1)
-        H = self.config.horizon
-        mpc = LinearMPC(
-            LinearModel(local.A, local.B, self._output_matrix, self._feedthrough, local.c),
-            H,
-            Q=0.5 * weight,
-            S=np.zeros((self.model.action_size, self.model.action_size)),
-            u_min=self.memory.low_numpy,
-            u_max=self.memory.high_numpy,
-            settings=self.config.settings,
-        )
-        solution = mpc.solve(obs.double().cpu().numpy(), z_bar - newton, nominal[0].double().cpu().numpy())
+        linearisation = LinearModel(local.A, local.B, self._output_matrix, self._feedthrough, local.c)
+        reference, first = z_bar - newton, nominal[0].double().cpu().numpy()
+        program = programs.get(row)
+        if program is None:
+            program = programs[row] = LinearMPC(
+                linearisation,
+                self.config.horizon,
+                Q=0.5 * weight,
+                S=np.zeros((self.model.action_size, self.model.action_size)),
+                u_min=self.memory.low_numpy,
+                u_max=self.memory.high_numpy,
+                settings=self.config.settings,
+            )
+            solution = program.solve(obs.double().cpu().numpy(), reference, first)
+        else:
+            solution = program.solve(
+                obs.double().cpu().numpy(),
+                reference,
+                first,
+                model=linearisation,
+                Q=0.5 * weight,
+                advance=False,
+            )
         stats["planner/qp_ms"] += solution.solve_ms
         if not solution.ok:
             return None, f"{solution.status.value}: {solution.reason}"
