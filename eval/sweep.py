@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -180,23 +179,12 @@ def calibration_scores(
     trust_env_module: bool = False,
     env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Each gate signal's scores along ``episodes`` policy-only episodes (held-out seeds)."""
+    """Each gate signal's scores along ``episodes`` policy-only episodes (held-out seeds,
+    played in lockstep by :func:`~hybrid.episodes.evaluate` under its env-fault rule)."""
     agent = HybridAgent.from_checkpoint(run, gate="never", trust_env_module=trust_env_module)
-    env = gym.make(env_id, **(env_kwargs or {}))
-    scorers = {name: make_gate(name, threshold=0.0) for name in gates}
-    scores: dict[str, list[float]] = {name: [] for name in gates}
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=CALIBRATION_SEED_BASE + episode)
-        agent.reset()
-        done = False
-        while not done:
-            choice = agent.choose(obs)
-            assert choice.proposal is not None
-            for name, scorer in scorers.items():
-                scores[name].append(scorer.decide(choice.proposal).score)
-            obs, _, terminated, truncated, _ = env.step(choice.action)
-            done = terminated or truncated
-    return {name: np.array(values) for name, values in scores.items()}
+    report = evaluate(agent, env_id, episodes, CALIBRATION_SEED_BASE, env_kwargs, trace=True, signals=gates)
+    assert report.trace is not None
+    return {name: report.trace[f"score_{name}"] for name in gates}
 
 
 def run_cell_on_one_thread(cell: Cell) -> dict[str, object]:
