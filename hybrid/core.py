@@ -6,7 +6,7 @@ Shapes: ``S`` observation size, ``A`` action size, ``E`` ensemble members, ``B``
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -15,6 +15,21 @@ import torch
 from torch import Tensor
 
 from models.dynamics import Prediction
+
+TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
+"""``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """What is known about an env's objective."""
+
+    env_id: str
+    """The gymnasium id the functions were built for."""
+    reward: TransitionFunction | None
+    """The env's exact reward, or ``None``: use the model's learned reward."""
+    termination: TransitionFunction | None
+    """The env's exact termination (bool), or ``None``: use the model's learned termination."""
 
 
 @runtime_checkable
@@ -162,5 +177,7 @@ __all__ = [
     "Planner",
     "Prediction",
     "Proposal",
+    "Task",
+    "TransitionFunction",
     "ValueFunction",
 ]

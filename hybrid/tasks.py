@@ -12,29 +12,14 @@ functions are ``None`` and the planner uses the model's learned reward and termi
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import gymnasium as gym
 import torch
 from torch import Tensor
 
+from hybrid.core import Task, TransitionFunction
 from hybrid.envs import DRONE_ENV_ID, perturb
 from hybrid.errors import ConfigError
-
-TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
-"""``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""
-
-
-@dataclass(frozen=True)
-class Task:
-    """What is known about an env's objective."""
-
-    env_id: str
-    """The gymnasium id the functions were built for."""
-    reward: TransitionFunction | None
-    """The env's exact reward, or ``None``: use the model's learned reward."""
-    termination: TransitionFunction | None
-    """The env's exact termination (bool), or ``None``: use the model's learned termination."""
 
 
 def never_terminates(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from hybrid.core import DynamicsModel, Planner, ValueFunction
+from hybrid.core import DynamicsModel, Planner, Task, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.planners.qp import QPPlanner, QPPlannerConfig
 from hybrid.planners.rollout import Scores, TrajectoryScorer
-from hybrid.tasks import Task
 
 PLANNER_NAMES = ("cem", "qp")
 """The names :func:`make_planner` (and checkpoints, and the CLIs) know."""

@@ -33,7 +33,7 @@ import gymnasium as gym
 import torch
 from torch import Tensor
 
-from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
+from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.planners.common import (
     RowGenerators,
@@ -44,7 +44,6 @@ from hybrid.planners.common import (
     validated_obs,
 )
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
-from hybrid.tasks import Task
 from models.limits import MAX_HORIZON, MAX_ITERATIONS, MAX_POPULATION, check_count
 
 MeanUpdate = Literal["cem", "mppi", "random_shooting"]

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hybrid.core import DynamicsModel, Plan, Proposal, ValueFunction
+from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
 from hybrid.planners.common import (
@@ -54,7 +54,6 @@ from hybrid.planners.common import (
     validated_obs,
 )
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
-from hybrid.tasks import Task
 from models.limits import MAX_HORIZON, MAX_ITERATIONS, check_count
 
 

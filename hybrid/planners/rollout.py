@@ -40,9 +40,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from hybrid.core import DynamicsModel, Prediction, ValueFunction
+from hybrid.core import DynamicsModel, Prediction, Task, ValueFunction
 from hybrid.errors import ConfigError
-from hybrid.tasks import Task
 
 Propagation = Literal["split", "all"]
 
