@@ -25,10 +25,11 @@ from eval.oracle import OracleConfig, oracle
 from eval.perturbation import change_point_study, check_variant, format_study
 from eval.plots import change_point_plot, format_table, pareto_plot
 from eval.sweep import SweepConfig, summarise, sweep, write_rows
-from hybrid.agent import HybridAgent, stored_env
+from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError, OutputError
 from hybrid.outputs import append_line, check_writable, write_atomic
+from hybrid.record import stored_env
 from models.device import set_threads
 
 PARTIAL_ROWS = "sweep.rows.jsonl"

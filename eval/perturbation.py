@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from hybrid.agent import HybridAgent, stored_env_id
+from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import Variant
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
+from hybrid.record import stored_env
 
 AGENTS = ("policy alone", "hybrid", "planner always")
 GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
@@ -31,7 +32,7 @@ GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
 
 def check_variant(run: str | Path, variant: Variant) -> None:
     """Refuse a changed world of another env than the run's."""
-    trained_on = stored_env_id(run, trust_env_module=True)  # compared only, never made
+    trained_on = stored_env(run, trust_env_module=True)[0]  # compared only, never made
     if trained_on != variant.nominal:
         raise ConfigError(
             f"{variant.env_id} changes {variant.nominal}, but the run in {run} was trained on {trained_on}"

@@ -34,11 +34,12 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hybrid.agent import HybridAgent, stored_env
+from hybrid.agent import HybridAgent
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.gates import calibrate, make_gate
 from hybrid.outputs import write_atomic
+from hybrid.record import stored_env
 
 EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -26,12 +25,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hybrid.checkpoint import Checkpoint, check_compatible, check_weights_fit, read_checkpoint
-from hybrid.configs import from_dict
+from hybrid.checkpoint import Checkpoint, check_weights_fit, read_checkpoint, write_checkpoint_folder
+from hybrid.configs import AgentConfig
 from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
 from hybrid.errors import (
     CheckpointCorruptError,
-    CheckpointIncompatibleError,
     ConcurrentUseError,
     ConfigError,
     InputError,
@@ -39,31 +37,20 @@ from hybrid.errors import (
 )
 from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
 from hybrid.imagination import ProposalPolicy, imagine, imagine_batch
-from hybrid.planners import QPPlannerConfig, SamplingConfig, make_planner
+from hybrid.planners import make_planner
 from hybrid.planners.common import batch_rows
+from hybrid.record import agent_record, make_recorded_env, read_record
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import task_for
 from models.device import resolve_device
-from models.dynamics import EnsembleConfig, EnsembleDynamics
-from models.limits import MAX_HORIZON, check_count
-from models.policy import Policy, PolicyConfig
-from models.value import ValueConfig, ValueEnsemble
+from models.dynamics import EnsembleDynamics
+from models.policy import Policy
+from models.value import ValueEnsemble
 
 Source = Literal["policy", "planner", "fallback"]
 
 _SURPRISE_FLOOR = 1e-6
 """Added to the predictive std in :attr:`Proposal.surprise` (an exact model predicts std 0)."""
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    """Settings of :class:`HybridAgent`."""
-
-    imagination_horizon: int = 15
-    """``k``: steps of the policy's imagined trajectory the gate looks at."""
-
-    def __post_init__(self) -> None:
-        check_count("AgentConfig", "imagination_horizon", self.imagination_horizon, MAX_HORIZON)
 
 
 @dataclass(frozen=True)
@@ -427,7 +414,8 @@ class HybridAgent:
         device: str = "auto",
         trust_env_module: bool = False,
     ) -> HybridAgent:
-        """Rebuild the agent saved in ``path`` (a run directory, or one checkpoint in it).
+        """Rebuild the agent saved in ``path``: a run directory (its newest checkpoint), one
+        checkpoint of a run, or a folder written by :meth:`save`.
 
         With no other argument it is the agent exactly as trained and evaluated (planner, gate
         and calibrated threshold from the checkpoint's record). ``planner`` (``"cem"`` or
@@ -435,186 +423,85 @@ class HybridAgent:
         ``threshold``, or ``target_rate`` (recalibrated on the gate scores stored with the
         checkpoint) override it.
 
-        A checkpoint is untrusted input: the record is checked field by field (types, limits)
-        before anything is built, each network is built on the ``meta`` device and its shapes
-        compared with the stored weights before memory is allocated, and only the weights are
-        read (never the replay buffer). An env id with a module part (``module:EnvId``, which
-        gymnasium would import) is refused unless ``trust_env_module=True``. Raises
-        :class:`~hybrid.errors.CheckpointCorruptError` for a corrupt or malformed checkpoint,
-        :class:`~hybrid.errors.CheckpointIncompatibleError` for one whose architecture or env
-        does not match, :class:`~hybrid.errors.ConfigError` for an unavailable ``device``.
+        A checkpoint is untrusted input: the record is checked field by field (types, limits,
+        :func:`~hybrid.record.read_record`) before anything is built, each network is built on
+        the ``meta`` device and its shapes compared with the stored weights before memory is
+        allocated, and only the weights are read (never the replay buffer). An env id with a
+        module part (``module:EnvId``, which gymnasium would import) is refused unless
+        ``trust_env_module=True``. Raises :class:`~hybrid.errors.CheckpointCorruptError` for a
+        corrupt or malformed checkpoint, :class:`~hybrid.errors.CheckpointIncompatibleError`
+        for one whose architecture or env does not match, :class:`~hybrid.errors.ConfigError`
+        for an unavailable ``device``.
         """
         resolve_device(device)  # an unavailable device fails before anything is read
         checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value"))
         where = f"checkpoint {checkpoint.directory}"
-        record = checkpoint.record
-        stored = stored_agent(record, where)
-        env = make_stored_env(record, where, trust_env_module)
-        check_compatible(record, {"spaces": space_record(env)}, where)
+        record = read_record(checkpoint)
+        env = make_recorded_env(record, where, trust_env_module)
         S, A = env.observation_space.shape[0], env.action_space.shape[0]
         low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
         builders: dict[str, Callable[[str], torch.nn.Module]] = {
-            "dynamics": lambda on: EnsembleDynamics(S, A, dataclasses.replace(stored.dynamics, device=on)),
-            "policy": lambda on: Policy(S, low, high, dataclasses.replace(stored.policy, device=on)),
+            "dynamics": lambda on: EnsembleDynamics(S, A, dataclasses.replace(record.dynamics, device=on)),
+            "policy": lambda on: Policy(S, low, high, dataclasses.replace(record.policy, device=on)),
         }
-        if stored.value is not None:
-            value_config = stored.value
+        if record.value is not None:
+            value_config = record.value
             builders["value"] = lambda on: ValueEnsemble(S, dataclasses.replace(value_config, device=on))
         modules = {key: _load_module(build, checkpoint, key, device) for key, build in builders.items()}
         model, policy, value = modules["dynamics"], modules["policy"], modules.get("value")
         try:
             chosen = make_planner(
-                planner or stored.planner.name,
+                planner or record.planner.name,
                 model,
                 task_for(env),
                 env.action_space,
-                stored.planner.sampling,
-                stored.planner.qp,
+                record.planner.sampling,
+                record.planner.qp,
                 value,
             )
             if target_rate is not None and threshold is None:
-                threshold = calibrate(np.asarray(stored.calibration_scores), target_rate)
+                threshold = calibrate(np.asarray(record.calibration_scores), target_rate)
             if gate is None or isinstance(gate, str):
                 gate = make_gate(
-                    gate or stored.gate.name,
-                    threshold if threshold is not None else stored.gate.threshold,
-                    stored.gate.rate,
-                    stored.gate.seed,
+                    gate or record.gate.name,
+                    threshold if threshold is not None else record.gate.threshold,
+                    record.gate.rate,
+                    record.gate.seed,
                 )
-            return cls(policy, model, chosen, gate, env.action_space, stored.agent, value)
+            return cls(policy, model, chosen, gate, env.action_space, record.agent, value)
         except ConfigError as error:
             if planner is not None or gate is not None or threshold is not None or target_rate is not None:
                 raise
             raise CheckpointCorruptError(f"{where}/record.json: {error}") from error
 
+    @classmethod
+    def load(cls, path: str | Path, *, device: str = "auto", trust_env_module: bool = False) -> HybridAgent:
+        """The agent :meth:`save` wrote to ``path`` (or a training run's, as
+        :meth:`from_checkpoint` reads it with no overrides)."""
+        return cls.from_checkpoint(path, device=device, trust_env_module=trust_env_module)
 
-MAX_CALIBRATION_SCORES = 10_000_000
-"""Most gate scores a record may store (one per step of a round)."""
+    def save(
+        self, path: str | Path, *, env_id: str | None = None, env_kwargs: dict[str, Any] | None = None
+    ) -> Path:
+        """Write this agent to the folder ``path`` (one checkpoint: record, weights, manifest;
+        atomic, replacing an agent saved there before) for :meth:`load`.
 
-
-@dataclass(frozen=True)
-class StoredPlanner:
-    """The planner a checkpoint's record names."""
-
-    name: Literal["cem", "qp"]
-    sampling: SamplingConfig
-    qp: QPPlannerConfig
-
-
-@dataclass(frozen=True)
-class StoredGate:
-    """The gate a checkpoint's record names (``threshold`` is the calibrated one)."""
-
-    name: str
-    threshold: float | None = None
-    rate: float | None = None
-    seed: int = 0
-    target_rate: float | None = None
-
-
-@dataclass(frozen=True)
-class StoredAgent:
-    """The fields of a checkpoint's record that rebuild its agent, typed and checked."""
-
-    env_id: str
-    dynamics: EnsembleConfig
-    policy: PolicyConfig
-    planner: StoredPlanner
-    gate: StoredGate
-    agent: AgentConfig
-    value: ValueConfig | None = None
-    calibration_scores: tuple[float, ...] = ()
-
-    def __post_init__(self) -> None:
-        numbers = [self.gate.threshold, self.gate.rate, self.gate.target_rate]
-        if not all(x is None or math.isfinite(x) for x in [*numbers, *self.calibration_scores]):
-            raise ConfigError("the gate's threshold, rate and calibration scores must be finite")
-        if len(self.calibration_scores) > MAX_CALIBRATION_SCORES:
-            raise ConfigError(f"calibration_scores holds more than {MAX_CALIBRATION_SCORES} entries")
-
-
-def stored_agent(record: dict[str, Any], where: str) -> StoredAgent:
-    """The agent's fields of ``record``, each checked for type and limits (nothing is built),
-    else :class:`~hybrid.errors.CheckpointCorruptError` naming the field."""
-    names = {field.name for field in dataclasses.fields(StoredAgent)}
-    try:
-        return from_dict(StoredAgent, {key: value for key, value in record.items() if key in names}, "record")
-    except ConfigError as error:
-        missing = sorted(
-            field.name
-            for field in dataclasses.fields(StoredAgent)
-            if field.name not in record and field.default is dataclasses.MISSING
-        )
-        why = f"missing field(s) {', '.join(missing)}" if missing else str(error)
-        raise CheckpointCorruptError(f"{where}/record.json: {why}") from error
-
-
-def checked_env_id(env_id: object, where: str, trust_env_module: bool = False) -> str:
-    """``env_id`` of a record, refused when it names a module for gymnasium to import
-    (``module:EnvId``) unless ``trust_env_module``, or is not a registered id."""
-    if not isinstance(env_id, str) or not env_id or len(env_id) > 200:
-        raise CheckpointCorruptError(f"{where}: env_id must be a non-empty string, got {env_id!r}")
-    if ":" in env_id and not trust_env_module:
-        raise CheckpointIncompatibleError(
-            f"{where} names the env {env_id!r}, and gymnasium would import the module "
-            f"{env_id.split(':', 1)[0]!r} to make it: code from a file hybrid did not write. Refused; "
-            "if you trust that module, pass trust_env_module=True (hybrid-eval --trust-env-module)"
-        )
-    if ":" not in env_id and env_id not in gym.registry:
-        raise CheckpointIncompatibleError(
-            f"{where} was trained on {env_id!r}, which is not a registered gymnasium id here "
-            "(register it, e.g. by importing the package that defines it, before loading)"
-        )
-    return env_id
-
-
-def stored_env_id(path: str | Path, trust_env_module: bool = False) -> str:
-    """The env id of :func:`stored_env`."""
-    return stored_env(path, trust_env_module)[0]
-
-
-def checked_env_kwargs(kwargs: object, where: str) -> dict[str, Any]:
-    """``env_kwargs`` read from a record or a flag: a JSON object of numbers, strings, booleans
-    and nulls (nothing that could name code or grow without bound), else :class:`ConfigError`."""
-    scalars = (bool, int, float, str, type(None))
-    if (
-        not isinstance(kwargs, dict)
-        or len(kwargs) > 64
-        or not all(
-            isinstance(k, str) and isinstance(v, scalars) and (not isinstance(v, str) or len(v) < 1000)
-            for k, v in kwargs.items()
-        )
-    ):
-        raise ConfigError(
-            f"{where}: env_kwargs must map names to numbers, strings or booleans, got {kwargs!r}"
-        )
-    return dict(kwargs)
-
-
-def stored_env(path: str | Path, trust_env_module: bool = False) -> tuple[str, dict[str, Any]]:
-    """``(env id, env kwargs)`` a checkpoint (or a run's newest) was trained on, from its record
-    alone, checked (:func:`checked_env_id`, :func:`checked_env_kwargs`): safe for ``gym.make``."""
-    checkpoint = read_checkpoint(path, parts=())
-    return _record_env(checkpoint.record, f"checkpoint {checkpoint.directory}", trust_env_module)
-
-
-def _record_env(record: dict[str, Any], where: str, trust_env_module: bool) -> tuple[str, dict[str, Any]]:
-    """The checked env id and kwargs of ``record``."""
-    env_id = checked_env_id(record.get("env_id"), where, trust_env_module)
-    try:
-        return env_id, checked_env_kwargs(record.get("env_kwargs", {}), where)
-    except ConfigError as error:
-        raise CheckpointCorruptError(str(error)) from error
-
-
-def make_stored_env(record: dict[str, Any], where: str, trust_env_module: bool = False) -> gym.Env:
-    """The env a record was trained on, made without importing anything the record names
-    (see :func:`checked_env_id`) with its checked ``env_kwargs``."""
-    env_id, kwargs = _record_env(record, where, trust_env_module)
-    try:
-        return gym.make(env_id, **kwargs)
-    except Exception as error:  # gymnasium raises many types for a bad id or kwargs
-        raise CheckpointIncompatibleError(f"{where}: cannot make {env_id!r} here ({error})") from error
+        Works for any agent of hybrid's parts, trained or built by hand: an
+        :class:`~models.dynamics.EnsembleDynamics` model, a :class:`~models.policy.Policy`, a
+        :class:`~hybrid.planners.CEMPlanner` or :class:`~hybrid.planners.QPPlanner` (or none)
+        and a gate of :mod:`hybrid.gates`, with its value if it has one (the planner must
+        plan with that value). ``env_id`` defaults to the planner's task's; ``env_kwargs``
+        (default none) are reapplied by :meth:`load`, which remakes the env and checks its
+        spaces. Loaded, the planner's random streams restart from their seeds and the known
+        reward is rebuilt from :func:`hybrid.tasks.task_for` (:func:`hybrid.tasks.register_task`
+        for an env of your own). Raises :class:`~hybrid.errors.ConfigError` for a part that
+        cannot be saved, :class:`~hybrid.errors.CheckpointWriteError` when writing fails.
+        """
+        record = agent_record(self, env_id, dict(env_kwargs or {}))
+        tensors = {"dynamics": self.model.state_dict(), "policy": self.policy.state_dict()}
+        if self.value is not None:
+            tensors["value"] = self.value.state_dict()
+        return write_checkpoint_folder(path, record.to_json(), tensors)
 
 
 def _load_module(
@@ -651,19 +538,3 @@ def _masked_rows(mask: object) -> list[int]:
     if array.ndim != 1 or array.dtype != np.bool_:
         raise InputError(f"reset(mask) needs a boolean (N,) array, got {array.dtype} of shape {array.shape}")
     return [int(n) for n in np.flatnonzero(array)]
-
-
-def space_record(env: gym.Env) -> dict[str, Any]:
-    """The observation and action spaces of ``env`` as JSON-safe values (shape, bounds, dtype)."""
-
-    def box(space: gym.Space) -> dict[str, Any]:
-        if not isinstance(space, gym.spaces.Box):
-            raise ConfigError(f"hybrid needs Box spaces, got {type(space).__name__}")
-        return {
-            "shape": list(space.shape),
-            "low": [float(v) for v in np.asarray(space.low).reshape(-1)],
-            "high": [float(v) for v in np.asarray(space.high).reshape(-1)],
-            "dtype": str(space.dtype),
-        }
-
-    return {"observation": box(env.observation_space), "action": box(env.action_space)}

@@ -6,7 +6,10 @@ Layout of a run directory::
         record.json          config, spaces, versions, counters, gate threshold (JSON)
         dynamics.safetensors policy.safetensors   weights and normaliser buffers
         buffer.npz           arrays (replay data), written with allow_pickle=False
-        manifest.json        {"files": {name: sha256}, "format_version": 1}, written last
+        manifest.json        {"files": {name: sha256}, "format_version": 2}, written last
+
+:meth:`HybridAgent.save <hybrid.agent.HybridAgent.save>` writes one checkpoint folder of the
+same layout (no ``buffer.npz``) wherever it is told, with the same atomic write.
 
 A checkpoint is written into a fresh temporary directory beside the others, every file
 flushed and fsynced, then renamed into place in one ``os.replace`` and the parent fsynced. A
@@ -62,9 +65,10 @@ from hybrid.errors import (
     ConfigError,
 )
 
-FORMAT_VERSION = 1
-"""Bumped when the layout or the record changes. Version 1 is the first: when there is a
-version 2, :func:`read_checkpoint` migrates version 1 records on read; newer ones are refused."""
+FORMAT_VERSION = 2
+"""Bumped when the layout or the record changes (the versions: ``hybrid.record``). Older
+versions are read (``hybrid.record.migrate`` brings their records up to date); newer ones are
+refused."""
 
 CHECKPOINTS = "checkpoints"
 MANIFEST = "manifest.json"
@@ -108,6 +112,8 @@ class Checkpoint:
     """A verified checkpoint, read into memory."""
 
     directory: Path
+    format_version: int
+    """The manifest's format version (the record is as that version wrote it)."""
     record: dict[str, Any]
     tensors: dict[str, dict[str, torch.Tensor]]
     """``{"dynamics": state_dict, "policy": state_dict, ...}`` from the ``.safetensors`` files."""
@@ -156,7 +162,42 @@ def write_checkpoint(
     if not CHECKPOINT_NAME.fullmatch(name):
         raise ConfigError(f"checkpoint name {name!r} must match {CHECKPOINT_NAME.pattern}")
     root = Path(run) / CHECKPOINTS
-    final = root / name
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        clear_leftovers(root)
+    except OSError as error:
+        raise CheckpointWriteError(f"could not write checkpoint {root / name}: {error}") from error
+    final = _write_folder(root / name, _checkpoint_files(record, tensors, arrays))
+    for old in list_checkpoints(run)[:-keep] if keep > 0 else []:
+        try:
+            shutil.rmtree(_unlist(old, _TRASH), ignore_errors=True)
+        except OSError as error:  # the new checkpoint is in place: an old one left is no failure
+            warnings.warn(f"could not delete the old checkpoint {old}: {error}", stacklevel=2)
+    return final
+
+
+def write_checkpoint_folder(
+    directory: str | Path, record: dict[str, Any], tensors: dict[str, dict[str, torch.Tensor]]
+) -> Path:
+    """Write one checkpoint folder at ``directory`` atomically (an agent's: no arrays),
+    replacing a checkpoint folder already there. A path that exists and is not a checkpoint
+    folder is refused (:class:`ConfigError`): nothing of the user's is overwritten."""
+    final = Path(directory)
+    if os.path.lexists(final) and not _is_checkpoint(final):
+        raise ConfigError(f"{final} exists and is not a hybrid checkpoint folder: choose another path")
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise CheckpointWriteError(f"could not write checkpoint {final}: {error}") from error
+    return _write_folder(final, _checkpoint_files(record, tensors, None))
+
+
+def _checkpoint_files(
+    record: dict[str, Any],
+    tensors: dict[str, dict[str, torch.Tensor]],
+    arrays: dict[str, dict[str, np.ndarray]] | None,
+) -> dict[str, bytes]:
+    """The files of a checkpoint, the manifest last."""
     files: dict[str, bytes] = {
         RECORD: json.dumps({**record, "format_version": FORMAT_VERSION}, indent=1).encode()
     }
@@ -170,15 +211,20 @@ def write_checkpoint(
         "format_version": FORMAT_VERSION,
         "files": {file: _sha256(data) for file, data in files.items()},
     }
+    files[MANIFEST] = json.dumps(manifest, indent=1).encode()
+    return files
+
+
+def _write_folder(final: Path, files: dict[str, bytes]) -> Path:
+    """Write ``files`` (in order) into a fresh temporary folder beside ``final``, fsync, and
+    rename it into place (replacing what was there only after the new one is complete)."""
+    root = final.parent
     temporary: Path | None = None
     replaced: Path | None = None
     try:
-        root.mkdir(parents=True, exist_ok=True)
-        clear_leftovers(root)
-        temporary = Path(tempfile.mkdtemp(prefix=f"{_TEMPORARY}{name}-", dir=root))
+        temporary = Path(tempfile.mkdtemp(prefix=f"{_TEMPORARY}{final.name}-", dir=root))
         for file, data in files.items():
             _write_file(temporary / file, data)
-        _write_file(temporary / MANIFEST, json.dumps(manifest, indent=1).encode())
         _fsync_directory(temporary)
         replaced = _unlist(final, _REPLACED) if final.exists() else None
         os.replace(temporary, final)
@@ -197,11 +243,6 @@ def write_checkpoint(
             shutil.rmtree(temporary, ignore_errors=True)
     if replaced is not None:
         shutil.rmtree(replaced, ignore_errors=True)
-    for old in list_checkpoints(run)[:-keep] if keep > 0 else []:
-        try:
-            shutil.rmtree(_unlist(old, _TRASH), ignore_errors=True)
-        except OSError as error:  # the new checkpoint is in place: an old one left is no failure
-            warnings.warn(f"could not delete the old checkpoint {old}: {error}", stacklevel=2)
     return final
 
 
@@ -338,7 +379,7 @@ def read_checkpoint(
             tensors[_stem(file)] = _tensors(directory / file, data)
         elif file.endswith(".npz"):
             arrays[_stem(file)] = _arrays(directory / file, data)
-    return Checkpoint(directory, record, tensors, arrays)
+    return Checkpoint(directory, version, record, tensors, arrays)
 
 
 def _stem(file: str) -> str:
@@ -485,17 +526,3 @@ def check_weights_fit(expected: dict[str, torch.Tensor], stored: dict[str, torch
         raise CheckpointIncompatibleError(
             f"{where} does not fit the architecture: " + "; ".join(problems[:4])
         )
-
-
-def check_compatible(record: dict[str, Any], expected: dict[str, Any], where: str) -> None:
-    """Raise :class:`CheckpointIncompatibleError` listing every ``expected`` field (dotted paths
-    into the record) whose value differs in ``record``."""
-    differences = []
-    for key, value in expected.items():
-        found: Any = record
-        for part in key.split("."):
-            found = found.get(part) if isinstance(found, dict) else None
-        if found != value:
-            differences.append(f"{key}: checkpoint has {found!r}, expected {value!r}")
-    if differences:
-        raise CheckpointIncompatibleError(f"{where} is incompatible: " + "; ".join(differences))

@@ -8,6 +8,22 @@ import typing
 from typing import Any, TypeVar
 
 from hybrid.errors import ConfigError
+from models.limits import MAX_HORIZON, check_count
+
+MAX_MAPPING = 4096
+"""Most entries a ``dict`` field read from a record may hold."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Settings of :class:`~hybrid.agent.HybridAgent`."""
+
+    imagination_horizon: int = 15
+    """``k``: steps of the policy's imagined trajectory the gate looks at."""
+
+    def __post_init__(self) -> None:
+        check_count("AgentConfig", "imagination_horizon", self.imagination_horizon, MAX_HORIZON)
+
 
 T = TypeVar("T")
 
@@ -45,7 +61,8 @@ def from_dict(cls: type[T], data: object, where: str | None = None, **overrides:
     types before ``cls`` is built: unknown fields, a field of the wrong type (an int where a
     bool is expected, a string where a number is), a value outside a ``Literal`` all raise
     :class:`ConfigError` naming the field by its dotted path from ``where`` (default: the class
-    name). ``overrides`` replace top-level fields.
+    name). A ``dict[str, X]`` field holds at most :data:`MAX_MAPPING` entries; an ``object``
+    field takes any JSON value, for its owner to check. ``overrides`` replace top-level fields.
     """
     where = where or cls.__name__
     if not isinstance(data, dict):
@@ -55,6 +72,17 @@ def from_dict(cls: type[T], data: object, where: str | None = None, **overrides:
     unknown = sorted(str(name) for name in set(data) - names)
     if unknown:
         raise ConfigError(f"{where} ({cls.__name__}) has no field(s) {', '.join(unknown)}")
+    missing = sorted(
+        field.name
+        for field in dataclasses.fields(cls)  # type: ignore[arg-type]
+        if field.name not in data
+        and field.name not in overrides
+        and field.init
+        and field.default is dataclasses.MISSING
+        and field.default_factory is dataclasses.MISSING
+    )
+    if missing:
+        raise ConfigError(f"{where} ({cls.__name__}) lacks field(s) {', '.join(missing)}")
     values = {name: _typed(hints[name], value, f"{where}.{name}") for name, value in data.items()}
     values.update(overrides)
     try:
@@ -87,6 +115,18 @@ def _typed(hint: object, value: object, where: str) -> object:
         return value
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return from_dict(hint, value, where)
+    if origin is dict:
+        key_hint, value_hint = typing.get_args(hint)
+        if not isinstance(value, dict) or len(value) > MAX_MAPPING:
+            raise ConfigError(
+                f"{where} must be a JSON object of at most {MAX_MAPPING} entries, got {value!r:.200}"
+            )
+        return {
+            _typed(key_hint, key, f"{where} (a key)"): _typed(value_hint, item, f"{where}.{key}")
+            for key, item in value.items()
+        }
+    if hint is object:  # any JSON value: the field's owner checks it
+        return value
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where} must be a list, got {type(value).__name__}")

@@ -11,10 +11,11 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from hybrid.agent import HybridAgent, stored_env
+from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
+from hybrid.record import stored_env
 from tests.runs import TINY, TINY_VALUE
 from training.cli import main
 from training.loop import Trainer

@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import platform
 import time
 import warnings
 from collections.abc import Callable
@@ -26,15 +25,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
-import proxsuite
 import torch
 from tqdm.auto import tqdm
 
-import hybrid
-from hybrid.agent import AgentConfig, Choice, HybridAgent, checked_env_id, checked_env_kwargs, space_record
-from hybrid.checkpoint import check_compatible, check_weights_fit, read_checkpoint, write_checkpoint
+from hybrid.agent import AgentConfig, Choice, HybridAgent
+from hybrid.checkpoint import check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
@@ -44,6 +40,17 @@ from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, C
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
 from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner
+from hybrid.record import (
+    Counters,
+    GateRecord,
+    PlannerRecord,
+    RunRecord,
+    Spaces,
+    checked_env_id,
+    checked_env_kwargs,
+    package_versions,
+    read_record,
+)
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
 from models.device import set_threads
@@ -280,13 +287,10 @@ _BOOKKEEPING = frozenset({"resume", "out", "overwrite", "allow_changes"})
 def stored_config(run: str | Path, trust_env_module: bool = False) -> TrainConfig:
     """The :class:`TrainConfig` of the newest checkpoint of ``run`` (what ``--resume`` starts
     from), with ``resume`` set to ``run``. Its env id is checked like any id read from a file
-    (:func:`~hybrid.agent.checked_env_id`: no ``module:`` import unless ``trust_env_module``)."""
+    (:func:`~hybrid.record.checked_env_id`: no ``module:`` import unless ``trust_env_module``)."""
     checkpoint = read_checkpoint(run, parts=())
     where = f"checkpoint {checkpoint.directory}"
-    try:
-        config = from_dict(TrainConfig, checkpoint.record.get("train"))
-    except ConfigError as error:
-        raise CheckpointCorruptError(f"{where}/record.json: train: {error}") from error
+    config = _train_config(read_record(checkpoint), where)
     checked_env_id(config.env, where, trust_env_module)
     return dataclasses.replace(config, resume=str(run))
 
@@ -322,7 +326,7 @@ class Trainer:
         self.env = make_env(config.env, **self.env_kwargs)
         box_bounds(self.env.action_space)
         check_step_api(config.env, self.env_kwargs)
-        self.spaces = space_record(self.env)
+        self.spaces = Spaces.of(self.env)
         self.S, self.A = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.task = task_for(self.env)
         torch.manual_seed(config.seed)
@@ -686,54 +690,39 @@ class Trainer:
 
     # -- checkpoints --------------------------------------------------------------------------
 
-    def _record(self, state: RunState) -> dict[str, Any]:
+    def _record(self, state: RunState) -> RunRecord:
         config = self.config
-        return {
-            "env_id": config.env,
-            "env_kwargs": self.env_kwargs,
-            "spaces": self.spaces,
-            "dynamics": to_dict(self.dynamics_config),
-            "policy": to_dict(config.policy),
-            "planner": {
-                "name": config.planner,
-                "sampling": to_dict(self._sampling(state.iteration)),
-                "qp": to_dict(config.qp),
-            },
-            "gate": {
-                "name": config.gate if state.threshold is not None or config.gate == "random" else "always",
-                "threshold": state.threshold,
-                "rate": config.target_plan_rate if config.gate == "random" else None,
-                "seed": config.seed,
-                "target_rate": config.target_plan_rate,
-            },
-            "agent": to_dict(config.agent),
-            "value": to_dict(config.value) if self.value is not None else None,
-            "preset": {"name": config.preset, "overrides": PRESETS.get(config.preset, {})},
-            "changes": self.changes,
-            "threads": torch.get_num_threads(),
-            "calibration_scores": [float(s) for s in state.scores],
-            "train": to_dict(config),
-            "counters": {
-                "iteration": state.iteration,
-                "episodes": state.episodes,
-                "calibration_steps": state.calibration_steps,
-                "env_steps": state.env_steps,
-            },
-            "versions": {
-                "hybrid": hybrid.__version__,
-                "torch": torch.__version__,
-                "gymnasium": gym.__version__,
-                "numpy": np.__version__,
-                "proxsuite": getattr(proxsuite, "__version__", "unknown"),
-                "python": platform.python_version(),
-            },
-        }
+        return RunRecord(
+            kind="run",
+            env_id=config.env,
+            env_kwargs=self.env_kwargs,
+            spaces=self.spaces,
+            dynamics=self.dynamics_config,
+            policy=config.policy,
+            planner=PlannerRecord(config.planner, self._sampling(state.iteration), config.qp),
+            gate=GateRecord(
+                name=config.gate if state.threshold is not None or config.gate == "random" else "always",
+                threshold=state.threshold,
+                rate=config.target_plan_rate if config.gate == "random" else None,
+                seed=config.seed,
+                target_rate=config.target_plan_rate,
+            ),
+            agent=config.agent,
+            value=config.value if self.value is not None else None,
+            calibration_scores=tuple(float(s) for s in state.scores),
+            threads=torch.get_num_threads(),
+            versions=package_versions(),
+            train=to_dict(config),
+            counters=Counters(state.iteration, state.episodes, state.calibration_steps, state.env_steps),
+            preset={"name": config.preset, "overrides": PRESETS.get(config.preset, {})},
+            changes=tuple(self.changes),
+        )
 
     def _save(self, state: RunState, suffix: str = "") -> None:
         write_checkpoint(
             self.run,
             f"iteration_{state.iteration:04d}{suffix}",
-            self._record(state),
+            self._record(state).to_json(),
             {
                 "dynamics": self.model.state_dict(),
                 "policy": self.policy.state_dict(),
@@ -747,13 +736,9 @@ class Trainer:
             keep=self.config.keep_checkpoints,
         )
 
-    def _accept_changes(self, directory: Path, record: dict[str, Any]) -> None:
+    def _accept_changes(self, directory: Path, before: TrainConfig, record: RunRecord) -> None:
         """Refuse settings that differ from the checkpoint's and change the remaining rounds
         (unless ``allow_changes``); record every difference as a change at this iteration."""
-        try:
-            before = from_dict(TrainConfig, record.get("train"))
-        except ConfigError as error:
-            raise CheckpointCorruptError(f"{directory}/record.json: train: {error}") from error
         changes = config_changes(before, self.config)
         breaking = sorted(key for key in changes if key not in HARMLESS_CHANGES)
         if breaking and not self.config.allow_changes:
@@ -769,15 +754,9 @@ class Trainer:
                 f"{changes['threads'][0]}: results will differ from an uninterrupted run",
                 stacklevel=3,
             )
-        counters = record.get("counters")
-        iteration = counters.get("iteration", 0) if isinstance(counters, dict) else 0
-        if not isinstance(iteration, int):
-            raise CheckpointCorruptError(f"{directory}/record.json: counters.iteration must be an integer")
-        earlier = record.get("changes", [])
-        if not (isinstance(earlier, list) and all(isinstance(change, dict) for change in earlier)):
-            raise CheckpointCorruptError(f"{directory}/record.json: changes must be a list of objects")
+        iteration = record.counters.iteration if record.counters is not None else 0
         self.changes = [
-            *earlier,
+            *record.changes,
             *(
                 {"iteration": iteration, "field": key, "from": old, "to": new}
                 for key, (old, new) in changes.items()
@@ -787,41 +766,54 @@ class Trainer:
     def _resume(self) -> RunState:
         """The state of the newest checkpoint of the run being resumed."""
         checkpoint = read_checkpoint(self.run)
-        record = checkpoint.record
-        expected: dict[str, Any] = {
-            f"train.{name}": getattr(self.config, name)
-            for name in ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate")
-        }
-        # a run from before the value has no use_value: it trained without one
-        if not isinstance(record.get("train"), dict):
-            raise CheckpointCorruptError(f"{checkpoint.directory}/record.json: no train settings to resume")
-        record["train"].setdefault("use_value", False)
-        expected["train.use_value"] = self.config.use_value
-        expected["spaces"] = self.spaces
-        check_compatible(record, expected, f"checkpoint {checkpoint.directory} (resuming {self.run})")
-        self._accept_changes(checkpoint.directory, record)
+        where = f"checkpoint {checkpoint.directory}"
+        record = read_record(checkpoint)
+        if record.kind != "run" or record.counters is None:
+            raise CheckpointCorruptError(
+                f"{where}/record.json: an agent saved alone, not a run: nothing to resume"
+            )
+        before = _train_config(record, where)
+        compared = ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate", "use_value")
+        differences = [
+            f"train.{name}: checkpoint has {getattr(before, name)!r}, expected {getattr(self.config, name)!r}"
+            for name in compared
+            if getattr(before, name) != getattr(self.config, name)
+        ]
+        if record.spaces != self.spaces:
+            differences.append(f"spaces: checkpoint has {record.spaces}, expected {self.spaces}")
+        if differences:
+            raise CheckpointIncompatibleError(
+                f"{where} (resuming {self.run}) is incompatible: " + "; ".join(differences)
+            )
+        self._accept_changes(checkpoint.directory, before, record)
         modules = [(self.model, "dynamics"), (self.policy, "policy")]
         modules += [(self.value, "value")] if self.value is not None else []
         for module, key in modules:
             if key not in checkpoint.tensors:
                 raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
-            where = f"{checkpoint.directory / key}.safetensors"
-            check_weights_fit(module.state_dict(), checkpoint.tensors[key], where)
+            weights = f"{checkpoint.directory / key}.safetensors"
+            check_weights_fit(module.state_dict(), checkpoint.tensors[key], weights)
             module.load_state_dict(checkpoint.tensors[key])
         try:
-            counters, labels = record["counters"], checkpoint.arrays["labels"]
-            threshold = record["gate"]["threshold"]
-            state = RunState(
+            labels = checkpoint.arrays["labels"]
+            return RunState(
                 Transitions.from_arrays(checkpoint.arrays["buffer"]),
                 Labels(labels["obs"], labels["action"]),
                 checkpoint.arrays["scores"]["scores"],
-                None if threshold is None else float(threshold),
-                int(counters["iteration"]),
-                int(counters["episodes"]),
-                int(counters.get("calibration_steps", 0)),
+                record.gate.threshold,
+                record.counters.iteration,
+                record.counters.episodes,
+                record.counters.calibration_steps,
             )
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise CheckpointCorruptError(
-                f"{checkpoint.directory}: the record or arrays lack what a resume needs ({error!r})"
+                f"{checkpoint.directory}: the arrays lack what a resume needs ({error!r})"
             ) from error
-        return state
+
+
+def _train_config(record: RunRecord, where: str) -> TrainConfig:
+    """The run's :class:`TrainConfig` of ``record``, checked."""
+    try:
+        return from_dict(TrainConfig, record.train)
+    except ConfigError as error:
+        raise CheckpointCorruptError(f"{where}/record.json: train: {error}") from error

@@ -30,10 +30,11 @@ import numpy as np
 import torch
 
 from eval.benchmarks.planners import TimedModel, matmul_gflops
-from hybrid.agent import HybridAgent, stored_env
+from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.record import stored_env
 from hybrid.tasks import task_for
 from models import EnsembleConfig, EnsembleDynamics
 

@@ -34,9 +34,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hybrid.agent import HybridAgent, stored_env_id
+from hybrid.agent import HybridAgent
 from hybrid.core import DynamicsModel, Prediction
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.record import stored_env
 from hybrid.tasks import task_for
 from models import EnsembleConfig, EnsembleDynamics
 
@@ -192,7 +193,7 @@ def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
     agent = HybridAgent.from_checkpoint(run_dir)
     if agent.value is None:
         raise SystemExit(f"{run_dir} was trained without a value (--no-use-value): nothing to compare")
-    env_id = stored_env_id(run_dir)
+    env_id = stored_env(run_dir)[0]
     env = gym.make(env_id)
     task, model = task_for(env), TimedModel(agent.model)  # type: ignore[arg-type]
     sampling = SamplingConfig(choose="final_mean")

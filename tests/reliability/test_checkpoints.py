@@ -60,10 +60,11 @@ def test_truncated_flipped_or_non_finite_checkpoints_are_refused(trained_with_va
 @pytest.mark.reliability(25)
 @pytest.mark.parametrize(
     ("version", "message"),
-    [(99, "reads up to 1: upgrade hybrid"), (0, "no hybrid ever wrote"), ("1", "ever wrote")],
+    [(99, "reads up to 2: upgrade hybrid"), (0, "no hybrid ever wrote"), ("1", "ever wrote")],
 )
 def test_a_newer_or_unknown_format_is_refused(trained, tmp_path, version, message) -> None:
-    """Version 1 is the only format so far: there is no older one to migrate."""
+    """A version from the future, or one no hybrid wrote, is refused before anything is parsed
+    (version 1 is migrated: tests/test_record.py)."""
     state = read_checkpoint(trained.run)
     path = write_checkpoint(tmp_path, "iteration_0001", state.record, state.tensors)
     manifest = json.loads((path / "manifest.json").read_text())
@@ -142,9 +143,10 @@ def test_another_env_or_config_is_refused_before_any_weights_load(trained, tmp_p
     with pytest.raises(CheckpointIncompatibleError, match=r"train\.seed: .*train\.steps_per_iteration"):
         Trainer(reseeded).train()
     state = read_checkpoint(trained.run)
-    record = {**state.record, "spaces": {**state.record["spaces"], "action": {"shape": [2]}}}
+    wider = {"shape": [2], "low": [0.0, 0.0], "high": [1.0, 1.0], "dtype": "float32"}
+    record = {**state.record, "spaces": {**state.record["spaces"], "action": wider}}
     write_checkpoint(tmp_path, "iteration_0001", record, state.tensors)
-    with pytest.raises(CheckpointIncompatibleError, match="spaces: checkpoint has"):
+    with pytest.raises(CheckpointIncompatibleError, match=r"the action space of .* here is"):
         HybridAgent.from_checkpoint(tmp_path)
 
 

@@ -135,8 +135,8 @@ def test_huge_sizes_in_a_record_are_refused_before_anything_is_allocated(
     [
         (lambda r: r["dynamics"].update(hidden_size="64"), "record.dynamics.hidden_size must be an integer"),
         (lambda r: r["dynamics"].update(learn_reward=1), "learn_reward must be true or false"),
-        (lambda r: r.pop("policy"), "missing field.*policy"),
-        (lambda r: r.pop("planner"), "missing field.*planner"),
+        (lambda r: r.pop("policy"), "lacks field.*policy"),
+        (lambda r: r.pop("planner"), "lacks field.*planner"),
         (lambda r: r.update(planner=[1, 2]), "record.planner must be a JSON object"),
         (lambda r: r["planner"].update(name="mpc"), r"planner.name must be one of \('cem', 'qp'\)"),
         (lambda r: r["gate"].update(threshold="high"), "threshold"),

@@ -1,0 +1,346 @@
+"""The run record: what a checkpoint's ``record.json`` holds, as one typed object.
+
+It is written in one place (:meth:`RunRecord.to_json`, by training for every checkpoint of a
+run and by :meth:`~hybrid.agent.HybridAgent.save` for one agent) and read in one place
+(:func:`read_record`, by :meth:`~hybrid.agent.HybridAgent.from_checkpoint`, the resume, the
+sweep and the CLIs). A record is untrusted input: :func:`read_record` checks every field for
+type and limits (``hybrid.configs.from_dict``) before anything is built from it, and
+:func:`make_env` makes the env without importing anything the record names.
+
+Format versions (``hybrid.checkpoint.FORMAT_VERSION``, in the manifest and the record):
+
+1. hybrid <= 0.2.0: training runs only. No ``kind``; a run from before the learned value has
+   no ``train.use_value`` (it trained without one).
+2. ``kind`` says what wrote the record: ``"run"`` (training: ``train``, ``counters``,
+   ``preset`` and ``changes`` are set) or ``"agent"`` (:meth:`HybridAgent.save`: they are
+   not). Version 1 records are migrated on read (:func:`migrate`); the files are not rewritten.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import proxsuite
+import torch
+
+from hybrid.checkpoint import Checkpoint, read_checkpoint
+from hybrid.configs import AgentConfig, from_dict, to_dict
+from hybrid.core import Gate
+from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
+from hybrid.gates import THRESHOLDED, AlwaysPlan, NeverPlan, RandomGate
+from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from models.dynamics import EnsembleConfig, EnsembleDynamics
+from models.policy import Policy, PolicyConfig
+from models.value import ValueConfig, ValueEnsemble
+
+if TYPE_CHECKING:
+    from hybrid.agent import HybridAgent
+
+JSONScalar = bool | int | float | str | None
+"""A value of ``env_kwargs``: nothing that could name code or grow without bound."""
+
+MAX_CALIBRATION_SCORES = 10_000_000
+"""Most gate scores a record may store (one per step of a round)."""
+MAX_SPACE_SIZE = 1_000_000
+"""Most entries an observation or action space may have."""
+
+
+@dataclass(frozen=True)
+class BoxRecord:
+    """A ``gymnasium.spaces.Box``: shape, flattened bounds, dtype name."""
+
+    shape: tuple[int, ...]
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    dtype: str
+
+    def __post_init__(self) -> None:
+        size = math.prod(self.shape) if all(d >= 0 for d in self.shape) else -1
+        if not (0 < size <= MAX_SPACE_SIZE and len(self.shape) <= 8):
+            raise ConfigError(
+                f"a space's shape must be 1 to 8 positive sizes of at most {MAX_SPACE_SIZE} entries"
+            )
+        if not (len(self.low) == len(self.high) == size):
+            raise ConfigError(f"a space of shape {self.shape} needs {size} low and high bounds")
+        if not all(low <= high for low, high in zip(self.low, self.high, strict=True)):
+            raise ConfigError("a space's low bounds must be <= its high bounds (and not NaN)")
+
+    @classmethod
+    def of(cls, space: gym.Space) -> BoxRecord:
+        """The record of ``space``; :class:`ConfigError` unless it is a Box."""
+        if not isinstance(space, gym.spaces.Box):
+            raise ConfigError(f"hybrid needs Box spaces, got {type(space).__name__}")
+        return cls(
+            tuple(int(d) for d in space.shape),
+            tuple(float(v) for v in np.asarray(space.low).reshape(-1)),
+            tuple(float(v) for v in np.asarray(space.high).reshape(-1)),
+            str(space.dtype),
+        )
+
+
+@dataclass(frozen=True)
+class Spaces:
+    """An env's observation and action spaces."""
+
+    observation: BoxRecord
+    action: BoxRecord
+
+    @classmethod
+    def of(cls, env: gym.Env) -> Spaces:
+        return cls(BoxRecord.of(env.observation_space), BoxRecord.of(env.action_space))
+
+
+@dataclass(frozen=True)
+class PlannerRecord:
+    """The planner by name, with both planners' settings (the other one's are its defaults)."""
+
+    name: Literal["cem", "qp"]
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
+
+
+@dataclass(frozen=True)
+class GateRecord:
+    """The gate by name (:data:`hybrid.gates.GATE_NAMES`); ``threshold`` is the calibrated one."""
+
+    name: str
+    threshold: float | None = None
+    rate: float | None = None
+    seed: int = 0
+    target_rate: float | None = None
+
+
+@dataclass(frozen=True)
+class Counters:
+    """How far a training run got."""
+
+    iteration: int = 0
+    episodes: int = 0
+    calibration_steps: int = 0
+    env_steps: int = 0
+
+    def __post_init__(self) -> None:
+        if min(self.iteration, self.episodes, self.calibration_steps, self.env_steps) < 0:
+            raise ConfigError("counters must be >= 0")
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A checkpoint's record (format version 2; see the module docstring)."""
+
+    kind: Literal["run", "agent"]
+    """``"run"``: written by training; ``"agent"``: by :meth:`HybridAgent.save`."""
+    env_id: str
+    """The gymnasium id the agent acts in."""
+    spaces: Spaces
+    dynamics: EnsembleConfig
+    policy: PolicyConfig
+    planner: PlannerRecord
+    gate: GateRecord
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    env_kwargs: dict[str, JSONScalar] = field(default_factory=dict)
+    """Keyword arguments of ``gym.make``, reapplied when the agent is loaded."""
+    value: ValueConfig | None = None
+    """The learned value's architecture (its weights are ``value.safetensors``), or none."""
+    calibration_scores: tuple[float, ...] = ()
+    """The gate scores the threshold was calibrated on (``target_rate`` recalibrates on them)."""
+    threads: int | None = None
+    """torch threads of the process that wrote it."""
+    versions: dict[str, str] = field(default_factory=dict)
+    """Package versions of the process that wrote it."""
+    train: dict[str, object] | None = None
+    """A run's ``training.TrainConfig`` as a dict (read and checked by ``training``)."""
+    counters: Counters | None = None
+    """A run's counters."""
+    preset: dict[str, object] | None = None
+    """A run's preset: its name and the overrides it applied."""
+    changes: tuple[dict[str, object], ...] = ()
+    """A run's settings changed on resume: ``{iteration, field, from, to}`` each."""
+
+    def __post_init__(self) -> None:
+        if not self.env_id or len(self.env_id) > 200:
+            raise ConfigError(
+                f"env_id must be a non-empty string of at most 200 characters, got {self.env_id!r}"
+            )
+        checked_env_kwargs(self.env_kwargs, "env_kwargs")
+        numbers = [self.gate.threshold, self.gate.rate, self.gate.target_rate]
+        if not all(x is None or math.isfinite(x) for x in [*numbers, *self.calibration_scores]):
+            raise ConfigError("the gate's threshold, rate and calibration scores must be finite")
+        if len(self.calibration_scores) > MAX_CALIBRATION_SCORES:
+            raise ConfigError(f"calibration_scores holds more than {MAX_CALIBRATION_SCORES} entries")
+        if self.kind == "run" and (self.train is None or self.counters is None):
+            raise ConfigError("a run's record needs its train settings and counters")
+
+    def to_json(self) -> dict[str, Any]:
+        """The record as JSON-safe nested dicts (what ``record.json`` holds)."""
+        return to_dict(self)
+
+
+def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
+    """A record of format ``version`` as a version 2 record (module docstring)."""
+    record = {key: value for key, value in record.items() if key != "format_version"}
+    if version == 1:
+        record["kind"] = "run"
+        if isinstance(record.get("train"), dict):
+            record["train"] = {"use_value": False, **record["train"]}
+    return record
+
+
+def read_record(checkpoint: Checkpoint) -> RunRecord:
+    """The checked :class:`RunRecord` of ``checkpoint``, migrated from its format version;
+    :class:`~hybrid.errors.CheckpointCorruptError` naming the first bad or missing field."""
+    where = f"checkpoint {checkpoint.directory}/record.json"
+    data = migrate(checkpoint.record, checkpoint.format_version)
+    try:
+        return from_dict(RunRecord, data, "record")
+    except ConfigError as error:
+        raise CheckpointCorruptError(f"{where}: {error}") from error
+
+
+def checked_env_id(env_id: str, where: str, trust_env_module: bool = False) -> str:
+    """``env_id`` of a record, refused when it names a module for gymnasium to import
+    (``module:EnvId``) unless ``trust_env_module``, or is not a registered id."""
+    if ":" in env_id and not trust_env_module:
+        raise CheckpointIncompatibleError(
+            f"{where} names the env {env_id!r}, and gymnasium would import the module "
+            f"{env_id.split(':', 1)[0]!r} to make it: code from a file hybrid did not write. Refused; "
+            "if you trust that module, pass trust_env_module=True (hybrid-eval --trust-env-module)"
+        )
+    if ":" not in env_id and env_id not in gym.registry:
+        raise CheckpointIncompatibleError(
+            f"{where} was trained on {env_id!r}, which is not a registered gymnasium id here "
+            "(register it, e.g. by importing the package that defines it, before loading)"
+        )
+    return env_id
+
+
+def checked_env_kwargs(kwargs: object, where: str) -> dict[str, Any]:
+    """``env_kwargs`` read from a record or a flag: a JSON object of numbers, strings, booleans
+    and nulls (nothing that could name code or grow without bound), else :class:`ConfigError`."""
+    scalars = (bool, int, float, str, type(None))
+    if (
+        not isinstance(kwargs, dict)
+        or len(kwargs) > 64
+        or not all(
+            isinstance(k, str) and isinstance(v, scalars) and (not isinstance(v, str) or len(v) < 1000)
+            for k, v in kwargs.items()
+        )
+    ):
+        raise ConfigError(
+            f"{where}: env_kwargs must map names to numbers, strings or booleans, got {kwargs!r}"
+        )
+    return dict(kwargs)
+
+
+def make_recorded_env(record: RunRecord, where: str, trust_env_module: bool = False) -> gym.Env:
+    """The env of ``record``, made without importing anything the record names (see
+    :func:`checked_env_id`) with its ``env_kwargs``; its spaces must be the recorded ones."""
+    env_id = checked_env_id(record.env_id, where, trust_env_module)
+    try:
+        env = gym.make(env_id, **record.env_kwargs)
+    except Exception as error:  # gymnasium raises many types for a bad id or kwargs
+        raise CheckpointIncompatibleError(f"{where}: cannot make {env_id!r} here ({error})") from error
+    found = Spaces.of(env)
+    if found != record.spaces:
+        differs = [
+            name for name in ("observation", "action") if getattr(found, name) != getattr(record.spaces, name)
+        ]
+        raise CheckpointIncompatibleError(
+            f"{where} is incompatible: the {' and '.join(differs)} space of {env_id!r} here is "
+            f"{[getattr(found, name) for name in differs]}, the record's "
+            f"{[getattr(record.spaces, name) for name in differs]}"
+        )
+    return env
+
+
+def stored_env(path: str | Path, trust_env_module: bool = False) -> tuple[str, dict[str, Any]]:
+    """``(env id, env kwargs)`` a checkpoint (or a run's newest) acts in, from its record
+    alone, checked (:func:`checked_env_id`): safe for ``gym.make``."""
+    checkpoint = read_checkpoint(path, parts=())
+    record = read_record(checkpoint)
+    env_id = checked_env_id(record.env_id, f"checkpoint {checkpoint.directory}", trust_env_module)
+    return env_id, dict(record.env_kwargs)
+
+
+def package_versions() -> dict[str, str]:
+    """The versions a record stores: hybrid, its stack, Python."""
+    import hybrid
+
+    return {
+        "hybrid": hybrid.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gym.__version__,
+        "numpy": np.__version__,
+        "proxsuite": getattr(proxsuite, "__version__", "unknown"),
+        "python": platform.python_version(),
+    }
+
+
+def gate_record(gate: Gate) -> GateRecord:
+    """The record of a gate of :mod:`hybrid.gates` (a random gate's stream restarts from its
+    seed when rebuilt); :class:`ConfigError` for any other gate."""
+    for name, kind in THRESHOLDED.items():
+        if type(gate) is kind:
+            return GateRecord(name, threshold=float(gate.threshold))  # type: ignore[attr-defined]
+    if isinstance(gate, RandomGate):
+        return GateRecord("random", rate=gate.rate, seed=gate.seed)
+    if isinstance(gate, AlwaysPlan | NeverPlan):
+        return GateRecord("always" if isinstance(gate, AlwaysPlan) else "never")
+    raise ConfigError(f"cannot save a {type(gate).__name__}: save knows the gates of hybrid.gates")
+
+
+def agent_record(agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, Any]) -> RunRecord:
+    """The ``"agent"`` record of ``agent`` (see :meth:`HybridAgent.save`)."""
+    model, policy, value, planner = agent.model, agent.policy, agent.value, agent.planner
+    parts = {"model": (model, EnsembleDynamics), "policy": (policy, Policy), "value": (value, ValueEnsemble)}
+    for part, (got, kind) in parts.items():
+        if got is not None and not isinstance(got, kind):
+            raise ConfigError(
+                f"cannot save an agent whose {part} is a {type(got).__name__}: needs a {kind.__name__}"
+            )
+    if planner is None:
+        planned = PlannerRecord("cem")
+    elif isinstance(planner, CEMPlanner):
+        planned = PlannerRecord("cem", sampling=planner.config)
+    elif isinstance(planner, QPPlanner):
+        planned = PlannerRecord("qp", qp=planner.config)
+    else:
+        raise ConfigError(f"cannot save a {type(planner).__name__}: save knows CEMPlanner and QPPlanner")
+    if planner is not None and planner.scorer.value is not value:
+        raise ConfigError(
+            "cannot save an agent whose planner plans without the agent's value (or with another): "
+            "a loaded agent's planner plans with the saved value"
+        )
+    env_id = env_id or (planner.scorer.task.env_id if planner is not None else None)
+    if env_id is None:
+        raise ConfigError("a policy-only agent does not know its env: pass save(..., env_id=...)")
+    env_kwargs = checked_env_kwargs(env_kwargs, "save")
+    try:
+        env = gym.make(env_id, **env_kwargs)
+    except Exception as error:  # gymnasium raises many types for a bad id or kwargs
+        raise ConfigError(f"save: cannot make {env_id!r} ({error}); pass the agent's env_id") from error
+    spaces = Spaces.of(env)
+    env.close()
+    observation_size = math.prod(spaces.observation.shape)
+    if BoxRecord.of(agent.action_space) != spaces.action or observation_size != model.observation_size:
+        raise ConfigError(f"the agent's spaces are not those of {env_id!r}: pass the agent's env_id")
+    return RunRecord(
+        kind="agent",
+        env_id=env_id,
+        spaces=spaces,
+        dynamics=model.config,
+        policy=policy.config,
+        planner=planned,
+        gate=gate_record(agent.gate),
+        agent=agent.config,
+        env_kwargs=env_kwargs,
+        value=value.config if isinstance(value, ValueEnsemble) else None,
+        threads=torch.get_num_threads(),
+        versions=package_versions(),
+    )
