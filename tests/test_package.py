@@ -40,3 +40,14 @@ def test_every_export_exists_and_the_errors_are_there() -> None:
 def test_the_registered_envs_have_serialisable_specs(env_id: str) -> None:
     spec = gym.spec(env_id)
     assert gym.envs.registration.EnvSpec.from_json(spec.to_json()).id == env_id
+
+
+def test_training_does_not_import_eval() -> None:
+    """The layers: ``training`` runs episodes through ``hybrid.episodes``, never ``eval``."""
+    script = (
+        "import sys, training.loop, training.cli\n"
+        "leaked = sorted(m for m in sys.modules if m == 'eval' or m.startswith('eval.'))\n"
+        "print(','.join(leaked))"
+    )
+    shown = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert shown.stdout.strip() == ""
