@@ -9,7 +9,7 @@ import pytest
 from hybrid.errors import ConfigError
 from training.cli import parse
 from training.loop import TrainConfig
-from training.presets import PRESETS, describe, with_preset
+from training.presets import NAMED, PRESETS, describe, with_preset
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -49,3 +49,12 @@ def test_the_library_gets_the_row_too_and_unknown_names_are_refused() -> None:
         with_preset(TrainConfig(preset="fast"))
     with pytest.raises(SystemExit):
         parse(["--preset", "fast"])
+
+
+def test_smoke_is_a_named_row_for_any_env_and_flags_still_override_it() -> None:
+    smoke = parse(["--preset", "smoke", "--seed", "3"])
+    assert smoke.preset == "smoke" and smoke.seed == 3 and smoke.iterations == NAMED["smoke"]["iterations"]
+    assert smoke.env == "Pendulum-v1" and smoke.dynamics.hidden_size == NAMED["smoke"]["dynamics.hidden_size"]
+    on_mujoco = parse(["--env", "InvertedPendulum-v5", "--preset", "smoke"])
+    assert not on_mujoco.use_value and on_mujoco.iterations == NAMED["smoke"]["iterations"]  # not the env row
+    assert with_preset(smoke) == smoke and describe(smoke).startswith("preset smoke: --seed-steps 100")

@@ -23,7 +23,7 @@ from hybrid.checkpoint import list_checkpoints
 from hybrid.configs import flatten_fields, to_dict
 from hybrid.errors import HybridError, OutputError
 from training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
-from training.presets import describe, with_preset
+from training.presets import NAMED, describe, with_preset
 from training.run_folder import RunFolder
 
 
@@ -103,7 +103,7 @@ def parse(argv: Sequence[str] | None) -> TrainConfig:
     arguments = list(sys.argv[1:] if argv is None else argv)
     early = argparse.ArgumentParser(add_help=False)
     early.add_argument("--env", default=TrainConfig.env)
-    early.add_argument("--preset", default="auto", choices=("auto", "none"))
+    early.add_argument("--preset", default="auto", choices=("auto", "none", *NAMED))
     early.add_argument("--resume", default=None)
     early.add_argument("--trust-env-module", action="store_true")
     known, _ = early.parse_known_args(arguments)
@@ -111,7 +111,9 @@ def parse(argv: Sequence[str] | None) -> TrainConfig:
     if known.resume is not None and list_checkpoints(known.resume):
         defaults = stored_config(known.resume, known.trust_env_module)
     else:  # a run to resume that is not there is refused by RunFolder, with the reason
-        defaults = with_preset(TrainConfig(env=known.env, preset=known.preset))
+        named = known.preset if known.preset in NAMED else None
+        preset = "auto" if named else known.preset
+        defaults = with_preset(TrainConfig(env=known.env, preset=preset), named)
     config = tyro.cli(TrainConfig, args=arguments, default=defaults, description=__doc__.splitlines()[0])
     return dataclasses.replace(config, preset=defaults.preset)
 

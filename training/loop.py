@@ -59,7 +59,7 @@ from models.fitting import FitConfig
 from models.policy import Policy, PolicyConfig, PolicyFitConfig
 from models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 from training.data import Labels, Transitions
-from training.presets import PRESETS, with_preset
+from training.presets import preset_row, with_preset
 from training.run_folder import RunFolder
 
 Logger = Callable[[dict[str, float], int], None]
@@ -136,7 +136,8 @@ class TrainConfig:
     count (a resume with another count warns)."""
     preset: str = "auto"
     """Per-env defaults (``training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
-    (flags override it), ``none`` keeps the plain defaults. Once applied it holds the row's name."""
+    (flags override it), ``none`` keeps the plain defaults, ``smoke`` (any env) runs every stage
+    small, in well under a minute, to check a set-up. Once applied it holds the row's name."""
     use_value: bool = False
     """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
     presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed
@@ -714,7 +715,7 @@ class Trainer:
             versions=package_versions(),
             train=to_dict(config),
             counters=Counters(state.iteration, state.episodes, state.calibration_steps, state.env_steps),
-            preset={"name": config.preset, "overrides": PRESETS.get(config.preset, {})},
+            preset={"name": config.preset, "overrides": preset_row(config.preset)},
             changes=tuple(self.changes),
         )
 

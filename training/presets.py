@@ -4,7 +4,8 @@ Each row of :data:`PRESETS` maps dotted :class:`~training.loop.TrainConfig` fiel
 that env needs; :func:`with_preset` applies the row of ``config.preset`` (``"auto"``: the row of
 ``config.env``). ``hybrid-train`` applies it *before* reading the flags, so every flag overrides
 the preset; it prints the row it used, and the run's record stores it (``record["preset"]``).
-An env without a row trains with the plain defaults.
+An env without a row trains with the plain defaults. :data:`NAMED` rows apply to any env by
+name (``--preset smoke``: the whole pipeline in well under a minute, to check a set-up).
 """
 
 from __future__ import annotations
@@ -52,15 +53,54 @@ PRESETS: dict[str, dict[str, Any]] = {
 """Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""
 
 
-def with_preset(config: TrainConfig) -> TrainConfig:
-    """``config`` with its env's row applied when ``config.preset == "auto"``, and ``preset`` set
-    to the row's name (``"none"`` where the env has none). A config whose preset is already a
-    row's name (its values are in the config) or ``"none"`` is returned as it is, so applying
-    twice changes nothing."""
+_SMOKE: dict[str, Any] = {
+    # every stage once, small: seed steps, a planned round and a gated one, fits, calibration,
+    # a two-episode evaluation; for checking a set-up, never for results
+    "seed_steps": 100,
+    "iterations": 2,
+    "steps_per_iteration": 100,
+    "always_plan_iterations": 1,
+    "calibration_episodes": 1,
+    "eval_episodes": 2,
+    "dynamics.ensemble_size": 3,
+    "dynamics.hidden_size": 32,
+    "dynamics.hidden_layers": 2,
+    "dynamics_fit.max_epochs": 20,
+    "policy.heads": 2,
+    "policy.hidden_size": 32,
+    "policy_fit.max_epochs": 20,
+    "sampling.horizon": 10,
+    "sampling.population": 100,
+    "sampling.elites": 10,
+    "sampling.iterations": 2,
+    "qp.horizon": 10,
+    "agent.imagination_horizon": 10,
+}
+
+NAMED: dict[str, dict[str, Any]] = {"smoke": _SMOKE}
+"""Rows for any env, applied by name (``hybrid-train --preset smoke``)."""
+
+
+def preset_row(name: str) -> dict[str, Any]:
+    """The row of preset ``name`` (an env id of :data:`PRESETS` or a name of :data:`NAMED`);
+    ``{}`` for ``"none"``."""
+    return PRESETS.get(name) or NAMED.get(name) or {}
+
+
+def with_preset(config: TrainConfig, row: str | None = None) -> TrainConfig:
+    """``config`` with a row applied and ``preset`` set to the row's name: the named ``row`` of
+    :data:`NAMED` when given, else, when ``config.preset == "auto"``, its env's row (``"none"``
+    where the env has none). A config whose preset is already a row's name (its values are in
+    the config) or ``"none"`` is returned as it is, so applying twice changes nothing."""
+    if row is not None:
+        if row not in NAMED:
+            raise ConfigError(f"unknown preset {row!r}; the named ones: {', '.join(NAMED)}")
+        return dataclasses.replace(_applied(config, NAMED[row]), preset=row)
     if config.preset != "auto":
-        if config.preset != "none" and config.preset not in PRESETS:
+        if config.preset != "none" and not preset_row(config.preset):
             raise ConfigError(
-                f"unknown preset {config.preset!r}; use auto or none (rows: {', '.join(PRESETS)})"
+                f"unknown preset {config.preset!r}; use auto, none or {', '.join(NAMED)} "
+                f"(env rows: {', '.join(PRESETS)})"
             )
         return config
     if config.env not in PRESETS:
@@ -70,7 +110,7 @@ def with_preset(config: TrainConfig) -> TrainConfig:
 
 def describe(config: TrainConfig) -> str:
     """One line: the preset ``config`` started from and its values."""
-    row = PRESETS.get(config.preset)
+    row = preset_row(config.preset)
     if not row:
         return "preset: none (the plain defaults)"
     return f"preset {config.preset}: " + ", ".join(_flag(key, value) for key, value in row.items())
