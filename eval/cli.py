@@ -28,7 +28,9 @@ from eval.sweep import SweepConfig, summarise, sweep, write_rows
 from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError, OutputError
+from hybrid.gates import signal_names
 from hybrid.outputs import append_line, check_writable, write_atomic
+from hybrid.planners import planner_names
 from hybrid.record import stored_env
 from models.device import set_threads
 
@@ -64,7 +66,8 @@ class EvalArgs:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = tyro.cli(EvalArgs, args=argv, description=__doc__.splitlines()[0])
+    registered = f" Gate signals: {', '.join(signal_names())}. Planners: {', '.join(planner_names())}."
+    args = tyro.cli(EvalArgs, args=argv, description=__doc__.splitlines()[0] + registered)
     if args.perturb:
         default = Path(args.run) / "perturb" / args.perturb.replace("/", "_")
     else:

@@ -24,10 +24,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from eval.sweep import SIGNALS
 from hybrid.agent import HybridAgent
 from hybrid.errors import ConfigError
-from hybrid.gates import AlwaysPlan, NeverPlan, make_gate
+from hybrid.gates import AlwaysPlan, NeverPlan, make_gate, signal_names
 
 ORACLE_SEED_BASE = 700_000
 """Oracle episodes reset with seeds from here."""
@@ -145,9 +144,10 @@ def oracle(
     """Sample states along policy-driven episodes of ``env_id`` and measure the benefit of
     thinking at each (see the module docstring). ``agent`` provides the policy, the model, the
     value and the planner; its own gate is not used. ``signals`` defaults to every signal of
-    :data:`~eval.sweep.SIGNALS` the agent has (``value_disagreement`` needs a value)."""
+    the signal registry the agent has (``hybrid.gates.signal_names()``; ``value_disagreement``
+    needs a value)."""
     if signals is None:
-        signals = [name for name in SIGNALS if name != "value_disagreement" or agent.value is not None]
+        signals = [name for name in signal_names() if name != "value_disagreement" or agent.value is not None]
     check_cloneable(env_id, env_kwargs=env_kwargs)
     parts = (agent.action_space, agent.config, agent.value)
     policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)

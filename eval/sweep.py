@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 from hybrid.agent import HybridAgent
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
-from hybrid.gates import calibrate, make_gate
+from hybrid.gates import calibrate, make_gate, signal_names
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
 
@@ -45,8 +45,6 @@ EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""
 CALIBRATION_SEED_BASE = 900_000
 """Calibration episodes reset with seeds from here."""
-SIGNALS = ("disagreement", "policy_disagreement", "surprise", "value_disagreement")
-"""Gate signals a sweep can calibrate."""
 COLUMNS = (
     "gate",
     "target",
@@ -74,9 +72,12 @@ class SweepConfig:
     thresholds: tuple[float, ...] = ()
     """Explicit thresholds instead of ``rates`` (when given)."""
     gates: tuple[str, ...] = ("disagreement",)
-    """Gate signals to sweep: ``disagreement``, ``policy_disagreement``, ``surprise``."""
+    """Gate signals to sweep, by their names in the signal registry
+    (``hybrid.gates.signal_names()``: ``disagreement``, ``policy_disagreement``, ``surprise``,
+    ``value_disagreement``, or one you registered)."""
     planner: str | None = None
-    """``cem`` or ``qp``; ``None``: the planner the run was trained with."""
+    """A registered planner's name (``cem``, ``qp``, ...); ``None``: the planner the run was
+    trained with."""
     episodes: int = 5
     """Episodes per cell."""
     seeds: tuple[int, ...] = tuple(range(10))
@@ -96,9 +97,11 @@ class SweepConfig:
     only for a run folder whose code you trust (a checkpoint is untrusted input)."""
 
     def __post_init__(self) -> None:
-        unknown = sorted(set(self.gates) - set(SIGNALS))
+        unknown = sorted(set(self.gates) - set(signal_names()))
         if unknown or not self.gates:
-            raise ConfigError(f"gates must be a non-empty subset of {SIGNALS}, got {self.gates}")
+            raise ConfigError(
+                f"gates must be a non-empty subset of the signals {signal_names()}, got {self.gates}"
+            )
         if not self.thresholds and not self.rates:
             raise ConfigError("give target rates or thresholds")
         if any(not 0.0 <= r <= 1.0 for r in self.rates):

@@ -52,11 +52,20 @@ from hybrid.gates import (
     ValueDisagreementGate,
     calibrate,
     make_gate,
+    register_signal,
 )
 from hybrid.imagination import imagine, imagine_batch
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
-from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.planners import (
+    CEMPlanner,
+    QPPlanner,
+    QPPlannerConfig,
+    SamplingConfig,
+    make_planner,
+    register_planner,
+)
+from hybrid.record import RunRecord, read_record
 from hybrid.tasks import Task, register_task, task_for
 from models.device import set_threads
 
@@ -106,6 +115,7 @@ __all__ = [
     "QPSettings",
     "RandomGate",
     "RunFolderError",
+    "RunRecord",
     "SamplingConfig",
     "SolveStatus",
     "SurpriseGate",
@@ -118,6 +128,10 @@ __all__ = [
     "imagine",
     "imagine_batch",
     "make_gate",
+    "make_planner",
+    "read_record",
+    "register_planner",
+    "register_signal",
     "register_task",
     "set_threads",
     "task_for",

@@ -419,7 +419,7 @@ class HybridAgent:
 
         With no other argument it is the agent exactly as trained and evaluated (planner, gate
         and calibrated threshold from the checkpoint's record). ``planner`` (``"cem"`` or
-        ``"qp"``), ``gate`` (a name of :data:`hybrid.gates.GATE_NAMES`, or a gate object),
+        ``"qp"``), ``gate`` (a name of :func:`hybrid.gates.gate_names`, or a gate object),
         ``threshold``, or ``target_rate`` (recalibrated on the gate scores stored with the
         checkpoint) override it.
 

@@ -16,17 +16,6 @@ import numpy as np
 from hybrid.core import Gate, GateDecision, Proposal
 from hybrid.errors import ConfigError, InputError
 
-GATE_NAMES = (
-    "disagreement",
-    "policy_disagreement",
-    "surprise",
-    "value_disagreement",
-    "random",
-    "always",
-    "never",
-)
-"""The names :func:`make_gate` (and checkpoints, and the CLIs) know."""
-
 
 def checked_threshold(threshold: float) -> float:
     """``threshold`` as a float, else :class:`ConfigError` for NaN, inf or a negative value."""
@@ -103,13 +92,40 @@ class ValueDisagreementGate:
         return GateDecision(not score <= self.threshold, score)  # a NaN score plans
 
 
-THRESHOLDED = {
+SIGNALS: dict[str, type] = {
     "disagreement": DisagreementGate,
     "policy_disagreement": PolicyDisagreementGate,
     "surprise": SurpriseGate,
     "value_disagreement": ValueDisagreementGate,
 }
-"""The gates that plan above a threshold, by name."""
+"""The gate-signal registry: name -> a gate class built as ``cls(threshold)`` that plans when
+its score is above the threshold. Read by :func:`make_gate`, ``hybrid-train --gate``,
+``hybrid-eval --gates``, the record, the sweep and the oracle; add to it with
+:func:`register_signal`."""
+
+FIXED_GATES = ("random", "always", "never")
+"""The gates that read no signal."""
+
+
+def register_signal(name: str, gate: type) -> None:
+    """Make ``gate`` (a class: ``gate(threshold)`` has ``decide(proposal) -> GateDecision``, its
+    score compared with ``threshold``) the signal ``name`` of every part of hybrid. A name already
+    taken is refused."""
+    if not name or not name.replace("_", "").isalnum() or name in SIGNALS or name in FIXED_GATES:
+        raise ConfigError(f"signal name {name!r} must be a new identifier (taken: {', '.join(gate_names())})")
+    if not callable(getattr(gate, "decide", None)):
+        raise ConfigError(f"a signal's gate needs decide(proposal), {gate!r} has none")
+    SIGNALS[name] = gate
+
+
+def signal_names() -> tuple[str, ...]:
+    """The registered gate signals' names."""
+    return tuple(SIGNALS)
+
+
+def gate_names() -> tuple[str, ...]:
+    """Every name :func:`make_gate` knows: the signals, then ``random``, ``always``, ``never``."""
+    return (*SIGNALS, *FIXED_GATES)
 
 
 @dataclass
@@ -162,12 +178,12 @@ def calibrate(scores: Sequence[float] | np.ndarray, target_rate: float) -> float
 
 
 def make_gate(name: str, threshold: float | None = None, rate: float | None = None, seed: int = 0) -> Gate:
-    """A gate by name (:data:`GATE_NAMES`); thresholded gates need ``threshold``, ``random``
+    """A gate by name (:func:`gate_names`); a signal's gate needs ``threshold``, ``random``
     needs ``rate``."""
-    if name in THRESHOLDED:
+    if name in SIGNALS:
         if threshold is None:
             raise ConfigError(f"the {name!r} gate needs a threshold (or calibrate one with a target rate)")
-        return THRESHOLDED[name](threshold)
+        return SIGNALS[name](threshold)
     if name == "random":
         if rate is None:
             raise ConfigError("the 'random' gate needs a rate")
@@ -176,4 +192,4 @@ def make_gate(name: str, threshold: float | None = None, rate: float | None = No
         return AlwaysPlan()
     if name == "never":
         return NeverPlan()
-    raise ConfigError(f"unknown gate {name!r}; choose one of {', '.join(GATE_NAMES)}")
+    raise ConfigError(f"unknown gate {name!r}; choose one of {', '.join(gate_names())}")

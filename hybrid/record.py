@@ -33,8 +33,8 @@ from hybrid.checkpoint import Checkpoint, read_checkpoint
 from hybrid.configs import AgentConfig, from_dict, to_dict
 from hybrid.core import Gate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
-from hybrid.gates import THRESHOLDED, AlwaysPlan, NeverPlan, RandomGate
-from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.gates import SIGNALS, AlwaysPlan, NeverPlan, RandomGate
+from hybrid.planners import PLANNERS, QPPlannerConfig, SamplingConfig
 from models.dynamics import EnsembleConfig, EnsembleDynamics
 from models.policy import Policy, PolicyConfig
 from models.value import ValueConfig, ValueEnsemble
@@ -98,16 +98,17 @@ class Spaces:
 
 @dataclass(frozen=True)
 class PlannerRecord:
-    """The planner by name, with both planners' settings (the other one's are its defaults)."""
+    """The planner by name (:func:`hybrid.planners.planner_names`), with both built-in
+    planners' settings (the ones it does not read are their defaults)."""
 
-    name: Literal["cem", "qp"]
+    name: str
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
 
 
 @dataclass(frozen=True)
 class GateRecord:
-    """The gate by name (:data:`hybrid.gates.GATE_NAMES`); ``threshold`` is the calibrated one."""
+    """The gate by name (:func:`hybrid.gates.gate_names`); ``threshold`` is the calibrated one."""
 
     name: str
     threshold: float | None = None
@@ -285,14 +286,17 @@ def package_versions() -> dict[str, str]:
 def gate_record(gate: Gate) -> GateRecord:
     """The record of a gate of :mod:`hybrid.gates` (a random gate's stream restarts from its
     seed when rebuilt); :class:`ConfigError` for any other gate."""
-    for name, kind in THRESHOLDED.items():
+    for name, kind in SIGNALS.items():
         if type(gate) is kind:
             return GateRecord(name, threshold=float(gate.threshold))  # type: ignore[attr-defined]
     if isinstance(gate, RandomGate):
         return GateRecord("random", rate=gate.rate, seed=gate.seed)
     if isinstance(gate, AlwaysPlan | NeverPlan):
         return GateRecord("always" if isinstance(gate, AlwaysPlan) else "never")
-    raise ConfigError(f"cannot save a {type(gate).__name__}: save knows the gates of hybrid.gates")
+    raise ConfigError(
+        f"cannot save a {type(gate).__name__}: not a gate of hybrid.gates or of the signal registry "
+        "(hybrid.gates.register_signal)"
+    )
 
 
 def agent_record(agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, Any]) -> RunRecord:
@@ -306,20 +310,27 @@ def agent_record(agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, A
             )
     if planner is None:
         planned = PlannerRecord("cem")
-    elif isinstance(planner, CEMPlanner):
-        planned = PlannerRecord("cem", sampling=planner.config)
-    elif isinstance(planner, QPPlanner):
-        planned = PlannerRecord("qp", qp=planner.config)
     else:
-        raise ConfigError(f"cannot save a {type(planner).__name__}: save knows CEMPlanner and QPPlanner")
-    if planner is not None and planner.scorer.value is not value:
+        named = [name for name, entry in PLANNERS.items() if type(planner) is entry.kind]
+        if not named:
+            raise ConfigError(
+                f"cannot save a {type(planner).__name__}: not in the planner registry "
+                "(hybrid.planners.register_planner)"
+            )
+        sampling, qp = PLANNERS[named[0]].settings(planner)
+        planned = PlannerRecord(named[0], sampling, qp)
+    if planner is not None and getattr(getattr(planner, "scorer", None), "value", value) is not value:
         raise ConfigError(
             "cannot save an agent whose planner plans without the agent's value (or with another): "
             "a loaded agent's planner plans with the saved value"
         )
-    env_id = env_id or (planner.scorer.task.env_id if planner is not None else None)
+    task = getattr(getattr(planner, "scorer", None), "task", None)
+    env_id = env_id or (task.env_id if task is not None else None)
     if env_id is None:
-        raise ConfigError("a policy-only agent does not know its env: pass save(..., env_id=...)")
+        raise ConfigError(
+            "the agent does not say its env (no planner, or one without scorer.task): pass "
+            "save(..., env_id=...)"
+        )
     env_kwargs = checked_env_kwargs(env_kwargs, "save")
     try:
         env = gym.make(env_id, **env_kwargs)

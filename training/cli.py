@@ -22,6 +22,8 @@ from torch.utils.tensorboard import SummaryWriter
 from hybrid.checkpoint import list_checkpoints
 from hybrid.configs import flatten_fields, to_dict
 from hybrid.errors import HybridError, OutputError
+from hybrid.gates import signal_names
+from hybrid.planners import planner_names
 from training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
 from training.presets import NAMED, describe, with_preset
 from training.run_folder import RunFolder
@@ -114,7 +116,9 @@ def parse(argv: Sequence[str] | None) -> TrainConfig:
         named = known.preset if known.preset in NAMED else None
         preset = "auto" if named else known.preset
         defaults = with_preset(TrainConfig(env=known.env, preset=preset), named)
-    config = tyro.cli(TrainConfig, args=arguments, default=defaults, description=__doc__.splitlines()[0])
+    registered = f" Planners: {', '.join(planner_names())}. Gates: {', '.join((*signal_names(), 'random'))}."
+    description = __doc__.splitlines()[0] + registered
+    config = tyro.cli(TrainConfig, args=arguments, default=defaults, description=description)
     return dataclasses.replace(config, preset=defaults.preset)
 
 

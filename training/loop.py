@@ -37,9 +37,9 @@ from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, EnvFailureError
-from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate
+from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate, signal_names
 from hybrid.outputs import write_atomic
-from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner
+from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner, planner_names
 from hybrid.record import (
     Counters,
     GateRecord,
@@ -100,12 +100,14 @@ class TrainConfig:
     """Env steps acted per round (each round starts a fresh episode)."""
     always_plan_iterations: int = 2
     """The first rounds act with the planner on every step; later ones act with the gate."""
-    planner: Literal["cem", "qp"] = "cem"
-    """System 2: CEM/MPPI on the ensemble, or the sequential QP on its linearisation."""
-    gate: Literal["disagreement", "policy_disagreement", "surprise", "value_disagreement", "random"] = (
-        "disagreement"
-    )
-    """When to think once the policy is trained."""
+    planner: str = "cem"
+    """System 2, by its name in the planner registry (``hybrid.planners.planner_names()``):
+    ``cem`` (CEM/MPPI on the ensemble), ``qp`` (the sequential QP on its linearisation), or one
+    you registered."""
+    gate: str = "disagreement"
+    """When to think once the policy is trained: a signal of the registry
+    (``hybrid.gates.signal_names()``: disagreement, policy_disagreement, surprise,
+    value_disagreement, or one you registered) or ``random``."""
     target_plan_rate: float = 0.2
     """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
     calibration_episodes: int = 2
@@ -187,6 +189,12 @@ class TrainConfig:
             raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
         if not 0.0 <= self.target_plan_rate <= 1.0:
             raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
+        if self.planner not in planner_names():
+            raise ConfigError(f"--planner must be one of {', '.join(planner_names())}, got {self.planner!r}")
+        if self.gate not in (*signal_names(), "random"):
+            raise ConfigError(
+                f"--gate must be one of {', '.join((*signal_names(), 'random'))}, got {self.gate!r}"
+            )
         if self.reanalyse not in ("off", "on_value", "every_round"):
             raise ConfigError(f"--reanalyse must be off, on_value or every_round, got {self.reanalyse!r}")
         if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):

@@ -138,7 +138,7 @@ def test_huge_sizes_in_a_record_are_refused_before_anything_is_allocated(
         (lambda r: r.pop("policy"), "lacks field.*policy"),
         (lambda r: r.pop("planner"), "lacks field.*planner"),
         (lambda r: r.update(planner=[1, 2]), "record.planner must be a JSON object"),
-        (lambda r: r["planner"].update(name="mpc"), r"planner.name must be one of \('cem', 'qp'\)"),
+        (lambda r: r["planner"].update(name="mpc"), "unknown planner 'mpc'"),
         (lambda r: r["gate"].update(threshold="high"), "threshold"),
         (lambda r: r["gate"].update(name="oracle"), "unknown gate 'oracle'"),
         (lambda r: r.update(calibration_scores={"a": 1}), "calibration_scores must be a list"),
