@@ -69,7 +69,7 @@ from hybrid.record import RunRecord, read_record
 from hybrid.tasks import Task, register_task, task_for
 from models.device import set_threads
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
 
 __all__ = [

@@ -105,6 +105,9 @@ class PlannerRecord:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
 
+    def __post_init__(self) -> None:
+        _check_name("planner", self.name)
+
 
 @dataclass(frozen=True)
 class GateRecord:
@@ -115,6 +118,15 @@ class GateRecord:
     rate: float | None = None
     seed: int = 0
     target_rate: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_name("gate", self.name)
+
+
+def _check_name(what: str, name: str) -> None:
+    """A registry name read from a record: short (it goes into error messages)."""
+    if not 0 < len(name) <= 64:
+        raise ConfigError(f"a {what} name must have 1 to 64 characters, got {len(name)}")
 
 
 @dataclass(frozen=True)

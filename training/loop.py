@@ -745,7 +745,7 @@ class Trainer:
             keep=self.config.keep_checkpoints,
         )
 
-    def _accept_changes(self, directory: Path, before: TrainConfig, record: RunRecord) -> None:
+    def _accept_changes(self, before: TrainConfig, record: RunRecord) -> None:
         """Refuse settings that differ from the checkpoint's and change the remaining rounds
         (unless ``allow_changes``); record every difference as a change at this iteration."""
         changes = config_changes(before, self.config)
@@ -794,7 +794,7 @@ class Trainer:
             raise CheckpointIncompatibleError(
                 f"{where} (resuming {self.run}) is incompatible: " + "; ".join(differences)
             )
-        self._accept_changes(checkpoint.directory, before, record)
+        self._accept_changes(before, record)
         modules = [(self.model, "dynamics"), (self.policy, "policy")]
         modules += [(self.value, "value")] if self.value is not None else []
         for module, key in modules:
