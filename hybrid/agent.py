@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import threading
 import time
+import typing
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +41,7 @@ from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrat
 from hybrid.imagination import ProposalPolicy, imagine, imagine_batch
 from hybrid.planners import make_planner
 from hybrid.planners.common import batch_rows
-from hybrid.record import agent_record, make_recorded_env, read_record
+from hybrid.record import agent_checkpoint, make_recorded_env, read_record
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import task_for
 from models.device import resolve_device
@@ -438,8 +440,9 @@ class HybridAgent:
         where = f"checkpoint {checkpoint.directory}"
         record = read_record(checkpoint)
         env = make_recorded_env(record, where, trust_env_module)
-        S, A = env.observation_space.shape[0], env.action_space.shape[0]
-        low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
+        action_space = typing.cast(gym.spaces.Box, env.action_space)  # Box spaces: checked
+        S, A = math.prod(record.spaces.observation.shape), action_space.shape[0]
+        low, high = torch.as_tensor(action_space.low), torch.as_tensor(action_space.high)
         builders: dict[str, Callable[[str], torch.nn.Module]] = {
             "dynamics": lambda on: EnsembleDynamics(S, A, dataclasses.replace(record.dynamics, device=on)),
             "policy": lambda on: Policy(S, low, high, dataclasses.replace(record.policy, device=on)),
@@ -468,7 +471,7 @@ class HybridAgent:
                     record.gate.rate,
                     record.gate.seed,
                 )
-            return cls(policy, model, chosen, gate, env.action_space, record.agent, value)
+            return cls(policy, model, chosen, gate, action_space, record.agent, value)
         except ConfigError as error:
             if planner is not None or gate is not None or threshold is not None or target_rate is not None:
                 raise
@@ -497,10 +500,7 @@ class HybridAgent:
         for an env of your own). Raises :class:`~hybrid.errors.ConfigError` for a part that
         cannot be saved, :class:`~hybrid.errors.CheckpointWriteError` when writing fails.
         """
-        record = agent_record(self, env_id, dict(env_kwargs or {}))
-        tensors = {"dynamics": self.model.state_dict(), "policy": self.policy.state_dict()}
-        if self.value is not None:
-            tensors["value"] = self.value.state_dict()
+        record, tensors = agent_checkpoint(self, env_id, dict(env_kwargs or {}))
         return write_checkpoint_folder(path, record.to_json(), tensors)
 
 

@@ -142,7 +142,7 @@ def _fsync_directory(path: Path) -> None:
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     buffer = io.BytesIO()
-    np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
+    np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})  # type: ignore[arg-type]
     return buffer.getvalue()
 
 
@@ -345,16 +345,16 @@ def read_checkpoint(
     limits = limits or ReadLimits()
     directory = resolve(path)
     manifest = _json_bytes(directory / MANIFEST, _read_regular(directory / MANIFEST, limits.manifest))
-    version = manifest.get("format_version")
-    known = isinstance(version, int) and not isinstance(version, bool)
-    if known and version > FORMAT_VERSION:
+    found = manifest.get("format_version")
+    version = found if isinstance(found, int) and not isinstance(found, bool) else -1
+    if version > FORMAT_VERSION:
         raise CheckpointIncompatibleError(
             f"{directory} has format version {version}; this hybrid reads up to "
             f"{FORMAT_VERSION}: upgrade hybrid"
         )
-    if not known or version < 1:
+    if version < 1:
         raise CheckpointIncompatibleError(
-            f"{directory} has format version {version!r}, which no hybrid ever wrote "
+            f"{directory} has format version {found!r}, which no hybrid ever wrote "
             f"(versions 1 to {FORMAT_VERSION} are read)"
         )
     listed = _manifest_files(directory, manifest)

@@ -11,7 +11,7 @@ also work in a ``gymnasium.vector`` loop (tests/test_batched_agent.py)."""
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,6 +73,7 @@ def evaluate(
     signals: Sequence[str] = (),
     max_env_failures: int = 3,
     lockstep: int | None = None,
+    env_factory: Callable[[], gym.Env] | None = None,
 ) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
@@ -93,14 +94,21 @@ def evaluate(
     Env faults follow training's rule (:class:`~hybrid.env_faults.EnvFaults`), per env: a step
     that raises or returns a non-finite observation or reward ends its episode, which counts in
     :attr:`EvalReport.faults` and not in the returns; ``max_env_failures`` raising steps in a
-    row, or every episode faulting, raise :class:`~hybrid.errors.EnvFailureError`."""
+    row, or every episode faulting, raise :class:`~hybrid.errors.EnvFailureError`.
+
+    ``env_factory`` makes each env instead of ``gym.make(env_id, **env_kwargs)`` (``env_id``
+    then only names the env in messages)."""
     if lockstep is None:
         lockstep = max(1, min(episodes, 64)) if _can_batch(agent) else 1
     if lockstep < 1 or (lockstep > 1 and not _can_batch(agent)):
         raise ConfigError(
             f"lockstep={lockstep}: needs >= 1, and > 1 needs a HybridAgent whose planner has plan_batch"
         )
-    runner = _Lockstep(agent, env_id, episodes, seed, env_kwargs, signals, max_env_failures, lockstep)
+
+    def make() -> gym.Env:
+        return env_factory() if env_factory is not None else gym.make(env_id, **(env_kwargs or {}))
+
+    runner = _Lockstep(agent, env_id, make, episodes, seed, signals, max_env_failures, lockstep)
     try:
         runner.run()
     finally:
@@ -124,9 +132,9 @@ class _Lockstep:
         self,
         agent: HybridAgent | Actor,
         env_id: str,
+        make: Callable[[], gym.Env],
         episodes: int,
         seed: int,
-        env_kwargs: dict[str, Any] | None,
         signals: Sequence[str],
         max_env_failures: int,
         width: int,
@@ -135,7 +143,7 @@ class _Lockstep:
         width = max(1, min(width, episodes))
         self.envs: list[gym.Env] = []
         for _ in range(width):
-            self.envs.append(gym.make(env_id, **(env_kwargs or {})))
+            self.envs.append(make())
         self.faults = [EnvFaults(env_id, max_env_failures, "; the evaluation stopped") for _ in range(width)]
         self.scorers = {name: make_gate(name, threshold=0.0) for name in signals}
         self.obs: list[np.ndarray | None] = [None] * width
@@ -184,19 +192,20 @@ class _Lockstep:
                     self.agent.reset(ended)
                 else:  # one env: the whole agent starts an episode, as in a plain loop
                     self.agent.reset()
-                for slot in np.flatnonzero(ended):
-                    self._start(int(slot))
+                for index in np.flatnonzero(ended):
+                    self._start(int(index))
 
     def _decide(self, playing: list[int]) -> list[tuple[np.ndarray, str, float, list[float]]]:
         """Each playing env's ``(action, source, gate score, signal scores)``."""
         none = [float("nan")] * len(self.scorers)
+        observations = [obs for obs in (self.obs[slot] for slot in playing) if obs is not None]
+        assert len(observations) == len(playing)  # a playing env has an observation
         if not isinstance(self.agent, HybridAgent):
-            obs = self.obs[playing[0]]
-            return [(self.agent.act(obs), "policy", float("nan"), none)]
+            return [(self.agent.act(observations[0]), "policy", float("nan"), none)]
         if len(self.envs) == 1:
-            choices = [self.agent.choose(self.obs[0])]
+            choices = [self.agent.choose(observations[0])]
         else:
-            choices = self.agent.choose_batch(np.stack([self.obs[slot] for slot in playing]), rows=playing)
+            choices = self.agent.choose_batch(np.stack(observations), rows=playing)
         return [
             (
                 choice.action,

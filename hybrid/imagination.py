@@ -57,7 +57,8 @@ def imagine_batch(
         state = members.mean(dim=0)
         states.append(state)
     imagined = torch.stack(states, dim=1)  # (N, H + 1, S)
-    action_spread = None if any(s is None for s in spreads) else torch.stack(spreads, dim=1).to(model.dtype)
+    known = [s for s in spreads if s is not None]
+    action_spread = torch.stack(known, dim=1).to(model.dtype) if len(known) == len(spreads) else None
     values = None if value is None else value.values(imagined).permute(1, 2, 0).to(model.dtype)
     planned_actions, steps_disagreement = torch.stack(actions, dim=1), torch.stack(disagreement, dim=1)
     return [

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import platform
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -256,7 +257,7 @@ def make_recorded_env(record: RunRecord, where: str, trust_env_module: bool = Fa
     :func:`checked_env_id`) with its ``env_kwargs``; its spaces must be the recorded ones."""
     env_id = checked_env_id(record.env_id, where, trust_env_module)
     try:
-        env = gym.make(env_id, **record.env_kwargs)
+        env = gym.make(env_id, **typing.cast(dict[str, Any], record.env_kwargs))
     except Exception as error:  # gymnasium raises many types for a bad id or kwargs
         raise CheckpointIncompatibleError(f"{where}: cannot make {env_id!r} here ({error})") from error
     found = Spaces.of(env)
@@ -311,15 +312,21 @@ def gate_record(gate: Gate) -> GateRecord:
     )
 
 
-def agent_record(agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, Any]) -> RunRecord:
-    """The ``"agent"`` record of ``agent`` (see :meth:`HybridAgent.save`)."""
+def agent_checkpoint(
+    agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, Any]
+) -> tuple[RunRecord, dict[str, dict[str, torch.Tensor]]]:
+    """The ``"agent"`` record and the weights of ``agent`` (see :meth:`HybridAgent.save`)."""
     model, policy, value, planner = agent.model, agent.policy, agent.value, agent.planner
-    parts = {"model": (model, EnsembleDynamics), "policy": (policy, Policy), "value": (value, ValueEnsemble)}
-    for part, (got, kind) in parts.items():
-        if got is not None and not isinstance(got, kind):
-            raise ConfigError(
-                f"cannot save an agent whose {part} is a {type(got).__name__}: needs a {kind.__name__}"
-            )
+    if not isinstance(model, EnsembleDynamics):
+        raise ConfigError(
+            f"cannot save an agent whose model is a {type(model).__name__}: needs an EnsembleDynamics"
+        )
+    if not isinstance(policy, Policy):
+        raise ConfigError(f"cannot save an agent whose policy is a {type(policy).__name__}: needs a Policy")
+    if value is not None and not isinstance(value, ValueEnsemble):
+        raise ConfigError(
+            f"cannot save an agent whose value is a {type(value).__name__}: needs a ValueEnsemble"
+        )
     if planner is None:
         planned = PlannerRecord("cem")
     else:
@@ -353,7 +360,7 @@ def agent_record(agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, A
     observation_size = math.prod(spaces.observation.shape)
     if BoxRecord.of(agent.action_space) != spaces.action or observation_size != model.observation_size:
         raise ConfigError(f"the agent's spaces are not those of {env_id!r}: pass the agent's env_id")
-    return RunRecord(
+    record = RunRecord(
         kind="agent",
         env_id=env_id,
         spaces=spaces,
@@ -363,7 +370,11 @@ def agent_record(agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, A
         gate=gate_record(agent.gate),
         agent=agent.config,
         env_kwargs=env_kwargs,
-        value=value.config if isinstance(value, ValueEnsemble) else None,
+        value=value.config if value is not None else None,
         threads=torch.get_num_threads(),
         versions=package_versions(),
     )
+    tensors = {"dynamics": model.state_dict(), "policy": policy.state_dict()}
+    if value is not None:
+        tensors["value"] = value.state_dict()
+    return record, tensors

@@ -11,7 +11,9 @@ functions are ``None`` and the planner uses the model's learned reward and termi
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import torch
@@ -30,7 +32,7 @@ def never_terminates(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
 def pendulum_task(env: gym.Env) -> Task:
     """Pendulum-v1: ``-(angle^2 + 0.1 thdot^2 + 0.001 u^2)`` of the state before the step,
     with the torque clipped to ``[-max_torque, max_torque]``; never terminates."""
-    max_torque = float(env.unwrapped.max_torque)
+    max_torque = float(typing.cast(Any, env.unwrapped).max_torque)
 
     def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         angle = torch.atan2(obs[..., 1], obs[..., 0])  # in (-pi, pi]: the env's angle_normalize
@@ -44,8 +46,8 @@ def mountain_car_task(env: gym.Env) -> Task:
     """MountainCarContinuous-v0: ``-0.1 a^2`` (the action as given, unclipped, as the env does)
     plus 100 on reaching the goal; terminates when ``position >= 0.45`` and
     ``velocity >= goal_velocity`` after the step."""
-    goal_position = float(env.unwrapped.goal_position)
-    goal_velocity = float(env.unwrapped.goal_velocity)
+    unwrapped = typing.cast(Any, env.unwrapped)
+    goal_position, goal_velocity = float(unwrapped.goal_position), float(unwrapped.goal_velocity)
 
     def termination(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         return (next_obs[..., 0] >= goal_position) & (next_obs[..., 1] >= goal_velocity)
@@ -60,7 +62,7 @@ def mountain_car_task(env: gym.Env) -> Task:
 def drone_task(env: gym.Env) -> Task:
     """hybrid/DroneAltitude-v0 (see :mod:`hybrid.envs.drone`): exact when
     ``measurement_noise = 0`` (the env scores the true state, the functions see the observed one)."""
-    config = env.unwrapped.config
+    config = typing.cast(Any, env.unwrapped).config
 
     def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         thrust = action[..., 0].clamp(0.0, config.max_thrust)

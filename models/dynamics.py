@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import typing
 from dataclasses import dataclass
 
 import torch
@@ -178,7 +179,8 @@ class EnsembleDynamics(nn.Module):
         Recomputing the statistics of a trained model without this silently breaks its weights
         (and early stopping then keeps the broken ones).
         """
-        refit_input_statistics(self.input_normalizer, self.hidden[0], input_mean, input_std)
+        first = typing.cast(EnsembleLinear, self.hidden[0])
+        refit_input_statistics(self.input_normalizer, first, input_mean, input_std)
         with torch.no_grad():
             T = self.target_size
             old_target_mean, old_target_std = self.target_normalizer.mean, self.target_normalizer.std
@@ -189,8 +191,8 @@ class EnsembleDynamics(nn.Module):
             ) / target_std
             shift = 2.0 * torch.log(ratio)
             self.head.bias[..., T : 2 * T] += shift
-            self.min_log_variance += shift
-            self.max_log_variance += shift
+            self.min_log_variance.add_(shift)
+            self.max_log_variance.add_(shift)
         self.target_normalizer.set_statistics(target_mean, target_std)
 
     def fit(self, transitions: TransitionData, config: FitConfig | None = None) -> dict[str, float]:

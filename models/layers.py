@@ -35,6 +35,6 @@ def refit_input_statistics(
     """
     with torch.no_grad():
         old_mean, old_std = normalizer.mean, normalizer.std
-        first_layer.bias += (((mean - old_mean) / old_std) @ first_layer.weight).unsqueeze(1)
-        first_layer.weight *= (std / old_std)[None, :, None]
+        first_layer.bias.add_((((mean - old_mean) / old_std) @ first_layer.weight).unsqueeze(1))
+        first_layer.weight.mul_((std / old_std)[None, :, None])
     normalizer.set_statistics(mean, std)

@@ -36,5 +36,5 @@ def check_network(config: object, members_name: str) -> None:
     config of one ensemble of MLPs, each against its limit."""
     owner = type(config).__name__
     check_count(owner, members_name, getattr(config, members_name), MAX_MEMBERS)
-    check_count(owner, "hidden_size", config.hidden_size, MAX_HIDDEN_SIZE)
-    check_count(owner, "hidden_layers", config.hidden_layers, MAX_HIDDEN_LAYERS)
+    check_count(owner, "hidden_size", getattr(config, "hidden_size"), MAX_HIDDEN_SIZE)  # noqa: B009
+    check_count(owner, "hidden_layers", getattr(config, "hidden_layers"), MAX_HIDDEN_LAYERS)  # noqa: B009

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -169,7 +170,8 @@ class Policy(nn.Module):
                 f"need at least 2 finite labels, got {len(obs)} (non-finite rows must be dropped)"
             )
         targets = (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1.0, 1.0)
-        refit_input_statistics(self.input_normalizer, self.trunk[0], *self.input_normalizer.statistics(obs))
+        first = typing.cast(EnsembleLinear, self.trunk[0])
+        refit_input_statistics(self.input_normalizer, first, *self.input_normalizer.statistics(obs))
         generator = torch.Generator().manual_seed(config.seed)
         n = len(obs)
         order = torch.randperm(n, generator=generator).to(self.device)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import typing
 from dataclasses import dataclass
 
 import numpy as np
@@ -195,12 +196,13 @@ class ValueEnsemble(nn.Module):
     def _renormalize(self, obs: Tensor, targets: Tensor) -> None:
         """New input and output statistics from ``obs (N, S)`` and ``targets (E, N)``, with the
         first and last layers adjusted so that the function is unchanged (a warm start stays one)."""
-        refit_input_statistics(self.input_normalizer, self.hidden[0], *self.input_normalizer.statistics(obs))
+        first = typing.cast(EnsembleLinear, self.hidden[0])
+        refit_input_statistics(self.input_normalizer, first, *self.input_normalizer.statistics(obs))
         mean = targets.mean()
         std = targets.std(unbiased=False).clamp_min(1e-3)
         with torch.no_grad():
             ratio = self.output_std / std
-            self.head.weight *= ratio
+            self.head.weight.mul_(ratio)
             self.head.bias.copy_((self.head.bias * self.output_std + self.output_mean - mean) / std)
             self.output_mean.copy_(mean)
             self.output_std.copy_(std)

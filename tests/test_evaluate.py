@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -13,7 +15,9 @@ from hybrid.linear_dynamics import LinearDynamics
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import drone_task
 from models import Policy, PolicyConfig
+from tests.runs import TINY
 from tests.test_agent import RaisingPlanner
+from training.loop import Trainer
 
 ENV = "hybrid/DroneAltitude-v0"
 
@@ -61,3 +65,24 @@ def test_planner_and_fallback_shares() -> None:
     broken = evaluate(agent(AlwaysPlan(), RaisingPlanner()), ENV, episodes=1, seed=0)
     assert broken.planner_share == 1.0 and broken.fallback_share == 1.0
     assert set(always.metrics("eval/x")) >= {"eval/x/return_mean", "eval/x/ms_p95", "eval/x/fallback_share"}
+
+
+def test_an_env_factory_makes_the_envs_and_a_trainer_uses_it_too(tmp_path) -> None:
+    """``evaluate(..., env_factory=)`` plays the factory's envs (the same returns as by id for
+    the same env); a Trainer with a factory trains and evaluates on it."""
+    made: list[gym.Env] = []
+
+    def factory() -> gym.Env:
+        made.append(gym.make(ENV))
+        return made[-1]
+
+    never = agent(NeverPlan())
+    by_id = evaluate(never, ENV, episodes=3, seed=7)
+    by_factory = evaluate(never, ENV, episodes=3, seed=7, env_factory=factory)
+    np.testing.assert_array_equal(by_id.returns, by_factory.returns)
+    assert len(made) == 3  # one env per lockstep episode
+    made.clear()
+    config = dataclasses.replace(TINY, out=str(tmp_path / "run"), eval_episodes=2)
+    result = Trainer(config, env_factory=factory).train()
+    assert len(made) == 2 + 3 * 2  # the run's env, the API probe, 3 agents x 2 lockstep envs
+    assert set(result.evaluations) == {"policy alone", "planner always", "hybrid"}

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -253,10 +254,15 @@ class TrainResult:
         write_atomic(self.run / "result.txt", table + "\n")
 
 
-def check_step_api(env_id: str, env_kwargs: dict[str, Any] | None = None) -> None:
+def check_step_api(
+    env_id: str, env_kwargs: dict[str, Any] | None = None, factory: Callable[[], gym.Env] | None = None
+) -> None:
     """Refuse, up front, an env with the old gym API (4-tuple ``step``, bare ``reset``) or
-    non-bool ``terminated`` / ``truncated`` flags: one probe step on a separate instance."""
-    env = make_env(env_id, disable_env_checker=True, **(env_kwargs or {}))
+    non-bool ``terminated`` / ``truncated`` flags: one probe step on a separate instance (made
+    by ``factory`` when given)."""
+    env = (
+        factory() if factory is not None else make_env(env_id, disable_env_checker=True, **(env_kwargs or {}))
+    )
     raw = env.unwrapped  # the wrappers would fail on an old-API env before saying why
     try:
         try:
@@ -320,10 +326,17 @@ class Trainer:
 
     ``folder``: the :class:`~training.run_folder.RunFolder` the caller already holds (the CLI
     takes it before it opens TensorBoard); without one, :meth:`train` takes it itself.
+    ``env_factory``: makes the envs of the run (training, calibration, the final evaluation)
+    instead of ``gym.make(config.env, **env_kwargs)``, e.g. with wrappers of your own. The
+    record still names ``config.env``: loading the run makes that id, without your wrappers.
     """
 
     def __init__(
-        self, config: TrainConfig, log: Logger | None = None, folder: RunFolder | None = None
+        self,
+        config: TrainConfig,
+        log: Logger | None = None,
+        folder: RunFolder | None = None,
+        env_factory: Callable[[], gym.Env] | None = None,
     ) -> None:
         config = with_preset(config)
         self.config, self.log = config, log or (lambda metrics, step: None)
@@ -332,9 +345,10 @@ class Trainer:
         self.changes: list[dict[str, Any]] = []
         """Settings changed by resumes: ``{"iteration", "field", "from", "to"}``, oldest first."""
         self.env_kwargs: dict[str, Any] = json.loads(config.env_kwargs)
-        self.env = make_env(config.env, **self.env_kwargs)
+        self.env_factory = env_factory
+        self.env = env_factory() if env_factory is not None else make_env(config.env, **self.env_kwargs)
         box_bounds(self.env.action_space)
-        check_step_api(config.env, self.env_kwargs)
+        check_step_api(config.env, self.env_kwargs, env_factory)
         self.spaces = Spaces.of(self.env)
         self.S, self.A = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.task = task_for(self.env)
@@ -692,7 +706,12 @@ class Trainer:
         results = {}
         for name, agent in agents.items():
             results[name] = evaluate(
-                agent, config.env, config.eval_episodes, config.eval_seed, self.env_kwargs
+                agent,
+                config.env,
+                config.eval_episodes,
+                config.eval_seed,
+                self.env_kwargs,
+                env_factory=self.env_factory,
             )
             self.log(results[name].metrics(f"eval/{name.replace(' ', '_')}"), len(state.buffer))
         return results

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -101,7 +101,7 @@ class DroneConfig:
 class DroneAltitudeEnv(gym.Env[np.ndarray, np.ndarray]):
     """The primer's drone altitude example; see the module docstring for the equations."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's declaration)
 
     def __init__(self, config: DroneConfig | None = None, **overrides: Any) -> None:
         base = config if config is not None else DroneConfig()
@@ -144,7 +144,7 @@ class DroneAltitudeEnv(gym.Env[np.ndarray, np.ndarray]):
         """Carry ``payload`` kg and feel the external force ``disturbance`` N from the next step on
         (``None`` keeps the current value). Raises :class:`~hybrid.errors.ConfigError` like
         :class:`DroneConfig`."""
-        changes = {"payload": payload, "disturbance": disturbance}
+        changes: dict[str, Any] = {"payload": payload, "disturbance": disturbance}
         self.config = dataclasses.replace(self.config, **{k: v for k, v in changes.items() if v is not None})
         self._model = self.linear_model()
 

@@ -27,6 +27,7 @@ episode, and the env's own randomness is untouched.
 
 from __future__ import annotations
 
+import typing
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -63,7 +64,7 @@ def _body_ids(env: gym.Env, bodies: Sequence[str] | None) -> np.ndarray:
     """Ids of the named MuJoCo bodies (``None``: every body with mass)."""
     import mujoco
 
-    model = env.unwrapped.model
+    model = typing.cast(Any, env.unwrapped).model  # a MuJoCo env's
     if bodies is None:
         return np.flatnonzero(model.body_mass > 0)
     ids = []
@@ -117,7 +118,7 @@ class Perturbation(gym.Wrapper):
         self.steps += 1
         if self.changes_observations and not self.active and self.steps >= self.at_step:
             self._set(True)  # this observation is changed
-        return self._observation(obs), reward, terminated, truncated, self._info(info)
+        return self._observation(obs), float(reward), terminated, truncated, self._info(info)
 
     def _set(self, active: bool) -> None:
         self.active = active
@@ -167,7 +168,7 @@ class MassScale(Perturbation):
         self.length_scale = _check_number("length_scale", length_scale, 0.0)
         if self.scale == 0 or self.length_scale == 0:
             raise ConfigError(f"scale and length_scale must be > 0, got {scale}, {length_scale}")
-        raw = env.unwrapped
+        raw = typing.cast(Any, env.unwrapped)  # a MuJoCo env
         if self.length_scale != 1.0 and not isinstance(raw, PendulumEnv):
             raise ConfigError("length_scale applies to Pendulum-v1 only")
         if isinstance(raw, DroneAltitudeEnv):
@@ -194,11 +195,12 @@ class MassScale(Perturbation):
             import mujoco
 
             mass, inertia = self._nominal
-            raw.model.body_mass[:] = mass
-            raw.model.body_inertia[:] = inertia
-            raw.model.body_mass[self._ids] *= factor
-            raw.model.body_inertia[self._ids] *= factor
-            mujoco.mj_setConst(raw.model, raw.data)
+            physics = typing.cast(Any, raw)  # a MuJoCo env
+            physics.model.body_mass[:] = mass
+            physics.model.body_inertia[:] = inertia
+            physics.model.body_mass[self._ids] *= factor
+            physics.model.body_inertia[self._ids] *= factor
+            mujoco.mj_setConst(physics.model, physics.data)
 
 
 class ExternalForce(Perturbation):
@@ -223,7 +225,7 @@ class ExternalForce(Perturbation):
         gust_std: float = 0.0,
         body: str | None = None,
     ) -> None:
-        raw = env.unwrapped
+        raw = typing.cast(Any, env.unwrapped)  # a MuJoCo env
         self.gust_std = _check_number("gust_std", gust_std, 0.0)
         self.force = np.asarray(force, dtype=np.float64)
         if not np.isfinite(self.force).all():
@@ -251,7 +253,7 @@ class ExternalForce(Perturbation):
         return action
 
     def _apply(self, force: np.ndarray) -> None:
-        raw = self.env.unwrapped
+        raw = typing.cast(Any, self.env.unwrapped)  # a MuJoCo env
         if isinstance(raw, DroneAltitudeEnv):
             raw.change_physics(disturbance=self._nominal + float(force))
         else:

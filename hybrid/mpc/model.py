@@ -44,8 +44,8 @@ class LinearModel:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
-    D: np.ndarray | None = None
-    c: np.ndarray | None = None
+    D: np.ndarray = None  # type: ignore[assignment]  # None: zeros, filled in at construction
+    c: np.ndarray = None  # type: ignore[assignment]  # None: zeros, filled in at construction
 
     def __post_init__(self) -> None:
         A = _sequence_or_constant("A", self.A, 2)

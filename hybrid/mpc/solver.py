@@ -353,7 +353,7 @@ class LinearMPC:
         else:
             U, status, reason, iterations = None, SolveStatus.NONFINITE, "H or f is not finite", 0
         ok = U is not None
-        if not ok:
+        if U is None:
             self._warm_ready = False
             U = self._fallback(u_prev, advance)
         U = np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
@@ -425,11 +425,13 @@ class LinearMPC:
     ) -> tuple[np.ndarray | None, SolveStatus, str, int]:
         """Solve and verify; returns ``(U or None, status, reason, iterations)``."""
         G = condensation.constraint_matrix
+        lower: np.ndarray | None = None
+        upper: np.ndarray | None = None
+        lower_finite: np.ndarray | None = None
+        upper_finite: np.ndarray | None = None
         if len(G):
             lower, upper = condensation.constraint_bounds(free_outputs, u_prev)
             lower_finite, upper_finite = np.maximum(lower, -_UNBOUNDED), np.minimum(upper, _UNBOUNDED)
-        else:
-            lower = upper = lower_finite = upper_finite = None
         # Rebuilt rather than updated when its stored result is stale (a failure, a reset) or
         # its constraint rows changed: an updated ProxSuite QP then ran into MAX_ITER far
         # outside its box from a cold or an x-only warm start, where a new one solved (tested).
@@ -437,7 +439,7 @@ class LinearMPC:
         refusal = self._build_refusal(condensation) if builds else ""
         if refusal:
             return None, SolveStatus.TIME_LIMIT, refusal, 0
-        if builds:
+        if builds or self._qp is None:
             qp = self._qp = self._new_qp(condensation, f, lower_finite, upper_finite)
             self._qp_rows = len(G)
         elif condensation is self._qp_condensation:

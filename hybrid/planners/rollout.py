@@ -102,7 +102,10 @@ class TrajectoryScorer:
             torch.zeros(1, model.action_size, dtype=model.dtype, device=model.device),
         )
         E, S = model.ensemble_size, model.observation_size
-        shapes = {"mean": (probe.mean.shape, (E, 1, S)), "std": (probe.std.shape, (E, 1, S))}
+        shapes: dict[str, tuple[torch.Size, tuple[int, ...]]] = {
+            "mean": (probe.mean.shape, (E, 1, S)),
+            "std": (probe.std.shape, (E, 1, S)),
+        }
         for name, head in (("reward", probe.reward), ("terminated", probe.terminated)):
             if head is not None:
                 shapes[name] = (head.shape, (E, 1))
