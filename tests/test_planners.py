@@ -209,3 +209,29 @@ def test_discount_and_termination_are_applied(drone, exact) -> None:
         pytest.fail("the drone should have crashed")
     assert total == pytest.approx(expected, rel=1e-12)
     assert discounted == pytest.approx(expected_discounted, rel=1e-12)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # torch.func's
+def test_row_derivatives_match_torch_func_and_a_linear_cost_has_zero_curvature() -> None:
+    """The QP planner's row-wise Jacobians and Hessians (autograd, one pass per output) against
+    ``torch.func`` applied to each row alone, inside ``no_grad`` as the planner calls them."""
+    from torch.func import hessian, jacrev
+
+    from hybrid.planners.qp import row_hessians, row_jacobians
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.SiLU(), torch.nn.Linear(16, 3)).double()
+    rows = torch.randn(6, 4, dtype=torch.float64)
+    with torch.no_grad():
+        jacobians, values = row_jacobians(net, rows)
+        cost = lambda x: (net(x) ** 2).sum(dim=1, keepdim=True)  # noqa: E731
+        hessians, gradients = row_hessians(cost, rows)
+        linear_hessians, linear_gradients = row_hessians(lambda x: x @ torch.ones(4, 1, dtype=x.dtype), rows)
+    torch.testing.assert_close(values, net(rows).detach())
+    for t in range(len(rows)):
+        torch.testing.assert_close(jacobians[t], jacrev(net)(rows[t]))
+        single = lambda x: (net(x) ** 2).sum()  # noqa: E731
+        torch.testing.assert_close(hessians[t], hessian(single)(rows[t]))
+        torch.testing.assert_close(gradients[t], jacrev(single)(rows[t]))
+    assert torch.equal(linear_hessians, torch.zeros(6, 4, 4, dtype=torch.float64))
+    torch.testing.assert_close(linear_gradients, torch.ones(6, 4, dtype=torch.float64))

@@ -143,7 +143,8 @@ def row_jacobians(
         values = function(probe)
         m = values.shape[1]
         if not values.requires_grad:  # constant in the rows (e.g. the gradient of a linear cost)
-            return torch.zeros(*values.shape, probe.shape[1], dtype=values.dtype), values.detach()
+            zeros = torch.zeros(*values.shape, probe.shape[1], dtype=values.dtype, device=values.device)
+            return zeros, values.detach()
         columns = [
             torch.autograd.grad(
                 values[:, j].sum(),
