@@ -21,18 +21,18 @@ from pathlib import Path
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from eval.oracle import OracleConfig, oracle
-from eval.perturbation import change_point_study, check_variant, format_study
-from eval.plots import change_point_plot, format_table, pareto_plot
-from eval.sweep import SweepConfig, summarise, sweep, write_rows
 from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError, OutputError
+from hybrid.eval.oracle import OracleConfig, oracle
+from hybrid.eval.perturbation import change_point_study, check_variant, format_study
+from hybrid.eval.plots import change_point_plot, format_table, pareto_plot
+from hybrid.eval.sweep import SweepConfig, summarise, sweep, write_rows
 from hybrid.gates import signal_names
+from hybrid.models.device import set_threads
 from hybrid.outputs import append_line, check_writable, write_atomic
 from hybrid.planners import planner_names
 from hybrid.record import stored_env
-from models.device import set_threads
 
 PARTIAL_ROWS = "sweep.rows.jsonl"
 """Finished sweep rows, one JSON object per line, appended as each cell finishes; removed once

@@ -90,7 +90,7 @@ def format_table(summary: list[dict[str, object]]) -> str:
 
 
 def change_point_plot(study: dict[str, Any], path: Path) -> Path:
-    """Gate signals, planner use and reward per step, aligned on the change (:mod:`eval.perturbation`):
+    """Gate signals, planner use and reward per step, aligned on the change (:mod:`hybrid.eval.perturbation`):
     ``path`` (PNG). Each signal is shown relative to its mean in the nominal world before the
     change, so that disagreement and surprise share one log axis."""
     curves = {name: np.array(values, dtype=np.float64) for name, values in study["curves"].items()}

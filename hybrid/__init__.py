@@ -5,7 +5,7 @@ control. This release holds :class:`~hybrid.agent.HybridAgent` and its gates, th
 condensed linear MPC on ProxSuite
 (:class:`~hybrid.mpc.LinearMPC`), the two planners that run on a learned dynamics ensemble
 (:class:`~hybrid.planners.CEMPlanner`, :class:`~hybrid.planners.QPPlanner`), optionally with a
-learned terminal value (:class:`~hybrid.core.ValueFunction`, ``models.ValueEnsemble``), the shared
+learned terminal value (:class:`~hybrid.core.ValueFunction`, ``hybrid.models.ValueEnsemble``), the shared
 vocabulary of :mod:`hybrid.core`, and the primer's drone as a gymnasium env
 (``hybrid/DroneAltitude-v0``, registered on import).
 """
@@ -56,6 +56,7 @@ from hybrid.gates import (
 )
 from hybrid.imagination import imagine, imagine_batch
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.models.device import set_threads
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
 from hybrid.planners import (
     CEMPlanner,
@@ -67,7 +68,6 @@ from hybrid.planners import (
 )
 from hybrid.record import RunRecord, read_record
 from hybrid.tasks import Task, register_task, task_for
-from models.device import set_threads
 
 __version__ = "0.3.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""

@@ -39,15 +39,15 @@ from hybrid.errors import (
 )
 from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
 from hybrid.imagination import ProposalPolicy, imagine, imagine_batch
+from hybrid.models.device import resolve_device
+from hybrid.models.dynamics import EnsembleDynamics
+from hybrid.models.policy import Policy
+from hybrid.models.value import ValueEnsemble
 from hybrid.planners import make_planner
 from hybrid.planners.common import batch_rows
 from hybrid.record import agent_checkpoint, make_recorded_env, read_record
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import task_for
-from models.device import resolve_device
-from models.dynamics import EnsembleDynamics
-from models.policy import Policy
-from models.value import ValueEnsemble
 
 Source = Literal["policy", "planner", "fallback"]
 
@@ -102,7 +102,7 @@ class HybridAgent:
     """System 1 / System 2 control: a policy that asks a planner when the gate says so.
 
     Args:
-        policy: a :class:`~models.policy.Policy`, or any :class:`~hybrid.core.Actor`.
+        policy: a :class:`~hybrid.models.policy.Policy`, or any :class:`~hybrid.core.Actor`.
         model: the dynamics model the proposal is imagined on (and the planner plans on).
         planner: the planner, or ``None`` for a policy-only agent (the gate must never plan).
         gate: decides from the proposal whether to plan.
@@ -490,7 +490,7 @@ class HybridAgent:
         atomic, replacing an agent saved there before) for :meth:`load`.
 
         Works for any agent of hybrid's parts, trained or built by hand: an
-        :class:`~models.dynamics.EnsembleDynamics` model, a :class:`~models.policy.Policy`, a
+        :class:`~hybrid.models.dynamics.EnsembleDynamics` model, a :class:`~hybrid.models.policy.Policy`, a
         :class:`~hybrid.planners.CEMPlanner` or :class:`~hybrid.planners.QPPlanner` (or none)
         and a gate of :mod:`hybrid.gates`, with its value if it has one (the planner must
         plan with that value). ``env_id`` defaults to the planner's task's; ``env_kwargs``

@@ -8,7 +8,7 @@ import typing
 from typing import Any, TypeVar
 
 from hybrid.errors import ConfigError
-from models.limits import MAX_HORIZON, check_count
+from hybrid.models.limits import MAX_HORIZON, check_count
 
 MAX_MAPPING = 4096
 """Most entries a ``dict`` field read from a record may hold."""

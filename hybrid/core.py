@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from models.dynamics import Prediction
+from hybrid.models.dynamics import Prediction
 
 TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
 """``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""
@@ -47,7 +47,7 @@ class Actor(Protocol):
 
 @runtime_checkable
 class DynamicsModel(Protocol):
-    """A one-step model: :class:`~models.dynamics.EnsembleDynamics`, or an exact
+    """A one-step model: :class:`~hybrid.models.dynamics.EnsembleDynamics`, or an exact
     :class:`~hybrid.linear_dynamics.LinearDynamics`."""
 
     observation_size: int
@@ -72,7 +72,7 @@ class DynamicsModel(Protocol):
 
 @runtime_checkable
 class ValueFunction(Protocol):
-    """A learned state value: :class:`~models.value.ValueEnsemble`, or a known one in tests."""
+    """A learned state value: :class:`~hybrid.models.value.ValueEnsemble`, or a known one in tests."""
 
     observation_size: int
     ensemble_size: int

@@ -1,4 +1,4 @@
-"""The project's error types (defined in :mod:`models.errors`, the lowest layer).
+"""The project's error types (defined in :mod:`hybrid.models.errors`, the lowest layer).
 
 Every error ``hybrid`` raises on purpose subclasses :class:`HybridError` and the builtin a
 caller would reach for first (``ValueError`` for bad values, ``TypeError`` for bad types,
@@ -8,7 +8,7 @@ only ours.
 
 from __future__ import annotations
 
-from models.errors import (
+from hybrid.models.errors import (
     CheckpointCorruptError,
     CheckpointError,
     CheckpointIncompatibleError,

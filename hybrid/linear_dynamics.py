@@ -12,9 +12,9 @@ import torch
 from torch import Tensor
 
 from hybrid.errors import ConfigError, InputError
+from hybrid.models.device import resolve_device
+from hybrid.models.dynamics import Prediction
 from hybrid.mpc import LinearModel
-from models.device import resolve_device
-from models.dynamics import Prediction
 
 
 class LinearDynamics:

@@ -35,10 +35,10 @@ from hybrid.configs import AgentConfig, from_dict, to_dict
 from hybrid.core import Gate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
 from hybrid.gates import SIGNALS, AlwaysPlan, NeverPlan, RandomGate
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
+from hybrid.models.policy import Policy, PolicyConfig
+from hybrid.models.value import ValueConfig, ValueEnsemble
 from hybrid.planners import PLANNERS, QPPlannerConfig, SamplingConfig
-from models.dynamics import EnsembleConfig, EnsembleDynamics
-from models.policy import Policy, PolicyConfig
-from models.value import ValueConfig, ValueEnsemble
 
 if TYPE_CHECKING:
     from hybrid.agent import HybridAgent
@@ -169,7 +169,7 @@ class RunRecord:
     versions: dict[str, str] = field(default_factory=dict)
     """Package versions of the process that wrote it."""
     train: dict[str, object] | None = None
-    """A run's ``training.TrainConfig`` as a dict (read and checked by ``training``)."""
+    """A run's ``hybrid.training.TrainConfig`` as a dict (read and checked by ``training``)."""
     counters: Counters | None = None
     """A run's counters."""
     preset: dict[str, object] | None = None

@@ -3,14 +3,14 @@ the value ensemble, normalisers, and the project's error types."""
 
 from __future__ import annotations
 
-from models.device import resolve_device, set_threads
-from models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction
-from models.errors import ConfigError, HybridError, InputError
-from models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
-from models.layers import EnsembleLinear
-from models.normalizer import Normalizer
-from models.policy import ActionObjective, Policy, PolicyConfig, PolicyFitConfig
-from models.value import ValueConfig, ValueEnsemble, ValueFitConfig
+from hybrid.models.device import resolve_device, set_threads
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction
+from hybrid.models.errors import ConfigError, HybridError, InputError
+from hybrid.models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
+from hybrid.models.layers import EnsembleLinear
+from hybrid.models.normalizer import Normalizer
+from hybrid.models.policy import ActionObjective, Policy, PolicyConfig, PolicyFitConfig
+from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 
 __all__ = [
     "ActionObjective",

@@ -22,12 +22,12 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
-from models.device import resolve_device
-from models.errors import ConfigError, InputError
-from models.fitting import FitConfig, TransitionData, fit_ensemble
-from models.layers import EnsembleLinear, refit_input_statistics
-from models.limits import check_network
-from models.normalizer import Normalizer
+from hybrid.models.device import resolve_device
+from hybrid.models.errors import ConfigError, InputError
+from hybrid.models.fitting import FitConfig, TransitionData, fit_ensemble
+from hybrid.models.layers import EnsembleLinear, refit_input_statistics
+from hybrid.models.limits import check_network
+from hybrid.models.normalizer import Normalizer
 
 
 @dataclass(frozen=True)
@@ -196,5 +196,5 @@ class EnsembleDynamics(nn.Module):
         self.target_normalizer.set_statistics(target_mean, target_std)
 
     def fit(self, transitions: TransitionData, config: FitConfig | None = None) -> dict[str, float]:
-        """Train on ``transitions`` and return metrics; see :func:`models.fitting.fit_ensemble`."""
+        """Train on ``transitions`` and return metrics; see :func:`hybrid.models.fitting.fit_ensemble`."""
         return fit_ensemble(self, transitions, config if config is not None else FitConfig())

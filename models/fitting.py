@@ -1,4 +1,4 @@
-"""Fitting :class:`~models.dynamics.EnsembleDynamics` to transitions.
+"""Fitting :class:`~hybrid.models.dynamics.EnsembleDynamics` to transitions.
 
 A held-out validation split shared by all members; each member trains on its own bootstrap
 sample of the rest with the Gaussian negative log-likelihood (plus a small penalty that pulls
@@ -22,10 +22,10 @@ from torch import Tensor
 from torch.nn import functional
 from tqdm.auto import tqdm
 
-from models.errors import ConfigError, InputError
+from hybrid.models.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
-    from models.dynamics import EnsembleDynamics
+    from hybrid.models.dynamics import EnsembleDynamics
 
 
 class TransitionData(Protocol):

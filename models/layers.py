@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from models.normalizer import Normalizer
+from hybrid.models.normalizer import Normalizer
 
 
 class EnsembleLinear(nn.Module):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from models.errors import InputError
+from hybrid.models.errors import InputError
 
 _MIN_STD = 1e-6
 """Features whose standard deviation is below this (constants) are divided by 1 instead."""

@@ -21,12 +21,12 @@ from torch import Tensor, nn
 from torch.nn import functional
 from tqdm.auto import tqdm
 
-from models.device import resolve_device
-from models.errors import ConfigError, InputError
-from models.fitting import FitSchedule
-from models.layers import EnsembleLinear, refit_input_statistics
-from models.limits import check_network
-from models.normalizer import Normalizer
+from hybrid.models.device import resolve_device
+from hybrid.models.errors import ConfigError, InputError
+from hybrid.models.fitting import FitSchedule
+from hybrid.models.layers import EnsembleLinear, refit_input_statistics
+from hybrid.models.limits import check_network
+from hybrid.models.normalizer import Normalizer
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """A learned state value for the planners, the agent and the gate: an ensemble of critics.
 
 ``ValueEnsemble`` holds ``E`` MLPs ``V_e(s)``, run as one batched matmul per layer like
-:class:`~models.dynamics.EnsembleDynamics`, with normalised inputs and outputs (buffers, saved
+:class:`~hybrid.models.dynamics.EnsembleDynamics`, with normalised inputs and outputs (buffers, saved
 with the weights). It estimates the discounted return ``sum_k gamma^k r_{t+k}`` from a state.
 
 **Why ``V(s)`` and not ``Q(s, a)``.** The planners need the value of the state their imagined
@@ -42,12 +42,12 @@ from torch import Tensor, nn
 from torch.nn import functional
 from tqdm.auto import tqdm
 
-from models.device import resolve_device
-from models.errors import ConfigError, InputError
-from models.fitting import FitSchedule, MemberEarlyStopping, TransitionData
-from models.layers import EnsembleLinear, refit_input_statistics
-from models.limits import check_network
-from models.normalizer import Normalizer
+from hybrid.models.device import resolve_device
+from hybrid.models.errors import ConfigError, InputError
+from hybrid.models.fitting import FitSchedule, MemberEarlyStopping, TransitionData
+from hybrid.models.layers import EnsembleLinear, refit_input_statistics
+from hybrid.models.limits import check_network
+from hybrid.models.normalizer import Normalizer
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ import torch
 from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.core import Plan, Proposal
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.tasks import drone_task
-from models.policy import Policy, PolicyConfig
 
 HORIZON = 15
 

@@ -8,8 +8,8 @@ import gymnasium as gym
 import pytest
 
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.training.loop import Trainer, TrainResult
 from tests.runs import TINY, TINY_VALUE
-from training.loop import Trainer, TrainResult
 
 
 @pytest.fixture(scope="session")

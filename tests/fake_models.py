@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from hybrid.linear_dynamics import LinearDynamics
-from models.dynamics import Prediction
+from hybrid.models.dynamics import Prediction
 
 
 class ScaledEnsemble:

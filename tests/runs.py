@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 
 from hybrid.configs import flatten_fields, to_dict
+from hybrid.models.dynamics import EnsembleConfig
+from hybrid.models.fitting import FitConfig
+from hybrid.models.policy import PolicyConfig, PolicyFitConfig
+from hybrid.models.value import ValueConfig, ValueFitConfig
 from hybrid.planners import SamplingConfig
-from models.dynamics import EnsembleConfig
-from models.fitting import FitConfig
-from models.policy import PolicyConfig, PolicyFitConfig
-from models.value import ValueConfig, ValueFitConfig
-from training.loop import TrainConfig
+from hybrid.training.loop import TrainConfig
 
 TINY = TrainConfig(
     env="hybrid/DroneAltitude-v0",

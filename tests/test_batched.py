@@ -20,11 +20,11 @@ from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError, EnvFailureError, InputError, ObservationError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
+from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.planners.common import row_seed
 from hybrid.tasks import drone_task, task_for
-from models.dynamics import EnsembleConfig, EnsembleDynamics
-from models.policy import Policy, PolicyConfig
 
 pytestmark = pytest.mark.timeout(300)
 

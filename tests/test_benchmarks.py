@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
-from eval.benchmarks.planners import TimedModel, main, value_study
-from eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
 from hybrid.episodes import evaluate
-from models import EnsembleConfig, EnsembleDynamics
+from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
+from hybrid.eval.benchmarks.planners import TimedModel, main, value_study
+from hybrid.eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
+from hybrid.models import EnsembleConfig, EnsembleDynamics
 
 pytestmark = pytest.mark.timeout(60)
 

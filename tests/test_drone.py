@@ -8,9 +8,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import hybrid  # noqa: F401  (registers the env)
-from eval.demo import DemoConfig, run
 from hybrid.envs.drone import DroneAltitudeEnv, DroneConfig
 from hybrid.errors import ConfigError
+from hybrid.eval.demo import DemoConfig, run
 from hybrid.mpc import LinearMPC
 
 pytestmark = [pytest.mark.timeout(60), pytest.mark.filterwarnings("ignore::UserWarning")]

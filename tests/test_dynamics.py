@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from models import ConfigError, EnsembleConfig, EnsembleDynamics, FitConfig, InputError, fitting
+from hybrid.models import ConfigError, EnsembleConfig, EnsembleDynamics, FitConfig, InputError, fitting
 from tests.transitions import RandomTransitions, random_transitions
 
 SMALL = EnsembleConfig(ensemble_size=4, hidden_size=64, hidden_layers=2)

@@ -12,12 +12,12 @@ from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.models import Policy, PolicyConfig
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import drone_task
-from models import Policy, PolicyConfig
+from hybrid.training.loop import Trainer
 from tests.runs import TINY
 from tests.test_agent import RaisingPlanner
-from training.loop import Trainer
 
 ENV = "hybrid/DroneAltitude-v0"
 

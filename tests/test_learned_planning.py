@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from hybrid.models import EnsembleDynamics, FitConfig
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig
 from hybrid.tasks import task_for
-from models import EnsembleDynamics, FitConfig
 from tests.fake_models import PendulumDynamics
 from tests.transitions import random_transitions
 

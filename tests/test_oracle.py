@@ -7,10 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
-from eval.oracle import OracleConfig, auroc, check_cloneable, oracle, regret
 from hybrid.agent import HybridAgent
 from hybrid.core import Plan
 from hybrid.errors import ConfigError
+from hybrid.eval.oracle import OracleConfig, auroc, check_cloneable, oracle, regret
 
 pytestmark = pytest.mark.timeout(300)
 

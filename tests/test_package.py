@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from importlib.metadata import version
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -12,6 +13,8 @@ import pytest
 import hybrid
 
 pytestmark = pytest.mark.timeout(60)
+
+FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"
 
 
 def test_one_version_everywhere() -> None:
@@ -45,9 +48,34 @@ def test_the_registered_envs_have_serialisable_specs(env_id: str) -> None:
 def test_training_does_not_import_eval() -> None:
     """The layers: ``training`` runs episodes through ``hybrid.episodes``, never ``eval``."""
     script = (
-        "import sys, training.loop, training.cli\n"
-        "leaked = sorted(m for m in sys.modules if m == 'eval' or m.startswith('eval.'))\n"
+        "import sys, hybrid.training.loop, hybrid.training.cli\n"
+        "leaked = sorted(m for m in sys.modules if m.startswith('hybrid.eval'))\n"
         "print(','.join(leaked))"
     )
     shown = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     assert shown.stdout.strip() == ""
+
+
+def users_folder(tmp_path: Path) -> Path:
+    """A researcher's project folder with modules named like the repository's top-level ones."""
+    folder = tmp_path / "project"
+    folder.mkdir()
+    for name in ("models", "eval", "training"):
+        (folder / f"{name}.py").write_text(f"OWNER = 'the user ({name})'\n")
+    return folder
+
+
+def test_a_users_own_models_eval_and_training_modules_do_not_clash(tmp_path) -> None:
+    """hybrid installs its parts as ``hybrid.models``, ``hybrid.training`` and ``hybrid.eval``:
+    a project with its own ``models.py`` (and ``eval.py``, ``training.py``) imports both."""
+    script = (
+        "import models, eval, training, hybrid\n"
+        "from hybrid.training.loop import TrainConfig\n"
+        f"agent = hybrid.HybridAgent.load({str(FIXTURE)!r})\n"
+        "print(models.OWNER, eval.OWNER, training.OWNER, type(agent).__name__, sep='|')"
+    )
+    shown = subprocess.run(
+        [sys.executable, "-c", script], cwd=users_folder(tmp_path), capture_output=True, text=True
+    )
+    assert shown.returncode == 0, shown.stderr[-2000:]
+    assert shown.stdout.strip() == "the user (models)|the user (eval)|the user (training)|HybridAgent"

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from eval.cli import main
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.perturb import MassScale
+from hybrid.eval.cli import main
 from hybrid.gates import DisagreementGate, SurpriseGate
 
 pytestmark = pytest.mark.timeout(300)

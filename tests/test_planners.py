@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from hybrid.core import Proposal
+from hybrid.models import EnsembleDynamics
 from hybrid.mpc import LinearModel, LinearMPC, MPCSolution
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig, TrajectoryScorer
 from hybrid.tasks import Task, drone_task
-from models import EnsembleDynamics
 from tests.builders import HORIZON, STATES, cem, qp
 from tests.fake_models import RewardingLinearDynamics, ScaledEnsemble
 

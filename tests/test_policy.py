@@ -6,7 +6,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from models import ConfigError, FitSchedule, InputError, Policy, PolicyConfig
+from hybrid.models import ConfigError, FitSchedule, InputError, Policy, PolicyConfig
 
 SMALL = PolicyConfig(heads=4, hidden_size=64)
 

@@ -7,9 +7,9 @@ import dataclasses
 import pytest
 
 from hybrid.errors import ConfigError
-from training.cli import parse
-from training.loop import TrainConfig
-from training.presets import NAMED, PRESETS, describe, with_preset
+from hybrid.training.cli import parse
+from hybrid.training.loop import TrainConfig
+from hybrid.training.presets import NAMED, PRESETS, describe, with_preset
 
 pytestmark = pytest.mark.timeout(30)
 

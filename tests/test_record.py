@@ -16,14 +16,14 @@ from hybrid import HybridAgent
 from hybrid.checkpoint import FORMAT_VERSION, read_checkpoint
 from hybrid.errors import CheckpointCorruptError, ConfigError
 from hybrid.gates import AlwaysPlan, DisagreementGate, RandomGate, ValueDisagreementGate, calibrate
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
+from hybrid.models.policy import Policy, PolicyConfig
+from hybrid.models.value import ValueConfig, ValueEnsemble
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import read_record
 from hybrid.tasks import task_for
-from models.dynamics import EnsembleConfig, EnsembleDynamics
-from models.policy import Policy, PolicyConfig
-from models.value import ValueConfig, ValueEnsemble
+from hybrid.training.loop import Trainer, stored_config
 from tests.runs import TINY
-from training.loop import Trainer, stored_config
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -10,16 +10,16 @@ from collections.abc import Iterator
 import pytest
 import torch
 
-from eval.cli import main as eval_main
-from eval.sweep import SweepConfig, sweep
 from hybrid import HybridAgent
 from hybrid.core import GateDecision, Plan, Proposal
 from hybrid.errors import ConfigError
+from hybrid.eval.cli import main as eval_main
+from hybrid.eval.sweep import SweepConfig, sweep
 from hybrid.gates import SIGNALS, checked_threshold, make_gate, register_signal
 from hybrid.planners import PLANNERS, register_planner
+from hybrid.training.cli import parse
+from hybrid.training.loop import Trainer
 from tests.runs import TINY
-from training.cli import parse
-from training.loop import Trainer
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -8,9 +8,17 @@ import math
 
 import pytest
 
-from eval.cli import main
-from eval.sweep import COLUMNS, TIMING_COLUMNS, SweepConfig, bootstrap_interval, same_rows, summarise, sweep
 from hybrid.errors import ConfigError
+from hybrid.eval.cli import main
+from hybrid.eval.sweep import (
+    COLUMNS,
+    TIMING_COLUMNS,
+    SweepConfig,
+    bootstrap_interval,
+    same_rows,
+    summarise,
+    sweep,
+)
 
 pytestmark = pytest.mark.timeout(300)
 

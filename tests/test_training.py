@@ -16,9 +16,9 @@ from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from hybrid.record import stored_env
+from hybrid.training.cli import main
+from hybrid.training.loop import Trainer
 from tests.runs import TINY, TINY_VALUE
-from training.cli import main
-from training.loop import Trainer
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -164,7 +164,7 @@ def test_hybrid_calibration_bisects_to_the_lowest_threshold_that_keeps_the_share
 def test_the_planner_adds_the_value_from_value_from_iteration_on(tmp_path, monkeypatch) -> None:
     """Rounds before ``value_from_iteration`` plan on the reward alone; later rounds, the
     calibration, the evaluation and the saved agent plan with the value."""
-    import training.loop as loop
+    import hybrid.training.loop as loop
 
     given: list[tuple[int, bool]] = []
     make = loop.make_planner

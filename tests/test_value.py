@@ -9,8 +9,8 @@ import pytest
 import torch
 from safetensors.torch import load, save
 
-from models.errors import ConfigError, InputError
-from models.value import ValueConfig, ValueEnsemble, ValueFitConfig, lambda_returns, segment_ends
+from hybrid.models.errors import ConfigError, InputError
+from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig, lambda_returns, segment_ends
 
 pytestmark = pytest.mark.timeout(120)
 

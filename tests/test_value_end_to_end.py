@@ -12,8 +12,8 @@ import pytest
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan
-from training.loop import TrainConfig, Trainer
-from training.presets import with_preset
+from hybrid.training.loop import TrainConfig, Trainer
+from hybrid.training.presets import with_preset
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 

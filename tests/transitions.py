@@ -12,7 +12,7 @@ import hybrid  # noqa: F401  (registers hybrid/DroneAltitude-v0)
 
 @dataclass(frozen=True)
 class RandomTransitions:
-    """``N`` transitions as numpy arrays (the :class:`models.fitting.TransitionData` fields)."""
+    """``N`` transitions as numpy arrays (the :class:`hybrid.models.fitting.TransitionData` fields)."""
 
     obs: np.ndarray
     action: np.ndarray

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from training.data import Labels, Transitions
-from training.loop import TrainConfig, Trainer, TrainResult
+from hybrid.training.data import Labels, Transitions
+from hybrid.training.loop import TrainConfig, Trainer, TrainResult
 
 __all__ = ["Labels", "TrainConfig", "TrainResult", "Trainer", "Transitions"]

@@ -2,7 +2,7 @@
 
     hybrid-train [--env Pendulum-v1] [--out runs/hybrid] [--resume DIR] [--FIELD VALUE ...]
 
-Every field of :class:`~training.loop.TrainConfig` (and of the configs nested in it) is a flag;
+Every field of :class:`~hybrid.training.loop.TrainConfig` (and of the configs nested in it) is a flag;
 ``hybrid-train --help`` lists them with their defaults.
 """
 
@@ -24,9 +24,9 @@ from hybrid.configs import flatten_fields, to_dict
 from hybrid.errors import HybridError, OutputError
 from hybrid.gates import signal_names
 from hybrid.planners import planner_names
-from training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
-from training.presets import NAMED, describe, with_preset
-from training.run_folder import RunFolder
+from hybrid.training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
+from hybrid.training.presets import NAMED, describe, with_preset
+from hybrid.training.run_folder import RunFolder
 
 
 class TensorBoardLog:
@@ -99,7 +99,7 @@ def _interrupt(signum: int, frame: object) -> None:
 
 
 def parse(argv: Sequence[str] | None) -> TrainConfig:
-    """The flags read over the defaults of the ``--env``'s preset (``training.presets``): a flag
+    """The flags read over the defaults of the ``--env``'s preset (``hybrid.training.presets``): a flag
     given overrides the preset's value. With ``--resume DIR`` the defaults are the settings
     stored in DIR's newest checkpoint instead, so a resume needs no other flag."""
     arguments = list(sys.argv[1:] if argv is None else argv)

@@ -11,7 +11,7 @@ from hybrid.errors import InputError
 
 @dataclass(frozen=True)
 class Transitions:
-    """``N`` env transitions (the :class:`models.fitting.TransitionData` fields, plus truncation)."""
+    """``N`` env transitions (the :class:`hybrid.models.fitting.TransitionData` fields, plus truncation)."""
 
     obs: np.ndarray
     """``(N, S)`` float32"""

@@ -2,7 +2,7 @@
 gated) with DAgger labels from the planner -> refit the ensemble and the value -> distil the
 labels into the policy -> calibrate the gate -> checkpoint -> repeat; then evaluate.
 
-The value (:class:`~models.value.ValueEnsemble`, ``--use-value``; the InvertedPendulum-v5
+The value (:class:`~hybrid.models.value.ValueEnsemble`, ``--use-value``; the InvertedPendulum-v5
 preset turns it on) is fitted to lambda-returns of the whole replay buffer every round; the
 planners add ``gamma^H V(s_H)`` to every candidate, so a short horizon sees past itself.
 
@@ -39,6 +39,11 @@ from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate, signal_names
+from hybrid.models.device import set_threads
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
+from hybrid.models.fitting import FitConfig
+from hybrid.models.policy import Policy, PolicyConfig, PolicyFitConfig
+from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner, planner_names
 from hybrid.record import (
@@ -54,14 +59,9 @@ from hybrid.record import (
 )
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
-from models.device import set_threads
-from models.dynamics import EnsembleConfig, EnsembleDynamics
-from models.fitting import FitConfig
-from models.policy import Policy, PolicyConfig, PolicyFitConfig
-from models.value import ValueConfig, ValueEnsemble, ValueFitConfig
-from training.data import Labels, Transitions
-from training.presets import preset_row, with_preset
-from training.run_folder import RunFolder
+from hybrid.training.data import Labels, Transitions
+from hybrid.training.presets import preset_row, with_preset
+from hybrid.training.run_folder import RunFolder
 
 Logger = Callable[[dict[str, float], int], None]
 """``(metrics, env_steps)``: where the loop reports (the CLI writes them to TensorBoard)."""
@@ -138,7 +138,7 @@ class TrainConfig:
     recorded: one per process is fastest on a shared machine, and results differ with the
     count (a resume with another count warns)."""
     preset: str = "auto"
-    """Per-env defaults (``training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
+    """Per-env defaults (``hybrid.training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
     (flags override it), ``none`` keeps the plain defaults, ``smoke`` (any env) runs every stage
     small, in well under a minute, to check a set-up. Once applied it holds the row's name."""
     use_value: bool = False
@@ -324,7 +324,7 @@ def config_changes(before: TrainConfig, after: TrainConfig) -> dict[str, tuple[A
 class Trainer:
     """Composes the env, the models, the planner and the gate of one run (see the module docstring).
 
-    ``folder``: the :class:`~training.run_folder.RunFolder` the caller already holds (the CLI
+    ``folder``: the :class:`~hybrid.training.run_folder.RunFolder` the caller already holds (the CLI
     takes it before it opens TensorBoard); without one, :meth:`train` takes it itself.
     ``env_factory``: makes the envs of the run (training, calibration, the final evaluation)
     instead of ``gym.make(config.env, **env_kwargs)``, e.g. with wrappers of your own. The
@@ -370,7 +370,7 @@ class Trainer:
 
     def train(self) -> TrainResult:
         """Run (or resume) every iteration, then evaluate; holds the run folder throughout
-        (:class:`~training.run_folder.RunFolder`). The result is not written: call
+        (:class:`~hybrid.training.run_folder.RunFolder`). The result is not written: call
         :meth:`TrainResult.save` (``hybrid-train`` prints the table first)."""
         set_threads(self.config.threads)
         if self.folder is not None and self.folder.held:

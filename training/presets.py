@@ -1,6 +1,6 @@
 """Per-env defaults of ``hybrid-train``, as rl-baselines3-zoo keeps hyperparameters per env.
 
-Each row of :data:`PRESETS` maps dotted :class:`~training.loop.TrainConfig` fields to the values
+Each row of :data:`PRESETS` maps dotted :class:`~hybrid.training.loop.TrainConfig` fields to the values
 that env needs; :func:`with_preset` applies the row of ``config.preset`` (``"auto"``: the row of
 ``config.env``). ``hybrid-train`` applies it *before* reading the flags, so every flag overrides
 the preset; it prints the row it used, and the run's record stores it (``record["preset"]``).
@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 from hybrid.errors import ConfigError
 
 if TYPE_CHECKING:
-    from training.loop import TrainConfig
+    from hybrid.training.loop import TrainConfig
 
 _BALANCING: dict[str, Any] = {
     # Alive reward: every short future looks the same until the cart meets its rail, so the

@@ -1,10 +1,10 @@
 """What batching buys: B states planned in one call against one state's plan, and episodes in
 lockstep against one after another, each ratio against a baseline measured in the same run.
 
-    python -m eval.benchmarks.batched [--batches 1 8 32] [--repeats 3]
-    python -m eval.benchmarks.batched --run DIR [--episodes 20]
+    python -m hybrid.eval.benchmarks.batched [--batches 1 8 32] [--repeats 3]
+    python -m hybrid.eval.benchmarks.batched --run DIR [--episodes 20]
 
-Part 1 (the Pendulum-v1 sizes of ``eval.benchmarks.planners``: a 5-member 3x200 ensemble,
+Part 1 (the Pendulum-v1 sizes of ``hybrid.eval.benchmarks.planners``: a 5-member 3x200 ensemble,
 untrained weights, which cost what trained ones cost): CEM with the default settings and the
 QP planner at H = 10 plan for B states of a rollout, cold (no warm start), in one
 ``plan_batch`` call. Printed: ms per call, its ratio to one state's plan (B sequential plans
@@ -29,14 +29,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from eval.benchmarks.planners import TimedModel, matmul_gflops
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
+from hybrid.eval.benchmarks.planners import TimedModel, matmul_gflops
 from hybrid.gates import AlwaysPlan
+from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import stored_env
 from hybrid.tasks import task_for
-from models import EnsembleConfig, EnsembleDynamics
 
 
 def rollout_states(count: int) -> torch.Tensor:

@@ -1,10 +1,10 @@
 """Learning curves of ``hybrid-train`` against SAC (stable-baselines3) at the same env steps.
 
-    python -m eval.benchmarks.learning [--env InvertedPendulum-v5] [--seeds 0 1 2] [--episodes 20]
+    python -m hybrid.eval.benchmarks.learning [--env InvertedPendulum-v5] [--seeds 0 1 2] [--episodes 20]
         [--workers 2] [--out docs]
 
 For every training seed, ``hybrid-train`` runs (in its own process) with the env's preset
-(``training.presets``), every round's checkpoint kept. After each round, the System 1 policy
+(``hybrid.training.presets``), every round's checkpoint kept. After each round, the System 1 policy
 *alone* (no imagination, no planning: what the amortised policy has learned) is evaluated on
 ``--episodes`` start states
 (reset seeds ``10_000 + j``, never used in training); after the last round the hybrid agent
@@ -78,7 +78,7 @@ def hybrid_curve(env_id: str, seed: int, episodes: int) -> dict[str, Any]:
     checkpoint kept), evaluated after every round."""
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as directory:
-        command = [sys.executable, "-m", "training.cli", "--env", env_id, "--seed", str(seed)]
+        command = [sys.executable, "-m", "hybrid.training.cli", "--env", env_id, "--seed", str(seed)]
         command += ["--out", directory, "--eval-episodes", "0", "--keep-checkpoints", "1000", "--no-progress"]
         subprocess.run(command, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True)
         checkpoints = list_checkpoints(directory)

@@ -1,8 +1,8 @@
 """Milliseconds per planning step of CEM and the QP planner on a 5-member 3x200 ensemble,
 against torch's matmul throughput measured in the same run.
 
-    python -m eval.benchmarks.planners [--plans 5] [--threads N]
-    python -m eval.benchmarks.planners --run DIR [--episodes 10] [--max-steps 300]
+    python -m hybrid.eval.benchmarks.planners [--plans 5] [--threads N]
+    python -m hybrid.eval.benchmarks.planners --run DIR [--episodes 10] [--max-steps 300]
 
 The ensemble (Pendulum-v1 sizes: 3 observations, 1 action; untrained weights, which cost the
 same as trained ones) is wrapped so that every ``predict`` call is timed and its FLOPs counted
@@ -36,10 +36,10 @@ from torch import Tensor
 
 from hybrid.agent import HybridAgent
 from hybrid.core import DynamicsModel, Prediction
+from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import stored_env
 from hybrid.tasks import task_for
-from models import EnsembleConfig, EnsembleDynamics
 
 
 class TimedModel:

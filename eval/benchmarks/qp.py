@@ -1,6 +1,6 @@
 """Microseconds per ``LinearMPC.solve`` on the drone, against three baselines in the same run.
 
-    python -m eval.benchmarks.qp [--horizons 10 30 100] [--steps 200] [--rounds 5]
+    python -m hybrid.eval.benchmarks.qp [--horizons 10 30 100] [--steps 200] [--rounds 5]
 
 The problems are the ones a closed loop meets: the drone is flown by ``LinearMPC`` through a
 reference step, and the (state, reference, previous thrust) of every step is replayed through

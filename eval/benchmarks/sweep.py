@@ -1,6 +1,6 @@
 """Wall time of one gate sweep on 1 worker and on 2, in the same run: the process pool's speed-up.
 
-    python -m eval.benchmarks.sweep --run DIR [--rates 0.1 0.3] [--seeds 0 1] [--episodes 1]
+    python -m hybrid.eval.benchmarks.sweep --run DIR [--rates 0.1 0.3] [--seeds 0 1] [--episodes 1]
 
 Both sweeps evaluate the same cells with the same seeds (the rows are checked equal, timing
 columns aside). Target: 2 workers take at most 0.6x the time of 1.
@@ -12,7 +12,7 @@ import argparse
 import time
 from collections.abc import Sequence
 
-from eval.sweep import TIMING_COLUMNS, SweepConfig, same_rows, sweep
+from hybrid.eval.sweep import TIMING_COLUMNS, SweepConfig, same_rows, sweep
 
 
 def main(argv: Sequence[str] | None = None) -> None:

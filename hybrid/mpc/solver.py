@@ -14,9 +14,9 @@ import numpy as np
 from proxsuite import proxqp
 
 from hybrid.errors import ConfigError, InputError
+from hybrid.models.limits import MAX_HORIZON
 from hybrid.mpc.condensing import CondensedQP, _block_diagonal, _bound_pair, _check_psd, _Condensation
 from hybrid.mpc.model import LinearModel, _as_matrix, difference_matrix
-from models.limits import MAX_HORIZON
 
 _UNBOUNDED = 1e20
 """Stand-in for an infinite bound: ProxSuite is never handed ``inf``."""

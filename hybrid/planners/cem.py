@@ -35,6 +35,7 @@ from torch import Tensor
 
 from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
+from hybrid.models.limits import MAX_HORIZON, MAX_ITERATIONS, MAX_POPULATION, check_count
 from hybrid.planners.common import (
     RowGenerators,
     SequenceMemory,
@@ -44,7 +45,6 @@ from hybrid.planners.common import (
     validated_obs,
 )
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
-from models.limits import MAX_HORIZON, MAX_ITERATIONS, MAX_POPULATION, check_count
 
 MeanUpdate = Literal["cem", "mppi", "random_shooting"]
 PlanChoice = Literal["best_sample", "final_mean"]

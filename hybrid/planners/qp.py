@@ -45,6 +45,7 @@ from torch import Tensor
 
 from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
+from hybrid.models.limits import MAX_HORIZON, MAX_ITERATIONS, check_count
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
 from hybrid.planners.common import (
     SequenceMemory,
@@ -54,7 +55,6 @@ from hybrid.planners.common import (
     validated_obs,
 )
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
-from models.limits import MAX_HORIZON, MAX_ITERATIONS, check_count
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ Propagation = Literal["split", "all"]
 
 CHUNK_ROWS = 1024
 """Most rows per member in one model call of a batch: larger activations leave the CPU's cache
-and the matmul slows (measured by ``eval.benchmarks.batched``: 5 x 2,560 rows ran at 0.7x the
+and the matmul slows (measured by ``hybrid.eval.benchmarks.batched``: 5 x 2,560 rows ran at 0.7x the
 GFLOP/s of 5 x 80); a batch beyond it is scored in chunks, each row's result unchanged."""
 
 

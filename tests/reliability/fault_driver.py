@@ -28,8 +28,8 @@ from pathlib import Path
 import torch
 
 import hybrid.checkpoint as checkpoint
+from hybrid.training import cli
 from tests.runs import TINY_VALUE, tiny_flags
-from training import cli
 
 CHECKPOINT_TENSORS = {"weights": {"w": torch.arange(6.0).reshape(2, 3)}}
 

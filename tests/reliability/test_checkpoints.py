@@ -24,8 +24,8 @@ from hybrid.errors import (
     CheckpointIncompatibleError,
     CheckpointWriteError,
 )
+from hybrid.training.loop import Trainer
 from tests.runs import TINY
-from training.loop import Trainer
 
 
 @pytest.mark.reliability(22, 23)

@@ -11,8 +11,8 @@ import pytest
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.errors import ConfigError, EnvFailureError
+from hybrid.training.loop import Trainer
 from tests.runs import TINY
-from training.loop import Trainer
 
 pytestmark = pytest.mark.timeout(300)
 

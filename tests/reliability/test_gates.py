@@ -17,9 +17,9 @@ from hybrid.gates import (
     PolicyDisagreementGate,
     SurpriseGate,
 )
+from hybrid.models import EnsembleDynamics
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import Task
-from models import EnsembleDynamics
 from tests.builders import proposal
 from tests.fake_models import ScaledEnsemble
 from tests.test_dynamics import SMALL

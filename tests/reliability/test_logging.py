@@ -8,8 +8,8 @@ import time
 import pytest
 
 from hybrid.errors import HybridError
+from hybrid.training.cli import TensorBoardLog
 from tests.runs import TINY
-from training.cli import TensorBoardLog
 
 # tensorboard's own writer thread dies with the deleted directory, whichever test is running then
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")

@@ -24,9 +24,9 @@ from hybrid.errors import (
 )
 from hybrid.gates import AlwaysPlan, DisagreementGate, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.tasks import drone_task
-from models.policy import Policy, PolicyConfig
 from tests.builders import HORIZON, RaisingPlanner, make_agent
 
 

@@ -15,18 +15,18 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import eval.cli as hybrid_eval
-import eval.sweep as sweep_module
+import hybrid.eval.cli as hybrid_eval
+import hybrid.eval.sweep as sweep_module
 import hybrid.outputs as outputs
-import training.cli as hybrid_train
-from eval.sweep import SweepConfig
+import hybrid.training.cli as hybrid_train
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import read_checkpoint
 from hybrid.episodes import evaluate
 from hybrid.errors import ConcurrentUseError, ConfigError, EnvFailureError, HybridError
+from hybrid.eval.sweep import SweepConfig
+from hybrid.training.loop import Trainer, TrainResult
 from tests.reliability.test_env_faults import FaultyDrone, register
 from tests.runs import TINY
-from training.loop import Trainer, TrainResult
 
 pytestmark = pytest.mark.timeout(180)
 SMALL_SWEEP = ["--rates", "0.5", "--seeds", "0", "1", "--episodes", "1", "--calibration-episodes", "1"]

@@ -18,10 +18,10 @@ import torch
 
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.errors import RunFolderError
+from hybrid.training import cli
+from hybrid.training.loop import Trainer
+from hybrid.training.run_folder import LOCK
 from tests.runs import TINY, tiny_flags
-from training import cli
-from training.loop import Trainer
-from training.run_folder import LOCK
 
 pytestmark = pytest.mark.timeout(180)
 ROOT = Path(__file__).resolve().parents[2]
@@ -83,7 +83,7 @@ def lock_is_held(run: Path) -> bool:
 
 def hybrid_train(flags: list[str]) -> subprocess.Popen:
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
-    command = [sys.executable, "-m", "training.cli", *flags]
+    command = [sys.executable, "-m", "hybrid.training.cli", *flags]
     return subprocess.Popen(
         command, cwd=ROOT, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )

@@ -73,7 +73,7 @@ def test_a_module_env_id_is_never_imported_unless_trusted(trained, tmp_path, mon
     with pytest.raises(CheckpointIncompatibleError, match="trust_env_module=True"):
         HybridAgent.from_checkpoint(tmp_path / "run")
     assert not marker.exists(), "loading imported the record's module"
-    from eval.cli import main as hybrid_eval
+    from hybrid.eval.cli import main as hybrid_eval
 
     with pytest.raises(SystemExit, match="--trust-env-module"):
         hybrid_eval(["--run", str(tmp_path / "run"), "--out", str(tmp_path / "sweep"), "--no-progress"])
