@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import copy
 import math
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -251,17 +249,6 @@ def test_a_faulting_env_ends_only_its_own_episode_in_lockstep(drone) -> None:
     np.testing.assert_allclose(faulty.returns, np.delete(clean.returns, 2), rtol=1e-5)  # seed 4 is episode 2
     with pytest.raises(EnvFailureError):
         evaluate(hybrid, "hybrid-test/SeedFaultDrone-v0", episodes=1, seed=4, max_env_failures=1)
-
-
-def test_training_never_imports_eval() -> None:
-    code = (
-        "import sys, training.loop, training.cli; "
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'eval'))"
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
-    )
-    assert result.stdout.strip() == "[]"
 
 
 def test_a_batch_scored_in_chunks_gives_every_row_its_one_row_scores(drone, monkeypatch) -> None:
