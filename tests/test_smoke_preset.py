@@ -54,19 +54,21 @@ def smoke(folder: Path, env: dict[str, str], out: Path) -> float:
     return time.perf_counter() - started
 
 
+def load(folder: Path, env: dict[str, str], run: Path) -> str:
+    """Load ``run`` and act, in ``folder`` beside its own ``models.py``; the ``hybrid`` used."""
+    loaded = subprocess.run(
+        [sys.executable, "-c", CHECK, str(run)], cwd=folder, capture_output=True, text=True, env=env
+    )
+    assert loaded.returncode == 0, loaded.stderr[-2000:]
+    return loaded.stdout.strip()
+
+
 def test_the_smoke_preset_runs_from_a_users_folder_editable_and_from_a_wheel(tmp_path) -> None:
     folder = users_folder(tmp_path)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     seconds = smoke(folder, env, tmp_path / "editable")
     print(f"hybrid-train --preset smoke: {seconds:.1f} s")  # the target is <= 60 s
-    loaded = subprocess.run(
-        [sys.executable, "-c", CHECK, str(tmp_path / "editable")],
-        cwd=folder,
-        capture_output=True,
-        text=True,
-        env=env,
-    )
-    assert loaded.returncode == 0, loaded.stderr[-2000:]
+    load(folder, env, tmp_path / "editable")
 
     wheels, target = tmp_path / "wheels", tmp_path / "site"
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
@@ -77,12 +79,5 @@ def test_the_smoke_preset_runs_from_a_users_folder_editable_and_from_a_wheel(tmp
     subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(wheel)], check=True)
     installed = {**env, "PYTHONPATH": str(target)}
     smoke(folder, installed, tmp_path / "from_wheel")
-    loaded = subprocess.run(
-        [sys.executable, "-c", CHECK, str(tmp_path / "from_wheel")],
-        cwd=folder,
-        capture_output=True,
-        text=True,
-        env=installed,
-    )
-    assert loaded.returncode == 0, loaded.stderr[-2000:]
-    assert loaded.stdout.strip().startswith(str(target))  # the wheel's hybrid, not this checkout's
+    used = load(folder, installed, tmp_path / "from_wheel")
+    assert used.startswith(str(target))  # the wheel's hybrid, not this checkout's
