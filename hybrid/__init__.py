@@ -12,65 +12,149 @@ vocabulary of :mod:`hybrid.core`, and the primer's drone as a gymnasium env
 
 from __future__ import annotations
 
-from hybrid.agent import AgentConfig, Choice, HybridAgent
-from hybrid.core import (
-    Actor,
-    DynamicsModel,
-    Gate,
-    GateDecision,
-    Plan,
-    Planner,
-    Prediction,
-    Proposal,
-    ValueFunction,
-)
-from hybrid.envs import DRONE_ENV_ID, DroneAltitudeEnv, DroneConfig
-from hybrid.episodes import EvalReport, evaluate
-from hybrid.errors import (
-    CheckpointCorruptError,
-    CheckpointError,
-    CheckpointIncompatibleError,
-    CheckpointWriteError,
-    ConcurrentUseError,
-    ConfigError,
-    EnvFailureError,
-    HybridError,
-    InputError,
-    NoValidActionError,
-    ObservationError,
-    ObservationTypeError,
-    OutputError,
-    RunFolderError,
-)
-from hybrid.gates import (
-    AlwaysPlan,
-    DisagreementGate,
-    NeverPlan,
-    PolicyDisagreementGate,
-    RandomGate,
-    SurpriseGate,
-    ValueDisagreementGate,
-    calibrate,
-    make_gate,
-    register_signal,
-)
-from hybrid.imagination import imagine, imagine_batch
-from hybrid.linear_dynamics import LinearDynamics
-from hybrid.models.device import set_threads
-from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
-from hybrid.planners import (
-    CEMPlanner,
-    QPPlanner,
-    QPPlannerConfig,
-    SamplingConfig,
-    make_planner,
-    register_planner,
-)
-from hybrid.record import RunRecord, read_record
-from hybrid.tasks import Task, register_task, task_for
+import importlib
+from typing import TYPE_CHECKING, Any
+
+import hybrid.envs  # noqa: F401  (registers hybrid's env ids; imports no env code)
+
+if TYPE_CHECKING:
+    from hybrid.agent import AgentConfig, Choice, HybridAgent, imagine, imagine_batch
+    from hybrid.core import (
+        Actor,
+        DynamicsModel,
+        Gate,
+        GateDecision,
+        Plan,
+        Planner,
+        Prediction,
+        Proposal,
+        ValueFunction,
+    )
+    from hybrid.envs import DRONE_ENV_ID, DroneAltitudeEnv, DroneConfig
+    from hybrid.episodes import EvalReport, evaluate
+    from hybrid.errors import (
+        CheckpointCorruptError,
+        CheckpointError,
+        CheckpointIncompatibleError,
+        CheckpointWriteError,
+        ConcurrentUseError,
+        ConfigError,
+        EnvFailureError,
+        HybridError,
+        InputError,
+        NoValidActionError,
+        ObservationError,
+        ObservationTypeError,
+        OutputError,
+        RunFolderError,
+    )
+    from hybrid.gates import (
+        AlwaysPlan,
+        DisagreementGate,
+        NeverPlan,
+        PolicyDisagreementGate,
+        RandomGate,
+        SurpriseGate,
+        ValueDisagreementGate,
+        calibrate,
+        make_gate,
+        register_signal,
+    )
+    from hybrid.linear_dynamics import LinearDynamics
+    from hybrid.models.device import set_threads
+    from hybrid.mpc import LinearModel, LinearMPC, MPCSolution, QPSettings, SolveStatus
+    from hybrid.planners import (
+        CEMPlanner,
+        QPPlanner,
+        QPPlannerConfig,
+        SamplingConfig,
+        make_planner,
+        register_planner,
+    )
+    from hybrid.record import RunRecord, read_record
+    from hybrid.tasks import Task, register_task, task_for
 
 __version__ = "0.3.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
+
+_EXPORTS = {
+    "Actor": "hybrid.core",
+    "AgentConfig": "hybrid.agent",
+    "AlwaysPlan": "hybrid.gates",
+    "calibrate": "hybrid.gates",
+    "CEMPlanner": "hybrid.planners",
+    "CheckpointCorruptError": "hybrid.errors",
+    "CheckpointError": "hybrid.errors",
+    "CheckpointIncompatibleError": "hybrid.errors",
+    "CheckpointWriteError": "hybrid.errors",
+    "Choice": "hybrid.agent",
+    "ConcurrentUseError": "hybrid.errors",
+    "ConfigError": "hybrid.errors",
+    "DisagreementGate": "hybrid.gates",
+    "DRONE_ENV_ID": "hybrid.envs",
+    "DroneAltitudeEnv": "hybrid.envs",
+    "DroneConfig": "hybrid.envs",
+    "DynamicsModel": "hybrid.core",
+    "EnvFailureError": "hybrid.errors",
+    "EvalReport": "hybrid.episodes",
+    "evaluate": "hybrid.episodes",
+    "Gate": "hybrid.core",
+    "GateDecision": "hybrid.core",
+    "HybridAgent": "hybrid.agent",
+    "HybridError": "hybrid.errors",
+    "imagine": "hybrid.agent",
+    "imagine_batch": "hybrid.agent",
+    "InputError": "hybrid.errors",
+    "LinearDynamics": "hybrid.linear_dynamics",
+    "LinearModel": "hybrid.mpc",
+    "LinearMPC": "hybrid.mpc",
+    "make_gate": "hybrid.gates",
+    "make_planner": "hybrid.planners",
+    "MPCSolution": "hybrid.mpc",
+    "NeverPlan": "hybrid.gates",
+    "NoValidActionError": "hybrid.errors",
+    "ObservationError": "hybrid.errors",
+    "ObservationTypeError": "hybrid.errors",
+    "OutputError": "hybrid.errors",
+    "Plan": "hybrid.core",
+    "Planner": "hybrid.core",
+    "PolicyDisagreementGate": "hybrid.gates",
+    "Prediction": "hybrid.core",
+    "Proposal": "hybrid.core",
+    "QPPlanner": "hybrid.planners",
+    "QPPlannerConfig": "hybrid.planners",
+    "QPSettings": "hybrid.mpc",
+    "RandomGate": "hybrid.gates",
+    "read_record": "hybrid.record",
+    "register_planner": "hybrid.planners",
+    "register_signal": "hybrid.gates",
+    "register_task": "hybrid.tasks",
+    "RunFolderError": "hybrid.errors",
+    "RunRecord": "hybrid.record",
+    "SamplingConfig": "hybrid.planners",
+    "set_threads": "hybrid.models.device",
+    "SolveStatus": "hybrid.mpc",
+    "SurpriseGate": "hybrid.gates",
+    "Task": "hybrid.tasks",
+    "task_for": "hybrid.tasks",
+    "ValueDisagreementGate": "hybrid.gates",
+    "ValueFunction": "hybrid.core",
+}
+"""Each public name and the module it is imported from when first used (PEP 562): ``import
+hybrid`` registers the envs and imports nothing heavier than gymnasium."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'hybrid' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
+
 
 __all__ = [
     "DRONE_ENV_ID",

@@ -330,7 +330,7 @@ def agent_checkpoint(
     if planner is None:
         planned = PlannerRecord("cem")
     else:
-        named = [name for name, entry in PLANNERS.items() if type(planner) is entry.kind]
+        named = [name for name, entry in PLANNERS.items() if entry.built(planner)]
         if not named:
             raise ConfigError(
                 f"cannot save a {type(planner).__name__}: not in the planner registry "

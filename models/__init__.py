@@ -1,14 +1,13 @@
 """``models``: torch modules only (no gymnasium): the dynamics ensemble and its fitting, the policy,
-the value ensemble, normalisers, and the project's error types."""
+the value ensemble and normalisers (and the error types of :mod:`hybrid.errors` they raise)."""
 
 from __future__ import annotations
 
+from hybrid.errors import ConfigError, HybridError, InputError
 from hybrid.models.device import resolve_device, set_threads
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction
-from hybrid.models.errors import ConfigError, HybridError, InputError
 from hybrid.models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
-from hybrid.models.layers import EnsembleLinear
-from hybrid.models.normalizer import Normalizer
+from hybrid.models.layers import EnsembleLinear, Normalizer
 from hybrid.models.policy import ActionObjective, Policy, PolicyConfig, PolicyFitConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from hybrid.models.errors import ConfigError
+from hybrid.errors import ConfigError
 
 
 def resolve_device(device: str) -> torch.device:

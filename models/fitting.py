@@ -22,7 +22,7 @@ from torch import Tensor
 from torch.nn import functional
 from tqdm.auto import tqdm
 
-from hybrid.models.errors import ConfigError, InputError
+from hybrid.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
     from hybrid.models.dynamics import EnsembleDynamics

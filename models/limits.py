@@ -9,7 +9,7 @@ above any setting a study of this field uses; raise one here if a real experimen
 
 from __future__ import annotations
 
-from hybrid.models.errors import ConfigError
+from hybrid.errors import ConfigError
 
 MAX_MEMBERS = 64
 """Ensemble members, value critics, policy heads."""

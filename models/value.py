@@ -42,12 +42,11 @@ from torch import Tensor, nn
 from torch.nn import functional
 from tqdm.auto import tqdm
 
+from hybrid.errors import ConfigError, InputError
 from hybrid.models.device import resolve_device
-from hybrid.models.errors import ConfigError, InputError
 from hybrid.models.fitting import FitSchedule, MemberEarlyStopping, TransitionData
-from hybrid.models.layers import EnsembleLinear, refit_input_statistics
+from hybrid.models.layers import EnsembleLinear, Normalizer, refit_input_statistics
 from hybrid.models.limits import check_network
-from hybrid.models.normalizer import Normalizer
 
 
 @dataclass(frozen=True)

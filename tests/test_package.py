@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
 from importlib.metadata import version
@@ -45,15 +46,51 @@ def test_the_registered_envs_have_serialisable_specs(env_id: str) -> None:
     assert gym.envs.registration.EnvSpec.from_json(spec.to_json()).id == env_id
 
 
-def test_training_does_not_import_eval() -> None:
-    """The layers: ``training`` runs episodes through ``hybrid.episodes``, never ``eval``."""
+def modules_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
+    """The modules starting with one of ``prefixes`` that a fresh interpreter holds after
+    ``statement``."""
     script = (
-        "import sys, hybrid.training.loop, hybrid.training.cli\n"
-        "leaked = sorted(m for m in sys.modules if m.startswith('hybrid.eval'))\n"
-        "print(','.join(leaked))"
+        f"import sys\n{statement}\n"
+        f"print(','.join(sorted(m for m in sys.modules if m.startswith({prefixes!r}))))"
     )
     shown = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
-    assert shown.stdout.strip() == ""
+    return [name for name in shown.stdout.strip().split(",") if name]
+
+
+def test_import_hybrid_registers_the_envs_and_imports_nothing_heavy() -> None:
+    """``import hybrid`` is cheap (its names import their modules when first used) and still
+    registers the env ids, without importing their code."""
+    heavy = ("torch", "proxsuite", "hybrid.agent", "hybrid.envs.drone", "hybrid.envs.perturb")
+    assert modules_after("import hybrid, gymnasium; gymnasium.spec('hybrid/DroneAltitude-v0')", heavy) == []
+    assert modules_after("from hybrid import HybridAgent", ("hybrid.agent",)) == ["hybrid.agent"]
+
+
+def test_importing_a_planner_imports_neither_the_envs_nor_proxsuite() -> None:
+    unwanted = ("proxsuite", "hybrid.envs.drone", "hybrid.envs.perturb", "hybrid.mpc", "hybrid.tasks")
+    assert modules_after("from hybrid.planners.cem import CEMPlanner", unwanted) == []
+    assert modules_after("from hybrid.planners import make_planner, PLANNERS", unwanted) == []
+    assert "proxsuite" in modules_after("from hybrid.planners import QPPlanner", ("proxsuite",))
+
+
+def test_the_lazy_exports_the_type_checked_imports_and_all_agree() -> None:
+    """``hybrid/__init__.py`` names each export three times (the lazy table, the imports type
+    checkers read, ``__all__``): they must be the same names, each from the same module."""
+    tree = ast.parse(Path(hybrid.__file__).read_text())
+    checked = {
+        alias.name: node.module
+        for block in tree.body
+        if isinstance(block, ast.If) and ast.unparse(block.test) == "TYPE_CHECKING"
+        for node in block.body
+        if isinstance(node, ast.ImportFrom)
+        for alias in node.names
+    }
+    assert checked == hybrid._EXPORTS
+    assert set(hybrid.__all__) == {*hybrid._EXPORTS, "__version__"}
+
+
+def test_training_does_not_import_eval() -> None:
+    """The layers: ``training`` runs episodes through ``hybrid.episodes``, never ``eval``."""
+    assert modules_after("import hybrid.training.loop, hybrid.training.cli", ("hybrid.eval",)) == []
 
 
 def users_folder(tmp_path: Path) -> Path:

@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load, save
 
-from hybrid.models.errors import ConfigError, InputError
+from hybrid.errors import ConfigError, InputError
 from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig, lambda_returns, segment_ends
 
 pytestmark = pytest.mark.timeout(120)

@@ -8,19 +8,76 @@
 
 from __future__ import annotations
 
-from typing import Any
+import importlib
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
-from hybrid.envs.drone import DroneAltitudeEnv, DroneConfig
 from hybrid.errors import ConfigError
+
+if TYPE_CHECKING:
+    from hybrid.envs import perturb
+    from hybrid.envs.drone import DroneAltitudeEnv, DroneConfig
 
 DRONE_ENV_ID = "hybrid/DroneAltitude-v0"
 
-if DRONE_ENV_ID not in gym.registry:
-    gym.register(id=DRONE_ENV_ID, entry_point="hybrid.envs.drone:DroneAltitudeEnv", max_episode_steps=200)
 
-from hybrid.envs import perturb  # noqa: E402  (registers the changed worlds; needs the drone)
+@dataclass(frozen=True)
+class Registration:
+    """One env id of hybrid: what ``gym.register`` gets (a string entry point, so that the env
+    code is imported only by ``gym.make`` and ``EnvSpec.to_json`` works)."""
+
+    env_id: str
+    entry_point: str
+    max_episode_steps: int
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    nominal: str | None = None
+    """For a changed world (:data:`hybrid.envs.perturb.VARIANTS`): the world it starts as."""
+
+
+REGISTRATIONS = (
+    Registration(DRONE_ENV_ID, "hybrid.envs.drone:DroneAltitudeEnv", 200),
+    Registration(
+        "hybrid/DroneAltitudePayload-v0",
+        "hybrid.envs.perturb:drone_payload",
+        200,
+        {"at_step": 100},
+        DRONE_ENV_ID,
+    ),
+    Registration(
+        "hybrid/PendulumHeavy-v1", "hybrid.envs.perturb:heavy_pendulum", 200, {"at_step": 20}, "Pendulum-v1"
+    ),
+    Registration(
+        "hybrid/InvertedPendulumHeavyPole-v5",
+        "hybrid.envs.perturb:heavy_pole",
+        1000,
+        {"at_step": 20},
+        "InvertedPendulum-v5",
+    ),
+)
+"""hybrid's env ids, registered when ``hybrid`` is imported (importing neither the envs' code nor
+MuJoCo)."""
+
+for _registration in REGISTRATIONS:
+    if _registration.env_id not in gym.registry:
+        gym.register(
+            id=_registration.env_id,
+            entry_point=_registration.entry_point,
+            max_episode_steps=_registration.max_episode_steps,
+            kwargs=dict(_registration.kwargs),
+        )
+
+_LAZY = {"DroneAltitudeEnv": "hybrid.envs.drone", "DroneConfig": "hybrid.envs.drone"}
+
+
+def __getattr__(name: str) -> Any:
+    """The env classes and :mod:`hybrid.envs.perturb`, imported when first used."""
+    if name == "perturb":
+        return importlib.import_module("hybrid.envs.perturb")
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
@@ -43,4 +100,12 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
         raise ConfigError(f"cannot import the module of {env_id!r}: {error}") from error
 
 
-__all__ = ["DRONE_ENV_ID", "DroneAltitudeEnv", "DroneConfig", "make_env", "perturb"]
+__all__ = [
+    "DRONE_ENV_ID",
+    "REGISTRATIONS",
+    "DroneAltitudeEnv",
+    "DroneConfig",
+    "Registration",
+    "make_env",
+    "perturb",
+]

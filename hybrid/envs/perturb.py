@@ -37,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
+from hybrid.envs import REGISTRATIONS
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.errors import ConfigError
 
@@ -345,19 +346,19 @@ class Variant:
     """What changes (the docstring of its builder)."""
 
 
-def _drone_payload(at_step: int, **kwargs: Any) -> gym.Env:
+def drone_payload(at_step: int, **kwargs: Any) -> gym.Env:
     """hybrid/DroneAltitude-v0 picking up a payload of half its mass (0.5 kg) at step 100 of
     200: the same thrust then lifts 1/1.5 as fast, and hovering needs 14.7 N instead of 9.81 N."""
     return MassScale(DroneAltitudeEnv(**kwargs), 1.5, at_step=at_step)
 
 
-def _heavy_pendulum(at_step: int, **kwargs: Any) -> gym.Env:
+def heavy_pendulum(at_step: int, **kwargs: Any) -> gym.Env:
     """Pendulum-v1 whose bob becomes 1.5 times heavier at step 20 of 200, in the middle of the
     swing-up (its torque moves it 2/3 as much; gravity's pull on the angle is unchanged)."""
     return MassScale(PendulumEnv(**kwargs), 1.5, at_step=at_step)
 
 
-def _heavy_pole(at_step: int, **kwargs: Any) -> gym.Env:
+def heavy_pole(at_step: int, **kwargs: Any) -> gym.Env:
     """InvertedPendulum-v5 (MuJoCo) whose pole becomes twice as heavy (mass and inertia) at
     step 20."""
     from gymnasium.envs.mujoco.inverted_pendulum_v5 import InvertedPendulumEnv
@@ -365,26 +366,21 @@ def _heavy_pole(at_step: int, **kwargs: Any) -> gym.Env:
     return MassScale(InvertedPendulumEnv(**kwargs), 2.0, at_step=at_step, bodies=["pole"])
 
 
-_BUILDERS = (
-    (_drone_payload, "hybrid/DroneAltitudePayload-v0", "hybrid/DroneAltitude-v0", 100, 200),
-    (_heavy_pendulum, "hybrid/PendulumHeavy-v1", "Pendulum-v1", 20, 200),
-    (_heavy_pole, "hybrid/InvertedPendulumHeavyPole-v5", "InvertedPendulum-v5", 20, 1000),
-)
+_BUILDERS = {build.__name__: build for build in (drone_payload, heavy_pendulum, heavy_pole)}
+"""The changed worlds' builders by name (the entry points of :data:`hybrid.envs.REGISTRATIONS`)."""
 
 VARIANTS: dict[str, Variant] = {
-    env_id: Variant(env_id, nominal, change, steps, " ".join((build.__doc__ or "").split()))
-    for build, env_id, nominal, change, steps in _BUILDERS
+    registration.env_id: Variant(
+        registration.env_id,
+        registration.nominal,
+        registration.kwargs["at_step"],
+        registration.max_episode_steps,
+        " ".join((_BUILDERS[registration.entry_point.rsplit(":", 1)[1]].__doc__ or "").split()),
+    )
+    for registration in REGISTRATIONS
+    if registration.nominal is not None
 }
-"""The changed worlds of the studies, by gymnasium id."""
-
-for _build, _env_id, _, _change_step, _steps in _BUILDERS:
-    if _env_id not in gym.registry:  # string entry points: the specs serialise (EnvSpec.to_json)
-        gym.register(
-            id=_env_id,
-            entry_point=f"{__name__}:{_build.__name__}",
-            max_episode_steps=_steps,
-            kwargs={"at_step": _change_step},
-        )
+"""The changed worlds of the studies, by gymnasium id (registered in :mod:`hybrid.envs`)."""
 
 
 def variant(name: str) -> Variant:

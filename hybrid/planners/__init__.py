@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
 from hybrid.core import DynamicsModel, Planner, Task, ValueFunction
 from hybrid.errors import ConfigError
-from hybrid.planners.cem import CEMPlanner, SamplingConfig
-from hybrid.planners.qp import QPPlanner, QPPlannerConfig
-from hybrid.planners.rollout import Scores, TrajectoryScorer
+
+if TYPE_CHECKING:
+    from hybrid.planners.cem import CEMPlanner, SamplingConfig
+    from hybrid.planners.qp import QPPlanner, QPPlannerConfig
+    from hybrid.planners.rollout import Scores, TrajectoryScorer
 
 PlannerBuilder = Callable[
-    [DynamicsModel, Task, gym.Space, SamplingConfig, QPPlannerConfig, ValueFunction | None], Planner
+    [DynamicsModel, Task, gym.Space, "SamplingConfig", "QPPlannerConfig", ValueFunction | None], Planner
 ]
 """``(model, task, action_space, sampling, qp, value) -> Planner``: what a registry entry builds
 from (a planner reads the settings it needs; the record stores both)."""
@@ -26,22 +29,63 @@ class PlannerEntry:
     """A registered planner."""
 
     build: PlannerBuilder
-    kind: type
-    """The class its planners are (how :meth:`HybridAgent.save` names a planner object)."""
+    kind: str
+    """``module.QualifiedName`` of the class its planners are (how :meth:`HybridAgent.save`
+    names a planner object; a name, so that the registry imports no planner)."""
     settings: Callable[[Any], tuple[SamplingConfig, QPPlannerConfig]]
     """A planner's ``(sampling, qp)`` settings to record (rebuilt with ``build``)."""
+
+    def built(self, planner: object) -> bool:
+        """Whether ``planner`` is one of this entry's (its class exactly)."""
+        return class_name(type(planner)) == self.kind
+
+
+def class_name(kind: type) -> str:
+    """``module.QualifiedName`` of ``kind``."""
+    return f"{kind.__module__}.{kind.__qualname__}"
+
+
+def _cem(
+    model: DynamicsModel,
+    task: Task,
+    space: gym.Space,
+    sampling: SamplingConfig,
+    qp: QPPlannerConfig,
+    value: ValueFunction | None,
+) -> Planner:
+    from hybrid.planners.cem import CEMPlanner
+
+    return CEMPlanner(model, task, space, sampling, value)
+
+
+def _qp(
+    model: DynamicsModel,
+    task: Task,
+    space: gym.Space,
+    sampling: SamplingConfig,
+    qp: QPPlannerConfig,
+    value: ValueFunction | None,
+) -> Planner:
+    from hybrid.planners.qp import QPPlanner
+
+    return QPPlanner(model, task, space, qp, value)
+
+
+def _default_settings(
+    sampling: SamplingConfig | None = None, qp: QPPlannerConfig | None = None
+) -> tuple[SamplingConfig, QPPlannerConfig]:
+    from hybrid.planners.cem import SamplingConfig
+    from hybrid.planners.qp import QPPlannerConfig
+
+    return sampling or SamplingConfig(), qp or QPPlannerConfig()
 
 
 PLANNERS: dict[str, PlannerEntry] = {
     "cem": PlannerEntry(
-        lambda model, task, space, sampling, qp, value: CEMPlanner(model, task, space, sampling, value),
-        CEMPlanner,
-        lambda planner: (planner.config, QPPlannerConfig()),
+        _cem, "hybrid.planners.cem.CEMPlanner", lambda planner: _default_settings(sampling=planner.config)
     ),
     "qp": PlannerEntry(
-        lambda model, task, space, sampling, qp, value: QPPlanner(model, task, space, qp, value),
-        QPPlanner,
-        lambda planner: (SamplingConfig(), planner.config),
+        _qp, "hybrid.planners.qp.QPPlanner", lambda planner: _default_settings(qp=planner.config)
     ),
 }
 """The planner registry: name -> entry, read by :func:`make_planner`, ``hybrid-train
@@ -59,8 +103,8 @@ def register_planner(
     planner that keeps its own). A name already taken is refused."""
     if not name or not name.replace("_", "").isalnum() or name in PLANNERS:
         raise ConfigError(f"planner name {name!r} must be a new identifier (taken: {', '.join(PLANNERS)})")
-    defaults = settings or (lambda planner: (SamplingConfig(), QPPlannerConfig()))
-    PLANNERS[name] = PlannerEntry(build, kind, defaults)
+    defaults = settings or (lambda planner: _default_settings())
+    PLANNERS[name] = PlannerEntry(build, class_name(kind), defaults)
 
 
 def planner_names() -> tuple[str, ...]:
@@ -81,9 +125,26 @@ def make_planner(
     ``"qp"``: :class:`QPPlanner` with ``qp``), with the terminal ``value`` when given."""
     if name not in PLANNERS:
         raise ConfigError(f"unknown planner {name!r}; choose one of {', '.join(PLANNERS)}")
-    sampling = sampling if sampling is not None else SamplingConfig()
-    qp = qp if qp is not None else QPPlannerConfig()
+    sampling, qp = _default_settings(sampling, qp)
     return PLANNERS[name].build(model, task, action_space, sampling, qp, value)
+
+
+_LAZY = {
+    "CEMPlanner": "hybrid.planners.cem",
+    "SamplingConfig": "hybrid.planners.cem",
+    "QPPlanner": "hybrid.planners.qp",
+    "QPPlannerConfig": "hybrid.planners.qp",
+    "Scores": "hybrid.planners.rollout",
+    "TrajectoryScorer": "hybrid.planners.rollout",
+}
+"""The planners and their settings, imported when first used: the QP planner imports ProxSuite,
+which a CEM user never needs."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(_LAZY[name]), name)
 
 
 __all__ = [
