@@ -10,6 +10,7 @@ import pytest
 
 from hybrid.errors import ConfigError
 from hybrid.eval.cli import main
+from hybrid.eval.plots import format_table
 from hybrid.eval.sweep import (
     COLUMNS,
     TIMING_COLUMNS,
@@ -109,6 +110,9 @@ def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
     assert never["return"] == -2.0 and never["seeds"] == 2 and math.isnan(never["vs_random"])
     assert gate["vs_random"] == 0.5  # per seed: (+1.0 + 0.0) / 2
     assert math.isnan(control["vs_random"])
+    header, *lines = format_table([never, gate, control]).splitlines()
+    n_column = slice(header.index(" n ") + 1, header.index(" n ") + 2)  # the seeds beside each interval
+    assert [line[n_column] for line in lines] == ["2", "2", "2"]
     with pytest.raises(ConfigError):
         SweepConfig(gates=("sometimes",))
     with pytest.raises(ConfigError):
