@@ -74,6 +74,8 @@ def evaluate(
     max_env_failures: int = 3,
     lockstep: int | None = None,
     env_factory: Callable[[], gym.Env] | None = None,
+    max_steps: int | None = None,
+    replace_faults: bool = False,
 ) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
@@ -97,7 +99,13 @@ def evaluate(
     row, or every episode faulting, raise :class:`~hybrid.errors.EnvFailureError`.
 
     ``env_factory`` makes each env instead of ``gym.make(env_id, **env_kwargs)`` (``env_id``
-    then only names the env in messages)."""
+    then only names the env in messages). ``max_steps`` ends each episode after at most that
+    many steps, as a time limit would (its return so far counts). With ``replace_faults`` (for
+    calibration, which wants ``episodes`` clean episodes), a faulted episode is replaced by one
+    more from the next seed, and ``max_env_failures`` faulted episodes with no clean one between
+    them raise :class:`~hybrid.errors.EnvFailureError`."""
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"max_steps must be >= 1 or None, got {max_steps}")
     if lockstep is None:
         lockstep = max(1, min(episodes, 64)) if _can_batch(agent) else 1
     if lockstep < 1 or (lockstep > 1 and not _can_batch(agent)):
@@ -108,7 +116,9 @@ def evaluate(
     def make() -> gym.Env:
         return env_factory() if env_factory is not None else gym.make(env_id, **(env_kwargs or {}))
 
-    runner = _Lockstep(agent, env_id, make, episodes, seed, signals, max_env_failures, lockstep)
+    runner = _Lockstep(
+        agent, env_id, make, episodes, seed, signals, max_env_failures, lockstep, max_steps, replace_faults
+    )
     try:
         runner.run()
     finally:
@@ -138,8 +148,12 @@ class _Lockstep:
         signals: Sequence[str],
         max_env_failures: int,
         width: int,
+        max_steps: int | None,
+        replace_faults: bool,
     ) -> None:
-        self.agent, self.episodes, self.seed = agent, episodes, seed
+        self.agent, self.episodes, self.seed, self.max_steps = agent, episodes, seed, max_steps
+        self.env_id, self.max_env_failures, self.replace_faults = env_id, max_env_failures, replace_faults
+        self.faulted_in_a_row = 0
         width = max(1, min(width, episodes))
         self.envs: list[gym.Env] = []
         for _ in range(width):
@@ -225,6 +239,14 @@ class _Lockstep:
         result = self.faults[slot].step(self.envs[slot], action)
         if result is None or not result[4]:  # raised, or NaN/inf: the episode is a fault
             self.faulted += 1
+            if self.replace_faults:
+                self.faulted_in_a_row += 1
+                if self.faulted_in_a_row >= self.max_env_failures:
+                    raise EnvFailureError(
+                        f"{self.env_id} faulted in {self.faulted_in_a_row} episodes in a row (raising "
+                        "steps, or NaN or inf); calibration stopped"
+                    )
+                self.episodes += 1  # one more episode, from the next seed
             return True
         obs, reward, terminated, truncated, _ = result
         self.total[slot] += reward
@@ -239,8 +261,9 @@ class _Lockstep:
         self.rows.append((*row, *signal_scores))
         self.step_in_episode[slot] += 1
         self.obs[slot] = obs
-        if terminated or truncated:
+        if terminated or truncated or self.step_in_episode[slot] == self.max_steps:
             self.returns[episode] = self.total[slot]
+            self.faulted_in_a_row = 0
             return True
         return False
 

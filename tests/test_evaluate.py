@@ -69,7 +69,7 @@ def test_planner_and_fallback_shares() -> None:
 
 def test_an_env_factory_makes_the_envs_and_a_trainer_uses_it_too(tmp_path) -> None:
     """``evaluate(..., env_factory=)`` plays the factory's envs (the same returns as by id for
-    the same env); a Trainer with a factory trains and evaluates on it."""
+    the same env); a Trainer with a factory trains, calibrates and evaluates on it."""
     made: list[gym.Env] = []
 
     def factory() -> gym.Env:
@@ -84,5 +84,14 @@ def test_an_env_factory_makes_the_envs_and_a_trainer_uses_it_too(tmp_path) -> No
     made.clear()
     config = dataclasses.replace(TINY, out=str(tmp_path / "run"), eval_episodes=2)
     result = Trainer(config, env_factory=factory).train()
-    assert len(made) == 2 + 3 * 2  # the run's env, the API probe, 3 agents x 2 lockstep envs
+    # the run's env, the API probe, the calibration episode's env, 3 agents x 2 lockstep envs
+    assert len(made) == 2 + 1 + 3 * 2
     assert set(result.evaluations) == {"policy alone", "planner always", "hybrid"}
+
+
+def test_max_steps_ends_every_episode_there_and_its_return_counts() -> None:
+    never = agent(NeverPlan())
+    report = evaluate(never, ENV, episodes=3, seed=7, trace=True, max_steps=7)
+    assert report.trace is not None and report.steps == 21 and report.trace["step"].max() == 6
+    per_episode = [report.trace["reward"][report.trace["episode"] == j].sum() for j in range(3)]
+    np.testing.assert_allclose(report.returns, per_episode, rtol=1e-12)

@@ -30,14 +30,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hybrid.agent import AgentConfig, Choice, HybridAgent
+from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.checkpoint import check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
-from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError, EnvFailureError
+from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
 from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate, signal_names
 from hybrid.models.device import set_threads
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
@@ -413,52 +413,48 @@ class Trainer:
         return None if self.config.gate == "random" else make_gate(self.config.gate, threshold=0.0)
 
     def _calibrate(self, state: RunState) -> None:
-        """The final threshold: a quantile of the gate's scores along policy-only rollouts."""
-        scoring = self._scoring_gate()
-        assert scoring is not None
+        """The final threshold: a quantile of the gate's scores along policy-only episodes (in
+        lockstep, under the env-fault rule of :func:`~hybrid.episodes.evaluate`)."""
+        signal = self.config.gate
         agent = self._agent(NeverPlan(), state.iteration)
-        scores: list[float] = []
         seed = self.config.seed * 1_000_003 + 500_000
-        for _ in range(self.config.calibration_episodes):
-            seed, steps, choices = self._clean_episode(agent, seed, None)
-            state.calibration_steps += steps
-            scores += [scoring.decide(choice.proposal).score for choice in choices if choice.proposal]
-        state.scores = np.array(scores)
+        report = self._episodes(
+            agent, self.config.calibration_episodes, seed, signals=(signal,), calibrating=True
+        )
+        assert report.trace is not None
+        state.calibration_steps += report.steps
+        state.scores = np.asarray(report.trace[f"score_{signal}"], dtype=np.float64)
         state.threshold = calibrate(state.scores, self.config.target_plan_rate)
         if self.config.hybrid_calibration_rounds:
             self._calibrate_on_the_hybrid(state)
         self.log({"gate/threshold": state.threshold}, state.env_steps)
 
-    def _clean_episode(
-        self, agent: HybridAgent, seed: int, max_steps: int | None
-    ) -> tuple[int, int, list[Choice]]:
-        """Play ``agent`` from reset seed ``seed`` (at most ``max_steps`` steps) under the
-        env-fault rule: an episode that faults (the env raised, or gave NaN or inf) ends and is
-        replaced by one from the next seed; ``max_env_failures`` faulted episodes in a row raise
-        :class:`EnvFailureError`. Returns ``(next seed, env steps taken in all, the choices of
-        the episode that ended cleanly)``."""
-        faults, taken = self._env_faults(), 0
-        for _ in range(self.config.max_env_failures):
-            obs, _ = self.env.reset(seed=seed)
-            seed += 1
-            agent.reset()
-            choices: list[Choice] = []
-            faulted, done = False, False
-            while not done and (max_steps is None or len(choices) < max_steps):
-                choice = agent.choose(obs)
-                choices.append(choice)
-                result = faults.step(self.env, choice.action)
-                if result is None or not result[4]:
-                    faulted = True
-                    break
-                obs, _, terminated, truncated, _ = result
-                done = terminated or truncated
-            taken += len(choices)
-            if not faulted:
-                return seed, taken, choices
-        raise EnvFailureError(
-            f"{self.config.env} faulted in {self.config.max_env_failures} calibration episodes in a "
-            f"row (raising steps, or NaN or inf){faults.advice}"
+    def _episodes(
+        self,
+        agent: HybridAgent,
+        episodes: int,
+        seed: int,
+        *,
+        signals: tuple[str, ...] = (),
+        max_steps: int | None = None,
+        calibrating: bool = False,
+    ) -> EvalReport:
+        """``episodes`` episodes of ``agent`` from reset seeds ``seed, seed + 1, ...`` on the
+        episode runner, under the run's env-fault rule (traced, with the scores of ``signals``,
+        when ``signals`` are given). ``calibrating``: a faulted episode is replaced by one from
+        the next seed (calibration wants clean episodes' scores)."""
+        return evaluate(
+            agent,
+            self.config.env,
+            episodes,
+            seed,
+            self.env_kwargs,
+            trace=bool(signals),
+            signals=signals,
+            max_env_failures=self.config.max_env_failures,
+            env_factory=self.env_factory,
+            max_steps=max_steps,
+            replace_faults=calibrating,
         )
 
     def _calibrate_on_the_hybrid(self, state: RunState) -> None:
@@ -469,11 +465,13 @@ class Trainer:
         assert state.threshold is not None
         threshold, too_low, enough = state.threshold, 0.0, None
         seed = config.seed * 1_000_003 + 600_000
-        for _ in range(config.hybrid_calibration_rounds):
+        for round_ in range(config.hybrid_calibration_rounds):
             agent = self._agent(make_gate(config.gate, threshold=threshold), state.iteration)
-            seed, steps, choices = self._clean_episode(agent, seed, config.hybrid_calibration_steps)
-            state.calibration_steps += steps
-            share = sum(choice.source != "policy" for choice in choices) / len(choices)
+            report = self._episodes(
+                agent, 1, seed + round_, max_steps=config.hybrid_calibration_steps, calibrating=True
+            )
+            state.calibration_steps += report.steps
+            share = report.planner_share
             self.log(
                 {"gate/hybrid_calibration_share": share, "gate/hybrid_calibration_threshold": threshold},
                 state.env_steps,
@@ -705,14 +703,7 @@ class Trainer:
         }
         results = {}
         for name, agent in agents.items():
-            results[name] = evaluate(
-                agent,
-                config.env,
-                config.eval_episodes,
-                config.eval_seed,
-                self.env_kwargs,
-                env_factory=self.env_factory,
-            )
+            results[name] = self._episodes(agent, config.eval_episodes, config.eval_seed)
             self.log(results[name].metrics(f"eval/{name.replace(' ', '_')}"), len(state.buffer))
         return results
 

@@ -21,6 +21,7 @@ import hybrid.outputs as outputs
 import hybrid.training.cli as hybrid_train
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import read_checkpoint
+from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.episodes import evaluate
 from hybrid.errors import ConcurrentUseError, ConfigError, EnvFailureError, HybridError
 from hybrid.eval.sweep import SweepConfig
@@ -131,15 +132,39 @@ def test_a_nan_reward_in_evaluation_is_a_fault_never_averaged(trained) -> None:
         evaluate(agent, always, 3, seed=0)
 
 
+class FaultyInCalibration(FaultyDrone):
+    """:class:`FaultyDrone` once reset with a calibration seed (training's are below 500,000;
+    its calibration episodes' at or above): faults count the steps since the first such reset."""
+
+    def __init__(self, **faults) -> None:
+        super().__init__(**faults)
+        self.calibrating = False
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None and seed >= 500_000 and not self.calibrating:
+            self.calibrating, self.count = True, 0
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        if not self.calibrating:
+            return DroneAltitudeEnv.step(self, action)
+        return super().step(action)
+
+
 @pytest.mark.reliability(41)
 def test_an_env_that_raises_during_calibration_follows_the_fault_rule(tmp_path) -> None:
-    """TINY takes 200 + 2 x 100 steps before calibration: steps 405 and 430 fall in it."""
-    env_id = register("CalibrationFault", FaultyDrone, faults=(405, 430))
+    """The calibration episodes (policy-only, then the hybrid's) run on the episode runner: a
+    raising step ends only its episode and calibration goes on; an env that never steps stops
+    training with :class:`EnvFailureError`."""
+    env_id = register("CalibrationFault", FaultyInCalibration, faults=(5, 30))
     config = dataclasses.replace(TINY, env=env_id, out=str(tmp_path / "run"), hybrid_calibration_rounds=1)
     result = Trainer(config).train()
     record = read_checkpoint(result.run, parts=()).record
-    assert record["counters"]["calibration_steps"] > 5
-    always = register("CalibrationBroken", FaultyDrone, first_fault=401)
+    # Each calibration env raises at its 5th and 30th step; each faulted episode is replaced by
+    # one from the next seed: 5 + 25 + 200 steps, for the policy-only and the hybrid episode.
+    assert record["counters"]["calibration_steps"] == 2 * (5 + 25 + 200)
+    assert np.isfinite(record["gate"]["threshold"])
+    always = register("CalibrationBroken", FaultyInCalibration, first_fault=1)
     broken = dataclasses.replace(config, env=always, out=str(tmp_path / "broken"))
     with pytest.raises(EnvFailureError, match="3 steps in a row"):
         Trainer(broken).train()
