@@ -238,6 +238,29 @@ def test_reanalyse_relabels_every_state_with_the_final_planner(tmp_path) -> None
     )
 
 
+def test_batched_labels_label_every_visited_state_and_leave_planned_rounds_as_they_were(tmp_path) -> None:
+    """``labels="batched"``: round 0 plans on every step (its labels are the inline ones, bit
+    for bit); in the gated round the planner runs only where the gate thinks, and every other
+    visited state is labelled after the round, so every visited state still has a label."""
+    logged: list[dict[str, float]] = []
+    batched = dataclasses.replace(TINY, out=str(tmp_path / "batched"), labels="batched")
+    Trainer(batched, log=lambda metrics, step: logged.append(metrics)).train()
+    Trainer(dataclasses.replace(TINY, out=str(tmp_path / "inline"))).train()
+    labels = {
+        name: read_checkpoint(list_checkpoints(tmp_path / name)[-1]).arrays["labels"]
+        for name in ("batched", "inline")
+    }
+    steps = TINY.steps_per_iteration
+    assert len(labels["batched"]["obs"]) == len(labels["inline"]["obs"]) == TINY.iterations * steps
+    for column in ("obs", "action"):
+        np.testing.assert_array_equal(labels["batched"][column][:steps], labels["inline"][column][:steps])
+    rounds = [m for m in logged if "policy/batched_label_ms" in m]
+    assert np.isnan(rounds[0]["policy/batched_label_ms"])  # planned on every step: nothing left
+    assert rounds[1]["rollout/planner_share"] < 1.0 and rounds[1]["policy/batched_label_ms"] > 0.0
+    with pytest.raises(ConfigError, match="--labels"):
+        dataclasses.replace(TINY, labels="later")
+
+
 def test_reanalyse_on_value_relabels_once_when_the_value_joins_the_planner(tmp_path) -> None:
     config = dataclasses.replace(
         TINY_VALUE, out=str(tmp_path), iterations=4, value_from_iteration=2, reanalyse="on_value"

@@ -159,8 +159,16 @@ class TrainConfig:
     policy imitates one planner; costs a plan per stored state per round); ``"on_value"``:
     once, when the planner first adds the value (round ``value_from_iteration``), so no label of
     the value-free planner stays; ``"off"``: labels keep the planner that made them."""
+    labels: Literal["inline", "batched"] = "inline"
+    """How a round's DAgger labels are made. ``"inline"``: the planner runs at every step
+    while acting (warm-started along the trajectory) and its plan is the step's label.
+    ``"batched"``: the planner runs while acting only where the gate thinks (those plans are
+    labels), and after the round every other visited state is labelled in cold-started
+    ``plan_batch`` calls of ``label_batch`` states by the same planner (a failed plan gives no
+    label). Batching pays most for the QP planner (32 states in one call cost 5x one state's
+    plan, against 27x for CEM, docs/results.md)."""
     label_batch: int = 64
-    """States per batched planner call of ``reanalyse``."""
+    """States per batched planner call of ``reanalyse`` and of ``labels="batched"``."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
     """The dynamics ensemble."""
     dynamics_fit: FitConfig = field(default_factory=FitConfig)
@@ -198,6 +206,8 @@ class TrainConfig:
             )
         if self.reanalyse not in ("off", "on_value", "every_round"):
             raise ConfigError(f"--reanalyse must be off, on_value or every_round, got {self.reanalyse!r}")
+        if self.labels not in ("inline", "batched"):
+            raise ConfigError(f"--labels must be inline or batched, got {self.labels!r}")
         if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
             raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
         counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
@@ -521,8 +531,10 @@ class Trainer:
         agent.reset()
         scoring = self._scoring_gate()
         faults = self._env_faults()
+        inline = self.config.labels == "inline"
+        unlabelled: list[np.ndarray] = []
         for _ in range(self.config.steps_per_iteration):
-            choice = agent.choose(obs, label=True)
+            choice = agent.choose(obs, label=inline)
             assert choice.proposal is not None
             scores.append(scoring.decide(choice.proposal).score if scoring is not None else choice.score)
             planned += choice.source != "policy"
@@ -530,6 +542,8 @@ class Trainer:
             if choice.plan is not None and choice.plan.ok:
                 label_obs.append(obs)
                 label_actions.append(choice.plan.actions[0].detach().cpu().float().numpy())
+            elif choice.plan is None:
+                unlabelled.append(obs)
             result = faults.step(self.env, choice.action)
             if result is None:
                 if rows:
@@ -555,12 +569,17 @@ class Trainer:
             np.array(label_obs, np.float32).reshape(-1, self.S),
             np.array(label_actions, np.float32).reshape(-1, self.A),
         )
+        label_ms = float("nan")
+        if unlabelled:
+            batched, label_ms = self._label(np.array(unlabelled, np.float32), state.iteration)
+            labels = labels + batched
         metrics = {
             "rollout/planner_share": planned / len(scores),
             "rollout/return_mean": float(np.mean(returns)) if returns else float("nan"),
             "planner/ms": float(np.mean(planner_ms)),
             "gate/score_mean": float(np.mean(scores)),
             "policy/label_share": len(labels) / len(scores),
+            "policy/batched_label_ms": label_ms,
             "rollout/env_faults": float(faults.raised),
             "rollout/rejected_steps": float(faults.rejected),
         }
@@ -620,20 +639,38 @@ class Trainer:
 
     def _reanalyse(self, labels: Labels, iteration: int) -> tuple[Labels, float]:
         """Every label state's action from round ``iteration``'s planner (the freshly fitted
-        model and value), ``label_batch`` states per cold-started ``plan_batch`` call; a state
-        whose plan failed keeps its old label. Returns the labels and ms per state."""
+        model and value); a state whose plan failed keeps its old label. Returns the labels and
+        ms per state."""
+        actions, ok, milliseconds = self._plan_states(labels.obs, iteration)
+        return Labels(labels.obs, np.where(ok[:, None], actions, labels.action)), milliseconds
+
+    def _label(self, obs: np.ndarray, iteration: int) -> tuple[Labels, float]:
+        """Labels of ``obs (N, S)`` from round ``iteration``'s planner (``labels="batched"``),
+        the states whose plan failed left out; and ms per state."""
+        actions, ok, milliseconds = self._plan_states(obs, iteration)
+        return Labels(obs[ok], actions[ok]), milliseconds
+
+    def _plan_states(self, obs: np.ndarray, iteration: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """Round ``iteration``'s planner on every row of ``obs (N, S)``, ``label_batch`` states
+        per cold-started ``plan_batch`` call: ``(first actions (N, A), plan ok (N,), ms per
+        state)``."""
         planner = self._planner(iteration)
-        actions = labels.action.copy()
+        if not hasattr(planner, "plan_batch"):
+            raise ConfigError(
+                f"--labels batched and --reanalyse need a planner with plan_batch; "
+                f"{self.config.planner} has none"
+            )
+        actions, ok = np.zeros((len(obs), self.A), np.float32), np.zeros(len(obs), dtype=bool)
         start = time.perf_counter()
         batch = self.config.label_batch
-        for first in range(0, len(labels), batch):
-            rows = torch.as_tensor(labels.obs[first : first + batch], dtype=torch.float64)
+        for first in range(0, len(obs), batch):
+            rows = torch.as_tensor(obs[first : first + batch], dtype=torch.float64)
             planner.reset()
             for offset, plan in enumerate(planner.plan_batch(rows)):
                 if plan.ok:
                     actions[first + offset] = plan.actions[0].detach().cpu().float().numpy()
-        milliseconds = (time.perf_counter() - start) * 1e3 / max(len(labels), 1)
-        return Labels(labels.obs, actions), milliseconds
+                    ok[first + offset] = True
+        return actions, ok, (time.perf_counter() - start) * 1e3 / max(len(obs), 1)
 
     def _fit_policy(self, state: RunState, config: PolicyFitConfig) -> dict[str, float]:
         """Distil the labels into the policy; with a value and ``value_weight`` > 0 it also
