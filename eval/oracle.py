@@ -26,6 +26,7 @@ import numpy as np
 
 from hybrid.agent import HybridAgent
 from hybrid.errors import ConfigError
+from hybrid.eval.stats import auroc
 from hybrid.gates import AlwaysPlan, NeverPlan, make_gate, signal_names
 
 ORACLE_SEED_BASE = 700_000
@@ -103,25 +104,6 @@ def continued_return(env: gym.Env, first_action: np.ndarray, policy: HybridAgent
         if step < horizon - 1:
             action = policy.act(obs)
     return total
-
-
-def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
-    """Area under the ROC curve of ``scores`` for the ``positive`` class (ties count half)."""
-    scores, positive = np.asarray(scores, dtype=np.float64), np.asarray(positive, dtype=bool)
-    n_positive, n_negative = int(positive.sum()), int((~positive).sum())
-    if n_positive == 0 or n_negative == 0:
-        return math.nan
-    order = np.argsort(scores, kind="mergesort")
-    ranks = np.empty(len(scores))
-    sorted_scores = scores[order]
-    i = 0
-    while i < len(scores):  # average ranks over ties
-        j = i
-        while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
-            j += 1
-        ranks[order[i : j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    return float((ranks[positive].sum() - n_positive * (n_positive + 1) / 2) / (n_positive * n_negative))
 
 
 def regret(scores: np.ndarray, benefit: np.ndarray, rate: float) -> float:

@@ -75,14 +75,15 @@ def format_table(summary: list[dict[str, object]]) -> str:
     """The sweep as a terminal table, one line per gate and target; ``n`` is the number of seeds
     each interval rests on (bootstrap over seeds; the paired one over the same seeds' episodes)."""
     header = f"{'gate':<22} {'target':>6} {'n':>3} {'return':>8} {'95% CI':>18} {'share':>6} {'ms/step':>8}"
-    lines = [f"{header}  vs matched random (paired, 95% CI)"]
+    lines = [f"{header}  vs matched random (paired, 95% t-CI, seeds > 0)"]
     for line in summary:
         target = float(line["target"])
         target_text = "" if math.isnan(target) else f"{target:.3g}"
         ci = f"[{float(line['ci_low']):.1f}, {float(line['ci_high']):.1f}]"
         advantage = float(line["vs_random"])
         low, high = float(line["vs_random_low"]), float(line["vs_random_high"])
-        paired = "" if math.isnan(advantage) else f"{advantage:+.2f} [{low:+.2f}, {high:+.2f}]"
+        positive = f"{int(line['vs_random_positive'])}/{int(line['seeds'])}"
+        paired = "" if math.isnan(advantage) else f"{advantage:+.2f} [{low:+.2f}, {high:+.2f}] {positive}"
         lines.append(
             f"{line['gate']!s:<22} {target_text:>6} {int(line['seeds']):>3} {float(line['return']):>8.1f} "
             f"{ci:>18} {float(line['planner_share']):>5.0%} {float(line['ms_per_step']):>8.1f}  {paired}"

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 from hybrid.agent import HybridAgent
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
+from hybrid.eval.stats import PairedDifference, mean_interval, paired_difference
 from hybrid.gates import calibrate, make_gate, signal_names
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
@@ -342,21 +343,12 @@ def write_rows(rows: list[dict[str, object]], directory: Path) -> None:
     write_atomic(directory / "sweep.json", json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=1))
 
 
-def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """95% bootstrap confidence interval of the mean of ``values``."""
-    values = np.asarray(values, dtype=np.float64)
-    if len(values) < 2:
-        return float(values.mean()), float(values.mean())
-    rng = np.random.default_rng(seed)
-    means = rng.choice(values, size=(resamples, len(values)), replace=True).mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return float(low), float(high)
-
-
 def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
-    """One line per (gate, target) over seeds: mean return and its 95% CI, mean share and ms,
-    and for a gate its paired advantage over its matched random control (the mean over seeds of
-    the per-seed return difference on the same episodes, with its 95% CI; NaN otherwise)."""
+    """One line per (gate, target) over seeds: mean return and its 95% t-interval over the
+    seeds (:func:`~hybrid.eval.stats.mean_interval`), mean share and ms, and for a gate its
+    paired advantage over its matched random control: the per-seed return difference on the
+    same episodes, its mean, 95% t-interval and how many seeds were positive
+    (:func:`~hybrid.eval.stats.paired_difference`; NaN and 0 otherwise)."""
     groups: dict[tuple[str, float | None], list[dict[str, object]]] = {}
     for row in rows:
         target = float(row["target"])  # NaN for never / always: grouped under None
@@ -365,25 +357,25 @@ def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
     lines = []
     for (gate, target), group in groups.items():
         returns = np.array([float(r["return_mean"]) for r in group])
-        low, high = bootstrap_interval(returns)
-        advantage = (math.nan, math.nan, math.nan)
+        interval = mean_interval(returns)
+        advantage = PairedDifference(math.nan, math.nan, math.nan, 0, 0)
         controls = [by_seed.get((f"random@{gate}", float(r["target"]), int(r["seed"]))) for r in group]
         if target is not None and all(c is not None for c in controls):
-            differences = returns - np.array(controls, dtype=np.float64)
-            advantage = (float(differences.mean()), *bootstrap_interval(differences))
+            advantage = paired_difference(returns, np.array(controls, dtype=np.float64))
         lines.append(
             {
                 "gate": gate,
                 "target": float("nan") if target is None else target,
-                "return": float(returns.mean()),
-                "ci_low": low,
-                "ci_high": high,
+                "return": interval.mean,
+                "ci_low": interval.low,
+                "ci_high": interval.high,
                 "planner_share": float(np.mean([float(r["planner_share"]) for r in group])),
                 "ms_per_step": float(np.mean([float(r["ms_per_step"]) for r in group])),
                 "seeds": len(group),
-                "vs_random": advantage[0],
-                "vs_random_low": advantage[1],
-                "vs_random_high": advantage[2],
+                "vs_random": advantage.mean,
+                "vs_random_low": advantage.low,
+                "vs_random_high": advantage.high,
+                "vs_random_positive": advantage.positive,
             }
         )
     return lines

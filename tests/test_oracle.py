@@ -2,28 +2,15 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
 from hybrid.agent import HybridAgent
 from hybrid.core import Plan
 from hybrid.errors import ConfigError
-from hybrid.eval.oracle import OracleConfig, auroc, check_cloneable, oracle, regret
+from hybrid.eval.oracle import OracleConfig, check_cloneable, oracle, regret
 
 pytestmark = pytest.mark.timeout(300)
-
-
-def test_auroc_equals_the_pairwise_probability() -> None:
-    rng = np.random.default_rng(0)
-    scores = rng.integers(0, 6, size=40).astype(float)  # many ties
-    positive = rng.random(40) < 0.4
-    pairs = list(itertools.product(scores[positive], scores[~positive]))
-    brute = np.mean([1.0 if p > n else 0.5 if p == n else 0.0 for p, n in pairs])
-    assert auroc(scores, positive) == pytest.approx(brute)
-    assert auroc(np.arange(10.0), np.arange(10) >= 5) == 1.0
-    assert np.isnan(auroc(np.arange(3.0), np.zeros(3, bool)))
 
 
 def test_regret_is_zero_for_the_oracle_and_positive_against_it() -> None:

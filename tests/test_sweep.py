@@ -15,7 +15,6 @@ from hybrid.eval.sweep import (
     COLUMNS,
     TIMING_COLUMNS,
     SweepConfig,
-    bootstrap_interval,
     same_rows,
     summarise,
     sweep,
@@ -84,9 +83,6 @@ def test_cli_writes_the_documented_files(trained, tmp_path, capsys) -> None:
 
 
 def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
-    low, high = bootstrap_interval([1.0, 2.0, 3.0, 4.0])
-    assert 1.0 <= low < 2.5 < high <= 4.0
-
     def row(gate: str, target: float, seed: int, value: float) -> dict[str, object]:
         return {
             "gate": gate,
@@ -108,7 +104,7 @@ def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
         ]
     )
     assert never["return"] == -2.0 and never["seeds"] == 2 and math.isnan(never["vs_random"])
-    assert gate["vs_random"] == 0.5  # per seed: (+1.0 + 0.0) / 2
+    assert gate["vs_random"] == 0.5 and gate["vs_random_positive"] == 1  # per seed: +1.0, 0.0
     assert math.isnan(control["vs_random"])
     header, *lines = format_table([never, gate, control]).splitlines()
     n_column = slice(header.index(" n ") + 1, header.index(" n ") + 2)  # the seeds beside each interval

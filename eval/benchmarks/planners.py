@@ -36,6 +36,7 @@ from torch import Tensor
 
 from hybrid.agent import HybridAgent
 from hybrid.core import DynamicsModel, Prediction
+from hybrid.eval.stats import mean_interval
 from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import stored_env
@@ -181,13 +182,6 @@ def closed_loop(
     return np.array(returns), rows / plans, seconds / plans * 1e3
 
 
-def bootstrap_interval(values: np.ndarray, draws: int = 10_000) -> tuple[float, float]:
-    """95% percentile bootstrap interval of the mean of ``values``."""
-    generator = np.random.default_rng(0)
-    means = generator.choice(values, (draws, len(values))).mean(axis=1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
-
-
 def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
     """The table of ``--run`` (module docstring), one line per configuration."""
     agent = HybridAgent.from_checkpoint(run_dir)
@@ -216,10 +210,10 @@ def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
     baseline: dict[str, tuple[float, float]] = {}
     for name, planner in configs:
         returns, rows, ms = closed_loop(planner, model, env_id, episodes, max_steps)
-        low, high = bootstrap_interval(returns)
+        interval = mean_interval(returns)
         base_rows, base_ms = baseline.setdefault(name.split()[0], (rows, ms))
         lines.append(
-            f"{name:<20} {returns.mean():>8.1f} [{low:>7.1f}, {high:>7.1f}] {rows:>10.0f} "
+            f"{name:<20} {interval.mean:>8.1f} [{interval.low:>7.1f}, {interval.high:>7.1f}] {rows:>10.0f} "
             f"{rows / base_rows:>5.2f}x {ms:>8.1f} {ms / base_ms:>5.2f}x"
         )
     return lines
