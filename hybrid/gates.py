@@ -7,7 +7,9 @@ the threshold keeps the policy's action. Thresholds must be finite and >= 0.
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -144,6 +146,126 @@ class RandomGate:
     def decide(self, proposal: Proposal) -> GateDecision:
         draw = float(self._rng.random())
         return GateDecision(draw < self.rate, draw)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What a :class:`BudgetedGate` holds: plan on ``target`` of the steps.
+
+    The realised share over the last ``window`` decisions is kept within ``target +-
+    tolerance`` once the window is full (a hard ceiling at ``target + tolerance``, a controller
+    below it); ``cap = (k, w)`` also forbids more than ``k`` plans in any ``w`` consecutive steps,
+    a compute guarantee whatever the scores do."""
+
+    target: float
+    window: int = 200
+    """Decisions the realised share is measured over."""
+    tolerance: float = 0.05
+    history: int = 100
+    """Past scores a new score is ranked among (a short memory follows a shifted distribution)."""
+    gain: float = 10.0
+    """How hard the share is pulled back to ``target``: the gate plans on the top ``target +
+    gain (target - realised)`` of the ranked scores."""
+    cap: tuple[int, int] | None = None
+    seed: int = 0
+    """Seeds the draws that break ties (and decide before ``warmup`` scores are known)."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.target) and 0.0 <= self.target <= 1.0):
+            raise ConfigError(f"a budget's target share must be in [0, 1], got {self.target!r}")
+        if not (isinstance(self.window, int) and self.window >= 1 and isinstance(self.history, int)):
+            raise ConfigError(
+                f"a budget's window and history must be integers >= 1, got {self.window}, {self.history}"
+            )
+        if self.history < 1 or not (0.0 <= self.tolerance <= 1.0) or not (self.gain >= 0.0):
+            raise ConfigError("a budget needs history >= 1, tolerance in [0, 1] and gain >= 0")
+        if self.cap is not None:
+            k, w = self.cap
+            if not (isinstance(k, int) and isinstance(w, int) and 0 <= k <= w and w >= 1):
+                raise ConfigError(
+                    f"a budget's cap (k, w) needs integers 0 <= k <= w, w >= 1, got {self.cap!r}"
+                )
+
+
+WARMUP = 10
+"""Scores a :class:`BudgetedGate` must have seen before it ranks; until then it plans at random
+on ``target`` of the steps."""
+
+TIE_TOLERANCE = 1e-6
+"""Relative difference below which two scores are a tie (the drone's hover scores differ in the
+6th significant digit: ranking them would be noise)."""
+
+
+@dataclass
+class BudgetedGate:
+    """Any signal's gate held to a planning budget online: a score plans when it ranks in the
+    top ``target`` share of the last ``history`` scores (ties broken at random), that share
+    corrected by the realised share over the last ``window`` decisions; the :class:`Budget`'s
+    ceiling and cap are never exceeded. Unlike a calibrated threshold it keeps its share when
+    the scores' scale shifts (a changed world, a new region of the state space).
+
+    It holds state (the recent scores and decisions): one gate per stream of decisions, its
+    decisions in the order they are asked for; :meth:`reset` forgets them."""
+
+    signal: Gate
+    """The gate whose score is ranked (its own threshold is not used)."""
+    budget: Budget
+    _scores: deque[float] = field(init=False, repr=False)
+    _decisions: deque[bool] = field(init=False, repr=False)
+    _rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not callable(getattr(self.signal, "decide", None)):
+            raise ConfigError(f"BudgetedGate needs a gate with decide(proposal), got {self.signal!r}")
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the scores and decisions seen (and restart the tie-breaking stream)."""
+        budget = self.budget
+        self._scores = deque(maxlen=budget.history)
+        self._decisions = deque(maxlen=max(budget.window, budget.cap[1] if budget.cap else 1))
+        self._rng = np.random.default_rng(budget.seed)
+
+    @property
+    def realised_share(self) -> float:
+        """Share of the last ``window`` decisions that planned (NaN before the first)."""
+        seen = min(len(self._decisions), self.budget.window)
+        return self._plans_in_last(seen) / seen if seen else math.nan
+
+    def _plans_in_last(self, steps: int) -> int:
+        """Plans among the last ``steps`` decisions."""
+        return sum(itertools.islice(reversed(self._decisions), max(steps, 0)))
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        score = float(self.signal.decide(proposal).score)
+        plan = self._wants(score) and self._allowed()
+        if math.isfinite(score):
+            self._scores.append(score)
+        self._decisions.append(plan)
+        return GateDecision(plan, score)
+
+    def _wants(self, score: float) -> bool:
+        """Whether ``score`` ranks in the (corrected) top share of the recent scores."""
+        budget, draw = self.budget, float(self._rng.random())
+        if math.isnan(score):
+            return True  # as every gate: a NaN score plans (if the budget allows)
+        if len(self._scores) < WARMUP:
+            return draw < budget.target
+        recent = np.fromiter(self._scores, dtype=np.float64)
+        tied = np.abs(recent - score) <= TIE_TOLERANCE * np.maximum(np.abs(recent), abs(score))
+        above = float(np.mean((recent > score) & ~tied))
+        rank = above + draw * float(np.mean(tied))  # a random place among the ties
+        share = self.realised_share if self._decisions else budget.target
+        return rank < budget.target + budget.gain * (budget.target - share)
+
+    def _allowed(self) -> bool:
+        """Whether one more plan keeps the ceiling (at most ``target + tolerance`` of any
+        ``window`` steps) and the cap (at most ``k`` of any ``w`` steps), this step included."""
+        budget = self.budget
+        limits = [(budget.window, math.floor((budget.target + budget.tolerance) * budget.window + 1e-9))]
+        if budget.cap is not None:
+            limits.append((budget.cap[1], budget.cap[0]))
+        return all(self._plans_in_last(span - 1) + 1 <= most for span, most in limits)
 
 
 class AlwaysPlan:

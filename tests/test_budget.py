@@ -1,0 +1,87 @@
+"""The budgeted gate: its share holds on shifting scores, the cap is never exceeded, ties go
+to random, and it still plans where the scores are high."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from hybrid.core import GateDecision
+from hybrid.errors import ConfigError
+from hybrid.gates import Budget, BudgetedGate
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class Scripted:
+    """A signal gate whose scores are a given stream (the proposal is not read)."""
+
+    def __init__(self, scores: np.ndarray) -> None:
+        self.scores: Iterator[float] = iter(scores.tolist())
+
+    def decide(self, proposal) -> GateDecision:
+        return GateDecision(False, next(self.scores))
+
+
+def decisions(scores: np.ndarray, budget: Budget) -> np.ndarray:
+    gate = BudgetedGate(Scripted(scores), budget)
+    return np.array([gate.decide(None).use_planner for _ in scores])  # type: ignore[arg-type]
+
+
+def window_shares(planned: np.ndarray, window: int) -> np.ndarray:
+    return np.convolve(planned.astype(float), np.ones(window), "valid") / window
+
+
+STREAM = np.random.default_rng(1).lognormal(0.0, 1.0, 4000)
+
+
+@pytest.mark.parametrize("target", [0.1, 0.2, 0.3])
+@pytest.mark.parametrize("jump", [100.0, 0.01])
+def test_the_share_holds_in_every_window_when_the_scores_jump_half_way(target: float, jump: float) -> None:
+    scores = STREAM.copy()
+    scores[2000:] *= jump  # a changed world: the signal's scale moves 100x up or down
+    planned = decisions(scores, Budget(target))
+    shares = window_shares(planned[200:], 200)  # every window of 200 steps after the first
+    assert np.all(np.abs(shares - target) <= 0.05), (shares.min(), shares.max())
+    # a threshold calibrated on the first half misses the target on the second by far
+    threshold = np.quantile(scores[:2000], 1 - target)
+    assert abs(np.mean(scores[2000:] > threshold) - target) >= 0.09
+
+
+def test_the_hard_cap_is_never_exceeded() -> None:
+    for scores in (STREAM, np.full(1000, 5.0), np.linspace(0.0, 1.0, 1000)):  # rising: all top-ranked
+        planned = decisions(scores, Budget(0.5, cap=(3, 20)))
+        assert window_shares(planned, 20).max() * 20 <= 3 + 1e-9
+    assert not decisions(STREAM[:300], Budget(0.3, cap=(0, 5))).any()
+
+
+def test_ties_go_to_random() -> None:
+    near_tied = 1.0 + 1e-9 * np.arange(2000)  # like the drone's hover scores: equal to 1e-9
+    planned = decisions(near_tied, Budget(0.2, seed=3))
+    assert abs(planned.mean() - 0.2) <= 0.02  # neither all nor none
+    first, second = planned[:1000].mean(), planned[1000:].mean()
+    assert abs(first - second) <= 0.05  # not the latest (largest) scores: spread at random
+    np.testing.assert_array_equal(planned, decisions(near_tied, Budget(0.2, seed=3)))
+    assert not np.array_equal(planned, decisions(near_tied, Budget(0.2, seed=4)))
+
+
+def test_it_plans_where_the_scores_are_high() -> None:
+    planned = decisions(STREAM, Budget(0.2))
+    top = np.quantile(STREAM, 0.8) < STREAM
+    assert top[planned].mean() >= 0.7  # a random gate at 20% would give 0.2
+    assert abs(planned.mean() - 0.2) <= 0.01
+
+
+def test_a_nan_score_plans_and_a_bad_budget_is_refused() -> None:
+    scores = STREAM[:50].copy()
+    scores[30] = np.nan
+    gate = BudgetedGate(Scripted(scores), Budget(0.2))
+    planned = [gate.decide(None).use_planner for _ in scores]  # type: ignore[arg-type]
+    assert planned[30]
+    for bad in ({"target": 1.5}, {"target": 0.2, "window": 0}, {"target": 0.2, "cap": (5, 3)}):
+        with pytest.raises(ConfigError):
+            Budget(**bad)
+    with pytest.raises(ConfigError, match="decide"):
+        BudgetedGate(object(), Budget(0.2))  # type: ignore[arg-type]
