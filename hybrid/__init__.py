@@ -50,6 +50,8 @@ if TYPE_CHECKING:
     )
     from hybrid.gates import (
         AlwaysPlan,
+        Budget,
+        BudgetedGate,
         DisagreementGate,
         NeverPlan,
         PolicyDisagreementGate,
@@ -81,6 +83,8 @@ _EXPORTS = {
     "Actor": "hybrid.core",
     "AgentConfig": "hybrid.agent",
     "AlwaysPlan": "hybrid.gates",
+    "Budget": "hybrid.gates",
+    "BudgetedGate": "hybrid.gates",
     "calibrate": "hybrid.gates",
     "CEMPlanner": "hybrid.planners",
     "CheckpointCorruptError": "hybrid.errors",
@@ -161,6 +165,8 @@ __all__ = [
     "Actor",
     "AgentConfig",
     "AlwaysPlan",
+    "Budget",
+    "BudgetedGate",
     "CEMPlanner",
     "CheckpointCorruptError",
     "CheckpointError",

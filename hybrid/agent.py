@@ -533,6 +533,9 @@ class HybridAgent:
                     threshold if threshold is not None else record.gate.threshold,
                     record.gate.rate,
                     record.gate.seed,
+                    record.gate.budget
+                    if gate is None and threshold is None and target_rate is None
+                    else None,
                 )
             return cls(policy, model, chosen, gate, action_space, record.agent, value)
         except ConfigError as error:

@@ -148,6 +148,10 @@ class RandomGate:
         return GateDecision(draw < self.rate, draw)
 
 
+MAX_BUDGET_STEPS = 1_000_000
+"""The longest window, history or cap span a :class:`Budget` takes (a record is untrusted input)."""
+
+
 @dataclass(frozen=True)
 class Budget:
     """What a :class:`BudgetedGate` holds: plan on ``target`` of the steps.
@@ -177,11 +181,13 @@ class Budget:
             raise ConfigError(
                 f"a budget's window and history must be integers >= 1, got {self.window}, {self.history}"
             )
-        if self.history < 1 or not (0.0 <= self.tolerance <= 1.0) or not (self.gain >= 0.0):
-            raise ConfigError("a budget needs history >= 1, tolerance in [0, 1] and gain >= 0")
+        if not (1 <= self.history <= MAX_BUDGET_STEPS and self.window <= MAX_BUDGET_STEPS):
+            raise ConfigError(f"a budget's window and history must be at most {MAX_BUDGET_STEPS}")
+        if not (0.0 <= self.tolerance <= 1.0) or not (math.isfinite(self.gain) and self.gain >= 0.0):
+            raise ConfigError("a budget needs a tolerance in [0, 1] and a finite gain >= 0")
         if self.cap is not None:
             k, w = self.cap
-            if not (isinstance(k, int) and isinstance(w, int) and 0 <= k <= w and w >= 1):
+            if not (isinstance(k, int) and isinstance(w, int) and 0 <= k <= w and 1 <= w <= MAX_BUDGET_STEPS):
                 raise ConfigError(
                     f"a budget's cap (k, w) needs integers 0 <= k <= w, w >= 1, got {self.cap!r}"
                 )
@@ -299,9 +305,20 @@ def calibrate(scores: Sequence[float] | np.ndarray, target_rate: float) -> float
     return checked_threshold(max(0.0, descending[math.floor(target_rate * len(descending))]))
 
 
-def make_gate(name: str, threshold: float | None = None, rate: float | None = None, seed: int = 0) -> Gate:
+def make_gate(
+    name: str,
+    threshold: float | None = None,
+    rate: float | None = None,
+    seed: int = 0,
+    budget: Budget | None = None,
+) -> Gate:
     """A gate by name (:func:`gate_names`); a signal's gate needs ``threshold``, ``random``
-    needs ``rate``."""
+    needs ``rate``; with a ``budget``, the signal's gate inside a :class:`BudgetedGate` (which
+    needs no threshold)."""
+    if budget is not None:
+        if name not in SIGNALS:
+            raise ConfigError(f"a budget holds a signal's gate ({', '.join(SIGNALS)}), not {name!r}")
+        return BudgetedGate(SIGNALS[name](threshold if threshold is not None else 0.0), budget)
     if name in SIGNALS:
         if threshold is None:
             raise ConfigError(f"the {name!r} gate needs a threshold (or calibrate one with a target rate)")

@@ -18,6 +18,7 @@ Format versions (``hybrid.checkpoint.FORMAT_VERSION``, in the manifest and the r
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import platform
 import typing
@@ -34,7 +35,7 @@ from hybrid.checkpoint import Checkpoint, read_checkpoint
 from hybrid.configs import AgentConfig, from_dict, to_dict
 from hybrid.core import Gate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
-from hybrid.gates import SIGNALS, AlwaysPlan, NeverPlan, RandomGate
+from hybrid.gates import SIGNALS, AlwaysPlan, Budget, BudgetedGate, NeverPlan, RandomGate
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
@@ -119,6 +120,8 @@ class GateRecord:
     rate: float | None = None
     seed: int = 0
     target_rate: float | None = None
+    budget: Budget | None = None
+    """The planning budget of a :class:`~hybrid.gates.BudgetedGate` around the signal ``name``."""
 
     def __post_init__(self) -> None:
         _check_name("gate", self.name)
@@ -299,6 +302,11 @@ def package_versions() -> dict[str, str]:
 def gate_record(gate: Gate) -> GateRecord:
     """The record of a gate of :mod:`hybrid.gates` (a random gate's stream restarts from its
     seed when rebuilt); :class:`ConfigError` for any other gate."""
+    if isinstance(gate, BudgetedGate):
+        inner = gate_record(gate.signal)
+        if inner.name not in SIGNALS:
+            raise ConfigError(f"a BudgetedGate is saved around a signal's gate, not a {inner.name!r} gate")
+        return dataclasses.replace(inner, budget=gate.budget)
     for name, kind in SIGNALS.items():
         if type(gate) is kind:
             return GateRecord(name, threshold=float(gate.threshold))  # type: ignore[attr-defined]

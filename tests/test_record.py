@@ -15,7 +15,15 @@ import torch
 from hybrid import HybridAgent
 from hybrid.checkpoint import FORMAT_VERSION, read_checkpoint
 from hybrid.errors import CheckpointCorruptError, ConfigError
-from hybrid.gates import AlwaysPlan, DisagreementGate, RandomGate, ValueDisagreementGate, calibrate
+from hybrid.gates import (
+    AlwaysPlan,
+    Budget,
+    BudgetedGate,
+    DisagreementGate,
+    RandomGate,
+    ValueDisagreementGate,
+    calibrate,
+)
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
@@ -67,6 +75,9 @@ def hand_built(planner: str, gate_name: str) -> HybridAgent:
     agent = HybridAgent(policy, model, chosen, RandomGate(0.3, seed=5), env.action_space, value=value)
     if gate_name == "random":
         return agent
+    if gate_name == "budgeted":
+        agent.gate = BudgetedGate(DisagreementGate(0.0), Budget(0.3, window=50, cap=(2, 5), seed=7))
+        return agent
     scorer = {"disagreement": DisagreementGate, "value_disagreement": ValueDisagreementGate}[gate_name]
     scores = [scorer(0.0).decide(agent.propose(obs)).score for obs in drone_states(100)]
     agent.gate = scorer(calibrate(np.array(scores), 0.5))  # plans on about half of the states
@@ -74,7 +85,8 @@ def hand_built(planner: str, gate_name: str) -> HybridAgent:
 
 
 @pytest.mark.parametrize(
-    ("planner", "gate"), [("cem", "disagreement"), ("cem", "random"), ("qp", "value_disagreement")]
+    ("planner", "gate"),
+    [("cem", "disagreement"), ("cem", "random"), ("qp", "value_disagreement"), ("cem", "budgeted")],
 )
 def test_a_hand_built_agent_round_trips_with_identical_actions(tmp_path, planner, gate) -> None:
     """Saved before it acts and loaded: the same actions on 100 observations, planned steps
@@ -89,7 +101,11 @@ def test_a_hand_built_agent_round_trips_with_identical_actions(tmp_path, planner
         assert first.source == second.source
         sources.append(first.source)
     assert "planner" in sources and "policy" in sources  # both systems were compared
-    assert read_record(read_checkpoint(tmp_path / "agent")).kind == "agent"
+    record = read_record(read_checkpoint(tmp_path / "agent"))
+    assert record.kind == "agent"
+    if gate == "budgeted":
+        assert isinstance(loaded.gate, BudgetedGate) and loaded.gate.budget == agent.gate.budget
+        assert record.gate.budget == Budget(0.3, window=50, cap=(2, 5), seed=7)
 
 
 def test_save_replaces_an_agent_but_never_a_users_folder(tmp_path) -> None:

@@ -141,6 +141,11 @@ def test_huge_sizes_in_a_record_are_refused_before_anything_is_allocated(
         (lambda r: r["planner"].update(name="mpc"), "unknown planner 'mpc'"),
         (lambda r: r["gate"].update(threshold="high"), "threshold"),
         (lambda r: r["gate"].update(name="oracle"), "unknown gate 'oracle'"),
+        (
+            lambda r: r["gate"].update(budget={"target": 0.2, "window": 10**9}),
+            "window and history must be at most",
+        ),
+        (lambda r: r["gate"].update(budget={"target": 0.2, "cap": [5, 2]}), "cap"),
         (lambda r: r.update(calibration_scores={"a": 1}), "calibration_scores must be a list"),
         (lambda r: r.update(env_kwargs={"xml_file": ["a"]}), "env_kwargs"),
         (lambda r: r.update(env_id=7), "record.env_id must be a string"),
