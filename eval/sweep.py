@@ -38,7 +38,7 @@ from hybrid.agent import HybridAgent
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import PairedDifference, mean_interval, paired_difference
-from hybrid.gates import calibrate, make_gate, signal_names
+from hybrid.gates import Budget, calibrate, make_gate, signal_names
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
 
@@ -86,6 +86,10 @@ class SweepConfig:
     default, the fewest whose 95% interval is more than the seeds' [min, max]."""
     calibration_episodes: int = 3
     """Policy-only episodes whose gate scores calibrate the thresholds."""
+    budgeted: bool = False
+    """Also sweep each signal inside a :class:`~hybrid.gates.BudgetedGate` held to each target
+    rate online (rows ``budgeted:<signal>``, no calibration), each with its matched random
+    control."""
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     """Processes evaluating cells in parallel (default: one per core)."""
     backend: Literal["local", "ray"] = "local"
@@ -105,6 +109,8 @@ class SweepConfig:
             )
         if not self.thresholds and not self.rates:
             raise ConfigError("give target rates or thresholds")
+        if self.budgeted and not self.rates:
+            raise ConfigError("budgeted gates need target rates (--rates)")
         if any(not 0.0 <= r <= 1.0 for r in self.rates):
             raise ConfigError(f"rates must lie in [0, 1], got {self.rates}")
         for name in ("episodes", "calibration_episodes", "workers"):
@@ -141,9 +147,18 @@ class Cell:
     """``gym.make`` keyword arguments of the run (its record's ``env_kwargs``)."""
 
 
+BUDGETED = "budgeted:"
+"""The prefix of a budgeted gate's rows (``budgeted:disagreement``)."""
+
+
 def run_cell(cell: Cell) -> dict[str, object]:
     """Evaluate one cell in this process; returns its row (see :data:`COLUMNS`)."""
-    gate = make_gate(cell.gate.split("@")[0], threshold=cell.threshold, rate=cell.rate, seed=cell.seed)
+    name = cell.gate.split("@")[0]
+    if name.startswith(BUDGETED):
+        assert cell.rate is not None
+        gate = make_gate(name.removeprefix(BUDGETED), budget=Budget(cell.rate, seed=cell.seed))
+    else:
+        gate = make_gate(name, threshold=cell.threshold, rate=cell.rate, seed=cell.seed)
     agent = HybridAgent.from_checkpoint(
         cell.run, planner=cell.planner, gate=gate, trust_env_module=cell.trust_env_module
     )
@@ -280,6 +295,13 @@ def sweep(
         for g, target, threshold in targets
         for seed in config.seeds
     ]
+    if config.budgeted:
+        gate_cells += [
+            Cell(run, env_id, BUDGETED + g, r, None, r, seed, config.episodes, config.planner, trust, kwargs)
+            for g in config.gates
+            for r in config.rates
+            for seed in config.seeds
+        ]
     bounds = [
         Cell(
             run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner, trust, kwargs

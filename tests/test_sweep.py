@@ -136,3 +136,22 @@ def test_controls_at_share_one_reuse_the_always_row(trained) -> None:
     control, always = by_gate["random@disagreement"], by_gate["always"]
     assert control["target"] == 1.0
     assert same_rows({**control, "gate": "always", "target": always["target"]}, always, set())
+
+
+def test_a_budgeted_sweep_holds_each_share_and_has_its_matched_controls(trained) -> None:
+    config = SweepConfig(
+        rates=(0.3,), seeds=(0, 1), episodes=2, calibration_episodes=1, workers=1, budgeted=True
+    )
+    by_cell = {(row["gate"], row["seed"]): row for row in sweep(trained.run, config, show_progress=False)}
+    for seed in (0, 1):
+        budgeted = by_cell[("budgeted:disagreement", seed)]
+        assert math.isnan(float(budgeted["threshold"])) and budgeted["target"] == 0.3
+        # the ceiling: at most 0.3 + 0.05 of any 200 decisions (the drone's episodes are 200 steps)
+        assert 0.0 < float(budgeted["planner_share"]) <= 0.35
+        assert ("random@budgeted:disagreement", seed) in by_cell
+    lines = {line["gate"]: line for line in summarise(list(by_cell.values()))}
+    assert lines["budgeted:disagreement"]["seeds"] == 2 and not math.isnan(
+        lines["budgeted:disagreement"]["vs_random"]
+    )
+    with pytest.raises(ConfigError, match="budgeted gates need target rates"):
+        SweepConfig(rates=(), thresholds=(0.1,), budgeted=True)
