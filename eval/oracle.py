@@ -7,10 +7,14 @@ that state. For each gate signal we report the AUROC of its score against "think
 (benefit > 0; 0.5 is chance) and, at each planner share, the regret of planning on the
 highest-scored states instead of on the states where thinking helps most (the oracle).
 
-Cloning uses ``copy.deepcopy`` of the env, checked first on a throwaway instance: a copy must
-step exactly like the env it was copied from. Classic control envs and the drone pass; a deep
-copy of a MuJoCo env (gymnasium 1.4, mujoco 4) silently steps differently, so the oracle refuses
-MuJoCo envs with a ``ConfigError`` rather than report wrong benefits.
+Cloning (:func:`clone`) is ``copy.deepcopy`` of the env (its wrappers, counters and random
+generators), and for a MuJoCo env also its physics: a deep copy of an ``MjModel`` loses what a
+wrapper changed (a heavier pole's mass and inertia) and of an ``MjData`` the state, so the
+model's arrays and options are copied over and the full integration state goes through
+``mj_getState`` / ``mj_setState``. :func:`check_cloneable` first checks, on a throwaway
+instance cloned at several steps (before and after a changed world's change), that a clone steps
+bit for bit like its original over 200 random actions, resets included; an env that does not
+is refused with a ``ConfigError`` rather than report wrong benefits.
 """
 
 from __future__ import annotations
@@ -68,29 +72,77 @@ class OracleReport:
 
 
 def clone(env: gym.Env) -> gym.Env:
-    """A deep copy of ``env`` (state, RNG and wrappers), else :class:`ConfigError`."""
+    """A copy of ``env`` that steps like it (module docstring), else :class:`ConfigError`."""
     try:
-        return copy.deepcopy(env)
+        copied = copy.deepcopy(env)
     except Exception as error:
         raise ConfigError(f"the oracle cannot clone {env.spec.id if env.spec else env}: {error}") from error
+    source, target = env.unwrapped, copied.unwrapped
+    if _is_mujoco(source):
+        _copy_physics(source, target)
+    return copied
+
+
+def _is_mujoco(env: gym.Env) -> bool:
+    """Whether ``env`` simulates with MuJoCo (an ``MjModel`` and ``MjData``)."""
+    model = getattr(env, "model", None)
+    return type(model).__name__ == "MjModel" and type(model).__module__.startswith("mujoco")
+
+
+def _copy_physics(source: Any, target: Any) -> None:
+    """Make ``target``'s MuJoCo model and state those of ``source`` (same model structure)."""
+    import mujoco
+
+    for part in ("model", "model.opt"):
+        origin, destination = source, target
+        for name in part.split("."):
+            origin, destination = getattr(origin, name), getattr(destination, name)
+        for name in dir(origin):
+            value = getattr(origin, name, None)
+            if name.startswith("_"):
+                continue
+            if isinstance(value, np.ndarray) and getattr(destination, name).shape == value.shape:
+                getattr(destination, name)[...] = value
+            elif isinstance(value, float | int) and not isinstance(value, bool) and part == "model.opt":
+                setattr(destination, name, value)
+    kind = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(source.model, kind))
+    mujoco.mj_getState(source.model, source.data, state, kind)
+    mujoco.mj_setState(target.model, target.data, state, kind)
+    mujoco.mj_forward(target.model, target.data)
+
+
+CLONE_CHECK_STEPS = 200
+"""Random actions a clone must follow bit for bit before the oracle trusts clones of an env."""
 
 
 def check_cloneable(env_id: str, seed: int = 0, env_kwargs: dict[str, Any] | None = None) -> None:
-    """Raise :class:`ConfigError` unless a deep copy of ``env_id`` steps exactly like the original."""
-    env = gym.make(env_id, **(env_kwargs or {}))
-    env.reset(seed=seed)
-    env.action_space.seed(seed)
-    copied = clone(env)
-    for _ in range(5):
-        action = env.action_space.sample()
-        original, copy_ = env.step(action), copied.step(action)
-        if not (np.array_equal(original[0], copy_[0]) and original[1] == copy_[1]):
-            raise ConfigError(
-                f"the oracle needs exact env clones, but a deep copy of {env_id} steps differently "
-                "from the original (MuJoCo envs do): the oracle cannot be computed for it"
-            )
-        if original[2] or original[3]:
-            break
+    """Raise :class:`ConfigError` unless clones of ``env_id``, taken after 0, 5 and 25 random
+    steps, step exactly like their original over :data:`CLONE_CHECK_STEPS` random actions
+    (observations, rewards, flags, and the next episode's reset)."""
+    for warm_up in (0, 5, 25):
+        env = gym.make(env_id, **(env_kwargs or {}))
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+        for _ in range(warm_up):
+            if any(env.step(env.action_space.sample())[2:4]):
+                env.reset(seed=seed + 1)
+        copied = clone(env)
+        for step in range(CLONE_CHECK_STEPS):
+            action = env.action_space.sample()
+            original, copy_ = env.step(action), copied.step(action)
+            same = np.array_equal(original[0], copy_[0]) and original[1:4] == copy_[1:4]
+            if original[2] or original[3]:
+                same = same and np.array_equal(
+                    env.reset(seed=seed + step)[0], copied.reset(seed=seed + step)[0]
+                )
+            if not same:
+                raise ConfigError(
+                    f"the oracle needs exact env clones, but a clone of {env_id} taken after {warm_up} "
+                    f"steps stepped differently from the original at step {step}: the oracle cannot "
+                    "be computed for it"
+                )
+        env.close()
 
 
 def continued_return(env: gym.Env, first_action: np.ndarray, policy: HybridAgent, horizon: int) -> float:

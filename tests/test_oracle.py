@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import copy
+
+import gymnasium as gym
 import numpy as np
 import pytest
 
 from hybrid.agent import HybridAgent
 from hybrid.core import Plan
+from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.errors import ConfigError
-from hybrid.eval.oracle import OracleConfig, check_cloneable, oracle, regret
+from hybrid.eval.oracle import OracleConfig, check_cloneable, clone, oracle, regret
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -54,8 +58,38 @@ def test_the_real_planner_changes_outcomes(trained) -> None:
         assert values.shape == report.benefit.shape and (values >= 0).all()
 
 
-def test_envs_whose_copies_drift_are_refused() -> None:
-    check_cloneable("Pendulum-v1")
-    check_cloneable("hybrid/DroneAltitude-v0")
-    with pytest.raises(ConfigError, match="deep copy"):
-        check_cloneable("InvertedPendulum-v5")
+SHARED_NOISE = np.random.default_rng(0)
+
+
+class GlobalNoiseDrone(DroneAltitudeEnv):
+    """The drone with noise from a module-level generator, which no copy of the env holds: a
+    clone and its original draw different noise."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs + np.float32(SHARED_NOISE.normal(0.0, 1e-3)), reward, terminated, truncated, info
+
+
+def test_clones_step_bit_for_bit_and_an_env_that_cannot_be_cloned_is_refused() -> None:
+    for env_id in ("Pendulum-v1", "hybrid/DroneAltitude-v0", "hybrid/PendulumHeavy-v1"):
+        check_cloneable(env_id)
+    gym.register(id="hybrid-test/GlobalNoiseDrone-v0", entry_point=GlobalNoiseDrone, max_episode_steps=200)
+    with pytest.raises(ConfigError, match="stepped differently from the original at step 0"):
+        check_cloneable("hybrid-test/GlobalNoiseDrone-v0")
+
+
+def test_mujoco_clones_step_bit_for_bit_before_and_after_a_change() -> None:
+    """A deep copy alone steps differently (it loses the physics state and the heavier pole);
+    :func:`clone` copies them: 200 random actions with resets, cloned after 0, 5 and 25 steps
+    (the pole gets heavier at step 20)."""
+    pytest.importorskip("mujoco")
+    for env_id in ("InvertedPendulum-v5", "hybrid/InvertedPendulumHeavyPole-v5"):
+        check_cloneable(env_id)
+    env = gym.make("hybrid/InvertedPendulumHeavyPole-v5")
+    env.reset(seed=0)
+    for _ in range(21):
+        env.step(np.zeros(1, dtype=np.float32))
+    copied, deep = clone(env), copy.deepcopy(env)
+    stepped = [e.step(np.full(1, 0.5, dtype=np.float32))[0] for e in (env, copied, deep)]
+    np.testing.assert_array_equal(stepped[0], stepped[1])
+    assert not np.array_equal(stepped[0], stepped[2])
