@@ -15,6 +15,7 @@ from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
+from hybrid.gates import BudgetedGate
 from hybrid.record import stored_env
 from hybrid.training.cli import main
 from hybrid.training.loop import Trainer
@@ -259,6 +260,17 @@ def test_batched_labels_label_every_visited_state_and_leave_planned_rounds_as_th
     assert rounds[1]["rollout/planner_share"] < 1.0 and rounds[1]["policy/batched_label_ms"] > 0.0
     with pytest.raises(ConfigError, match="--labels"):
         dataclasses.replace(TINY, labels="later")
+
+
+def test_a_budgeted_run_holds_its_share_and_its_checkpoint_keeps_the_budget(tmp_path) -> None:
+    config = dataclasses.replace(TINY, out=str(tmp_path), budget=True, target_plan_rate=0.3, eval_episodes=2)
+    result = Trainer(config).train()
+    hybrid = result.evaluations["hybrid"]
+    assert 0.0 < hybrid.planner_share <= 0.3 + 0.05  # the budget's ceiling over any 200 decisions
+    loaded = HybridAgent.from_checkpoint(tmp_path)
+    assert isinstance(loaded.gate, BudgetedGate) and loaded.gate.budget.target == 0.3
+    with pytest.raises(ConfigError, match="--budget"):
+        dataclasses.replace(TINY, budget=True, gate="random")
 
 
 def test_reanalyse_on_value_relabels_once_when_the_value_joins_the_planner(tmp_path) -> None:

@@ -38,7 +38,7 @@ from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
-from hybrid.gates import AlwaysPlan, NeverPlan, calibrate, make_gate, signal_names
+from hybrid.gates import AlwaysPlan, Budget, NeverPlan, calibrate, make_gate, signal_names
 from hybrid.models.device import set_threads
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.fitting import FitConfig
@@ -111,6 +111,11 @@ class TrainConfig:
     value_disagreement, or one you registered) or ``random``."""
     target_plan_rate: float = 0.2
     """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
+    budget: bool = False
+    """Hold the gate to ``target_plan_rate`` online (:class:`~hybrid.gates.BudgetedGate`: the
+    signal's score ranked among its recent scores, the realised share kept within 5 points)
+    in the gated rounds and in the final agent, instead of a fixed calibrated threshold. The
+    calibration still runs (its threshold and scores are recorded)."""
     calibration_episodes: int = 2
     """Policy-only episodes after the last round whose gate scores (under the final models, on
     states no model was fitted to) calibrate the final threshold; their steps count as data
@@ -220,6 +225,10 @@ class TrainConfig:
             checked_env_kwargs(json.loads(self.env_kwargs), "--env-kwargs")
         except (json.JSONDecodeError, TypeError) as error:
             raise ConfigError(f"--env-kwargs must be a JSON object, got {self.env_kwargs!r}") from error
+        if self.budget and self.gate == "random":
+            raise ConfigError(
+                "--budget holds a signal's gate to its share; --gate random has its rate already"
+            )
         if self.gate == "value_disagreement" and not self.use_value:
             raise ConfigError("--gate value_disagreement needs the value: add --use-value")
 
@@ -718,7 +727,13 @@ class Trainer:
         config = self.config
         if config.gate == "random":
             return make_gate("random", rate=config.target_plan_rate, seed=config.seed + state.iteration)
-        return make_gate(config.gate, threshold=state.threshold)
+        return make_gate(config.gate, threshold=state.threshold, budget=self._budget(state))
+
+    def _budget(self, state: RunState) -> Budget | None:
+        """The planning budget of the gate (``budget``), seeded by the round."""
+        if not self.config.budget:
+            return None
+        return Budget(self.config.target_plan_rate, seed=self.config.seed + state.iteration)
 
     def _agent(self, gate, iteration: int) -> HybridAgent:
         return HybridAgent(
@@ -762,6 +777,7 @@ class Trainer:
                 rate=config.target_plan_rate if config.gate == "random" else None,
                 seed=config.seed,
                 target_rate=config.target_plan_rate,
+                budget=self._budget(state) if state.threshold is not None else None,
             ),
             agent=config.agent,
             value=config.value if self.value is not None else None,
