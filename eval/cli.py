@@ -134,10 +134,15 @@ def report_sweep(args: EvalArgs, out: Path) -> None:
 
 
 def report_oracle(args: EvalArgs, out: Path) -> None:
-    """Run the oracle, print AUROC and regret per signal, then write ``oracle.json``."""
+    """Run the oracle (in the ``--perturb`` world when given), print AUROC and regret per signal,
+    then write ``oracle.json``."""
     trust = args.sweep.trust_env_module
     agent = HybridAgent.from_checkpoint(args.run, planner=args.sweep.planner, trust_env_module=trust)
     env_id, env_kwargs = stored_env(args.run, trust)
+    if args.perturb:
+        world = variant(args.perturb)
+        check_variant(args.run, world)
+        env_id, env_kwargs = world.env_id, {}
     report = oracle(agent, env_id, args.oracle_config, args.sweep.gates, env_kwargs)
     document = {
         "states": len(report.benefit),
@@ -152,7 +157,7 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
         "scores": {name: values.tolist() for name, values in report.scores.items()},
     }
     print(
-        f"{len(report.benefit)} states; thinking helped at {document['helped_share']:.0%}, "
+        f"{env_id}: n = {len(report.benefit)} states; thinking helped at {document['helped_share']:.0%}, "
         f"mean benefit {document['benefit_mean']:.3f}"
     )
     rates = args.oracle_config.rates

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -12,6 +13,7 @@ from hybrid.agent import HybridAgent
 from hybrid.core import Plan
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.errors import ConfigError
+from hybrid.eval.cli import main as hybrid_eval
 from hybrid.eval.oracle import OracleConfig, check_cloneable, clone, oracle, regret
 
 pytestmark = pytest.mark.timeout(300)
@@ -93,3 +95,16 @@ def test_mujoco_clones_step_bit_for_bit_before_and_after_a_change() -> None:
     stepped = [e.step(np.full(1, 0.5, dtype=np.float32))[0] for e in (env, copied, deep)]
     np.testing.assert_array_equal(stepped[0], stepped[1])
     assert not np.array_equal(stepped[0], stepped[2])
+
+
+def test_the_oracle_runs_in_a_changed_world(trained, tmp_path, capsys) -> None:
+    world = "hybrid/DroneAltitudePayload-v0"
+    sampled = ["--oracle-config.episodes", "1", "--oracle-config.states-per-episode", "4"]
+    hybrid_eval(
+        [
+            *("--run", str(trained.run), "--oracle", "--perturb", world, "--out", str(tmp_path)),
+            *(*sampled, "--oracle-config.horizon", "5", "--no-progress"),
+        ]
+    )
+    assert capsys.readouterr().out.startswith(f"{world}: n = ")
+    assert json.loads((tmp_path / "oracle.json").read_text())["states"] >= 1
