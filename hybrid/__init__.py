@@ -59,6 +59,7 @@ if TYPE_CHECKING:
         SurpriseGate,
         ValueDisagreementGate,
         calibrate,
+        calibrate_fixed_point,
         make_gate,
         register_signal,
     )
@@ -86,6 +87,7 @@ _EXPORTS = {
     "Budget": "hybrid.gates",
     "BudgetedGate": "hybrid.gates",
     "calibrate": "hybrid.gates",
+    "calibrate_fixed_point": "hybrid.gates",
     "CEMPlanner": "hybrid.planners",
     "CheckpointCorruptError": "hybrid.errors",
     "CheckpointError": "hybrid.errors",
@@ -214,6 +216,7 @@ __all__ = [
     "ValueFunction",
     "__version__",
     "calibrate",
+    "calibrate_fixed_point",
     "evaluate",
     "imagine",
     "imagine_batch",

@@ -10,7 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -303,6 +303,86 @@ def calibrate(scores: Sequence[float] | np.ndarray, target_rate: float) -> float
         return 0.0
     descending = np.sort(values)[::-1]
     return checked_threshold(max(0.0, descending[math.floor(target_rate * len(descending))]))
+
+
+@dataclass(frozen=True)
+class FixedPoint:
+    """The result of :func:`calibrate_fixed_point`."""
+
+    threshold: float
+    """The threshold whose realised share came closest to the target."""
+    share: float
+    """The gated agent's realised planner share at :attr:`threshold`."""
+    thresholds: tuple[float, ...]
+    """Every threshold tried, in order (the first is the one given)."""
+    shares: tuple[float, ...]
+    """The realised share at each."""
+    converged: bool
+    """Whether a share came within the tolerance of the target."""
+
+
+Play = Callable[[float], tuple[np.ndarray, np.ndarray]]
+"""``threshold -> (scores (n,), planned (n,))``: the gated agent's own steps at that threshold
+(its gate signal's score and whether it planned, per step)."""
+
+
+def calibrate_fixed_point(
+    play: Play, target_rate: float, threshold: float, *, iterations: int = 8, tolerance: float = 0.02
+) -> FixedPoint:
+    """A threshold calibrated on the states the *gated* agent visits, not the policy's alone.
+
+    Planning moves an env to states the policy never reaches (a balanced pole, a pendulum that
+    swung up sooner), so a threshold calibrated on policy-only scores plans on another share
+    than its target. Starting from ``threshold``, each iteration plays the gated agent and
+    calibrates the next threshold on its own scores (:func:`calibrate`), until the realised
+    share is within ``tolerance`` of ``target_rate`` (moving at least a factor 2 each time, so
+    that a target far away is bracketed in a few plays); once two thresholds bracket the target,
+    the next is their geometric mean (a bisection that cannot oscillate). At most
+    ``iterations`` plays."""
+    if not (math.isfinite(target_rate) and 0.0 <= target_rate <= 1.0):
+        raise ConfigError(f"target_rate must be in [0, 1], got {target_rate!r}")
+    if iterations < 1 or not 0.0 <= tolerance <= 1.0:
+        raise ConfigError(f"iterations >= 1 and a tolerance in [0, 1], got {iterations}, {tolerance}")
+    thresholds: list[float] = []
+    shares: list[float] = []
+    current = checked_threshold(threshold)
+    below: float | None = None  # the highest threshold seen planning more than the target
+    above: float | None = None  # the lowest threshold seen planning less
+    for _ in range(iterations):
+        scores, planned = play(current)
+        share = float(np.mean(planned)) if len(planned) else 0.0
+        thresholds.append(current)
+        shares.append(share)
+        if abs(share - target_rate) <= tolerance:
+            break
+        if share > target_rate:
+            below = current if below is None else max(below, current)
+        else:
+            above = current if above is None else min(above, current)
+        if below is not None and above is not None and below < above:
+            current = math.sqrt(max(below, 1e-300) * above) if below > 0.0 else above / 2.0
+        else:  # the gated agent's own quantile, at least a factor 2 on: bracket the target fast
+            quantile = calibrate(scores, target_rate)
+            current = max(quantile, 2.0 * current) if share > target_rate else min(quantile, current / 2.0)
+    best = int(np.argmin([abs(share - target_rate) for share in shares]))
+    return FixedPoint(
+        thresholds[best],
+        shares[best],
+        tuple(thresholds),
+        tuple(shares),
+        abs(shares[best] - target_rate) <= tolerance,
+    )
+
+
+def calibration_episodes(target_rate: float, tolerance: float, episode_steps: int, least: int = 5) -> int:
+    """Episodes to calibrate a share on: enough steps that the binomial standard error of a
+    share at ``target_rate`` is at most ``tolerance / 2`` (``n >= 4 p (1 - p) / tolerance^2``;
+    steps within an episode are correlated, so this is a floor), in episodes of
+    ``episode_steps``, and never fewer than ``least`` start states."""
+    if not (0.0 < tolerance <= 1.0 and episode_steps >= 1):
+        raise ConfigError(f"a tolerance in (0, 1] and episode_steps >= 1, got {tolerance}, {episode_steps}")
+    steps = 4.0 * target_rate * (1.0 - target_rate) / tolerance**2
+    return max(least, math.ceil(steps / episode_steps - 1e-9))
 
 
 def make_gate(

@@ -3,6 +3,7 @@ to random, and it still plans where the scores are high."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from hybrid.core import GateDecision
 from hybrid.errors import ConfigError
-from hybrid.gates import Budget, BudgetedGate
+from hybrid.gates import Budget, BudgetedGate, calibrate, calibrate_fixed_point, calibration_episodes
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -85,3 +86,32 @@ def test_a_nan_score_plans_and_a_bad_budget_is_refused() -> None:
             Budget(**bad)
     with pytest.raises(ConfigError, match="decide"):
         BudgetedGate(object(), Budget(0.2))  # type: ignore[arg-type]
+
+
+def toy_play(threshold: float, steps: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """A toy agent whose visited states depend on its gate: a state drifts (x' = 1.05 x + noise);
+    where its score |x| is above the threshold the agent thinks, which pulls x back to a tenth.
+    Policy alone, |x| grows large; a thinking agent keeps it small, so its scores are smaller."""
+    noise = np.random.default_rng(0).normal(0.0, 1.0, steps)
+    x, scores, planned = 0.0, np.zeros(steps), np.zeros(steps, dtype=bool)
+    for t in range(steps):
+        scores[t], planned[t] = abs(x), abs(x) > threshold
+        x = (0.1 * x if planned[t] else 1.05 * x) + noise[t]
+        x = float(np.clip(x, -100.0, 100.0))
+    return scores, planned
+
+
+def test_the_fixed_point_calibration_converges_where_policy_only_calibration_misses() -> None:
+    policy_only = toy_play(math.inf)[0]
+    naive = calibrate(policy_only, 0.2)
+    assert abs(toy_play(naive)[1].mean() - 0.2) > 0.1  # calibrated on the policy's states: far off
+    result = calibrate_fixed_point(toy_play, 0.2, naive, iterations=10, tolerance=0.02)
+    assert result.converged and abs(toy_play(result.threshold)[1].mean() - 0.2) <= 0.02
+    assert result.thresholds[0] == naive and len(result.thresholds) <= 10
+
+
+def test_the_calibration_episode_count_follows_the_binomial_rule() -> None:
+    assert calibration_episodes(0.2, 0.02, episode_steps=200) == 8  # 1,600 steps
+    assert calibration_episodes(0.2, 0.05, episode_steps=1000) == 5  # at least five start states
+    with pytest.raises(ConfigError):
+        calibration_episodes(0.2, 0.0, episode_steps=200)
