@@ -30,7 +30,7 @@ import numpy as np
 
 from hybrid.agent import HybridAgent
 from hybrid.errors import ConfigError
-from hybrid.eval.stats import auroc
+from hybrid.eval.stats import auroc, quantile_max
 from hybrid.gates import AlwaysPlan, NeverPlan, make_gate, signal_names
 
 ORACLE_SEED_BASE = 700_000
@@ -63,7 +63,9 @@ class OracleReport:
     benefit: np.ndarray
     """``(n,)`` true return with the planner's first action minus with the policy's."""
     scores: dict[str, np.ndarray]
-    """Signal name -> ``(n,)`` gate scores at the same states."""
+    """Signal name -> ``(n,)`` gate scores at the same states; with several signals also
+    ``"combined"``, each signal at its own quantile and the highest of them
+    (:func:`~hybrid.eval.stats.quantile_max`)."""
     auroc: dict[str, float]
     """Signal name -> AUROC of its score against ``benefit > 0`` (NaN if one class is empty)."""
     regret: dict[str, dict[float, float]]
@@ -213,6 +215,8 @@ def oracle(
                 break
     benefit = np.array(benefits)
     score_arrays = {name: np.array(values) for name, values in scores.items()}
+    if len(score_arrays) > 1:  # every signal at its own quantile, the highest of them
+        score_arrays["combined"] = quantile_max(list(score_arrays.values()))
     return OracleReport(
         benefit=benefit,
         scores=score_arrays,
