@@ -45,32 +45,6 @@ def class_name(kind: type) -> str:
     return f"{kind.__module__}.{kind.__qualname__}"
 
 
-def _cem(
-    model: DynamicsModel,
-    task: Task,
-    space: gym.Space,
-    sampling: SamplingConfig,
-    qp: QPPlannerConfig,
-    value: ValueFunction | None,
-) -> Planner:
-    from hybrid.planners.cem import CEMPlanner
-
-    return CEMPlanner(model, task, space, sampling, value)
-
-
-def _qp(
-    model: DynamicsModel,
-    task: Task,
-    space: gym.Space,
-    sampling: SamplingConfig,
-    qp: QPPlannerConfig,
-    value: ValueFunction | None,
-) -> Planner:
-    from hybrid.planners.qp import QPPlanner
-
-    return QPPlanner(model, task, space, qp, value)
-
-
 def _default_settings(
     sampling: SamplingConfig | None = None, qp: QPPlannerConfig | None = None
 ) -> tuple[SamplingConfig, QPPlannerConfig]:
@@ -80,12 +54,25 @@ def _default_settings(
     return sampling or SamplingConfig(), qp or QPPlannerConfig()
 
 
+def _module(name: str) -> Any:
+    """``hybrid.planners.<name>``, imported on first use (the QP planner's imports ProxSuite)."""
+    return importlib.import_module(f"hybrid.planners.{name}")
+
+
 PLANNERS: dict[str, PlannerEntry] = {
     "cem": PlannerEntry(
-        _cem, "hybrid.planners.cem.CEMPlanner", lambda planner: _default_settings(sampling=planner.config)
+        lambda model, task, space, sampling, qp, value: _module("cem").CEMPlanner(
+            model, task, space, sampling, value
+        ),
+        "hybrid.planners.cem.CEMPlanner",
+        lambda planner: _default_settings(sampling=planner.config),
     ),
     "qp": PlannerEntry(
-        _qp, "hybrid.planners.qp.QPPlanner", lambda planner: _default_settings(qp=planner.config)
+        lambda model, task, space, sampling, qp, value: _module("qp").QPPlanner(
+            model, task, space, qp, value
+        ),
+        "hybrid.planners.qp.QPPlanner",
+        lambda planner: _default_settings(qp=planner.config),
     ),
 }
 """The planner registry: name -> entry, read by :func:`make_planner`, ``hybrid-train
