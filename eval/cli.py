@@ -27,6 +27,7 @@ from hybrid.errors import HybridError, OutputError
 from hybrid.eval.oracle import OracleConfig, oracle
 from hybrid.eval.perturbation import change_point_study, check_variant, format_study
 from hybrid.eval.plots import change_point_plot, format_table, pareto_plot
+from hybrid.eval.report import write_report
 from hybrid.eval.sweep import SweepConfig, summarise, sweep, write_rows
 from hybrid.gates import signal_names
 from hybrid.models.device import set_threads
@@ -51,6 +52,9 @@ class EvalArgs:
     """What to sweep."""
     oracle: bool = False
     """Run the oracle analysis (true benefit of thinking at sampled states) instead of the sweep."""
+    report: bool = False
+    """Write ``RUN/report.md`` from the studies already in the run (its sweeps, oracles and
+    change points, with their plots) instead of running anything."""
     oracle_config: OracleConfig = field(default_factory=OracleConfig)
     """What the oracle samples."""
     perturb: str | None = None
@@ -76,6 +80,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.study_episodes < 1:
         sys.exit(f"hybrid-eval: --study-episodes must be >= 1, got {args.study_episodes}")
     try:
+        if args.report:
+            print(f"wrote {write_report(args.run)}")
+            return
         set_threads(args.threads)
         check_writable(out)  # before the work: a sweep that cannot be saved is not started
         if args.oracle:

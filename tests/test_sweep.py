@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 
 import pytest
 
@@ -155,3 +156,35 @@ def test_a_budgeted_sweep_holds_each_share_and_has_its_matched_controls(trained)
     )
     with pytest.raises(ConfigError, match="budgeted gates need target rates"):
         SweepConfig(rates=(), thresholds=(0.1,), budgeted=True)
+
+
+def test_the_report_gathers_the_studies_of_a_run(trained, tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(trained.run, run)
+    with pytest.raises(SystemExit, match="holds no hybrid-eval study"):
+        main(["--run", str(run), "--report"])
+    small = [
+        "--rates",
+        "0.3",
+        "--seeds",
+        "0",
+        "--episodes",
+        "1",
+        "--calibration-episodes",
+        "1",
+        "--no-progress",
+    ]
+    main(["--run", str(run), *small])
+    oracle = [
+        "--oracle-config.episodes",
+        "1",
+        "--oracle-config.states-per-episode",
+        "4",
+        "--oracle-config.horizon",
+        "5",
+    ]
+    main(["--run", str(run), "--oracle", *oracle, "--no-progress"])
+    main(["--run", str(run), "--report"])
+    page = (run / "report.md").read_text()
+    assert "![gate sweep](sweep/pareto.png)" in page and (run / "sweep" / "pareto.png").is_file()
+    assert "random@disagreement" in page and "| disagreement |" in page and "n = " in page

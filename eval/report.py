@@ -1,0 +1,87 @@
+"""``hybrid-eval --report``: one self-contained page per run from the studies already in it.
+
+It reads what ``hybrid-eval`` wrote under the run (``RUN/sweep/`` and ``RUN/perturb/<world>/``:
+``sweep.json``, ``pareto.png``, ``oracle.json``, ``perturb.json``, ``perturb.png``) and writes
+``RUN/report.md``: per world, the Pareto plot, the paired table (intervals with their ``n``
+seeds), the oracle's AUROC and regret per signal, and the change-point plot. It runs nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from hybrid.errors import ConfigError
+from hybrid.eval.plots import format_table
+from hybrid.eval.sweep import summarise
+from hybrid.outputs import write_atomic
+
+
+def study_folders(run: Path) -> list[Path]:
+    """The folders of ``run`` that hold a study: ``sweep/``, then each ``perturb/<world>/``."""
+    candidates = [run / "sweep", *sorted((run / "perturb").glob("*"))]
+    names = ("sweep.json", "oracle.json", "perturb.json")
+    return [folder for folder in candidates if any((folder / name).is_file() for name in names)]
+
+
+def write_report(run: str | Path) -> Path:
+    """Write ``RUN/report.md`` (module docstring); :class:`ConfigError` when ``run`` holds no
+    study yet."""
+    run = Path(run)
+    folders = study_folders(run)
+    if not folders:
+        raise ConfigError(
+            f"{run} holds no hybrid-eval study (RUN/sweep/ or RUN/perturb/<world>/): run "
+            f"hybrid-eval --run {run} (and --oracle, --perturb ID) first"
+        )
+    lines = [f"# Report of {run.name}", "", f"Studies found under `{run}` by `hybrid-eval --report`.", ""]
+    for folder in folders:
+        lines += _section(run, folder)
+    path = run / "report.md"
+    write_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _section(run: Path, folder: Path) -> list[str]:
+    """The part of the page about one world's folder."""
+    title = "The run's own world" if folder.name == "sweep" else f"Changed world `{folder.name}`"
+    lines = [f"## {title}", ""]
+    relative = folder.relative_to(run)
+    if (folder / "pareto.png").is_file():
+        lines += [f"![gate sweep]({relative.as_posix()}/pareto.png)", ""]
+    if (folder / "sweep.json").is_file():
+        rows = json.loads((folder / "sweep.json").read_text())["rows"]
+        lines += [
+            "Gate sweep: return over seeds (95% t-interval, `n` seeds), planner share, and the paired",
+            "difference to the random gate at the same share on the same episodes (k of n seeds > 0):",
+            "",
+            "```",
+            format_table(summarise(rows)),
+            "```",
+            "",
+        ]
+    if (folder / "oracle.json").is_file():
+        lines += _oracle_lines(json.loads((folder / "oracle.json").read_text()))
+    if (folder / "perturb.png").is_file():
+        lines += ["Change point (signals, planner use and reward per step):", ""]
+        lines += [f"![change point]({relative.as_posix()}/perturb.png)", ""]
+    return lines
+
+
+def _oracle_lines(document: dict) -> list[str]:
+    """The oracle's AUROC and regret per signal as a Markdown table."""
+    rates = sorted({rate for values in document["regret"].values() for rate in values}, key=float)
+    lines = [
+        f"Oracle: n = {document['states']} sampled states, thinking helped at "
+        f"{document['helped_share']:.0%} of them (AUROC of each signal against that; NaN when no "
+        "state, or every state, was helped).",
+        "",
+        "| signal | AUROC | " + " | ".join(f"regret @ {float(rate):g}" for rate in rates) + " |",
+        "|---|---:|" + "---:|" * len(rates),
+    ]
+    for name, value in document["auroc"].items():
+        shown = "NaN" if value is None or math.isnan(float(value)) else f"{float(value):.3f}"
+        regrets = " | ".join(f"{float(document['regret'][name][rate]):.4f}" for rate in rates)
+        lines.append(f"| {name} | {shown} | {regrets} |")
+    return [*lines, ""]
