@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
+from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
+from hybrid.eval.benchmarks.act_path import files_entered
 from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
 from hybrid.eval.benchmarks.planners import TimedModel, main, value_study
 from hybrid.eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
+from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.models import EnsembleConfig, EnsembleDynamics
 
 pytestmark = pytest.mark.timeout(60)
@@ -64,3 +68,23 @@ def test_the_learning_benchmark_scores_policies_on_the_evaluation_start_states()
     np.testing.assert_allclose(returns, evaluate(Constant(), "Pendulum-v1", 2, EVAL_SEED).returns)
     mean, low, high = summary(np.array([[[1.0, 3.0], [0.0, 0.0]], [[5.0, 5.0], [2.0, 4.0]]]))
     np.testing.assert_allclose([mean, low, high], [[3.5, 1.5], [2.0, 0.0], [5.0, 3.0]])
+
+
+def test_one_policy_step_crosses_seven_files_and_planning_reaches_the_planner() -> None:
+    """The act path, counted (``python -m hybrid.eval.benchmarks.act_path``): the fixture's
+    agent has a value, whose file is the seventh."""
+    agent = HybridAgent.load(FIXTURE_RUN)
+    obs = np.full(agent.model.observation_size, 0.1, dtype=np.float32)
+    agent.gate = NeverPlan()
+    policy_step = files_entered(agent, obs)
+    assert set(policy_step) == {
+        "hybrid/agent.py",
+        "hybrid/spaces.py",
+        "hybrid/gates.py",
+        "models/policy.py",
+        "models/dynamics.py",
+        "models/layers.py",
+        "models/value.py",
+    }
+    agent.gate = AlwaysPlan()
+    assert {"hybrid/planners/cem.py", "hybrid/planners/rollout.py"} <= set(files_entered(agent, obs))
