@@ -68,8 +68,9 @@ COLUMNS = (
 class SweepConfig:
     """One sweep of a trained run's gate."""
 
-    rates: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
-    """Target planner shares, each calibrated to a threshold on held-out rollouts."""
+    rates: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3, 0.5)
+    """Target planner shares, each calibrated to a threshold on held-out rollouts (the shares 0
+    and 1 are the never and always rows every sweep has)."""
     thresholds: tuple[float, ...] = ()
     """Explicit thresholds instead of ``rates`` (when given)."""
     gates: tuple[str, ...] = ("disagreement",)
