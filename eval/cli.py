@@ -1,13 +1,15 @@
 """``hybrid-eval``: sweep the gate of a trained run against its matched random control.
 
-    hybrid-eval --run DIR [--rates 0 0.05 0.1 0.2 0.3 0.5 1] [--thresholds ...] [--gates ...]
-                [--planner cem|qp] [--episodes 5] [--seeds 0 1 ... 9] [--workers 1] [--out DIR/sweep]
+    hybrid-eval --run DIR [--rates 0.05 0.1 0.2 0.3 0.5] [--thresholds ...] [--gates ...]
+                [--budgeted] [--planner cem|qp] [--episodes 5] [--seeds 0 1 ... 9] [--workers 2]
+                [--out DIR/sweep] [--oracle] [--perturb ENV_ID] [--report]
 
 Writes ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars into ``--out``
 and prints the table. ``--oracle`` instead measures the true benefit of thinking at sampled
 states and prints each signal's AUROC and regret (``oracle.json``). ``--perturb ENV_ID`` runs
-the sweep in a changed world of :mod:`hybrid.envs.perturb` (thresholds calibrated in the
-nominal one), then the change-point study (``perturb.json``, ``perturb.png``).
+the sweep (or the oracle) in a changed world of :mod:`hybrid.envs.perturb` (thresholds
+calibrated in the nominal one), then the change-point study (``perturb.json``,
+``perturb.png``). ``--report`` writes ``RUN/report.md`` from the studies already run.
 """
 
 from __future__ import annotations
