@@ -73,8 +73,12 @@ def _errorbar(axis, lines: list[dict[str, object]], x: str, y: str, low: str, hi
 
 def format_table(summary: list[dict[str, object]]) -> str:
     """The sweep as a terminal table, one line per gate and target; ``n`` is the number of seeds
-    each interval rests on (bootstrap over seeds; the paired one over the same seeds' episodes)."""
-    header = f"{'gate':<22} {'target':>6} {'n':>3} {'return':>8} {'95% CI':>18} {'share':>6} {'ms/step':>8}"
+    each interval rests on (a t-interval over the seeds; the paired one over the per-seed
+    differences on the same episodes, with how many of them were positive)."""
+    width = max([22, *(len(str(line["gate"])) for line in summary)])
+    header = (
+        f"{'gate':<{width}} {'target':>6} {'n':>3} {'return':>8} {'95% CI':>18} {'share':>6} {'ms/step':>8}"
+    )
     lines = [f"{header}  vs matched random (paired, 95% t-CI, seeds > 0)"]
     for line in summary:
         target = float(line["target"])
@@ -85,8 +89,9 @@ def format_table(summary: list[dict[str, object]]) -> str:
         positive = f"{int(line['vs_random_positive'])}/{int(line['seeds'])}"
         paired = "" if math.isnan(advantage) else f"{advantage:+.2f} [{low:+.2f}, {high:+.2f}] {positive}"
         lines.append(
-            f"{line['gate']!s:<22} {target_text:>6} {int(line['seeds']):>3} {float(line['return']):>8.1f} "
-            f"{ci:>18} {float(line['planner_share']):>5.0%} {float(line['ms_per_step']):>8.1f}  {paired}"
+            f"{line['gate']!s:<{width}} {target_text:>6} {int(line['seeds']):>3} "
+            f"{float(line['return']):>8.1f} {ci:>18} {float(line['planner_share']):>5.0%} "
+            f"{float(line['ms_per_step']):>8.1f}  {paired}"
         )
     return "\n".join(lines)
 
