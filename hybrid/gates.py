@@ -2,7 +2,9 @@
 
 Every thresholded gate plans when its score is *strictly above* the threshold; a score equal to
 the threshold keeps the policy's action. Thresholds must be finite and >= 0.
-:func:`calibrate` turns a target share of planned steps into a threshold.
+:func:`calibrate` turns a target share of planned steps into a threshold (on the policy's
+states), :func:`calibrate_fixed_point` on the gated agent's own states; a
+:class:`BudgetedGate` holds any signal to a share online instead, whatever its scale does.
 """
 
 from __future__ import annotations
@@ -165,14 +167,16 @@ class Budget:
     window: int = 200
     """Decisions the realised share is measured over."""
     tolerance: float = 0.05
+    """The ceiling's margin: more than ``target + tolerance`` of any ``window`` decisions never plan."""
     history: int = 100
     """Past scores a new score is ranked among (a short memory follows a shifted distribution)."""
     gain: float = 10.0
     """How hard the share is pulled back to ``target``: the gate plans on the top ``target +
     gain (target - realised)`` of the ranked scores."""
     cap: tuple[int, int] | None = None
+    """``(k, w)``: at most ``k`` plans in any ``w`` consecutive decisions (``None``: no cap)."""
     seed: int = 0
-    """Seeds the draws that break ties (and decide before ``warmup`` scores are known)."""
+    """Seeds the draws that break ties (and decide before :data:`WARMUP` scores are known)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.target) and 0.0 <= self.target <= 1.0):
