@@ -461,7 +461,8 @@ class Trainer:
         """``episodes`` episodes of ``agent`` from reset seeds ``seed, seed + 1, ...`` on the
         episode runner, under the run's env-fault rule (traced, with the scores of ``signals``,
         when ``signals`` are given). ``calibrating``: a faulted episode is replaced by one from
-        the next seed (calibration wants clean episodes' scores)."""
+        the next seed, so that calibration sees its full count of episodes (the faulted one's
+        steps before the fault are real states and keep their scores)."""
         return evaluate(
             agent,
             self.config.env,
