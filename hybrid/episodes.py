@@ -123,9 +123,9 @@ def evaluate(
         runner.run()
     finally:
         runner.close()
-    if episodes and runner.faulted == episodes:
+    if runner.episodes and runner.faulted == runner.episodes:  # replacements count as episodes
         raise EnvFailureError(
-            f"{env_id} faulted in all {episodes} evaluation episodes (NaN or inf, or raising steps)"
+            f"{env_id} faulted in all {runner.episodes} evaluation episodes (NaN or inf, or raising steps)"
         )
     return runner.report(trace)
 

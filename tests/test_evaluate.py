@@ -6,16 +6,19 @@ import dataclasses
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.episodes import evaluate
+from hybrid.errors import EnvFailureError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models import Policy, PolicyConfig
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import drone_task
 from hybrid.training.loop import Trainer
+from tests.reliability.test_env_faults import FaultyDrone, register
 from tests.runs import TINY
 from tests.test_agent import RaisingPlanner
 
@@ -95,3 +98,16 @@ def test_max_steps_ends_every_episode_there_and_its_return_counts() -> None:
     assert report.trace is not None and report.steps == 21 and report.trace["step"].max() == 6
     per_episode = [report.trace["reward"][report.trace["episode"] == j].sum() for j in range(3)]
     np.testing.assert_allclose(report.returns, per_episode, rtol=1e-12)
+
+
+def test_faulted_episodes_are_replaced_from_the_next_seeds_when_asked() -> None:
+    """Calibration's rule: both first episodes fault (each env raises at its 5th step), each is
+    replaced by one more episode, and the clean ones are what the report's returns hold."""
+    env_id = register("FaultsAtFive", FaultyDrone, faults=(5,))
+    never = agent(NeverPlan())
+    report = evaluate(never, env_id, episodes=2, seed=7, replace_faults=True, max_steps=20)
+    assert report.faults == 2 and len(report.returns) == 2
+    clean = evaluate(never, ENV, episodes=4, seed=7, lockstep=1, max_steps=20)
+    np.testing.assert_allclose(report.returns, clean.returns[2:], rtol=1e-5)  # seeds 9 and 10
+    with pytest.raises(EnvFailureError, match="faulted in all 2"):
+        evaluate(never, env_id, episodes=2, seed=7, max_steps=20)  # without: every episode faulted
