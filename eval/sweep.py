@@ -38,7 +38,7 @@ from hybrid.agent import HybridAgent
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import PairedDifference, mean_interval, paired_difference
-from hybrid.gates import Budget, calibrate, make_gate, signal_names
+from hybrid.gates import Budget, calibrate, calibrate_fixed_point, make_gate, signal_names
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
 
@@ -87,6 +87,11 @@ class SweepConfig:
     default, the fewest whose 95% interval is more than the seeds' [min, max]."""
     calibration_episodes: int = 3
     """Policy-only episodes whose gate scores calibrate the thresholds."""
+    calibration: Literal["policy", "fixed_point"] = "policy"
+    """``policy``: each threshold is a quantile of the policy-only episodes' scores.
+    ``fixed_point``: from there, :func:`~hybrid.gates.calibrate_fixed_point` on the gated
+    agent's own ``calibration_episodes`` (at most 8 plays per gate and rate), whose states are
+    the ones the hybrid will visit."""
     budgeted: bool = False
     """Also sweep each signal inside a :class:`~hybrid.gates.BudgetedGate` held to each target
     rate online (rows ``budgeted:<signal>``, no calibration), each with its matched random
@@ -125,6 +130,8 @@ class SweepConfig:
                 f"seeds {repeated} are repeated: a repeated seed replays the same episodes and "
                 "fakes statistical power; give distinct seeds"
             )
+        if self.calibration not in ("policy", "fixed_point"):
+            raise ConfigError(f"calibration must be 'policy' or 'fixed_point', got {self.calibration!r}")
         if self.backend not in ("local", "ray"):
             raise ConfigError(f"backend must be 'local' or 'ray', got {self.backend!r}")
 
@@ -206,6 +213,40 @@ def calibration_scores(
     report = evaluate(agent, env_id, episodes, CALIBRATION_SEED_BASE, env_kwargs, trace=True, signals=gates)
     assert report.trace is not None
     return {name: report.trace[f"score_{name}"] for name in gates}
+
+
+def self_calibrated(
+    run: str,
+    env_id: str,
+    gate: str,
+    rate: float,
+    start: float,
+    config: SweepConfig,
+    env_kwargs: dict[str, Any] | None = None,
+) -> float:
+    """The threshold of ``gate`` for share ``rate`` calibrated on the gated agent's own
+    ``calibration_episodes`` (held-out seeds), from the policy-calibrated ``start``."""
+
+    def play(threshold: float) -> tuple[np.ndarray, np.ndarray]:
+        agent = HybridAgent.from_checkpoint(
+            run,
+            planner=config.planner,
+            gate=make_gate(gate, threshold=threshold),
+            trust_env_module=config.trust_env_module,
+        )
+        report = evaluate(
+            agent,
+            env_id,
+            config.calibration_episodes,
+            CALIBRATION_SEED_BASE,
+            env_kwargs,
+            trace=True,
+            signals=(gate,),
+        )
+        assert report.trace is not None
+        return report.trace[f"score_{gate}"], report.trace["system2"]
+
+    return calibrate_fixed_point(play, rate, start).threshold
 
 
 def run_cell_on_one_thread(cell: Cell) -> dict[str, object]:
@@ -291,6 +332,11 @@ def sweep(
             run, trained_on, config.gates, config.calibration_episodes, trust, trained_kwargs
         )
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
+        if config.calibration == "fixed_point":
+            targets = [
+                (g, r, self_calibrated(run, trained_on, g, r, threshold, config, trained_kwargs))
+                for g, r, threshold in targets
+            ]
     gate_cells = [
         Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner, trust, kwargs)
         for g, target, threshold in targets

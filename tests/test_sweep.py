@@ -9,10 +9,13 @@ import shutil
 
 import pytest
 
+from hybrid.agent import HybridAgent
+from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.cli import main
 from hybrid.eval.plots import format_table
 from hybrid.eval.sweep import (
+    CALIBRATION_SEED_BASE,
     COLUMNS,
     TIMING_COLUMNS,
     SweepConfig,
@@ -20,6 +23,7 @@ from hybrid.eval.sweep import (
     summarise,
     sweep,
 )
+from hybrid.gates import make_gate
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -188,3 +192,19 @@ def test_the_report_gathers_the_studies_of_a_run(trained, tmp_path, capsys) -> N
     page = (run / "report.md").read_text()
     assert "![gate sweep](sweep/pareto.png)" in page and (run / "sweep" / "pareto.png").is_file()
     assert "random@disagreement" in page and "| disagreement |" in page and "n = " in page
+
+
+def test_fixed_point_calibration_comes_at_least_as_close_to_the_target_on_its_own_episodes(
+    trained, rows
+) -> None:
+    config = SweepConfig(**{**SMALL.__dict__, "calibration": "fixed_point", "seeds": (0,)})
+    fixed = {r["gate"]: r for r in sweep(trained.run, config, show_progress=False)}["disagreement"]
+    policy = next(r for r in rows if r["gate"] == "disagreement")
+
+    def share_at(threshold: float) -> float:
+        agent = HybridAgent.from_checkpoint(trained.run, gate=make_gate("disagreement", threshold=threshold))
+        return evaluate(agent, "hybrid/DroneAltitude-v0", 1, CALIBRATION_SEED_BASE).planner_share
+
+    assert abs(share_at(fixed["threshold"]) - 0.3) <= abs(share_at(policy["threshold"]) - 0.3)
+    with pytest.raises(ConfigError, match="calibration"):
+        SweepConfig(calibration="guess")  # type: ignore[arg-type]
