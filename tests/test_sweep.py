@@ -27,6 +27,18 @@ from hybrid.gates import make_gate
 
 pytestmark = pytest.mark.timeout(300)
 
+SMALL_FLAGS = (
+    "--rates",
+    "0.3",
+    "--seeds",
+    "0",
+    "--episodes",
+    "1",
+    "--calibration-episodes",
+    "1",
+    "--no-progress",
+)
+"""A one-cell sweep on the command line."""
 SMALL = SweepConfig(rates=(0.3,), seeds=(0, 1), episodes=1, calibration_episodes=1, workers=1)
 
 
@@ -60,23 +72,7 @@ def test_same_seeds_give_the_same_rows_on_two_workers(trained, rows) -> None:
 
 def test_cli_writes_the_documented_files(trained, tmp_path, capsys) -> None:
     out = tmp_path / "sweep"
-    main(
-        [
-            "--run",
-            str(trained.run),
-            "--out",
-            str(out),
-            "--rates",
-            "0.3",
-            "--seeds",
-            "0",
-            "--episodes",
-            "1",
-            "--calibration-episodes",
-            "1",
-            "--no-progress",
-        ]
-    )
+    main(["--run", str(trained.run), "--out", str(out), *SMALL_FLAGS])
     with open(out / "sweep.csv") as handle:
         reader = csv.DictReader(handle)
         assert tuple(reader.fieldnames) == COLUMNS
@@ -167,18 +163,7 @@ def test_the_report_gathers_the_studies_of_a_run(trained, tmp_path, capsys) -> N
     shutil.copytree(trained.run, run)
     with pytest.raises(SystemExit, match="holds no hybrid-eval study"):
         main(["--run", str(run), "--report"])
-    small = [
-        "--rates",
-        "0.3",
-        "--seeds",
-        "0",
-        "--episodes",
-        "1",
-        "--calibration-episodes",
-        "1",
-        "--no-progress",
-    ]
-    main(["--run", str(run), *small])
+    main(["--run", str(run), *SMALL_FLAGS])
     oracle = [
         "--oracle-config.episodes",
         "1",
