@@ -201,9 +201,12 @@ WARMUP = 10
 """Scores a :class:`BudgetedGate` must have seen before it ranks; until then it plans at random
 on ``target`` of the steps."""
 
-TIE_TOLERANCE = 1e-6
-"""Relative difference below which two scores are a tie (the drone's hover scores differ in the
-6th significant digit: ranking them would be noise)."""
+TIE_TOLERANCE = 1e-12
+"""Relative difference below which two scores are a tie (rounding, and exact repeats such as a
+surprise of 0 at every episode's first step). Scores that differ further are ranked: the drone's
+hover scores differ only in the 6th significant digit, yet a gate ranking them beat its matched
+random control on 10 of 10 seeds, and treating them as ties (1e-6, measured) made the budgeted
+gate a random one."""
 
 
 @dataclass

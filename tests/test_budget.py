@@ -58,14 +58,18 @@ def test_the_hard_cap_is_never_exceeded() -> None:
     assert not decisions(STREAM[:300], Budget(0.3, cap=(0, 5))).any()
 
 
-def test_ties_go_to_random() -> None:
-    near_tied = 1.0 + 1e-9 * np.arange(2000)  # like the drone's hover scores: equal to 1e-9
-    planned = decisions(near_tied, Budget(0.2, seed=3))
+def test_ties_go_to_random_and_near_ties_are_still_ranked() -> None:
+    tied = np.full(2000, 0.7)  # exact repeats (a surprise of 0 at every episode's first step)
+    planned = decisions(tied, Budget(0.2, seed=3))
     assert abs(planned.mean() - 0.2) <= 0.02  # neither all nor none
-    first, second = planned[:1000].mean(), planned[1000:].mean()
-    assert abs(first - second) <= 0.05  # not the latest (largest) scores: spread at random
-    np.testing.assert_array_equal(planned, decisions(near_tied, Budget(0.2, seed=3)))
-    assert not np.array_equal(planned, decisions(near_tied, Budget(0.2, seed=4)))
+    assert abs(planned[:1000].mean() - planned[1000:].mean()) <= 0.05  # spread over the stream
+    np.testing.assert_array_equal(planned, decisions(tied, Budget(0.2, seed=3)))
+    assert not np.array_equal(planned, decisions(tied, Budget(0.2, seed=4)))
+    # like the drone's hover scores: differences in the 6th significant digit carry the signal
+    near_tied = 1.0 + 1e-6 * STREAM[:2000]
+    near = decisions(near_tied, Budget(0.2, seed=3))
+    top = near_tied > np.quantile(near_tied, 0.8)
+    assert top[near].mean() >= 0.7
 
 
 def test_it_plans_where_the_scores_are_high() -> None:
