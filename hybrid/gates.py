@@ -204,9 +204,8 @@ on ``target`` of the steps."""
 TIE_TOLERANCE = 1e-12
 """Relative difference below which two scores are a tie (rounding, and exact repeats such as a
 surprise of 0 at every episode's first step). Scores that differ further are ranked: the drone's
-hover scores differ only in the 6th significant digit, yet a gate ranking them beat its matched
-random control on 10 of 10 seeds, and treating them as ties (1e-6, measured) made the budgeted
-gate a random one."""
+hover scores differ only in the 6th significant digit, yet a threshold on them beat its matched
+random control on 10 of 10 seeds (docs/gates.md)."""
 
 
 @dataclass
