@@ -290,7 +290,8 @@ class LinearMPC:
         x, reference_vector, u_prev = self._validated(x, reference, u_prev)
         reference_vector = np.resize(reference_vector, self.horizon * self.model.ny)
         condensation = self._condensation(model, Q)
-        lower, upper = condensation.constraint_bounds(condensation.Lambda @ x + condensation.affine, u_prev)
+        free_outputs = condensation.Lambda @ x + condensation.affine  # Y at U = 0
+        lower, upper = condensation.constraint_bounds(free_outputs, u_prev)
         b = np.zeros(self.horizon * self.model.nu)
         b[: self.model.nu] = u_prev
         return CondensedQP(
@@ -299,7 +300,7 @@ class LinearMPC:
             affine=condensation.affine,
             M=self.M,
             b=b,
-            a=condensation.Lambda @ x + condensation.affine - reference_vector,
+            a=free_outputs - reference_vector,
             Qbar=condensation.Qbar,
             Sbar=self.Sbar,
             Rbar=self.Rbar,
