@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -49,6 +50,30 @@ CHUNK_ROWS = 1024
 """Most rows per member in one model call of a batch: larger activations leave the CPU's cache
 and the matmul slows (measured by ``hybrid.eval.benchmarks.batched``: 5 x 2,560 rows ran at 0.7x the
 GFLOP/s of 5 x 80); a batch beyond it is scored in chunks, each row's result unchanged."""
+
+
+@dataclass
+class _Rollout:
+    """The running sums of ``E x R`` model rollouts (members x rows)."""
+
+    state: Tensor
+    """``(E, R, S)`` each member's current mean state."""
+    total: Tensor
+    """``(E, R)`` discounted reward so far."""
+    alive: Tensor
+    """``(E, R)`` not terminated yet."""
+    broken: Tensor
+    """``(E, R)`` predicted a non-finite state while alive."""
+    weight: float = 1.0
+    """The next reward's discount weight."""
+
+    @staticmethod
+    def start(members: int, rows: int, state: Tensor) -> _Rollout:
+        def flags(value: bool) -> Tensor:
+            return torch.full((members, rows), value, dtype=torch.bool, device=state.device)
+
+        total = torch.zeros(members, rows, dtype=state.dtype, device=state.device)
+        return _Rollout(state, total, flags(True), flags(False))
 
 
 @dataclass(frozen=True)
@@ -211,33 +236,15 @@ class TrajectoryScorer:
             rows = P
             member_actions = actions.reshape(B * P, H, A).expand(E, B * P, H, A)
         state = obs.to(self.model.dtype)[:, None].expand(B, rows, -1).reshape(B * rows, -1).expand(E, -1, -1)
-        total = torch.zeros(E, B * rows, dtype=state.dtype, device=state.device)
-        alive = torch.ones(E, B * rows, dtype=torch.bool, device=state.device)
-        broken = torch.zeros(E, B * rows, dtype=torch.bool, device=state.device)
+        rollout = _Rollout.start(E, B * rows, state)
         disagreement = torch.zeros(B * rows, dtype=state.dtype, device=state.device)
-        weight = 1.0
         for t in range(H):
             if deadline is not None and time.perf_counter() > deadline:
                 return None
-            action = member_actions[:, :, t]
-            prediction = self.model.predict(state, action)
-            reward, terminated = self._reward_and_termination(state, action, prediction)
-            total = total + weight * torch.where(alive, reward, torch.zeros_like(reward))
-            # A non-finite prediction is the model failing, never a termination that ends the costs.
-            broken = broken | (alive & ~torch.isfinite(prediction.mean).all(dim=-1))
-            alive = alive & ~terminated
+            prediction = self._step(rollout, member_actions[:, :, t])
             if self.propagation == "all" and E > 1:
                 disagreement = disagreement + prediction.mean.std(dim=0).mean(dim=-1)
-            state = prediction.mean
-            weight *= self.discount
-        if self.value is not None:
-            terminal = self.terminal_value(state)
-            # A value that fails on a finite state is broken, even where the candidate ended
-            # earlier: else a broken value would make crashing the best plan.
-            valid = alive | torch.isfinite(state).all(dim=-1)
-            broken = broken | (valid & ~torch.isfinite(terminal))
-            total = total + weight * torch.where(alive, terminal, torch.zeros_like(terminal))
-        total = torch.where(broken, torch.full_like(total, -math.inf), total)
+        total = self._close(rollout)
         if self.propagation == "split":
             returns = total.reshape(E, B, rows).permute(1, 2, 0).reshape(B, rows * E)[:, :P]
             disagreement = torch.zeros_like(returns)
@@ -246,6 +253,52 @@ class TrajectoryScorer:
             returns = total.mean(dim=0).reshape(B, P) - self.disagreement_penalty * disagreement
         returns = torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
         return Scores(returns, disagreement)
+
+    def policy_returns(
+        self, obs: Tensor, first_actions: Tensor, policy: Callable[[Tensor], Tensor], horizon: int
+    ) -> Tensor:
+        """The model's ``Q^pi(s, a)``: ``first_actions (B, A)`` from ``obs (B, S)``, then
+        ``policy`` (``states (R, S) -> actions (R, A)``) in closed loop for ``horizon - 1`` more
+        steps, on every member along its own mean prediction; discounted rewards plus the
+        terminal value (as :meth:`score_batch`), the mean over members -> ``(B,)`` (``-inf``
+        where a rollout broke)."""
+        E, (B, S) = self.model.ensemble_size, obs.shape
+        dtype = self.model.dtype
+        rollout = _Rollout.start(E, B, obs.to(dtype)[None].expand(E, B, S))
+        action = first_actions.to(dtype)[None].expand(E, B, first_actions.shape[-1])
+        for t in range(horizon):
+            if t > 0:
+                action = policy(rollout.state.reshape(E * B, S)).to(dtype).reshape(E, B, -1)
+            self._step(rollout, action)
+        returns = self._close(rollout).mean(dim=0)
+        return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
+
+    def _step(self, rollout: _Rollout, action: Tensor) -> Prediction:
+        """Advance ``rollout`` by ``action (E, R, A)``: reward while alive, termination, model
+        failure (a non-finite prediction is never a termination that ends the costs)."""
+        prediction = self.model.predict(rollout.state, action)
+        reward, terminated = self._reward_and_termination(rollout.state, action, prediction)
+        rollout.total = rollout.total + rollout.weight * torch.where(
+            rollout.alive, reward, torch.zeros_like(reward)
+        )
+        rollout.broken = rollout.broken | (rollout.alive & ~torch.isfinite(prediction.mean).all(dim=-1))
+        rollout.alive = rollout.alive & ~terminated
+        rollout.state = prediction.mean
+        rollout.weight *= self.discount
+        return prediction
+
+    def _close(self, rollout: _Rollout) -> Tensor:
+        """``(E, R)`` returns of a finished rollout: the terminal value added while alive,
+        ``-inf`` where it broke."""
+        total, state, alive, broken = rollout.total, rollout.state, rollout.alive, rollout.broken
+        if self.value is not None:
+            terminal = self.terminal_value(state)
+            # A value that fails on a finite state is broken, even where the candidate ended
+            # earlier: else a broken value would make crashing the best plan.
+            valid = alive | torch.isfinite(state).all(dim=-1)
+            broken = broken | (valid & ~torch.isfinite(terminal))
+            total = total + rollout.weight * torch.where(alive, terminal, torch.zeros_like(terminal))
+        return torch.where(broken, torch.full_like(total, -math.inf), total)
 
     def _reward_and_termination(
         self, state: Tensor, action: Tensor, prediction: Prediction
