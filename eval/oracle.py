@@ -30,8 +30,9 @@ import numpy as np
 
 from hybrid.agent import HybridAgent
 from hybrid.errors import ConfigError
-from hybrid.eval.stats import auroc, quantile_max
+from hybrid.eval.stats import auroc
 from hybrid.gates import AlwaysPlan, NeverPlan, make_gate, signal_names
+from hybrid.models.policy import Policy
 
 ORACLE_SEED_BASE = 700_000
 """Oracle episodes reset with seeds from here."""
@@ -63,9 +64,7 @@ class OracleReport:
     benefit: np.ndarray
     """``(n,)`` true return with the planner's first action minus with the policy's."""
     scores: dict[str, np.ndarray]
-    """Signal name -> ``(n,)`` gate scores at the same states; with several signals also
-    ``"combined"``, each signal at its own quantile and the highest of them
-    (:func:`~hybrid.eval.stats.quantile_max`)."""
+    """Signal name -> ``(n,)`` gate scores at the same states."""
     auroc: dict[str, float]
     """Signal name -> AUROC of its score against ``benefit > 0`` (NaN if one class is empty)."""
     regret: dict[str, dict[float, float]]
@@ -170,6 +169,19 @@ def regret(scores: np.ndarray, benefit: np.ndarray, rate: float) -> float:
     return float((best - chosen) / len(benefit))
 
 
+def available_signals(agent: HybridAgent) -> list[str]:
+    """The names of :func:`hybrid.gates.signal_names` that ``agent`` can score: the policy's
+    spread needs heads, the value's a value, ``combined`` and ``learned`` the run's fit."""
+    fit = agent.gate_fit
+    needs = {
+        "value_disagreement": agent.value is not None,
+        "policy_disagreement": isinstance(agent.policy, Policy),
+        "combined": fit is not None and bool(fit.scales),
+        "learned": fit is not None and fit.benefit is not None,
+    }
+    return [name for name in signal_names() if needs.get(name, True)]
+
+
 def oracle(
     agent: HybridAgent,
     env_id: str,
@@ -190,7 +202,7 @@ def oracle(
     # plays the cloned continuations, so that ``policy`` only ever sees consecutive real steps
     continuer = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
     thinker = HybridAgent(agent.policy, agent.model, agent.planner, AlwaysPlan(), *parts)
-    scorers = {name: make_gate(name, threshold=0.0) for name in signals}
+    scorers = {name: make_gate(name, threshold=0.0, fit=agent.gate_fit) for name in signals}
     env = gym.make(env_id, **(env_kwargs or {}))
     benefits: list[float] = []
     scores: dict[str, list[float]] = {name: [] for name in signals}
@@ -215,8 +227,6 @@ def oracle(
                 break
     benefit = np.array(benefits)
     score_arrays = {name: np.array(values) for name, values in scores.items()}
-    if len(score_arrays) > 1:  # every signal at its own quantile, the highest of them
-        score_arrays["combined"] = quantile_max(list(score_arrays.values()))
     return OracleReport(
         benefit=benefit,
         scores=score_arrays,

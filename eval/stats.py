@@ -80,13 +80,3 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
         return math.nan
     statistic = stats.mannwhitneyu(scores[positive], scores[~positive], alternative="two-sided").statistic
     return float(statistic) / (int(positive.sum()) * int((~positive).sum()))
-
-
-def quantile_max(scores: list[np.ndarray]) -> np.ndarray:
-    """Several signals' scores at the same ``n`` states combined into one: each normalised to its
-    own quantile (its empirical CDF, ties averaged, in ``(0, 1]``), then the maximum over the
-    signals, so a state that any signal ranks high ranks high. ``(n,)``."""
-    if not scores:
-        raise ValueError("quantile_max needs at least one signal's scores")
-    ranks = [stats.rankdata(np.asarray(values, dtype=np.float64)) / len(values) for values in scores]
-    return np.max(np.stack(ranks), axis=0)

@@ -162,14 +162,15 @@ BUDGETED = "budgeted:"
 def run_cell(cell: Cell) -> dict[str, object]:
     """Evaluate one cell in this process; returns its row (see :data:`COLUMNS`)."""
     name = cell.gate.split("@")[0]
+    agent = HybridAgent.from_checkpoint(
+        cell.run, planner=cell.planner, gate="never", trust_env_module=cell.trust_env_module
+    )
     if name.startswith(BUDGETED):
         assert cell.rate is not None
-        gate = make_gate(name.removeprefix(BUDGETED), budget=Budget(cell.rate, seed=cell.seed))
+        budget = Budget(cell.rate, seed=cell.seed)
+        agent.set_gate(make_gate(name.removeprefix(BUDGETED), budget=budget, fit=agent.gate_fit))
     else:
-        gate = make_gate(name, threshold=cell.threshold, rate=cell.rate, seed=cell.seed)
-    agent = HybridAgent.from_checkpoint(
-        cell.run, planner=cell.planner, gate=gate, trust_env_module=cell.trust_env_module
-    )
+        agent.set_gate(make_gate(name, cell.threshold, cell.rate, cell.seed, fit=agent.gate_fit))
     _reseed_planner(agent, cell.seed)
     report = evaluate(agent, cell.env_id, cell.episodes, EVAL_SEED_BASE + 1000 * cell.seed, cell.env_kwargs)
     return _row(cell, report)
@@ -231,7 +232,8 @@ def self_calibrated(
         agent = HybridAgent.from_checkpoint(
             run,
             planner=config.planner,
-            gate=make_gate(gate, threshold=threshold),
+            gate=gate,
+            threshold=threshold,
             trust_env_module=config.trust_env_module,
         )
         report = evaluate(

@@ -37,14 +37,14 @@ from hybrid.errors import (
     InputError,
     NoValidActionError,
 )
-from hybrid.gates import PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
+from hybrid.gates import GateFit, PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
 from hybrid.models.device import resolve_device
 from hybrid.models.dynamics import EnsembleDynamics
 from hybrid.models.policy import Policy
 from hybrid.models.value import ValueEnsemble
 from hybrid.planners import make_planner
 from hybrid.planners.common import batch_rows
-from hybrid.record import agent_checkpoint, make_recorded_env, read_record
+from hybrid.record import agent_checkpoint, benefit_builder, make_recorded_env, read_record
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import task_for
 
@@ -174,6 +174,9 @@ class HybridAgent:
         value: a learned value; the proposal then carries its members' estimates along the
             imagined trajectory (:attr:`Proposal.values`, what ``ValueDisagreementGate`` reads).
             The planner gets its own (``make_planner(..., value=...)``).
+        gate_fit: what the run fitted for the combined and learned gates
+            (:class:`~hybrid.gates.GateFit`; a loaded run's, saved with the agent), so that
+            ``make_gate("learned", ..., fit=agent.gate_fit)`` works on it.
 
     Threads: an agent holds one episode's state (the planner's warm start, the previous step
     for ``surprise``), so it is not shared between threads. A call while another thread is
@@ -190,17 +193,15 @@ class HybridAgent:
         action_space: gym.spaces.Box,
         config: AgentConfig | None = None,
         value: ValueFunction | None = None,
+        gate_fit: GateFit | None = None,
     ) -> None:
         self.config = config if config is not None else AgentConfig()
         self.low, self.high = box_bounds(action_space, model.action_size)
-        if isinstance(gate, PolicyDisagreementGate) and not isinstance(policy, Policy):
-            raise ConfigError("PolicyDisagreementGate needs a models.Policy with heads, got an Actor")
-        if isinstance(gate, ValueDisagreementGate) and value is None:
-            raise ConfigError("ValueDisagreementGate needs the agent's value: HybridAgent(..., value=...)")
         if value is not None and not isinstance(value, ValueFunction):
             raise ConfigError(f"value must be a hybrid.core.ValueFunction, got {type(value).__name__}")
-        self.policy, self.model, self.planner, self.gate = policy, model, planner, gate
-        self.value = value
+        self.policy, self.model, self.planner = policy, model, planner
+        self.value, self.gate_fit = value, gate_fit
+        self.set_gate(gate)
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
         self._planned_last_step: set[int] = set()
@@ -210,6 +211,16 @@ class HybridAgent:
         self._calls = threading.Lock()
         self._episode_thread: int | None = None
         """The thread whose episode is in progress (``None`` after :meth:`reset`)."""
+
+    def set_gate(self, gate: Gate) -> None:
+        """Make ``gate`` the agent's gate (e.g. one built with ``make_gate(..., fit=agent.gate_fit)``
+        for a loaded agent); :class:`ConfigError` for a gate that needs what the agent lacks."""
+        signal = getattr(gate, "signal", gate)  # a BudgetedGate's
+        if isinstance(signal, PolicyDisagreementGate) and not isinstance(self.policy, Policy):
+            raise ConfigError("PolicyDisagreementGate needs a models.Policy with heads, got an Actor")
+        if isinstance(signal, ValueDisagreementGate) and self.value is None:
+            raise ConfigError("ValueDisagreementGate needs the agent's value: HybridAgent(..., value=...)")
+        self.gate = gate
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -499,7 +510,7 @@ class HybridAgent:
         for an unavailable ``device``.
         """
         resolve_device(device)  # an unavailable device fails before anything is read
-        checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value"))
+        checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value", "gate"))
         where = f"checkpoint {checkpoint.directory}"
         record = read_record(checkpoint)
         env = make_recorded_env(record, where, trust_env_module)
@@ -513,8 +524,16 @@ class HybridAgent:
         if record.value is not None:
             value_config = record.value
             builders["value"] = lambda on: ValueEnsemble(S, dataclasses.replace(value_config, device=on))
+        benefit = benefit_builder(record.gate)
+        if benefit is not None:
+            builders["gate"] = benefit
         modules = {key: _load_module(build, checkpoint, key, device) for key, build in builders.items()}
         model, policy, value = modules["dynamics"], modules["policy"], modules.get("value")
+        gate_fit = GateFit(
+            record.gate.scales,
+            modules.get("gate"),
+            record.gate.benefit.signals if record.gate.benefit else (),
+        )
         try:
             chosen = make_planner(
                 planner or record.planner.name,
@@ -526,6 +545,12 @@ class HybridAgent:
                 value,
             )
             if target_rate is not None and threshold is None:
+                if isinstance(gate, str) and gate != record.gate.name:
+                    raise ConfigError(
+                        f"target_rate recalibrates on the stored scores of the run's {record.gate.name!r} "
+                        f"gate, not of {gate!r}: pass a threshold for {gate!r} (or calibrate it, e.g. "
+                        "hybrid.eval.sweep.calibration_scores)"
+                    )
                 threshold = calibrate(np.asarray(record.calibration_scores), target_rate)
             if gate is None or isinstance(gate, str):
                 gate = make_gate(
@@ -536,8 +561,9 @@ class HybridAgent:
                     record.gate.budget
                     if gate is None and threshold is None and target_rate is None
                     else None,
+                    gate_fit,
                 )
-            return cls(policy, model, chosen, gate, action_space, record.agent, value)
+            return cls(policy, model, chosen, gate, action_space, record.agent, value, gate_fit)
         except ConfigError as error:
             if planner is not None or gate is not None or threshold is not None or target_rate is not None:
                 raise

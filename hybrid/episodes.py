@@ -159,7 +159,9 @@ class _Lockstep:
         for _ in range(width):
             self.envs.append(make())
         self.faults = [EnvFaults(env_id, max_env_failures, "; the evaluation stopped") for _ in range(width)]
-        self.scorers = {name: make_gate(name, threshold=0.0) for name in signals}
+        self.scorers = {
+            name: make_gate(name, threshold=0.0, fit=getattr(agent, "gate_fit", None)) for name in signals
+        }
         self.obs: list[np.ndarray | None] = [None] * width
         self.episode: list[int | None] = [None] * width
         self.total = [0.0] * width

@@ -16,9 +16,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
+from torch.nn import functional
 
 from hybrid.core import Gate, GateDecision, Proposal
 from hybrid.errors import ConfigError, InputError
+from hybrid.models.benefit import BenefitModel
 
 
 def checked_threshold(threshold: float) -> float:
@@ -96,6 +99,103 @@ class ValueDisagreementGate:
         return GateDecision(not score <= self.threshold, score)  # a NaN score plans
 
 
+FEATURE_SIGNALS = ("disagreement", "policy_disagreement", "value_disagreement")
+"""The signals a :class:`LearnedGate` may read (those of the imagined trajectory; surprise is
+left out: training worlds do not change, so its labels say nothing of it)."""
+
+_LOG_FLOOR = 1e-8
+"""Added to a signal's score before its log in :func:`signal_features`."""
+
+
+def signal_features(proposal: Proposal, signals: Sequence[str]) -> torch.Tensor:
+    """A :class:`LearnedGate`'s input: ``log(score + 1e-8)`` of each of ``signals`` (names of
+    :data:`FEATURE_SIGNALS`), then the state ``states[0] (S,)`` and the policy's action
+    ``actions[0] (A,)`` -> ``(len(signals) + S + A,)`` float64 on the proposal's device."""
+    scores = [SIGNALS[name](0.0).decide(proposal).score for name in signals]
+    logs = torch.log(torch.tensor(scores, dtype=torch.float64).clamp_min(0.0) + _LOG_FLOOR)
+    state, action = proposal.states[0].double().cpu(), proposal.actions[0].double().cpu()
+    return torch.cat([logs, state, action]).to(proposal.states.device)
+
+
+@dataclass(frozen=True, eq=False)
+class GateFit:
+    """What a run fitted for its combined and learned gates (saved with its checkpoints)."""
+
+    scales: dict[str, float] = field(default_factory=dict)
+    """Signal name -> its score at the :data:`COMBINED_QUANTILE` of a training round: what the
+    combined gate divides that signal's score by."""
+    benefit: BenefitModel | None = None
+    """The learned gate's network, ``None`` when the run could not fit one."""
+    benefit_signals: tuple[str, ...] = ()
+    """The signals the learned gate reads, in its feature order."""
+
+    def __post_init__(self) -> None:
+        for name, scale in self.scales.items():
+            if name not in SIGNALS or not (math.isfinite(scale) and scale > 0.0):
+                raise ConfigError(
+                    "a combined gate's scale needs a signal's name and a finite value > 0, "
+                    f"got {name!r}: {scale!r}"
+                )
+        unknown = [name for name in self.benefit_signals if name not in FEATURE_SIGNALS]
+        if unknown:
+            raise ConfigError(f"a learned gate reads only {FEATURE_SIGNALS}, got {unknown}")
+
+
+COMBINED_QUANTILE = 0.9
+"""Each signal in a :class:`CombinedGate` is divided by its score at this quantile of a
+training round, so that 1 means "as high as on the top tenth of the steps" for every signal."""
+
+
+@dataclass(frozen=True)
+class CombinedGate:
+    """Plans when any signal is unusually high for itself: score = the largest over the signals
+    of ``score_i / scale_i`` (each scale the signal's :data:`COMBINED_QUANTILE` in training,
+    :attr:`GateFit.scales`). Surprise notices a changed world at once, disagreement where the
+    model is unsure: each signal at its own scale, either can make the agent think."""
+
+    threshold: float
+    scales: dict[str, float]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "threshold", checked_threshold(self.threshold))
+        if not self.scales:
+            raise ConfigError("a combined gate needs the scales of at least one signal (GateFit.scales)")
+        GateFit(scales=self.scales)  # the same checks
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        ratios = [SIGNALS[name](0.0).decide(proposal).score / scale for name, scale in self.scales.items()]
+        score = math.nan if any(math.isnan(r) for r in ratios) else max(ratios)
+        return GateDecision(not score <= self.threshold, score)  # a NaN score plans
+
+
+@dataclass(frozen=True)
+class LearnedGate:
+    """Plans where the :class:`~hybrid.models.benefit.BenefitModel` predicts that thinking pays:
+    score = ``softplus`` of its prediction in the labels' standard units (monotone in the
+    predicted benefit, and >= 0 as a threshold is) on :func:`signal_features`."""
+
+    threshold: float
+    model: BenefitModel
+    signals: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "threshold", checked_threshold(self.threshold))
+        expected = len(self.signals)
+        if self.model.feature_size <= expected:
+            raise ConfigError(f"a learned gate over {self.signals} needs more than {expected} features")
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        features = signal_features(proposal, self.signals)
+        if features.shape[0] != self.model.feature_size:
+            raise InputError(
+                f"the learned gate reads {self.model.feature_size} features, this proposal gives "
+                f"{features.shape[0]} (another env's?)"
+            )
+        with torch.no_grad():
+            score = float(functional.softplus(self.model.standardized(features)))
+        return GateDecision(not score <= self.threshold, score)
+
+
 SIGNALS: dict[str, type] = {
     "disagreement": DisagreementGate,
     "policy_disagreement": PolicyDisagreementGate,
@@ -107,6 +207,10 @@ its score is above the threshold. Read by :func:`make_gate`, ``hybrid-train --ga
 ``hybrid-eval --gates``, the record, the sweep and the oracle; add to it with
 :func:`register_signal`."""
 
+FITTED_SIGNALS = ("combined", "learned")
+"""The gates that read what a run fitted (:class:`GateFit`): :class:`CombinedGate` and
+:class:`LearnedGate`, thresholded like a signal's gate."""
+
 FIXED_GATES = ("random", "always", "never")
 """The gates that read no signal."""
 
@@ -115,7 +219,7 @@ def register_signal(name: str, gate: type) -> None:
     """Make ``gate`` (a class: ``gate(threshold)`` has ``decide(proposal) -> GateDecision``, its
     score compared with ``threshold``) the signal ``name`` of every part of hybrid. A name already
     taken is refused."""
-    if not name or not name.replace("_", "").isalnum() or name in SIGNALS or name in FIXED_GATES:
+    if not name or not name.replace("_", "").isalnum() or name in gate_names():
         raise ConfigError(f"signal name {name!r} must be a new identifier (taken: {', '.join(gate_names())})")
     if not callable(getattr(gate, "decide", None)):
         raise ConfigError(f"a signal's gate needs decide(proposal), {gate!r} has none")
@@ -123,13 +227,14 @@ def register_signal(name: str, gate: type) -> None:
 
 
 def signal_names() -> tuple[str, ...]:
-    """The registered gate signals' names."""
-    return tuple(SIGNALS)
+    """Every thresholded gate's name: the registered signals, then ``combined`` and ``learned``."""
+    return (*SIGNALS, *FITTED_SIGNALS)
 
 
 def gate_names() -> tuple[str, ...]:
-    """Every name :func:`make_gate` knows: the signals, then ``random``, ``always``, ``never``."""
-    return (*SIGNALS, *FIXED_GATES)
+    """Every name :func:`make_gate` knows: :func:`signal_names`, then ``random``, ``always``,
+    ``never``."""
+    return (*signal_names(), *FIXED_GATES)
 
 
 @dataclass
@@ -397,18 +502,21 @@ def make_gate(
     rate: float | None = None,
     seed: int = 0,
     budget: Budget | None = None,
+    fit: GateFit | None = None,
 ) -> Gate:
     """A gate by name (:func:`gate_names`); a signal's gate needs ``threshold``, ``random``
-    needs ``rate``; with a ``budget``, the signal's gate inside a :class:`BudgetedGate` (which
-    needs no threshold)."""
+    needs ``rate``, ``combined`` and ``learned`` also the run's ``fit``; with a ``budget``, the
+    signal's gate inside a :class:`BudgetedGate` (which needs no threshold)."""
     if budget is not None:
-        if name not in SIGNALS:
-            raise ConfigError(f"a budget holds a signal's gate ({', '.join(SIGNALS)}), not {name!r}")
-        return BudgetedGate(SIGNALS[name](threshold if threshold is not None else 0.0), budget)
-    if name in SIGNALS:
+        if name not in signal_names():
+            raise ConfigError(f"a budget holds a signal's gate ({', '.join(signal_names())}), not {name!r}")
+        return BudgetedGate(make_gate(name, threshold if threshold is not None else 0.0, fit=fit), budget)
+    if name in signal_names():
         if threshold is None:
             raise ConfigError(f"the {name!r} gate needs a threshold (or calibrate one with a target rate)")
-        return SIGNALS[name](threshold)
+        if name in SIGNALS:
+            return SIGNALS[name](threshold)
+        return _fitted_gate(name, threshold, fit)
     if name == "random":
         if rate is None:
             raise ConfigError("the 'random' gate needs a rate")
@@ -418,3 +526,18 @@ def make_gate(
     if name == "never":
         return NeverPlan()
     raise ConfigError(f"unknown gate {name!r}; choose one of {', '.join(gate_names())}")
+
+
+def _fitted_gate(name: str, threshold: float, fit: GateFit | None) -> Gate:
+    """The ``combined`` or ``learned`` gate from a run's :class:`GateFit`."""
+    advice = "train the run with hybrid >= 0.5 (hybrid-train fits both every round)"
+    if name == "combined":
+        if fit is None or not fit.scales:
+            raise ConfigError(f"the combined gate needs the run's signal scales (GateFit.scales): {advice}")
+        return CombinedGate(threshold, fit.scales)
+    if fit is None or fit.benefit is None:
+        raise ConfigError(
+            f"the learned gate needs the run's benefit model (GateFit.benefit): {advice}, with at "
+            "least BenefitFitConfig.least_states labelled states"
+        )
+    return LearnedGate(threshold, fit.benefit, fit.benefit_signals)

@@ -22,6 +22,7 @@ import dataclasses
 import math
 import platform
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -35,8 +36,21 @@ from hybrid.checkpoint import Checkpoint, read_checkpoint
 from hybrid.configs import AgentConfig, from_dict, to_dict
 from hybrid.core import Gate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
-from hybrid.gates import SIGNALS, AlwaysPlan, Budget, BudgetedGate, NeverPlan, RandomGate
+from hybrid.gates import (
+    SIGNALS,
+    AlwaysPlan,
+    Budget,
+    BudgetedGate,
+    CombinedGate,
+    GateFit,
+    LearnedGate,
+    NeverPlan,
+    RandomGate,
+    signal_names,
+)
+from hybrid.models.benefit import MAX_FEATURES, BenefitConfig, BenefitModel
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
+from hybrid.models.limits import check_count
 from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
 from hybrid.planners import PLANNERS, QPPlannerConfig, SamplingConfig
@@ -122,9 +136,31 @@ class GateRecord:
     target_rate: float | None = None
     budget: Budget | None = None
     """The planning budget of a :class:`~hybrid.gates.BudgetedGate` around the signal ``name``."""
+    scales: dict[str, float] = field(default_factory=dict)
+    """The combined gate's signal scales (:attr:`hybrid.gates.GateFit.scales`)."""
+    benefit: BenefitRecord | None = None
+    """The learned gate's network (its weights are ``gate.safetensors``), or none."""
 
     def __post_init__(self) -> None:
         _check_name("gate", self.name)
+        GateFit(self.scales, benefit_signals=self.benefit.signals if self.benefit else ())  # checks
+
+
+@dataclass(frozen=True)
+class BenefitRecord:
+    """The learned gate's :class:`~hybrid.models.benefit.BenefitModel`: architecture, inputs and
+    the signals it reads."""
+
+    config: BenefitConfig
+    feature_size: int
+    signals: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        check_count("BenefitRecord", "feature_size", self.feature_size, MAX_FEATURES)
+        if self.feature_size <= len(self.signals):
+            raise ConfigError(
+                f"a learned gate over {self.signals} needs more than {len(self.signals)} features"
+            )
 
 
 def _check_name(what: str, name: str) -> None:
@@ -299,25 +335,59 @@ def package_versions() -> dict[str, str]:
     }
 
 
-def gate_record(gate: Gate) -> GateRecord:
+def gate_record(gate: Gate, fit: GateFit | None = None) -> GateRecord:
     """The record of a gate of :mod:`hybrid.gates` (a random gate's stream restarts from its
-    seed when rebuilt); :class:`ConfigError` for any other gate."""
+    seed when rebuilt), with the run's ``fit`` for the combined and learned gates (the agent's
+    :attr:`~hybrid.agent.HybridAgent.gate_fit`); :class:`ConfigError` for any other gate."""
     if isinstance(gate, BudgetedGate):
-        inner = gate_record(gate.signal)
-        if inner.name not in SIGNALS:
+        inner = gate_record(gate.signal, fit)
+        if inner.name not in signal_names():
             raise ConfigError(f"a BudgetedGate is saved around a signal's gate, not a {inner.name!r} gate")
         return dataclasses.replace(inner, budget=gate.budget)
+    fitted = fit_record(fit)
+    if isinstance(gate, CombinedGate | LearnedGate):
+        name = "combined" if isinstance(gate, CombinedGate) else "learned"
+        if fit is None or (
+            gate.scales != fit.scales if isinstance(gate, CombinedGate) else gate.model is not fit.benefit
+        ):
+            raise ConfigError(f"a {name} gate is saved with the agent's gate_fit it was made from")
+        return dataclasses.replace(fitted, name=name, threshold=float(gate.threshold))
     for name, kind in SIGNALS.items():
         if type(gate) is kind:
-            return GateRecord(name, threshold=float(gate.threshold))  # type: ignore[attr-defined]
+            return dataclasses.replace(fitted, name=name, threshold=float(gate.threshold))  # type: ignore[attr-defined]
     if isinstance(gate, RandomGate):
-        return GateRecord("random", rate=gate.rate, seed=gate.seed)
+        return dataclasses.replace(fitted, name="random", rate=gate.rate, seed=gate.seed)
     if isinstance(gate, AlwaysPlan | NeverPlan):
-        return GateRecord("always" if isinstance(gate, AlwaysPlan) else "never")
+        return dataclasses.replace(fitted, name="always" if isinstance(gate, AlwaysPlan) else "never")
     raise ConfigError(
         f"cannot save a {type(gate).__name__}: not a gate of hybrid.gates or of the signal registry "
         "(hybrid.gates.register_signal)"
     )
+
+
+def fit_record(fit: GateFit | None) -> GateRecord:
+    """A gate record (named ``never``, to be renamed) holding ``fit``'s scales and the learned
+    gate's architecture."""
+    if fit is None:
+        return GateRecord("never")
+    benefit = None
+    if fit.benefit is not None:
+        benefit = BenefitRecord(fit.benefit.config, fit.benefit.feature_size, fit.benefit_signals)
+    return GateRecord("never", scales=dict(fit.scales), benefit=benefit)
+
+
+def gate_tensors(fit: GateFit | None) -> dict[str, dict[str, torch.Tensor]]:
+    """``{"gate": weights}`` of ``fit``'s learned gate, ``{}`` without one."""
+    return {"gate": fit.benefit.state_dict()} if fit is not None and fit.benefit is not None else {}
+
+
+def benefit_builder(record: GateRecord) -> Callable[[str], BenefitModel] | None:
+    """``device -> BenefitModel`` of the record's learned gate (to load ``gate.safetensors``
+    into), ``None`` without one."""
+    benefit = record.benefit
+    if benefit is None:
+        return None
+    return lambda on: BenefitModel(benefit.feature_size, dataclasses.replace(benefit.config, device=on))
 
 
 def agent_checkpoint(
@@ -375,14 +445,14 @@ def agent_checkpoint(
         dynamics=model.config,
         policy=policy.config,
         planner=planned,
-        gate=gate_record(agent.gate),
+        gate=gate_record(agent.gate, agent.gate_fit),
         agent=agent.config,
         env_kwargs=env_kwargs,
         value=value.config if value is not None else None,
         threads=torch.get_num_threads(),
         versions=package_versions(),
     )
-    tensors = {"dynamics": model.state_dict(), "policy": policy.state_dict()}
+    tensors = {"dynamics": model.state_dict(), "policy": policy.state_dict(), **gate_tensors(agent.gate_fit)}
     if value is not None:
         tensors["value"] = value.state_dict()
     return record, tensors

@@ -43,8 +43,8 @@ def test_benefit_is_zero_where_the_planner_returns_the_policy_action(trained) ->
     config = OracleConfig(episodes=1, states_per_episode=8, horizon=10)
     report = oracle(agent, "hybrid/DroneAltitude-v0", config)
     assert len(report.benefit) >= 1 and np.all(report.benefit == 0.0)
-    # no value: no value signal; several signals: their combination too
-    assert set(report.auroc) == {"disagreement", "policy_disagreement", "surprise", "combined"}
+    # no value: no value signal; the run's fit: the combined and learned gates too
+    assert set(report.auroc) == {"disagreement", "policy_disagreement", "surprise", "combined", "learned"}
 
 
 def test_the_real_planner_changes_outcomes(trained) -> None:

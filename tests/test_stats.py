@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hybrid.eval.stats import auroc, mean_interval, paired_difference, quantile_max
+from hybrid.eval.stats import auroc, mean_interval, paired_difference
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -61,12 +61,3 @@ def test_auroc_equals_the_pairwise_probability() -> None:
     assert auroc(scores, positive) == pytest.approx(brute)
     assert auroc(np.arange(10.0), np.arange(10) >= 5) == 1.0
     assert np.isnan(auroc(np.arange(3.0), np.zeros(3, bool)))
-
-
-def test_quantile_max_ranks_a_state_high_when_any_signal_does() -> None:
-    first = np.array([1.0, 2.0, 3.0, 4.0])  # ranks 1/4 .. 4/4
-    second = np.array([400.0, 300.0, 200.0, 100.0])  # the reverse, on another scale
-    np.testing.assert_allclose(quantile_max([first, second]), [1.0, 0.75, 0.75, 1.0])
-    np.testing.assert_allclose(quantile_max([first]), [0.25, 0.5, 0.75, 1.0])
-    with pytest.raises(ValueError):
-        quantile_max([])

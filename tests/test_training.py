@@ -75,7 +75,11 @@ def test_a_run_stores_what_it_promises(trained) -> None:
     assert counters["env_steps"] == 400 + counters["calibration_steps"] == trained.env_steps
     assert len(checkpoint.arrays["buffer"]["obs"]) == 400
     assert set(record["versions"]) >= {"torch", "gymnasium", "proxsuite", "numpy"}
-    assert record["value"] is None and set(checkpoint.tensors) == {"dynamics", "policy"}
+    assert record["value"] is None and set(checkpoint.tensors) == {
+        "dynamics",
+        "policy",
+        "gate",
+    }  # gate: the learned gate
     assert record["preset"] == {"name": "none", "overrides": {}}  # the drone has no preset row
     assert (trained.run / "tensorboard").exists() is False  # only the CLI owns a writer
 
@@ -83,7 +87,7 @@ def test_a_run_stores_what_it_promises(trained) -> None:
 def test_a_run_with_the_value_stores_it(trained_with_value) -> None:
     checkpoint = read_checkpoint(trained_with_value.run)
     assert checkpoint.record["value"]["ensemble_size"] == 3 and checkpoint.record["train"]["use_value"]
-    assert set(checkpoint.tensors) == {"dynamics", "policy", "value"}
+    assert set(checkpoint.tensors) == {"dynamics", "policy", "value", "gate"}
 
 
 def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hybrid.agent import AgentConfig, HybridAgent
+from hybrid.agent import AgentConfig, HybridAgent, proposal_policy
 from hybrid.checkpoint import check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
@@ -38,7 +38,19 @@ from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
-from hybrid.gates import AlwaysPlan, Budget, NeverPlan, calibrate, make_gate, signal_names
+from hybrid.gate_learning import feature_signals, fit_gate
+from hybrid.gates import (
+    SIGNALS,
+    AlwaysPlan,
+    Budget,
+    GateFit,
+    NeverPlan,
+    calibrate,
+    make_gate,
+    signal_features,
+    signal_names,
+)
+from hybrid.models.benefit import BenefitConfig, BenefitFitConfig
 from hybrid.models.device import set_threads
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.fitting import FitConfig
@@ -48,12 +60,14 @@ from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner, planner_names
 from hybrid.record import (
     Counters,
-    GateRecord,
     PlannerRecord,
     RunRecord,
     Spaces,
+    benefit_builder,
     checked_env_id,
     checked_env_kwargs,
+    fit_record,
+    gate_tensors,
     package_versions,
     read_record,
 )
@@ -108,7 +122,9 @@ class TrainConfig:
     gate: str = "disagreement"
     """When to think once the policy is trained: a signal of the registry
     (``hybrid.gates.signal_names()``: disagreement, policy_disagreement, surprise,
-    value_disagreement, or one you registered) or ``random``."""
+    value_disagreement, one you registered, or the fitted ``combined`` and ``learned``) or
+    ``random``. The combined and learned gates are fitted every round whatever gate acts
+    (``learned_gate``), so every run can be evaluated with them."""
     target_plan_rate: float = 0.2
     """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
     budget: bool = False
@@ -193,6 +209,11 @@ class TrainConfig:
     """The value ensemble (with ``use_value``)."""
     value_fit: ValueFitConfig = field(default_factory=ValueFitConfig)
     """How the value is fitted (its seed is offset by the iteration)."""
+    learned_gate: BenefitConfig = field(default_factory=BenefitConfig)
+    """The learned gate's network (:class:`~hybrid.gates.LearnedGate`)."""
+    learned_gate_fit: BenefitFitConfig = field(default_factory=BenefitFitConfig)
+    """How the learned gate is fitted every round, its labels included (its seed is offset by
+    the iteration; :mod:`hybrid.gate_learning`)."""
 
     def __post_init__(self) -> None:
         for name in ("seed_steps", "iterations", "steps_per_iteration"):
@@ -228,6 +249,13 @@ class TrainConfig:
         if self.budget and self.gate == "random":
             raise ConfigError(
                 "--budget holds a signal's gate to its share; --gate random has its rate already"
+            )
+        labelled = self.iterations * self.steps_per_iteration
+        if self.gate == "learned" and labelled < self.learned_gate_fit.least_states:
+            raise ConfigError(
+                f"--gate learned needs at least {self.learned_gate_fit.least_states} labelled states "
+                f"(--learned-gate-fit.least-states), but {self.iterations} rounds of "
+                f"{self.steps_per_iteration} steps label at most {labelled}"
             )
         if self.gate == "value_disagreement" and not self.use_value:
             raise ConfigError("--gate value_disagreement needs the value: add --use-value")
@@ -384,6 +412,18 @@ class Trainer:
         low = torch.as_tensor(self.env.action_space.low)
         self.policy = Policy(self.S, low, torch.as_tensor(self.env.action_space.high), config.policy)
         self.value = ValueEnsemble(self.S, config.value) if config.use_value else None
+        self.gate_fit: GateFit | None = None
+        """The combined and learned gates' fit of the last round (:meth:`_fit_gate`)."""
+        self.round_signals = tuple(
+            name
+            for name in SIGNALS
+            if name not in ("policy_disagreement", "value_disagreement")
+            or (name == "policy_disagreement" and config.policy.heads > 1)
+            or (name == "value_disagreement" and self.value is not None)
+        )
+        """The signals every round scores (the combined gate's scales come from them)."""
+        self.feature_signals = feature_signals(config.policy.heads > 1, self.value is not None)
+        """The signals the learned gate reads."""
 
     # -- the loop -----------------------------------------------------------------------------
 
@@ -425,11 +465,6 @@ class Trainer:
         agent = self._agent(self._gate(state), state.iteration)
         evaluations = self._evaluate(state) if config.eval_episodes else {}
         return TrainResult(self.run, agent, state.env_steps, evaluations)
-
-    def _scoring_gate(self) -> Gate | None:
-        """The configured gate with threshold 0, to score every state whatever gate acts
-        (``None`` for the random gate, which has no score to calibrate)."""
-        return None if self.config.gate == "random" else make_gate(self.config.gate, threshold=0.0)
 
     def _calibrate(self, state: RunState) -> None:
         """The final threshold: a quantile of the gate's scores along policy-only episodes (in
@@ -486,7 +521,9 @@ class Trainer:
         threshold, too_low, enough = state.threshold, 0.0, None
         seed = config.seed * 1_000_003 + 600_000
         for round_ in range(config.hybrid_calibration_rounds):
-            agent = self._agent(make_gate(config.gate, threshold=threshold), state.iteration)
+            agent = self._agent(
+                make_gate(config.gate, threshold=threshold, fit=self.gate_fit), state.iteration
+            )
             report = self._episodes(
                 agent, 1, seed + round_, max_steps=config.hybrid_calibration_steps, calibrating=True
             )
@@ -515,16 +552,19 @@ class Trainer:
             else self._gate(state)
         )
         agent = self._agent(gate, i)
-        transitions, labels, scores, metrics = self._act(agent, state, bar)
+        transitions, labels, round_scores, metrics = self._act(agent, state, bar)
         state.buffer = state.buffer + transitions
         state.labels = state.labels + labels
-        state.scores = scores
         metrics.update(self._fit_dynamics(state, i))
         metrics.update(self._fit_value(state, i))
         if self._relabels(i):
             state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
         policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
         metrics.update(self._fit_policy(state, policy_fit))
+        metrics.update(self._fit_gate(state, round_scores, i))
+        scores = self._gate_scores(round_scores)
+        state.scores = scores
+        metrics["gate/score_mean"] = float(np.mean(scores)) if len(scores) else float("nan")
         state.threshold = calibrate(scores, config.target_plan_rate) if len(scores) else None
         metrics["gate/threshold"] = state.threshold if state.threshold is not None else float("nan")
         state.iteration = i + 1
@@ -533,20 +573,26 @@ class Trainer:
 
     def _act(
         self, agent: HybridAgent, state: RunState, bar: tqdm
-    ) -> tuple[Transitions, Labels, np.ndarray, dict]:
-        """One round of ``steps_per_iteration`` steps; every visited state gets a planner label."""
+    ) -> tuple[Transitions, Labels, dict[str, np.ndarray], dict]:
+        """One round of ``steps_per_iteration`` steps; every visited state gets a planner label.
+        Returns the transitions, the labels, the round's scores (each of :attr:`round_signals`,
+        the learned gate's ``features`` rows and the acting gate's ``decided``) and metrics."""
         rows: list[tuple] = []
-        label_obs, label_actions, scores, planned, planner_ms, returns = [], [], [], 0, [], []
+        label_obs, label_actions, planned, planner_ms, returns = [], [], 0, [], []
+        scorers = {name: make_gate(name, threshold=0.0) for name in self.round_signals}
+        scores: dict[str, list] = {name: [] for name in (*scorers, "features", "decided")}
         obs, episode_return = self._reset(state), 0.0
         agent.reset()
-        scoring = self._scoring_gate()
         faults = self._env_faults()
         inline = self.config.labels == "inline"
         unlabelled: list[np.ndarray] = []
         for _ in range(self.config.steps_per_iteration):
             choice = agent.choose(obs, label=inline)
             assert choice.proposal is not None
-            scores.append(scoring.decide(choice.proposal).score if scoring is not None else choice.score)
+            for name, scorer in scorers.items():
+                scores[name].append(scorer.decide(choice.proposal).score)
+            scores["features"].append(signal_features(choice.proposal, self.feature_signals).numpy())
+            scores["decided"].append(choice.score)
             planned += choice.source != "policy"
             planner_ms.append(choice.planner_ms)
             if choice.plan is not None and choice.plan.ok:
@@ -569,7 +615,7 @@ class Trainer:
             bar.update(1)
             if terminated or truncated:
                 returns.append(episode_return)
-                bar.set_postfix(ret=f"{episode_return:.1f}", plan=f"{planned / max(len(scores), 1):.0%}")
+                bar.set_postfix(ret=f"{episode_return:.1f}", plan=f"{planned / max(len(planner_ms), 1):.0%}")
                 obs, episode_return = self._reset(state), 0.0
                 agent.reset()
             else:
@@ -583,17 +629,60 @@ class Trainer:
         if unlabelled:
             batched, label_ms = self._label(np.array(unlabelled, np.float32), state.iteration)
             labels = labels + batched
+        steps = len(planner_ms)
         metrics = {
-            "rollout/planner_share": planned / len(scores),
+            "rollout/planner_share": planned / steps,
             "rollout/return_mean": float(np.mean(returns)) if returns else float("nan"),
             "planner/ms": float(np.mean(planner_ms)),
-            "gate/score_mean": float(np.mean(scores)),
-            "policy/label_share": len(labels) / len(scores),
+            "policy/label_share": len(labels) / steps,
             "policy/batched_label_ms": label_ms,
             "rollout/env_faults": float(faults.raised),
             "rollout/rejected_steps": float(faults.rejected),
         }
-        return transitions, labels, np.array(scores, dtype=np.float64), metrics
+        arrays = {name: np.array(values, dtype=np.float64) for name, values in scores.items()}
+        return transitions, labels, arrays, metrics
+
+    def _fit_gate(
+        self, state: RunState, round_scores: dict[str, np.ndarray], iteration: int
+    ) -> dict[str, float]:
+        """Fit the combined gate's scales to the round's scores and the learned gate to the
+        labels' benefits under the freshly fitted models (:func:`~hybrid.gate_learning.fit_gate`)."""
+        config = self.config
+        fit = dataclasses.replace(config.learned_gate_fit, seed=config.learned_gate_fit.seed + iteration + 1)
+        propose = proposal_policy(self.policy, self.model)
+        self.gate_fit, metrics = fit_gate(
+            self.model,
+            self.task,
+            self.value,
+            propose,
+            config.agent.imagination_horizon,
+            state.labels.obs,
+            state.labels.action,
+            {name: round_scores[name] for name in self.round_signals},
+            self.feature_signals,
+            config.learned_gate,
+            fit,
+        )
+        return metrics
+
+    def _gate_scores(self, round_scores: dict[str, np.ndarray]) -> np.ndarray:
+        """The configured gate's scores at the round's steps (what its threshold is calibrated
+        on): a signal's own, the combined and learned gates' from the signals' scores and the
+        features under the round's fit, the random gate's draws."""
+        name, fit = self.config.gate, self.gate_fit
+        if name in SIGNALS:
+            return round_scores[name]
+        if name == "combined" and fit is not None and fit.scales:
+            ratios = [round_scores[signal] / scale for signal, scale in fit.scales.items()]
+            return np.max(np.stack(ratios), axis=0)
+        if name == "learned" and fit is not None and fit.benefit is not None:
+            with torch.no_grad():
+                features = torch.as_tensor(round_scores["features"])
+                scores = torch.nn.functional.softplus(fit.benefit.standardized(features))
+            return scores.double().cpu().numpy()
+        if name in ("combined", "learned"):
+            return np.zeros(0)  # nothing fitted yet: the next round plans always
+        return round_scores["decided"]
 
     def _reset(self, state: RunState) -> np.ndarray:
         """Reset the env for a new episode, seeded by the run's seed and the episode count."""
@@ -728,7 +817,9 @@ class Trainer:
         config = self.config
         if config.gate == "random":
             return make_gate("random", rate=config.target_plan_rate, seed=config.seed + state.iteration)
-        return make_gate(config.gate, threshold=state.threshold, budget=self._budget(state))
+        return make_gate(
+            config.gate, threshold=state.threshold, budget=self._budget(state), fit=self.gate_fit
+        )
 
     def _budget(self, state: RunState) -> Budget | None:
         """The planning budget of the gate (``budget``), seeded by the round."""
@@ -745,6 +836,7 @@ class Trainer:
             self.env.action_space,
             self.config.agent,
             self.value,
+            self.gate_fit,
         )
 
     def _evaluate(self, state: RunState) -> dict[str, EvalReport]:
@@ -772,7 +864,8 @@ class Trainer:
             dynamics=self.dynamics_config,
             policy=config.policy,
             planner=PlannerRecord(config.planner, self._sampling(state.iteration), config.qp),
-            gate=GateRecord(
+            gate=dataclasses.replace(
+                fit_record(self.gate_fit),
                 name=config.gate if state.threshold is not None or config.gate == "random" else "always",
                 threshold=state.threshold,
                 rate=config.target_plan_rate if config.gate == "random" else None,
@@ -800,6 +893,7 @@ class Trainer:
                 "dynamics": self.model.state_dict(),
                 "policy": self.policy.state_dict(),
                 **({"value": self.value.state_dict()} if self.value is not None else {}),
+                **gate_tensors(self.gate_fit),
             },
             {
                 "buffer": state.buffer.arrays(),
@@ -859,14 +953,19 @@ class Trainer:
                 f"{where} (resuming {self.run}) is incompatible: " + "; ".join(differences)
             )
         self._accept_changes(before, record)
-        modules = [(self.model, "dynamics"), (self.policy, "policy")]
+        modules: list[tuple[torch.nn.Module, str]] = [(self.model, "dynamics"), (self.policy, "policy")]
         modules += [(self.value, "value")] if self.value is not None else []
+        build_benefit = benefit_builder(record.gate)
+        benefit = build_benefit(self.dynamics_config.device) if build_benefit is not None else None
+        modules += [(benefit, "gate")] if benefit is not None else []
         for module, key in modules:
             if key not in checkpoint.tensors:
                 raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
             weights = f"{checkpoint.directory / key}.safetensors"
             check_weights_fit(module.state_dict(), checkpoint.tensors[key], weights)
             module.load_state_dict(checkpoint.tensors[key])
+        signals = record.gate.benefit.signals if record.gate.benefit is not None else ()
+        self.gate_fit = GateFit(record.gate.scales, benefit.eval() if benefit else None, signals)
         try:
             labels = checkpoint.arrays["labels"]
             return RunState(
