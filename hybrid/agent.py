@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.checkpoint import Checkpoint, check_weights_fit, read_checkpoint, write_checkpoint_folder
 from hybrid.configs import AgentConfig
 from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
@@ -265,6 +266,8 @@ class HybridAgent:
             if rows is None:
                 self._planned_last_step.clear()
                 self._previous_step.clear()
+                if isinstance(self.model, AdaptiveDynamics):
+                    self.model.reset()
                 if not isinstance(self.policy, Policy):
                     self.policy.reset()
             for row in rows or ():
@@ -334,6 +337,11 @@ class HybridAgent:
                 observation_batch(obs, self.model.observation_size), device=self.model.device
             )
             slots = batch_rows(len(states), rows)
+            if slots != [0] and isinstance(self.model, AdaptiveDynamics):
+                raise ConfigError(
+                    "an AdaptiveDynamics model adapts to one env's transitions: call choose() per env, "
+                    "one agent (and one adaptive model) each"
+                )
             if slots != [0] and self.planner is not None and not hasattr(self.planner, "plan_batch"):
                 raise ConfigError(
                     f"{type(self.planner).__name__} has no plan_batch(obs, proposals, rows): it cannot "
@@ -362,13 +370,22 @@ class HybridAgent:
         return surprises
 
     def _choose_rows(self, states: Tensor, label: bool, slots: list[int]) -> list[Choice]:
-        """Imagine, gate and plan for ``states (N, S)``, row ``n`` the env ``slots[n]``."""
+        """Imagine, gate and plan for ``states (N, S)``, row ``n`` the env ``slots[n]``; an
+        adaptive model first learns the transition that led here (after its surprise is taken)."""
+        surprises = self._surprise(states, slots)
+        if isinstance(self.model, AdaptiveDynamics) and slots[0] in self._previous_step:
+            previous_state, previous_action = self._previous_step[slots[0]]
+            surprise = surprises[0]
+            self.model.observe(
+                previous_state, previous_action.to(previous_state.dtype), states[0],
+                math.inf if surprise is None else float(surprise),
+            )  # fmt: skip
         proposals = imagine_batch(
             self._propose, self.model, states, self.config.imagination_horizon, self.value
         )
         proposals = [
             dataclasses.replace(proposal, surprise=surprise)
-            for proposal, surprise in zip(proposals, self._surprise(states, slots), strict=True)
+            for proposal, surprise in zip(proposals, surprises, strict=True)
         ]
         decisions = [self.gate.decide(proposal) for proposal in proposals]
         policy_actions = [proposal.actions[0].detach().cpu().numpy() for proposal in proposals]
@@ -489,6 +506,7 @@ class HybridAgent:
         target_rate: float | None = None,
         device: str = "auto",
         trust_env_module: bool = False,
+        adaptation: AdaptationConfig | None = None,
     ) -> HybridAgent:
         """Rebuild the agent saved in ``path``: a run directory (its newest checkpoint), one
         checkpoint of a run, or a folder written by :meth:`save`.
@@ -508,6 +526,9 @@ class HybridAgent:
         corrupt or malformed checkpoint, :class:`~hybrid.errors.CheckpointIncompatibleError`
         for one whose architecture or env does not match, :class:`~hybrid.errors.ConfigError`
         for an unavailable ``device``.
+
+        ``adaptation``: wrap the model in :class:`~hybrid.adaptation.AdaptiveDynamics` (the
+        planner and the imagination plan on it), so that it adapts within each episode.
         """
         resolve_device(device)  # an unavailable device fails before anything is read
         checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value", "gate"))
@@ -529,6 +550,8 @@ class HybridAgent:
             builders["gate"] = benefit
         modules = {key: _load_module(build, checkpoint, key, device) for key, build in builders.items()}
         model, policy, value = modules["dynamics"], modules["policy"], modules.get("value")
+        if adaptation is not None:
+            model = AdaptiveDynamics(model, adaptation)
         gate_fit = GateFit(
             record.gate.scales,
             modules.get("gate"),

@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from hybrid.adaptation import AdaptiveDynamics
 from hybrid.agent import HybridAgent
 from hybrid.core import Actor
 from hybrid.env_faults import EnvFaults
@@ -131,8 +132,13 @@ def evaluate(
 
 
 def _can_batch(agent: HybridAgent | Actor) -> bool:
-    """Whether ``agent`` acts on a batch: a :class:`HybridAgent` whose planner plans one."""
-    return isinstance(agent, HybridAgent) and (agent.planner is None or hasattr(agent.planner, "plan_batch"))
+    """Whether ``agent`` acts on a batch: a :class:`HybridAgent` whose planner plans one and
+    whose model does not adapt to one env's transitions."""
+    return (
+        isinstance(agent, HybridAgent)
+        and (agent.planner is None or hasattr(agent.planner, "plan_batch"))
+        and not isinstance(agent.model, AdaptiveDynamics)  # it adapts to one env
+    )
 
 
 class _Lockstep:

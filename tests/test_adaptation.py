@@ -1,0 +1,160 @@
+"""Online adaptation: a known force recovered on the exact drone, MPC on the adapted model
+tracking again, restore and guards, determinism, and the nominal world left nearly alone."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
+from hybrid.agent import HybridAgent
+from hybrid.envs.perturb import ExternalForce
+from hybrid.errors import ConfigError
+from hybrid.gates import AlwaysPlan
+from hybrid.linear_dynamics import LinearDynamics
+from tests.builders import qp
+
+pytestmark = pytest.mark.timeout(120)
+
+FORCE = -4.0
+"""N, pushing the drone down: hovering needs 4 N more thrust than the model thinks."""
+
+
+def pushed_drone() -> gym.Env:
+    return ExternalForce(gym.make("hybrid/DroneAltitude-v0"), force=FORCE)
+
+
+def force_estimate(model: AdaptiveDynamics, drone) -> float:
+    """The force the bias residual stands for: its velocity entry times ``m / dt``."""
+    config = drone.unwrapped.config
+    residual = model.residual(torch.zeros(3), torch.zeros(1))
+    assert residual is not None
+    return float(residual[1]) * config.mass / config.dt
+
+
+@pytest.mark.parametrize("kind", ["bias", "linear"])
+def test_the_residual_recovers_a_constant_force_on_the_exact_drone(drone, kind) -> None:
+    env = pushed_drone()
+    model = AdaptiveDynamics(
+        LinearDynamics(drone.unwrapped.observation_model()), AdaptationConfig(kind, window=16)
+    )
+    obs, _ = env.reset(seed=0, options={"height": 2.0, "reference": 3.0})
+    rng = np.random.default_rng(0)
+    for step in range(16):
+        action = np.array([rng.uniform(8.0, 16.0)], dtype=np.float32)
+        next_obs, *_ = env.step(action)
+        model.observe(torch.as_tensor(obs), torch.as_tensor(action), torch.as_tensor(next_obs))
+        obs = next_obs
+        if step == 0 and kind == "bias":  # noise-free: one transition already tells the force
+            assert force_estimate(model, drone) == pytest.approx(FORCE, abs=1e-3)
+    if kind == "bias":
+        assert force_estimate(model, drone) == pytest.approx(FORCE, abs=1e-3)
+    # either kind now predicts the pushed drone's next state (float32 observations: 1e-4)
+    action = torch.tensor([12.0])
+    predicted = model.predict(torch.as_tensor(obs)[None], action[None]).mean[0, 0]
+    truth = env.step(action.numpy())[0]
+    np.testing.assert_allclose(predicted.numpy(), truth, atol=1e-4)
+
+
+def test_the_qp_planner_on_the_adapted_model_tracks_the_reference_again(drone) -> None:
+    errors = {}
+    for name in ("stale", "adapted"):
+        exact = LinearDynamics(drone.unwrapped.observation_model())
+        model = AdaptiveDynamics(exact) if name == "adapted" else exact
+        planner = qp(model, drone)
+        env = pushed_drone()
+        obs, _ = env.reset(seed=0, options={"height": 1.0, "reference": 3.0})
+        heights = []
+        for _ in range(150):
+            action = planner.plan(torch.as_tensor(obs, dtype=torch.float64)).actions[0].numpy()
+            next_obs, *_ = env.step(action.astype(np.float32))
+            if isinstance(model, AdaptiveDynamics):
+                model.observe(torch.as_tensor(obs), torch.as_tensor(action), torch.as_tensor(next_obs))
+            obs = next_obs
+            heights.append(float(obs[0]))
+        errors[name] = abs(np.mean(heights[-50:]) - 3.0)
+    assert errors["adapted"] < 0.02  # offset-free: the push is compensated
+    assert errors["stale"] > 10 * errors["adapted"]  # the trained model's plans sag below it
+
+
+def test_reset_restores_the_trained_predictions_bit_for_bit_and_the_weights_are_untouched(trained) -> None:
+    agent = HybridAgent.from_checkpoint(trained.run, adaptation=AdaptationConfig("linear", window=8))
+    model = agent.model
+    assert isinstance(model, AdaptiveDynamics)
+    weights = {k: v.clone() for k, v in model.base.state_dict().items()}
+    obs, action = torch.tensor([[1.0, 0.5, 3.0]]), torch.tensor([[11.0]])
+    before = model.predict(obs, action).mean.clone()
+    env = pushed_drone()
+    state, _ = env.reset(seed=1)
+    agent.reset()
+    for _ in range(12):
+        state, *_ = env.step(agent.act(state))
+    assert model.adapted and not torch.equal(model.predict(obs, action).mean, before)
+    agent.reset()
+    assert not model.adapted and torch.equal(model.predict(obs, action).mean, before)
+    assert all(torch.equal(weights[k], v) for k, v in model.base.state_dict().items())
+    with pytest.raises(ConfigError, match="one env"):
+        agent.choose_batch(np.stack([state, state]))
+
+
+def test_non_finite_transitions_never_enter_and_a_non_finite_fit_is_dropped(drone) -> None:
+    model = AdaptiveDynamics(LinearDynamics(drone.unwrapped.observation_model()), AdaptationConfig(window=4))
+    obs, action = torch.tensor([1.0, 0.0, 3.0]), torch.tensor([10.0])
+    assert model.observe(obs, action, obs + 0.01)
+    good = model.residual(obs, action)
+    assert not model.observe(obs, action, torch.tensor([math.nan, 0.0, 3.0]))
+    assert not model.observe(obs, torch.tensor([math.inf]), obs)
+    assert "non-finite" in model.last_reason and model.dropped == 2
+    assert torch.equal(model.residual(obs, action), good)  # the window kept only the finite one
+    huge = torch.tensor([1e308, 0.0, 3.0], dtype=torch.float64)
+    model.observe(obs, action, huge)  # a finite fit: kept
+    kept = model.residual(obs, action)
+    model.observe(obs, action, huge)  # the window's mean overflows to inf: dropped
+    assert "not finite" in model.last_reason and torch.equal(model.residual(obs, action), kept)
+    assert torch.isfinite(model.predict(obs[None], action[None]).mean).all()
+
+
+def test_the_same_transitions_give_the_same_adaptation(drone) -> None:
+    rng = np.random.default_rng(3)
+    transitions = [torch.as_tensor(rng.normal(size=7)) for _ in range(20)]
+    fits = []
+    for _ in range(2):
+        model = AdaptiveDynamics(
+            LinearDynamics(drone.unwrapped.observation_model()), AdaptationConfig("linear", window=10)
+        )
+        for row in transitions:
+            model.observe(row[:3], row[3:4], row[4:])
+        fits.append(model.residual(torch.ones(3), torch.ones(1)))
+    assert torch.equal(fits[0], fits[1])
+
+
+def test_in_the_training_world_adaptation_barely_changes_predictions(trained) -> None:
+    """On nominal drone transitions the trained model's one-step error is small; the adapted
+    model's predictions move by less than that error, and its error is no worse than 1.5x."""
+    base = HybridAgent.from_checkpoint(trained.run, gate=AlwaysPlan())
+    model = AdaptiveDynamics(base.model, AdaptationConfig(window=32))
+    env = gym.make("hybrid/DroneAltitude-v0")
+    obs, _ = env.reset(seed=5)
+    rows = []
+    for _ in range(80):
+        action = base.act(obs)
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        rows.append((torch.as_tensor(obs), torch.as_tensor(action), torch.as_tensor(next_obs)))
+        obs = next_obs
+        if terminated or truncated:
+            break
+    for row in rows[:32]:
+        model.observe(*row)
+    held = rows[32:]
+    states, actions, truth = (torch.stack(column).double() for column in zip(*held, strict=True))
+    with torch.no_grad():
+        trained_mean = base.model.predict(states, actions).mean.mean(dim=0)
+        adapted_mean = model.predict(states, actions).mean.mean(dim=0)
+    trained_error = float((trained_mean - truth).abs().mean())
+    change = float((adapted_mean - trained_mean).abs().max())
+    assert change <= max(trained_error, 1e-3)
+    assert float((adapted_mean - truth).abs().mean()) <= 1.5 * trained_error + 1e-4
