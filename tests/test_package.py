@@ -37,8 +37,10 @@ def test_every_export_exists_and_the_errors_are_there() -> None:
     [
         "hybrid/DroneAltitude-v0",
         "hybrid/DroneAltitudePayload-v0",
+        "hybrid/DroneAltitudeWind-v0",
         "hybrid/PendulumHeavy-v1",
         "hybrid/InvertedPendulumHeavyPole-v5",
+        "hybrid/InvertedPendulumPushedPole-v5",
     ],
 )
 def test_the_registered_envs_have_serialisable_specs(env_id: str) -> None:

@@ -2,8 +2,8 @@
 
 ``hybrid/DroneAltitude-v0``: the primer's drone altitude hold (:mod:`hybrid.envs.drone`),
 200 steps of 0.05 s per episode. The changed worlds of :mod:`hybrid.envs.perturb`
-(``hybrid/DroneAltitudePayload-v0``, ``hybrid/PendulumHeavy-v1``,
-``hybrid/InvertedPendulumHeavyPole-v5``) are registered with it.
+(``hybrid/DroneAltitudePayload-v0``, ``hybrid/DroneAltitudeWind-v0``, ``hybrid/PendulumHeavy-v1``,
+``hybrid/InvertedPendulumHeavyPole-v5``, ``hybrid/InvertedPendulumPushedPole-v5``) are registered with it.
 """
 
 from __future__ import annotations
@@ -46,11 +46,21 @@ REGISTRATIONS = (
         DRONE_ENV_ID,
     ),
     Registration(
+        "hybrid/DroneAltitudeWind-v0", "hybrid.envs.perturb:drone_wind", 200, {"at_step": 100}, DRONE_ENV_ID
+    ),
+    Registration(
         "hybrid/PendulumHeavy-v1", "hybrid.envs.perturb:heavy_pendulum", 200, {"at_step": 20}, "Pendulum-v1"
     ),
     Registration(
         "hybrid/InvertedPendulumHeavyPole-v5",
         "hybrid.envs.perturb:heavy_pole",
+        1000,
+        {"at_step": 20},
+        "InvertedPendulum-v5",
+    ),
+    Registration(
+        "hybrid/InvertedPendulumPushedPole-v5",
+        "hybrid.envs.perturb:pushed_pole",
         1000,
         {"at_step": 20},
         "InvertedPendulum-v5",

@@ -366,7 +366,24 @@ def heavy_pole(at_step: int, **kwargs: Any) -> gym.Env:
     return MassScale(InvertedPendulumEnv(**kwargs), 2.0, at_step=at_step, bodies=["pole"])
 
 
-_BUILDERS = {build.__name__: build for build in (drone_payload, heavy_pendulum, heavy_pole)}
+def drone_wind(at_step: int, **kwargs: Any) -> gym.Env:
+    """hybrid/DroneAltitude-v0 pushed down by a constant 4 N (a downdraft) from step 100 of
+    200: the drift term changes, hovering needs 13.8 N instead of 9.81 N."""
+    return ExternalForce(DroneAltitudeEnv(**kwargs), -4.0, at_step=at_step)
+
+
+def pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
+    """InvertedPendulum-v5 (MuJoCo) whose pole is pushed sideways by a constant 5 N at its centre
+    of mass from step 20: the drift term changes; the pole stays up only leaning about 0.1 rad
+    into the push (of the 0.2 allowed) while the cart's motor holds the push."""
+    from gymnasium.envs.mujoco.inverted_pendulum_v5 import InvertedPendulumEnv
+
+    return ExternalForce(InvertedPendulumEnv(**kwargs), (5.0, 0.0, 0.0), at_step=at_step, body="pole")
+
+
+_BUILDERS = {
+    build.__name__: build for build in (drone_payload, drone_wind, heavy_pendulum, heavy_pole, pushed_pole)
+}
 """The changed worlds' builders by name (the entry points of :data:`hybrid.envs.REGISTRATIONS`)."""
 
 VARIANTS: dict[str, Variant] = {
