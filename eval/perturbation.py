@@ -10,6 +10,11 @@ nominal episodes are the baseline the changed ones are read against:
 - per step, aligned on the change (offset 0 is the first step in the changed world): the mean
   gate score and the hybrid's planner use in both worlds, and each agent's mean reward. How fast
   and how far the score rises after offset 0 is how fast the gate notices.
+
+With an :class:`~hybrid.adaptation.AdaptationConfig`, the hybrid and planner always also play
+the changed world on an adaptive model (``hybrid, adapted`` and ``planner always, adapted``,
+one episode at a time: an adaptive model learns one env's transitions), and the curves add
+their surprise: how it falls once the model has caught up.
 """
 
 from __future__ import annotations
@@ -19,13 +24,17 @@ from typing import Any
 
 import numpy as np
 
+from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
+from hybrid.configs import to_dict
 from hybrid.envs.perturb import Variant
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.record import stored_env
 
 AGENTS = ("policy alone", "hybrid", "planner always")
+ADAPTED = ("hybrid, adapted", "planner always, adapted")
+"""The agents that also play on an adaptive model when the study is given an adaptation."""
 GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
 """Each agent's gate override of the checkpoint (``None``: the trained gate and threshold)."""
 
@@ -87,6 +96,7 @@ def change_point_study(
     seed: int = 20_000,
     planner: str | None = None,
     trust_env_module: bool = False,
+    adaptation: AdaptationConfig | None = None,
 ) -> dict[str, Any]:
     """Play the study's episodes (see the module docstring); returns a JSON-safe dict:
     ``agents`` (per agent: returns before / after, terminations, planner shares), ``curves``
@@ -100,15 +110,30 @@ def change_point_study(
             run, planner=planner, gate=GATES[name], trust_env_module=trust_env_module
         )
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
+    for name in ADAPTED if adaptation is not None else ():
+        agent = HybridAgent.from_checkpoint(
+            run,
+            planner=planner,
+            gate=GATES[name.removesuffix(", adapted")],
+            trust_env_module=trust_env_module,
+            adaptation=adaptation,
+        )
+        reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
     nominal_agent = HybridAgent.from_checkpoint(run, planner=planner, trust_env_module=trust_env_module)
     nominal = evaluate(nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS)
     curves: dict[str, np.ndarray] = {"offset": np.arange(steps) - variant.change_step}
     for signal in SIGNALS:
         curves[f"score {signal} changed"] = _per_step(reports["hybrid"], f"score_{signal}", steps)
         curves[f"score {signal} nominal"] = _per_step(nominal, f"score_{signal}", steps)
+    if adaptation is not None:
+        for signal in SIGNALS:
+            curves[f"score {signal} adapted"] = _per_step(
+                reports["hybrid, adapted"], f"score_{signal}", steps
+            )
+        curves["planned adapted"] = _per_step(reports["hybrid, adapted"], "system2", steps)
     curves["planned changed"] = _per_step(reports["hybrid"], "system2", steps)
     curves["planned nominal"] = _per_step(nominal, "system2", steps)
-    for name in AGENTS:
+    for name in reports:
         curves[f"reward {name}"] = _per_step(reports[name], "reward", steps)
     curves["reward hybrid, nominal world"] = _per_step(nominal, "reward", steps)
     agents = {name: _split(report, variant.change_step) for name, report in reports.items()}
@@ -120,6 +145,7 @@ def change_point_study(
         "description": variant.description,
         "episodes": episodes,
         "seed": seed,
+        "adaptation": to_dict(adaptation) if adaptation is not None else None,
         "agents": agents,
         "curves": {
             name: [None if np.isnan(v) else float(v) for v in curve] for name, curve in curves.items()

@@ -110,15 +110,21 @@ def change_point_plot(study: dict[str, Any], path: Path) -> Path:
         axes[0].plot(
             offset, curves[f"score {signal} changed"] / baseline, color=color, label=f"{signal}, changed"
         )
+        if f"score {signal} adapted" in curves:
+            adapted = curves[f"score {signal} adapted"] / baseline
+            axes[0].plot(offset, adapted, color=color, ls=":", label=f"{signal}, changed, adapted")
     axes[0].set_ylabel("signal / its nominal mean")
     axes[0].set_yscale("log")
     axes[1].plot(offset, curves["planned nominal"], color="0.6", label="nominal world")
     axes[1].plot(offset, curves["planned changed"], color="C3", label="changed world")
+    if "planned adapted" in curves:
+        axes[1].plot(offset, curves["planned adapted"], color="C3", ls=":", label="changed world, adapted")
     axes[1].set_ylabel("hybrid: planner use")
     axes[1].set_ylim(-0.05, 1.05)
     agents = [name for name in study["agents"] if name != "hybrid, nominal world"]
-    for name, color in zip(agents, ("C0", "C3", "C2"), strict=True):
-        axes[2].plot(offset, curves[f"reward {name}"], color=color, label=name)
+    for name, color in zip(agents, ("C0", "C3", "C2", "C3", "C2"), strict=False):
+        style = ":" if name.endswith("adapted") else "-"
+        axes[2].plot(offset, curves[f"reward {name}"], color=color, ls=style, label=name)
     axes[2].plot(
         offset, curves["reward hybrid, nominal world"], color="0.6", ls="--", label="hybrid, nominal"
     )

@@ -7,10 +7,12 @@ import json
 import numpy as np
 import pytest
 
+from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
-from hybrid.envs.perturb import MassScale
+from hybrid.envs.perturb import VARIANTS, ExternalForce, MassScale
 from hybrid.eval.cli import main
+from hybrid.eval.perturbation import change_point_study
 from hybrid.gates import DisagreementGate, SurpriseGate
 
 pytestmark = pytest.mark.timeout(300)
@@ -71,3 +73,32 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study(trained, tmp_path, c
         assert row["return_before"] + after == pytest.approx(row["return"], abs=1e-6), name
     with pytest.raises(SystemExit, match="changes Pendulum-v1"):
         main(["--run", str(trained.run), "--perturb", "hybrid/PendulumHeavy-v1", "--no-progress"])
+
+
+def test_with_adaptation_surprise_falls_once_the_model_has_caught_up(trained) -> None:
+    """Pushed down by 4 N from step ``CHANGE`` (hovering at the reference, thinking every
+    step), the adaptive model's surprise 10-40 steps after the change is far below the stale
+    model's: the bias residual has learned the push."""
+    surprise = {}
+    for name, adaptation in (("stale", None), ("adapted", AdaptationConfig("bias"))):
+        agent = HybridAgent.from_checkpoint(trained.run, gate="always", adaptation=adaptation)
+        world = ExternalForce(DroneAltitudeEnv(), -4.0, at_step=CHANGE)
+        scores = []
+        for episode in range(2):
+            obs, _ = world.reset(seed=episode, options={"height": 3.0, "reference": 3.0})
+            agent.reset()
+            for step in range(CHANGE + 40):
+                choice = agent.choose(obs)
+                if step >= CHANGE + 10:
+                    scores.append(float(choice.proposal.surprise))
+                obs, *_ = world.step(choice.action)
+        surprise[name] = np.mean(scores)
+    assert surprise["adapted"] < 0.5 * surprise["stale"]
+
+
+def test_the_study_plays_the_adapted_agents_too(trained) -> None:
+    world = VARIANTS["hybrid/DroneAltitudeWind-v0"]
+    study = change_point_study(trained.run, world, episodes=1, adaptation=AdaptationConfig("bias"))
+    assert {"hybrid, adapted", "planner always, adapted"} <= set(study["agents"])
+    assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
+    assert study["adaptation"]["kind"] == "bias"
