@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
+from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
 from hybrid.eval.benchmarks.act_path import files_entered
+from hybrid.eval.benchmarks.adaptation import play
 from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
 from hybrid.eval.benchmarks.planners import TimedModel, main, value_study
 from hybrid.eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.models import EnsembleConfig, EnsembleDynamics
+from hybrid.record import stored_env
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -88,3 +92,11 @@ def test_one_policy_step_crosses_seven_files_and_planning_reaches_the_planner() 
     }
     agent.gate = AlwaysPlan()
     assert {"hybrid/planners/cem.py", "hybrid/planners/rollout.py"} <= set(files_entered(agent, obs))
+
+
+def test_the_adaptation_benchmark_times_every_adaptation_the_agent_makes() -> None:
+    env_id, env_kwargs = stored_env(FIXTURE_RUN)
+    agent = HybridAgent.from_checkpoint(FIXTURE_RUN, gate="always", adaptation=AdaptationConfig("linear"))
+    plans, adaptations = play(agent, gym.make(env_id, **env_kwargs), 12)
+    assert len(plans) == 12 and len(adaptations) == 11  # no transition before the first step
+    assert agent.model.adapted and all(ms > 0 for ms in plans + adaptations)

@@ -1,0 +1,87 @@
+"""What online adaptation costs per step, as a share of one plan on the same model.
+
+    python -m hybrid.eval.benchmarks.adaptation [--run DIR] [--steps 200]
+
+A run's agent (default: the test fixture, the drone) plays ``--steps`` steps of its env twice
+in the same process, planning on every step: once on the trained model, once on an
+:class:`~hybrid.adaptation.AdaptiveDynamics` of each kind. Printed per kind: the median time of
+one adaptation (``observe``: the window, the residual fit) and of one plan, and their ratio
+(the issue's target: at most 0.2), and the plan's time on the adapted model against the
+trained one (the residual is added to every model call).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import hybrid
+from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
+from hybrid.agent import HybridAgent
+from hybrid.models.device import set_threads
+from hybrid.record import stored_env
+
+FIXTURE = Path(hybrid.__file__).resolve().parent.parent / "tests" / "fixtures" / "run_v1"
+
+
+def play(agent: HybridAgent, env: gym.Env, steps: int) -> tuple[list[float], list[float]]:
+    """``(ms per plan, ms per adaptation)`` over ``steps`` steps (adaptation: empty when the
+    model does not adapt)."""
+    obs, _ = env.reset(seed=0)
+    agent.reset()
+    plans, adaptations = [], []
+    model = agent.model
+    if isinstance(model, AdaptiveDynamics):  # time the agent's own calls of observe
+        observe = model.observe
+
+        def timed(*args: object, **kwargs: object) -> bool:
+            start = time.perf_counter()
+            try:
+                return observe(*args, **kwargs)  # type: ignore[arg-type]
+            finally:
+                adaptations.append((time.perf_counter() - start) * 1e3)
+
+        model.observe = timed  # type: ignore[method-assign]
+    for _ in range(steps):
+        choice = agent.choose(obs)
+        plans.append(choice.planner_ms)
+        obs, _, terminated, truncated, _ = env.step(choice.action)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            agent.reset()
+    return plans, adaptations
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--run", default=str(FIXTURE), help="a run or saved agent (default: the test fixture)"
+    )
+    parser.add_argument("--steps", type=int, default=200)
+    args = parser.parse_args(argv)
+    set_threads(1)
+    env_id, env_kwargs = stored_env(args.run)
+    trained = HybridAgent.from_checkpoint(args.run, gate="always")
+    baseline, _ = play(trained, gym.make(env_id, **env_kwargs), args.steps)
+    print(
+        f"{env_id}, {args.steps} steps planning every step; trained model: plan {np.median(baseline):.2f} ms"
+    )
+    print(f"{'kind':<8} {'adapt ms':>9} {'plan ms':>8} {'adapt / plan':>13} {'plan / trained plan':>20}")
+    for kind in ("bias", "linear"):
+        agent = HybridAgent.from_checkpoint(args.run, gate="always", adaptation=AdaptationConfig(kind))
+        plans, adaptations = play(agent, gym.make(env_id, **env_kwargs), args.steps)
+        adapt, plan = float(np.median(adaptations)), float(np.median(plans))
+        print(
+            f"{kind:<8} {adapt:>9.3f} {plan:>8.2f} {adapt / plan:>13.3f} {plan / np.median(baseline):>20.2f}"
+        )
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()
