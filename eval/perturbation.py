@@ -77,6 +77,7 @@ def _split(report: EvalReport, change_step: int) -> dict[str, float]:
     after_returns = np.bincount(trace["episode"], weights=trace["reward"] * after, minlength=episodes)
     reached = np.unique(trace["episode"][after])
     return {
+        "returns_after": [float(after_returns[e]) if e in reached else None for e in range(episodes)],
         "return_before": float(before_returns.mean()),
         "return_after": float(after_returns[reached].mean()) if len(reached) else float("nan"),
         "return": float(report.returns.mean()),
@@ -99,7 +100,8 @@ def change_point_study(
     adaptation: AdaptationConfig | None = None,
 ) -> dict[str, Any]:
     """Play the study's episodes (see the module docstring); returns a JSON-safe dict:
-    ``agents`` (per agent: returns before / after, terminations, planner shares), ``curves``
+    ``agents`` (per agent: returns before / after, each episode's after the change in
+    ``returns_after``, the same start states for every agent, terminations, planner shares), ``curves``
     (per-step lists, ``offset`` relative to the change step; ``score <signal> changed`` and
     ``... nominal`` along the hybrid's episodes) and ``notice`` (per signal, see :func:`notice`)."""
     check_variant(run, variant)

@@ -396,9 +396,12 @@ def agent_checkpoint(
     """The ``"agent"`` record and the weights of ``agent`` (see :meth:`HybridAgent.save`)."""
     model, policy, value, planner = agent.model, agent.policy, agent.value, agent.planner
     if not isinstance(model, EnsembleDynamics):
-        raise ConfigError(
-            f"cannot save an agent whose model is a {type(model).__name__}: needs an EnsembleDynamics"
+        advice = (
+            ": save the trained agent and pass adaptation= when loading it"
+            if hasattr(model, "base") and isinstance(model.base, EnsembleDynamics)
+            else ": needs an EnsembleDynamics"
         )
+        raise ConfigError(f"cannot save an agent whose model is a {type(model).__name__}{advice}")
     if not isinstance(policy, Policy):
         raise ConfigError(f"cannot save an agent whose policy is a {type(policy).__name__}: needs a Policy")
     if value is not None and not isinstance(value, ValueEnsemble):

@@ -81,7 +81,9 @@ def test_the_qp_planner_on_the_adapted_model_tracks_the_reference_again(drone) -
     assert errors["stale"] > 10 * errors["adapted"]  # the trained model's plans sag below it
 
 
-def test_reset_restores_the_trained_predictions_bit_for_bit_and_the_weights_are_untouched(trained) -> None:
+def test_reset_restores_the_trained_predictions_bit_for_bit_and_the_weights_are_untouched(
+    trained, tmp_path
+) -> None:
     agent = HybridAgent.from_checkpoint(trained.run, adaptation=AdaptationConfig("linear", window=8))
     model = agent.model
     assert isinstance(model, AdaptiveDynamics)
@@ -99,6 +101,8 @@ def test_reset_restores_the_trained_predictions_bit_for_bit_and_the_weights_are_
     assert all(torch.equal(weights[k], v) for k, v in model.base.state_dict().items())
     with pytest.raises(ConfigError, match="one env"):
         agent.choose_batch(np.stack([state, state]))
+    with pytest.raises(ConfigError, match="adaptation= when loading"):
+        agent.save(tmp_path / "adaptive")
 
 
 def test_non_finite_transitions_never_enter_and_a_non_finite_fit_is_dropped(drone) -> None:
