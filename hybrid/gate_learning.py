@@ -1,17 +1,14 @@
 """Fitting the combined and learned gates from what training already has.
 
-**Labels of the learned gate** (:func:`thinking_benefit`, :func:`benefit_rows`). Every
-DAgger-labelled state ``s`` of a round holds the planner's action ``a_plan``; the policy that
-acted in the round proposes ``a_pi = pi(s)`` (before it is refitted to those labels, so the
-label sees its errors where it was not fitted, as at run time). The model and
+**Labels of the learned gate** (:func:`thinking_benefit`). Every DAgger-labelled state ``s`` of
+a run holds the planner's action ``a_plan``; the policy proposes ``a_pi = pi(s)``. The model and
 the value estimate what each is worth: ``Q(s, a)`` is ``a`` then the policy in closed loop for
 ``horizon - 1`` model steps on every ensemble member, discounted rewards plus ``gamma^H V`` of the
 end state (:meth:`~hybrid.planners.rollout.TrajectoryScorer.policy_returns`), and the label is
 ``Q(s, a_plan) - Q(s, a_pi)``: the return thinking at ``s`` is predicted to gain, the same
 quantity the oracle measures on the true env (``hybrid.eval.oracle``). Only training-time data
-enters: the round's label states and actions, the run's model, value, policy and known reward;
-no env is stepped. The rows of every round are kept (the checkpoint's ``gate_data``); the
-network is refitted to the newest ones after every round.
+enters: the stored label states and actions, the run's model, value, policy and known reward;
+no env is stepped.
 
 **Scales of the combined gate** (:func:`combined_scales`): each signal's
 :data:`~hybrid.gates.COMBINED_QUANTILE` over a training round's steps.
@@ -103,7 +100,7 @@ def gate_features(
     return torch.stack(rows)
 
 
-def benefit_rows(
+def fit_gate(
     model: DynamicsModel,
     task: Task,
     value: ValueFunction | None,
@@ -111,43 +108,29 @@ def benefit_rows(
     imagination_horizon: int,
     label_obs: np.ndarray,
     label_actions: np.ndarray,
-    signals: tuple[str, ...],
-    horizon: int,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The learned gate's training rows from a round's labelled states ``label_obs (N, S)`` /
-    ``label_actions (N, A)``: ``(features (n, D), benefit (n,))``, the rows whose label is
-    finite. Call it with the policy that *acted* in the round, before it is refitted to those
-    labels: a policy imitates its labels at the states it was fitted to, so only there, as at
-    the states it meets when it acts, does the label measure its errors."""
-    obs = torch.as_tensor(label_obs, dtype=model.dtype, device=model.device)
-    planned = torch.as_tensor(label_actions, dtype=model.dtype, device=model.device)
-    benefit = thinking_benefit(model, task, value, policy, obs, planned, horizon)
-    finite = torch.isfinite(benefit)
-    if not bool(finite.any()):
-        return np.zeros((0, len(signals) + model.observation_size + model.action_size)), np.zeros(0)
-    features = gate_features(policy, model, value, obs[finite], imagination_horizon, signals)
-    return features.double().cpu().numpy(), benefit[finite].double().cpu().numpy()
-
-
-def fit_gate(
     round_scores: Mapping[str, np.ndarray],
-    features: np.ndarray,
-    benefit: np.ndarray,
     signals: tuple[str, ...],
     config: BenefitConfig,
     fit: BenefitFitConfig,
 ) -> tuple[GateFit, dict[str, float]]:
     """The run's :class:`~hybrid.gates.GateFit`: the combined gate's scales from
     ``round_scores``, the learned gate's network (reading ``signals``, see
-    :func:`feature_signals`) regressed on the newest ``fit.max_states`` of the rows
-    ``features (N, D)`` / ``benefit (N,)`` of :func:`benefit_rows` (none with fewer than
-    ``fit.least_states``); and ``gate/...`` metrics."""
+    :func:`feature_signals`) regressed on the benefit labels of the newest ``fit.max_states``
+    of ``label_obs (N, S)`` / ``label_actions (N, A)`` (none with fewer than
+    ``fit.least_states`` finite labels); and ``gate/...`` metrics."""
     scales = combined_scales(round_scores)
-    features, benefit = features[-fit.max_states :], benefit[-fit.max_states :]
-    metrics: dict[str, float] = {"gate/benefit_rows": float(len(benefit))}
-    if len(benefit) < fit.least_states:
+    obs = torch.as_tensor(label_obs[-fit.max_states :], dtype=model.dtype, device=model.device)
+    planned = torch.as_tensor(label_actions[-fit.max_states :], dtype=model.dtype, device=model.device)
+    metrics: dict[str, float] = {"gate/benefit_rows": float(len(obs))}
+    if len(obs) < fit.least_states:
         return GateFit(scales), metrics
+    benefit = thinking_benefit(model, task, value, policy, obs, planned, fit.horizon)
+    finite = torch.isfinite(benefit)
+    if int(finite.sum()) < fit.least_states:
+        return GateFit(scales), {**metrics, "gate/benefit_rows": float(finite.sum())}
+    obs, benefit = obs[finite], benefit[finite]
+    features = gate_features(policy, model, value, obs, imagination_horizon, signals)
     network = BenefitModel(features.shape[1], config)
-    metrics.update(network.fit(torch.as_tensor(features), torch.as_tensor(benefit), fit))
-    metrics["gate/benefit_positive_share"] = float((benefit > 0).mean())
+    metrics.update(network.fit(features, benefit, fit))
+    metrics["gate/benefit_positive_share"] = float((benefit > 0).double().mean())
     return GateFit(scales, network, signals), metrics

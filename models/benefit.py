@@ -3,10 +3,9 @@
 ``BenefitModel`` maps a gate's feature vector (the signals' log-scores and the state and action
 the policy proposes, see :func:`hybrid.gates.signal_features`) to the return the planner's first
 action is predicted to gain over the policy's. It is fitted by regression (a Huber loss on
-robustly standardised targets: median and 1.4826 x the median absolute deviation, so that a
-few huge gains do not squash the bulk to zero; early stopping on a held-out split, the best
-epoch's weights kept) to labels that training computes from its own model and value
-(:mod:`hybrid.gate_learning`); the statistics are saved as buffers with the weights.
+standardised targets, early stopping on a held-out split, the best epoch's weights kept) to
+labels that training computes from its own model and value (:mod:`hybrid.gate_learning`);
+inputs and outputs are standardised with statistics saved as buffers with the weights.
 
 Shapes: ``D`` features, ``N`` labelled states.
 """
@@ -117,8 +116,7 @@ class BenefitModel(nn.Module):
     ) -> dict[str, float]:
         """Regress onto ``benefit (N,)`` from ``features (N, D)`` (finite rows only); returns
         ``gate/...`` metrics: the held-out Spearman correlation of prediction and label
-        (``gate/benefit_rank_correlation``), the labels' robust centre and scale, the rows and
-        epochs."""
+        (``gate/benefit_rank_correlation``), the labels' mean and std, the rows and epochs."""
         config = config if config is not None else BenefitFitConfig()
         if (
             features.ndim != 2
@@ -136,11 +134,9 @@ class BenefitModel(nn.Module):
         if len(y) < 2:
             raise InputError(f"a benefit model needs at least 2 finite labelled rows, got {len(y)}")
         self.input_normalizer.set_statistics(*self.input_normalizer.statistics(x))
-        with torch.no_grad():  # robust units: a few huge gains must not squash the rest to 0
-            centre = y.median()
-            spread = 1.4826 * (y - centre).abs().median()
-            self.output_mean.copy_(centre)
-            self.output_std.copy_(torch.where(spread > 1e-8, spread, y.std(unbiased=False)).clamp_min(1e-8))
+        with torch.no_grad():
+            self.output_mean.copy_(y.mean())
+            self.output_std.copy_(y.std(unbiased=False).clamp_min(1e-8))
         scaled = (y - self.output_mean) / self.output_std
         generator = torch.Generator().manual_seed(config.seed)
         order = torch.randperm(len(y), generator=generator).to(self.device)
@@ -178,8 +174,8 @@ class BenefitModel(nn.Module):
             predicted = self.standardized(x[validation])
         return {
             "gate/benefit_rank_correlation": rank_correlation(predicted, scaled[validation]),
-            "gate/benefit_median": float(self.output_mean),
-            "gate/benefit_scale": float(self.output_std),
+            "gate/benefit_mean": float(self.output_mean),
+            "gate/benefit_std": float(self.output_std),
             "gate/benefit_rows": float(len(y)),
             "gate/benefit_epochs": float(epochs),
         }

@@ -11,7 +11,7 @@ import torch
 from hybrid.agent import HybridAgent
 from hybrid.core import Proposal, Task
 from hybrid.errors import ConfigError
-from hybrid.gate_learning import benefit_rows, combined_scales, fit_gate, thinking_benefit
+from hybrid.gate_learning import combined_scales, fit_gate, thinking_benefit
 from hybrid.gates import (
     COMBINED_QUANTILE,
     CombinedGate,
@@ -142,24 +142,29 @@ def test_fit_gate_learns_from_training_data_alone(drone, exact, monkeypatch) -> 
     rng = np.random.default_rng(0)
     label_obs = (rng.random((300, 3)) * [4.0, 2.0, 4.0]).astype(np.float32)
     label_actions = (rng.random((300, 1)) * 20.0).astype(np.float32)
-    task, signals = drone_task(drone), ("disagreement",)
-    features, benefit = benefit_rows(
-        exact, task, None, linear_policy, 3, label_obs, label_actions, signals, 7
-    )
-    assert features.shape == (300, 1 + 3 + 1) and benefit.shape == (300,)
-    expected = thinking_benefit(
-        exact, task, None, linear_policy, torch.as_tensor(label_obs).double(),
-        torch.as_tensor(label_actions).double(), 7,
-    )  # fmt: skip
-    np.testing.assert_array_equal(benefit, expected.numpy())  # the labels are the model's estimate
     round_scores = {"disagreement": rng.random(50), "surprise": np.r_[np.zeros(10), rng.random(40)]}
-    config, fit_config = BenefitConfig(hidden_size=16), BenefitFitConfig(max_epochs=20, max_states=200)
-    fit, metrics = fit_gate(round_scores, features, benefit, signals, config, fit_config)
-    assert fit.benefit is not None and fit.benefit_signals == signals
-    assert metrics["gate/benefit_rows"] == 200  # the newest max_states rows only
+    fit, metrics = fit_gate(
+        exact,
+        drone_task(drone),
+        None,
+        linear_policy,
+        3,
+        label_obs,
+        label_actions,
+        round_scores,
+        ("disagreement",),
+        BenefitConfig(hidden_size=16),
+        BenefitFitConfig(max_epochs=20, max_states=200),
+    )
+    assert fit.benefit is not None and fit.benefit_signals == ("disagreement",)
+    assert metrics["gate/benefit_rows"] == 200  # the newest max_states labels only
     for name, scores in round_scores.items():
         assert fit.scales[name] == pytest.approx(np.quantile(scores, COMBINED_QUANTILE))
-    too_few, _ = fit_gate({}, features[:5], benefit[:5], signals, BenefitConfig(), BenefitFitConfig())
+    few_obs, few_actions = label_obs[:5], label_actions[:5]
+    too_few, _ = fit_gate(
+        exact, drone_task(drone), None, linear_policy, 3, few_obs, few_actions, {}, ("disagreement",),
+        BenefitConfig(), BenefitFitConfig(),
+    )  # fmt: skip
     assert too_few.benefit is None
     with pytest.raises(ConfigError, match="benefit model"):
         make_gate("learned", threshold=0.1, fit=too_few)

@@ -38,7 +38,7 @@ from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
-from hybrid.gate_learning import benefit_rows, feature_signals, fit_gate
+from hybrid.gate_learning import feature_signals, fit_gate
 from hybrid.gates import (
     SIGNALS,
     AlwaysPlan,
@@ -274,10 +274,6 @@ class RunState:
     episodes: int = 0
     calibration_steps: int = 0
     """Env steps of the final calibration rollouts (0 until they ran)."""
-    gate_features: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
-    """``(N, D)`` the learned gate's feature rows of every round so far (oldest first)."""
-    gate_benefit: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    """``(N,)`` their benefit labels (:func:`~hybrid.gate_learning.benefit_rows`)."""
 
     @property
     def env_steps(self) -> int:
@@ -561,7 +557,6 @@ class Trainer:
         state.labels = state.labels + labels
         metrics.update(self._fit_dynamics(state, i))
         metrics.update(self._fit_value(state, i))
-        self._add_gate_rows(state, labels)  # before the policy is fitted to these labels
         if self._relabels(i):
             state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
         policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
@@ -647,36 +642,23 @@ class Trainer:
         arrays = {name: np.array(values, dtype=np.float64) for name, values in scores.items()}
         return transitions, labels, arrays, metrics
 
-    def _add_gate_rows(self, state: RunState, labels: Labels) -> None:
-        """The learned gate's rows of the round's labels, under the refitted model and value and
-        the policy that acted (:func:`~hybrid.gate_learning.benefit_rows`)."""
-        features, benefit = benefit_rows(
-            self.model,
-            self.task,
-            self.value,
-            proposal_policy(self.policy, self.model),
-            self.config.agent.imagination_horizon,
-            labels.obs,
-            labels.action,
-            self.feature_signals,
-            self.config.learned_gate_fit.horizon,
-        )
-        if len(state.gate_benefit):
-            features = np.concatenate([state.gate_features, features])
-            benefit = np.concatenate([state.gate_benefit, benefit])
-        state.gate_features, state.gate_benefit = features, benefit
-
     def _fit_gate(
         self, state: RunState, round_scores: dict[str, np.ndarray], iteration: int
     ) -> dict[str, float]:
         """Fit the combined gate's scales to the round's scores and the learned gate to the
-        rows of every round so far (:func:`~hybrid.gate_learning.fit_gate`)."""
+        labels' benefits under the freshly fitted models (:func:`~hybrid.gate_learning.fit_gate`)."""
         config = self.config
         fit = dataclasses.replace(config.learned_gate_fit, seed=config.learned_gate_fit.seed + iteration + 1)
+        propose = proposal_policy(self.policy, self.model)
         self.gate_fit, metrics = fit_gate(
+            self.model,
+            self.task,
+            self.value,
+            propose,
+            config.agent.imagination_horizon,
+            state.labels.obs,
+            state.labels.action,
             {name: round_scores[name] for name in self.round_signals},
-            state.gate_features,
-            state.gate_benefit,
             self.feature_signals,
             config.learned_gate,
             fit,
@@ -917,7 +899,6 @@ class Trainer:
                 "buffer": state.buffer.arrays(),
                 "labels": {"obs": state.labels.obs, "action": state.labels.action},
                 "scores": {"scores": state.scores},
-                "gate_data": {"features": state.gate_features, "benefit": state.gate_benefit},
             },
             keep=self.config.keep_checkpoints,
         )
@@ -995,27 +976,11 @@ class Trainer:
                 record.counters.iteration,
                 record.counters.episodes,
                 record.counters.calibration_steps,
-                *_checked_gate_rows(
-                    checkpoint.arrays.get("gate_data"), len(self.feature_signals) + self.S + self.A
-                ),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise CheckpointCorruptError(
                 f"{checkpoint.directory}: the arrays lack what a resume needs ({error!r})"
             ) from error
-
-
-def _checked_gate_rows(stored: dict[str, np.ndarray] | None, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """A checkpoint's ``gate_data`` as ``(features (N, width), benefit (N,))`` (none in a run of
-    hybrid < 0.5); ``ValueError`` for arrays of other shapes."""
-    if stored is None:
-        return np.zeros((0, width)), np.zeros(0)
-    features, benefit = np.asarray(stored["features"], np.float64), np.asarray(stored["benefit"], np.float64)
-    if features.shape[1:] != (width,) or benefit.shape != features.shape[:1]:
-        raise ValueError(
-            f"gate_data of shapes {features.shape} and {benefit.shape}, expected (N, {width}) and (N,)"
-        )
-    return features, benefit
 
 
 def _train_config(record: RunRecord, where: str) -> TrainConfig:
