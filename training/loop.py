@@ -119,8 +119,9 @@ class TrainConfig:
     """System 2, by its name in the planner registry (``hybrid.planners.planner_names()``):
     ``cem`` (CEM/MPPI on the ensemble), ``qp`` (the sequential QP on its linearisation), or one
     you registered."""
-    gate: str = "disagreement"
-    """When to think once the policy is trained: a signal of the registry
+    gate: str = "combined"
+    """When to think once the policy is trained (default: ``combined``, which measured best:
+    docs/gates.md): a signal of the registry
     (``hybrid.gates.signal_names()``: disagreement, policy_disagreement, surprise,
     value_disagreement, one you registered, or the fitted ``combined`` and ``learned``) or
     ``random``. The combined and learned gates are fitted every round whatever gate acts
