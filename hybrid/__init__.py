@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import hybrid.envs  # noqa: F401  (registers hybrid's env ids; imports no env code)
 
 if TYPE_CHECKING:
+    from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
     from hybrid.agent import AgentConfig, Choice, HybridAgent, imagine, imagine_batch
     from hybrid.core import (
         Actor,
@@ -52,7 +53,10 @@ if TYPE_CHECKING:
         AlwaysPlan,
         Budget,
         BudgetedGate,
+        CombinedGate,
         DisagreementGate,
+        GateFit,
+        LearnedGate,
         NeverPlan,
         PolicyDisagreementGate,
         RandomGate,
@@ -77,7 +81,7 @@ if TYPE_CHECKING:
     from hybrid.record import RunRecord, read_record
     from hybrid.tasks import Task, register_task, task_for
 
-__version__ = "0.4.0"
+__version__ = "0.5.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
 
 _EXPORTS = {
@@ -86,6 +90,11 @@ _EXPORTS = {
     "AlwaysPlan": "hybrid.gates",
     "Budget": "hybrid.gates",
     "BudgetedGate": "hybrid.gates",
+    "CombinedGate": "hybrid.gates",
+    "GateFit": "hybrid.gates",
+    "LearnedGate": "hybrid.gates",
+    "AdaptationConfig": "hybrid.adaptation",
+    "AdaptiveDynamics": "hybrid.adaptation",
     "calibrate": "hybrid.gates",
     "calibrate_fixed_point": "hybrid.gates",
     "CEMPlanner": "hybrid.planners",
@@ -165,6 +174,8 @@ def __dir__() -> list[str]:
 __all__ = [
     "DRONE_ENV_ID",
     "Actor",
+    "AdaptationConfig",
+    "AdaptiveDynamics",
     "AgentConfig",
     "AlwaysPlan",
     "Budget",
@@ -175,6 +186,7 @@ __all__ = [
     "CheckpointIncompatibleError",
     "CheckpointWriteError",
     "Choice",
+    "CombinedGate",
     "ConcurrentUseError",
     "ConfigError",
     "DisagreementGate",
@@ -185,9 +197,11 @@ __all__ = [
     "EvalReport",
     "Gate",
     "GateDecision",
+    "GateFit",
     "HybridAgent",
     "HybridError",
     "InputError",
+    "LearnedGate",
     "LinearDynamics",
     "LinearMPC",
     "LinearModel",
