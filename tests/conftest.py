@@ -8,8 +8,14 @@ import gymnasium as gym
 import pytest
 
 from hybrid.linear_dynamics import LinearDynamics
+from hybrid.models.device import set_threads
 from hybrid.training.loop import Trainer, TrainResult
 from tests.runs import TINY, TINY_VALUE
+
+# One torch thread for the whole session, as training sets it: with torch's default two, the slow
+# end-to-end planning tests ran many times slower whenever another process shared the 2 cores (the
+# first training fixture used to switch to one thread part-way through the fast suite).
+set_threads(1)
 
 
 @pytest.fixture(scope="session")
