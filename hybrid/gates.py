@@ -12,12 +12,11 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torch.nn import functional
 
 from hybrid.core import Gate, GateDecision, Proposal
 from hybrid.errors import ConfigError, InputError
@@ -163,9 +162,15 @@ class CombinedGate:
         GateFit(scales=self.scales)  # the same checks
 
     def decide(self, proposal: Proposal) -> GateDecision:
-        ratios = [SIGNALS[name](0.0).decide(proposal).score / scale for name, scale in self.scales.items()]
-        score = math.nan if any(math.isnan(r) for r in ratios) else max(ratios)
+        scores = {name: np.float64(SIGNALS[name](0.0).decide(proposal).score) for name in self.scales}
+        score = float(combined_scores(scores, self.scales))
         return GateDecision(not score <= self.threshold, score)  # a NaN score plans
+
+
+def combined_scores(scores: Mapping[str, np.ndarray], scales: Mapping[str, float]) -> np.ndarray:
+    """:class:`CombinedGate`'s score from each signal's scores (arrays of one shape, or
+    scalars): the largest ``score / scale`` over the signals of ``scales``, NaN where any is."""
+    return np.max(np.stack([np.asarray(scores[name]) / scale for name, scale in scales.items()]), axis=0)
 
 
 @dataclass(frozen=True)
@@ -192,7 +197,7 @@ class LearnedGate:
                 f"{features.shape[0]} (another env's?)"
             )
         with torch.no_grad():
-            score = float(functional.softplus(self.model.standardized(features)))
+            score = float(self.model.gate_score(features))
         return GateDecision(not score <= self.threshold, score)
 
 

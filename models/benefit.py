@@ -107,6 +107,11 @@ class BenefitModel(nn.Module):
             h = functional.silu(layer(h))
         return self.head(h)[..., 0]
 
+    def gate_score(self, features: Tensor) -> Tensor:
+        """``features (..., D) -> (...)`` the learned gate's score: ``softplus`` of
+        :meth:`standardized` (monotone in the predicted benefit, and >= 0 as a threshold is)."""
+        return functional.softplus(self.standardized(features))
+
     def forward(self, features: Tensor) -> Tensor:
         """``features (..., D) -> (...)`` the predicted benefit in return units."""
         return self.standardized(features) * self.output_std + self.output_mean

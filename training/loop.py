@@ -46,6 +46,7 @@ from hybrid.gates import (
     GateFit,
     NeverPlan,
     calibrate,
+    combined_scores,
     make_gate,
     signal_features,
     signal_names,
@@ -415,13 +416,8 @@ class Trainer:
         self.value = ValueEnsemble(self.S, config.value) if config.use_value else None
         self.gate_fit: GateFit | None = None
         """The combined and learned gates' fit of the last round (:meth:`_fit_gate`)."""
-        self.round_signals = tuple(
-            name
-            for name in SIGNALS
-            if name not in ("policy_disagreement", "value_disagreement")
-            or (name == "policy_disagreement" and config.policy.heads > 1)
-            or (name == "value_disagreement" and self.value is not None)
-        )
+        needs = {"policy_disagreement": config.policy.heads > 1, "value_disagreement": self.value is not None}
+        self.round_signals = tuple(name for name in SIGNALS if needs.get(name, True))
         """The signals every round scores (the combined gate's scales come from them)."""
         self.feature_signals = feature_signals(config.policy.heads > 1, self.value is not None)
         """The signals the learned gate reads."""
@@ -674,12 +670,10 @@ class Trainer:
         if name in SIGNALS:
             return round_scores[name]
         if name == "combined" and fit is not None and fit.scales:
-            ratios = [round_scores[signal] / scale for signal, scale in fit.scales.items()]
-            return np.max(np.stack(ratios), axis=0)
+            return combined_scores(round_scores, fit.scales)
         if name == "learned" and fit is not None and fit.benefit is not None:
             with torch.no_grad():
-                features = torch.as_tensor(round_scores["features"])
-                scores = torch.nn.functional.softplus(fit.benefit.standardized(features))
+                scores = fit.benefit.gate_score(torch.as_tensor(round_scores["features"]))
             return scores.double().cpu().numpy()
         if name in ("combined", "learned"):
             return np.zeros(0)  # nothing fitted yet: the next round plans always
