@@ -19,12 +19,10 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import variant
 from hybrid.errors import HybridError, OutputError
@@ -67,9 +65,6 @@ class EvalArgs:
     ``RUN/perturb/<id>``."""
     study_episodes: int = 10
     """With ``--perturb``: episodes of the change-point study (per agent and world)."""
-    adapt: Literal["bias", "linear"] | None = None
-    """With ``--perturb``: the study also plays the hybrid and planner always on a model that
-    adapts within each episode (``hybrid.adaptation``, this residual kind, its defaults)."""
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
@@ -140,7 +135,7 @@ def report_sweep(args: EvalArgs, out: Path) -> None:
             args.study_episodes,
             planner=args.sweep.planner,
             trust_env_module=args.sweep.trust_env_module,
-            adaptation=AdaptationConfig(args.adapt) if args.adapt else None,
+            adaptation=args.sweep.adaptation,
         )
         print(format_study(study))
         write_atomic(out / "perturb.json", json.dumps(study, indent=1))

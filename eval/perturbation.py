@@ -19,6 +19,7 @@ their surprise: how it falls once the model has caught up.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -30,11 +31,14 @@ from hybrid.configs import to_dict
 from hybrid.envs.perturb import Variant
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
+from hybrid.eval.stats import paired_difference
 from hybrid.record import stored_env
 
 AGENTS = ("policy alone", "hybrid", "planner always")
 ADAPTED = ("hybrid, adapted", "planner always, adapted")
 """The agents that also play on an adaptive model when the study is given an adaptation."""
+NOMINAL_PLANNER, NOMINAL_ADAPTED = "planner always, nominal world", "planner always, adapted, nominal world"
+"""Planner always in the nominal world, on the trained and (with an adaptation) the adaptive model."""
 GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
 """Each agent's gate override of the checkpoint (``None``: the trained gate and threshold)."""
 
@@ -123,6 +127,14 @@ def change_point_study(
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
     nominal_agent = HybridAgent.from_checkpoint(run, planner=planner, trust_env_module=trust_env_module)
     nominal = evaluate(nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS)
+    nominal_reports = {}
+    for name, adapts in ((NOMINAL_PLANNER, None), (NOMINAL_ADAPTED, adaptation)):
+        if name == NOMINAL_ADAPTED and adaptation is None:
+            continue
+        agent = HybridAgent.from_checkpoint(
+            run, planner=planner, gate="always", trust_env_module=trust_env_module, adaptation=adapts
+        )
+        nominal_reports[name] = evaluate(agent, variant.nominal, episodes, seed, trace=True)
     curves: dict[str, np.ndarray] = {"offset": np.arange(steps) - variant.change_step}
     for signal in SIGNALS:
         curves[f"score {signal} changed"] = _per_step(reports["hybrid"], f"score_{signal}", steps)
@@ -138,8 +150,11 @@ def change_point_study(
     for name in reports:
         curves[f"reward {name}"] = _per_step(reports[name], "reward", steps)
     curves["reward hybrid, nominal world"] = _per_step(nominal, "reward", steps)
+    for name, report in nominal_reports.items():
+        curves[f"reward {name}"] = _per_step(report, "reward", steps)
     agents = {name: _split(report, variant.change_step) for name, report in reports.items()}
     agents["hybrid, nominal world"] = _split(nominal, variant.change_step)
+    agents.update({name: _split(report, variant.change_step) for name, report in nominal_reports.items()})
     return {
         "variant": variant.env_id,
         "nominal": variant.nominal,
@@ -153,7 +168,35 @@ def change_point_study(
             name: [None if np.isnan(v) else float(v) for v in curve] for name, curve in curves.items()
         },
         "notice": {signal: notice(curves, signal, variant.change_step) for signal in SIGNALS},
+        "recovery": recovery(agents) if adaptation is not None else {},
     }
+
+
+def recovery(agents: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per adapted agent (``hybrid, adapted``, ``planner always, adapted``): the paired
+    difference of its after-change returns against the same agent on the stale model (the
+    same episodes), and ``recovered``: the share of what the change cost planner always that
+    adaptation won back, ``(adapted - stale) / (nominal - stale)`` with ``nominal`` planner
+    always in the nominal world (1: all of it; NaN when the change cost nothing). The nominal
+    world's own cost of adapting is the paired difference of the two nominal planner-always rows."""
+
+    def after(name: str) -> np.ndarray:
+        return np.array([np.nan if r is None else r for r in agents[name]["returns_after"]], dtype=np.float64)
+
+    stale_planner = agents["planner always"]["return_after"]
+    lost = agents[NOMINAL_PLANNER]["return_after"] - stale_planner
+    pairs = [(name, name.removesuffix(", adapted")) for name in ADAPTED]
+    pairs.append((NOMINAL_ADAPTED, NOMINAL_PLANNER))
+    result = {}
+    for adapted, stale in pairs:
+        treated, control = after(adapted), after(stale)
+        both = np.isfinite(treated) & np.isfinite(control)
+        gain = agents[adapted]["return_after"] - agents[stale]["return_after"]
+        result[adapted] = {
+            "difference": dataclasses.asdict(paired_difference(treated[both], control[both])),
+            "recovered": float(gain / lost) if adapted in ADAPTED and abs(lost) > 1e-12 else float("nan"),
+        }
+    return result
 
 
 def notice(
@@ -185,21 +228,31 @@ def format_study(study: dict[str, Any]) -> str:
     """The study's table: each agent's return before and after the change, and each signal's move."""
     lines = [
         f"{study['variant']} (change at step {study['change_step']}, {study['episodes']} episodes)",
-        f"{'agent':<24} {'before':>9} {'after':>9} {'return':>9} {'ended after':>12} "
+        f"{'agent':<40} {'before':>9} {'after':>9} {'return':>9} {'ended after':>12} "
         f"{'plan before':>12} {'plan after':>11}",
     ]
     for name, row in study["agents"].items():
         lines.append(
-            f"{name:<24} {row['return_before']:>9.1f} {row['return_after']:>9.1f} {row['return']:>9.1f} "
+            f"{name:<40} {row['return_before']:>9.1f} {row['return_after']:>9.1f} {row['return']:>9.1f} "
             f"{_percent(row['terminated_after']):>12} {_percent(row['planner_share_before']):>12} "
             f"{_percent(row['planner_share_after']):>11}"
         )
     lines.append(
-        f"{'signal (hybrid episodes)':<24} {'before':>9} {'after':>9} {'nominal':>9} {'first above':>12}"
+        f"{'signal (hybrid episodes)':<40} {'before':>9} {'after':>9} {'nominal':>9} {'first above':>12}"
     )
     for signal, seen in study["notice"].items():
         lines.append(
-            f"{signal:<24} {seen['before']:>9.3g} {seen['after']:>9.3g} {seen['nominal_after']:>9.3g} "
+            f"{signal:<40} {seen['before']:>9.3g} {seen['after']:>9.3g} {seen['nominal_after']:>9.3g} "
             f"{seen['first_offset_above_nominal_max']:>12g}"
+        )
+    if study.get("recovery"):
+        lines.append(
+            f"{'adapted - stale, after':<40} {'paired mean [95% CI]':>28} {'seeds > 0':>10} {'recovered':>10}"
+        )
+    for name, row in study.get("recovery", {}).items():
+        d = row["difference"]
+        lines.append(
+            f"{name:<40} {d['mean']:>+10.3f} [{d['low']:+.3f}, {d['high']:+.3f}] "
+            f"{d['positive']:>4}/{d['n']:<5} {_percent(row['recovered']):>10}"
         )
     return "\n".join(lines)

@@ -121,13 +121,14 @@ def change_point_plot(study: dict[str, Any], path: Path) -> Path:
         axes[1].plot(offset, curves["planned adapted"], color="C3", ls=":", label="changed world, adapted")
     axes[1].set_ylabel("hybrid: planner use")
     axes[1].set_ylim(-0.05, 1.05)
-    agents = [name for name in study["agents"] if name != "hybrid, nominal world"]
+    agents = [name for name in study["agents"] if not name.endswith("nominal world")]
     for name, color in zip(agents, ("C0", "C3", "C2", "C3", "C2"), strict=False):
         style = ":" if name.endswith("adapted") else "-"
         axes[2].plot(offset, curves[f"reward {name}"], color=color, ls=style, label=name)
-    axes[2].plot(
-        offset, curves["reward hybrid, nominal world"], color="0.6", ls="--", label="hybrid, nominal"
-    )
+    for name in study["agents"]:
+        if name.endswith("nominal world") and f"reward {name}" in curves:
+            style = "--" if name.startswith("hybrid") else "-."
+            axes[2].plot(offset, curves[f"reward {name}"], color="0.6", ls=style, label=name)
     axes[2].set_ylabel("reward (mean)")
     axes[2].set_xlabel(f"steps after the change (step {change})")
     for axis in axes:

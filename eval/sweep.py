@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from hybrid.adaptation import KINDS, AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
@@ -106,6 +107,10 @@ class SweepConfig:
     trust_env_module: bool = False
     """Allow a run whose env id names a module (``module:EnvId``), which gymnasium imports:
     only for a run folder whose code you trust (a checkpoint is untrusted input)."""
+    adapt: Literal["bias", "linear", "gradient"] | None = None
+    """Every cell (gates, bounds, controls) plays on a model that adapts within each episode
+    (``hybrid.adaptation``, this kind with its defaults); the thresholds are still calibrated
+    on the trained model. With ``--perturb`` the change-point study adds adapted agents too."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.gates) - set(signal_names()))
@@ -134,6 +139,13 @@ class SweepConfig:
             raise ConfigError(f"calibration must be 'policy' or 'fixed_point', got {self.calibration!r}")
         if self.backend not in ("local", "ray"):
             raise ConfigError(f"backend must be 'local' or 'ray', got {self.backend!r}")
+        if self.adapt is not None and self.adapt not in KINDS:
+            raise ConfigError(f"adapt must be one of {KINDS} or None, got {self.adapt!r}")
+
+    @property
+    def adaptation(self) -> AdaptationConfig | None:
+        """The adaptation every cell uses (``None``: the trained model)."""
+        return AdaptationConfig(self.adapt) if self.adapt is not None else None
 
 
 @dataclass(frozen=True)
@@ -153,6 +165,8 @@ class Cell:
     trust_env_module: bool = False
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """``gym.make`` keyword arguments of the run (its record's ``env_kwargs``)."""
+    adaptation: AdaptationConfig | None = None
+    """The agent's model adapts within each episode with this (``None``: the trained model)."""
 
 
 BUDGETED = "budgeted:"
@@ -163,7 +177,11 @@ def run_cell(cell: Cell) -> dict[str, object]:
     """Evaluate one cell in this process; returns its row (see :data:`COLUMNS`)."""
     name = cell.gate.split("@")[0]
     agent = HybridAgent.from_checkpoint(
-        cell.run, planner=cell.planner, gate="never", trust_env_module=cell.trust_env_module
+        cell.run,
+        planner=cell.planner,
+        gate="never",
+        trust_env_module=cell.trust_env_module,
+        adaptation=cell.adaptation,
     )
     if name.startswith(BUDGETED):
         assert cell.rate is not None
@@ -325,7 +343,7 @@ def sweep(
     trained_on, trained_kwargs = stored_env(run, config.trust_env_module)
     kwargs = trained_kwargs if env_id is None else {}  # a changed world keeps its own settings
     env_id = env_id or trained_on
-    trust = config.trust_env_module
+    trust, adapted = config.trust_env_module, config.adaptation
     targets: list[tuple[str, float, float]] = []  # (gate, target, threshold)
     if config.thresholds:
         targets = [(g, t, t) for g in config.gates for t in config.thresholds]
@@ -340,20 +358,57 @@ def sweep(
                 for g, r, threshold in targets
             ]
     gate_cells = [
-        Cell(run, env_id, g, target, threshold, None, seed, config.episodes, config.planner, trust, kwargs)
+        Cell(
+            run,
+            env_id,
+            g,
+            target,
+            threshold,
+            None,
+            seed,
+            config.episodes,
+            config.planner,
+            trust,
+            kwargs,
+            adapted,
+        )
         for g, target, threshold in targets
         for seed in config.seeds
     ]
     if config.budgeted:
         gate_cells += [
-            Cell(run, env_id, BUDGETED + g, r, None, r, seed, config.episodes, config.planner, trust, kwargs)
+            Cell(
+                run,
+                env_id,
+                BUDGETED + g,
+                r,
+                None,
+                r,
+                seed,
+                config.episodes,
+                config.planner,
+                trust,
+                kwargs,
+                adapted,
+            )
             for g in config.gates
             for r in config.rates
             for seed in config.seeds
         ]
     bounds = [
         Cell(
-            run, env_id, name, float("nan"), None, None, seed, config.episodes, config.planner, trust, kwargs
+            run,
+            env_id,
+            name,
+            float("nan"),
+            None,
+            None,
+            seed,
+            config.episodes,
+            config.planner,
+            trust,
+            kwargs,
+            adapted,
         )
         for name in ("never", "always")
         for seed in config.seeds

@@ -9,32 +9,46 @@ of the *trained* model (never of the adapted one, so the fit cannot chase itself
   (the primer's affine term ``c`` corrected: a constant force, a bias in the drift);
 - ``kind="linear"``: a ridge regression ``r ~ W [s, a] + b`` on the window (columns
   standardised, ``b`` unpenalised): a disturbance that depends on the state and the action (a
-  heavier body scales the action's effect), offset-free MPC with a linear residual model.
+  heavier body scales the action's effect), offset-free MPC with a linear residual model. It is
+  evaluated at inputs clipped to 3 window stds around the window's mean (no extrapolation).
 
-Every member's predicted mean gets the same residual (the ensemble's spread, and with it
-disagreement, is the trained model's); the std, the learned reward and termination heads are
-the trained model's. The planners and the imagined proposal use the adapted model when they are
-built on the wrapper (``HybridAgent.from_checkpoint(..., adaptation=...)`` does so).
+For these two, every member's predicted mean gets the same residual (the ensemble's spread,
+and with it disagreement, is the trained model's); the std, the learned reward and termination
+heads are the trained model's.
 
-Guards: a transition with a non-finite entry never enters the window; a fit whose residual is
-not finite is dropped (the previous residual stays) and :attr:`AdaptiveDynamics.last_reason`
-says why; the trained model's weights are never touched, so :meth:`AdaptiveDynamics.reset`
-(at every episode start unless ``keep_across_episodes``) restores its predictions bit for bit.
-Fitting is closed-form and deterministic: the same transitions give the same residual.
+- ``kind="gradient"``: a copy of the trained network (an ``nn.Module`` model) takes
+  ``gradient_steps`` Adam steps on the Gaussian negative log-likelihood of the window's next
+  states at every refit, every member on every transition (GrBAL's adaptation without the
+  meta-learned prior). The steps continue from the previous refit's weights within an episode
+  (the copy starts from the trained weights after :meth:`AdaptiveDynamics.reset`). All of the
+  copy's predictions are its own: the members can move apart, and the learned reward shifts
+  with the shared layers.
+
+The planners and the imagined proposal use the adapted model when they are built on the wrapper
+(``HybridAgent.from_checkpoint(..., adaptation=...)`` does so).
+
+Guards: a transition with a non-finite entry never enters the window; a fit whose residual (or
+loss, or updated weights) is not finite is dropped (the previous fit stays) and
+:attr:`AdaptiveDynamics.last_reason` says why; the trained model's weights are never touched,
+so :meth:`AdaptiveDynamics.reset` (at every episode start unless ``keep_across_episodes``)
+restores its predictions bit for bit. Fitting is deterministic (closed form, or full-batch
+gradient steps): the same transitions give the same fit.
 
 Shapes: ``S`` observation size, ``A`` action size, ``E`` members, ``B`` batch, ``M`` window.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import time
+import typing
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from hybrid.core import DynamicsModel, Prediction
 from hybrid.errors import ConfigError, InputError
@@ -42,15 +56,20 @@ from hybrid.models.limits import check_count
 
 MAX_WINDOW = 100_000
 """The longest adaptation window a config takes."""
+MAX_GRADIENT_STEPS = 1_000
+"""The most gradient steps per refit a config takes."""
+KINDS = ("bias", "linear", "gradient")
+"""The adaptation kinds, in the order of ``AdaptationConfig.kind``'s docstring."""
 
 
 @dataclass(frozen=True)
 class AdaptationConfig:
     """How :class:`AdaptiveDynamics` adapts (see the module docstring)."""
 
-    kind: Literal["bias", "linear"] = "bias"
+    kind: Literal["bias", "linear", "gradient"] = "bias"
     """``bias``: a constant disturbance per state dimension; ``linear``: a ridge-regressed
-    residual linear in the state and the action."""
+    residual linear in the state and the action; ``gradient``: Adam steps on a copy of the
+    network."""
     window: int = 32
     """``M``: the last real transitions the residual is fitted to (GrBAL/ReBAL: 16-32)."""
     ridge: float = 1.0
@@ -60,26 +79,47 @@ class AdaptationConfig:
     """Refit only once a transition's surprise (``Proposal.surprise``, the trained-and-adapted
     model's normalised miss) exceeds this; 0 refits after every transition. Once triggered it
     refits every step until :meth:`AdaptiveDynamics.reset`."""
-    budget_ms: float = 2.0
+    refit_every: int = 1
+    """Refit after every ``refit_every``-th transition (the others only join the window): a
+    cost ceiling that keeps the adaptation deterministic."""
+    budget_ms: float | None = None
     """A refit's time budget: after a refit of ``t`` ms the next ``ceil(t / budget_ms) - 1``
-    transitions only join the window (adaptation costs at most about this per step)."""
+    refits are skipped (adaptation then costs at most about this per step). The refits then
+    depend on the machine's speed, so runs are no longer bit-reproducible; ``None``: no budget."""
     keep_across_episodes: bool = False
     """Keep the window and the residual when an episode starts (a world that stays changed)."""
+    gradient_steps: int = 1
+    """``gradient``: Adam steps per refit."""
+    learning_rate: float = 3e-4
+    """``gradient``: Adam's step size."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("bias", "linear"):
-            raise ConfigError(f"AdaptationConfig.kind must be 'bias' or 'linear', got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ConfigError(f"AdaptationConfig.kind must be one of {KINDS}, got {self.kind!r}")
         check_count("AdaptationConfig", "window", self.window, MAX_WINDOW)
-        for name in ("ridge", "trigger", "budget_ms"):
+        check_count("AdaptationConfig", "gradient_steps", self.gradient_steps, MAX_GRADIENT_STEPS)
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0.0):
+            raise ConfigError(
+                f"AdaptationConfig.learning_rate must be finite and > 0, got {self.learning_rate!r}"
+            )
+        check_count("AdaptationConfig", "refit_every", self.refit_every, MAX_WINDOW)
+        if self.budget_ms is not None and not (math.isfinite(self.budget_ms) and self.budget_ms > 0.0):
+            raise ConfigError(
+                f"AdaptationConfig.budget_ms must be None or finite and > 0, got {self.budget_ms!r}"
+            )
+        for name in ("ridge", "trigger"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"AdaptationConfig.{name} must be finite and >= 0, got {value!r}")
-        if self.budget_ms == 0.0:
-            raise ConfigError("AdaptationConfig.budget_ms must be > 0")
 
 
 _MIN_STD = 1e-6
 """Window columns whose std is below this are not standardised (constant columns)."""
+_REACH = 3.0
+"""``linear``: inputs are clipped to this many window stds around the window's mean before the
+residual is evaluated: a residual fitted on a narrow window is not extrapolated past it (on the
+heavier pendulum, unclipped, it multiplied the one-step error by 150 on states the window
+had not seen)."""
 
 
 class AdaptiveDynamics:
@@ -96,12 +136,23 @@ class AdaptiveDynamics:
         if not isinstance(model, DynamicsModel):
             raise ConfigError(f"AdaptiveDynamics wraps a DynamicsModel, got {type(model).__name__}")
         self.base, self.config = model, config if config is not None else AdaptationConfig()
+        if self.config.kind == "gradient" and not isinstance(model, nn.Module):
+            raise ConfigError(
+                f"AdaptationConfig(kind='gradient') needs a torch network, got {type(model).__name__}; "
+                "use 'bias' or 'linear'"
+            )
         self.observation_size, self.action_size = model.observation_size, model.action_size
         self.ensemble_size = model.ensemble_size
-        self._inputs: deque[Tensor] = deque(maxlen=self.config.window)
-        self._residuals: deque[Tensor] = deque(maxlen=self.config.window)
+        window = self.config.window
+        self._inputs: deque[Tensor] = deque(maxlen=window)
+        self._residuals: deque[Tensor] = deque(maxlen=window)
+        self._next_obs: deque[Tensor] = deque(maxlen=window)
         self._fit: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
         """``(input mean (S + A,), input std (S + A,), W (S + A, S), b (S,))``; ``None``: no residual."""
+        self._tuned: DynamicsModel | None = None
+        """``gradient``: the adapted copy of the network once a refit has succeeded."""
+        self._copy: nn.Module | None = None
+        self._optimizer: torch.optim.Adam | None = None
         self._skip = 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
@@ -121,31 +172,48 @@ class AdaptiveDynamics:
 
     @property
     def adapted(self) -> bool:
-        """Whether a residual is in use (predictions differ from the trained model's)."""
-        return self._fit is not None
+        """Whether a fit is in use (predictions differ from the trained model's)."""
+        return self._fit is not None or self._tuned is not None
 
     def reset(self) -> None:
         """Start an episode: forget the window and the residual (unless
         ``keep_across_episodes``): predictions are the trained model's again, bit for bit."""
         if self.config.keep_across_episodes:
             return
-        self._inputs.clear()
-        self._residuals.clear()
-        self._fit, self._skip = None, 0
+        for window in (self._inputs, self._residuals, self._next_obs):
+            window.clear()
+        self._fit, self._tuned, self._optimizer, self._skip = None, None, None, 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
 
+    def adapted_state(self) -> dict[str, Tensor]:
+        """The fit in use, by name (copies): ``input_mean``, ``input_std``, ``weights``,
+        ``offset`` of the residual, or the tuned network's ``state_dict``; empty before any fit."""
+        if self._tuned is not None:
+            return {
+                k: v.detach().clone() for k, v in typing.cast(nn.Module, self._tuned).state_dict().items()
+            }
+        if self._fit is None:
+            return {}
+        return dict(
+            zip(("input_mean", "input_std", "weights", "offset"), (t.clone() for t in self._fit), strict=True)
+        )
+
     def residual(self, obs: Tensor, action: Tensor) -> Tensor | None:
         """The residual added to the predicted means at ``obs (..., S)``, ``action (..., A)``
-        -> ``(..., S)``; ``None`` before any fit."""
+        -> ``(..., S)``; ``None`` before any fit and for ``kind="gradient"`` (its fit is
+        in the weights)."""
         if self._fit is None:
             return None
         mean, std, weights, offset = self._fit
         inputs = torch.cat([obs.to(self.dtype), action.to(self.dtype)], dim=-1)
-        return ((inputs - mean) / std) @ weights + offset
+        return ((inputs - mean) / std).clamp(-_REACH, _REACH) @ weights + offset
 
     def predict(self, obs: Tensor, action: Tensor) -> Prediction:
-        """The trained model's prediction with the residual on every member's mean."""
+        """The trained model's prediction with the residual on every member's mean (the
+        tuned copy's prediction for ``kind="gradient"``)."""
+        if self._tuned is not None:
+            return self._tuned.predict(obs, action)
         prediction = self.base.predict(obs, action)
         residual = self.residual(obs, action)
         if residual is None:
@@ -159,9 +227,10 @@ class AdaptiveDynamics:
     @torch.no_grad()
     def observe(self, obs: Tensor, action: Tensor, next_obs: Tensor, surprise: float = math.inf) -> bool:
         """Add the real transition ``obs (S,)``, ``action (A,)`` -> ``next_obs (S,)`` and refit
-        (when triggered and within the time budget). ``surprise``: that transition's
-        :attr:`~hybrid.core.Proposal.surprise`, read by ``trigger``. Returns whether the
-        transition entered the window (a non-finite one does not: :attr:`last_reason`)."""
+        (when triggered, on every ``refit_every``-th transition, within the time budget).
+        ``surprise``: that transition's :attr:`~hybrid.core.Proposal.surprise`, read by
+        ``trigger``. Returns whether the transition entered the window (a non-finite one does
+        not: :attr:`last_reason`)."""
         S, A = self.observation_size, self.action_size
         if obs.shape != (S,) or action.shape != (A,) or next_obs.shape != (S,):
             raise InputError(
@@ -179,6 +248,7 @@ class AdaptiveDynamics:
             return False
         self._inputs.append(torch.cat([obs, action]))
         self._residuals.append(residual)
+        self._next_obs.append(next_obs)
         self.last_reason = ""
         self.triggered = self.triggered or surprise > self.config.trigger
         if not self.triggered:
@@ -187,9 +257,14 @@ class AdaptiveDynamics:
             self._skip -= 1
             return True
         start = time.perf_counter()
-        self._refit()
+        if self.config.kind == "gradient":
+            self._gradient_steps()
+        else:
+            self._refit()
         self.refit_ms = (time.perf_counter() - start) * 1e3
-        self._skip = max(0, math.ceil(self.refit_ms / self.config.budget_ms) - 1)
+        self._skip = self.config.refit_every - 1
+        if self.config.budget_ms is not None:
+            self._skip = max(self._skip, math.ceil(self.refit_ms / self.config.budget_ms) - 1)
         return True
 
     def _refit(self) -> None:
@@ -211,6 +286,52 @@ class AdaptiveDynamics:
             self._drop("the adaptation's fit was not finite and was dropped")
             return
         self._fit = fit
+
+    def _gradient_steps(self) -> None:
+        """``gradient_steps`` Adam steps of the copy on the window; a step whose loss or
+        weights are not finite is undone with the rest of this refit (the previous fit stays)."""
+        if self._optimizer is None:  # the first refit of an episode starts from the trained weights
+            if self._copy is None:
+                self._copy = copy.deepcopy(typing.cast(nn.Module, self.base))
+            with torch.no_grad():
+                for tuned, trained in zip(
+                    self._copy.parameters(), typing.cast(nn.Module, self.base).parameters(), strict=True
+                ):
+                    tuned.copy_(trained)
+            self._optimizer = torch.optim.Adam(
+                self._copy.parameters(), lr=self.config.learning_rate, foreach=True
+            )
+        network, optimizer = self._copy, self._optimizer
+        assert network is not None
+        inputs, targets = torch.stack(list(self._inputs)), torch.stack(list(self._next_obs))
+        obs, action = inputs[:, : self.observation_size], inputs[:, self.observation_size :]
+        saved = [p.detach().clone() for p in network.parameters()]
+        model = typing.cast(DynamicsModel, network)
+        with torch.enable_grad():
+            for _ in range(self.config.gradient_steps):
+                optimizer.zero_grad(set_to_none=True)
+                prediction = model.predict(obs, action)
+                z = (prediction.mean - targets) / prediction.std
+                loss = (z.square() + 2.0 * prediction.std.log()).mean()
+                if not bool(torch.isfinite(loss)):
+                    return self._undo(saved, "the adaptation's loss was not finite; its steps were dropped")
+                loss.backward()
+                optimizer.step()
+        if not all(bool(torch.isfinite(p).all()) for p in network.parameters()):
+            return self._undo(saved, "an adaptation step made a weight non-finite; its steps were dropped")
+        self._tuned = model
+
+    def _undo(self, saved: list[Tensor], reason: str) -> None:
+        """Put the copy's weights back as they were before this refit; Adam starts afresh
+        from them (its moments may hold the non-finite step)."""
+        assert self._copy is not None and self._optimizer is not None
+        with torch.no_grad():
+            for parameter, value in zip(self._copy.parameters(), saved, strict=True):
+                parameter.copy_(value)
+        self._optimizer = torch.optim.Adam(
+            self._copy.parameters(), lr=self.config.learning_rate, foreach=True
+        )
+        self._drop(reason)
 
     def _drop(self, reason: str) -> None:
         self.last_reason = reason

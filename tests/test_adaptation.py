@@ -81,10 +81,11 @@ def test_the_qp_planner_on_the_adapted_model_tracks_the_reference_again(drone) -
     assert errors["stale"] > 10 * errors["adapted"]  # the trained model's plans sag below it
 
 
+@pytest.mark.parametrize("kind", ["linear", "gradient"])
 def test_reset_restores_the_trained_predictions_bit_for_bit_and_the_weights_are_untouched(
-    trained, tmp_path
+    trained, tmp_path, kind
 ) -> None:
-    agent = HybridAgent.from_checkpoint(trained.run, adaptation=AdaptationConfig("linear", window=8))
+    agent = HybridAgent.from_checkpoint(trained.run, adaptation=AdaptationConfig(kind, window=8))
     model = agent.model
     assert isinstance(model, AdaptiveDynamics)
     weights = {k: v.clone() for k, v in model.base.state_dict().items()}
@@ -136,29 +137,77 @@ def test_the_same_transitions_give_the_same_adaptation(drone) -> None:
     assert torch.equal(fits[0], fits[1])
 
 
-def test_in_the_training_world_adaptation_barely_changes_predictions(trained) -> None:
-    """On nominal drone transitions the trained model's one-step error is small; the adapted
-    model's predictions move by less than that error, and its error is no worse than 1.5x."""
-    base = HybridAgent.from_checkpoint(trained.run, gate=AlwaysPlan())
-    model = AdaptiveDynamics(base.model, AdaptationConfig(window=32))
-    env = gym.make("hybrid/DroneAltitude-v0")
-    obs, _ = env.reset(seed=5)
+def transitions(agent: HybridAgent, env: gym.Env, steps: int, seed: int) -> list[tuple[torch.Tensor, ...]]:
+    """``steps`` real transitions ``(obs, action, next_obs)`` of ``agent`` in ``env``."""
+    obs, _ = env.reset(seed=seed)
     rows = []
-    for _ in range(80):
-        action = base.act(obs)
+    for _ in range(steps):
+        action = agent.act(obs)
         next_obs, _, terminated, truncated, _ = env.step(action)
         rows.append((torch.as_tensor(obs), torch.as_tensor(action), torch.as_tensor(next_obs)))
         obs = next_obs
         if terminated or truncated:
             break
+    return rows
+
+
+def one_step_means(model, rows) -> tuple[torch.Tensor, torch.Tensor]:
+    """The members' mean prediction of each row's next state, and the truth, ``(N, S)`` each."""
+    states, actions, truth = (torch.stack(column).double() for column in zip(*rows, strict=True))
+    with torch.no_grad():
+        return model.predict(states, actions).mean.mean(dim=0), truth
+
+
+@pytest.mark.parametrize("kind", ["bias", "linear", "gradient"])
+def test_in_the_training_world_adaptation_barely_changes_predictions(trained, kind) -> None:
+    """On nominal drone transitions (the tiny model's one-step error is 0.017), adaptation
+    moves held-out predictions by less than that error on average and does not make them worse
+    (at most 1.1x the error; measured 1.01-1.04x, and 0.66x for ``linear``, which learns the
+    tiny model's own error)."""
+    base = HybridAgent.from_checkpoint(trained.run, gate=AlwaysPlan())
+    model = AdaptiveDynamics(base.model, AdaptationConfig(kind, window=32))
+    rows = transitions(base, gym.make("hybrid/DroneAltitude-v0"), 80, seed=5)
     for row in rows[:32]:
         model.observe(*row)
-    held = rows[32:]
-    states, actions, truth = (torch.stack(column).double() for column in zip(*held, strict=True))
-    with torch.no_grad():
-        trained_mean = base.model.predict(states, actions).mean.mean(dim=0)
-        adapted_mean = model.predict(states, actions).mean.mean(dim=0)
+    assert model.adapted
+    trained_mean, truth = one_step_means(base.model, rows[32:])
+    adapted_mean, _ = one_step_means(model, rows[32:])
     trained_error = float((trained_mean - truth).abs().mean())
-    change = float((adapted_mean - trained_mean).abs().max())
+    change = float((adapted_mean - trained_mean).abs().mean())
     assert change <= max(trained_error, 1e-3)
-    assert float((adapted_mean - truth).abs().mean()) <= 1.5 * trained_error + 1e-4
+    assert float((adapted_mean - truth).abs().mean()) <= 1.1 * trained_error + 1e-4
+
+
+def test_gradient_steps_learn_the_pushed_drone_and_are_deterministic(trained) -> None:
+    """On the pushed drone the trained network's one-step error on held-out transitions at
+    least halves after gradient adaptation on 32 others; the same transitions give the same
+    weights bit for bit, and the trained network is untouched."""
+    base = HybridAgent.from_checkpoint(trained.run, gate=AlwaysPlan())
+    rows = transitions(base, pushed_drone(), 64, seed=2)
+    trained_weights = [p.clone() for p in base.model.parameters()]
+    tuned = []
+    for _ in range(2):
+        model = AdaptiveDynamics(base.model, AdaptationConfig("gradient", window=32, gradient_steps=10))
+        for row in rows[:32]:
+            model.observe(*row)
+        tuned.append(model)
+    first, second = (m.adapted_state() for m in tuned)
+    assert first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
+    assert all(torch.equal(a, b) for a, b in zip(base.model.parameters(), trained_weights, strict=True))
+    trained_mean, truth = one_step_means(base.model, rows[32:])
+    adapted_mean, _ = one_step_means(tuned[0], rows[32:])
+    trained_error = float((trained_mean - truth).abs().mean())
+    assert float((adapted_mean - truth).abs().mean()) <= 0.5 * trained_error
+
+
+def test_a_gradient_step_whose_loss_is_not_finite_is_dropped(trained, drone) -> None:
+    base = HybridAgent.from_checkpoint(trained.run, gate=AlwaysPlan())
+    model = AdaptiveDynamics(base.model, AdaptationConfig("gradient", window=8))
+    obs, action = torch.tensor([1.0, 0.0, 3.0]), torch.tensor([10.0])
+    assert model.observe(obs, action, obs + 0.01) and model.adapted and model.last_reason == ""
+    kept = model.predict(obs[None], action[None]).mean.clone()
+    model.observe(obs, action, torch.tensor([3e38, 0.0, 3.0]))  # finite, but its square is not
+    assert "loss was not finite" in model.last_reason and model.dropped == 1
+    assert torch.equal(model.predict(obs[None], action[None]).mean, kept)
+    with pytest.raises(ConfigError, match="torch network"):
+        AdaptiveDynamics(LinearDynamics(drone.unwrapped.observation_model()), AdaptationConfig("gradient"))

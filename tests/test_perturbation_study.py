@@ -12,7 +12,7 @@ from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.perturb import VARIANTS, ExternalForce, MassScale
 from hybrid.eval.cli import main
-from hybrid.eval.perturbation import change_point_study
+from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER, change_point_study, format_study
 from hybrid.gates import DisagreementGate, SurpriseGate
 
 pytestmark = pytest.mark.timeout(300)
@@ -65,7 +65,13 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study(trained, tmp_path, c
     for name in ("sweep.csv", "sweep.json", "pareto.png", "perturb.json", "perturb.png"):
         assert (out / name).is_file(), name
     study = json.loads((out / "perturb.json").read_text())
-    assert set(study["agents"]) == {"policy alone", "hybrid", "planner always", "hybrid, nominal world"}
+    assert set(study["agents"]) == {
+        "policy alone",
+        "hybrid",
+        "planner always",
+        "hybrid, nominal world",
+        NOMINAL_PLANNER,
+    }
     assert study["change_step"] == 100 and len(study["curves"]["offset"]) == 200
     assert study["curves"]["offset"][100] == 0 and set(study["notice"]) == {"disagreement", "surprise"}
     for name, row in study["agents"].items():  # before and after add up to the episode's return
@@ -98,7 +104,23 @@ def test_with_adaptation_surprise_falls_once_the_model_has_caught_up(trained) ->
 
 def test_the_study_plays_the_adapted_agents_too(trained) -> None:
     world = VARIANTS["hybrid/DroneAltitudeWind-v0"]
-    study = change_point_study(trained.run, world, episodes=1, adaptation=AdaptationConfig("bias"))
-    assert {"hybrid, adapted", "planner always, adapted"} <= set(study["agents"])
+    study = change_point_study(trained.run, world, episodes=2, adaptation=AdaptationConfig("bias"))
+    agents = study["agents"]
+    assert {"hybrid, adapted", "planner always, adapted", NOMINAL_PLANNER, NOMINAL_ADAPTED} <= set(agents)
     assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
     assert study["adaptation"]["kind"] == "bias"
+    # the recovery rows are the paired after-change differences, recomputed here from the episodes
+    planner = study["recovery"]["planner always, adapted"]
+    pairs = zip(
+        agents["planner always, adapted"]["returns_after"],
+        agents["planner always"]["returns_after"],
+        strict=True,
+    )
+    gains = np.array([a - b for a, b in pairs if a is not None and b is not None])  # episodes that reached it
+    assert planner["difference"]["n"] == len(gains) and planner["difference"]["mean"] == pytest.approx(
+        gains.mean()
+    )
+    lost = agents[NOMINAL_PLANNER]["return_after"] - agents["planner always"]["return_after"]
+    gain = agents["planner always, adapted"]["return_after"] - agents["planner always"]["return_after"]
+    assert planner["recovered"] == pytest.approx(gain / lost)
+    assert "recovered" in format_study(study)

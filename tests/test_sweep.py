@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import shutil
 
 import pytest
 
+from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
@@ -17,6 +19,7 @@ from hybrid.eval.plots import format_table
 from hybrid.eval.sweep import (
     CALIBRATION_SEED_BASE,
     COLUMNS,
+    EVAL_SEED_BASE,
     TIMING_COLUMNS,
     SweepConfig,
     same_rows,
@@ -193,3 +196,22 @@ def test_fixed_point_calibration_comes_at_least_as_close_to_the_target_on_its_ow
     assert abs(share_at(fixed["threshold"]) - 0.3) <= abs(share_at(policy["threshold"]) - 0.3)
     with pytest.raises(ConfigError, match="calibration"):
         SweepConfig(calibration="guess")  # type: ignore[arg-type]
+
+
+def test_an_adapted_sweep_plays_every_cell_on_the_adaptive_model(trained) -> None:
+    """``adapt`` reaches every cell: its always row is the adaptive agent's own evaluation on the
+    same episodes (played here directly), and differs from the stale sweep's always row."""
+    config = dataclasses.replace(SMALL, seeds=(0,), adapt="bias")
+    world = "hybrid/DroneAltitudeWind-v0"
+    adapted, stale = (
+        {row["gate"]: row for row in sweep(trained.run, c, show_progress=False, env_id=world)}
+        for c in (config, dataclasses.replace(config, adapt=None))
+    )
+    agent = HybridAgent.from_checkpoint(trained.run, gate="always", adaptation=AdaptationConfig("bias"))
+    agent.planner.reseed(0)
+    direct = evaluate(agent, world, 1, EVAL_SEED_BASE)
+    assert adapted["always"]["return_mean"] == pytest.approx(float(direct.returns.mean()))
+    assert adapted["always"]["return_mean"] != stale["always"]["return_mean"]
+    assert {"disagreement", "random@disagreement", "never"} <= set(adapted)
+    with pytest.raises(ConfigError, match="adapt must be one of"):
+        SweepConfig(adapt="kalman")  # type: ignore[arg-type]

@@ -4,10 +4,12 @@
 
 A run's agent (default: the test fixture, the drone) plays ``--steps`` steps of its env twice
 in the same process, planning on every step: once on the trained model, once on an
-:class:`~hybrid.adaptation.AdaptiveDynamics` of each kind. Printed per kind: the median time of
-one adaptation (``observe``: the window, the residual fit) and of one plan, and their ratio
+:class:`~hybrid.adaptation.AdaptiveDynamics` of each kind. Printed per kind: the mean time of
+adaptation per step (``observe``: the window and the fit; a mean, since with ``refit_every``
+or a time budget most steps only join the window) and the median time of one plan, their ratio
 (the issue's target: at most 0.2), and the plan's time on the adapted model against the
-trained one (the residual is added to every model call).
+trained one (a residual is added to every model call; the gradient kind's copy costs what the
+trained network does).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 import torch
 
 import hybrid
-from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
+from hybrid.adaptation import KINDS, AdaptationConfig, AdaptiveDynamics
 from hybrid.agent import HybridAgent
 from hybrid.models.device import set_threads
 from hybrid.record import stored_env
@@ -72,13 +74,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(
         f"{env_id}, {args.steps} steps planning every step; trained model: plan {np.median(baseline):.2f} ms"
     )
-    print(f"{'kind':<8} {'adapt ms':>9} {'plan ms':>8} {'adapt / plan':>13} {'plan / trained plan':>20}")
-    for kind in ("bias", "linear"):
+    print(
+        f"{'kind':<8} {'adapt ms/step':>14} {'plan ms':>8} {'adapt / plan':>13} {'plan / trained plan':>20}"
+    )
+    for kind in KINDS:
         agent = HybridAgent.from_checkpoint(args.run, gate="always", adaptation=AdaptationConfig(kind))
         plans, adaptations = play(agent, gym.make(env_id, **env_kwargs), args.steps)
-        adapt, plan = float(np.median(adaptations)), float(np.median(plans))
+        adapt, plan = float(np.mean(adaptations)), float(np.median(plans))
         print(
-            f"{kind:<8} {adapt:>9.3f} {plan:>8.2f} {adapt / plan:>13.3f} {plan / np.median(baseline):>20.2f}"
+            f"{kind:<8} {adapt:>14.3f} {plan:>8.2f} {adapt / plan:>13.3f} {plan / np.median(baseline):>20.2f}"
         )
 
 
