@@ -357,14 +357,15 @@ def sweep(
                 (g, r, self_calibrated(run, trained_on, g, r, threshold, config, trained_kwargs))
                 for g, r, threshold in targets
             ]
-    gate_cells = [
-        Cell(
+
+    def cell(gate: str, target: float, threshold: float | None, rate: float | None, seed: int) -> Cell:
+        return Cell(
             run,
             env_id,
-            g,
+            gate,
             target,
             threshold,
-            None,
+            rate,
             seed,
             config.episodes,
             config.planner,
@@ -372,46 +373,19 @@ def sweep(
             kwargs,
             adapted,
         )
-        for g, target, threshold in targets
-        for seed in config.seeds
+
+    gate_cells = [
+        cell(g, target, threshold, None, seed) for g, target, threshold in targets for seed in config.seeds
     ]
     if config.budgeted:
         gate_cells += [
-            Cell(
-                run,
-                env_id,
-                BUDGETED + g,
-                r,
-                None,
-                r,
-                seed,
-                config.episodes,
-                config.planner,
-                trust,
-                kwargs,
-                adapted,
-            )
+            cell(BUDGETED + g, r, None, r, seed)
             for g in config.gates
             for r in config.rates
             for seed in config.seeds
         ]
     bounds = [
-        Cell(
-            run,
-            env_id,
-            name,
-            float("nan"),
-            None,
-            None,
-            seed,
-            config.episodes,
-            config.planner,
-            trust,
-            kwargs,
-            adapted,
-        )
-        for name in ("never", "always")
-        for seed in config.seeds
+        cell(name, float("nan"), None, None, seed) for name in ("never", "always") for seed in config.seeds
     ]
     total = 2 * len(gate_cells) + len(bounds)
     bar = tqdm(total=total, desc="hybrid-eval", disable=not show_progress)
