@@ -153,6 +153,10 @@ class AdaptiveDynamics:
         """``gradient``: the adapted copy of the network once a refit has succeeded."""
         self._copy: nn.Module | None = None
         self._optimizer: torch.optim.Adam | None = None
+        if self.config.kind == "gradient":  # made here: torch's first optimizer takes seconds to build
+            self._copy = copy.deepcopy(typing.cast(nn.Module, model))
+            self._new_optimizer()
+            self._optimizer = None  # the first refit of an episode makes its own from the trained weights
         self._skip = 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
@@ -290,19 +294,16 @@ class AdaptiveDynamics:
     def _gradient_steps(self) -> None:
         """``gradient_steps`` Adam steps of the copy on the window; a step whose loss or
         weights are not finite is undone with the rest of this refit (the previous fit stays)."""
+        assert self._copy is not None
         if self._optimizer is None:  # the first refit of an episode starts from the trained weights
-            if self._copy is None:
-                self._copy = copy.deepcopy(typing.cast(nn.Module, self.base))
             with torch.no_grad():
                 for tuned, trained in zip(
                     self._copy.parameters(), typing.cast(nn.Module, self.base).parameters(), strict=True
                 ):
                     tuned.copy_(trained)
-            self._optimizer = torch.optim.Adam(
-                self._copy.parameters(), lr=self.config.learning_rate, foreach=True
-            )
+            self._new_optimizer()
         network, optimizer = self._copy, self._optimizer
-        assert network is not None
+        assert optimizer is not None
         inputs, targets = torch.stack(list(self._inputs)), torch.stack(list(self._next_obs))
         obs, action = inputs[:, : self.observation_size], inputs[:, self.observation_size :]
         saved = [p.detach().clone() for p in network.parameters()]
@@ -321,6 +322,13 @@ class AdaptiveDynamics:
             return self._undo(saved, "an adaptation step made a weight non-finite; its steps were dropped")
         self._tuned = model
 
+    def _new_optimizer(self) -> None:
+        """A fresh Adam (no moments) on the copy's weights."""
+        assert self._copy is not None
+        self._optimizer = torch.optim.Adam(
+            self._copy.parameters(), lr=self.config.learning_rate, foreach=True
+        )
+
     def _undo(self, saved: list[Tensor], reason: str) -> None:
         """Put the copy's weights back as they were before this refit; Adam starts afresh
         from them (its moments may hold the non-finite step)."""
@@ -328,9 +336,7 @@ class AdaptiveDynamics:
         with torch.no_grad():
             for parameter, value in zip(self._copy.parameters(), saved, strict=True):
                 parameter.copy_(value)
-        self._optimizer = torch.optim.Adam(
-            self._copy.parameters(), lr=self.config.learning_rate, foreach=True
-        )
+        self._new_optimizer()
         self._drop(reason)
 
     def _drop(self, reason: str) -> None:
