@@ -212,11 +212,23 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
         TINY, out=str(tmp_path), iterations=1, eval_episodes=1, env_kwargs='{"max_episode_steps": 40}'
     )
     result = Trainer(config).train()
-    assert result.evaluations["hybrid"].steps == 40  # the drone never ends early when hovering
+    assert 1 <= result.evaluations["hybrid"].steps <= 40  # the evaluation ran in the limited env
     record = read_checkpoint(tmp_path, parts=()).record
     assert record["env_kwargs"] == {"max_episode_steps": 40}
 
     assert stored_env(tmp_path) == ("hybrid/DroneAltitude-v0", {"max_episode_steps": 40})
+    # the env made from the record ends a hovering episode at 40 steps, not the registered 200
+    # (hovering, not the tiny agent: it may crash the drone first)
+    env_id, env_kwargs = stored_env(tmp_path)
+    env = gym.make(env_id, **env_kwargs)
+    drone = env.unwrapped.config
+    hover = np.array([drone.mass * drone.gravity], dtype=np.float32)
+    env.reset(seed=0, options={"height": 3.0, "reference": 3.0})
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, _ = env.step(hover)
+        steps += 1
+    assert steps == 40 and truncated and not terminated
     for bad in ('{"entry_point": ["os:system"]}', "[1, 2]", "not json"):
         with pytest.raises(ConfigError, match=r"env.kwargs"):
             dataclasses.replace(TINY, env_kwargs=bad)
