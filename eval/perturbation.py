@@ -127,10 +127,9 @@ def change_point_study(
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
     nominal_agent = HybridAgent.from_checkpoint(run, planner=planner, trust_env_module=trust_env_module)
     nominal = evaluate(nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS)
+    nominal_models = {NOMINAL_PLANNER: None} | ({NOMINAL_ADAPTED: adaptation} if adaptation else {})
     nominal_reports = {}
-    for name, adapts in ((NOMINAL_PLANNER, None), (NOMINAL_ADAPTED, adaptation)):
-        if name == NOMINAL_ADAPTED and adaptation is None:
-            continue
+    for name, adapts in nominal_models.items():
         agent = HybridAgent.from_checkpoint(
             run, planner=planner, gate="always", trust_env_module=trust_env_module, adaptation=adapts
         )

@@ -145,8 +145,9 @@ class AdaptiveDynamics:
         self.ensemble_size = model.ensemble_size
         window = self.config.window
         self._inputs: deque[Tensor] = deque(maxlen=window)
-        self._residuals: deque[Tensor] = deque(maxlen=window)
-        self._next_obs: deque[Tensor] = deque(maxlen=window)
+        self._targets: deque[Tensor] = deque(maxlen=window)
+        """Per transition: the trained model's residual (``bias``, ``linear``) or the next state
+        (``gradient``)."""
         self._fit: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
         """``(input mean (S + A,), input std (S + A,), W (S + A, S), b (S,))``; ``None``: no residual."""
         self._tuned: DynamicsModel | None = None
@@ -156,7 +157,6 @@ class AdaptiveDynamics:
         if self.config.kind == "gradient":  # made here: torch's first optimizer takes seconds to build
             self._copy = copy.deepcopy(typing.cast(nn.Module, model))
             self._new_optimizer()
-            self._optimizer = None  # the first refit of an episode makes its own from the trained weights
         self._skip = 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
@@ -184,9 +184,9 @@ class AdaptiveDynamics:
         ``keep_across_episodes``): predictions are the trained model's again, bit for bit."""
         if self.config.keep_across_episodes:
             return
-        for window in (self._inputs, self._residuals, self._next_obs):
-            window.clear()
-        self._fit, self._tuned, self._optimizer, self._skip = None, None, None, 0
+        self._inputs.clear()
+        self._targets.clear()
+        self._fit, self._tuned, self._skip = None, None, 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
 
@@ -245,14 +245,14 @@ class AdaptiveDynamics:
         if not all(bool(torch.isfinite(t).all()) for t in (obs, action, next_obs)):
             self._drop("a transition with a non-finite entry was left out of the adaptation window")
             return False
-        predicted = self.base.predict(obs[None], action[None]).mean.mean(dim=0)[0]
-        residual = next_obs - predicted
-        if not bool(torch.isfinite(residual).all()):
-            self._drop("the trained model predicted a non-finite state; transition left out")
-            return False
+        target = next_obs
+        if self.config.kind != "gradient":  # the residual kinds fit the trained model's miss
+            target = next_obs - self.base.predict(obs[None], action[None]).mean.mean(dim=0)[0]
+            if not bool(torch.isfinite(target).all()):
+                self._drop("the trained model predicted a non-finite state; transition left out")
+                return False
         self._inputs.append(torch.cat([obs, action]))
-        self._residuals.append(residual)
-        self._next_obs.append(next_obs)
+        self._targets.append(target)
         self.last_reason = ""
         self.triggered = self.triggered or surprise > self.config.trigger
         if not self.triggered:
@@ -273,7 +273,7 @@ class AdaptiveDynamics:
 
     def _refit(self) -> None:
         """Fit the residual to the window; a non-finite fit is dropped (the previous one stays)."""
-        inputs, residuals = torch.stack(list(self._inputs)), torch.stack(list(self._residuals))
+        inputs, residuals = torch.stack(list(self._inputs)), torch.stack(list(self._targets))
         offset = residuals.mean(dim=0)
         D = inputs.shape[1]
         mean = inputs.mean(dim=0)
@@ -295,7 +295,7 @@ class AdaptiveDynamics:
         """``gradient_steps`` Adam steps of the copy on the window; a step whose loss or
         weights are not finite is undone with the rest of this refit (the previous fit stays)."""
         assert self._copy is not None
-        if self._optimizer is None:  # the first refit of an episode starts from the trained weights
+        if self._tuned is None:  # the episode's first refit (or a retry of it): from the trained weights
             with torch.no_grad():
                 for tuned, trained in zip(
                     self._copy.parameters(), typing.cast(nn.Module, self.base).parameters(), strict=True
@@ -304,7 +304,7 @@ class AdaptiveDynamics:
             self._new_optimizer()
         network, optimizer = self._copy, self._optimizer
         assert optimizer is not None
-        inputs, targets = torch.stack(list(self._inputs)), torch.stack(list(self._next_obs))
+        inputs, targets = torch.stack(list(self._inputs)), torch.stack(list(self._targets))
         obs, action = inputs[:, : self.observation_size], inputs[:, self.observation_size :]
         saved = [p.detach().clone() for p in network.parameters()]
         model = typing.cast(DynamicsModel, network)
@@ -332,7 +332,7 @@ class AdaptiveDynamics:
     def _undo(self, saved: list[Tensor], reason: str) -> None:
         """Put the copy's weights back as they were before this refit; Adam starts afresh
         from them (its moments may hold the non-finite step)."""
-        assert self._copy is not None and self._optimizer is not None
+        assert self._copy is not None
         with torch.no_grad():
             for parameter, value in zip(self._copy.parameters(), saved, strict=True):
                 parameter.copy_(value)
