@@ -24,6 +24,11 @@ heads are the trained model's.
   copy's predictions are its own: the members can move apart, and the learned reward shifts
   with the shared layers.
 
+A change point empties the window (``AdaptationConfig.restart``): a transition whose surprise is
+far above the window's typical surprise comes from another world than the window's older
+transitions, and a residual fitted over them would lag the change by up to ``window`` steps
+(a window mean of a constant force knows ``k / window`` of it ``k`` steps after it starts).
+
 The planners and the imagined proposal use the adapted model when they are built on the wrapper
 (``HybridAgent.from_checkpoint(..., adaptation=...)`` does so).
 
@@ -41,6 +46,7 @@ from __future__ import annotations
 
 import copy
 import math
+import statistics
 import time
 import typing
 from collections import deque
@@ -58,6 +64,8 @@ MAX_WINDOW = 100_000
 """The longest adaptation window a config takes."""
 MAX_GRADIENT_STEPS = 1_000
 """The most gradient steps per refit a config takes."""
+MIN_RESTART_WINDOW = 8
+"""Transitions with a known surprise the window holds before ``AdaptationConfig.restart`` is read."""
 KINDS = ("bias", "linear", "gradient")
 """The adaptation kinds, in the order of ``AdaptationConfig.kind``'s docstring."""
 
@@ -86,8 +94,19 @@ class AdaptationConfig:
     """A refit's time budget: after a refit of ``t`` ms the next ``ceil(t / budget_ms) - 1``
     refits are skipped (adaptation then costs at most about this per step). The refits then
     depend on the machine's speed, so runs are no longer bit-reproducible; ``None``: no budget."""
+    restart: float | None = 10.0
+    """A change point: a transition whose surprise exceeds ``restart`` times the median
+    surprise of the window's transitions empties the window before it joins (the older
+    transitions are of another world, and a window mean over them lags the change by up to
+    ``window`` steps). Read once the window holds :data:`MIN_RESTART_WINDOW` transitions with
+    a known surprise; ``None``: never."""
     keep_across_episodes: bool = False
     """Keep the window and the residual when an episode starts (a world that stays changed)."""
+    compensate: bool = False
+    """System 1 adapts too: the agent corrects the policy's action by one Gauss-Newton step
+    towards the next state the trained model predicts for it (:meth:`AdaptiveDynamics.compensate`):
+    disturbance feedforward, e.g. 4 N more thrust against a 4 N downdraft. The planners and the
+    imagined proposal are unchanged (the proposal is the uncorrected policy's)."""
     gradient_steps: int = 1
     """``gradient``: Adam steps per refit."""
     learning_rate: float = 3e-4
@@ -106,6 +125,10 @@ class AdaptationConfig:
         if self.budget_ms is not None and not (math.isfinite(self.budget_ms) and self.budget_ms > 0.0):
             raise ConfigError(
                 f"AdaptationConfig.budget_ms must be None or finite and > 0, got {self.budget_ms!r}"
+            )
+        if self.restart is not None and not (math.isfinite(self.restart) and self.restart > 1.0):
+            raise ConfigError(
+                f"AdaptationConfig.restart must be None or finite and > 1, got {self.restart!r}"
             )
         for name in ("ridge", "trigger"):
             value = getattr(self, name)
@@ -148,6 +171,8 @@ class AdaptiveDynamics:
         self._targets: deque[Tensor] = deque(maxlen=window)
         """Per transition: the trained model's residual (``bias``, ``linear``) or the next state
         (``gradient``)."""
+        self._surprises: deque[float] = deque(maxlen=window)
+        """Per transition: its surprise when it was observed (``nan`` when unknown)."""
         self._fit: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
         """``(input mean (S + A,), input std (S + A,), W (S + A, S), b (S,))``; ``None``: no residual."""
         self._tuned: DynamicsModel | None = None
@@ -165,6 +190,8 @@ class AdaptiveDynamics:
         """Transitions and fits dropped since the wrapper was made."""
         self.refit_ms = 0.0
         """Wall time of the last refit."""
+        self.restarts = 0
+        """Windows emptied at a change point (``AdaptationConfig.restart``) since :meth:`reset`."""
 
     @property
     def device(self) -> torch.device:
@@ -186,7 +213,8 @@ class AdaptiveDynamics:
             return
         self._inputs.clear()
         self._targets.clear()
-        self._fit, self._tuned, self._skip = None, None, 0
+        self._surprises.clear()
+        self._fit, self._tuned, self._skip, self.restarts = None, None, 0, 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
 
@@ -251,8 +279,14 @@ class AdaptiveDynamics:
             if not bool(torch.isfinite(target).all()):
                 self._drop("the trained model predicted a non-finite state; transition left out")
                 return False
+        if self._is_change_point(surprise):
+            self._inputs.clear()
+            self._targets.clear()
+            self._surprises.clear()
+            self._skip, self.restarts = 0, self.restarts + 1  # refit now, on the new world alone
         self._inputs.append(torch.cat([obs, action]))
         self._targets.append(target)
+        self._surprises.append(surprise if math.isfinite(surprise) else math.nan)
         self.last_reason = ""
         self.triggered = self.triggered or surprise > self.config.trigger
         if not self.triggered:
@@ -270,6 +304,44 @@ class AdaptiveDynamics:
         if self.config.budget_ms is not None:
             self._skip = max(self._skip, math.ceil(self.refit_ms / self.config.budget_ms) - 1)
         return True
+
+    @torch.no_grad()
+    def compensate(self, obs: Tensor, action: Tensor, step: Tensor) -> Tensor:
+        """``action (A,)`` corrected so that the adapted model's next state from ``obs (S,)``
+        comes as close as it can (least squares, in the state's units) to the trained model's
+        prediction for ``action``: the policy was trained in the trained model's world, so that
+        is the state it meant to reach. One Gauss-Newton step, ``J`` the adapted model's
+        members' mean by forward differences of ``step (A,)`` per action entry:
+        ``delta = -(J^T J + eps I)^-1 J^T (g(action) - f(action))``. Returns ``action`` itself
+        before any fit, or when the correction is not finite (:attr:`last_reason`); the caller
+        clips the result to the action bounds."""
+        if not self.adapted:
+            return action
+        obs, action, step = (t.to(self.device, self.dtype) for t in (obs, action, step))
+        A = self.action_size
+        actions = action.expand(A + 1, A) + torch.cat([action.new_zeros(1, A), torch.diag(step)])
+        intended = self.base.predict(obs[None], action[None]).mean.mean(dim=0)[0]  # (S,)
+        reached = self.predict(obs.expand(A + 1, -1), actions).mean.mean(dim=0)  # (A + 1, S)
+        jacobian = ((reached[1:] - reached[0]) / step[:, None]).T  # (S, A)
+        gram = jacobian.T @ jacobian
+        eps = 1e-6 * float(gram.diagonal().sum()) + 1e-12
+        delta = -torch.linalg.solve(
+            gram + eps * torch.eye(A, dtype=gram.dtype, device=gram.device),
+            jacobian.T @ (reached[0] - intended),
+        )
+        if not bool(torch.isfinite(delta).all()):
+            self._drop("the policy's compensation was not finite; the policy's action is used")
+            return action
+        return action + delta
+
+    def _is_change_point(self, surprise: float) -> bool:
+        """Whether ``surprise`` is ``restart`` times the window's median surprise."""
+        if self.config.restart is None or not math.isfinite(surprise):
+            return False
+        known = [value for value in self._surprises if not math.isnan(value)]
+        if len(known) < MIN_RESTART_WINDOW:
+            return False
+        return surprise > self.config.restart * statistics.median(known)
 
     def _refit(self) -> None:
         """Fit the residual to the window; a non-finite fit is dropped (the previous one stays)."""

@@ -389,6 +389,8 @@ class HybridAgent:
         ]
         decisions = [self.gate.decide(proposal) for proposal in proposals]
         policy_actions = [proposal.actions[0].detach().cpu().numpy() for proposal in proposals]
+        if isinstance(self.model, AdaptiveDynamics) and self.model.config.compensate:
+            policy_actions[0] = self._compensated(states[0], policy_actions[0])
         choices: list[Choice | None] = [None] * len(states)
         planning: dict[int, tuple[Proposal | None, str]] = {}
         for n, (proposal, decision, action) in enumerate(
@@ -421,6 +423,18 @@ class HybridAgent:
         for n, choice in enumerate(done):
             self._previous_step[slots[n]] = (states[n], torch.as_tensor(choice.action, device=states.device))
         return done
+
+    def _compensated(self, state: Tensor, action: np.ndarray) -> np.ndarray:
+        """The policy's ``action`` corrected by the adaptive model (``AdaptationConfig.compensate``),
+        forward differences of 1e-3 of the action range (of ``max(1, |a|)`` where unbounded)."""
+        assert isinstance(self.model, AdaptiveDynamics)
+        if not (self.model.adapted and np.isfinite(action).all()):
+            return action
+        low, high = self.action_space.low, self.action_space.high
+        span = np.where(np.isfinite(high - low), high - low, np.maximum(1.0, np.abs(action)))
+        step = torch.as_tensor(1e-3 * span, dtype=self.model.dtype)
+        corrected = self.model.compensate(state, torch.as_tensor(action), step)
+        return corrected.cpu().numpy().astype(action.dtype)
 
     def _think(
         self,

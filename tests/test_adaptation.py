@@ -14,9 +14,9 @@ from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import ExternalForce
 from hybrid.errors import ConfigError
-from hybrid.gates import AlwaysPlan
+from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
-from tests.builders import qp
+from tests.builders import make_agent, qp
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -60,6 +60,37 @@ def test_the_residual_recovers_a_constant_force_on_the_exact_drone(drone, kind) 
     np.testing.assert_allclose(predicted.numpy(), truth, atol=1e-4)
 
 
+@pytest.mark.parametrize("restart", [10.0, None])
+def test_a_change_point_restarts_the_window_so_the_force_is_known_at_once(drone, restart) -> None:
+    """The exact drone hovers 40 steps in its own world, then a 4 N push starts: with the
+    change-point restart the window forgets the 40 unpushed steps at the push's first transition
+    (its surprise is far above the window's), so the bias tells the whole force one step after
+    the change; without it the window mean knows 1/32 of it then, and 1/2 after 16 steps."""
+    env = ExternalForce(gym.make("hybrid/DroneAltitude-v0"), force=FORCE, at_step=40)
+    exact = LinearDynamics(drone.unwrapped.observation_model())
+    model = AdaptiveDynamics(exact, AdaptationConfig("bias", window=32, restart=restart))
+    agent = HybridAgent(
+        make_agent(drone, AlwaysPlan()).policy, model, qp(model, drone), AlwaysPlan(), drone.action_space
+    )
+    obs, _ = env.reset(seed=0, options={"height": 2.0, "reference": 2.0})
+    agent.reset()
+    estimates = []
+    for _ in range(40 + 17):
+        obs, *_ = env.step(agent.act(obs))
+        estimates.append(force_estimate(model, drone) if model.adapted else 0.0)
+    # estimates[k]: after step k, when the agent has seen the transitions of steps 0..k-1; step
+    # 40 is the first pushed one
+    assert abs(estimates[40]) < 1e-3
+    if restart is None:
+        assert model.restarts == 0
+        assert estimates[41] == pytest.approx(FORCE / 32, abs=1e-3)
+        assert estimates[56] == pytest.approx(FORCE / 2, abs=1e-3)
+    else:
+        assert model.restarts == 1  # the change, and only the change
+        assert estimates[41] == pytest.approx(FORCE, abs=1e-3)
+        assert estimates[56] == pytest.approx(FORCE, abs=1e-3)
+
+
 def test_the_qp_planner_on_the_adapted_model_tracks_the_reference_again(drone) -> None:
     errors = {}
     for name in ("stale", "adapted"):
@@ -79,6 +110,52 @@ def test_the_qp_planner_on_the_adapted_model_tracks_the_reference_again(drone) -
         errors[name] = abs(np.mean(heights[-50:]) - 3.0)
     assert errors["adapted"] < 0.02  # offset-free: the push is compensated
     assert errors["stale"] > 10 * errors["adapted"]  # the trained model's plans sag below it
+
+
+class HoverPolicy:
+    """A PD hover for the nominal drone: exactly gravity's thrust at the reference, so no
+    steady-state error in its own world, and a sag of ``-FORCE / GAIN`` m under the push."""
+
+    GAIN = 6.0
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        height, velocity, reference = (float(x) for x in obs)
+        thrust = self.config.mass * self.config.gravity + self.GAIN * (reference - height) - 4.0 * velocity
+        return np.array([np.clip(thrust, 0.0, self.config.max_thrust)], dtype=np.float32)
+
+    def reset(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("compensate", [True, False])
+def test_compensation_adds_the_pushs_thrust_to_the_policy(drone, compensate) -> None:
+    """A policy trained in the nominal world, acting alone in the pushed world: with
+    ``compensate`` its action gets 4 N more thrust as soon as the bias knows the push (closed
+    form: the force), and it holds the reference as in its own world; without, it sags by
+    ``-FORCE / GAIN`` (step by step simulation)."""
+    env, policy = pushed_drone(), HoverPolicy(drone.unwrapped.config)
+    exact = LinearDynamics(drone.unwrapped.observation_model())
+    model = AdaptiveDynamics(exact, AdaptationConfig("bias", compensate=compensate))
+    agent = HybridAgent(policy, model, None, NeverPlan(), drone.action_space)
+    obs, _ = env.reset(seed=0, options={"height": 2.0, "reference": 3.0})
+    agent.reset()
+    heights, extra = [], []
+    for _ in range(150):
+        action = agent.act(obs)
+        extra.append(float(action[0] - policy.act(obs)[0]))
+        obs, *_ = env.step(action)
+        heights.append(float(obs[0]))
+    error = np.mean(heights[-50:]) - 3.0
+    if compensate:
+        assert extra[0] == 0.0  # nothing known yet
+        np.testing.assert_allclose(extra[1:], -FORCE, atol=1e-3)  # the action never hit a bound
+        assert abs(error) < 0.01
+    else:
+        assert extra == [0.0] * 150
+        assert error == pytest.approx(FORCE / HoverPolicy.GAIN, abs=0.01)
 
 
 @pytest.mark.parametrize("kind", ["linear", "gradient"])
