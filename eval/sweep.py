@@ -111,6 +111,9 @@ class SweepConfig:
     """Every cell (gates, bounds, controls) plays on a model that adapts within each episode
     (``hybrid.adaptation``, this kind with its defaults); the thresholds are still calibrated
     on the trained model. With ``--perturb`` the change-point study adds adapted agents too."""
+    compensate: bool = False
+    """With ``adapt``: the policy's action is corrected by the adapted model too
+    (``AdaptationConfig.compensate``: System 1 adapts, not only the planner)."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.gates) - set(signal_names()))
@@ -141,11 +144,15 @@ class SweepConfig:
             raise ConfigError(f"backend must be 'local' or 'ray', got {self.backend!r}")
         if self.adapt is not None and self.adapt not in KINDS:
             raise ConfigError(f"adapt must be one of {KINDS} or None, got {self.adapt!r}")
+        if self.compensate and self.adapt is None:
+            raise ConfigError("compensate needs adapt (the correction comes from the adapted model)")
 
     @property
     def adaptation(self) -> AdaptationConfig | None:
         """The adaptation every cell uses (``None``: the trained model)."""
-        return AdaptationConfig(self.adapt) if self.adapt is not None else None
+        if self.adapt is None:
+            return None
+        return AdaptationConfig(self.adapt, compensate=self.compensate)
 
 
 @dataclass(frozen=True)

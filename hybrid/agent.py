@@ -389,8 +389,6 @@ class HybridAgent:
         ]
         decisions = [self.gate.decide(proposal) for proposal in proposals]
         policy_actions = [proposal.actions[0].detach().cpu().numpy() for proposal in proposals]
-        if isinstance(self.model, AdaptiveDynamics) and self.model.config.compensate:
-            policy_actions[0] = self._compensated(states[0], policy_actions[0])
         choices: list[Choice | None] = [None] * len(states)
         planning: dict[int, tuple[Proposal | None, str]] = {}
         for n, (proposal, decision, action) in enumerate(
@@ -409,15 +407,15 @@ class HybridAgent:
                     self._reset_planner([slots[n]])  # its warm start assumes consecutive planning steps
                 self._planned_last_step.discard(slots[n])
                 choices[n] = Choice(
-                    self._valid(action), "policy", decision.score, None, 0.0, proposal=proposal
-                )
+                    self._valid(self._compensated(states[n], action)), "policy", decision.score,
+                    None, 0.0, proposal=proposal,
+                )  # fmt: skip
         if planning:
             planned = self._think(states, slots, planning, [decisions[n].score for n in planning])
             for n, choice in planned.items():
                 if not decisions[n].use_planner and planning[n][0] is not None:  # a DAgger label only
-                    choice = dataclasses.replace(
-                        choice, action=self._valid(policy_actions[n]), source="policy"
-                    )
+                    action = self._compensated(states[n], policy_actions[n])
+                    choice = dataclasses.replace(choice, action=self._valid(action), source="policy")
                 choices[n] = choice
         done = [choice for choice in choices if choice is not None]
         for n, choice in enumerate(done):
@@ -425,15 +423,18 @@ class HybridAgent:
         return done
 
     def _compensated(self, state: Tensor, action: np.ndarray) -> np.ndarray:
-        """The policy's ``action`` corrected by the adaptive model (``AdaptationConfig.compensate``),
-        forward differences of 1e-3 of the action range (of ``max(1, |a|)`` where unbounded)."""
-        assert isinstance(self.model, AdaptiveDynamics)
-        if not (self.model.adapted and np.isfinite(action).all()):
+        """The policy's ``action`` corrected by an adaptive model with ``AdaptationConfig.compensate``
+        (forward differences of 1e-3 of the action range, of ``max(1, |a|)`` where unbounded);
+        ``action`` itself otherwise. Only for an action the agent takes from the policy."""
+        model = self.model
+        if not (isinstance(model, AdaptiveDynamics) and model.config.compensate and model.adapted):
+            return action
+        if not np.isfinite(action).all():
             return action
         low, high = self.action_space.low, self.action_space.high
         span = np.where(np.isfinite(high - low), high - low, np.maximum(1.0, np.abs(action)))
-        step = torch.as_tensor(1e-3 * span, dtype=self.model.dtype)
-        corrected = self.model.compensate(state, torch.as_tensor(action), step)
+        step = torch.as_tensor(1e-3 * span, dtype=model.dtype)
+        corrected = model.compensate(state, torch.as_tensor(action), step)
         return corrected.cpu().numpy().astype(action.dtype)
 
     def _think(

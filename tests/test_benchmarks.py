@@ -97,6 +97,11 @@ def test_one_policy_step_crosses_seven_files_and_planning_reaches_the_planner() 
 def test_the_adaptation_benchmark_times_every_adaptation_the_agent_makes() -> None:
     env_id, env_kwargs = stored_env(FIXTURE_RUN)
     agent = HybridAgent.from_checkpoint(FIXTURE_RUN, gate="always", adaptation=AdaptationConfig("linear"))
-    plans, adaptations = play(agent, gym.make(env_id, **env_kwargs), 12)
+    plans, adaptations, compensations = play(agent, gym.make(env_id, **env_kwargs), 12)
     assert len(plans) == 12 and len(adaptations) == 11  # no transition before the first step
     assert agent.model.adapted and all(ms > 0 for ms in plans + adaptations)
+    assert compensations == []  # planning on every step: the policy's action is never taken
+    adaptation = AdaptationConfig("linear", compensate=True)
+    policy_alone = HybridAgent.from_checkpoint(FIXTURE_RUN, gate="never", adaptation=adaptation)
+    _, _, compensations = play(policy_alone, gym.make(env_id, **env_kwargs), 12)
+    assert len(compensations) == 11 and all(ms > 0 for ms in compensations)  # from the first fit on

@@ -215,3 +215,8 @@ def test_an_adapted_sweep_plays_every_cell_on_the_adaptive_model(trained) -> Non
     assert {"disagreement", "random@disagreement", "never"} <= set(adapted)
     with pytest.raises(ConfigError, match="adapt must be one of"):
         SweepConfig(adapt="kalman")  # type: ignore[arg-type]
+    assert SweepConfig(adapt="linear", compensate=True).adaptation == AdaptationConfig(
+        "linear", compensate=True
+    )
+    with pytest.raises(ConfigError, match="compensate needs adapt"):
+        SweepConfig(compensate=True)

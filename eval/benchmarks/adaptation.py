@@ -9,15 +9,17 @@ adaptation per step (``observe``: the window and the fit; a mean, since with ``r
 or a time budget most steps only join the window) and the median time of one plan, their ratio
 (the issue's target: at most 0.2), and the plan's time on the adapted model against the
 trained one (a residual is added to every model call; the gradient kind's copy costs what the
-trained network does).
+trained network does). Then the policy alone with ``compensate`` (each kind): the mean time of
+the policy's correction per step (``compensate``: two model calls), against the same plan.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -32,24 +34,31 @@ from hybrid.record import stored_env
 FIXTURE = Path(hybrid.__file__).resolve().parent.parent / "tests" / "fixtures" / "run_v1"
 
 
-def play(agent: HybridAgent, env: gym.Env, steps: int) -> tuple[list[float], list[float]]:
-    """``(ms per plan, ms per adaptation)`` over ``steps`` steps (adaptation: empty when the
-    model does not adapt)."""
+def timed(method: Callable[..., Any], times: list[float]) -> Callable[..., Any]:
+    """``method``, appending each call's wall time in ms to ``times``."""
+
+    def call(*args: object, **kwargs: object) -> Any:
+        start = time.perf_counter()
+        try:
+            return method(*args, **kwargs)
+        finally:
+            times.append((time.perf_counter() - start) * 1e3)
+
+    return call
+
+
+def play(agent: HybridAgent, env: gym.Env, steps: int) -> tuple[list[float], list[float], list[float]]:
+    """``(ms per plan, ms per adaptation, ms per compensation)`` over ``steps`` steps (the last
+    two: empty when the model does not adapt or compensate)."""
     obs, _ = env.reset(seed=0)
     agent.reset()
-    plans, adaptations = [], []
+    plans: list[float] = []
+    adaptations: list[float] = []
+    compensations: list[float] = []
     model = agent.model
-    if isinstance(model, AdaptiveDynamics):  # time the agent's own calls of observe
-        observe = model.observe
-
-        def timed(*args: object, **kwargs: object) -> bool:
-            start = time.perf_counter()
-            try:
-                return observe(*args, **kwargs)  # type: ignore[arg-type]
-            finally:
-                adaptations.append((time.perf_counter() - start) * 1e3)
-
-        model.observe = timed  # type: ignore[method-assign]
+    if isinstance(model, AdaptiveDynamics):  # time the agent's own calls
+        model.observe = timed(model.observe, adaptations)  # type: ignore[method-assign]
+        model.compensate = timed(model.compensate, compensations)  # type: ignore[method-assign]
     for _ in range(steps):
         choice = agent.choose(obs)
         plans.append(choice.planner_ms)
@@ -57,7 +66,7 @@ def play(agent: HybridAgent, env: gym.Env, steps: int) -> tuple[list[float], lis
         if terminated or truncated:
             obs, _ = env.reset()
             agent.reset()
-    return plans, adaptations
+    return plans, adaptations, compensations
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -70,20 +79,30 @@ def main(argv: Sequence[str] | None = None) -> None:
     set_threads(1)
     env_id, env_kwargs = stored_env(args.run)
     trained = HybridAgent.from_checkpoint(args.run, gate="always")
-    baseline, _ = play(trained, gym.make(env_id, **env_kwargs), args.steps)
+    baseline, _, _ = play(trained, gym.make(env_id, **env_kwargs), args.steps)
     print(
         f"{env_id}, {args.steps} steps planning every step; trained model: plan {np.median(baseline):.2f} ms"
     )
     print(
         f"{'kind':<8} {'adapt ms/step':>14} {'plan ms':>8} {'adapt / plan':>13} {'plan / trained plan':>20}"
     )
+    plan_ms: dict[str, float] = {}
     for kind in KINDS:
         agent = HybridAgent.from_checkpoint(args.run, gate="always", adaptation=AdaptationConfig(kind))
-        plans, adaptations = play(agent, gym.make(env_id, **env_kwargs), args.steps)
+        plans, adaptations, _ = play(agent, gym.make(env_id, **env_kwargs), args.steps)
         adapt, plan = float(np.mean(adaptations)), float(np.median(plans))
+        plan_ms[kind] = plan
         print(
             f"{kind:<8} {adapt:>14.3f} {plan:>8.2f} {adapt / plan:>13.3f} {plan / np.median(baseline):>20.2f}"
         )
+    print(f"\npolicy alone, compensated ({args.steps} steps); against the plan above")
+    print(f"{'kind':<8} {'compensate ms/step':>19} {'compensate / plan':>18}")
+    for kind in KINDS:
+        adaptation = AdaptationConfig(kind, compensate=True)
+        agent = HybridAgent.from_checkpoint(args.run, gate="never", adaptation=adaptation)
+        _, _, compensations = play(agent, gym.make(env_id, **env_kwargs), args.steps)
+        compensate = float(np.mean(compensations))
+        print(f"{kind:<8} {compensate:>19.3f} {compensate / plan_ms[kind]:>18.3f}")
 
 
 if __name__ == "__main__":

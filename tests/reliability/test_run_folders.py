@@ -93,8 +93,7 @@ def hybrid_train(flags: list[str]) -> subprocess.Popen:
 @pytest.mark.timeout(300)
 def test_a_second_hybrid_train_on_the_same_folder_refuses_at_once(tmp_path) -> None:
     solo, shared = tmp_path / "solo", tmp_path / "shared"
-    alone = hybrid_train(tiny_flags(str(solo), LONGER))
-    assert alone.wait(200) == 0, alone.stderr.read().decode()
+    alone = hybrid_train(tiny_flags(str(solo), LONGER))  # the reference, trained alongside
     first = hybrid_train(tiny_flags(str(shared), LONGER))
     deadline = time.monotonic() + 60
     while not lock_is_held(shared) and first.poll() is None and time.monotonic() < deadline:
@@ -106,6 +105,7 @@ def test_a_second_hybrid_train_on_the_same_folder_refuses_at_once(tmp_path) -> N
     assert "another hybrid-train" in error.decode()
     assert first.poll() is None, "the first run ended before the second was refused: lengthen LONGER"
     assert first.wait(200) == 0, first.stderr.read().decode()
+    assert alone.wait(200) == 0, alone.stderr.read().decode()
     assert checkpoint_bytes(shared) == checkpoint_bytes(solo)  # the first is untouched
 
 
