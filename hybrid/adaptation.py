@@ -29,6 +29,10 @@ far above the window's typical surprise comes from another world than the window
 transitions, and a residual fitted over them would lag the change by up to ``window`` steps
 (a window mean of a constant force knows ``k / window`` of it ``k`` steps after it starts).
 
+With ``AdaptationConfig.compensate`` System 1 adapts too: the agent corrects the policy's
+action so that the adapted model reaches the state the policy meant to reach in the trained
+model's world (:meth:`AdaptiveDynamics.compensate`; disturbance feedforward).
+
 The planners and the imagined proposal use the adapted model when they are built on the wrapper
 (``HybridAgent.from_checkpoint(..., adaptation=...)`` does so).
 

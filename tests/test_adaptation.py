@@ -17,6 +17,7 @@ from hybrid.errors import ConfigError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from tests.builders import make_agent, qp
+from tests.fake_models import PoisonedDynamics
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -198,6 +199,18 @@ def test_non_finite_transitions_never_enter_and_a_non_finite_fit_is_dropped(dron
     model.observe(obs, action, huge)  # the window's mean overflows to inf: dropped
     assert "not finite" in model.last_reason and torch.equal(model.residual(obs, action), kept)
     assert torch.isfinite(model.predict(obs[None], action[None]).mean).all()
+
+
+def test_a_non_finite_compensation_leaves_the_policys_action(drone) -> None:
+    """The model is NaN above 10 N: the forward difference at 10 N is, and so the correction."""
+    poisoned = PoisonedDynamics(drone.unwrapped.observation_model(), threshold=10.0)
+    model = AdaptiveDynamics(poisoned, AdaptationConfig(compensate=True))
+    obs, action = torch.tensor([1.0, 0.0, 3.0]), torch.tensor([5.0])
+    assert model.observe(obs, action, obs + 0.01) and model.adapted
+    assert torch.isfinite(model.compensate(obs, action, torch.tensor([0.02]))).all()
+    edge = torch.tensor([10.0])
+    assert torch.equal(model.compensate(obs, edge, torch.tensor([0.02])), edge)
+    assert "compensation was not finite" in model.last_reason
 
 
 def test_the_same_transitions_give_the_same_adaptation(drone) -> None:
