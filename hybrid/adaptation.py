@@ -110,7 +110,8 @@ class AdaptationConfig:
     """System 1 adapts too: the agent corrects the policy's action by one Gauss-Newton step
     towards the next state the trained model predicts for it (:meth:`AdaptiveDynamics.compensate`):
     disturbance feedforward, e.g. 4 N more thrust against a 4 N downdraft. The planners and the
-    imagined proposal are unchanged (the proposal is the uncorrected policy's)."""
+    imagined proposal are unchanged (the proposal is the uncorrected policy's), and so is the
+    fallback after a failed plan (the chain's last link relies on nothing the model says)."""
     gradient_steps: int = 1
     """``gradient``: Adam steps per refit."""
     learning_rate: float = 3e-4
