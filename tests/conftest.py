@@ -17,6 +17,18 @@ from tests.runs import TINY, TINY_VALUE
 # first training fixture used to switch to one thread part-way through the fast suite).
 set_threads(1)
 
+LONGEST_FIRST = ("tests/test_value_end_to_end.py",)
+"""Modules whose tests take longest (the value's end-to-end run: two training runs, ~3.5 min):
+collected first, so that a worker of ``pytest -n 2`` starts them at once and the other worker
+plays the rest meanwhile (collected last, it started after the others: the slow suite took
+360 s on CI's two cores, the value test alone about 220)."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Move the tests of :data:`LONGEST_FIRST` to the front (a stable sort: the rest keep their
+    order)."""
+    items.sort(key=lambda item: item.nodeid.split("::")[0] not in LONGEST_FIRST)
+
 
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory) -> TrainResult:
