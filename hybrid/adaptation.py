@@ -192,7 +192,7 @@ class AdaptiveDynamics:
         self.last_reason = ""
         """Why the last transition or fit was dropped (``""`` when none was)."""
         self.dropped = 0
-        """Transitions and fits dropped since the wrapper was made."""
+        """Transitions, fits and compensations dropped since the wrapper was made."""
         self.refit_ms = 0.0
         """Wall time of the last refit."""
         self.restarts = 0
@@ -266,8 +266,9 @@ class AdaptiveDynamics:
         """Add the real transition ``obs (S,)``, ``action (A,)`` -> ``next_obs (S,)`` and refit
         (when triggered, on every ``refit_every``-th transition, within the time budget).
         ``surprise``: that transition's :attr:`~hybrid.core.Proposal.surprise`, read by
-        ``trigger``. Returns whether the transition entered the window (a non-finite one does
-        not: :attr:`last_reason`)."""
+        ``trigger`` and ``restart`` (``inf``: unknown; it never restarts the window). Returns
+        whether the transition entered the window (a non-finite one does not:
+        :attr:`last_reason`)."""
         S, A = self.observation_size, self.action_size
         if obs.shape != (S,) or action.shape != (A,) or next_obs.shape != (S,):
             raise InputError(
@@ -320,10 +321,15 @@ class AdaptiveDynamics:
         ``delta = -(J^T J + eps I)^-1 J^T (g(action) - f(action))``. Returns ``action`` itself
         before any fit, or when the correction is not finite (:attr:`last_reason`); the caller
         clips the result to the action bounds."""
+        S, A = self.observation_size, self.action_size
+        if obs.shape != (S,) or action.shape != (A,) or step.shape != (A,):
+            raise InputError(
+                f"compensate needs obs ({S},), action ({A},), step ({A},), got {tuple(obs.shape)}, "
+                f"{tuple(action.shape)}, {tuple(step.shape)}"
+            )
         if not self.adapted:
             return action
         obs, action, step = (t.to(self.device, self.dtype) for t in (obs, action, step))
-        A = self.action_size
         actions = action.expand(A + 1, A) + torch.cat([action.new_zeros(1, A), torch.diag(step)])
         intended = self.base.predict(obs[None], action[None]).mean.mean(dim=0)[0]  # (S,)
         reached = self.predict(obs.expand(A + 1, -1), actions).mean.mean(dim=0)  # (A + 1, S)

@@ -13,7 +13,7 @@ import torch
 from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import ExternalForce
-from hybrid.errors import ConfigError
+from hybrid.errors import ConfigError, InputError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from tests.builders import make_agent, qp
@@ -211,6 +211,8 @@ def test_a_non_finite_compensation_leaves_the_policys_action(drone) -> None:
     edge = torch.tensor([10.0])
     assert torch.equal(model.compensate(obs, edge, torch.tensor([0.02])), edge)
     assert "compensation was not finite" in model.last_reason
+    with pytest.raises(InputError, match="compensate needs"):
+        model.compensate(obs[None], edge, torch.tensor([0.02]))
 
 
 def test_the_same_transitions_give_the_same_adaptation(drone) -> None:
