@@ -17,17 +17,27 @@ from tests.runs import TINY, TINY_VALUE
 # first training fixture used to switch to one thread part-way through the fast suite).
 set_threads(1)
 
-LONGEST_FIRST = ("tests/test_value_end_to_end.py",)
-"""Modules whose tests take longest (the value's end-to-end run: two training runs, ~3.5 min):
-collected first, so that a worker of ``pytest -n 2`` starts them at once and the other worker
-plays the rest meanwhile (collected last, it started after the others: the slow suite took
-360 s on CI's two cores, the value test alone about 220)."""
+RUN_FIRST = (
+    "tests/test_value_end_to_end.py",
+    "tests/test_learned_planning.py::test_drone_ensemble_flies_cem_to_the_reference",
+)
+"""Collected first, in this order: the longest slow test (the value's end-to-end run, about
+250 s alone) and the shortest (about 40 s). ``pytest -n 2`` hands each worker two consecutive
+tests to start with, so one worker takes these two and the other the next two, the pendulum's
+planning test and the README's quick start (about 130 s each), and the smoke preset's goes to
+whichever is free first. Collected in file order, the value test and the pendulum's shared a
+worker and the slow suite took 375 s on CI's two cores."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Move the tests of :data:`LONGEST_FIRST` to the front (a stable sort: the rest keep their
-    order)."""
-    items.sort(key=lambda item: item.nodeid.split("::")[0] not in LONGEST_FIRST)
+    """Move the tests of :data:`RUN_FIRST` to the front, in its order (a stable sort: the rest
+    keep theirs)."""
+
+    def rank(item: pytest.Item) -> int:
+        matches = [n for n, prefix in enumerate(RUN_FIRST) if item.nodeid.startswith(prefix)]
+        return matches[0] if matches else len(RUN_FIRST)
+
+    items.sort(key=rank)
 
 
 @pytest.fixture(scope="session")

@@ -48,10 +48,12 @@ def always_planning(agent: HybridAgent) -> HybridAgent:
 
 def test_a_short_run_with_the_value_plans_and_acts_past_its_horizon(tmp_path) -> None:
     """Planning on every step, the value run outlasts the run without it (paired start states);
-    its hybrid keeps the pole up all 500 steps from every start state (measured on 10: all
-    500 at 10% planning, the run without the value 216-500 at 16%)."""
+    its hybrid keeps the pole up all 500 steps from every start state (measured on 10 start
+    states: all 500, at 10% planning)."""
     valued = Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "value"))).train().agent
-    blind = Trainer(dataclasses.replace(SHORT, use_value=False, out=str(tmp_path / "none"))).train().agent
+    # the preset's --no-use-value twin cut the same way: without a value the preset never relabels
+    blind_config = dataclasses.replace(SHORT, use_value=False, reanalyse="off", out=str(tmp_path / "none"))
+    blind = Trainer(blind_config).train().agent
     planned, planned_blind = returns(always_planning(valued), 500), returns(always_planning(blind), 500)
     hybrid, hybrid_blind = returns(valued, 500), returns(blind, 500)
     print(f"planner always (500 steps): value {planned}, none {planned_blind}")
