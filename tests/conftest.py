@@ -25,8 +25,8 @@ RUN_FIRST = (
 250 s alone) and the shortest (about 40 s). ``pytest -n 2`` hands each worker two consecutive
 tests to start with, so one worker takes these two and the other the next two, the pendulum's
 planning test and the README's quick start (about 130 s each), and the smoke preset's goes to
-whichever is free first. Collected in file order, the value test and the pendulum's shared a
-worker and the slow suite took 375 s on CI's two cores."""
+whichever is free first. With only the value test moved first, it shared a worker with the
+pendulum's and the slow suite took 375 s on CI's two cores (304 s in this order)."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
