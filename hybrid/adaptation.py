@@ -216,9 +216,7 @@ class AdaptiveDynamics:
         ``keep_across_episodes``): predictions are the trained model's again, bit for bit."""
         if self.config.keep_across_episodes:
             return
-        self._inputs.clear()
-        self._targets.clear()
-        self._surprises.clear()
+        self._clear_window()
         self._fit, self._tuned, self._skip, self.restarts = None, None, 0, 0
         self.triggered = self.config.trigger == 0.0
         self.last_reason = ""
@@ -286,9 +284,7 @@ class AdaptiveDynamics:
                 self._drop("the trained model predicted a non-finite state; transition left out")
                 return False
         if self._is_change_point(surprise):
-            self._inputs.clear()
-            self._targets.clear()
-            self._surprises.clear()
+            self._clear_window()
             self._skip, self.restarts = 0, self.restarts + 1  # refit now, on the new world alone
         self._inputs.append(torch.cat([obs, action]))
         self._targets.append(target)
@@ -344,6 +340,10 @@ class AdaptiveDynamics:
             self._drop("the policy's compensation was not finite; the policy's action is used")
             return action
         return action + delta
+
+    def _clear_window(self) -> None:
+        for window in (self._inputs, self._targets, self._surprises):
+            window.clear()
 
     def _is_change_point(self, surprise: float) -> bool:
         """Whether ``surprise`` is ``restart`` times the window's median surprise."""

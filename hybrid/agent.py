@@ -423,17 +423,20 @@ class HybridAgent:
         return done
 
     def _compensated(self, state: Tensor, action: np.ndarray) -> np.ndarray:
-        """The policy's ``action`` corrected by an adaptive model with ``AdaptationConfig.compensate``
-        (forward differences of 1e-3 of the action range, of ``max(1, |a|)`` where unbounded);
-        ``action`` itself otherwise. Only for an action the agent takes from the policy."""
+        """The policy's finite ``action`` corrected by an adaptive model with
+        ``AdaptationConfig.compensate`` (forward differences of 1e-3 of the action range, or of
+        1e-3 where an entry's range is a single value); ``action`` itself otherwise. Only for an
+        action the agent takes from the policy."""
         model = self.model
-        if not (isinstance(model, AdaptiveDynamics) and model.config.compensate and model.adapted):
+        if not (
+            isinstance(model, AdaptiveDynamics)
+            and model.config.compensate
+            and model.adapted
+            and np.isfinite(action).all()
+        ):
             return action
-        if not np.isfinite(action).all():
-            return action
-        low, high = self.action_space.low, self.action_space.high
-        span = np.where(np.isfinite(high - low), high - low, np.maximum(1.0, np.abs(action)))
-        step = torch.as_tensor(1e-3 * span, dtype=model.dtype)
+        span = self.high - self.low  # finite: box_bounds checked the space
+        step = torch.as_tensor(1e-3 * np.where(span > 0.0, span, 1.0), dtype=model.dtype)
         corrected = model.compensate(state, torch.as_tensor(action), step)
         return corrected.cpu().numpy().astype(action.dtype)
 
