@@ -14,7 +14,6 @@ Shapes: ``S`` observation size, ``A`` action size, ``E`` members, ``B`` batch, `
 from __future__ import annotations
 
 import itertools
-import math
 import typing
 from dataclasses import dataclass
 
@@ -67,9 +66,11 @@ class EnsembleConfig:
     def __post_init__(self) -> None:
         check_network(self, "ensemble_size")
         low, high = self.initial_min_log_variance, self.initial_max_log_variance
-        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+        largest = float(torch.finfo(torch.float32).max)  # the bounds are float32 parameters
+        if not (abs(low) <= largest and abs(high) <= largest and low < high):
             raise ConfigError(
-                f"need finite initial_min_log_variance < initial_max_log_variance, got {low}, {high}"
+                "need finite (float32) initial_min_log_variance < initial_max_log_variance, "
+                f"got {low}, {high}"
             )
 
 

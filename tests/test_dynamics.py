@@ -193,6 +193,8 @@ def test_bad_transitions_and_configs_are_refused() -> None:
         EnsembleConfig(ensemble_size=0)
     with pytest.raises(ConfigError):
         EnsembleConfig(initial_min_log_variance=1.0, initial_max_log_variance=0.0)
+    with pytest.raises(ConfigError, match="float32"):  # finite in float64, not in the parameter's float32
+        EnsembleConfig(initial_max_log_variance=3.402823466385289e38)
     with pytest.raises(ConfigError):
         FitConfig(validation_fraction=1.0)
     with pytest.raises(ConfigError):
