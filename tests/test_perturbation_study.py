@@ -10,9 +10,9 @@ import pytest
 from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
-from hybrid.envs.perturb import VARIANTS, ExternalForce, MassScale
+from hybrid.envs.perturb import ExternalForce, MassScale
 from hybrid.eval.cli import main
-from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER, change_point_study, format_study
+from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER
 from hybrid.gates import DisagreementGate, SurpriseGate
 
 pytestmark = pytest.mark.timeout(300)
@@ -54,29 +54,42 @@ def test_a_payload_makes_surprise_jump_while_disagreement_stays_blind(trained) -
     assert disagreement_after < 1.5 * disagreement_before
 
 
-def test_hybrid_eval_perturb_writes_the_sweep_and_the_study(trained, tmp_path, capsys) -> None:
+def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the_adapted_agents(
+    trained, tmp_path, capsys
+) -> None:
     out = tmp_path / "perturbed"
-    flags = ["--run", str(trained.run), "--out", str(out), "--perturb", "hybrid/DroneAltitudePayload-v0"]
-    flags += ["--rates", "0.5", "--gates", "surprise", "--seeds", "0", "--episodes", "1"]
+    flags = ["--run", str(trained.run), "--out", str(out), "--perturb", "hybrid/DroneAltitudeWind-v0"]
+    flags += ["--adapt", "bias", "--rates", "0.5", "--gates", "surprise", "--seeds", "0", "--episodes", "1"]
     flags += ["--workers", "1", "--calibration-episodes", "1", "--study-episodes", "1", "--no-progress"]
     main(flags)
     printed = capsys.readouterr().out
-    assert "random@surprise" in printed and "planner always" in printed
+    assert "random@surprise" in printed and "planner always" in printed and "recovered" in printed
     for name in ("sweep.csv", "sweep.json", "pareto.png", "perturb.json", "perturb.png"):
         assert (out / name).is_file(), name
     study = json.loads((out / "perturb.json").read_text())
-    assert set(study["agents"]) == {
-        "policy alone",
-        "hybrid",
-        "planner always",
-        "hybrid, nominal world",
-        NOMINAL_PLANNER,
-    }
+    agents = study["agents"]
+    stale = {"policy alone", "hybrid", "planner always", "hybrid, nominal world", NOMINAL_PLANNER}
+    assert set(agents) == stale | {"hybrid, adapted", "planner always, adapted", NOMINAL_ADAPTED}
     assert study["change_step"] == 100 and len(study["curves"]["offset"]) == 200
     assert study["curves"]["offset"][100] == 0 and set(study["notice"]) == {"disagreement", "surprise"}
-    for name, row in study["agents"].items():  # before and after add up to the episode's return
+    assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
+    assert study["adaptation"]["kind"] == "bias"
+    for name, row in agents.items():  # before and after add up to the episode's return
         after = 0.0 if row["episodes_reaching_change"] == 0 else row["return_after"]
         assert row["return_before"] + after == pytest.approx(row["return"], abs=1e-6), name
+    # the recovery rows are the paired after-change differences, recomputed here from the episodes
+    planner = study["recovery"]["planner always, adapted"]
+    pairs = zip(
+        agents["planner always, adapted"]["returns_after"],
+        agents["planner always"]["returns_after"],
+        strict=True,
+    )
+    gains = np.array([a - b for a, b in pairs if a is not None and b is not None])  # episodes that reached it
+    assert planner["difference"]["n"] == len(gains) == 1
+    assert planner["difference"]["mean"] == pytest.approx(gains.mean())
+    lost = agents[NOMINAL_PLANNER]["return_after"] - agents["planner always"]["return_after"]
+    gain = agents["planner always, adapted"]["return_after"] - agents["planner always"]["return_after"]
+    assert planner["recovered"] == pytest.approx(gain / lost)
     with pytest.raises(SystemExit, match="changes Pendulum-v1"):
         main(["--run", str(trained.run), "--perturb", "hybrid/PendulumHeavy-v1", "--no-progress"])
 
@@ -100,27 +113,3 @@ def test_with_adaptation_surprise_falls_once_the_model_has_caught_up(trained) ->
                 obs, *_ = world.step(choice.action)
         surprise[name] = np.mean(scores)
     assert surprise["adapted"] < 0.5 * surprise["stale"]
-
-
-def test_the_study_plays_the_adapted_agents_too(trained) -> None:
-    world = VARIANTS["hybrid/DroneAltitudeWind-v0"]
-    study = change_point_study(trained.run, world, episodes=2, adaptation=AdaptationConfig("bias"))
-    agents = study["agents"]
-    assert {"hybrid, adapted", "planner always, adapted", NOMINAL_PLANNER, NOMINAL_ADAPTED} <= set(agents)
-    assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
-    assert study["adaptation"]["kind"] == "bias"
-    # the recovery rows are the paired after-change differences, recomputed here from the episodes
-    planner = study["recovery"]["planner always, adapted"]
-    pairs = zip(
-        agents["planner always, adapted"]["returns_after"],
-        agents["planner always"]["returns_after"],
-        strict=True,
-    )
-    gains = np.array([a - b for a, b in pairs if a is not None and b is not None])  # episodes that reached it
-    assert planner["difference"]["n"] == len(gains) and planner["difference"]["mean"] == pytest.approx(
-        gains.mean()
-    )
-    lost = agents[NOMINAL_PLANNER]["return_after"] - agents["planner always"]["return_after"]
-    gain = agents["planner always, adapted"]["return_after"] - agents["planner always"]["return_after"]
-    assert planner["recovered"] == pytest.approx(gain / lost)
-    assert "recovered" in format_study(study)
