@@ -111,9 +111,10 @@ class SweepConfig:
     """Every cell (gates, bounds, controls) plays on a model that adapts within each episode
     (``hybrid.adaptation``, this kind with its defaults); the thresholds are still calibrated
     on the trained model. With ``--perturb`` the change-point study adds adapted agents too."""
-    compensate: bool = False
+    compensate: bool = True
     """With ``adapt``: the policy's action is corrected by the adapted model too
-    (``AdaptationConfig.compensate``: System 1 adapts, not only the planner)."""
+    (``AdaptationConfig.compensate``: System 1 adapts, not only the planner); without ``adapt``
+    there is nothing to correct it with, and the policy acts as trained."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.gates) - set(signal_names()))
@@ -144,8 +145,6 @@ class SweepConfig:
             raise ConfigError(f"backend must be 'local' or 'ray', got {self.backend!r}")
         if self.adapt is not None and self.adapt not in KINDS:
             raise ConfigError(f"adapt must be one of {KINDS} or None, got {self.adapt!r}")
-        if self.compensate and self.adapt is None:
-            raise ConfigError("compensate needs adapt (the correction comes from the adapted model)")
 
     @property
     def adaptation(self) -> AdaptationConfig | None:

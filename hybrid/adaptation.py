@@ -29,9 +29,9 @@ far above the window's typical surprise comes from another world than the window
 transitions, and a residual fitted over them would lag the change by up to ``window`` steps
 (a window mean of a constant force knows ``k / window`` of it ``k`` steps after it starts).
 
-With ``AdaptationConfig.compensate`` System 1 adapts too: the agent corrects the policy's
-action so that the adapted model reaches the state the policy meant to reach in the trained
-model's world (:meth:`AdaptiveDynamics.compensate`; disturbance feedforward).
+With ``AdaptationConfig.compensate`` (on by default) System 1 adapts too: the agent corrects
+the policy's action so that the adapted model reaches the state the policy meant to reach in the
+trained model's world (:meth:`AdaptiveDynamics.compensate`; disturbance feedforward).
 
 The planners and the imagined proposal use the adapted model when they are built on the wrapper
 (``HybridAgent.from_checkpoint(..., adaptation=...)`` does so).
@@ -106,12 +106,16 @@ class AdaptationConfig:
     a known surprise; ``None``: never."""
     keep_across_episodes: bool = False
     """Keep the window and the residual when an episode starts (a world that stays changed)."""
-    compensate: bool = False
+    compensate: bool = True
     """System 1 adapts too: the agent corrects the policy's action by one Gauss-Newton step
     towards the next state the trained model predicts for it (:meth:`AdaptiveDynamics.compensate`):
     disturbance feedforward, e.g. 4 N more thrust against a 4 N downdraft. The planners and the
     imagined proposal are unchanged (the proposal is the uncorrected policy's), and so is the
-    fallback after a failed plan (the chain's last link relies on nothing the model says)."""
+    fallback after a failed plan (the chain's last link relies on nothing the model says). On by
+    default: the corrected policy did at least as well as the uncorrected one on every changed
+    world measured (98-99% of what the change cost the policy won back on the pushed and the
+    loaded drone) and within 0.1% of it in unchanged worlds (docs/gates.md); ``False``: only
+    the planners and the proposal see the adapted model."""
     gradient_steps: int = 1
     """``gradient``: Adam steps per refit."""
     learning_rate: float = 3e-4

@@ -212,11 +212,11 @@ def test_an_adapted_sweep_plays_every_cell_on_the_adaptive_model(trained) -> Non
     direct = evaluate(agent, world, 1, EVAL_SEED_BASE)
     assert adapted["always"]["return_mean"] == pytest.approx(float(direct.returns.mean()))
     assert adapted["always"]["return_mean"] != stale["always"]["return_mean"]
+    assert adapted["never"]["return_mean"] != stale["never"]["return_mean"]  # the policy is corrected
     assert {"disagreement", "random@disagreement", "never"} <= set(adapted)
     with pytest.raises(ConfigError, match="adapt must be one of"):
         SweepConfig(adapt="kalman")  # type: ignore[arg-type]
-    assert SweepConfig(adapt="linear", compensate=True).adaptation == AdaptationConfig(
-        "linear", compensate=True
-    )
-    with pytest.raises(ConfigError, match="compensate needs adapt"):
-        SweepConfig(compensate=True)
+    assert SweepConfig(adapt="linear").adaptation == AdaptationConfig("linear", compensate=True)
+    uncorrected = SweepConfig(adapt="bias", compensate=False).adaptation
+    assert uncorrected == AdaptationConfig("bias", compensate=False)
+    assert SweepConfig().adaptation is None
