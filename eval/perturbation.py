@@ -11,10 +11,11 @@ nominal episodes are the baseline the changed ones are read against:
   gate score and the hybrid's planner use in both worlds, and each agent's mean reward. How fast
   and how far the score rises after offset 0 is how fast the gate notices.
 
-With an :class:`~hybrid.adaptation.AdaptationConfig`, the hybrid and planner always also play
-the changed world on an adaptive model (``hybrid, adapted`` and ``planner always, adapted``,
-one episode at a time: an adaptive model learns one env's transitions), and the curves add
-their surprise: how it falls once the model has caught up.
+With an :class:`~hybrid.adaptation.AdaptationConfig`, all three also play the changed world on
+an adaptive model (``policy alone, adapted``, ``hybrid, adapted`` and ``planner always,
+adapted``, one episode at a time: an adaptive model learns one env's transitions; the policy
+alone differs from its stale row only through ``AdaptationConfig.compensate``, on by default),
+and the curves add their surprise: how it falls once the model has caught up.
 """
 
 from __future__ import annotations
@@ -35,8 +36,10 @@ from hybrid.eval.stats import paired_difference
 from hybrid.record import stored_env
 
 AGENTS = ("policy alone", "hybrid", "planner always")
-ADAPTED = ("hybrid, adapted", "planner always, adapted")
+ADAPTED = ("policy alone, adapted", "hybrid, adapted", "planner always, adapted")
 """The agents that also play on an adaptive model when the study is given an adaptation."""
+RECOVERING = ("hybrid, adapted", "planner always, adapted")
+"""The adapted agents whose ``recovered`` share :func:`recovery` reports."""
 NOMINAL_PLANNER, NOMINAL_ADAPTED = "planner always, nominal world", "planner always, adapted, nominal world"
 """Planner always in the nominal world, on the trained and (with an adaptation) the adaptive model."""
 GATES = {"policy alone": "never", "hybrid": None, "planner always": "always"}
@@ -172,12 +175,13 @@ def change_point_study(
 
 
 def recovery(agents: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per adapted agent (``hybrid, adapted``, ``planner always, adapted``): the paired
-    difference of its after-change returns against the same agent on the stale model (the
-    same episodes), and ``recovered``: the share of what the change cost planner always that
+    """Per adapted agent (:data:`ADAPTED`): the paired difference of its after-change returns
+    against the same agent on the stale model (the same episodes), and, for the hybrid and
+    planner always, ``recovered``: the share of what the change cost planner always that
     adaptation won back, ``(adapted - stale) / (nominal - stale)`` with ``nominal`` planner
-    always in the nominal world (1: all of it; NaN when the change cost nothing). The nominal
-    world's own cost of adapting is the paired difference of the two nominal planner-always rows."""
+    always in the nominal world (1: all of it; NaN when the change cost nothing, and for the
+    policy alone, which has no nominal-world row to be measured against). The nominal world's
+    own cost of adapting is the paired difference of the two nominal planner-always rows."""
 
     def after(name: str) -> np.ndarray:
         return np.array([np.nan if r is None else r for r in agents[name]["returns_after"]], dtype=np.float64)
@@ -193,7 +197,7 @@ def recovery(agents: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
         gain = agents[adapted]["return_after"] - agents[stale]["return_after"]
         result[adapted] = {
             "difference": dataclasses.asdict(paired_difference(treated[both], control[both])),
-            "recovered": float(gain / lost) if adapted in ADAPTED and abs(lost) > 1e-12 else float("nan"),
+            "recovered": float(gain / lost) if adapted in RECOVERING and abs(lost) > 1e-12 else float("nan"),
         }
     return result
 

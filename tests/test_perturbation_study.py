@@ -69,7 +69,8 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
     study = json.loads((out / "perturb.json").read_text())
     agents = study["agents"]
     stale = {"policy alone", "hybrid", "planner always", "hybrid, nominal world", NOMINAL_PLANNER}
-    assert set(agents) == stale | {"hybrid, adapted", "planner always, adapted", NOMINAL_ADAPTED}
+    adapted = {"policy alone, adapted", "hybrid, adapted", "planner always, adapted", NOMINAL_ADAPTED}
+    assert set(agents) == stale | adapted
     assert study["change_step"] == 100 and len(study["curves"]["offset"]) == 200
     assert study["curves"]["offset"][100] == 0 and set(study["notice"]) == {"disagreement", "surprise"}
     assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
@@ -90,6 +91,16 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
     lost = agents[NOMINAL_PLANNER]["return_after"] - agents["planner always"]["return_after"]
     gain = agents["planner always, adapted"]["return_after"] - agents["planner always"]["return_after"]
     assert planner["recovered"] == pytest.approx(gain / lost)
+    policy = study["recovery"]["policy alone, adapted"]  # corrected by the bias (compensate's default)
+    reached = [
+        a is not None and b is not None
+        for a, b in zip(
+            agents["policy alone, adapted"]["returns_after"],
+            agents["policy alone"]["returns_after"],
+            strict=True,
+        )
+    ]  # the tiny run's policy alone may crash before the change
+    assert policy["difference"]["n"] == sum(reached) and np.isnan(policy["recovered"])
     with pytest.raises(SystemExit, match="changes Pendulum-v1"):
         main(["--run", str(trained.run), "--perturb", "hybrid/PendulumHeavy-v1", "--no-progress"])
 
