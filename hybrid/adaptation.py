@@ -84,9 +84,13 @@ class AdaptationConfig:
     network."""
     window: int = 32
     """``M``: the last real transitions the residual is fitted to (GrBAL/ReBAL: 16-32)."""
-    ridge: float = 1.0
-    """``linear``: the ridge penalty per window row on the standardised coefficients (large:
-    towards ``bias``)."""
+    ridge: float = 2.0
+    """``linear``: the ridge penalty on the standardised coefficients, in rows of evidence: a
+    full window of ``M`` rows keeps about ``M / (M + ridge)`` of a slope (94% at 32 rows), a
+    window of a few rows just after a change point much less (large: towards ``bias``). A
+    penalty that grew with the window (``ridge * M``, until commit cd275fe) halved every slope
+    however many rows there were: on the heavier pendulum the residual knew half the torque's
+    loss."""
     trigger: float = 0.0
     """Refit only once a transition's surprise (``Proposal.surprise``, the trained-and-adapted
     model's normalised miss) exceeds this; 0 refits after every transition. Once triggered it
@@ -370,7 +374,7 @@ class AdaptiveDynamics:
             weights = inputs.new_zeros(D, self.observation_size)
         else:
             x = (inputs - mean) / std
-            gram = x.T @ x + self.config.ridge * len(x) * torch.eye(D, dtype=x.dtype, device=x.device)
+            gram = x.T @ x + self.config.ridge * torch.eye(D, dtype=x.dtype, device=x.device)
             weights = torch.linalg.solve(gram, x.T @ (residuals - offset))
         fit = (mean, std, weights, offset)
         if not all(bool(torch.isfinite(t).all()) for t in fit):

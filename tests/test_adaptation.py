@@ -12,12 +12,12 @@ import torch
 
 from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.agent import HybridAgent
-from hybrid.envs.perturb import ExternalForce
+from hybrid.envs.perturb import ExternalForce, MassScale
 from hybrid.errors import ConfigError, InputError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from tests.builders import make_agent, qp
-from tests.fake_models import PoisonedDynamics
+from tests.fake_models import PendulumDynamics, PoisonedDynamics
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -157,6 +157,27 @@ def test_compensation_adds_the_pushs_thrust_to_the_policy(drone, compensate) -> 
     else:
         assert extra == [0.0] * 150
         assert error == pytest.approx(FORCE / HoverPolicy.GAIN, abs=0.01)
+
+
+def test_the_linear_residual_recovers_a_heavier_pendulums_torque_gain() -> None:
+    """Pendulum-v1's bob 1.5 times heavier: a torque ``u`` changes the angular velocity by
+    ``3 dt u / 1.5`` instead of ``3 dt u``, so the exact model's miss in it is ``-0.05 u``,
+    linear in the action. Fitted to a full window of random-torque transitions, the linear
+    residual's slope in the torque is that gain change to within 10% (the ridge's shrinkage at
+    32 rows; a penalty that grew with the window would halve it)."""
+    env = MassScale(gym.make("Pendulum-v1"), 1.5)
+    model = AdaptiveDynamics(PendulumDynamics(), AdaptationConfig("linear", window=32, restart=None))
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(32):
+        action = rng.uniform(-2.0, 2.0, size=1).astype(np.float32)
+        next_obs, *_ = env.step(action)
+        model.observe(torch.as_tensor(obs), torch.as_tensor(action), torch.as_tensor(next_obs))
+        obs = next_obs
+    state = torch.as_tensor(obs)
+    low, high = (model.residual(state, torch.tensor([u])) for u in (-0.5, 0.5))
+    assert low is not None and high is not None
+    assert float(high[2] - low[2]) == pytest.approx(-0.05, rel=0.1)
 
 
 @pytest.mark.parametrize("kind", ["linear", "gradient"])
