@@ -73,29 +73,6 @@ class SleepingDynamics(LinearDynamics):
         return super().predict(obs, action)
 
 
-class PendulumDynamics:
-    """Gymnasium's Pendulum-v1 equations in torch, on its observation ``(cos, sin, thdot)``: the
-    true model a learned one is compared with."""
-
-    observation_size, action_size, ensemble_size = 3, 1, 1
-
-    def __init__(self, g: float = 10.0, dt: float = 0.05) -> None:
-        self.g, self.dt = g, dt
-        self.device, self.dtype = torch.device("cpu"), torch.float32
-
-    def predict(self, obs: Tensor, action: Tensor) -> Prediction:
-        obs, action = obs.to(self.dtype), action.to(self.dtype)
-        angle = torch.atan2(obs[..., 1], obs[..., 0])
-        torque = action[..., 0].clamp(-2.0, 2.0)
-        velocity = obs[..., 2] + (3 * self.g / 2 * torch.sin(angle) + 3.0 * torque) * self.dt
-        velocity = velocity.clamp(-8.0, 8.0)
-        angle = angle + velocity * self.dt
-        mean = torch.stack([torch.cos(angle), torch.sin(angle), velocity], dim=-1)
-        if mean.ndim == 2:
-            mean = mean.unsqueeze(0)
-        return Prediction(mean, torch.zeros_like(mean), None)
-
-
 class KnownValue:
     """A value with known members: member ``e`` is ``function(obs) + offsets[e]``; ``discount``
     may be 1 (nothing the learned ``ValueEnsemble`` allows, but a test of "adds nothing")."""

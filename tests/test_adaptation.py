@@ -12,12 +12,13 @@ import torch
 
 from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.agent import HybridAgent
+from hybrid.envs.pendulum_model import PendulumEquations
 from hybrid.envs.perturb import ExternalForce, MassScale
 from hybrid.errors import ConfigError, InputError
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.linear_dynamics import LinearDynamics
 from tests.builders import make_agent, qp
-from tests.fake_models import PendulumDynamics, PoisonedDynamics
+from tests.fake_models import PoisonedDynamics
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -166,7 +167,7 @@ def test_the_linear_residual_recovers_a_heavier_pendulums_torque_gain() -> None:
     residual's slope in the torque is that gain change to within 10% (the ridge's shrinkage at
     32 rows; a penalty that grew with the window would halve it)."""
     env = MassScale(gym.make("Pendulum-v1"), 1.5)
-    model = AdaptiveDynamics(PendulumDynamics(), AdaptationConfig("linear", window=32, restart=None))
+    model = AdaptiveDynamics(PendulumEquations(), AdaptationConfig("linear", window=32, restart=None))
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     for _ in range(32):

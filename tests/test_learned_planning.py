@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from hybrid.envs.pendulum_model import PendulumEquations
 from hybrid.models import EnsembleDynamics, FitConfig
 from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig
 from hybrid.tasks import task_for
-from tests.fake_models import PendulumDynamics
 from tests.transitions import random_transitions
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
@@ -41,7 +41,7 @@ def test_pendulum_ensemble_from_200_random_steps_plans_like_the_true_model() -> 
     }
     for seed in (0, 3):  # start angles 0.86 and -2.6 rad
         for name, make in planners.items():
-            true_return = episode_return(env, make(PendulumDynamics(), task, env.action_space), seed)
+            true_return = episode_return(env, make(PendulumEquations(), task, env.action_space), seed)
             learned_return = episode_return(env, make(model, task, env.action_space), seed)
             print(f"Pendulum seed {seed} {name}: true model {true_return:.1f}, learned {learned_return:.1f}")
             assert learned_return > true_return - 0.05 * abs(true_return) - 2.0, (seed, name)
