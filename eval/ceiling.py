@@ -62,9 +62,18 @@ def after_change_returns(
     return returns
 
 
+def _at_least_two(text: str) -> int:
+    """An episode count with an interval (argparse type)."""
+    if not text.isdigit() or int(text) < 2:
+        raise argparse.ArgumentTypeError(
+            f"needs an integer >= 2 (an interval needs two episodes), got {text!r}"
+        )
+    return int(text)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--episodes", type=_at_least_two, default=20)
     parser.add_argument("--seed", type=int, default=20_000)
     parser.add_argument("--horizon", type=int, default=SamplingConfig().horizon)
     args = parser.parse_args(argv)

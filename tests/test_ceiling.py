@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -38,9 +40,16 @@ def test_the_equations_predict_the_heavier_worlds_every_step_as_the_study_switch
     assert max(nominal_errors[world.change_step :]) > 1e-3
 
 
-def test_the_equations_refuse_a_non_positive_mass() -> None:
-    with pytest.raises(ConfigError, match="mass must be > 0"):
-        PendulumEquations(mass=0.0)
+def test_the_equations_refuse_a_mass_that_is_not_finite_and_positive() -> None:
+    for mass in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ConfigError, match="mass must be finite and > 0"):
+            PendulumEquations(mass=mass)
+
+
+def test_the_ceiling_cli_refuses_fewer_than_two_episodes(capsys) -> None:
+    with pytest.raises(SystemExit):
+        ceiling.main(["--episodes", "1"])
+    assert "an interval needs two episodes" in capsys.readouterr().err
 
 
 def test_the_ceiling_cli_prints_both_worlds_and_the_paired_difference(capsys) -> None:

@@ -10,6 +10,8 @@ On the observation ``(cos theta, sin theta, theta_dot)``, with the env's constan
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -37,8 +39,8 @@ class PendulumEquations:
         self, mass: float = 1.0, length: float = 1.0, gravity: float = 10.0, dt: float = 0.05
     ) -> None:
         for name, value in (("mass", mass), ("length", length), ("dt", dt)):
-            if not value > 0.0:
-                raise ConfigError(f"PendulumEquations.{name} must be > 0, got {value!r}")
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"PendulumEquations.{name} must be finite and > 0, got {value!r}")
         self.mass, self.length, self.gravity, self.dt = mass, length, gravity, dt
 
     @property
