@@ -101,7 +101,7 @@ def test_a_module_inside_the_run_folder_is_not_imported_from_the_project_directo
 
 
 @pytest.mark.reliability(32)
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(20, func_only=True)  # not the session fixture's training
 @pytest.mark.parametrize(
     ("section", "field", "value"),
     [
@@ -184,7 +184,7 @@ def test_deeply_nested_json_is_a_corrupt_checkpoint(trained, tmp_path) -> None:
 
 
 @pytest.mark.reliability(34)
-@pytest.mark.timeout(10)
+@pytest.mark.timeout(10, func_only=True)  # not the session fixture's training
 def test_manifest_paths_outside_the_folder_symlinks_fifos_and_devices_are_refused(trained, tmp_path) -> None:
     secret = tmp_path / "secret.txt"
     secret.write_text("the attacker must never see this")
