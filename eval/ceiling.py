@@ -25,15 +25,15 @@ from tqdm import tqdm
 
 import hybrid  # noqa: F401  (registers the changed worlds)
 from hybrid.envs.pendulum_model import PendulumEquations
-from hybrid.envs.perturb import variant
+from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, variant
 from hybrid.eval.stats import mean_interval, paired_difference
 from hybrid.models.device import set_threads
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.tasks import task_for
 
 CHANGED = "hybrid/PendulumHeavy-v1"
-HEAVIER = 1.5
-"""The bob's mass after the change (``hybrid.envs.perturb.heavy_pendulum``)."""
+HEAVIER = HEAVY_PENDULUM_SCALE
+"""The bob's mass after the change (Pendulum-v1's bob weighs 1)."""
 
 
 def after_change_returns(

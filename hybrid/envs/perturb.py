@@ -352,10 +352,14 @@ def drone_payload(at_step: int, **kwargs: Any) -> gym.Env:
     return MassScale(DroneAltitudeEnv(**kwargs), 1.5, at_step=at_step)
 
 
+HEAVY_PENDULUM_SCALE = 1.5
+"""How many times heavier ``hybrid/PendulumHeavy-v1``'s bob becomes at its change."""
+
+
 def heavy_pendulum(at_step: int, **kwargs: Any) -> gym.Env:
     """Pendulum-v1 whose bob becomes 1.5 times heavier at step 20 of 200, in the middle of the
     swing-up (its torque moves it 2/3 as much; gravity's pull on the angle is unchanged)."""
-    return MassScale(PendulumEnv(**kwargs), 1.5, at_step=at_step)
+    return MassScale(PendulumEnv(**kwargs), HEAVY_PENDULUM_SCALE, at_step=at_step)
 
 
 def heavy_pole(at_step: int, **kwargs: Any) -> gym.Env:
