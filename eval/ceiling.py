@@ -32,8 +32,6 @@ from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.tasks import task_for
 
 CHANGED = "hybrid/PendulumHeavy-v1"
-HEAVIER = HEAVY_PENDULUM_SCALE
-"""The bob's mass after the change (Pendulum-v1's bob weighs 1)."""
 
 
 def after_change_returns(
@@ -52,12 +50,13 @@ def after_change_returns(
         obs, _ = env.reset(seed=seed + episode)
         after = 0.0
         for step in range(world.max_episode_steps):
-            model.mass = HEAVIER if changed and step >= world.change_step else 1.0
+            model.mass = HEAVY_PENDULUM_SCALE if changed and step >= world.change_step else 1.0
             action = planner.plan(torch.as_tensor(obs)).actions[0].numpy()
             obs, reward, terminated, truncated, _ = env.step(action)
             after += float(reward) if step >= world.change_step else 0.0
             if terminated or truncated:
                 break
+        env.close()
         returns.append(after)
     return returns
 

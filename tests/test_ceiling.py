@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from hybrid.envs.pendulum_model import PendulumEquations
-from hybrid.envs.perturb import variant
+from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, variant
 from hybrid.errors import ConfigError
 from hybrid.eval import ceiling
 
@@ -28,7 +28,7 @@ def test_the_equations_predict_the_heavier_worlds_every_step_as_the_study_switch
     rng = np.random.default_rng(4)
     nominal_errors = []
     for step in range(60):
-        switched.mass = ceiling.HEAVIER if step >= world.change_step else 1.0
+        switched.mass = HEAVY_PENDULUM_SCALE if step >= world.change_step else 1.0
         action = rng.uniform(-2.5, 2.5, size=1).astype(np.float32)  # beyond the bounds too: clipped alike
         inputs = torch.as_tensor(obs)[None], torch.as_tensor(action)[None]
         predicted = switched.predict(*inputs).mean[0, 0].numpy()
