@@ -28,6 +28,9 @@ is 3.2 GB in float64."""
 _WARN_CONDITION = 1e8
 """Condition number of ``H`` above which :class:`LinearMPC` warns at construction."""
 
+FACTORISATION_TIMINGS = 3
+"""Timed factorisations whose fastest estimates an iteration's cost under a time budget."""
+
 
 class ConditioningWarning(UserWarning):
     """The condensed Hessian is so ill-conditioned that solves may stop unconverged."""
@@ -553,17 +556,23 @@ class LinearMPC:
         """Under a time budget, before a QP is built: ProxSuite factorises a matrix of the
         condensed Hessian's size when it builds the QP and again as it iterates, so one timed
         Cholesky factorisation of it (once per problem size) is the estimate of an iteration's
-        cost until solves are measured; the caps then bound the first solve too. Returns why
-        the solve is skipped when building and one iteration would overrun the budget, else ``""``."""
+        cost until solves are measured; the caps then bound the first solve too. The estimate is
+        kept for the problem's size, so it is the fastest of :data:`FACTORISATION_TIMINGS`
+        timings: one timing the OS preempted made every later solve refuse (a 30-variable QP
+        measured at 8.3 ms under a 2 ms budget on a loaded machine). Returns why the solve is
+        skipped when building and one iteration would overrun the budget, else ``""``."""
         budget_ms = self.settings.time_budget_ms
         if budget_ms is None:
             return ""
         H = condensation.H
         if self._factorisation_seconds is None or self._factorisation_seconds[0] != len(H):
             shifted = H + (1.0 + float(np.abs(H).max())) * np.eye(len(H))  # definite, same cost
-            started = time.perf_counter()
-            np.linalg.cholesky(shifted)
-            self._factorisation_seconds = (len(H), time.perf_counter() - started)
+            timings = []
+            for _ in range(FACTORISATION_TIMINGS):
+                started = time.perf_counter()
+                np.linalg.cholesky(shifted)
+                timings.append(time.perf_counter() - started)
+            self._factorisation_seconds = (len(H), min(timings))
             self._seconds_per_iteration = max(self._seconds_per_iteration, self._factorisation_seconds[1])
         estimate_ms = 2e3 * self._factorisation_seconds[1]
         if estimate_ms <= budget_ms:

@@ -398,6 +398,38 @@ def test_a_time_budget_bounds_the_first_solve_of_a_fresh_qp() -> None:
     assert "time budget" in result.reason
 
 
+@pytest.mark.reliability(44)
+@pytest.mark.timeout(60)
+def test_one_preempted_timing_does_not_refuse_every_later_solve(monkeypatch) -> None:
+    """Under a budget the cost of building the QP is estimated once per problem size from timed
+    factorisations of its Hessian. One of them stalled by the OS (here: the first sleeps 50 ms,
+    against a 20 ms budget) must not make the solver refuse every later solve; factorisations
+    that are all that slow still refuse, with the reason."""
+    model = LinearModel(A=np.array([[1.0, 0.05], [0.0, 1.0]]), B=np.array([[0.001], [0.05]]), C=np.eye(2))
+    x, u = np.array([1.0, 0.0]), np.zeros(1)
+    factorise, calls = np.linalg.cholesky, []
+
+    def stalled(matrix: np.ndarray, stall: bool) -> np.ndarray:
+        calls.append(len(matrix))
+        if stall:
+            time.sleep(0.05)
+        return factorise(matrix)
+
+    def mpc() -> LinearMPC:
+        return LinearMPC(
+            model, 30, np.eye(2), np.eye(1), u_min=-1.0, u_max=1.0, settings=QPSettings(time_budget_ms=20.0)
+        )
+
+    monkeypatch.setattr(np.linalg, "cholesky", lambda matrix: stalled(matrix, stall=len(calls) == 0))
+    once = mpc()
+    results = [once.solve(x, 0.0, u) for _ in range(3)]
+    assert calls, "the budget's estimate no longer times a factorisation: this test tests nothing"
+    assert all("building" not in r.reason and r.iterations >= 1 for r in results), [r.reason for r in results]
+    monkeypatch.setattr(np.linalg, "cholesky", lambda matrix: stalled(matrix, stall=True))
+    always = mpc().solve(x, 0.0, u)
+    assert not always.ok and always.status is SolveStatus.TIME_LIMIT and "building" in always.reason
+
+
 @pytest.mark.reliability(32)
 @pytest.mark.timeout(10)
 def test_a_huge_mpc_horizon_is_a_config_error_not_a_memory_error() -> None:
