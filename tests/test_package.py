@@ -41,6 +41,7 @@ def test_every_export_exists_and_the_errors_are_there() -> None:
         "hybrid/PendulumHeavy-v1",
         "hybrid/InvertedPendulumHeavyPole-v5",
         "hybrid/InvertedPendulumPushedPole-v5",
+        "hybrid/InvertedPendulumHardPush-v5",
     ],
 )
 def test_the_registered_envs_have_serialisable_specs(env_id: str) -> None:

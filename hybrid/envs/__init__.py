@@ -3,7 +3,8 @@
 ``hybrid/DroneAltitude-v0``: the primer's drone altitude hold (:mod:`hybrid.envs.drone`),
 200 steps of 0.05 s per episode. The changed worlds of :mod:`hybrid.envs.perturb`
 (``hybrid/DroneAltitudePayload-v0``, ``hybrid/DroneAltitudeWind-v0``, ``hybrid/PendulumHeavy-v1``,
-``hybrid/InvertedPendulumHeavyPole-v5``, ``hybrid/InvertedPendulumPushedPole-v5``) are registered with it.
+``hybrid/InvertedPendulumHeavyPole-v5``, ``hybrid/InvertedPendulumPushedPole-v5``,
+``hybrid/InvertedPendulumHardPush-v5``) are registered with it.
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ REGISTRATIONS = (
     Registration(
         "hybrid/InvertedPendulumPushedPole-v5",
         "hybrid.envs.perturb:pushed_pole",
+        1000,
+        {"at_step": 20},
+        "InvertedPendulum-v5",
+    ),
+    Registration(
+        "hybrid/InvertedPendulumHardPush-v5",
+        "hybrid.envs.perturb:hard_pushed_pole",
         1000,
         {"at_step": 20},
         "InvertedPendulum-v5",

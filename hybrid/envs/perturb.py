@@ -385,8 +385,19 @@ def pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
     return ExternalForce(InvertedPendulumEnv(**kwargs), (5.0, 0.0, 0.0), at_step=at_step, body="pole")
 
 
+def hard_pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
+    """InvertedPendulum-v5 (MuJoCo) whose pole is pushed sideways by a constant 7 N at its
+    centre of mass from step 20: the pole must lean about 0.14 rad into it (of the 0.2 allowed)
+    and the cart's motor must hold the push, or the cart drifts into its rail; a planner on the
+    trained model falls within about 40 steps of the change."""
+    from gymnasium.envs.mujoco.inverted_pendulum_v5 import InvertedPendulumEnv
+
+    return ExternalForce(InvertedPendulumEnv(**kwargs), (7.0, 0.0, 0.0), at_step=at_step, body="pole")
+
+
 _BUILDERS = {
-    build.__name__: build for build in (drone_payload, drone_wind, heavy_pendulum, heavy_pole, pushed_pole)
+    build.__name__: build
+    for build in (drone_payload, drone_wind, heavy_pendulum, heavy_pole, pushed_pole, hard_pushed_pole)
 }
 """The changed worlds' builders by name (the entry points of :data:`hybrid.envs.REGISTRATIONS`)."""
 
