@@ -380,19 +380,23 @@ def pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
     """InvertedPendulum-v5 (MuJoCo) whose pole is pushed sideways by a constant 5 N at its centre
     of mass from step 20: the drift term changes; the pole stays up only leaning about 0.1 rad
     into the push (of the 0.2 allowed) while the cart's motor holds the push."""
-    from gymnasium.envs.mujoco.inverted_pendulum_v5 import InvertedPendulumEnv
-
-    return ExternalForce(InvertedPendulumEnv(**kwargs), (5.0, 0.0, 0.0), at_step=at_step, body="pole")
+    return _pole_pushed_by(5.0, at_step, kwargs)
 
 
 def hard_pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
     """InvertedPendulum-v5 (MuJoCo) whose pole is pushed sideways by a constant 7 N at its
     centre of mass from step 20: the pole must lean about 0.14 rad into it (of the 0.2 allowed)
-    and the cart's motor must hold the push, or the cart drifts into its rail; a planner on the
-    trained model falls within about 40 steps of the change."""
+    and the cart's motor must hold the push, or the cart drifts into its rail; a planner on a
+    trained model fell about 40 steps after it (docs/gates.md)."""
+    return _pole_pushed_by(7.0, at_step, kwargs)
+
+
+def _pole_pushed_by(newtons: float, at_step: int, kwargs: dict[str, Any]) -> gym.Env:
+    """InvertedPendulum-v5 whose pole is pushed along +x by ``newtons`` at its centre of mass
+    from ``at_step`` on."""
     from gymnasium.envs.mujoco.inverted_pendulum_v5 import InvertedPendulumEnv
 
-    return ExternalForce(InvertedPendulumEnv(**kwargs), (7.0, 0.0, 0.0), at_step=at_step, body="pole")
+    return ExternalForce(InvertedPendulumEnv(**kwargs), (newtons, 0.0, 0.0), at_step=at_step, body="pole")
 
 
 _BUILDERS = {
