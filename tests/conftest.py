@@ -22,11 +22,12 @@ RUN_FIRST = (
     "tests/test_learned_planning.py::test_drone_ensemble_flies_cem_to_the_reference",
 )
 """Collected first, in this order: the longest slow test (the value's end-to-end run, about
-250 s alone) and the shortest (about 40 s). ``pytest -n 2`` hands each worker two consecutive
+190 s alone) and the shortest (about 40 s). ``pytest -n 2`` hands each worker two consecutive
 tests to start with, so one worker takes these two and the other the next two, the pendulum's
-planning test and the README's quick start (about 130 s each), and the smoke preset's goes to
-whichever is free first. With only the value test moved first, it shared a worker with the
-pendulum's and the slow suite took 375 s on CI's two cores (304 s in this order)."""
+planning test (about 75 s) and the README's quick start (about 120 s), and the smoke preset's
+(about 55 s) goes to whichever is free first. With only the value test moved first, it shared a
+worker with the pendulum's and the slow suite took 375 s on CI's two cores (304 s in this
+order, when the value test trained a second run and took about 250 s alone)."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -1,7 +1,7 @@
 """End to end (slow): on InvertedPendulum-v5, whose failures lie past a 5-step horizon (the cart
 meets its rail), a short run with the learned value plans past its horizon (its planner
-outlasts the planner of the same run without the value, on the same start states), and its
-hybrid agent keeps the pole up for the whole episode."""
+outlasts the same planner on the same model with the value taken away, on the same start
+states), and its hybrid agent keeps the pole up for the whole episode."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import pytest
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan
+from hybrid.planners import CEMPlanner
 from hybrid.training.loop import TrainConfig, Trainer
 from hybrid.training.presets import with_preset
 
@@ -46,14 +47,23 @@ def always_planning(agent: HybridAgent) -> HybridAgent:
     )
 
 
+def without_the_value(agent: HybridAgent) -> HybridAgent:
+    """``agent`` with the same model, policy, gate and CEM settings, its planner scoring the
+    horizon's rewards alone (the gate still reads the value's signals, if it reads any)."""
+    assert isinstance(agent.planner, CEMPlanner) and agent.value is not None
+    task = agent.planner.scorer.task
+    planner = CEMPlanner(agent.model, task, agent.action_space, agent.planner.config)
+    return HybridAgent(
+        agent.policy, agent.model, planner, agent.gate, agent.action_space, agent.config, agent.value
+    )
+
+
 def test_a_short_run_with_the_value_plans_and_acts_past_its_horizon(tmp_path) -> None:
-    """Planning on every step, the value run outlasts the run without it (paired start states);
-    its hybrid keeps the pole up all 500 steps from every start state (measured on 10 start
-    states: all 500, at 10% planning)."""
+    """Planning on every step, the run's planner outlasts itself without the value (the same
+    model, paired start states); its hybrid keeps the pole up all 500 steps from every start
+    state (measured on 10 start states: all 500, at 10% planning)."""
     valued = Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "value"))).train().agent
-    # the preset's --no-use-value twin cut the same way: without a value the preset never relabels
-    blind_config = dataclasses.replace(SHORT, use_value=False, reanalyse="off", out=str(tmp_path / "none"))
-    blind = Trainer(blind_config).train().agent
+    blind = without_the_value(valued)
     planned, planned_blind = returns(always_planning(valued), 500), returns(always_planning(blind), 500)
     hybrid, hybrid_blind = returns(valued, 500), returns(blind, 500)
     print(f"planner always (500 steps): value {planned}, none {planned_blind}")
