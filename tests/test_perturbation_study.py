@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
-from hybrid.envs.perturb import ExternalForce, MassScale
+from hybrid.envs.perturb import VARIANTS, ExternalForce, MassScale, variant
 from hybrid.eval.cli import main
 from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER
 from hybrid.gates import DisagreementGate, SurpriseGate
@@ -54,11 +56,26 @@ def test_a_payload_makes_surprise_jump_while_disagreement_stays_blind(trained) -
     assert disagreement_after < 1.5 * disagreement_before
 
 
+@pytest.fixture
+def short_wind(monkeypatch) -> str:
+    """``hybrid/DroneAltitudeWind-v0`` cut to 60 steps, the downdraft from step 30 (the study
+    plays nine agents; the registered 200 steps took a minute of the suite), registered as a
+    changed world for this test."""
+    env_id = "tests/DroneAltitudeWindShort-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, "hybrid.envs.perturb:drone_wind", max_episode_steps=60, kwargs={"at_step": 30})
+    world = variant("hybrid/DroneAltitudeWind-v0")
+    monkeypatch.setitem(
+        VARIANTS, env_id, dataclasses.replace(world, env_id=env_id, change_step=30, max_episode_steps=60)
+    )
+    return env_id
+
+
 def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the_adapted_agents(
-    trained, tmp_path, capsys
+    trained, short_wind, tmp_path, capsys
 ) -> None:
     out = tmp_path / "perturbed"
-    flags = ["--run", str(trained.run), "--out", str(out), "--perturb", "hybrid/DroneAltitudeWind-v0"]
+    flags = ["--run", str(trained.run), "--out", str(out), "--perturb", short_wind]
     flags += ["--adapt", "bias", "--rates", "0.5", "--gates", "surprise", "--seeds", "0", "--episodes", "1"]
     flags += ["--workers", "1", "--calibration-episodes", "1", "--study-episodes", "1", "--no-progress"]
     main(flags)
@@ -71,8 +88,8 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
     stale = {"policy alone", "hybrid", "planner always", "hybrid, nominal world", NOMINAL_PLANNER}
     adapted = {"policy alone, adapted", "hybrid, adapted", "planner always, adapted", NOMINAL_ADAPTED}
     assert set(agents) == stale | adapted
-    assert study["change_step"] == 100 and len(study["curves"]["offset"]) == 200
-    assert study["curves"]["offset"][100] == 0 and set(study["notice"]) == {"disagreement", "surprise"}
+    assert study["change_step"] == 30 and len(study["curves"]["offset"]) == 60
+    assert study["curves"]["offset"][30] == 0 and set(study["notice"]) == {"disagreement", "surprise"}
     assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
     assert study["adaptation"]["kind"] == "bias"
     for name, row in agents.items():  # before and after add up to the episode's return

@@ -59,14 +59,14 @@ def without_the_value(agent: HybridAgent) -> HybridAgent:
 
 
 def test_a_short_run_with_the_value_plans_and_acts_past_its_horizon(tmp_path) -> None:
-    """Planning on every step, the run's planner outlasts itself without the value (the same
-    model, paired start states); its hybrid keeps the pole up all 500 steps from every start
-    state (measured on 10 start states: all 500, at 10% planning)."""
+    """Planning on every step (300 steps at most), the run's planner outlasts itself without the
+    value (the same model, paired start states); its hybrid keeps the pole up all 500 steps from
+    every start state (measured on 10 start states: all 500, at 10% planning)."""
     valued = Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "value"))).train().agent
     blind = without_the_value(valued)
-    planned, planned_blind = returns(always_planning(valued), 500), returns(always_planning(blind), 500)
+    planned, planned_blind = returns(always_planning(valued), 300), returns(always_planning(blind), 300)
     hybrid, hybrid_blind = returns(valued, 500), returns(blind, 500)
-    print(f"planner always (500 steps): value {planned}, none {planned_blind}")
+    print(f"planner always (300 steps): value {planned}, none {planned_blind}")
     print(f"hybrid, calibrated gate (500 steps): value {hybrid}, none {hybrid_blind}")
     assert planned.mean() > planned_blind.mean() + 50  # the same seeds, paired start states
     assert (hybrid == 500).all(), f"the value run's hybrid fell: {hybrid} (without the value {hybrid_blind})"

@@ -8,6 +8,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -26,8 +27,6 @@ from tests.runs import TINY, tiny_flags
 pytestmark = pytest.mark.timeout(180)
 ROOT = Path(__file__).resolve().parents[2]
 ONE_ROUND = dataclasses.replace(TINY, iterations=1)
-LONGER = dataclasses.replace(TINY, iterations=4)
-"""Long enough (about 10 s) that a second process reaches the lock while the first trains."""
 
 
 def checkpoint_bytes(run: Path) -> dict[str, bytes]:
@@ -92,18 +91,23 @@ def hybrid_train(flags: list[str]) -> subprocess.Popen:
 @pytest.mark.reliability(37)
 @pytest.mark.timeout(300)
 def test_a_second_hybrid_train_on_the_same_folder_refuses_at_once(tmp_path) -> None:
+    """The first run is paused (SIGSTOP) as soon as it holds the lock, so the second meets it
+    mid-run however fast either is; resumed, the first finishes as a run trained alone does."""
     solo, shared = tmp_path / "solo", tmp_path / "shared"
-    alone = hybrid_train(tiny_flags(str(solo), LONGER))  # the reference, trained alongside
-    first = hybrid_train(tiny_flags(str(shared), LONGER))
+    alone = hybrid_train(tiny_flags(str(solo), ONE_ROUND))  # the reference, trained alongside
+    first = hybrid_train(tiny_flags(str(shared), ONE_ROUND))
     deadline = time.monotonic() + 60
     while not lock_is_held(shared) and first.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(0.01)
     assert lock_is_held(shared), "the first run never took the lock"
-    second = hybrid_train(tiny_flags(str(shared), LONGER))
-    _, error = second.communicate(timeout=60)
+    os.kill(first.pid, signal.SIGSTOP)
+    try:
+        second = hybrid_train(tiny_flags(str(shared), ONE_ROUND))
+        _, error = second.communicate(timeout=60)
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
     assert second.returncode != 0
     assert "another hybrid-train" in error.decode()
-    assert first.poll() is None, "the first run ended before the second was refused: lengthen LONGER"
     assert first.wait(200) == 0, first.stderr.read().decode()
     assert alone.wait(200) == 0, alone.stderr.read().decode()
     assert checkpoint_bytes(shared) == checkpoint_bytes(solo)  # the first is untouched
