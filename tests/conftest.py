@@ -7,6 +7,7 @@ import dataclasses
 import gymnasium as gym
 import pytest
 
+from hybrid.envs.perturb import VARIANTS, variant
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models.device import set_threads
 from hybrid.training.loop import Trainer, TrainResult
@@ -63,3 +64,18 @@ def drone() -> gym.Env:
 @pytest.fixture(scope="module")
 def exact(drone) -> LinearDynamics:
     return LinearDynamics(drone.unwrapped.observation_model())
+
+
+@pytest.fixture
+def short_wind(monkeypatch) -> str:
+    """``hybrid/DroneAltitudeWind-v0`` cut to 60 steps, the downdraft from step 30, registered as a
+    changed world for the test (studies and sweeps of the changed world play whole episodes: the
+    registered 200 steps took a minute of the fast suite for ``hybrid-eval --perturb`` alone)."""
+    env_id = "tests/DroneAltitudeWindShort-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, "hybrid.envs.perturb:drone_wind", max_episode_steps=60, kwargs={"at_step": 30})
+    world = variant("hybrid/DroneAltitudeWind-v0")
+    monkeypatch.setitem(
+        VARIANTS, env_id, dataclasses.replace(world, env_id=env_id, change_step=30, max_episode_steps=60)
+    )
+    return env_id

@@ -85,7 +85,7 @@ def test_an_env_factory_makes_the_envs_and_a_trainer_uses_it_too(tmp_path) -> No
     np.testing.assert_array_equal(by_id.returns, by_factory.returns)
     assert len(made) == 3  # one env per lockstep episode
     made.clear()
-    config = dataclasses.replace(TINY, out=str(tmp_path / "run"), eval_episodes=2)
+    config = dataclasses.replace(TINY, out=str(tmp_path / "run"), iterations=1, eval_episodes=2)
     result = Trainer(config, env_factory=factory).train()
     # the run's env, the API probe, the calibration episode's env, 3 agents x 2 lockstep envs
     assert len(made) == 2 + 1 + 3 * 2

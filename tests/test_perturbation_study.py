@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
 from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
-from hybrid.envs.perturb import VARIANTS, ExternalForce, MassScale, variant
+from hybrid.envs.perturb import ExternalForce, MassScale
 from hybrid.eval.cli import main
 from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER
 from hybrid.gates import DisagreementGate, SurpriseGate
@@ -54,21 +52,6 @@ def test_a_payload_makes_surprise_jump_while_disagreement_stays_blind(trained) -
     assert surprise_after > 5 * surprise_before and surprise_after > 5 * nominal["surprise"][1]
     disagreement_before, disagreement_after = changed["disagreement"]
     assert disagreement_after < 1.5 * disagreement_before
-
-
-@pytest.fixture
-def short_wind(monkeypatch) -> str:
-    """``hybrid/DroneAltitudeWind-v0`` cut to 60 steps, the downdraft from step 30 (the study
-    plays nine agents; the registered 200 steps took a minute of the suite), registered as a
-    changed world for this test."""
-    env_id = "tests/DroneAltitudeWindShort-v0"
-    if env_id not in gym.registry:
-        gym.register(env_id, "hybrid.envs.perturb:drone_wind", max_episode_steps=60, kwargs={"at_step": 30})
-    world = variant("hybrid/DroneAltitudeWind-v0")
-    monkeypatch.setitem(
-        VARIANTS, env_id, dataclasses.replace(world, env_id=env_id, change_step=30, max_episode_steps=60)
-    )
-    return env_id
 
 
 def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the_adapted_agents(

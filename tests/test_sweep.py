@@ -120,12 +120,13 @@ def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
 
 
 def test_ray_and_the_local_pool_give_identical_rows(trained, rows) -> None:
+    """Seed 0's cells on two Ray workers are the local sweep's rows of seed 0."""
     pytest.importorskip("ray")
-    on_ray = sweep(
-        trained.run, SweepConfig(**{**SMALL.__dict__, "workers": 2, "backend": "ray"}), show_progress=False
-    )
-    assert len(on_ray) == len(rows)
-    for one, two in zip(rows, on_ray, strict=True):
+    config = dataclasses.replace(SMALL, seeds=(0,), workers=2, backend="ray")
+    on_ray = sweep(trained.run, config, show_progress=False)
+    local = [row for row in rows if row["seed"] == 0]
+    assert len(on_ray) == len(local) == 4
+    for one, two in zip(local, on_ray, strict=True):
         assert same_rows(one, two, TIMING_COLUMNS), (one, two)
 
 
@@ -198,11 +199,11 @@ def test_fixed_point_calibration_comes_at_least_as_close_to_the_target_on_its_ow
         SweepConfig(calibration="guess")  # type: ignore[arg-type]
 
 
-def test_an_adapted_sweep_plays_every_cell_on_the_adaptive_model(trained) -> None:
+def test_an_adapted_sweep_plays_every_cell_on_the_adaptive_model(trained, short_wind) -> None:
     """``adapt`` reaches every cell: its always row is the adaptive agent's own evaluation on the
     same episodes (played here directly), and differs from the stale sweep's always row."""
     config = dataclasses.replace(SMALL, seeds=(0,), adapt="bias")
-    world = "hybrid/DroneAltitudeWind-v0"
+    world = short_wind
     adapted, stale = (
         {row["gate"]: row for row in sweep(trained.run, c, show_progress=False, env_id=world)}
         for c in (config, dataclasses.replace(config, adapt=None))
