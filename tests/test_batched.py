@@ -216,11 +216,13 @@ def test_a_nan_row_is_refused_by_index_and_leaves_every_row_as_it_was(drone) -> 
 
 def test_the_lockstep_runner_matches_one_episode_after_another(drone) -> None:
     hybrid = agent(drone, AltitudeGate(), planner="qp")  # deterministic: no random stream
-    lockstep = evaluate(hybrid, ENV, episodes=4, seed=3, trace=True, signals=("disagreement",))
-    sequential = evaluate(hybrid, ENV, episodes=4, seed=3, trace=True, signals=("disagreement",), lockstep=1)
+    played = {"episodes": 4, "seed": 3, "trace": True, "signals": ("disagreement",), "max_steps": 100}
+    lockstep = evaluate(hybrid, ENV, **played)
+    sequential = evaluate(hybrid, ENV, **played, lockstep=1)
     # the policy's float32 forward on 4 rows rounds differently from 1 row's (~1e-7 relative)
     np.testing.assert_allclose(lockstep.returns, sequential.returns, rtol=1e-4)
     assert lockstep.steps == sequential.steps
+    assert 0 < lockstep.planner_share < 1  # both the policy and the planner act in the 100 steps
     assert abs(lockstep.planner_share - sequential.planner_share) < 0.02
     for column in ("episode", "step", "terminated"):
         np.testing.assert_array_equal(lockstep.trace[column], sequential.trace[column])
