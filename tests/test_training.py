@@ -234,7 +234,7 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
             dataclasses.replace(TINY, env_kwargs=bad)
 
 
-def test_reanalyse_relabels_every_state_with_the_final_planner(tmp_path) -> None:
+def test_reanalyse_relabels_every_state_with_the_final_planner(trained_with_value, tmp_path) -> None:
     """With ``reanalyse`` the stored labels after the last round are the final agent's planner
     on every label state (cold, ``label_batch`` per call), not each round's own planner."""
     config = dataclasses.replace(TINY_VALUE, out=str(tmp_path), reanalyse="every_round", label_batch=32)
@@ -249,10 +249,8 @@ def test_reanalyse_relabels_every_state_with_the_final_planner(tmp_path) -> None
         expected += [plan.actions[0].float().numpy() for plan in plans]
     assert len(obs) == config.iterations * config.steps_per_iteration  # every visited state
     np.testing.assert_allclose(stored, np.stack(expected), rtol=1e-5, atol=1e-5)
-    Trainer(dataclasses.replace(config, out=str(tmp_path / "plain"), reanalyse="off")).train()
-    assert not np.allclose(
-        read_checkpoint(list_checkpoints(tmp_path / "plain")[-1]).arrays["labels"]["action"], stored
-    )
+    plain = read_checkpoint(list_checkpoints(trained_with_value.run)[-1])  # the same run, reanalyse off
+    assert not np.allclose(plain.arrays["labels"]["action"], stored)
 
 
 def test_batched_labels_label_every_visited_state_and_leave_planned_rounds_as_they_were(tmp_path) -> None:
