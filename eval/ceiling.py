@@ -1,22 +1,31 @@
-"""The ceiling of adaptation on the heavier pendulum: planner always on the exact equations.
+"""The ceiling of adaptation: planner always on the changed world's exact model.
 
-A model that adapted perfectly within the episode would plan as CEM plans on the changed world's
-true equations. This study plays planner always (CEM, no policy, no proposal) on
-:class:`~hybrid.envs.pendulum_model.PendulumEquations` in ``hybrid/PendulumHeavy-v1`` (the
-model's bob turns 1.5 times heavier at the world's change step, as the env's does) and in
-Pendulum-v1, episode ``j`` of both from reset seed ``seed + j`` (the change-point study's start
-states for the same seed), and prints the after-change returns and their paired difference: what
-the heavier bob costs even a planner that knows it exactly, of the return that
+A model that adapted perfectly within the episode would plan as the planner plans on the changed
+world's true physics. This study plays planner always (CEM, no policy, no proposal) on an exact
+model that switches to the changed world at its change step, as the env does, in the changed and
+in the nominal world, episode ``j`` of both from reset seed ``seed + j`` (the change-point
+study's start states for the same seed), and prints the after-change returns and their paired
+difference: what the change costs even a planner that knows it exactly, of the return that
 ``recovered`` (:func:`hybrid.eval.perturbation.recovery`) measures against the nominal world.
 
-    python -m hybrid.eval.ceiling [--episodes 20] [--seed 20000] [--horizon 15]
+The exact models (:data:`WORLDS`): ``hybrid/PendulumHeavy-v1`` on
+:class:`~hybrid.envs.pendulum_model.PendulumEquations` (the bob 1.5 times heavier), and the pushed
+InvertedPendulum-v5 worlds on :class:`~hybrid.envs.mujoco_model.MujocoEquations` (the env's own
+MuJoCo physics, the push switched on). ``--run`` plans with that run's CEM settings and its
+learned value (InvertedPendulum's 5-step planner needs the value even in the nominal world);
+without it, with the default CEM and no value.
+
+    python -m hybrid.eval.ceiling [--world hybrid/PendulumHeavy-v1] [--run RUN] [--episodes 20]
+        [--seed 20000] [--horizon H]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -24,33 +33,86 @@ import torch
 from tqdm import tqdm
 
 import hybrid  # noqa: F401  (registers the changed worlds)
+from hybrid.core import DynamicsModel, ValueFunction
 from hybrid.envs.pendulum_model import PendulumEquations
-from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, variant
+from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, ExternalForce, variant
+from hybrid.errors import ConfigError
 from hybrid.eval.stats import mean_interval, paired_difference
 from hybrid.models.device import set_threads
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.tasks import task_for
 
 CHANGED = "hybrid/PendulumHeavy-v1"
+"""The default world."""
+
+Switch = Callable[[bool], None]
+"""Puts an exact model in the changed world (``True``) or the nominal one."""
+
+
+def _heavier_pendulum(env: gym.Env) -> tuple[DynamicsModel, Switch]:
+    model = PendulumEquations()
+
+    def switch(changed: bool) -> None:
+        model.mass = HEAVY_PENDULUM_SCALE if changed else 1.0
+
+    return model, switch
+
+
+def _pushed_pole(env: gym.Env) -> tuple[DynamicsModel, Switch]:
+    """The env's own physics, pushed as its :class:`ExternalForce` pushes."""
+    from hybrid.envs.mujoco_model import MujocoEquations
+
+    push = _external_force(env)
+    model = MujocoEquations(env, body=push.body)
+
+    def switch(changed: bool) -> None:
+        model.force = push.force if changed else np.zeros(3)
+
+    return model, switch
+
+
+def _external_force(env: gym.Env) -> ExternalForce:
+    """The :class:`ExternalForce` among ``env``'s wrappers."""
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, ExternalForce):
+            return layer
+        layer = layer.env
+    raise ConfigError(f"{env} is not pushed by an ExternalForce")
+
+
+WORLDS: dict[str, Callable[[gym.Env], tuple[DynamicsModel, Switch]]] = {
+    CHANGED: _heavier_pendulum,
+    "hybrid/InvertedPendulumPushedPole-v5": _pushed_pole,
+    "hybrid/InvertedPendulumHardPush-v5": _pushed_pole,
+}
+"""The changed worlds with an exact model: id -> builder, from a made env of that world, of the
+model and of its switch."""
 
 
 def after_change_returns(
-    changed: bool, episodes: int, seed: int, sampling: SamplingConfig, progress: bool = False
+    world_id: str,
+    changed: bool,
+    episodes: int,
+    seed: int,
+    sampling: SamplingConfig,
+    value: ValueFunction | None = None,
+    progress: bool = False,
 ) -> list[float]:
-    """Planner always on the exact equations in the heavier world (``changed``) or the nominal
-    one: each episode's return from the change step on (the reward of that step's transition
-    included, as :func:`hybrid.eval.perturbation.recovery` counts it)."""
-    world = variant(CHANGED)
+    """Planner always on the exact model in the changed world ``world_id`` (``changed``) or its
+    nominal one: each episode's return from the change step on (the reward of that step's
+    transition included, as :func:`hybrid.eval.perturbation.recovery` counts it)."""
+    world = variant(world_id)
     returns = []
-    for episode in tqdm(range(episodes), disable=not progress, desc="heavier" if changed else "nominal"):
-        env = gym.make(CHANGED if changed else world.nominal)
-        model = PendulumEquations()
+    for episode in tqdm(range(episodes), disable=not progress, desc="changed" if changed else "nominal"):
+        env = gym.make(world_id if changed else world.nominal)
+        model, switch = WORLDS[world_id](gym.make(world_id))
         config = dataclasses.replace(sampling, seed=sampling.seed + episode)
-        planner = CEMPlanner(model, task_for(env), env.action_space, config)
+        planner = CEMPlanner(model, task_for(env), env.action_space, config, value)
         obs, _ = env.reset(seed=seed + episode)
         after = 0.0
         for step in range(world.max_episode_steps):
-            model.mass = HEAVY_PENDULUM_SCALE if changed and step >= world.change_step else 1.0
+            switch(changed and step >= world.change_step)
             action = planner.plan(torch.as_tensor(obs)).actions[0].numpy()
             obs, reward, terminated, truncated, _ = env.step(action)
             after += float(reward) if step >= world.change_step else 0.0
@@ -59,6 +121,21 @@ def after_change_returns(
         env.close()
         returns.append(after)
     return returns
+
+
+def run_planner(run: str | Path, world_id: str) -> tuple[SamplingConfig, ValueFunction | None]:
+    """The CEM settings and the value of the run in ``run`` (trained on ``world_id``'s nominal
+    env; :class:`ConfigError` otherwise, or where its planner is not CEM)."""
+    from hybrid.agent import HybridAgent
+    from hybrid.eval.perturbation import check_variant
+
+    check_variant(run, variant(world_id))
+    agent = HybridAgent.from_checkpoint(run, gate="always")
+    if not isinstance(agent.planner, CEMPlanner):
+        raise ConfigError(
+            f"the ceiling plans with CEM; the run in {run} plans with {type(agent.planner).__name__}"
+        )
+    return agent.planner.config, agent.value
 
 
 def _at_least_two(text: str) -> int:
@@ -72,28 +149,42 @@ def _at_least_two(text: str) -> int:
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--world", choices=sorted(WORLDS), default=CHANGED)
+    parser.add_argument("--run", default=None, help="plan with this run's CEM settings and value")
     parser.add_argument("--episodes", type=_at_least_two, default=20)
     parser.add_argument("--seed", type=int, default=20_000)
-    parser.add_argument("--horizon", type=int, default=SamplingConfig().horizon)
+    parser.add_argument("--horizon", type=int, default=None, help="default: the run's (or CEM's default)")
     args = parser.parse_args(argv)
     set_threads(1)
-    sampling = SamplingConfig(horizon=args.horizon)
-    heavier = after_change_returns(True, args.episodes, args.seed, sampling, progress=True)
-    nominal = after_change_returns(False, args.episodes, args.seed, sampling, progress=True)
-    for name, returns in (("heavier world", heavier), ("nominal world", nominal)):
+    try:
+        sampling, value = run_planner(args.run, args.world) if args.run else (SamplingConfig(), None)
+    except ConfigError as error:
+        parser.exit(2, f"hybrid.eval.ceiling: {error}\n")
+    if args.horizon is not None:
+        sampling = dataclasses.replace(sampling, horizon=args.horizon)
+    changed = after_change_returns(args.world, True, args.episodes, args.seed, sampling, value, progress=True)
+    nominal = after_change_returns(
+        args.world, False, args.episodes, args.seed, sampling, value, progress=True
+    )
+    planner = f"CEM, horizon {sampling.horizon}, " + ("the run's value" if value is not None else "no value")
+    print(f"planner always on the exact model of {args.world} ({planner}):")
+    for name, returns in (("changed world", changed), ("nominal world", nominal)):
         interval = mean_interval(returns)
         print(
-            f"exact equations, {name}: after the change {interval.mean:.1f} "
+            f"exact model, {name}: after the change {interval.mean:.1f} "
             f"[{interval.low:.1f}, {interval.high:.1f}] (n = {interval.n} episodes)"
         )
-    difference = paired_difference(heavier, nominal)
+    difference = paired_difference(changed, nominal)
     print(
-        f"heavier - nominal (paired): {difference.mean:+.1f} [{difference.low:+.1f}, "
+        f"changed - nominal (paired): {difference.mean:+.1f} [{difference.low:+.1f}, "
         f"{difference.high:+.1f}], {difference.positive}/{difference.n} episodes > 0; per episode: "
-        + " ".join(f"{h - n:+.1f}" for h, n in zip(heavier, nominal, strict=True))
+        + " ".join(f"{c - n:+.1f}" for c, n in zip(changed, nominal, strict=True))
     )
-    broken = int(np.sum(np.asarray(heavier) < np.asarray(nominal) - 10.0))
-    print(f"episodes the heavier bob costs more than 10: {broken} of {len(heavier)}")
+    if min(np.min(changed), np.min(nominal)) >= 0 and np.mean(nominal) > 0:  # a share means something
+        kept = float(np.mean(changed) / np.mean(nominal))
+        print(f"the changed world keeps {kept:.1%} of the nominal world's return (mean over mean)")
+    broken = int(np.sum(np.asarray(changed) < np.asarray(nominal) - 10.0))
+    print(f"episodes the change costs more than 10: {broken} of {len(changed)}")
 
 
 if __name__ == "__main__":

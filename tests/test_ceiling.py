@@ -1,4 +1,5 @@
-"""The exact pendulum equations and the ceiling study built on them."""
+"""The exact models (the pendulum's equations, a MuJoCo env's own physics) and the ceiling study
+built on them."""
 
 from __future__ import annotations
 
@@ -11,8 +12,10 @@ import torch
 
 from hybrid.envs.pendulum_model import PendulumEquations
 from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, variant
-from hybrid.errors import ConfigError
+from hybrid.errors import ConfigError, InputError
 from hybrid.eval import ceiling
+
+HARD_PUSH = "hybrid/InvertedPendulumHardPush-v5"
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -55,6 +58,81 @@ def test_the_ceiling_cli_refuses_fewer_than_two_episodes(capsys) -> None:
 def test_the_ceiling_cli_prints_both_worlds_and_the_paired_difference(capsys) -> None:
     ceiling.main(["--episodes", "2", "--horizon", "3"])
     out = capsys.readouterr().out
-    assert "heavier world" in out and "nominal world" in out
+    assert "changed world" in out and "nominal world" in out
     assert out.count("(n = 2 episodes)") == 2
     assert "episodes > 0; per episode:" in out and "of 2" in out
+
+
+def balancing(obs: np.ndarray) -> np.ndarray:
+    """A PD law that keeps InvertedPendulum-v5's pole up for about 40 steps under the hard push
+    (past its change at step 20), with the cart away from its rail."""
+    x, angle, velocity, spin = obs
+    return np.clip([x + 2 * velocity + 10 * angle + spin], -3, 3).astype(np.float32)
+
+
+def test_the_mujoco_model_predicts_the_pushed_poles_every_step_as_the_study_switches_it() -> None:
+    """In ``hybrid/InvertedPendulumHardPush-v5`` the env's own physics with the study's switch
+    (the 7 N push from the change step on) predicts every next observation to float32
+    precision, batched with other rows; the unpushed model stops doing so at the change."""
+    pytest.importorskip("mujoco")
+    world = variant(HARD_PUSH)
+    env = gym.make(HARD_PUSH)
+    switched, switch = ceiling.WORLDS[HARD_PUSH](env)
+    nominal, _ = ceiling.WORLDS[HARD_PUSH](gym.make(HARD_PUSH))
+    obs, _ = env.reset(seed=3)
+    others = torch.as_tensor(np.random.default_rng(3).uniform(-0.1, 0.1, (4, 4)), dtype=torch.float32)
+    nominal_errors, steps = [], 0
+    while True:
+        switch(steps >= world.change_step)
+        action = balancing(obs)
+        rows = torch.cat([torch.as_tensor(obs, dtype=torch.float32)[None], others])
+        actions = torch.as_tensor(action).expand(len(rows), 1)
+        predicted = switched.predict(rows, actions).mean[0]
+        next_obs, _, terminated, _, _ = env.step(action)
+        np.testing.assert_allclose(predicted[0].numpy(), next_obs, atol=1e-5)
+        alone = switched.predict(rows[1:2], actions[1:2]).mean[0, 0]
+        torch.testing.assert_close(predicted[1], alone)  # a row does not depend on the others
+        nominal_prediction = nominal.predict(rows[:1], actions[:1]).mean[0, 0].numpy()
+        nominal_errors.append(float(np.abs(nominal_prediction - next_obs).max()))
+        obs, steps = next_obs, steps + 1
+        if terminated:
+            break
+    assert steps > world.change_step + 10, "the PD law fell before the push had acted for long"
+    assert max(nominal_errors[: world.change_step]) < 1e-5
+    assert min(nominal_errors[world.change_step :]) > 1e-4  # each step misses the push
+
+
+def test_the_mujoco_model_refuses_what_it_cannot_model() -> None:
+    pytest.importorskip("mujoco")
+    from hybrid.envs.mujoco_model import MujocoEquations
+
+    with pytest.raises(ConfigError, match="needs a MuJoCo env"):
+        MujocoEquations(gym.make("Pendulum-v1"))
+    with pytest.raises(ConfigError, match="full state"):
+        MujocoEquations(gym.make("Hopper-v5"))  # it hides the x position
+    with pytest.raises(ConfigError, match="no body 'tail'"):
+        MujocoEquations(gym.make("InvertedPendulum-v5"), body="tail")
+    model = MujocoEquations(gym.make("InvertedPendulum-v5"))
+    with pytest.raises(InputError, match="expected obs"):
+        model.predict(torch.zeros(2, 3), torch.zeros(2, 1))
+
+
+def test_the_ceiling_cli_refuses_a_run_of_another_env(trained, capsys) -> None:
+    """``--run`` (whose CEM settings and value the ceiling plans with) must be a run of the
+    world's nominal env: the drone run is refused for the pushed pole."""
+    with pytest.raises(SystemExit):
+        ceiling.main(["--world", HARD_PUSH, "--run", str(trained.run), "--episodes", "2"])
+    assert "changes InvertedPendulum-v5, but the run" in capsys.readouterr().err
+
+
+def test_every_world_of_the_ceiling_is_a_registered_changed_world_with_an_exact_model() -> None:
+    pytest.importorskip("mujoco")
+    for world_id, build in ceiling.WORLDS.items():
+        world = variant(world_id)  # ConfigError for an id that is not registered
+        env = gym.make(world_id)
+        model, switch = build(env)
+        obs, _ = env.reset(seed=0)
+        for changed in (False, True):
+            switch(changed)
+            predicted = model.predict(torch.as_tensor(obs)[None], torch.zeros(1, model.action_size)).mean
+            assert predicted.shape == (1, 1, len(obs)) and torch.isfinite(predicted).all(), world.env_id

@@ -241,6 +241,8 @@ class ExternalForce(Perturbation):
             self._body = int(_body_ids(env, [body])[0])
         else:
             raise ConfigError(f"ExternalForce knows the drone and MuJoCo envs, not {type(raw).__name__}")
+        self.body = body
+        """The MuJoCo body pushed, by name (``None`` on the drone)."""
         super().__init__(env, at_step)
 
     def _change(self, active: bool) -> None:
