@@ -18,11 +18,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hybrid.envs.exact_model import ExactModel
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.dynamics import Prediction
 
 
-class MujocoEquations:
+class MujocoEquations(ExactModel):
     """The exact one-step model of the MuJoCo env ``env`` (one member, zero predicted std, no
     learned reward); set :attr:`force` (N, ``(3,)``) to push ``body`` at its centre of mass, as
     ``ExternalForce`` pushes the env's.
@@ -35,8 +36,6 @@ class MujocoEquations:
     Raises:
         ConfigError: ``env`` is not such an env, or it has no body ``body``.
     """
-
-    ensemble_size = 1
 
     def __init__(self, env: gym.Env, body: str | None = None) -> None:
         import mujoco  # the [mujoco] extra, as the env itself needs it
@@ -69,14 +68,6 @@ class MujocoEquations:
             self._body = int(found)
         self.force = np.zeros(3)
         """The force on ``body`` in N, world frame (zero: the nominal world)."""
-
-    @property
-    def device(self) -> torch.device:
-        return torch.device("cpu")
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return torch.float32
 
     def predict(self, obs: Tensor, action: Tensor) -> Prediction:
         """``obs (B, S)`` or ``(1, B, S)``, ``action (B, A)`` or ``(1, B, A)`` -> the next

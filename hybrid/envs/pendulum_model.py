@@ -15,6 +15,7 @@ import math
 import torch
 from torch import Tensor
 
+from hybrid.envs.exact_model import ExactModel
 from hybrid.errors import ConfigError
 from hybrid.models.dynamics import Prediction
 
@@ -22,7 +23,7 @@ MAX_SPEED, MAX_TORQUE = 8.0, 2.0
 """Pendulum-v1's velocity and torque bounds."""
 
 
-class PendulumEquations:
+class PendulumEquations(ExactModel):
     """The exact one-step model of Pendulum-v1 with bob mass ``mass`` (set :attr:`mass` to
     switch worlds mid-episode); one member, zero predicted std, no learned reward.
 
@@ -33,7 +34,7 @@ class PendulumEquations:
         dt: the step.
     """
 
-    observation_size, action_size, ensemble_size = 3, 1, 1
+    observation_size, action_size = 3, 1
 
     def __init__(
         self, mass: float = 1.0, length: float = 1.0, gravity: float = 10.0, dt: float = 0.05
@@ -42,14 +43,6 @@ class PendulumEquations:
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"PendulumEquations.{name} must be finite and > 0, got {value!r}")
         self.mass, self.length, self.gravity, self.dt = mass, length, gravity, dt
-
-    @property
-    def device(self) -> torch.device:
-        return torch.device("cpu")
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return torch.float32
 
     def predict(self, obs: Tensor, action: Tensor) -> Prediction:
         """``obs (B, S)`` or ``(1, B, S)``, ``action`` alike -> the next observation as the mean
