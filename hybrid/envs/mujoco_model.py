@@ -51,7 +51,7 @@ class MujocoEquations(ExactModel):
                 f"MujocoEquations needs an observation of the full state (qpos, qvel: {model.nq + model.nv} "
                 f"values) and no actuator state; {type(raw).__name__} observes {size} values"
             )
-        self._mujoco, self._rollout = mujoco, rollout
+        self._rollout = rollout
         self._model = model.__copy__()
         self._data = mujoco.MjData(self._model)
         self.frame_skip = int(raw.frame_skip)
