@@ -158,10 +158,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     set_threads(1)
     try:
         sampling, value = run_planner(args.run, args.world) if args.run else (SamplingConfig(), None)
-    except ConfigError as error:
+        if args.horizon is not None:
+            sampling = dataclasses.replace(sampling, horizon=args.horizon)
+    except ConfigError as error:  # a run of another env or planner, a horizon out of bounds
         parser.exit(2, f"hybrid.eval.ceiling: {error}\n")
-    if args.horizon is not None:
-        sampling = dataclasses.replace(sampling, horizon=args.horizon)
     changed = after_change_returns(args.world, True, args.episodes, args.seed, sampling, value, progress=True)
     nominal = after_change_returns(
         args.world, False, args.episodes, args.seed, sampling, value, progress=True

@@ -49,10 +49,14 @@ def test_the_equations_refuse_a_mass_that_is_not_finite_and_positive() -> None:
             PendulumEquations(mass=mass)
 
 
-def test_the_ceiling_cli_refuses_fewer_than_two_episodes(capsys) -> None:
+def test_the_ceiling_cli_refuses_fewer_than_two_episodes_and_a_bad_horizon(capsys) -> None:
     with pytest.raises(SystemExit):
         ceiling.main(["--episodes", "1"])
     assert "an interval needs two episodes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        ceiling.main(["--horizon", "0"])
+    error = capsys.readouterr().err
+    assert error.startswith("hybrid.eval.ceiling: ") and "horizon" in error
 
 
 def test_the_ceiling_cli_prints_both_worlds_and_the_paired_difference(capsys) -> None:
