@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from hybrid.envs.exact_model import ExactModel
+from hybrid.envs.perturb import _body_ids
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.dynamics import Prediction
 
@@ -34,7 +35,7 @@ class MujocoEquations(ExactModel):
         body: the body :attr:`force` pushes, by name; ``None``: no force input.
 
     Raises:
-        ConfigError: ``env`` is not such an env, or it has no body ``body``.
+        ConfigError: ``env`` is not such an env, or it has no body ``body`` (the error lists its bodies).
     """
 
     def __init__(self, env: gym.Env, body: str | None = None) -> None:
@@ -60,12 +61,7 @@ class MujocoEquations(ExactModel):
         self._control_spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
         self._qpos_at = mujoco.mj_stateSize(self._model, mujoco.mjtState.mjSTATE_TIME)
         self._state_size = mujoco.mj_stateSize(self._model, self._state_spec)
-        self._body: int | None = None
-        if body is not None:
-            found = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, body)
-            if found < 0:
-                raise ConfigError(f"{type(raw).__name__} has no body {body!r}")
-            self._body = int(found)
+        self._body = None if body is None else int(_body_ids(env, [body])[0])
         self.force = np.zeros(3)
         """The force on ``body`` in N, world frame (zero: the nominal world)."""
 
