@@ -89,6 +89,7 @@ def _split(report: EvalReport, change_step: int) -> dict[str, float]:
         "return_after": float(after_returns[reached].mean()) if len(reached) else float("nan"),
         "return": float(report.returns.mean()),
         "episodes_reaching_change": len(reached),
+        "longest_episode": int(trace["step"].max()) + 1 if len(trace["step"]) else 0,
         "terminated_after": (
             float(trace["terminated"][after].sum() / len(reached)) if len(reached) else float("nan")
         ),
@@ -108,7 +109,9 @@ def change_point_study(
 ) -> dict[str, Any]:
     """Play the study's episodes (see the module docstring); returns a JSON-safe dict:
     ``agents`` (per agent: returns before / after, each episode's after the change in
-    ``returns_after``, the same start states for every agent, terminations, planner shares), ``curves``
+    ``returns_after``, the same start states for every agent, terminations, planner shares, the
+    longest episode's steps; the nominal world is played for the changed world's
+    ``max_episode_steps``), ``curves``
     (per-step lists, ``offset`` relative to the change step; ``score <signal> changed`` and
     ``... nominal`` along the hybrid's episodes) and ``notice`` (per signal, see :func:`notice`)."""
     check_variant(run, variant)
@@ -129,14 +132,17 @@ def change_point_study(
         )
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
     nominal_agent = HybridAgent.from_checkpoint(run, planner=planner, trust_env_module=trust_env_module)
-    nominal = evaluate(nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS)
+    # the nominal world as long as the changed one (a changed world may be registered shorter)
+    nominal = evaluate(
+        nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS, max_steps=steps
+    )
     nominal_models = {NOMINAL_PLANNER: None} | ({NOMINAL_ADAPTED: adaptation} if adaptation else {})
     nominal_reports = {}
     for name, adapts in nominal_models.items():
         agent = HybridAgent.from_checkpoint(
             run, planner=planner, gate="always", trust_env_module=trust_env_module, adaptation=adapts
         )
-        nominal_reports[name] = evaluate(agent, variant.nominal, episodes, seed, trace=True)
+        nominal_reports[name] = evaluate(agent, variant.nominal, episodes, seed, trace=True, max_steps=steps)
     curves: dict[str, np.ndarray] = {"offset": np.arange(steps) - variant.change_step}
     for signal in SIGNALS:
         curves[f"score {signal} changed"] = _per_step(reports["hybrid"], f"score_{signal}", steps)

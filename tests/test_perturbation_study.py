@@ -76,6 +76,7 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
     assert {"score surprise adapted", "planned adapted", "reward hybrid, adapted"} <= set(study["curves"])
     assert study["adaptation"]["kind"] == "bias"
     for name, row in agents.items():  # before and after add up to the episode's return
+        assert row["longest_episode"] <= 60, name  # the nominal world too, though registered for 200
         after = 0.0 if row["episodes_reaching_change"] == 0 else row["return_after"]
         assert row["return_before"] + after == pytest.approx(row["return"], abs=1e-6), name
     # the recovery rows are the paired after-change differences, recomputed here from the episodes
