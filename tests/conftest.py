@@ -20,15 +20,17 @@ set_threads(1)
 
 RUN_FIRST = (
     "tests/test_value_end_to_end.py",
-    "tests/test_learned_planning.py::test_drone_ensemble_flies_cem_to_the_reference",
+    "tests/test_learned_planning.py::test_pendulum_ensemble",
+    "tests/test_learned_planning.py::test_drone_ensemble",
 )
 """Collected first, in this order: the longest slow test (the value's end-to-end run, about
-190 s alone) and the shortest (about 40 s). ``pytest -n 2`` hands each worker two consecutive
-tests to start with, so one worker takes these two and the other the next two, the pendulum's
-planning test (about 75 s) and the README's quick start (about 120 s), and the smoke preset's
-(about 55 s) goes to whichever is free first. With only the value test moved first, it shared a
-worker with the pendulum's and the slow suite took 375 s on CI's two cores (304 s in this
-order, when the value test trained a second run and took about 250 s alone)."""
+170 s alone), the pendulum's planning test (about 75 s) and the drone's (about 40 s); the
+README's quick start (about 110 s) and the smoke preset's (about 35 s) follow in file order.
+``pytest -n 2 --dist loadgroup`` deals tests out one at a time to each worker in turn until
+each holds two, then the next to the first worker left with one: the value's run shares its
+worker with the drone's (about 210 s), and the other worker plays the pendulum's, the quick
+start and the smoke preset (about 220 s). With only the value test moved first it shared a
+worker with the pendulum's and the slow suite took 375 s on CI's two cores."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

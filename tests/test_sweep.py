@@ -45,11 +45,17 @@ SMALL_FLAGS = (
 SMALL = SweepConfig(rates=(0.3,), seeds=(0, 1), episodes=1, calibration_episodes=1, workers=1)
 
 
+ROWS = pytest.mark.xdist_group("sweep_rows")
+"""The tests that read :func:`rows`, kept on one worker (``--dist loadgroup``): a module fixture
+is built once per worker that runs a test of it, and this one plays a whole sweep (about 18 s)."""
+
+
 @pytest.fixture(scope="module")
 def rows(trained) -> list[dict[str, object]]:
     return sweep(trained.run, SMALL, show_progress=False)
 
 
+@ROWS
 def test_every_cell_and_its_random_control_is_there(rows) -> None:
     gates = [(row["gate"], row["seed"]) for row in rows]
     for seed in (0, 1):
@@ -66,6 +72,7 @@ def test_every_cell_and_its_random_control_is_there(rows) -> None:
         assert abs(control["planner_share"] - share) <= noise
 
 
+@ROWS
 def test_same_seeds_give_the_same_rows_on_two_workers(trained, rows) -> None:
     parallel = sweep(trained.run, SweepConfig(**{**SMALL.__dict__, "workers": 2}), show_progress=False)
     assert len(parallel) == len(rows)
@@ -119,6 +126,7 @@ def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
         SweepConfig(rates=(1.5,))
 
 
+@ROWS
 def test_ray_and_the_local_pool_give_identical_rows(trained, rows) -> None:
     """Seed 0's cells on two Ray workers are the local sweep's rows of seed 0."""
     pytest.importorskip("ray")
@@ -183,6 +191,7 @@ def test_the_report_gathers_the_studies_of_a_run(trained, tmp_path, capsys) -> N
     assert "random@disagreement" in page and "| disagreement |" in page and "n = " in page
 
 
+@ROWS
 def test_fixed_point_calibration_comes_at_least_as_close_to_the_target_on_its_own_episodes(
     trained, rows
 ) -> None:

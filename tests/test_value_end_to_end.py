@@ -65,8 +65,8 @@ def test_a_short_run_with_the_value_plans_and_acts_past_its_horizon(tmp_path) ->
     valued = Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "value"))).train().agent
     blind = without_the_value(valued)
     planned, planned_blind = returns(always_planning(valued), 300), returns(always_planning(blind), 300)
-    hybrid, hybrid_blind = returns(valued, 500), returns(blind, 500)
+    hybrid = returns(valued, 500)
     print(f"planner always (300 steps): value {planned}, none {planned_blind}")
-    print(f"hybrid, calibrated gate (500 steps): value {hybrid}, none {hybrid_blind}")
+    print(f"hybrid, calibrated gate (500 steps): {hybrid}")
     assert planned.mean() > planned_blind.mean() + 50  # the same seeds, paired start states
-    assert (hybrid == 500).all(), f"the value run's hybrid fell: {hybrid} (without the value {hybrid_blind})"
+    assert (hybrid == 500).all(), f"the value run's hybrid fell: {hybrid}"

@@ -165,7 +165,8 @@ def test_an_env_that_raises_during_calibration_follows_the_fault_rule(tmp_path) 
     assert record["counters"]["calibration_steps"] == 2 * (5 + 25 + 200)
     assert np.isfinite(record["gate"]["threshold"])
     always = register("CalibrationBroken", FaultyInCalibration, first_fault=1)
-    broken = dataclasses.replace(config, env=always, out=str(tmp_path / "broken"))
+    # one round reaches the calibration, where this env never steps
+    broken = dataclasses.replace(config, env=always, out=str(tmp_path / "broken"), iterations=1)
     with pytest.raises(EnvFailureError, match="3 steps in a row"):
         Trainer(broken).train()
 
