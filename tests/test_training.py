@@ -253,17 +253,19 @@ def test_reanalyse_relabels_every_state_with_the_final_planner(trained_with_valu
     assert not np.allclose(plain.arrays["labels"]["action"], stored)
 
 
-def test_batched_labels_label_every_visited_state_and_leave_planned_rounds_as_they_were(tmp_path) -> None:
-    """``labels="batched"``: round 0 plans on every step (its labels are the inline ones, bit
-    for bit); in the gated round the planner runs only where the gate thinks, and every other
-    visited state is labelled after the round, so every visited state still has a label."""
+def test_batched_labels_label_every_visited_state_and_leave_planned_rounds_as_they_were(
+    trained, tmp_path
+) -> None:
+    """``labels="batched"``: round 0 plans on every step (its labels are the inline ones of the
+    same config, :data:`TINY`, bit for bit); in the gated round the planner runs only where the
+    gate thinks, and every other visited state is labelled after the round, so every visited
+    state still has a label."""
     logged: list[dict[str, float]] = []
     batched = dataclasses.replace(TINY, out=str(tmp_path / "batched"), labels="batched")
     Trainer(batched, log=lambda metrics, step: logged.append(metrics)).train()
-    Trainer(dataclasses.replace(TINY, out=str(tmp_path / "inline"))).train()
     labels = {
-        name: read_checkpoint(list_checkpoints(tmp_path / name)[-1]).arrays["labels"]
-        for name in ("batched", "inline")
+        name: read_checkpoint(list_checkpoints(run)[-1]).arrays["labels"]
+        for name, run in (("batched", tmp_path / "batched"), ("inline", trained.run))
     }
     steps = TINY.steps_per_iteration
     assert len(labels["batched"]["obs"]) == len(labels["inline"]["obs"]) == TINY.iterations * steps
