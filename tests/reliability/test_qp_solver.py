@@ -378,15 +378,20 @@ def test_qp_planner_on_random_linear_quadratic_problems_matches_an_independent_s
 def test_a_time_budget_bounds_the_first_solve_of_a_fresh_qp() -> None:
     """A long horizon (N = 600): unbudgeted, the first solve builds the QP and iterates to
     convergence; under a budget of a tenth of that it never runs ProxSuite's full solve: it
-    reports TIME_LIMIT with the reason, falls back inside the box, and so do later solves."""
+    reports TIME_LIMIT with the reason, falls back inside the box, and so do later solves.
+    The unbudgeted time is the fastest first solve of three fresh QPs: one slowed by the OS (a
+    shared machine) would give a budget in which the whole solve fits."""
     model = LinearModel(A=np.array([[1.0, 0.1], [0.0, 1.0]]), B=np.array([[0.005], [0.1]]), C=np.eye(2))
     x, u = np.array([1.0, 0.0]), np.zeros(1)
     bounds = {"u_min": -1.0, "u_max": 1.0}
-    unbudgeted = LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds)
-    start = time.perf_counter()
-    full = unbudgeted.solve(x, 0.0, u)
-    full_ms = (time.perf_counter() - start) * 1e3
-    assert full.ok and full.iterations >= 1
+    timings = []
+    for _ in range(3):
+        unbudgeted = LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds)
+        start = time.perf_counter()
+        full = unbudgeted.solve(x, 0.0, u)
+        timings.append((time.perf_counter() - start) * 1e3)
+        assert full.ok and full.iterations >= 1
+    full_ms = min(timings)
     budgeted = LinearMPC(
         model, 600, np.eye(2), 0.1 * np.eye(1), **bounds, settings=QPSettings(time_budget_ms=full_ms / 10)
     )
