@@ -172,18 +172,21 @@ def test_each_proxsuite_status_maps_and_falls_back(
 @pytest.mark.reliability(9, 12)
 @pytest.mark.timeout(30)
 def test_time_budget_cuts_iterations_on_a_pathological_problem() -> None:
-    """An infeasible problem runs to the iteration caps; a budget of a tenth of that time
-    makes the solve stop early, report TIME_LIMIT and fall back."""
+    """An infeasible problem runs to the iteration caps; a budget of a tenth of that time (the
+    fastest of three fresh solves: one slowed by the OS would give too large a budget) makes
+    the solve stop early, report TIME_LIMIT and fall back."""
     rng = np.random.default_rng(9)
     model = random_model(rng, 4, 2, 2)
     bounds = {"u_min": -0.1, "u_max": 0.1, "y_min": 50.0, "y_max": 60.0}
     x, u = np.ones(4), np.zeros(2)
-    unbudgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds)
-    start = time.perf_counter()
-    result = unbudgeted.solve(x, 0.0, u)
-    full_ms = (time.perf_counter() - start) * 1e3
-    assert not result.ok
-    settings = QPSettings(time_budget_ms=full_ms / 10)
+    timings = []
+    for _ in range(3):
+        unbudgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds)
+        start = time.perf_counter()
+        result = unbudgeted.solve(x, 0.0, u)
+        timings.append((time.perf_counter() - start) * 1e3)
+        assert not result.ok
+    settings = QPSettings(time_budget_ms=min(timings) / 10)
     budgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds, settings=settings)
     results = [budgeted.solve(x, 0.0, u) for _ in range(6)]
     assert all(not r.ok for r in results)
