@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Callable
 from types import SimpleNamespace
 
 import cvxpy as cp
@@ -169,24 +170,33 @@ def test_each_proxsuite_status_maps_and_falls_back(
         np.testing.assert_allclose(solution.u[:-1], reference.u[1:])
 
 
+def fastest_first_solve(
+    make: Callable[[], LinearMPC], x: np.ndarray, u: np.ndarray
+) -> tuple[MPCSolution, float]:
+    """The first solve of each of three fresh problems ``make()`` from ``x`` (reference 0,
+    previous control ``u``): the last solution and the fastest time in ms. A budget measured from
+    one timing is too large when the OS slowed that solve (a shared machine)."""
+    timings = []
+    for _ in range(3):
+        mpc = make()
+        start = time.perf_counter()
+        solution = mpc.solve(x, 0.0, u)
+        timings.append((time.perf_counter() - start) * 1e3)
+    return solution, min(timings)
+
+
 @pytest.mark.reliability(9, 12)
 @pytest.mark.timeout(30)
 def test_time_budget_cuts_iterations_on_a_pathological_problem() -> None:
-    """An infeasible problem runs to the iteration caps; a budget of a tenth of that time (the
-    fastest of three fresh solves: one slowed by the OS would give too large a budget) makes
-    the solve stop early, report TIME_LIMIT and fall back."""
+    """An infeasible problem runs to the iteration caps; a budget of a tenth of that time (see
+    :func:`fastest_first_solve`) makes the solve stop early, report TIME_LIMIT and fall back."""
     rng = np.random.default_rng(9)
     model = random_model(rng, 4, 2, 2)
     bounds = {"u_min": -0.1, "u_max": 0.1, "y_min": 50.0, "y_max": 60.0}
     x, u = np.ones(4), np.zeros(2)
-    timings = []
-    for _ in range(3):
-        unbudgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds)
-        start = time.perf_counter()
-        result = unbudgeted.solve(x, 0.0, u)
-        timings.append((time.perf_counter() - start) * 1e3)
-        assert not result.ok
-    settings = QPSettings(time_budget_ms=min(timings) / 10)
+    result, full_ms = fastest_first_solve(lambda: LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds), x, u)
+    assert not result.ok
+    settings = QPSettings(time_budget_ms=full_ms / 10)
     budgeted = LinearMPC(model, 20, np.eye(2), np.eye(2), **bounds, settings=settings)
     results = [budgeted.solve(x, 0.0, u) for _ in range(6)]
     assert all(not r.ok for r in results)
@@ -381,20 +391,15 @@ def test_qp_planner_on_random_linear_quadratic_problems_matches_an_independent_s
 def test_a_time_budget_bounds_the_first_solve_of_a_fresh_qp() -> None:
     """A long horizon (N = 600): unbudgeted, the first solve builds the QP and iterates to
     convergence; under a budget of a tenth of that it never runs ProxSuite's full solve: it
-    reports TIME_LIMIT with the reason, falls back inside the box, and so do later solves.
-    The unbudgeted time is the fastest first solve of three fresh QPs: one slowed by the OS (a
-    shared machine) would give a budget in which the whole solve fits."""
+    reports TIME_LIMIT with the reason, falls back inside the box, and so do later solves
+    (the unbudgeted time: :func:`fastest_first_solve`)."""
     model = LinearModel(A=np.array([[1.0, 0.1], [0.0, 1.0]]), B=np.array([[0.005], [0.1]]), C=np.eye(2))
     x, u = np.array([1.0, 0.0]), np.zeros(1)
     bounds = {"u_min": -1.0, "u_max": 1.0}
-    timings = []
-    for _ in range(3):
-        unbudgeted = LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds)
-        start = time.perf_counter()
-        full = unbudgeted.solve(x, 0.0, u)
-        timings.append((time.perf_counter() - start) * 1e3)
-        assert full.ok and full.iterations >= 1
-    full_ms = min(timings)
+    full, full_ms = fastest_first_solve(
+        lambda: LinearMPC(model, 600, np.eye(2), 0.1 * np.eye(1), **bounds), x, u
+    )
+    assert full.ok and full.iterations >= 1
     budgeted = LinearMPC(
         model, 600, np.eye(2), 0.1 * np.eye(1), **bounds, settings=QPSettings(time_budget_ms=full_ms / 10)
     )
