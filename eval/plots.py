@@ -77,7 +77,8 @@ def format_table(summary: list[dict[str, object]]) -> str:
     differences on the same episodes, with how many of them were positive)."""
     width = max([22, *(len(str(line["gate"])) for line in summary)])
     header = (
-        f"{'gate':<{width}} {'target':>6} {'n':>3} {'return':>8} {'95% CI':>18} {'share':>6} {'ms/step':>8}"
+        f"{'gate':<{width}} {'target':>6} {'n':>3} {'return':>8} {'95% CI':>18} {'share':>6} {'ms/step':>8} "
+        f"{'rows/step':>9}"
     )
     lines = [f"{header}  vs matched random (paired, 95% t-CI, seeds > 0)"]
     for line in summary:
@@ -87,11 +88,12 @@ def format_table(summary: list[dict[str, object]]) -> str:
         advantage = float(line["vs_random"])
         low, high = float(line["vs_random_low"]), float(line["vs_random_high"])
         positive = f"{int(line['vs_random_positive'])}/{int(line['seeds'])}"
+        rows = float(line.get("model_rows_per_step", "nan"))
         paired = "" if math.isnan(advantage) else f"{advantage:+.2f} [{low:+.2f}, {high:+.2f}] {positive}"
         lines.append(
             f"{line['gate']!s:<{width}} {target_text:>6} {int(line['seeds']):>3} "
             f"{float(line['return']):>8.1f} {ci:>18} {float(line['planner_share']):>5.0%} "
-            f"{float(line['ms_per_step']):>8.1f}  {paired}"
+            f"{float(line['ms_per_step']):>8.1f} {rows:>9,.0f}  {paired}"
         )
     return "\n".join(lines)
 

@@ -58,6 +58,7 @@ COLUMNS = (
     "fallback_share",
     "ms_per_step",
     "ms_p95",
+    "model_rows_per_step",
     "episodes",
     "faults",
     "steps",
@@ -218,6 +219,7 @@ def _row(cell: Cell, report: EvalReport) -> dict[str, object]:
         "fallback_share": report.fallback_share,
         "ms_per_step": report.ms_per_step,
         "ms_p95": report.ms_p95,
+        "model_rows_per_step": report.model_rows_per_step,
         "episodes": len(report.returns),
         "faults": report.faults,
         "steps": report.steps,
@@ -477,6 +479,9 @@ def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
                 "ci_high": interval.high,
                 "planner_share": float(np.mean([float(r["planner_share"]) for r in group])),
                 "ms_per_step": float(np.mean([float(r["ms_per_step"]) for r in group])),
+                "model_rows_per_step": float(
+                    np.mean([float(r.get("model_rows_per_step", "nan")) for r in group])
+                ),
                 "seeds": len(group),
                 "vs_random": advantage.mean,
                 "vs_random_low": advantage.low,

@@ -73,6 +73,9 @@ class Choice:
     """Why a fallback was used."""
     proposal: Proposal | None = None
     """The policy's imagined trajectory the gate decided on."""
+    model_rows: int = 0
+    """The dynamics model's row evaluations this step spent: the proposal's (imagination and
+    surprise) plus the plan's (:attr:`hybrid.core.Plan.model_rows`)."""
 
 
 ProposalPolicy = Callable[[Tensor], tuple[Tensor, Tensor | None]]
@@ -92,8 +95,9 @@ def imagine(
 
     At each imagined state ``s_t`` the policy acts, every member predicts the next state from
     ``(s_t, a_t)``; their std (mean over state dimensions) is the step's disagreement and their
-    mean is ``s_{t+1}``. Costs ``horizon`` policy calls and ``horizon`` one-row model calls, plus
-    one value call on all ``horizon + 1`` states when a ``value`` is given.
+    mean is ``s_{t+1}``. Costs ``horizon`` policy calls and ``horizon`` one-row model calls
+    (``horizon x E`` model rows, :attr:`Proposal.model_rows`), plus one value call on all
+    ``horizon + 1`` states when a ``value`` is given.
     """
     return imagine_batch(policy, model, obs[None], horizon, value)[0]
 
@@ -110,10 +114,12 @@ def imagine_batch(
     call per imagined step (and one value call): ``N`` proposals."""
     state = obs.to(model.dtype)
     states, actions, disagreement, spreads = [state], [], [], []
+    model_rows = 0  # per observation
     for _ in range(horizon):
         action, spread = policy(state)
         action = action.to(model.dtype)
         members = model.predict(state, action).mean  # (E, N, S)
+        model_rows += members.shape[0]
         if len(members) > 1:
             disagreement.append(members.std(dim=0).mean(dim=-1))
         else:
@@ -134,6 +140,7 @@ def imagine_batch(
             steps_disagreement[n],
             None if action_spread is None else action_spread[n],
             values=None if values is None else values[n],
+            model_rows=model_rows,
         )
         for n in range(len(obs))
     ]
@@ -162,13 +169,25 @@ def proposal_policy(policy: Policy | Actor, model: DynamicsModel) -> ProposalPol
     )
 
 
+@dataclass(frozen=True)
+class _ActingPolicy:
+    """The acting actions of a :data:`ProposalPolicy`: ``states (N, S) -> actions (N, A)``."""
+
+    propose: ProposalPolicy
+
+    def __call__(self, states: Tensor) -> Tensor:
+        return self.propose(states)[0]
+
+
 class HybridAgent:
     """System 1 / System 2 control: a policy that asks a planner when the gate says so.
 
     Args:
         policy: a :class:`~hybrid.models.policy.Policy`, or any :class:`~hybrid.core.Actor`.
         model: the dynamics model the proposal is imagined on (and the planner plans on).
-        planner: the planner, or ``None`` for a policy-only agent (the gate must never plan).
+        planner: the planner, or ``None`` for a policy-only agent (the gate must never plan). A
+            planner with ``attach_policy`` (``CEMPlanner``: its policy sequences) is given this
+            agent's policy.
         gate: decides from the proposal whether to plan.
         action_space: the env's action space (a finite 1-D Box).
         config: the imagination horizon.
@@ -205,6 +224,9 @@ class HybridAgent:
         self.set_gate(gate)
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
+        attach = getattr(planner, "attach_policy", None)
+        if callable(attach):  # CEM's policy sequences roll this agent's policy out
+            attach(_ActingPolicy(self._propose))
         self._planned_last_step: set[int] = set()
         """The rows whose previous step was planned (their warm start is current)."""
         self._previous_step: dict[int, tuple[Tensor, Tensor]] = {}
@@ -349,13 +371,14 @@ class HybridAgent:
                 )
             return self._choose_rows(states, label, slots)
 
-    def _surprise(self, states: Tensor, slots: list[int]) -> list[Tensor | None]:
+    def _surprise(self, states: Tensor, slots: list[int]) -> tuple[list[Tensor | None], int]:
         """:attr:`Proposal.surprise` of each row of ``states (N, S)`` after its env's previous
-        step (``None`` for a row without one); one model call for all rows that have one."""
+        step (``None`` for a row without one), one model call for all rows that have one; and
+        the model rows each of those rows cost (``E``)."""
         known = [n for n, slot in enumerate(slots) if slot in self._previous_step]
         surprises: list[Tensor | None] = [None] * len(states)
         if not known:
-            return surprises
+            return surprises, 0
         dtype = self.model.dtype
         previous_states = torch.stack([self._previous_step[slots[n]][0] for n in known]).to(dtype)
         previous_actions = torch.stack([self._previous_step[slots[n]][1] for n in known]).to(dtype)
@@ -367,12 +390,12 @@ class HybridAgent:
             values = (error / (spread.sqrt() + _SURPRISE_FLOOR)).mean(dim=-1)
         for index, n in enumerate(known):
             surprises[n] = values[index]
-        return surprises
+        return surprises, int(means.shape[0])
 
     def _choose_rows(self, states: Tensor, label: bool, slots: list[int]) -> list[Choice]:
         """Imagine, gate and plan for ``states (N, S)``, row ``n`` the env ``slots[n]``; an
         adaptive model first learns the transition that led here (after its surprise is taken)."""
-        surprises = self._surprise(states, slots)
+        surprises, surprise_rows = self._surprise(states, slots)
         if isinstance(self.model, AdaptiveDynamics) and slots[0] in self._previous_step:
             previous_state, previous_action = self._previous_step[slots[0]]
             surprise = surprises[0]
@@ -384,7 +407,11 @@ class HybridAgent:
             self._propose, self.model, states, self.config.imagination_horizon, self.value
         )
         proposals = [
-            dataclasses.replace(proposal, surprise=surprise)
+            dataclasses.replace(
+                proposal,
+                surprise=surprise,
+                model_rows=proposal.model_rows + (0 if surprise is None else surprise_rows),
+            )
             for proposal, surprise in zip(proposals, surprises, strict=True)
         ]
         decisions = [self.gate.decide(proposal) for proposal in proposals]
@@ -417,7 +444,7 @@ class HybridAgent:
                     action = self._compensated(states[n], policy_actions[n])
                     choice = dataclasses.replace(choice, action=self._valid(action), source="policy")
                 choices[n] = choice
-        done = [choice for choice in choices if choice is not None]
+        done = [_with_model_rows(choice) for choice in choices if choice is not None]
         for n, choice in enumerate(done):
             self._previous_step[slots[n]] = (states[n], torch.as_tensor(choice.action, device=states.device))
         return done
@@ -652,6 +679,16 @@ def _load_module(
     module.load_state_dict(stored)
     module.eval()
     return module
+
+
+def _with_model_rows(choice: Choice) -> Choice:
+    """``choice`` with :attr:`Choice.model_rows` counted from its proposal and its plan (a
+    user's planner may return a plan that is not a :class:`Plan`: it counts none)."""
+    proposal_rows = 0 if choice.proposal is None else choice.proposal.model_rows
+    plan_rows = getattr(choice.plan, "model_rows", 0)
+    if isinstance(plan_rows, bool) or not isinstance(plan_rows, int) or plan_rows < 0:
+        plan_rows = 0
+    return dataclasses.replace(choice, model_rows=proposal_rows + plan_rows)
 
 
 def _is_batch(obs: object) -> bool:

@@ -107,6 +107,9 @@ class Proposal:
     values: Tensor | None = None
     """``(H + 1, E_v)`` every value member's estimate at each imagined state, ``None`` for an
     agent without a value; their spread is :class:`~hybrid.gates.ValueDisagreementGate`'s score."""
+    model_rows: int = 0
+    """The dynamics model's row evaluations spent on this proposal: ``H x E`` for the imagined
+    steps, plus ``E`` for :attr:`surprise` (see :attr:`Plan.model_rows`)."""
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,11 @@ class Plan:
     """Why the plan is a fallback (or what ended the search early); ``""`` when all went well."""
     stats: dict[str, float] = field(default_factory=dict)
     """``planner/...`` numbers: iterations, time, model calls, ..."""
+    model_rows: int = 0
+    """The dynamics model's row evaluations this plan spent: one per (sequence, step, member)
+    evaluated forward, and one per row of each reverse pass through the model (the QP
+    planner's linearisation). The machine-independent cost of a plan (a 3 x 200 MLP row is
+    about 0.17 MFLOP); in a batch, each row's own share. ``0`` for a planner that does not count."""
 
 
 class Planner(Protocol):

@@ -42,6 +42,9 @@ class EvalReport:
     """95th percentile of that time."""
     steps: int
     """Env steps taken."""
+    model_rows_per_step: float = 0.0
+    """Mean dynamics-model row evaluations per step (:attr:`hybrid.agent.Choice.model_rows`:
+    imagination, surprise and plans): the cost in a number no machine changes."""
     faults: int = 0
     """Episodes that ended in an env fault (a raising step, a NaN or inf observation or
     reward): their returns are left out of :attr:`returns`, never averaged into a table."""
@@ -60,6 +63,7 @@ class EvalReport:
             f"{prefix}/fallback_share": self.fallback_share,
             f"{prefix}/ms_per_step": self.ms_per_step,
             f"{prefix}/ms_p95": self.ms_p95,
+            f"{prefix}/model_rows_per_step": self.model_rows_per_step,
             f"{prefix}/faults": float(self.faults),
         }
 
@@ -176,6 +180,7 @@ class _Lockstep:
         self.returns: dict[int, float] = {}
         self.sources: list[str] = []
         self.milliseconds: list[float] = []
+        self.model_rows: list[int] = []
         self.rows: list[tuple] = []
 
     def close(self) -> None:
@@ -204,8 +209,11 @@ class _Lockstep:
             decided = self._decide(playing)
             share = (time.perf_counter() - start) * 1e3 / len(playing)
             ended = np.zeros(len(self.envs), dtype=bool)
-            for slot, (action, source, score, signal_scores) in zip(playing, decided, strict=True):
+            for slot, (action, source, score, signal_scores, model_rows) in zip(
+                playing, decided, strict=True
+            ):
                 self.milliseconds.append(share)
+                self.model_rows.append(model_rows)
                 self.sources.append(source)
                 if self._step(slot, action, source, score, signal_scores):
                     ended[slot] = True
@@ -217,13 +225,13 @@ class _Lockstep:
                 for index in np.flatnonzero(ended):
                     self._start(int(index))
 
-    def _decide(self, playing: list[int]) -> list[tuple[np.ndarray, str, float, list[float]]]:
-        """Each playing env's ``(action, source, gate score, signal scores)``."""
+    def _decide(self, playing: list[int]) -> list[tuple[np.ndarray, str, float, list[float], int]]:
+        """Each playing env's ``(action, source, gate score, signal scores, model rows)``."""
         none = [float("nan")] * len(self.scorers)
         observations = [obs for obs in (self.obs[slot] for slot in playing) if obs is not None]
         assert len(observations) == len(playing)  # a playing env has an observation
         if not isinstance(self.agent, HybridAgent):
-            return [(self.agent.act(observations[0]), "policy", float("nan"), none)]
+            return [(self.agent.act(observations[0]), "policy", float("nan"), none, 0)]
         if len(self.envs) == 1:
             choices = [self.agent.choose(observations[0])]
         else:
@@ -234,6 +242,7 @@ class _Lockstep:
                 choice.source,
                 choice.score,
                 [s.decide(choice.proposal).score for s in self.scorers.values()] if choice.proposal else none,
+                choice.model_rows,
             )
             for choice in choices
         ]
@@ -298,6 +307,7 @@ class _Lockstep:
             ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
             ms_p95=float(np.percentile(milliseconds, 95)) if milliseconds else 0.0,
             steps=len(self.sources),
+            model_rows_per_step=float(np.mean(self.model_rows)) if self.model_rows else 0.0,
             faults=self.faulted,
             trace=traced,
         )

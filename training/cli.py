@@ -84,12 +84,14 @@ def report(result: TrainResult) -> str:
     """The final table: policy alone, planner always, hybrid."""
     lines = [
         f"run {result.run}: {result.env_steps} env steps",
-        f"{'agent':<16} {'return mean':>12} {'std':>8} {'planner share':>14} {'ms/step':>9} {'faults':>7}",
+        f"{'agent':<16} {'return mean':>12} {'std':>8} {'planner share':>14} {'ms/step':>9} "
+        f"{'model rows/step':>16} {'faults':>7}",
     ]
     for name, evaluation in result.evaluations.items():
         lines.append(
             f"{name:<16} {evaluation.returns.mean():>12.1f} {evaluation.returns.std():>8.1f} "
-            f"{evaluation.planner_share:>13.0%} {evaluation.ms_per_step:>9.1f} {evaluation.faults:>7d}"
+            f"{evaluation.planner_share:>13.0%} {evaluation.ms_per_step:>9.1f} "
+            f"{evaluation.model_rows_per_step:>16,.0f} {evaluation.faults:>7d}"
         )
     return "\n".join(lines)
 

@@ -206,6 +206,13 @@ class QPPlanner:
         )
         self._discounts = discount.to(model.device)
         """``(H + 1,)`` ``gamma^t``: the stages' weights, then the terminal value's."""
+        self.rows_spent = 0
+        """The model's row evaluations of the linearisations (forward rows, and one per row of
+        each reverse pass); the scorer counts the line search's."""
+
+    def _rows(self) -> int:
+        """Every model row this planner has spent: its linearisations' and its scorer's."""
+        return self.rows_spent + self.scorer.rows_spent
 
     def reset(self, rows: Sequence[int] | None = None) -> None:
         """Forget the previous plan (the warm start) of ``rows``, of every slot when ``None``."""
@@ -242,11 +249,20 @@ class QPPlanner:
             {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0} for _ in range(B)
         ]
         out_of_time = f"time budget of {config.time_budget_ms} ms reached"
+        spent = [0] * B
+        """Per row, the model rows of the calls it took part in (each call's rows shared equally)."""
+
+        def share(rows: list[int], before: int) -> None:
+            for b in rows:
+                spent[b] += (self._rows() - before) // len(rows)
+
+        before = self._rows()
         first = self._first_nominals(obs, priors, slots, deadline)
+        share(list(range(B)), before)
         if first is None:
             why = f"{out_of_time} before any sequence was scored"
-            return [self._fallback(priors[b], slots[b], why, stats[b], start) for b in range(B)]
-        nominal, returns = first
+            return [self._fallback(priors[b], slots[b], why, stats[b], start, spent[b]) for b in range(B)]
+        nominal, paths, returns = first
         rho = [config.regularization] * B
         reasons, solved, iterating = [""] * B, [False] * B, list(range(B))
         programs: dict[int, LinearMPC] = {}
@@ -254,7 +270,9 @@ class QPPlanner:
         for iteration in range(config.sqp_iterations):
             if not iterating:
                 break
-            local = self.local_models(obs[iterating], nominal[iterating], deadline)
+            before = self._rows()
+            local = self.local_models(obs[iterating], nominal[iterating], deadline, paths[iterating])
+            share(iterating, before)
             if local is None:
                 for b in iterating:
                     reasons[b] = f"{out_of_time} after {iteration} iterations"
@@ -271,18 +289,20 @@ class QPPlanner:
             iterating = []
             if not searched:
                 break
+            before = self._rows()
             steps = self._line_search(
                 obs[searched], nominal[searched], torch.stack(list(candidates.values())), deadline
             )
+            share(searched, before)
             if steps is None:
                 for b in searched:
                     reasons[b] = f"{out_of_time} in the line search of iteration {iteration + 1}"
                 break
-            for b, (step_return, step) in zip(searched, steps, strict=True):
+            for b, (step_return, step, path) in zip(searched, steps, strict=True):
                 gain = step_return - returns[b]
                 if gain > 0:
                     returns[b] = step_return
-                    nominal[b] = step
+                    nominal[b], paths[b] = step, path
                 else:
                     rho[b] *= config.regularization_growth
                 if not 0 <= gain <= config.relative_tolerance * (1 + abs(returns[b])):
@@ -294,18 +314,18 @@ class QPPlanner:
             stats[b]["planner/batch"] = float(B)
             if not solved[b] or returns[b] == -math.inf:
                 why = reasons[b] or "no action sequence had a finite predicted return"
-                plans.append(self._fallback(priors[b], slots[b], why, stats[b], start))
+                plans.append(self._fallback(priors[b], slots[b], why, stats[b], start, spent[b]))
                 continue
             self.memory.remember(nominal[b], slots[b])
-            plans.append(Plan(nominal[b].clone(), returns[b], True, reasons[b], stats[b]))
+            plans.append(Plan(nominal[b].clone(), returns[b], True, reasons[b], stats[b], spent[b]))
         return plans
 
     def _first_nominals(
         self, obs: Tensor, priors: list[Tensor | None], slots: list[int], deadline: float | None
-    ) -> tuple[Tensor, list[float]] | None:
+    ) -> tuple[Tensor, Tensor, list[float]] | None:
         """Per row the best-scored of its proposal and its shifted previous plan (else the box
-        middle), all rows scored in one call: ``(nominals (B, H, A), returns)``; ``None`` past
-        the deadline."""
+        middle), all rows scored in one call: ``(nominals (B, H, A), their ensemble-mean paths
+        (B, H, S), returns)``; ``None`` past the deadline."""
         rows = []
         for prior, slot in zip(priors, slots, strict=True):
             candidates = [c for c in (prior, self.memory.shifted(slot)) if c is not None]
@@ -314,23 +334,27 @@ class QPPlanner:
         # a row with fewer candidates repeats its first: argmax keeps the first of equal returns
         stacked = torch.stack([torch.stack(c + c[:1] * (width - len(c))) for c in rows])
         with torch.no_grad():
-            scores = self.scorer.score_batch(obs, stacked, deadline)
-        if scores is None:
+            scores = self.scorer.score_batch(obs, stacked, deadline, mean_paths=True)
+        if scores is None or scores.mean_paths is None:
             return None
         best = torch.argmax(scores.returns, dim=1)
         picked = stacked[torch.arange(len(rows)), best].clone()
-        return picked, [float(scores.returns[b, int(best[b])]) for b in range(len(rows))]
+        paths = scores.mean_paths[torch.arange(len(rows)), best]
+        return picked, paths, [float(scores.returns[b, int(best[b])]) for b in range(len(rows))]
 
     def _mean_step(self, z: Tensor) -> Tensor:
         """Ensemble-mean next observations ``(T, S)`` of rows ``z = (x, u)`` ``(T, S + A)``."""
         S = self.model.observation_size
-        return self.model.predict(z[:, :S], z[:, S:]).mean.mean(dim=0)
+        members = self.model.predict(z[:, :S], z[:, S:]).mean
+        self.rows_spent += members.shape[0] * members.shape[1]
+        return members.mean(dim=0)
 
     def _stage_costs(self, z: Tensor) -> Tensor:
         """Learned-reward stage costs ``-mean_e r_e(x, u)`` ``(T, 1)`` of rows ``z (T, S + A)``."""
         S = self.model.observation_size
         reward = self.model.predict(z[:, :S], z[:, S:]).reward
         assert reward is not None  # checked by the scorer at construction
+        self.rows_spent += reward.shape[0] * reward.shape[1]
         return -reward.mean(dim=0)[:, None]
 
     def _known_stage_costs(self, w: Tensor) -> Tensor:
@@ -351,21 +375,26 @@ class QPPlanner:
         return None if local is None else local[0]
 
     def local_models(
-        self, obs: Tensor, nominal: Tensor, deadline: float | None = None
+        self, obs: Tensor, nominal: Tensor, deadline: float | None = None, paths: Tensor | None = None
     ) -> list[LocalModel] | None:
         """:meth:`local_model` for each row of ``obs (L, S)`` and ``nominal (L, H, A)``: one
-        model call per rollout step, one linearisation and one quadratisation for all ``L H``
-        stages."""
+        model call per rollout step (none when the nominals' ensemble-mean ``paths (L, H, S)``
+        are given, as the line search returns them), one linearisation and one quadratisation
+        for all ``L H`` stages."""
         S = self.model.observation_size
         L, H = nominal.shape[:2]
-        states = [obs]
-        for t in range(H - 1):
-            if deadline is not None and time.perf_counter() > deadline:
-                return None
-            with torch.no_grad():
-                states.append(self._mean_step(torch.cat([states[-1], nominal[:, t]], dim=1)))
-        z = torch.cat([torch.stack(states, dim=1), nominal], dim=2).reshape(L * H, -1)
+        if paths is None:
+            states = [obs]
+            for t in range(H - 1):
+                if deadline is not None and time.perf_counter() > deadline:
+                    return None
+                with torch.no_grad():
+                    states.append(self._mean_step(torch.cat([states[-1], nominal[:, t]], dim=1)))
+            paths = torch.stack(states, dim=1)
+        z = torch.cat([paths.to(nominal.dtype), nominal], dim=2).reshape(L * H, -1)
         jacobian, next_states = row_jacobians(self._mean_step, z)
+        E = self.model.ensemble_size
+        self.rows_spent += S * z.shape[0] * E  # one reverse pass per state dimension
         A, B = jacobian[..., :S], jacobian[..., S:]
         c = next_states - torch.einsum("tij,tj->ti", jacobian, z)
         if self.task.reward is not None:
@@ -378,6 +407,7 @@ class QPPlanner:
             g = (chain.transpose(1, 2) @ g[..., None])[..., 0]
         else:
             W, g = row_hessians(self._stage_costs, z)
+            self.rows_spent += (1 + z.shape[1]) * z.shape[0] * E  # the gradient's pass, then one per input
         n = z.shape[1]
         W = W.reshape(L, H, n, n) * self._discounts[:H, None, None]
         g = g.reshape(L, H, n) * self._discounts[:H, None]
@@ -469,22 +499,31 @@ class QPPlanner:
 
     def _line_search(
         self, obs: Tensor, nominal: Tensor, candidate: Tensor, deadline: float | None
-    ) -> list[tuple[float, Tensor]] | None:
-        """Per row of ``obs (L, S)`` the best ``(return, actions)`` of the steps from
-        ``nominal (L, H, A)`` toward ``candidate (L, H, A)``, all scored in one call; ``None``
-        past the deadline."""
+    ) -> list[tuple[float, Tensor, Tensor]] | None:
+        """Per row of ``obs (L, S)`` the best ``(return, actions (H, A), its ensemble-mean path
+        (H, S))`` of the steps from ``nominal (L, H, A)`` toward ``candidate (L, H, A)``, all
+        scored in one call; ``None`` past the deadline."""
         alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
         steps = nominal[:, None] + alphas[None, :, None, None] * (candidate - nominal)[:, None]
         steps = self.memory.clip(steps)
         with torch.no_grad():
-            scores = self.scorer.score_batch(obs, steps, deadline)
-        if scores is None:
+            scores = self.scorer.score_batch(obs, steps, deadline, mean_paths=True)
+        if scores is None or scores.mean_paths is None:
             return None
         best = torch.argmax(scores.returns, dim=1)
-        return [(float(scores.returns[row, i]), steps[row, i]) for row, i in enumerate(best.tolist())]
+        return [
+            (float(scores.returns[row, i]), steps[row, i], scores.mean_paths[row, i])
+            for row, i in enumerate(best.tolist())
+        ]
 
     def _fallback(
-        self, prior: Tensor | None, row: int, reason: str, stats: dict[str, float], start: float
+        self,
+        prior: Tensor | None,
+        row: int,
+        reason: str,
+        stats: dict[str, float],
+        start: float,
+        model_rows: int,
     ) -> Plan:
         stats["planner/ms"] = (time.perf_counter() - start) * 1e3
-        return Plan(self.memory.fallback(prior, row), -math.inf, False, reason, stats)
+        return Plan(self.memory.fallback(prior, row), -math.inf, False, reason, stats, model_rows)

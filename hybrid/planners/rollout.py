@@ -86,6 +86,31 @@ class Scores:
     disagreement: Tensor
     """``(P,)`` summed over the horizon: the std over members of the predicted states, averaged
     over state dimensions (zero with ``"split"`` propagation)."""
+    mean_paths: Tensor | None = None
+    """``(B, P, H, S)`` with ``score_batch(..., mean_paths=True)``: the states ``s_0 .. s_{H-1}``
+    each candidate meets on the ensemble mean (``s_{t+1} = mean_e f_e(s_t, a_t)``, ``s_0`` the
+    observation), where the QP planner linearises; ``None`` otherwise."""
+    closed_loop_actions: Tensor | None = None
+    """``(B, N, H, A)`` with ``score_batch(..., closed_loop=...)``: the actions the policy took
+    as the last ``N`` candidates; ``None`` otherwise."""
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """The last ``N`` candidates of a ``"split"`` score are a policy acting in closed loop on
+    their own member, each action made at the state the candidate has reached."""
+
+    policy: Callable[[Tensor], Tensor]
+    """``states (R, S) -> actions (R, A)``."""
+    noise: Tensor
+    """``(B, N, H, A)`` added to every action before :attr:`clip`."""
+    clip: Callable[[Tensor], Tensor]
+    """Into the action box; a non-finite action becomes the clipped zero action."""
+
+    def act(self, states: Tensor, noise: Tensor) -> Tensor:
+        """``(R, A)`` clipped actions at ``states (R, S)`` with ``noise (R, A)``."""
+        action = self.clip(self.policy(states).to(states.dtype) + noise)
+        return torch.where(torch.isfinite(action), action, self.clip(torch.zeros_like(action)))
 
 
 class TrajectoryScorer:
@@ -152,6 +177,9 @@ class TrajectoryScorer:
         self.model, self.task, self.propagation = model, task, propagation
         self.discount, self.disagreement_penalty = discount, disagreement_penalty
         self.value, self.value_pessimism = value, value_pessimism
+        self.rows_spent = 0
+        """The model's row evaluations of every rollout this scorer has run (one per member and
+        row of each step): planners take the difference around a call as its cost."""
 
     @staticmethod
     def _value_discount(value: ValueFunction, model: DynamicsModel, discount: float) -> float:
@@ -202,11 +230,26 @@ class TrajectoryScorer:
         scores = self.score_batch(obs[None], actions[None], deadline)
         return None if scores is None else Scores(scores.returns[0], scores.disagreement[0])
 
-    def score_batch(self, obs: Tensor, actions: Tensor, deadline: float | None = None) -> Scores | None:
+    def score_batch(
+        self,
+        obs: Tensor,
+        actions: Tensor,
+        deadline: float | None = None,
+        mean_paths: bool = False,
+        closed_loop: ClosedLoop | None = None,
+    ) -> Scores | None:
         """Score ``actions (B, P, H, A)``, row ``b``'s candidates from ``obs[b]`` (``obs (B, S)``),
         in one model call per horizon step -> :class:`Scores` of shape ``(B, P)``; ``None`` if
         ``deadline`` passes before the last step. Row ``b``'s scores are those of
-        :meth:`score` on ``obs[b]`` alone (up to the float rounding of a larger matmul)."""
+        :meth:`score` on ``obs[b]`` alone (up to the float rounding of a larger matmul). With
+        ``mean_paths``, every candidate's ensemble-mean path rides along in the same model calls
+        (``E`` more rows per candidate and step; :attr:`Scores.mean_paths`). With
+        ``closed_loop`` (``"split"`` only), the last ``N`` candidates' actions are made by its
+        policy as they go (their entries in ``actions`` are not read; :attr:`Scores.closed_loop_actions`)."""
+        if closed_loop is not None and self.propagation != "split":
+            raise ConfigError("closed-loop candidates need propagation='split' (one member each)")
+        if mean_paths or closed_loop is not None:
+            return self._score_rows(obs, actions, deadline, mean_paths, closed_loop)
         batch, population = actions.shape[:2]
         per_member = -(-population // self.model.ensemble_size) if self.propagation == "split" else population
         chunk = max(1, CHUNK_ROWS // per_member)  # observations whose rollouts share a model call
@@ -220,9 +263,17 @@ class TrajectoryScorer:
             parts.append(part)
         return Scores(torch.cat([p.returns for p in parts]), torch.cat([p.disagreement for p in parts]))
 
-    def _score_rows(self, obs: Tensor, actions: Tensor, deadline: float | None) -> Scores | None:
+    def _score_rows(
+        self,
+        obs: Tensor,
+        actions: Tensor,
+        deadline: float | None,
+        mean_paths: bool = False,
+        closed_loop: ClosedLoop | None = None,
+    ) -> Scores | None:
         """:meth:`score_batch` in one model call per step."""
         B, P, H, A = actions.shape
+        candidates = actions
         E = self.model.ensemble_size
         if self.propagation == "split":
             rows = -(-P // E)  # per observation
@@ -238,10 +289,27 @@ class TrajectoryScorer:
         state = obs.to(self.model.dtype)[:, None].expand(B, rows, -1).reshape(B * rows, -1).expand(E, -1, -1)
         rollout = _Rollout.start(E, B * rows, state)
         disagreement = torch.zeros(B * rows, dtype=state.dtype, device=state.device)
+        path = obs.to(self.model.dtype)[:, None].expand(B, P, -1).reshape(B * P, -1)
+        paths = []
+        if closed_loop is not None:
+            member_actions = member_actions.clone()  # written step by step: never the caller's
+            N = closed_loop.noise.shape[1]
+            looped = torch.arange(P - N, P, device=obs.device).repeat(B)  # candidate indices
+            looped_members = looped % E
+            looped_rows = torch.arange(B, device=obs.device).repeat_interleave(N) * rows + looped // E
+            looped_noise = closed_loop.noise.to(state.dtype).reshape(B * N, H, A)
         for t in range(H):
             if deadline is not None and time.perf_counter() > deadline:
                 return None
-            prediction = self._step(rollout, member_actions[:, :, t])
+            if closed_loop is not None:
+                reached = rollout.state[looped_members, looped_rows]  # (B N, S)
+                member_actions[looped_members, looped_rows, t] = closed_loop.act(reached, looped_noise[:, t])
+            if mean_paths:
+                paths.append(path)
+                path_actions = candidates[:, :, t].reshape(B * P, A).to(self.model.dtype)
+                prediction, path = self._step_with_path(rollout, member_actions[:, :, t], path, path_actions)
+            else:
+                prediction = self._step(rollout, member_actions[:, :, t])
             if self.propagation == "all" and E > 1:
                 disagreement = disagreement + prediction.mean.std(dim=0).mean(dim=-1)
         total = self._close(rollout)
@@ -252,7 +320,29 @@ class TrajectoryScorer:
             disagreement = disagreement.reshape(B, P)
             returns = total.mean(dim=0).reshape(B, P) - self.disagreement_penalty * disagreement
         returns = torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
-        return Scores(returns, disagreement)
+        mean_states = torch.stack(paths, dim=1).reshape(B, P, H, -1) if mean_paths else None
+        looped_actions = None
+        if closed_loop is not None:
+            looped_actions = member_actions[looped_members, looped_rows].reshape(B, -1, H, A)
+        return Scores(returns, disagreement, mean_states, looped_actions)
+
+    def _step_with_path(
+        self, rollout: _Rollout, action: Tensor, path: Tensor, path_action: Tensor
+    ) -> tuple[Prediction, Tensor]:
+        """:meth:`_step` of ``rollout`` by ``action (E, R, A)``, with the mean-path states
+        ``path (Q, S)`` and their actions ``(Q, A)`` evaluated on every member in the same
+        model call: ``(the rollout's prediction, the next mean-path states (Q, S))``."""
+        E, R = rollout.state.shape[:2]
+        states = torch.cat([rollout.state, path.expand(E, -1, -1)], dim=1)
+        both = self.model.predict(states, torch.cat([action, path_action.expand(E, -1, -1)], dim=1))
+        self.rows_spent += both.mean.shape[0] * both.mean.shape[1]
+        mine = Prediction(
+            both.mean[:, :R],
+            both.std[:, :R],
+            None if both.reward is None else both.reward[:, :R],
+            None if both.terminated is None else both.terminated[:, :R],
+        )
+        return self._advance(rollout, action, mine), both.mean[:, R:].mean(dim=0)
 
     def policy_returns(
         self, obs: Tensor, first_actions: Tensor, policy: Callable[[Tensor], Tensor], horizon: int
@@ -273,10 +363,48 @@ class TrajectoryScorer:
         returns = self._close(rollout).mean(dim=0)
         return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
 
+    def policy_sequences(
+        self,
+        obs: Tensor,
+        policy: Callable[[Tensor], Tensor],
+        noise: Tensor,
+        clip: Callable[[Tensor], Tensor],
+    ) -> Tensor:
+        """The action sequences ``(B, N, H, A)`` of ``policy`` (``states (R, S) -> actions (R,
+        A)``) acting in closed loop from each row of ``obs (B, S)`` through the model, sequence
+        ``j`` on member ``j mod E`` along its own mean prediction, with ``noise (B, N, H, A)``
+        added to every action before ``clip``; a non-finite action becomes the clipped zero
+        action (a broken rollout then scores ``-inf`` like any other candidate)."""
+        B, N, H, A = noise.shape
+        E, S = self.model.ensemble_size, obs.shape[1]
+        rows = -(-N // E)  # sequences per member and observation
+        if rows * E > N:
+            noise = torch.cat([noise, noise[:, :1].expand(B, rows * E - N, H, A)], dim=1)
+        # sequence j * E + e of row b on member e, at row b * rows + j (as score_batch's split)
+        member_noise = noise.reshape(B, rows, E, H, A).permute(2, 0, 1, 3, 4).reshape(E, B * rows, H, A)
+        dtype = self.model.dtype
+        rollout = _Rollout.start(
+            E, B * rows, obs.to(dtype)[:, None].expand(B, rows, S).reshape(B * rows, S).expand(E, -1, -1)
+        )
+        actions = []
+        for t in range(H):
+            action = policy(rollout.state.reshape(E * B * rows, S)).to(dtype).reshape(E, B * rows, A)
+            action = clip(action + member_noise[:, :, t])
+            action = torch.where(torch.isfinite(action), action, clip(torch.zeros_like(action)))
+            actions.append(action)
+            self._step(rollout, action)
+        sequences = torch.stack(actions, dim=2)  # (E, B * rows, H, A)
+        return sequences.reshape(E, B, rows, H, A).permute(1, 2, 0, 3, 4).reshape(B, rows * E, H, A)[:, :N]
+
     def _step(self, rollout: _Rollout, action: Tensor) -> Prediction:
         """Advance ``rollout`` by ``action (E, R, A)``: reward while alive, termination, model
         failure (a non-finite prediction is never a termination that ends the costs)."""
         prediction = self.model.predict(rollout.state, action)
+        self.rows_spent += prediction.mean.shape[0] * prediction.mean.shape[1]
+        return self._advance(rollout, action, prediction)
+
+    def _advance(self, rollout: _Rollout, action: Tensor, prediction: Prediction) -> Prediction:
+        """Book one step's ``prediction`` of ``rollout`` taking ``action``: see :meth:`_step`."""
         reward, terminated = self._reward_and_termination(rollout.state, action, prediction)
         rollout.total = rollout.total + rollout.weight * torch.where(
             rollout.alive, reward, torch.zeros_like(reward)
