@@ -53,7 +53,7 @@ from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.limits import check_count
 from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
-from hybrid.planners import PLANNERS, QPPlannerConfig, SamplingConfig
+from hybrid.planners import PLAIN_CEM, PLANNERS, QPPlannerConfig, SamplingConfig
 
 if TYPE_CHECKING:
     from hybrid.agent import HybridAgent
@@ -236,12 +236,17 @@ class RunRecord:
 
 
 def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
-    """A record of format ``version`` as a version 2 record (module docstring)."""
+    """A record of format ``version`` as a version 2 record (module docstring); sampling
+    settings without the iCEM fields keep the plain CEM they were written for (:data:`PLAIN_CEM`)."""
     record = {key: value for key, value in record.items() if key != "format_version"}
     if version == 1:
         record["kind"] = "run"
         if isinstance(record.get("train"), dict):
             record["train"] = {"use_value": False, **record["train"]}
+    for part in ("planner", "train"):
+        settings = record.get(part)
+        if isinstance(settings, dict) and isinstance(settings.get("sampling"), dict):
+            record[part] = {**settings, "sampling": {**PLAIN_CEM, **settings["sampling"]}}
     return record
 
 

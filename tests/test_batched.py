@@ -37,16 +37,25 @@ def exact(drone) -> LinearDynamics:
     return LinearDynamics(drone.unwrapped.observation_model())
 
 
+def hovering(states: torch.Tensor) -> torch.Tensor:
+    """A policy for the drone's policy sequences: thrust rising as the drone sinks below 3 m."""
+    return (10.0 + 4.0 * (3.0 - states[:, :1])).clamp(0.0, 20.0)
+
+
+@pytest.mark.parametrize("policy", [None, hovering], ids=["no policy", "policy sequences"])
 @pytest.mark.parametrize("update", ["cem", "mppi", "random_shooting"])
-def test_batched_cem_plans_are_the_single_row_plans_with_their_rows_seeds(drone, update) -> None:
+def test_batched_cem_plans_are_the_single_row_plans_with_their_rows_seeds(drone, update, policy) -> None:
+    """With the default iCEM settings (coloured noise, decay, kept and shifted elites) and, with
+    a policy, its closed-loop sequences."""
     config = SamplingConfig(**{**CEM.__dict__, "update": update})
-    batched = CEMPlanner(exact(drone), drone_task(drone), drone.action_space, config)
+    batched = CEMPlanner(exact(drone), drone_task(drone), drone.action_space, config, policy=policy)
     singles = [
         CEMPlanner(
             exact(drone),
             drone_task(drone),
             drone.action_space,
             SamplingConfig(**{**config.__dict__, "seed": row_seed(11, r)}),
+            policy=policy,
         )
         for r in range(len(STATES))
     ]

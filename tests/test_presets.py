@@ -26,9 +26,7 @@ def test_the_envs_row_sets_the_defaults_and_every_flag_overrides_it() -> None:
     )
     flagged = parse(["--env", "InvertedPendulum-v5", "--seed-steps", "7", "--sampling.horizon", "12"])
     assert (flagged.seed_steps, flagged.sampling.horizon) == (7, 12)
-    assert (
-        flagged.iterations == ROW["iterations"] and flagged.sampling.population == ROW["sampling.population"]
-    )
+    assert flagged.iterations == ROW["iterations"] and flagged.sampling.choose == ROW["sampling.choose"]
     assert (
         flagged.sampling.momentum == 0.1 and flagged.dynamics.hidden_size == 200
     )  # outside the row: defaults

@@ -27,8 +27,8 @@ from hybrid.gates import (
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
-from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
-from hybrid.record import read_record
+from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.record import migrate, read_record
 from hybrid.tasks import task_for
 from hybrid.training.loop import Trainer, stored_config
 from tests.runs import TINY
@@ -147,6 +147,20 @@ def test_a_format_1_run_loads_and_acts_as_it_did() -> None:
     always = HybridAgent.from_checkpoint(run, gate=AlwaysPlan())
     np.testing.assert_array_equal([never.act(o) for o in obs], np.array(expected["policy"], np.float32))
     np.testing.assert_array_equal([always.act(o) for o in obs], np.array(expected["planner"], np.float32))
+
+
+def test_sampling_settings_written_before_icem_keep_plain_cem() -> None:
+    """A record's sampling settings without the iCEM fields (any record written before them)
+    read back as plain CEM, whatever today's defaults; written ones are kept as they are."""
+    record = read_record(read_checkpoint(FIXTURE / "run_v1"))
+    stored = record.planner.sampling
+    assert (stored.noise_exponent, stored.population_decay, stored.keep_elites) == (0.0, 1.0, 0.0)
+    assert (stored.shift_elites, stored.policy_sequences) == (False, 0)
+    assert record.train["sampling"]["policy_sequences"] == 0
+    written = {"planner": {"sampling": {"policy_sequences": 5}}, "train": {"sampling": {}}}
+    migrated = migrate(written, FORMAT_VERSION)
+    assert migrated["planner"]["sampling"] == {**PLAIN_CEM, "policy_sequences": 5}
+    assert migrated["train"]["sampling"] == PLAIN_CEM
 
 
 def test_a_format_1_run_resumes(tmp_path) -> None:

@@ -18,7 +18,7 @@ from hybrid.errors import ConfigError
 from hybrid.gates import BudgetedGate
 from hybrid.record import stored_env
 from hybrid.training.cli import main
-from hybrid.training.loop import Trainer
+from hybrid.training.loop import TrainConfig, Trainer
 from tests.runs import TINY, TINY_VALUE
 
 pytestmark = pytest.mark.timeout(300)
@@ -302,3 +302,30 @@ def test_reanalyse_on_value_relabels_once_when_the_value_joins_the_planner(tmp_p
         dataclasses.replace(config, reanalyse="always")
     with pytest.raises(ConfigError, match="label-batch"):
         dataclasses.replace(config, label_batch=0)
+
+
+def test_stride_and_gated_labels_plan_exactly_the_states_they_name(trained, tmp_path) -> None:
+    """With a gate that never plans in the gated round (a random gate at rate 0), ``stride``
+    labels every ``label_stride``-th state of the round and nothing else; ``gated`` with
+    ``label_share=1`` labels every state, as ``inline`` does (the same labels bit for bit), and
+    with ``label_share=0`` none of the gated round's."""
+    never = dataclasses.replace(TINY, gate="random", target_plan_rate=0.0)
+    steps, first = TINY.steps_per_iteration, TINY.seed_steps + TINY.steps_per_iteration
+
+    def stored(config: TrainConfig, name: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        run = tmp_path / name
+        Trainer(dataclasses.replace(config, out=str(run))).train()
+        checkpoint = read_checkpoint(list_checkpoints(run)[-1])
+        return checkpoint.arrays["labels"], checkpoint.arrays["buffer"]["obs"]
+
+    labels, buffer_obs = stored(dataclasses.replace(never, labels="stride", label_stride=7), "stride")
+    round_states = buffer_obs[first : first + steps]
+    np.testing.assert_array_equal(labels["obs"][steps:], round_states[::7])
+    everything, _ = stored(dataclasses.replace(TINY, labels="gated", label_share=1.0), "all")
+    inline = read_checkpoint(list_checkpoints(trained.run)[-1]).arrays["labels"]
+    for column in ("obs", "action"):
+        np.testing.assert_array_equal(everything[column], inline[column])
+    nothing, _ = stored(dataclasses.replace(never, labels="gated", label_share=0.0), "none")
+    assert len(nothing["obs"]) == steps  # the round that always plans, and none of the gated one
+    with pytest.raises(ConfigError, match="--label-share"):
+        dataclasses.replace(TINY, labels="gated", label_share=1.5)

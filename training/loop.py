@@ -182,14 +182,22 @@ class TrainConfig:
     policy imitates one planner; costs a plan per stored state per round); ``"on_value"``:
     once, when the planner first adds the value (round ``value_from_iteration``), so no label of
     the value-free planner stays; ``"off"``: labels keep the planner that made them."""
-    labels: Literal["inline", "batched"] = "inline"
-    """How a round's DAgger labels are made. ``"inline"``: the planner runs at every step
-    while acting (warm-started along the trajectory) and its plan is the step's label.
-    ``"batched"``: the planner runs while acting only where the gate thinks (those plans are
-    labels), and after the round every other visited state is labelled in cold-started
-    ``plan_batch`` calls of ``label_batch`` states by the same planner (a failed plan gives no
-    label). Batching pays most for the QP planner (32 states in one call cost 5x one state's
-    plan, against 27x for CEM, docs/results.md)."""
+    labels: Literal["inline", "batched", "gated", "stride"] = "inline"
+    """Which of a round's states get DAgger labels, and how. ``"inline"``: the planner runs at
+    every step while acting (warm-started along the trajectory) and its plan is the step's
+    label. ``"gated"``: only where the acting gate plans, plus a random ``label_share`` of the
+    other steps (for coverage); in the rounds that always plan, every step. ``"stride"``: every
+    ``label_stride``-th step of a round, plus wherever the gate plans. ``"batched"``: the
+    planner runs while acting only where the gate thinks (those plans are labels), and after
+    the round every other visited state is labelled in cold-started ``plan_batch`` calls of
+    ``label_batch`` states by the same planner (a failed plan gives no label). Batching pays
+    most for the QP planner (32 states in one call cost 5x one state's plan, against 27x for
+    CEM, docs/results.md)."""
+    label_share: float = 0.2
+    """With ``labels="gated"``: the share of the steps the gate does not plan at that are
+    planned for a label anyway (drawn from the run's seed and the round)."""
+    label_stride: int = 4
+    """With ``labels="stride"``: every this many steps of a round is labelled."""
     label_batch: int = 64
     """States per batched planner call of ``reanalyse`` and of ``labels="batched"``."""
     dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -234,8 +242,12 @@ class TrainConfig:
             )
         if self.reanalyse not in ("off", "on_value", "every_round"):
             raise ConfigError(f"--reanalyse must be off, on_value or every_round, got {self.reanalyse!r}")
-        if self.labels not in ("inline", "batched"):
-            raise ConfigError(f"--labels must be inline or batched, got {self.labels!r}")
+        if self.labels not in ("inline", "batched", "gated", "stride"):
+            raise ConfigError(f"--labels must be inline, batched, gated or stride, got {self.labels!r}")
+        if not (isinstance(self.label_share, float | int) and 0.0 <= self.label_share <= 1.0):
+            raise ConfigError(f"--label-share must be in [0, 1], got {self.label_share!r}")
+        if not (isinstance(self.label_stride, int) and 1 <= self.label_stride <= 10_000):
+            raise ConfigError(f"--label-stride must be an integer in [1, 10000], got {self.label_stride!r}")
         if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
             raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
         counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
@@ -571,7 +583,7 @@ class Trainer:
     def _act(
         self, agent: HybridAgent, state: RunState, bar: tqdm
     ) -> tuple[Transitions, Labels, dict[str, np.ndarray], dict]:
-        """One round of ``steps_per_iteration`` steps; every visited state gets a planner label.
+        """One round of ``steps_per_iteration`` steps; the states ``labels`` picks get a planner label.
         Returns the transitions, the labels, the round's scores (each of :attr:`round_signals`,
         the learned gate's ``features`` rows and the acting gate's ``decided``) and metrics."""
         rows: list[tuple] = []
@@ -581,10 +593,10 @@ class Trainer:
         obs, episode_return = self._reset(state), 0.0
         agent.reset()
         faults = self._env_faults()
-        inline = self.config.labels == "inline"
+        labelled = self._labelled_steps(state.iteration)
         unlabelled: list[np.ndarray] = []
-        for _ in range(self.config.steps_per_iteration):
-            choice = agent.choose(obs, label=inline)
+        for step in range(self.config.steps_per_iteration):
+            choice = agent.choose(obs, label=bool(labelled[step]))
             assert choice.proposal is not None
             for name, scorer in scorers.items():
                 scores[name].append(scorer.decide(choice.proposal).score)
@@ -595,7 +607,7 @@ class Trainer:
             if choice.plan is not None and choice.plan.ok:
                 label_obs.append(obs)
                 label_actions.append(choice.plan.actions[0].detach().cpu().float().numpy())
-            elif choice.plan is None:
+            elif choice.plan is None and self.config.labels == "batched":
                 unlabelled.append(obs)
             result = faults.step(self.env, choice.action)
             if result is None:
@@ -638,6 +650,20 @@ class Trainer:
         }
         arrays = {name: np.array(values, dtype=np.float64) for name, values in scores.items()}
         return transitions, labels, arrays, metrics
+
+    def _labelled_steps(self, iteration: int) -> np.ndarray:
+        """``(steps_per_iteration,)`` bool: the steps of round ``iteration`` planned for a label
+        whatever the gate decides (``labels``; the gate's own plans are labels too)."""
+        config = self.config
+        steps = config.steps_per_iteration
+        if config.labels == "inline":
+            return np.ones(steps, dtype=bool)
+        if config.labels == "stride":
+            return np.arange(steps) % config.label_stride == 0
+        if config.labels == "gated":
+            draws = np.random.default_rng([config.seed, iteration, 7]).random(steps)
+            return draws < config.label_share
+        return np.zeros(steps, dtype=bool)  # batched: labelled after the round
 
     def _fit_gate(
         self, state: RunState, round_scores: dict[str, np.ndarray], iteration: int

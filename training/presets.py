@@ -21,8 +21,8 @@ if TYPE_CHECKING:
 _BALANCING: dict[str, Any] = {
     # Alive reward: every short future looks the same until the cart meets its rail, so the
     # learned value does the seeing, from round 2 on (fitted first to the value-free planner's
-    # episodes, not only to short random ones). Five steps plus V (200 samples, 3 iterations)
-    # plan at a quarter of the default's cost; the final CEM mean gives steady labels, and
+    # episodes, not only to short random ones). Five steps plus V with the default iCEM plan
+    # at a third of its cost at 15 steps; the final CEM mean gives steady labels, and
     # when the value joins the planner the value-free labels of rounds 0-1 are relabelled
     # (a policy that also imitated them over-planned: training seed 2 planned on 82.9% of its
     # steps without, 1% with every label relabelled every round).
@@ -36,9 +36,6 @@ _BALANCING: dict[str, Any] = {
     "hybrid_calibration_rounds": 4,
     "hybrid_calibration_steps": 100,
     "sampling.horizon": 5,
-    "sampling.population": 200,
-    "sampling.elites": 20,
-    "sampling.iterations": 3,
     "sampling.choose": "final_mean",
     "qp.horizon": 5,
     "agent.imagination_horizon": 5,

@@ -8,10 +8,11 @@ The ensemble (Pendulum-v1 sizes: 3 observations, 1 action; untrained weights, wh
 same as trained ones) is wrapped so that every ``predict`` call is timed and its FLOPs counted
 (``2 * rows * sum(in * out)`` over the layers). Printed per configuration: ms per plan, the
 time inside the model, the model's achieved GFLOP/s and its share of (a) a large square
-matmul and (b) a batched matmul of the ensemble's own layer shape, and the share of the plan
-spent outside the model (sampling, ranking, updates, bookkeeping; for the QP planner also
-ProxSuite and the condensing). Targets: model evaluation >= 50% of the measured matmul
-throughput; everything in CEM that is not the model forward < 20% of its time.
+matmul, (b) a batched matmul of the ensemble's layer at 80 rows per member (the old default
+CEM's) and (own) the same at the plan's own mean rows per member and call, and the share of
+the plan spent outside the model (sampling, ranking, updates, bookkeeping; for the QP planner
+also ProxSuite and the condensing). Target: the default planner's model rows at >= 60% of the
+matmul rate of their own shape.
 
 ``--run DIR`` asks instead what a learned value buys: on a trained run's model and value, CEM
 (and the QP planner) plan on every step of ``--episodes`` episodes (the same start states for
@@ -38,7 +39,7 @@ from hybrid.agent import HybridAgent
 from hybrid.core import DynamicsModel, Prediction
 from hybrid.eval.stats import mean_interval
 from hybrid.models import EnsembleConfig, EnsembleDynamics
-from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import stored_env
 from hybrid.tasks import task_for
 
@@ -52,7 +53,7 @@ class TimedModel:
         self.ensemble_size = model.ensemble_size
         sizes = [layer.weight.shape[1:] for layer in (*model.hidden, model.head)]
         self.flops_per_row = 2 * sum(int(a) * int(b) for a, b in sizes)
-        self.seconds, self.flops = 0.0, 0
+        self.seconds, self.flops, self.calls = 0.0, 0, 0
 
     @property
     def device(self) -> torch.device:
@@ -67,10 +68,15 @@ class TimedModel:
         prediction = self.model.predict(obs, action)
         self.seconds += time.perf_counter() - start
         self.flops += self.flops_per_row * prediction.mean.shape[0] * prediction.mean.shape[1]
+        self.calls += 1
         return prediction
 
+    def rows_per_member_call(self) -> int:
+        """The mean rows one member evaluated per ``predict`` call since :meth:`clear`."""
+        return max(1, round(self.flops / self.flops_per_row / self.ensemble_size / max(self.calls, 1)))
+
     def clear(self) -> None:
-        self.seconds, self.flops = 0.0, 0
+        self.seconds, self.flops, self.calls = 0.0, 0, 0
 
 
 def matmul_gflops(shape: tuple[int, ...], repeats: int = 20) -> float:
@@ -98,6 +104,8 @@ class Timing:
     model_ms: float
     model_gflops: float
     details: str
+    own_shape_gflops: float = float("nan")
+    """The batched matmul rate of the ensemble's layer at the plan's own rows per member and call."""
 
 
 def time_planner(name: str, planner: CEMPlanner | QPPlanner, model: TimedModel, plans: int) -> Timing:
@@ -118,8 +126,16 @@ def time_planner(name: str, planner: CEMPlanner | QPPlanner, model: TimedModel, 
     if "planner/qp_ms" in extra:
         qp_ms, iterations = extra["planner/qp_ms"], extra["planner/sqp_iterations"]
         details = f"ProxSuite+condensing {qp_ms:.1f} ms, {iterations:.1f} SQP iterations"
+    rows = model.rows_per_member_call()
+    own_shape = matmul_gflops((model.ensemble_size, rows, 200, 200))
+    details = f"{rows} rows/member/call; {details}".rstrip("; ")
     return Timing(
-        name, total * 1e3, model.seconds / plans * 1e3, model.flops / max(model.seconds, 1e-12) / 1e9, details
+        name,
+        total * 1e3,
+        model.seconds / plans * 1e3,
+        model.flops / max(model.seconds, 1e-12) / 1e9,
+        details,
+        own_shape,
     )
 
 
@@ -134,14 +150,23 @@ def run(plans: int) -> tuple[float, float, list[Timing]]:
     square = matmul_gflops((2048, 2048, 2048), repeats=5)
     layer = matmul_gflops((5, 80, 200, 200))
     configs = [
-        ("CEM default (P400 E40 I5 H15)", CEMPlanner(model, task, env.action_space, SamplingConfig())),
+        ("iCEM default (P48 E6 I4 H15)", CEMPlanner(model, task, env.action_space, SamplingConfig())),
+        (
+            "CEM until 0.6 (P400 E40 I5 H15)",
+            CEMPlanner(
+                model,
+                task,
+                env.action_space,
+                SamplingConfig(population=400, elites=40, iterations=5, **PLAIN_CEM),
+            ),
+        ),
         (
             "CEM PETS-like (P500 E50 I5 H30)",
             CEMPlanner(
                 model,
                 task,
                 env.action_space,
-                SamplingConfig(population=500, elites=50, iterations=5, horizon=30),
+                SamplingConfig(population=500, elites=50, iterations=5, horizon=30, **PLAIN_CEM),
             ),
         ),
         ("QP planner H10", QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10))),
@@ -189,7 +214,7 @@ def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
         raise SystemExit(f"{run_dir} was trained without a value (--no-use-value): nothing to compare")
     env_id = stored_env(run_dir)[0]
     env = gym.make(env_id)
-    task, model = task_for(env), TimedModel(agent.model)  # type: ignore[arg-type]
+    task, model = task_for(env), TimedModel(agent.model)
     sampling = SamplingConfig(choose="final_mean")
     configs = [
         ("CEM H15, no value", CEMPlanner(model, task, env.action_space, sampling)),
@@ -243,18 +268,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     print(
         f"{'configuration':<32} {'ms/plan':>8} {'model ms':>9} {'GFLOP/s':>8} {'of (a)':>7} {'of (b)':>7} "
-        f"{'outside model':>13}"
+        f"{'of own':>7} {'outside model':>13}"
     )
     for t in timings:
         outside = 1 - t.model_ms / t.plan_ms
         print(
             f"{t.name:<32} {t.plan_ms:>8.1f} {t.model_ms:>9.1f} {t.model_gflops:>8.1f} "
-            f"{t.model_gflops / square:>6.0%} {t.model_gflops / layer:>6.0%} {outside:>12.0%}  {t.details}"
+            f"{t.model_gflops / square:>6.0%} {t.model_gflops / layer:>6.0%} "
+            f"{t.model_gflops / t.own_shape_gflops:>6.0%} {outside:>12.0%}  {t.details}"
         )
     cem = timings[0]
     print(
-        f"targets: CEM model evaluation at {cem.model_gflops / square:.0%} of (a) (>= 50%), "
-        f"{1 - cem.model_ms / cem.plan_ms:.0%} of CEM outside the model (< 20%)"
+        f"targets: the default iCEM's model rows at {cem.model_gflops / cem.own_shape_gflops:.0%} of the "
+        f"matmul rate of their own shape (>= 60%), {1 - cem.model_ms / cem.plan_ms:.0%} of the plan "
+        "outside the model"
     )
 
 

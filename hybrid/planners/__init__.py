@@ -118,6 +118,7 @@ def make_planner(
 
 _LAZY = {
     "CEMPlanner": "hybrid.planners.cem",
+    "PLAIN_CEM": "hybrid.planners.cem",
     "SamplingConfig": "hybrid.planners.cem",
     "QPPlanner": "hybrid.planners.qp",
     "QPPlannerConfig": "hybrid.planners.qp",
@@ -135,6 +136,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "PLAIN_CEM",
     "PLANNERS",
     "CEMPlanner",
     "PlannerEntry",

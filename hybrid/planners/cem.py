@@ -19,13 +19,20 @@ labels needs (TD-MPC2 and MPPI act on the mean too). The first iteration is seed
 is the previous plan shifted by one step (else the proposal, else the middle of the box), and
 it contains the proposal itself and a ``prior_fraction`` of samples around it (the policy
 prior, as in TD-MPC2).
+
+iCEM (Pinneri et al. 2020) is the default: samples drawn with coloured noise along the horizon
+(``noise_exponent``), a population that shrinks by ``population_decay`` each iteration, a
+``keep_elites`` share of each iteration's elites scored again in the next one and, with
+``shift_elites``, shifted one step into the slot's next plan; on top, ``policy_sequences``
+closed-loop rollouts of the planner's policy through the model are candidates of every
+iteration (TD-MPC2). Every plan counts its cost in model rows (:attr:`hybrid.core.Plan.model_rows`).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -44,23 +51,42 @@ from hybrid.planners.common import (
     validated_batch,
     validated_obs,
 )
-from hybrid.planners.rollout import Propagation, TrajectoryScorer
+from hybrid.planners.rollout import ClosedLoop, Propagation, TrajectoryScorer
 
 MeanUpdate = Literal["cem", "mppi", "random_shooting"]
+MAX_NOISE_EXPONENT = 6.0
+"""The largest ``noise_exponent`` (beyond it the noise is a ramp along the horizon)."""
 PlanChoice = Literal["best_sample", "final_mean"]
+PolicyFunction = Callable[[Tensor], Tensor]
+"""``states (R, S) -> actions (R, A)``: the policy whose rollouts are CEM's policy sequences."""
+
+
+PLAIN_CEM: dict[str, float | bool | int] = {
+    "noise_exponent": 0.0,
+    "population_decay": 1.0,
+    "keep_elites": 0.0,
+    "shift_elites": False,
+    "policy_sequences": 0,
+}
+"""The iCEM fields of :class:`SamplingConfig` switched off: plain CEM (what every record
+written before them planned with; :func:`hybrid.record.migrate` fills them in so)."""
 
 
 @dataclass(frozen=True)
 class SamplingConfig:
-    """Settings of :class:`CEMPlanner`."""
+    """Settings of :class:`CEMPlanner`. The defaults are iCEM's (48 samples decaying by 1.25
+    over 4 iterations, 8 policy sequences: 3,000 model rows a plan on a 5-member ensemble at
+    ``H = 15``), chosen on the measured return / cost front (docs/results.md, "System 2 at a
+    tenth of the cost"); plain CEM as it was the default is ``SamplingConfig(population=400,
+    elites=40, iterations=5, **PLAIN_CEM)``."""
 
     horizon: int = 15
     """Planned steps ``H``."""
-    population: int = 400
-    """Sequences sampled per iteration."""
-    elites: int = 40
+    population: int = 48
+    """Sequences sampled at the first iteration (later ones: ``population_decay``)."""
+    elites: int = 6
     """Best sequences the CEM update uses."""
-    iterations: int = 5
+    iterations: int = 4
     """Sample-score-update rounds per plan."""
     update: MeanUpdate = "cem"
     """How a scored population moves the sampling distribution (module docstring)."""
@@ -77,7 +103,25 @@ class SamplingConfig:
     prior_fraction: float = 0.05
     """Share of the first population sampled around the proposal's actions."""
     prior_std: float = 0.1
-    """Std of those samples, as a fraction of the action half-range."""
+    """Std of those samples and of the policy sequences' action noise, as a fraction of the
+    action half-range."""
+    noise_exponent: float = 2.0
+    """iCEM's ``beta``: the sampling noise has a power spectrum ``~ f^-beta`` along the horizon
+    (0: white, as plain CEM; 2-3: smooth sequences; iCEM used 0.25 for HalfCheetah)."""
+    population_decay: float = 1.25
+    """iCEM's ``gamma``: iteration ``i`` samples ``population / gamma^i`` sequences (never fewer
+    than ``2 elites``); 1 keeps the population."""
+    keep_elites: float = 0.3
+    """iCEM's elite keeping: this share of an iteration's elites is scored again in the next
+    one (and, with ``shift_elites``, in the next plan's first iteration); 0 keeps none."""
+    shift_elites: bool = True
+    """Carry the kept elites of the last iteration into the next plan of the same slot,
+    shifted one step (the last action held), as iCEM does."""
+    policy_sequences: int = 8
+    """Candidates made by the planner's policy acting in closed loop through the model (the
+    first without noise, the others with ``prior_std`` action noise), each on one member, in
+    the first iteration's own model calls (no rollout of their own with ``"split"``), then
+    scored in every iteration, as TD-MPC2 does; none for a planner without a policy."""
     propagation: Propagation = "split"
     """``"split"``: each sequence on one member; ``"all"``: on every member (E times the work)."""
     disagreement_penalty: float = 0.0
@@ -102,8 +146,19 @@ class SamplingConfig:
         )
         for name, maximum in limits:
             check_count("SamplingConfig", name, getattr(self, name), maximum)
+        check_count("SamplingConfig", "policy_sequences", self.policy_sequences, MAX_POPULATION, minimum=0)
         if self.elites > self.population:
             raise ConfigError(f"elites ({self.elites}) must not exceed population ({self.population})")
+        if not (math.isfinite(self.noise_exponent) and 0.0 <= self.noise_exponent <= MAX_NOISE_EXPONENT):
+            raise ConfigError(
+                f"noise_exponent must be in [0, {MAX_NOISE_EXPONENT}], got {self.noise_exponent}"
+            )
+        if not (math.isfinite(self.population_decay) and 1.0 <= self.population_decay <= 100.0):
+            raise ConfigError(f"population_decay must be in [1, 100], got {self.population_decay}")
+        if not (math.isfinite(self.keep_elites) and 0.0 <= self.keep_elites <= 1.0):
+            raise ConfigError(f"keep_elites must be in [0, 1], got {self.keep_elites}")
+        if not isinstance(self.shift_elites, bool):
+            raise ConfigError(f"shift_elites must be a bool, got {self.shift_elites!r}")
         if self.choose not in ("best_sample", "final_mean"):
             raise ConfigError(f"choose must be 'best_sample' or 'final_mean', got {self.choose!r}")
         if self.update not in ("cem", "mppi", "random_shooting"):
@@ -132,8 +187,43 @@ class SamplingConfig:
             raise ConfigError(f"time_budget_ms must be finite and > 0 or None, got {self.time_budget_ms}")
 
 
+def colored_noise(
+    shape: tuple[int, int, int], exponent: float, generator: torch.Generator, dtype: torch.dtype
+) -> Tensor:
+    """``shape = (P, H, A)`` standard Gaussian noise whose power spectrum along ``H`` falls as
+    ``f^-exponent`` (iCEM's coloured noise; ``exponent = 0`` is white noise, drawn directly).
+
+    Each of the ``rfft`` frequencies ``f_k = k / H`` gets complex Gaussian coefficients of
+    amplitude ``max(f_k, 1/H)^(-exponent/2)`` (the zero and Nyquist frequencies real), the
+    inverse transform gives the sequences, and their stationary variance (known in closed
+    form from the amplitudes) is scaled to one at every step.
+    """
+    P, H, A = shape
+    if exponent == 0.0:
+        return torch.randn(shape, generator=generator, dtype=dtype, device=generator.device)
+    frequencies = torch.fft.rfftfreq(H, dtype=torch.float64, device=generator.device)
+    amplitude = frequencies.clamp_min(1.0 / H) ** (-exponent / 2)  # (F,)
+    real = torch.randn(
+        (P, A, len(frequencies)), generator=generator, dtype=torch.float64, device=generator.device
+    )
+    imaginary = torch.randn(real.shape, generator=generator, dtype=torch.float64, device=generator.device)
+    real_only = torch.zeros(len(frequencies), dtype=torch.bool, device=generator.device)
+    real_only[0] = True
+    if H % 2 == 0:
+        real_only[-1] = True
+    # a real-only coefficient carries its power in one part: sqrt(2) keeps white noise white
+    real = real * torch.where(real_only, math.sqrt(2.0), 1.0) * amplitude
+    imaginary = torch.where(real_only, 0.0, imaginary * amplitude)
+    sequences = torch.fft.irfft(torch.complex(real, imaginary), n=H)  # (P, A, H)
+    # irfft: y_t = (X_0 + 2 sum_k Re(X_k e^{2 pi i k t / H}) + X_{H/2} (-1)^t) / H
+    power = torch.where(real_only, 2.0, 4.0) * amplitude**2
+    variance = power.sum() / H**2
+    return (sequences / variance.sqrt()).transpose(1, 2).to(dtype)
+
+
 class CEMPlanner:
-    """CEM (or MPPI, or random shooting) over action sequences on a dynamics model.
+    """CEM (or MPPI, or random shooting; iCEM with its settings) over action sequences on a
+    dynamics model.
 
     Args:
         model: the dynamics model (``EnsembleDynamics`` or an exact one).
@@ -142,6 +232,8 @@ class CEMPlanner:
         config: the sampling settings.
         value: a terminal value ``gamma^H V(s_H)`` for every candidate alive at the horizon, or
             ``None`` (the horizon's rewards alone, as without one).
+        policy: ``states (R, S) -> actions (R, A)``, whose closed-loop rollouts through the
+            model are ``config.policy_sequences`` of the candidates (:meth:`attach_policy`).
     """
 
     def __init__(
@@ -151,6 +243,7 @@ class CEMPlanner:
         action_space: gym.Space,
         config: SamplingConfig | None = None,
         value: ValueFunction | None = None,
+        policy: PolicyFunction | None = None,
     ) -> None:
         self.config = config if config is not None else SamplingConfig()
         self.model = model
@@ -168,14 +261,35 @@ class CEMPlanner:
         self.half_range = (self.memory.high - self.memory.low) / 2
         self.generators = RowGenerators(self.config.seed, model.device)
         """Slot ``r``'s random stream, seeded ``row_seed(config.seed, r)`` (slot 0: ``config.seed``)."""
+        self.policy = policy
+        self._elites: dict[int, Tensor] = {}
+        """Per slot, the kept elites ``(k, H, A)`` of its last plan (``shift_elites``)."""
+
+    def attach_policy(self, policy: PolicyFunction | None) -> None:
+        """Roll ``policy`` (``states (R, S) -> actions (R, A)``) out for the policy sequences."""
+        self.policy = policy
 
     def reset(self, rows: Sequence[int] | None = None) -> None:
         """Forget the previous plan (the warm start) of ``rows``, of every slot when ``None``."""
         self.memory.clear(rows)
+        if rows is None:
+            self._elites.clear()
+        for row in rows or ():
+            self._elites.pop(int(row), None)
 
     def reseed(self, seed: int) -> None:
         """Restart every slot's random stream as if the planner had been made with ``seed``."""
         self.generators.reseed(seed)
+
+    def populations(self) -> list[int]:
+        """The Gaussian samples of each iteration: ``population / gamma^i``, at least ``2
+        elites`` (and at most ``population``); the policy sequences and kept elites come on top."""
+        config = self.config
+        floor = min(config.population, 2 * config.elites)
+        return [
+            max(floor, round(config.population / config.population_decay**i))
+            for i in range(config.iterations)
+        ]
 
     @torch.no_grad()
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
@@ -203,6 +317,7 @@ class CEMPlanner:
     def _plan_rows(self, obs: Tensor, proposals: list[Proposal | None], slots: list[int]) -> list[Plan]:
         """:meth:`plan_batch` of validated ``obs (B, S)``, one proposal and one slot per row."""
         start = time.perf_counter()
+        rows_before = self.scorer.rows_spent
         config = self.config
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
         B = obs.shape[0]
@@ -215,12 +330,30 @@ class CEMPlanner:
         completed, reason = 0, ""
         finite_share = torch.zeros(B)
         elite_history: list[Tensor] = []
-        for iteration in range(config.iterations):
-            population = self._sample(mean, std, priors if iteration == 0 else [None] * B, slots)
-            scores = self.scorer.score_batch(obs, population, deadline)
+        carried = self._shifted_elites(slots)
+        policy_noise = self._policy_noise(obs, slots)
+        policy_candidates = None  # (B, N, H, A) once rolled out
+        if policy_noise is not None and config.propagation != "split":
+            policy_candidates = self.scorer.policy_sequences(
+                obs, self._policy(), policy_noise, self.memory.clip
+            )
+        kept_count = round(config.keep_elites * config.elites)
+        for iteration, samples in enumerate(self.populations()):
+            population = self._sample(mean, std, priors if iteration == 0 else [None] * B, slots, samples)
+            extra = [part for part in (carried, policy_candidates) if part is not None]
+            closed_loop = None
+            if policy_noise is not None and policy_candidates is None:  # rolled out with the others
+                closed_loop = ClosedLoop(self._policy(), policy_noise, self.memory.clip)
+                extra.append(torch.zeros_like(policy_noise))
+            if extra:
+                population = torch.cat([population, *extra], dim=1)
+            scores = self.scorer.score_batch(obs, population, deadline, closed_loop=closed_loop)
             if scores is None:
                 reason = f"time budget of {config.time_budget_ms} ms: stopped after {completed} iterations"
                 break
+            if scores.closed_loop_actions is not None:
+                policy_candidates = scores.closed_loop_actions
+                population[:, population.shape[1] - policy_candidates.shape[1] :] = policy_candidates
             completed += 1
             returns = scores.returns
             finite = torch.isfinite(returns)
@@ -231,6 +364,9 @@ class CEMPlanner:
             chosen = population[torch.arange(B), top.indices[:, 0]]
             best_actions = torch.where(improved[:, None, None], chosen, best_actions)
             best_return = torch.where(improved, top.values[:, 0], best_return)
+            carried = (
+                population[torch.arange(B)[:, None], top.indices[:, :kept_count]] if kept_count else None
+            )
             if config.update != "random_shooting":
                 mean, std = self._update(mean, std, population, returns, top.indices, finite.sum(dim=1))
         if config.choose == "final_mean" and not reason:
@@ -240,7 +376,9 @@ class CEMPlanner:
                 better = torch.isfinite(scored.returns[:, 0]) & torch.isfinite(best_return)
                 best_actions = torch.where(better[:, None, None], final, best_actions)
                 best_return = torch.where(better, scored.returns[:, 0], best_return)
+        self._keep_elites(carried, slots)
         milliseconds = (time.perf_counter() - start) * 1e3
+        model_rows = (self.scorer.rows_spent - rows_before) // B
         plans = []
         for b, (prior, row) in enumerate(zip(priors, slots, strict=True)):
             stats = {
@@ -248,6 +386,9 @@ class CEMPlanner:
                 "planner/ms": milliseconds,
                 "planner/batch": float(B),
                 "planner/finite_share": float(finite_share[b]),
+                "planner/policy_sequences": float(
+                    0 if policy_candidates is None else policy_candidates.shape[1]
+                ),
             }
             firsts = [float(h[b]) for h in elite_history if math.isfinite(float(h[b]))]
             if firsts:
@@ -259,30 +400,77 @@ class CEMPlanner:
                     if reason
                     else "every return was non-finite"
                 )
-                plans.append(Plan(self.memory.fallback(prior, row), -math.inf, False, why, stats))
+                fallback = self.memory.fallback(prior, row)
+                plans.append(Plan(fallback, -math.inf, False, why, stats, model_rows))
                 continue
             self.memory.remember(best_actions[b], row)
-            plans.append(Plan(best_actions[b].clone(), float(best_return[b]), True, reason, stats))
+            plans.append(
+                Plan(best_actions[b].clone(), float(best_return[b]), True, reason, stats, model_rows)
+            )
         return plans
 
-    def _sample(self, mean: Tensor, std: Tensor, priors: Sequence[Tensor | None], rows: list[int]) -> Tensor:
-        """``(B, P, H, A)``: per row the mean, then (first iteration) the prior and samples around
-        it, then Gaussian samples around the mean, each row from its slot's stream; all clipped."""
+    def _shifted_elites(self, slots: list[int]) -> Tensor | None:
+        """``(B, k, H, A)``: each slot's kept elites of its previous plan, advanced one step (the
+        last action held), for the first iteration; ``None`` unless every slot has them."""
+        if not self.config.shift_elites:
+            return None
+        kept = [self._elites.get(slot) for slot in slots]
+        if any(elites is None for elites in kept):
+            return None
+        stacked = torch.stack([elites for elites in kept if elites is not None])
+        return torch.cat([stacked[:, :, 1:], stacked[:, :, -1:]], dim=2)
+
+    def _keep_elites(self, carried: Tensor | None, slots: list[int]) -> None:
+        """Remember each slot's last kept elites ``carried (B, k, H, A)`` for its next plan."""
+        if not self.config.shift_elites or carried is None:
+            return
+        for b, slot in enumerate(slots):
+            if bool(torch.isfinite(carried[b]).all()):
+                self._elites[slot] = carried[b].clone()
+            else:
+                self._elites.pop(slot, None)
+
+    def _policy_noise(self, obs: Tensor, slots: list[int]) -> Tensor | None:
+        """``(B, N, H, A)``: the action noise of each row's ``policy_sequences`` (the first
+        sequence without; ``prior_std`` from the row's stream for the others); ``None`` without
+        a policy or with ``policy_sequences = 0``."""
         config = self.config
-        P = config.population
+        if self.policy is None or config.policy_sequences == 0:
+            return None
+        count, H, A = config.policy_sequences, config.horizon, self.model.action_size
         noise = torch.stack(
             [
-                torch.randn(
-                    (P, *mean.shape[1:]), generator=self.generators[row], dtype=mean.dtype, device=mean.device
+                torch.randn((count, H, A), generator=self.generators[row], dtype=obs.dtype, device=obs.device)
+                for row in slots
+            ]
+        )
+        noise[:, 0] = 0.0
+        return noise * config.prior_std * self.half_range
+
+    def _policy(self) -> PolicyFunction:
+        assert self.policy is not None
+        return self.policy
+
+    def _sample(
+        self, mean: Tensor, std: Tensor, priors: Sequence[Tensor | None], rows: list[int], count: int
+    ) -> Tensor:
+        """``(B, count, H, A)``: per row the mean, then (first iteration) the prior and samples
+        around it, then samples around the mean with ``noise_exponent``-coloured noise, each row
+        from its slot's stream; all clipped."""
+        config = self.config
+        noise = torch.stack(
+            [
+                colored_noise(
+                    (count, *mean.shape[1:]), config.noise_exponent, self.generators[row], mean.dtype
                 )
                 for row in rows
             ]
         )
         samples = mean[:, None] + std[:, None] * noise
         samples[:, 0] = mean
-        n_prior = min(P - 1, max(1, round(config.prior_fraction * P)))
+        n_prior = min(count - 1, max(1, round(config.prior_fraction * count)))
         for b, prior in enumerate(priors):
-            if prior is not None and P > 1:
+            if prior is not None and count > 1:
                 samples[b, 1 : 1 + n_prior] = (
                     prior + config.prior_std * self.half_range * noise[b, 1 : 1 + n_prior]
                 )
