@@ -170,8 +170,9 @@ def proposal_policy(policy: Policy | Actor, model: DynamicsModel) -> ProposalPol
 
 
 @dataclass(frozen=True)
-class _ActingPolicy:
-    """The acting actions of a :data:`ProposalPolicy`: ``states (N, S) -> actions (N, A)``."""
+class ActingPolicy:
+    """The acting actions of a :data:`ProposalPolicy`: ``states (N, S) -> actions (N, A)``
+    (what a planner's ``attach_policy`` takes; ``ActingPolicy(proposal_policy(policy, model))``)."""
 
     propose: ProposalPolicy
 
@@ -226,7 +227,7 @@ class HybridAgent:
         self._propose = proposal_policy(policy, model)
         attach = getattr(planner, "attach_policy", None)
         if callable(attach):  # CEM's policy sequences roll this agent's policy out
-            attach(_ActingPolicy(self._propose))
+            attach(ActingPolicy(self._propose))
         self._planned_last_step: set[int] = set()
         """The rows whose previous step was planned (their warm start is current)."""
         self._previous_step: dict[int, tuple[Tensor, Tensor]] = {}

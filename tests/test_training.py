@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from hybrid.agent import HybridAgent
+from hybrid.agent import ActingPolicy, HybridAgent, imagine_batch, proposal_policy
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
@@ -236,16 +236,25 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
 
 def test_reanalyse_relabels_every_state_with_the_final_planner(trained_with_value, tmp_path) -> None:
     """With ``reanalyse`` the stored labels after the last round are the final agent's planner
-    on every label state (cold, ``label_batch`` per call), not each round's own planner."""
+    on every label state (cold, ``label_batch`` per call, seeded by the proposals and the
+    sequences of the policy that acted in that round), not each round's own planner."""
     config = dataclasses.replace(TINY_VALUE, out=str(tmp_path), reanalyse="every_round", label_batch=32)
     Trainer(config).train()
     checkpoint = read_checkpoint(list_checkpoints(tmp_path)[-1])
     obs, stored = checkpoint.arrays["labels"]["obs"], checkpoint.arrays["labels"]["action"]
-    planner = HybridAgent.from_checkpoint(tmp_path).planner
+    final = HybridAgent.from_checkpoint(tmp_path)
+    last_round = f"iteration_{config.iterations - 1:04d}"  # its policy acted in the last round
+    propose = proposal_policy(
+        HybridAgent.from_checkpoint(tmp_path / "checkpoints" / last_round).policy, final.model
+    )
+    planner = final.planner
+    planner.attach_policy(ActingPolicy(propose))
     expected = []
     for first in range(0, len(obs), 32):
         planner.reset()
-        plans = planner.plan_batch(torch.as_tensor(obs[first : first + 32], dtype=torch.float64))
+        rows = torch.as_tensor(obs[first : first + 32], dtype=torch.float64)
+        proposals = imagine_batch(propose, final.model, rows, config.agent.imagination_horizon)
+        plans = planner.plan_batch(rows, proposals)
         expected += [plan.actions[0].float().numpy() for plan in plans]
     assert len(obs) == config.iterations * config.steps_per_iteration  # every visited state
     np.testing.assert_allclose(stored, np.stack(expected), rtol=1e-5, atol=1e-5)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hybrid.agent import AgentConfig, HybridAgent, proposal_policy
+from hybrid.agent import ActingPolicy, AgentConfig, HybridAgent, imagine_batch, proposal_policy
 from hybrid.checkpoint import check_weights_fit, read_checkpoint, write_checkpoint
 from hybrid.configs import flatten_fields, from_dict, to_dict
 from hybrid.core import Gate, Planner
@@ -772,9 +772,14 @@ class Trainer:
 
     def _plan_states(self, obs: np.ndarray, iteration: int) -> tuple[np.ndarray, np.ndarray, float]:
         """Round ``iteration``'s planner on every row of ``obs (N, S)``, ``label_batch`` states
-        per cold-started ``plan_batch`` call: ``(first actions (N, A), plan ok (N,), ms per
-        state)``."""
+        per cold-started ``plan_batch`` call, seeded by the current policy's proposals (and, for
+        CEM, its sequences), as the acting agent's plans are:
+        ``(first actions (N, A), plan ok (N,), ms per state)``."""
         planner = self._planner(iteration)
+        propose = proposal_policy(self.policy, self.model)
+        attach = getattr(planner, "attach_policy", None)
+        if callable(attach):  # CEM's policy sequences: the policy that acted in the round
+            attach(ActingPolicy(propose))
         if not hasattr(planner, "plan_batch"):
             raise ConfigError(
                 f"--labels batched and --reanalyse need a planner with plan_batch; "
@@ -786,7 +791,8 @@ class Trainer:
         for first in range(0, len(obs), batch):
             rows = torch.as_tensor(obs[first : first + batch], dtype=torch.float64)
             planner.reset()
-            for offset, plan in enumerate(planner.plan_batch(rows)):
+            proposals = imagine_batch(propose, self.model, rows, self.config.agent.imagination_horizon)
+            for offset, plan in enumerate(planner.plan_batch(rows, proposals)):
                 if plan.ok:
                     actions[first + offset] = plan.actions[0].detach().cpu().float().numpy()
                     ok[first + offset] = True
