@@ -458,13 +458,9 @@ class CEMPlanner:
         around it, then samples around the mean with ``noise_exponent``-coloured noise, each row
         from its slot's stream; all clipped."""
         config = self.config
+        shape = (count, mean.shape[1], mean.shape[2])
         noise = torch.stack(
-            [
-                colored_noise(
-                    (count, *mean.shape[1:]), config.noise_exponent, self.generators[row], mean.dtype
-                )
-                for row in rows
-            ]
+            [colored_noise(shape, config.noise_exponent, self.generators[row], mean.dtype) for row in rows]
         )
         samples = mean[:, None] + std[:, None] * noise
         samples[:, 0] = mean
