@@ -334,9 +334,8 @@ class CEMPlanner:
         policy_noise = self._policy_noise(obs, slots)
         policy_candidates = None  # (B, N, H, A) once rolled out
         if policy_noise is not None and config.propagation != "split":
-            policy_candidates = self.scorer.policy_sequences(
-                obs, self._policy(), policy_noise, self.memory.clip
-            )
+            looped = ClosedLoop(self._policy(), policy_noise, self.memory.clip)
+            policy_candidates = self.scorer.policy_sequences(obs, looped)
         kept_count = round(config.keep_elites * config.elites)
         for iteration, samples in enumerate(self.populations()):
             population = self._sample(mean, std, priors if iteration == 0 else [None] * B, slots, samples)

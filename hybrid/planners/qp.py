@@ -253,8 +253,9 @@ class QPPlanner:
         """Per row, the model rows of the calls it took part in (each call's rows shared equally)."""
 
         def share(rows: list[int], before: int) -> None:
+            each = (self._rows() - before) // len(rows)
             for b in rows:
-                spent[b] += (self._rows() - before) // len(rows)
+                spent[b] += each
 
         before = self._rows()
         first = self._first_nominals(obs, priors, slots, deadline)

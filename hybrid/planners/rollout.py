@@ -363,18 +363,13 @@ class TrajectoryScorer:
         returns = self._close(rollout).mean(dim=0)
         return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
 
-    def policy_sequences(
-        self,
-        obs: Tensor,
-        policy: Callable[[Tensor], Tensor],
-        noise: Tensor,
-        clip: Callable[[Tensor], Tensor],
-    ) -> Tensor:
-        """The action sequences ``(B, N, H, A)`` of ``policy`` (``states (R, S) -> actions (R,
-        A)``) acting in closed loop from each row of ``obs (B, S)`` through the model, sequence
-        ``j`` on member ``j mod E`` along its own mean prediction, with ``noise (B, N, H, A)``
-        added to every action before ``clip``; a non-finite action becomes the clipped zero
-        action (a broken rollout then scores ``-inf`` like any other candidate)."""
+    def policy_sequences(self, obs: Tensor, closed_loop: ClosedLoop) -> Tensor:
+        """The action sequences ``(B, N, H, A)`` of ``closed_loop``'s policy acting from each row
+        of ``obs (B, S)`` through the model on a rollout of their own (what ``"all"``
+        propagation needs; ``"split"`` scores them in place, :class:`ClosedLoop`), sequence
+        ``j`` on member ``j mod E`` along its own mean prediction (a broken rollout then scores
+        ``-inf`` like any other candidate)."""
+        noise = closed_loop.noise
         B, N, H, A = noise.shape
         E, S = self.model.ensemble_size, obs.shape[1]
         rows = -(-N // E)  # sequences per member and observation
@@ -388,9 +383,9 @@ class TrajectoryScorer:
         )
         actions = []
         for t in range(H):
-            action = policy(rollout.state.reshape(E * B * rows, S)).to(dtype).reshape(E, B * rows, A)
-            action = clip(action + member_noise[:, :, t])
-            action = torch.where(torch.isfinite(action), action, clip(torch.zeros_like(action)))
+            states = rollout.state.reshape(E * B * rows, S)
+            step_noise = member_noise[:, :, t].reshape(E * B * rows, A).to(dtype)
+            action = closed_loop.act(states, step_noise).reshape(E, B * rows, A)
             actions.append(action)
             self._step(rollout, action)
         sequences = torch.stack(actions, dim=2)  # (E, B * rows, H, A)
