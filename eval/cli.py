@@ -25,15 +25,16 @@ from torch.utils.tensorboard import SummaryWriter
 
 from hybrid.agent import HybridAgent
 from hybrid.envs.perturb import variant
-from hybrid.errors import HybridError, OutputError
+from hybrid.errors import ConfigError, HybridError, OutputError
 from hybrid.eval.oracle import OracleConfig, oracle
 from hybrid.eval.perturbation import change_point_study, check_variant, format_study
 from hybrid.eval.plots import change_point_plot, format_table, pareto_plot
 from hybrid.eval.report import write_report
 from hybrid.eval.sweep import SweepConfig, summarise, sweep, write_rows
+from hybrid.flags import parse_flags
 from hybrid.gates import signal_names
 from hybrid.models.device import set_threads
-from hybrid.outputs import append_line, check_writable, write_atomic
+from hybrid.outputs import append_line, output_folder, write_atomic
 from hybrid.planners import planner_names
 from hybrid.record import stored_env
 
@@ -65,6 +66,11 @@ class EvalArgs:
     ``RUN/perturb/<id>``."""
     study_episodes: int = 10
     """With ``--perturb``: episodes of the change-point study (per agent and world)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.study_episodes, bool) or not 1 <= self.study_episodes <= 10_000:
+            raise ConfigError(f"--study-episodes must be an integer in [1, 10000], got {self.study_episodes}")
+
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
@@ -73,24 +79,26 @@ class EvalArgs:
 
 def main(argv: Sequence[str] | None = None) -> None:
     registered = f" Gate signals: {', '.join(signal_names())}. Planners: {', '.join(planner_names())}."
-    args = tyro.cli(EvalArgs, args=argv, description=__doc__.splitlines()[0] + registered)
-    if args.perturb:
-        default = Path(args.run) / "perturb" / args.perturb.replace("/", "_")
-    else:
-        default = Path(args.run) / "sweep"
-    out = Path(args.out or default)
-    if args.study_episodes < 1:
-        sys.exit(f"hybrid-eval: --study-episodes must be >= 1, got {args.study_episodes}")
     try:
+        args = parse_flags(
+            EvalArgs, sys.argv[1:] if argv is None else argv, description=__doc__.splitlines()[0] + registered
+        )
         if args.report:
             print(f"wrote {write_report(args.run)}")
             return
         set_threads(args.threads)
-        check_writable(out)  # before the work: a sweep that cannot be saved is not started
-        if args.oracle:
-            report_oracle(args, out)
+        stored_env(args.run, args.sweep.trust_env_module)  # a run hybrid can load, before any folder
+        if args.perturb:
+            check_variant(args.run, variant(args.perturb))
+            default = Path(args.run) / "perturb" / args.perturb.replace("/", "_")
         else:
-            report_sweep(args, out)
+            default = Path(args.run) / "sweep"
+        # before the work: a sweep that cannot be saved is not started; a failed start leaves no folder
+        with output_folder(args.out or default) as out:
+            if args.oracle:
+                report_oracle(args, out)
+            else:
+                report_sweep(args, out)
     except HybridError as error:
         sys.exit(f"hybrid-eval: {error}")
 

@@ -40,11 +40,14 @@ from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import PairedDifference, mean_interval, paired_difference
 from hybrid.gates import Budget, calibrate, calibrate_fixed_point, make_gate, signal_names
+from hybrid.models.limits import shown_number
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
 
 EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""
+MAX_EVAL_SEED = 2**40
+"""Evaluation seeds lie in ``[0, 2^40)``: the reset seeds they make stay far inside int64."""
 CALIBRATION_SEED_BASE = 900_000
 """Calibration episodes reset with seeds from here."""
 COLUMNS = (
@@ -130,10 +133,15 @@ class SweepConfig:
         if any(not 0.0 <= r <= 1.0 for r in self.rates):
             raise ConfigError(f"rates must lie in [0, 1], got {self.rates}")
         for name in ("episodes", "calibration_episodes", "workers"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+            if not 1 <= getattr(self, name) <= 10_000:
+                raise ConfigError(f"{name} must be in [1, 10000], got {getattr(self, name)}")
         if not self.seeds:
             raise ConfigError("give at least one seed")
+        if any(isinstance(s, bool) or not 0 <= s < MAX_EVAL_SEED for s in self.seeds):
+            raise ConfigError(
+                f"seeds must be integers in [0, 2^40) (each seeds a planner and a block of 1000 start "
+                f"states), got {[shown_number(s) for s in self.seeds if not 0 <= s < MAX_EVAL_SEED][:3]}"
+            )
         repeated = sorted({seed for seed in self.seeds if self.seeds.count(seed) > 1})
         if repeated:
             raise ConfigError(

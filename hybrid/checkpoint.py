@@ -6,19 +6,22 @@ Layout of a run directory::
         record.json          config, spaces, versions, counters, gate threshold (JSON)
         dynamics.safetensors policy.safetensors   weights and normaliser buffers
         buffer.npz           arrays (replay data), written with allow_pickle=False
-        manifest.json        {"files": {name: sha256}, "format_version": 2}, written last
+        manifest.json        {"files": {name: sha256}, "sizes": {name: bytes}, "format_version": 2},
+                             written first
 
 :meth:`HybridAgent.save <hybrid.agent.HybridAgent.save>` writes one checkpoint folder of the
 same layout (no ``buffer.npz``) wherever it is told, with the same atomic write.
 
-A checkpoint is written into a fresh temporary directory beside the others, every file
+A checkpoint is written into a fresh temporary directory beside the others, its manifest first
+(so that even a save killed mid-write is provably hybrid's: :func:`unproven_folder`), every file
 flushed and fsynced, then renamed into place in one ``os.replace`` and the parent fsynced. A
 checkpoint that is replaced or pruned is first renamed out of the listing (``.replaced-*``,
 ``.trash-*``) and only then deleted. So a full disk leaves the previous checkpoints intact and
 no temporary directory, and a process killed at any point of a save (SIGKILL, power loss)
 leaves every listed checkpoint complete: the old newest or the new one loads. The next save
 clears what a killed one left: a replaced checkpoint whose replacement never arrived goes back
-in place, temporary and half-deleted directories are removed. The newest ``keep`` are kept.
+in place, temporary and half-deleted directories are removed, each only once its manifest proves
+it hybrid's (a deletion removes the manifest last). The newest ``keep`` are kept.
 Reading verifies every file against the manifest before anything is parsed; nothing is ever
 unpickled.
 
@@ -64,6 +67,7 @@ from hybrid.errors import (
     CheckpointWriteError,
     ConfigError,
 )
+from hybrid.json_limits import parse_object
 
 FORMAT_VERSION = 2
 """Bumped when the layout or the record changes (the versions: ``hybrid.record``). Older
@@ -83,7 +87,6 @@ _UNLISTED_NAME = re.compile(r"\.(tmp|replaced|trash)-(" + CHECKPOINT_NAME.patter
 _FILE_NAME = re.compile(r"[a-z][a-z0-9_]{0,63}\.(?:json|safetensors|npz)")
 """A file of a checkpoint: a plain name (no separator, no ``..``) of a kind hybrid writes."""
 _MAX_FILES = 64
-_MAX_JSON_DEPTH = 32
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,7 @@ class ReadLimits:
     from their size before they are read or hashed. Raise them for a run that needs it."""
 
     manifest: int = 1 << 20
-    record: int = 64 << 20
+    record: int = 16 << 20
     weights: int = 2 << 30
     """One ``.safetensors`` file."""
     arrays: int = 8 << 30
@@ -162,6 +165,10 @@ def write_checkpoint(
     if not CHECKPOINT_NAME.fullmatch(name):
         raise ConfigError(f"checkpoint name {name!r} must match {CHECKPOINT_NAME.pattern}")
     root = Path(run) / CHECKPOINTS
+    if root.is_symlink():
+        raise CheckpointWriteError(
+            f"{root} is a symlink (to {os.readlink(root)}): hybrid never writes through one"
+        )
     try:
         root.mkdir(parents=True, exist_ok=True)
         clear_leftovers(root)
@@ -170,7 +177,7 @@ def write_checkpoint(
     final = _write_folder(root / name, _checkpoint_files(record, tensors, arrays))
     for old in list_checkpoints(run)[:-keep] if keep > 0 else []:
         try:
-            shutil.rmtree(_unlist(old, _TRASH), ignore_errors=True)
+            remove_checkpoint(old)
         except OSError as error:  # the new checkpoint is in place: an old one left is no failure
             warnings.warn(f"could not delete the old checkpoint {old}: {error}", stacklevel=2)
     return final
@@ -197,7 +204,7 @@ def _checkpoint_files(
     tensors: dict[str, dict[str, torch.Tensor]],
     arrays: dict[str, dict[str, np.ndarray]] | None,
 ) -> dict[str, bytes]:
-    """The files of a checkpoint, the manifest last."""
+    """The files of a checkpoint, the manifest first."""
     files: dict[str, bytes] = {
         RECORD: json.dumps({**record, "format_version": FORMAT_VERSION}, indent=1).encode()
     }
@@ -210,14 +217,15 @@ def _checkpoint_files(
     manifest = {
         "format_version": FORMAT_VERSION,
         "files": {file: _sha256(data) for file, data in files.items()},
+        "sizes": {file: len(data) for file, data in files.items()},
     }
-    files[MANIFEST] = json.dumps(manifest, indent=1).encode()
-    return files
+    return {MANIFEST: json.dumps(manifest, indent=1).encode(), **files}
 
 
 def _write_folder(final: Path, files: dict[str, bytes]) -> Path:
-    """Write ``files`` (in order) into a fresh temporary folder beside ``final``, fsync, and
-    rename it into place (replacing what was there only after the new one is complete)."""
+    """Write ``files`` (in order: the manifest first) into a fresh temporary folder beside
+    ``final``, fsync, and rename it into place (replacing what was there only after the new one
+    is complete)."""
     root = final.parent
     temporary: Path | None = None
     replaced: Path | None = None
@@ -242,7 +250,7 @@ def _write_folder(final: Path, files: dict[str, bytes]) -> Path:
         if temporary is not None:
             shutil.rmtree(temporary, ignore_errors=True)
     if replaced is not None:
-        shutil.rmtree(replaced, ignore_errors=True)
+        _delete_folder(replaced)
     return final
 
 
@@ -254,20 +262,84 @@ def _unlist(checkpoint: Path, prefix: str) -> Path:
     return unlisted
 
 
+def remove_checkpoint(checkpoint: Path) -> None:
+    """Delete a checkpoint folder: renamed out of the listing first, then its files, the
+    manifest last (so what a killed deletion leaves is still proven by its manifest)."""
+    _delete_folder(_unlist(checkpoint, _TRASH))
+
+
+def _delete_folder(folder: Path) -> None:
+    """Unlink the files of a checkpoint-shaped ``folder``, its manifest last, then the folder;
+    errors are ignored (the next save clears what is left)."""
+    try:
+        entries = sorted(os.listdir(folder), key=lambda name: name == MANIFEST)
+        for name in entries:
+            os.unlink(folder / name)
+        os.rmdir(folder)
+    except OSError:
+        pass
+
+
 def clear_leftovers(root: Path) -> None:
     """Clear what a killed save left behind: a checkpoint it was replacing goes back in place
     if its replacement never arrived (it was complete: nothing is deleted before the rename);
     temporary and half-deleted directories are removed. Only directories named as hybrid names
-    them are touched."""
+    them and proven by their manifest (:func:`unproven_folder`) are touched."""
     for path in root.iterdir():
         match = _UNLISTED_NAME.fullmatch(path.name)
-        if match is None or path.is_symlink() or not path.is_dir():
+        if match is None or unproven_folder(path) is not None:
             continue
         original = match.group(2)
         if match.group(1) == "replaced" and not os.path.lexists(root / original):
             os.replace(path, root / original)
         else:
-            shutil.rmtree(path, ignore_errors=True)
+            _delete_folder(path)
+
+
+def unproven_folder(path: Path, limits: ReadLimits | None = None) -> str | None:
+    """Why the folder ``path`` under ``checkpoints/`` is not provably a checkpoint hybrid wrote
+    (or what a save or deletion of one left), or ``None`` when it is: a real folder (not a
+    symlink) of regular files only, every one listed in its own manifest with its sha256
+    matching. A save killed mid-write (``.tmp-*``) may hold one file shorter than the manifest's
+    size for it (the one being written); a deletion killed half-way (``.trash-*``) a subset of
+    the files (the manifest goes last); an emptied one nothing at all."""
+    limits = limits or ReadLimits()
+    try:
+        if not stat.S_ISDIR(os.lstat(path).st_mode):
+            return "not a folder (a symlink or a file)"
+        names = os.listdir(path)
+        if len(names) > _MAX_FILES + 1:
+            return f"{len(names)} entries, more than a checkpoint has"
+        match = _UNLISTED_NAME.fullmatch(path.name)
+        kind = match.group(1) if match else None
+        if not names:
+            return None if kind in ("tmp", "trash") else "an empty folder"
+        if any(not stat.S_ISREG(os.lstat(path / name).st_mode) for name in names):
+            return "holds something other than regular files"
+        if MANIFEST not in names:
+            return f"no {MANIFEST}"
+        manifest = _json_bytes(path / MANIFEST, _read_regular(path / MANIFEST, limits.manifest))
+        listed = _manifest_files(path, manifest)
+        stated = manifest.get("sizes")
+        sizes: dict[str, Any] = stated if isinstance(stated, dict) else {}
+        torn = 0
+        for name in names:
+            if name == MANIFEST:
+                continue
+            if name not in listed:
+                return f"{name} is not in its manifest"
+            data = _read_regular(path / name, limits.of(name))
+            if _sha256(data) != listed[name]:
+                size = sizes.get(name)
+                if kind == "tmp" and torn == 0 and isinstance(size, int) and len(data) < size:
+                    torn += 1  # the file a killed save was writing
+                    continue
+                return f"{name} does not match its manifest's sha256"
+        if kind not in ("tmp", "trash") and set(names) != {*listed, MANIFEST}:
+            return "files of its manifest are missing"
+    except (OSError, CheckpointCorruptError) as error:
+        return str(error)
+    return None
 
 
 def _is_checkpoint(path: Path) -> bool:
@@ -282,12 +354,13 @@ def list_checkpoints(run: str | Path) -> list[Path]:
     """The checkpoints of ``run``, oldest first (by name).
 
     Only directories named like a checkpoint (:data:`CHECKPOINT_NAME`), not symlinks, holding a
-    manifest are listed: other folders a user keeps under ``checkpoints/`` are never loaded as
-    the newest and never pruned. A checkpoint that a killed save was replacing is listed from
-    where it waits (``.replaced-NAME-*``) until the next save puts it back.
+    manifest, in a ``checkpoints/`` that is not a symlink either, are listed: other folders a
+    user keeps under ``checkpoints/`` are never loaded as the newest and never pruned. A
+    checkpoint that a killed save was replacing is listed from where it waits
+    (``.replaced-NAME-*``) until the next save puts it back.
     """
     root = Path(run) / CHECKPOINTS
-    if not root.is_dir():
+    if root.is_symlink() or not root.is_dir():
         return []
     listed: dict[str, Path] = {}
     waiting: dict[str, Path] = {}
@@ -310,6 +383,11 @@ def resolve(path: str | Path) -> Path:
 
     A symlinked checkpoint directory is refused (:class:`CheckpointCorruptError`)."""
     path = Path(path)
+    if (path / CHECKPOINTS).is_symlink():
+        raise CheckpointCorruptError(
+            f"{path / CHECKPOINTS} is a symlink (to {os.readlink(path / CHECKPOINTS)}): hybrid "
+            "never loads through one; pass the checkpoint folder it points to"
+        )
     if os.path.lexists(path / MANIFEST):
         if path.is_symlink():
             raise CheckpointCorruptError(
@@ -433,27 +511,11 @@ def _read_regular(path: Path, limit: int) -> bytes:
 
 
 def _json_bytes(path: Path, data: bytes) -> dict[str, Any]:
+    """The JSON object in ``data``, parsed within :class:`~hybrid.json_limits.JsonLimits`."""
     try:
-        value = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
-        raise CheckpointCorruptError(f"{path}: not valid JSON ({type(error).__name__}: {error})") from error
-    if not isinstance(value, dict):
-        raise CheckpointCorruptError(f"{path}: expected a JSON object")
-    if _depth(value) > _MAX_JSON_DEPTH:
-        raise CheckpointCorruptError(f"{path}: nested deeper than {_MAX_JSON_DEPTH} levels")
-    return value
-
-
-def _depth(value: object) -> int:
-    """Nesting depth of parsed JSON (iterative: no recursion limit), counted up to the cap."""
-    deepest, stack = 0, [(value, 1)]
-    while stack:
-        item, depth = stack.pop()
-        deepest = max(deepest, depth)
-        if depth <= _MAX_JSON_DEPTH:
-            children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else ()
-            stack.extend((child, depth + 1) for child in children if isinstance(child, dict | list))
-    return deepest
+        return parse_object(data, str(path))
+    except ConfigError as error:
+        raise CheckpointCorruptError(str(error)) from error
 
 
 def _tensors(path: Path, data: bytes) -> dict[str, torch.Tensor]:

@@ -8,10 +8,15 @@ import typing
 from typing import Any, TypeVar
 
 from hybrid.errors import ConfigError
-from hybrid.models.limits import MAX_HORIZON, check_count
+from hybrid.models.limits import MAX_HORIZON, check_count, shown_number
 
 MAX_MAPPING = 4096
 """Most entries a ``dict`` field read from a record may hold."""
+MAX_SEQUENCE = 4096
+"""Most entries a ``tuple[X, ...]`` field read from a record may hold, unless the field's
+metadata says otherwise (``field(metadata={"max_length": N})``)."""
+INT64 = 2**63
+"""Every integer read from a record lies in ``[-INT64, INT64)``: what torch and numpy can hold."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +88,11 @@ def from_dict(cls: type[T], data: object, where: str | None = None, **overrides:
     )
     if missing:
         raise ConfigError(f"{where} ({cls.__name__}) lacks field(s) {', '.join(missing)}")
-    values = {name: _typed(hints[name], value, f"{where}.{name}") for name, value in data.items()}
+    fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+    lengths = {field.name: field.metadata.get("max_length", MAX_SEQUENCE) for field in fields}
+    values = {
+        name: _typed(hints[name], value, f"{where}.{name}", lengths[name]) for name, value in data.items()
+    }
     values.update(overrides)
     try:
         return cls(**values)
@@ -93,8 +102,9 @@ def from_dict(cls: type[T], data: object, where: str | None = None, **overrides:
         raise ConfigError(f"{where}: {error}") from error
 
 
-def _typed(hint: object, value: object, where: str) -> object:
-    """``value`` read as ``hint`` (nested dataclasses and tuples rebuilt), else ConfigError."""
+def _typed(hint: object, value: object, where: str, max_length: int = MAX_SEQUENCE) -> object:
+    """``value`` read as ``hint`` (nested dataclasses and tuples rebuilt), else ConfigError;
+    a ``tuple[X, ...]`` holds at most ``max_length`` entries."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         candidates = typing.get_args(hint)
@@ -103,7 +113,7 @@ def _typed(hint: object, value: object, where: str) -> object:
         errors = []
         for candidate in (arg for arg in candidates if arg is not type(None)):
             try:
-                return _typed(candidate, value, where)
+                return _typed(candidate, value, where, max_length)
             except ConfigError as error:
                 errors.append(str(error))
         raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: {value!r} fits none of {hint}")
@@ -132,6 +142,8 @@ def _typed(hint: object, value: object, where: str) -> object:
             raise ConfigError(f"{where} must be a list, got {type(value).__name__}")
         args = typing.get_args(hint)
         if len(args) == 2 and args[1] is Ellipsis:
+            if len(value) > max_length:
+                raise ConfigError(f"{where} holds {len(value):,} entries, at most {max_length:,}")
             return tuple(_typed(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"{where} must have {len(args)} entries, got {len(value)}")
@@ -141,8 +153,8 @@ def _typed(hint: object, value: object, where: str) -> object:
             raise ConfigError(f"{where} must be true or false, got {value!r}")
         return value
     if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int) or not -INT64 <= value < INT64:
+            raise ConfigError(f"{where} must be an integer in [-2^63, 2^63), got {shown_number(value)}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):

@@ -21,6 +21,7 @@ import torch
 from hybrid.core import Gate, GateDecision, Proposal
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.benefit import BenefitModel
+from hybrid.models.limits import check_seed
 
 
 def checked_threshold(threshold: float) -> float:
@@ -253,6 +254,7 @@ class RandomGate:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 0.0 <= self.rate <= 1.0):
             raise ConfigError(f"RandomGate.rate must be in [0, 1], got {self.rate!r}")
+        check_seed("RandomGate", "seed", self.seed)
         self._rng = np.random.default_rng(self.seed)
 
     def decide(self, proposal: Proposal) -> GateDecision:
@@ -291,6 +293,7 @@ class Budget:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.target) and 0.0 <= self.target <= 1.0):
             raise ConfigError(f"a budget's target share must be in [0, 1], got {self.target!r}")
+        check_seed("Budget", "seed", self.seed)
         if not (isinstance(self.window, int) and self.window >= 1 and isinstance(self.history, int)):
             raise ConfigError(
                 f"a budget's window and history must be integers >= 1, got {self.window}, {self.history}"

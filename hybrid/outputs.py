@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 from hybrid.errors import OutputError
@@ -21,6 +23,24 @@ def check_writable(directory: str | Path) -> Path:
     except OSError as error:
         raise OutputError(f"cannot write into {directory}: {error}; choose another --out") from error
     return directory
+
+
+@contextlib.contextmanager
+def output_folder(directory: str | Path) -> Iterator[Path]:
+    """:func:`check_writable` for the life of a ``with`` block: if the block raises, the folders
+    it created (``directory`` and missing parents) are removed again while still empty, so a
+    failed start leaves no empty folder behind."""
+    directory = Path(directory)
+    created = [p for p in (directory, *directory.parents) if not os.path.lexists(p)]
+    try:
+        yield check_writable(directory)
+    except BaseException:
+        for folder in created:
+            try:
+                os.rmdir(folder)
+            except OSError:
+                break
+        raise
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:

@@ -50,7 +50,7 @@ from hybrid.gates import (
 )
 from hybrid.models.benefit import MAX_FEATURES, BenefitConfig, BenefitModel
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
-from hybrid.models.limits import check_count
+from hybrid.models.limits import check_count, check_seed
 from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
 from hybrid.planners import PLAIN_CEM, PLANNERS, QPPlannerConfig, SamplingConfig
@@ -61,8 +61,9 @@ if TYPE_CHECKING:
 JSONScalar = bool | int | float | str | None
 """A value of ``env_kwargs``: nothing that could name code or grow without bound."""
 
-MAX_CALIBRATION_SCORES = 10_000_000
-"""Most gate scores a record may store (one per step of a round)."""
+MAX_CALIBRATION_SCORES = 200_000
+"""Most gate scores a record may store (one per step of the calibration episodes: 2,000 for
+two 1,000-step episodes; the JSON element limit, ``hybrid.json_limits``, sits above it)."""
 MAX_SPACE_SIZE = 1_000_000
 """Most entries an observation or action space may have."""
 
@@ -143,6 +144,7 @@ class GateRecord:
 
     def __post_init__(self) -> None:
         _check_name("gate", self.name)
+        check_seed("GateRecord", "seed", self.seed)
         GateFit(self.scales, benefit_signals=self.benefit.signals if self.benefit else ())  # checks
 
 
@@ -201,7 +203,7 @@ class RunRecord:
     """Keyword arguments of ``gym.make``, reapplied when the agent is loaded."""
     value: ValueConfig | None = None
     """The learned value's architecture (its weights are ``value.safetensors``), or none."""
-    calibration_scores: tuple[float, ...] = ()
+    calibration_scores: tuple[float, ...] = field(default=(), metadata={"max_length": MAX_CALIBRATION_SCORES})
     """The gate scores the threshold was calibrated on (``target_rate`` recalibrates on them)."""
     threads: int | None = None
     """torch threads of the process that wrote it."""
@@ -278,20 +280,39 @@ def checked_env_id(env_id: str, where: str, trust_env_module: bool = False) -> s
     return env_id
 
 
+MAX_EPISODE_STEPS = 10_000_000
+"""The longest episode ``max_episode_steps`` may ask for (a TimeLimit that never ends is refused)."""
+
+
 def checked_env_kwargs(kwargs: object, where: str) -> dict[str, Any]:
-    """``env_kwargs`` read from a record or a flag: a JSON object of numbers, strings, booleans
-    and nulls (nothing that could name code or grow without bound), else :class:`ConfigError`."""
+    """``env_kwargs`` read from a record or a flag: a JSON object of at most 64 finite numbers,
+    short strings, booleans and nulls (nothing that could name code or grow without bound);
+    ``max_episode_steps`` an integer in ``[1, 10^7]``. Else :class:`ConfigError` naming the key."""
     scalars = (bool, int, float, str, type(None))
-    if (
-        not isinstance(kwargs, dict)
-        or len(kwargs) > 64
-        or not all(
-            isinstance(k, str) and isinstance(v, scalars) and (not isinstance(v, str) or len(v) < 1000)
-            for k, v in kwargs.items()
+    if not isinstance(kwargs, dict) or len(kwargs) > 64:
+        raise ConfigError(
+            f"{where}: env_kwargs must be a JSON object of at most 64 entries, got {kwargs!r:.200}"
         )
+    for key, value in kwargs.items():
+        if not (isinstance(key, str) and 0 < len(key) <= 100 and isinstance(value, scalars)):
+            raise ConfigError(
+                f"{where}: env_kwargs must map names to numbers, strings or booleans, got "
+                f"{key!r:.100}: {value!r:.100}"
+            )
+        if isinstance(value, str) and len(value) >= 1000:
+            raise ConfigError(
+                f"{where}: env_kwargs {key!r} is a string of {len(value)} characters (at most 999)"
+            )
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}: env_kwargs {key!r} is {value}: every number must be finite")
+        if isinstance(value, int) and not isinstance(value, bool) and not -(2**63) <= value < 2**63:
+            raise ConfigError(f"{where}: env_kwargs {key!r} is an integer outside [-2^63, 2^63)")
+    steps = kwargs.get("max_episode_steps")
+    if "max_episode_steps" in kwargs and (
+        isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= MAX_EPISODE_STEPS
     ):
         raise ConfigError(
-            f"{where}: env_kwargs must map names to numbers, strings or booleans, got {kwargs!r}"
+            f"{where}: max_episode_steps must be an integer in [1, {MAX_EPISODE_STEPS:,}], got {steps!r}"
         )
     return dict(kwargs)
 

@@ -23,6 +23,7 @@ from torch.nn import functional
 from tqdm.auto import tqdm
 
 from hybrid.errors import ConfigError, InputError
+from hybrid.models.limits import check_seed
 
 if TYPE_CHECKING:
     from hybrid.models.dynamics import EnsembleDynamics
@@ -69,6 +70,7 @@ class FitSchedule:
 
     def __post_init__(self) -> None:
         name = type(self).__name__
+        check_seed(name, "seed", self.seed)
         for field_name in ("max_epochs", "batch_size", "patience"):
             value = getattr(self, field_name)
             if not (isinstance(value, int) and value >= 1):

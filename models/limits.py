@@ -38,3 +38,54 @@ def check_network(config: object, members_name: str) -> None:
     check_count(owner, members_name, getattr(config, members_name), MAX_MEMBERS)
     check_count(owner, "hidden_size", getattr(config, "hidden_size"), MAX_HIDDEN_SIZE)  # noqa: B009
     check_count(owner, "hidden_layers", getattr(config, "hidden_layers"), MAX_HIDDEN_LAYERS)  # noqa: B009
+
+
+MAX_PLAN_ROWS = 1_000_000
+"""Model rows one plan may spend at most (sequences x steps x members evaluated, an upper bound
+computed from the settings before a planner is built): 333x the default iCEM plan (3,000), 33x
+the plain CEM it replaced (30,000). Each setting within its own limit can still multiply to
+10^11 rows (horizon 1000 x population 100,000 x iterations 1000: hours a plan), so the product
+is what is checked. A plan of this many rows of the default 3 x 200 ensemble is about 1.7e11
+FLOP: seconds to a minute on one CPU core."""
+MAX_SOLVER_ITERATIONS = 100_000
+"""ProxSuite's outer and inner iteration caps (``max_iter``, ``max_iter_in``), each."""
+MAX_QP_WORK = 10**10
+"""``sqp_iterations x max_iter x max_iter_in x (H A)^2`` at most: a bound on the solver's work
+in one plan (each inner iteration is at least quadratic in the ``H A`` condensed variables);
+7,400x the default QP planner's (3 x 200 x 100 x 15^2)."""
+MAX_STEP_SIZES = 16
+"""Line-search steps of one SQP iteration (each is scored on the model)."""
+
+
+def check_work(owner: str, what: str, value: int, maximum: int) -> None:
+    """Raise :class:`ConfigError` unless the work ``value`` (a product of settings, described
+    by ``what``) is at most ``maximum``."""
+    if value > maximum:
+        raise ConfigError(
+            f"{owner}: {what} = {value:,} is over the work budget of {maximum:,} per plan "
+            "(hybrid.models.limits): lower one of those settings"
+        )
+
+
+SEED_LIMIT = 2**63
+"""Seeds lie in ``[0, 2^63)``: what a torch generator and numpy accept."""
+
+
+def check_seed(owner: str, name: str, value: object) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is an int (not a bool) in ``[0, 2^63)``."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < SEED_LIMIT:
+        raise ConfigError(f"{owner}.{name} must be an integer in [0, 2^63), got {shown_number(value)}")
+
+
+def offset_seed(seed: int, offset: int) -> int:
+    """``seed + offset`` wrapped into ``[0, 2^63)`` (the per-round seeds of a run: identical to
+    the sum for every seed short of the top of the range)."""
+    return (seed + offset) % SEED_LIMIT
+
+
+def shown_number(value: object) -> str:
+    """``value`` for an error message: an integer of up to 40 digits as it is, a longer one by
+    its size (Python refuses to print one of over 4,300 digits), anything else by its repr."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
+        return f"an integer of {value.bit_length()} bits"
+    return f"{value!r:.80}"

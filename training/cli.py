@@ -10,43 +10,76 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeVar
 
-import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 from hybrid.checkpoint import list_checkpoints
 from hybrid.configs import flatten_fields, to_dict
 from hybrid.errors import HybridError, OutputError
+from hybrid.flags import parse_flags
 from hybrid.gates import signal_names
 from hybrid.planners import planner_names
 from hybrid.training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
 from hybrid.training.presets import NAMED, describe, with_preset
-from hybrid.training.run_folder import RunFolder
+from hybrid.training.run_folder import TENSORBOARD, Ownership, RunFolder
+
+T = TypeVar("T")
 
 
 class TensorBoardLog:
-    """The run's one ``SummaryWriter``; a failing writer is reported once and training goes on."""
+    """The run's one ``SummaryWriter``, made at the first metrics (so a start refused before
+    them leaves no event file), its files recorded in the run's :class:`Ownership`; a failing
+    writer is reported once and training goes on."""
 
-    def __init__(self, directory: Path, config: TrainConfig) -> None:
-        if directory.exists() and not directory.is_dir():
-            raise HybridError(f"the TensorBoard directory {directory} is a file: choose another --out")
-        self.writer = SummaryWriter(str(directory))
+    def __init__(self, run: Path, config: TrainConfig) -> None:
+        self.directory = run / TENSORBOARD
+        if os.path.lexists(self.directory) and (self.directory.is_symlink() or not self.directory.is_dir()):
+            raise HybridError(
+                f"the TensorBoard directory {self.directory} is a file or a symlink: choose another --out"
+            )
+        self.ownership = Ownership(run)
+        self.config = config
+        self.writer: SummaryWriter | None = None
+        self._files: set[str] = set()
+        """The event files this log created (recorded again after every write)."""
         self.failed = False
-        table = "\n".join(f"|{k}|{v}|" for k, v in flatten_fields(to_dict(config)).items())
-        self.writer.add_text("config", "|field|value|\n|-|-|\n" + table)
+
+    def _open(self) -> SummaryWriter:
+        if self.writer is None:
+            self.writer = self._owned(lambda: SummaryWriter(str(self.directory)))
+            table = "\n".join(f"|{k}|{v}|" for k, v in flatten_fields(to_dict(self.config)).items())
+            self.writer.add_text("config", "|field|value|\n|-|-|\n" + table)
+        return self.writer
+
+    def _owned(self, write: Callable[[], T]) -> T:
+        """``write()``, then every event file it created or grew recorded as hybrid's."""
+        before = set(os.listdir(self.directory)) if self.directory.is_dir() else set()
+        result = write()
+        mine = set(os.listdir(self.directory)) - before | self._files
+        self._files = mine
+        for name in sorted(mine):
+            self.ownership.record_appended(f"{TENSORBOARD}/{name}")
+        return result
 
     def __call__(self, metrics: dict[str, float], step: int) -> None:
         if self.failed:
             return
         try:
-            for key, value in metrics.items():
-                self.writer.add_scalar(key, value, step)
-            self.writer.flush()
+            writer = self._open()
+
+            def write() -> None:
+                for key, value in metrics.items():
+                    writer.add_scalar(key, value, step)
+                writer.flush()
+
+            self._owned(write)
         except Exception as error:  # a broken log must not stop training or checkpoints
             self._report(error)
 
@@ -64,13 +97,17 @@ class TensorBoardLog:
         }
         if finals and not self.failed:
             try:
-                self.writer.add_hparams(settings, finals, run_name=".")
+                writer = self._open()
+                self._owned(lambda: writer.add_hparams(settings, finals, run_name="."))
             except Exception as error:
                 self._report(error)
 
     def close(self) -> None:
+        if self.writer is None:
+            return
         try:
-            self.writer.close()
+            writer = self.writer
+            self._owned(writer.close)
         except Exception as error:
             self._report(error)
 
@@ -120,7 +157,7 @@ def parse(argv: Sequence[str] | None) -> TrainConfig:
         defaults = with_preset(TrainConfig(env=known.env, preset=preset), named)
     registered = f" Planners: {', '.join(planner_names())}. Gates: {', '.join((*signal_names(), 'random'))}."
     description = __doc__.splitlines()[0] + registered
-    config = tyro.cli(TrainConfig, args=arguments, default=defaults, description=description)
+    config = parse_flags(TrainConfig, arguments, default=defaults, description=description)
     return dataclasses.replace(config, preset=defaults.preset)
 
 
@@ -147,7 +184,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                         file=sys.stderr,
                     )
             trainer = Trainer(config, folder=folder)  # a bad env or config fails before any file
-            trainer.log = log = TensorBoardLog(run / "tensorboard", trainer.config)
+            trainer.log = log = TensorBoardLog(run, trainer.config)
             print(
                 f"hybrid-train: checkpoints in {run / 'checkpoints'}; "
                 f"TensorBoard: tensorboard --logdir {run / 'tensorboard'}",

@@ -51,13 +51,14 @@ from hybrid.gates import (
     signal_features,
     signal_names,
 )
+from hybrid.json_limits import parse_bounded
 from hybrid.models.benefit import BenefitConfig, BenefitFitConfig
 from hybrid.models.device import set_threads
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.fitting import FitConfig
+from hybrid.models.limits import check_seed, offset_seed
 from hybrid.models.policy import Policy, PolicyConfig, PolicyFitConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig
-from hybrid.outputs import write_atomic
 from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner, planner_names
 from hybrid.record import (
     Counters,
@@ -76,7 +77,7 @@ from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
 from hybrid.training.data import Labels, Transitions
 from hybrid.training.presets import preset_row, with_preset
-from hybrid.training.run_folder import RunFolder
+from hybrid.training.run_folder import Ownership, RunFolder
 
 Logger = Callable[[dict[str, float], int], None]
 """``(metrics, env_steps)``: where the loop reports (the CLI writes them to TensorBoard)."""
@@ -226,6 +227,12 @@ class TrainConfig:
     the iteration; :mod:`hybrid.gate_learning`)."""
 
     def __post_init__(self) -> None:
+        for name in ("seed", "eval_seed"):
+            check_seed("TrainConfig", name, getattr(self, name))
+        if isinstance(self.threads, bool) or not (
+            isinstance(self.threads, int) and 1 <= self.threads <= 1024
+        ):
+            raise ConfigError(f"--threads must be an integer in [1, 1024], got {self.threads!r}")
         for name in ("seed_steps", "iterations", "steps_per_iteration"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
@@ -256,10 +263,7 @@ class TrainConfig:
                 "--eval-episodes, --always-plan-iterations and --value-from-iteration >= 0, "
                 "--keep-checkpoints >= 1"
             )
-        try:
-            checked_env_kwargs(json.loads(self.env_kwargs), "--env-kwargs")
-        except (json.JSONDecodeError, TypeError) as error:
-            raise ConfigError(f"--env-kwargs must be a JSON object, got {self.env_kwargs!r}") from error
+        checked_env_kwargs(parse_bounded(self.env_kwargs, "--env-kwargs"), "--env-kwargs")
         if self.budget and self.gate == "random":
             raise ConfigError(
                 "--budget holds a signal's gate to its share; --gate random has its rate already"
@@ -311,8 +315,9 @@ class TrainResult:
             name: {**report.metrics(""), "returns": report.returns.tolist()}
             for name, report in self.evaluations.items()
         }
-        write_atomic(self.run / "evaluation.json", json.dumps(evaluation, indent=1))
-        write_atomic(self.run / "result.txt", table + "\n")
+        ownership = Ownership(self.run)
+        ownership.write("evaluation.json", json.dumps(evaluation, indent=1))
+        ownership.write("result.txt", table + "\n")
 
 
 def check_step_api(
@@ -405,7 +410,9 @@ class Trainer:
         self.folder = folder
         self.changes: list[dict[str, Any]] = []
         """Settings changed by resumes: ``{"iteration", "field", "from", "to"}``, oldest first."""
-        self.env_kwargs: dict[str, Any] = json.loads(config.env_kwargs)
+        self.env_kwargs: dict[str, Any] = checked_env_kwargs(
+            parse_bounded(config.env_kwargs, "--env-kwargs"), "--env-kwargs"
+        )
         self.env_factory = env_factory
         self.env = env_factory() if env_factory is not None else make_env(config.env, **self.env_kwargs)
         box_bounds(self.env.action_space)
@@ -442,15 +449,16 @@ class Trainer:
         :meth:`TrainResult.save` (``hybrid-train`` prints the table first)."""
         set_threads(self.config.threads)
         if self.folder is not None and self.folder.held:
-            return self._train()
+            return self._train(self.folder)
         mode = "resume" if self.config.resume else "overwrite" if self.config.overwrite else "new"
-        with RunFolder(self.run, mode):
-            return self._train()
+        with RunFolder(self.run, mode) as folder:
+            return self._train(folder)
 
-    def _train(self) -> TrainResult:
+    def _train(self, folder: RunFolder) -> TrainResult:
         config = self.config
-        write_atomic(self.run / "config.json", json.dumps(to_dict(config), indent=1))
-        state = self._resume() if config.resume else None
+        state = self._resume() if config.resume else None  # every check before the first write
+        folder.start()
+        folder.ownership.write("config.json", json.dumps(to_dict(config), indent=1))
         total = config.seed_steps + config.iterations * config.steps_per_iteration
         bar = tqdm(total=total, desc="hybrid-train", disable=not config.progress)
         if state is None:
@@ -568,7 +576,7 @@ class Trainer:
         metrics.update(self._fit_value(state, i))
         if self._relabels(i):
             state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
-        policy_fit = dataclasses.replace(config.policy_fit, seed=config.policy_fit.seed + i)
+        policy_fit = dataclasses.replace(config.policy_fit, seed=offset_seed(config.policy_fit.seed, i))
         metrics.update(self._fit_policy(state, policy_fit))
         metrics.update(self._fit_gate(state, round_scores, i))
         scores = self._gate_scores(round_scores)
@@ -671,7 +679,9 @@ class Trainer:
         """Fit the combined gate's scales to the round's scores and the learned gate to the
         labels' benefits under the freshly fitted models (:func:`~hybrid.gate_learning.fit_gate`)."""
         config = self.config
-        fit = dataclasses.replace(config.learned_gate_fit, seed=config.learned_gate_fit.seed + iteration + 1)
+        fit = dataclasses.replace(
+            config.learned_gate_fit, seed=offset_seed(config.learned_gate_fit.seed, iteration + 1)
+        )
         propose = proposal_policy(self.policy, self.model)
         self.gate_fit, metrics = fit_gate(
             self.model,
@@ -740,7 +750,7 @@ class Trainer:
 
     def _fit_dynamics(self, state: RunState, iteration: int) -> dict[str, float]:
         fit = dataclasses.replace(
-            self.config.dynamics_fit, seed=self.config.dynamics_fit.seed + iteration + 1
+            self.config.dynamics_fit, seed=offset_seed(self.config.dynamics_fit.seed, iteration + 1)
         )
         metrics = self.model.fit(state.buffer, fit)
         return {k: v for k, v in metrics.items() if "/member_" not in k}
@@ -817,14 +827,18 @@ class Trainer:
         """Refit the value (warm start) on the whole buffer; ``{}`` without a value."""
         if self.value is None:
             return {}
-        fit = dataclasses.replace(self.config.value_fit, seed=self.config.value_fit.seed + iteration + 1)
+        fit = dataclasses.replace(
+            self.config.value_fit, seed=offset_seed(self.config.value_fit.seed, iteration + 1)
+        )
         return self.value.fit(state.buffer, fit)
 
     # -- parts --------------------------------------------------------------------------------
 
     def _sampling(self, iteration: int) -> SamplingConfig:
         """The sampling settings of ``iteration``: its seed offset by the iteration."""
-        return dataclasses.replace(self.config.sampling, seed=self.config.sampling.seed + iteration)
+        return dataclasses.replace(
+            self.config.sampling, seed=offset_seed(self.config.sampling.seed, iteration)
+        )
 
     def _planner(self, iteration: int) -> Planner:
         """Round ``iteration``'s planner (``iteration == iterations``: the final agent's), with
@@ -843,7 +857,9 @@ class Trainer:
     def _gate(self, state: RunState) -> Gate:
         config = self.config
         if config.gate == "random":
-            return make_gate("random", rate=config.target_plan_rate, seed=config.seed + state.iteration)
+            return make_gate(
+                "random", rate=config.target_plan_rate, seed=offset_seed(config.seed, state.iteration)
+            )
         return make_gate(
             config.gate, threshold=state.threshold, budget=self._budget(state), fit=self.gate_fit
         )
@@ -852,7 +868,7 @@ class Trainer:
         """The planning budget of the gate (``budget``), seeded by the round."""
         if not self.config.budget:
             return None
-        return Budget(self.config.target_plan_rate, seed=self.config.seed + state.iteration)
+        return Budget(self.config.target_plan_rate, seed=offset_seed(self.config.seed, state.iteration))
 
     def _agent(self, gate, iteration: int) -> HybridAgent:
         return HybridAgent(

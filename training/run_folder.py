@@ -1,74 +1,225 @@
-"""A run folder is owned: one ``hybrid-train`` writes it at a time, and only what hybrid wrote
-there is ever replaced.
+"""A run folder is owned: one ``hybrid-train`` writes it at a time, only what hybrid provably
+wrote there is ever removed, and a refused start leaves it as it was.
 
 :class:`RunFolder` holds an exclusive ``fcntl.flock`` on ``RUN/.hybrid-train.lock`` for the life
 of a training run, so a second writer refuses at once (the lock dies with its process: a
-killed run never leaves a stale lock). On entry it checks the folder against the mode:
+killed run never leaves a stale lock, only, at worst, its empty file). On entry it checks the
+folder against the mode:
 
 - ``"new"``: the folder must be empty (or absent);
 - ``"resume"``: it must hold a checkpoint hybrid wrote;
-- ``"overwrite"``: what hybrid wrote (its checkpoints, TensorBoard event files, result files)
-  is removed; every other file stays.
+- ``"overwrite"``: everything in it must be provably hybrid's (:func:`overwrite_plan`), else it
+  refuses with the list of what it would not touch; what is removed is removed only at
+  :meth:`RunFolder.start`, after every other check of the run has passed.
+
+The proof: a checkpoint (and what a killed save left) by its own manifest, every file listed
+with its sha256 (:func:`hybrid.checkpoint.unproven_folder`); the result files and the
+TensorBoard event files by the ownership record ``RUN/.hybrid-owned.json``
+(:class:`Ownership`), which holds the sha256 of each as hybrid wrote it. Nothing is followed
+through a symlink anywhere in the folder. A start that fails before :meth:`RunFolder.start`
+(a refused resume, a bad env) removes the lock file and every folder it created: the disk is
+as it was.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import hashlib
+import json
 import os
-import shutil
+import stat
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
 
-from hybrid.checkpoint import CHECKPOINTS, clear_leftovers, list_checkpoints
-from hybrid.errors import RunFolderError
+from hybrid.checkpoint import CHECKPOINTS, list_checkpoints, remove_checkpoint, unproven_folder
+from hybrid.errors import ConfigError, RunFolderError
+from hybrid.json_limits import parse_object
+from hybrid.outputs import write_atomic
 
 LOCK = ".hybrid-train.lock"
+OWNERSHIP = ".hybrid-owned.json"
 RESULT_FILES = ("config.json", "result.txt", "evaluation.json")
 """What a run writes beside its checkpoints (the settings at its start, its final table)."""
 TENSORBOARD = "tensorboard"
-_EVENTS_PREFIX = "events.out.tfevents."
+_HASH_CHUNK = 1 << 20
 
 Mode = Literal["new", "resume", "overwrite"]
+
+
+def _prefix_sha256(path: Path, size: int) -> str | None:
+    """The sha256 of the first ``size`` bytes of the regular file ``path`` (never followed
+    through a symlink), ``None`` if it is not a regular file or is shorter."""
+    try:
+        descriptor = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError:
+        return None
+    with os.fdopen(descriptor, "rb") as handle:
+        if not stat.S_ISREG(os.fstat(handle.fileno()).st_mode):
+            return None
+        digest, left = hashlib.sha256(), size
+        while left > 0:
+            chunk = handle.read(min(left, _HASH_CHUNK))
+            if not chunk:
+                return None
+            digest.update(chunk)
+            left -= len(chunk)
+    return digest.hexdigest()
+
+
+class Ownership:
+    """The record of the files hybrid wrote in a run folder besides its checkpoints:
+    ``{"format": 1, "files": {relative path: {"sha256": [hex, ...], "size": bytes, "append": bool}}}``.
+
+    A whole file (``append`` false: written atomically) is hybrid's when its sha256 is one of
+    those listed (the old and the new one while a write is in flight, so a kill between the two
+    writes leaves it provable). An appended file (a TensorBoard event file) is hybrid's when its
+    first ``size`` bytes have the listed sha256: what was appended after the last record is part
+    of the same file. The record is untrusted input too: a record that does not parse proves
+    nothing.
+    """
+
+    def __init__(self, run: str | Path) -> None:
+        self.run = Path(run)
+        self.path = self.run / OWNERSHIP
+
+    def entries(self) -> dict[str, dict[str, object]] | None:
+        """The recorded files (``{}`` without a record), ``None`` for a record that is not one."""
+        if not os.path.lexists(self.path):
+            return {}
+        try:
+            if not stat.S_ISREG(os.lstat(self.path).st_mode) or os.lstat(self.path).st_size > 1 << 20:
+                return None
+            document = parse_object(self.path.read_bytes(), str(self.path))
+        except (OSError, ConfigError):
+            return None
+        files = document.get("files")
+        if document.get("format") != 1 or not isinstance(files, dict):
+            return None
+        return {str(name): entry for name, entry in files.items() if isinstance(entry, dict)}
+
+    def owns(self, relative: str) -> bool:
+        """Whether ``RUN/relative`` is a file hybrid wrote (see the class docstring)."""
+        entry = (self.entries() or {}).get(relative)
+        size = entry.get("size") if entry else None
+        hashes = entry.get("sha256") if entry else None
+        if not (isinstance(size, int) and isinstance(hashes, list)):
+            return False
+        path = self.run / relative
+        try:
+            actual = os.lstat(path).st_size
+        except OSError:
+            return False
+        if not entry.get("append"):
+            return _prefix_sha256(path, actual) in hashes
+        return actual >= size and _prefix_sha256(path, size) in hashes
+
+    def write(self, relative: str, data: str | bytes) -> None:
+        """Write ``RUN/relative`` atomically and record it (the new sha256 recorded before the
+        write, the old one dropped after)."""
+        payload = data.encode() if isinstance(data, str) else data
+        digest = hashlib.sha256(payload).hexdigest()
+        entries = self.entries() or {}
+        before = entries.get(relative, {}).get("sha256", [])
+        kept = [h for h in before if isinstance(h, str)][:1] if self.owns(relative) else []
+        self._save({**entries, relative: {"sha256": [*kept, digest], "size": len(payload), "append": False}})
+        write_atomic(self.run / relative, payload)
+        self._save(
+            {**(self.entries() or {}), relative: {"sha256": [digest], "size": len(payload), "append": False}}
+        )
+
+    def record_appended(self, relative: str) -> None:
+        """Record ``RUN/relative``, a file hybrid created and appends to, as it is now."""
+        path = self.run / relative
+        try:
+            size = os.lstat(path).st_size
+        except OSError:
+            return
+        digest = _prefix_sha256(path, size)
+        if digest is not None:
+            self._save(
+                {**(self.entries() or {}), relative: {"sha256": [digest], "size": size, "append": True}}
+            )
+
+    def forget(self, relatives: list[str]) -> None:
+        """Drop the entries of files removed."""
+        entries = {k: v for k, v in (self.entries() or {}).items() if k not in relatives}
+        self._save(entries)
+
+    def _save(self, entries: dict[str, dict[str, object]]) -> None:
+        write_atomic(self.path, json.dumps({"format": 1, "files": entries}, indent=1))
+
+
+def overwrite_plan(run: Path) -> tuple[list[Path], list[str]]:
+    """What ``--overwrite`` removes from ``run`` (checkpoint folders and files, each proven
+    hybrid's) and what blocks it (``"path: why"``, each a thing hybrid cannot prove it wrote).
+    Reads only; follows no symlink."""
+    ownership = Ownership(run)
+    remove: list[Path] = []
+    blocked: list[str] = []
+    if ownership.entries() is None:
+        blocked.append(f"{OWNERSHIP}: not an ownership record hybrid wrote")
+    for entry in sorted(os.scandir(run), key=lambda e: e.name):
+        path = Path(entry.path)
+        if entry.name in (LOCK, OWNERSHIP):
+            continue
+        if entry.is_symlink():
+            blocked.append(f"{entry.name}: a symlink (never followed)")
+        elif entry.name == CHECKPOINTS and entry.is_dir(follow_symlinks=False):
+            for inner in sorted(os.scandir(path), key=lambda e: e.name):
+                why = unproven_folder(Path(inner.path))
+                if why is None:
+                    remove.append(Path(inner.path))
+                else:
+                    blocked.append(f"{CHECKPOINTS}/{inner.name}: {why}")
+        elif entry.name == TENSORBOARD and entry.is_dir(follow_symlinks=False):
+            for inner in sorted(os.scandir(path), key=lambda e: e.name):
+                relative = f"{TENSORBOARD}/{inner.name}"
+                (
+                    remove.append(Path(inner.path))
+                    if ownership.owns(relative)
+                    else blocked.append(
+                        f"{relative}: not an event file hybrid wrote (its record does not prove it)"
+                    )
+                )
+        elif entry.name in RESULT_FILES and ownership.owns(entry.name):
+            remove.append(path)
+        else:
+            blocked.append(f"{entry.name}: not written by this run's hybrid-train (no proof it is hybrid's)")
+    return remove, blocked
 
 
 class RunFolder:
     """Exclusive ownership of a run folder (a context manager); see the module docstring.
 
     Raises :class:`~hybrid.errors.RunFolderError` when another process holds the folder, when
-    a new run's folder is not empty, or when a folder to resume holds no checkpoint.
+    a new run's folder is not empty, when a folder to resume holds no checkpoint, or when
+    ``--overwrite`` finds anything it cannot prove hybrid's. :meth:`start` marks the run as
+    begun (and does the overwrite's removal): a run that never started leaves no trace.
     """
 
     def __init__(self, path: str | Path, mode: Mode) -> None:
         self.path, self.mode = Path(path), mode
+        self.ownership = Ownership(self.path)
         self._handle: int | None = None
+        self._created: list[Path] = []
+        self.started = False
 
     def __enter__(self) -> RunFolder:
-        if self.mode == "resume" and not list_checkpoints(self.path):
-            what = "does not exist" if not self.path.exists() else "holds no hybrid checkpoint"
-            raise RunFolderError(
-                f"--resume {self.path}: the folder {what}, so there is no run to resume (a typo? "
-                f"a new run goes to --out {self.path})"
-            )
+        self._check()  # before anything is created: a refusal writes nothing
         try:
+            missing = [p for p in (self.path, *self.path.parents) if not os.path.lexists(p)]
             self.path.mkdir(parents=True, exist_ok=True)
-            handle = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+            self._created = missing  # innermost first
         except OSError as error:
+            self._undo()
             raise RunFolderError(f"cannot write the run folder {self.path}: {error}") from error
+        self._handle = self._lock()
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as error:
-            holder = os.pread(handle, 32, 0).decode(errors="replace").strip() or "unknown"
-            os.close(handle)
-            raise RunFolderError(
-                f"another hybrid-train (pid {holder}) is writing {self.path}; wait for it or "
-                "choose another --out"
-            ) from error
-        self._handle = handle
-        os.ftruncate(handle, 0)
-        os.pwrite(handle, f"{os.getpid()}\n".encode(), 0)
-        try:
-            self._check()
+            os.ftruncate(self._handle, 0)
+            os.pwrite(self._handle, f"{os.getpid()}\n".encode(), 0)
+            self._check()  # again, now that no other writer can change the folder
         except BaseException:
             self._release()
             raise
@@ -79,42 +230,111 @@ class RunFolder:
     ) -> None:
         self._release()
 
+    def _lock(self) -> int:
+        """Open and ``flock`` the lock file (never through a symlink). A releasing run unlinks
+        it while holding it, so a lock taken on a file that is no longer the one at the path is
+        let go and taken again on the new one."""
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0)
+        for _ in range(3):
+            try:
+                handle = os.open(self.path / LOCK, flags, 0o644)
+            except OSError as error:
+                self._undo()
+                raise RunFolderError(f"cannot write the run folder {self.path}: {error}") from error
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as error:
+                holder = os.pread(handle, 32, 0).decode(errors="replace").strip() or "unknown"
+                os.close(handle)
+                raise RunFolderError(
+                    f"another hybrid-train (pid {holder}) is writing {self.path}; wait for it or "
+                    "choose another --out"
+                ) from error
+            try:
+                if os.fstat(handle).st_ino == os.stat(self.path / LOCK, follow_symlinks=False).st_ino:
+                    return handle
+            except OSError:
+                pass
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            os.close(handle)
+        self._undo()
+        raise RunFolderError(f"{self.path / LOCK} kept changing while it was taken: try again")
+
     @property
     def held(self) -> bool:
         return self._handle is not None
 
+    def start(self) -> None:
+        """The run begins writing: with ``"overwrite"``, remove what the plan proved hybrid's
+        (checked again under the lock). Call once every check of the run has passed."""
+        if self.started:
+            return
+        if self.mode == "overwrite":
+            remove, blocked = overwrite_plan(self.path)
+            if blocked:
+                raise RunFolderError(self._refusal(blocked))
+            for path in remove:
+                if path.parent.name == CHECKPOINTS:
+                    remove_checkpoint(path)
+                else:
+                    path.unlink()
+            self.ownership.forget([str(path.relative_to(self.path)) for path in remove])
+        self.started = True
+
     def _release(self) -> None:
         if self._handle is not None:
+            with contextlib.suppress(OSError):  # under the lock: a waiter re-checks the inode
+                os.unlink(self.path / LOCK)
             fcntl.flock(self._handle, fcntl.LOCK_UN)
             os.close(self._handle)
             self._handle = None
+        if not self.started:
+            self._undo()
+
+    def _undo(self) -> None:
+        """Remove the folders this start created (innermost first), each only while empty."""
+        for folder in self._created:
+            try:
+                os.rmdir(folder)
+            except OSError:
+                break
+        self._created = []
 
     def _check(self) -> None:
-        if self.mode == "overwrite":
-            self._remove_what_hybrid_wrote()
-        elif self.mode == "new":
-            others = sorted(entry.name for entry in self.path.iterdir() if entry.name != LOCK)
-            if others:
-                shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
+        if self.mode == "resume":
+            if (self.path / CHECKPOINTS).is_symlink():
                 raise RunFolderError(
-                    f"{self.path} is not empty ({shown}): --resume {self.path} continues the run "
-                    f"in it, --overwrite replaces what hybrid wrote there (other files stay), or "
-                    "choose another --out"
+                    f"--resume {self.path}: {self.path / CHECKPOINTS} is a symlink (never followed)"
                 )
+            if not list_checkpoints(self.path):
+                what = "does not exist" if not self.path.exists() else "holds no hybrid checkpoint"
+                raise RunFolderError(
+                    f"--resume {self.path}: the folder {what}, so there is no run to resume (a typo? "
+                    f"a new run goes to --out {self.path})"
+                )
+            return
+        if (os.path.lexists(self.path) and not self.path.is_dir()) or self.path.is_symlink():
+            raise RunFolderError(
+                f"--out {self.path} is not a folder (a file or a symlink): choose another --out"
+            )
+        if not self.path.exists():
+            return
+        if self.mode == "overwrite":
+            _, blocked = overwrite_plan(self.path)
+            if blocked:
+                raise RunFolderError(self._refusal(blocked))
+            return
+        others = sorted(entry.name for entry in self.path.iterdir() if entry.name != LOCK)
+        if others:
+            shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
+            raise RunFolderError(
+                f"{self.path} is not empty ({shown}): --resume {self.path} continues the run "
+                f"in it, --overwrite replaces a run hybrid wrote there, or choose another --out"
+            )
 
-    def _remove_what_hybrid_wrote(self) -> None:
-        """Checkpoints hybrid named and wrote, its TensorBoard event files, its result files."""
-        root = self.path / CHECKPOINTS
-        if root.is_dir():
-            clear_leftovers(root)
-            for checkpoint in list_checkpoints(self.path):
-                shutil.rmtree(checkpoint)
-        events = self.path / TENSORBOARD
-        if events.is_dir() and not events.is_symlink():
-            for entry in events.iterdir():
-                if entry.name.startswith(_EVENTS_PREFIX) and entry.is_file() and not entry.is_symlink():
-                    entry.unlink()
-        for name in RESULT_FILES:
-            path = self.path / name
-            if path.is_file() and not path.is_symlink():
-                path.unlink()
+    def _refusal(self, blocked: list[str]) -> str:
+        shown = "; ".join(blocked[:8]) + (f"; and {len(blocked) - 8} more" if len(blocked) > 8 else "")
+        return (
+            f"--overwrite {self.path}: refused, nothing was removed. It holds what hybrid cannot "
+            f"prove it wrote, and never touches: {shown}. Move those away, or choose another --out"
+        )

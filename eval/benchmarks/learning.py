@@ -2,6 +2,7 @@
 
     python -m hybrid.eval.benchmarks.learning [--env InvertedPendulum-v5] [--seeds 0 1 2] [--episodes 20]
         [--workers 2] [--out docs]
+    python -m hybrid.eval.benchmarks.learning --sac-only --steps 5000 10000 ... [--env ...] [--out ...]
 
 For every training seed, ``hybrid-train`` runs (in its own process) with the env's preset
 (``hybrid.training.presets``), every round's checkpoint kept. After each round, the System 1 policy
@@ -16,6 +17,9 @@ Every job runs in its own process on one torch thread (``--workers`` at a time).
 Prints a table (mean return over training seeds, its min and max, and ``n``) and writes
 ``OUT/learning_<env>.png`` (the mean with a min-max band over training seeds) and
 ``OUT/learning_<env>.json`` (every episode's return).
+
+``--sac-only`` trains and evaluates SAC alone at the given ``--steps`` (the reference curve of an
+env, measured once and read by later runs of the hybrid): ``OUT/learning_sac_<env>.json``.
 """
 
 from __future__ import annotations
@@ -144,6 +148,25 @@ def plot(path: Path, env_id: str, steps: list[int], series: dict[str, np.ndarray
     pyplot.close(figure)
 
 
+def sac_reference(
+    env_id: str, seeds: Sequence[int], steps: Sequence[int], episodes: int, workers: int, out: Path
+) -> None:
+    """SAC alone on ``seeds``, evaluated at ``steps``: prints the table, writes
+    ``out/learning_sac_<env>.json`` (every episode's return)."""
+    with ProcessPoolExecutor(workers) as pool:
+        runs = [job.result() for job in [pool.submit(sac_curve, env_id, s, steps, episodes) for s in seeds]]
+    returns = np.array([run["sac"] for run in runs])
+    print(f"{env_id}: SAC, {episodes} evaluation episodes per point, n = {len(seeds)} training seeds")
+    for index, step in enumerate(steps):
+        mean, low, high = (v[index] for v in summary(returns))
+        print(f"{step:>9}  {mean:8.1f} [{low:7.1f}, {high:7.1f}]")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"learning_sac_{env_id.replace('/', '_')}.json"
+    document = {"env": env_id, "seeds": list(seeds), "steps": list(steps), "episodes": episodes, "sac": runs}
+    path.write_text(json.dumps(document, indent=1))
+    print(f"wrote {path}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="InvertedPendulum-v5")
@@ -151,9 +174,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per point")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default="docs")
+    parser.add_argument("--sac-only", action="store_true", help="SAC alone, evaluated at --steps")
+    parser.add_argument("--steps", type=int, nargs="+", help="with --sac-only: the evaluation points")
     args = parser.parse_args(argv)
     if len(set(args.seeds)) != len(args.seeds):
         parser.error(f"--seeds must be distinct, got {args.seeds}")
+    if args.sac_only:
+        if not args.steps or sorted(set(args.steps)) != args.steps or args.steps[0] <= 0:
+            parser.error(f"--sac-only needs increasing positive --steps, got {args.steps}")
+        sac_reference(args.env, args.seeds, args.steps, args.episodes, args.workers, Path(args.out))
+        return
     with ProcessPoolExecutor(args.workers) as pool:
         hybrid = [pool.submit(hybrid_curve, args.env, s, args.episodes) for s in args.seeds]
         hybrid = [job.result() for job in hybrid]

@@ -116,6 +116,10 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
         ) from error
     except ImportError as error:
         raise ConfigError(f"cannot import the module of {env_id!r}: {error}") from error
+    except (TypeError, ValueError) as error:
+        if not kwargs:
+            raise
+        raise ConfigError(f"{env_id} rejected the env kwargs {kwargs} ({error})") from error
 
 
 __all__ = [

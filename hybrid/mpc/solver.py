@@ -14,7 +14,7 @@ import numpy as np
 from proxsuite import proxqp
 
 from hybrid.errors import ConfigError, InputError
-from hybrid.models.limits import MAX_HORIZON
+from hybrid.models.limits import MAX_HORIZON, MAX_SOLVER_ITERATIONS
 from hybrid.mpc.condensing import CondensedQP, _block_diagonal, _bound_pair, _check_psd, _Condensation
 from hybrid.mpc.model import LinearModel, _as_matrix, difference_matrix
 
@@ -119,8 +119,12 @@ class QPSettings:
             raise ConfigError(f"eps_rel must be finite and >= 0, got {self.eps_rel}")
         for name in ("max_iter", "max_iter_in"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+            if isinstance(value, bool) or not (
+                isinstance(value, int) and 1 <= value <= MAX_SOLVER_ITERATIONS
+            ):
+                raise ConfigError(
+                    f"{name} must be an integer in [1, {MAX_SOLVER_ITERATIONS}], got {value!r:.40}"
+                )
         for name in ("time_budget_ms", "duality_gap_tolerance"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):

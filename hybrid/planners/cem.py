@@ -42,7 +42,15 @@ from torch import Tensor
 
 from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
-from hybrid.models.limits import MAX_HORIZON, MAX_ITERATIONS, MAX_POPULATION, check_count
+from hybrid.models.limits import (
+    MAX_HORIZON,
+    MAX_ITERATIONS,
+    MAX_PLAN_ROWS,
+    MAX_POPULATION,
+    check_count,
+    check_seed,
+    check_work,
+)
 from hybrid.planners.common import (
     RowGenerators,
     SequenceMemory,
@@ -185,6 +193,24 @@ class SamplingConfig:
             math.isfinite(self.time_budget_ms) and self.time_budget_ms > 0
         ):
             raise ConfigError(f"time_budget_ms must be finite and > 0 or None, got {self.time_budget_ms}")
+        check_seed("SamplingConfig", "seed", self.seed)
+        check_work(
+            "SamplingConfig", "sequence steps (horizon x candidates)", self.sequence_steps(), MAX_PLAN_ROWS
+        )
+
+    def populations(self) -> list[int]:
+        """The Gaussian samples of each iteration: ``population / gamma^i``, at least ``2
+        elites`` (and at most ``population``); the policy sequences and kept elites come on top."""
+        floor = min(self.population, 2 * self.elites)
+        decay = self.population_decay
+        return [max(floor, round(self.population / decay**i)) for i in range(self.iterations)]
+
+    def sequence_steps(self) -> int:
+        """An upper bound of the sequence-steps a plan scores: every iteration's samples, kept
+        elites and policy sequences, times the horizon (model rows with ``"split"``; times the
+        members with ``"all"``)."""
+        candidates = sum(self.populations()) + self.iterations * (self.elites + self.policy_sequences)
+        return candidates * self.horizon
 
 
 def colored_noise(
@@ -248,6 +274,9 @@ class CEMPlanner:
         self.config = config if config is not None else SamplingConfig()
         self.model = model
         config = self.config
+        if config.propagation == "all":
+            what = "sequence steps x members (propagation 'all')"
+            check_work("CEMPlanner", what, config.sequence_steps() * model.ensemble_size, MAX_PLAN_ROWS)
         self.scorer = TrajectoryScorer(
             model,
             task,
@@ -282,14 +311,8 @@ class CEMPlanner:
         self.generators.reseed(seed)
 
     def populations(self) -> list[int]:
-        """The Gaussian samples of each iteration: ``population / gamma^i``, at least ``2
-        elites`` (and at most ``population``); the policy sequences and kept elites come on top."""
-        config = self.config
-        floor = min(config.population, 2 * config.elites)
-        return [
-            max(floor, round(config.population / config.population_decay**i))
-            for i in range(config.iterations)
-        ]
+        """The Gaussian samples of each iteration (:meth:`SamplingConfig.populations`)."""
+        return self.config.populations()
 
     @torch.no_grad()
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:

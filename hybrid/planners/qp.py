@@ -45,7 +45,15 @@ from torch import Tensor
 
 from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
-from hybrid.models.limits import MAX_HORIZON, MAX_ITERATIONS, check_count
+from hybrid.models.limits import (
+    MAX_HORIZON,
+    MAX_ITERATIONS,
+    MAX_PLAN_ROWS,
+    MAX_QP_WORK,
+    MAX_STEP_SIZES,
+    check_count,
+    check_work,
+)
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
 from hybrid.planners.common import (
     SequenceMemory,
@@ -87,9 +95,11 @@ class QPPlannerConfig:
     def __post_init__(self) -> None:
         for name, maximum in (("horizon", MAX_HORIZON), ("sqp_iterations", MAX_ITERATIONS)):
             check_count("QPPlannerConfig", name, getattr(self, name), maximum)
-        if not self.step_sizes or not all(math.isfinite(a) and 0.0 < a <= 1.0 for a in self.step_sizes):
+        if not 0 < len(self.step_sizes) <= MAX_STEP_SIZES or not all(
+            math.isfinite(a) and 0.0 < a <= 1.0 for a in self.step_sizes
+        ):
             raise ConfigError(
-                f"step_sizes must be a non-empty tuple of values in (0, 1], got {self.step_sizes}"
+                f"step_sizes must be 1 to {MAX_STEP_SIZES} values in (0, 1], got {self.step_sizes!r:.200}"
             )
         if not (math.isfinite(self.regularization) and self.regularization > 0.0):
             raise ConfigError(f"regularization must be finite and > 0, got {self.regularization}")
@@ -199,6 +209,7 @@ class QPPlanner:
         )
         self.memory = SequenceMemory(self.config.horizon, action_space, model)
         S, A = model.observation_size, model.action_size
+        self._check_work(S, A, model.ensemble_size)
         self._output_matrix = np.vstack([np.eye(S), np.zeros((A, S))])
         self._feedthrough = np.vstack([np.zeros((S, A)), np.eye(A)])
         discount = torch.tensor(self.scorer.discount, dtype=model.dtype) ** torch.arange(
@@ -209,6 +220,22 @@ class QPPlanner:
         self.rows_spent = 0
         """The model's row evaluations of the linearisations (forward rows, and one per row of
         each reverse pass); the scorer counts the line search's."""
+
+    def _check_work(self, S: int, A: int, members: int) -> None:
+        """Refuse settings whose plan would exceed the work budget (``hybrid.models.limits``): an
+        upper bound of its model rows (per SQP iteration, a rollout, the reverse passes of the
+        linearisation and of a learned reward's quadratisation, and the line search's steps, on
+        every member) and of the solver's iterations times the condensed size squared."""
+        config = self.config
+        H, steps = config.horizon, len(config.step_sizes)
+        rows = config.sqp_iterations * H * members * (1 + S + (2 + S + A) + steps + 1)
+        check_work(
+            "QPPlanner", "model rows (SQP iterations x horizon x members x passes)", rows, MAX_PLAN_ROWS
+        )
+        settings = config.settings
+        work = config.sqp_iterations * settings.max_iter * settings.max_iter_in * (H * A) ** 2
+        what = "sqp_iterations x max_iter x max_iter_in x (horizon x actions)^2"
+        check_work("QPPlanner", what, work, MAX_QP_WORK)
 
     def _rows(self) -> int:
         """Every model row this planner has spent: its linearisations' and its scorer's."""

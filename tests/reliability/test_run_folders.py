@@ -45,7 +45,7 @@ def checkpoint_bytes(run: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.reliability(36, 38)
-def test_overwrite_removes_only_what_hybrid_wrote_and_keeps_the_users_folders(trained, tmp_path) -> None:
+def test_overwrite_removes_only_what_hybrid_wrote_and_keeps_the_users_folders(tmp_path) -> None:
     run = tmp_path / "run"
     user_dirs = ["notes", "iteration_0099", ".tmp-mine", "best_model"]
     for name in user_dirs:
@@ -54,17 +54,23 @@ def test_overwrite_removes_only_what_hybrid_wrote_and_keeps_the_users_folders(tr
     (run / "analysis.ipynb").write_text("{}")
     with pytest.raises(RunFolderError, match=r"is not empty .*--resume .*--overwrite"):
         Trainer(dataclasses.replace(ONE_ROUND, out=str(run))).train()
-    assert not list_checkpoints(run)
-    Trainer(dataclasses.replace(ONE_ROUND, out=str(run), overwrite=True, keep_checkpoints=1)).train()
+    with pytest.raises(RunFolderError, match="nothing was removed") as refused:
+        Trainer(dataclasses.replace(ONE_ROUND, out=str(run), overwrite=True)).train()
+    for name in [*(f"checkpoints/{d}" for d in user_dirs), "analysis.ipynb"]:
+        assert name in str(refused.value)  # listed, and kept
     for name in user_dirs:
         assert (run / "checkpoints" / name / "keep.txt").read_text() == name
     assert (run / "analysis.ipynb").read_text() == "{}"
+    assert not list_checkpoints(run)
+    for name in user_dirs:  # never loaded as the newest, never pruned: moved away by their owner
+        (run / "checkpoints" / name / "keep.txt").unlink()
+        (run / "checkpoints" / name).rmdir()
+    (run / "analysis.ipynb").unlink()
+    Trainer(dataclasses.replace(ONE_ROUND, out=str(run), overwrite=True, keep_checkpoints=1)).train()
     assert [p.name for p in list_checkpoints(run)] == ["iteration_0001_calibrated"]
     Trainer(dataclasses.replace(ONE_ROUND, out=str(run), overwrite=True, seed=3)).train()
     assert read_checkpoint(run, parts=()).record["train"]["seed"] == 3  # the old run is gone
     assert [p.name for p in list_checkpoints(run)] == ["iteration_0001", "iteration_0001_calibrated"]
-    for name in user_dirs:
-        assert (run / "checkpoints" / name / "keep.txt").exists()
 
 
 def lock_is_held(run: Path) -> bool:
