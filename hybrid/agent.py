@@ -30,7 +30,7 @@ from torch import Tensor
 from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.checkpoint import Checkpoint, check_weights_fit, read_checkpoint, write_checkpoint_folder
 from hybrid.configs import AgentConfig
-from hybrid.core import Actor, DynamicsModel, Gate, Plan, Planner, Proposal, ValueFunction
+from hybrid.core import Actor, DynamicsModel, Gate, GateDecision, Plan, Planner, Proposal, ValueFunction
 from hybrid.errors import (
     CheckpointCorruptError,
     ConcurrentUseError,
@@ -232,6 +232,8 @@ class HybridAgent:
         """The rows whose previous step was planned (their warm start is current)."""
         self._previous_step: dict[int, tuple[Tensor, Tensor]] = {}
         """Per row, the previous step's ``(state (S,), action (A,))`` (for ``surprise``)."""
+        self._width: int | None = None
+        """The envs this agent acts for: one more than the highest row its calls have had."""
         self._calls = threading.Lock()
         self._episode_thread: int | None = None
         """The thread whose episode is in progress (``None`` after :meth:`reset`)."""
@@ -252,7 +254,7 @@ class HybridAgent:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+        self.__dict__.update({"_width": None, **state})
         self._calls = threading.Lock()
 
     @contextlib.contextmanager
@@ -284,7 +286,7 @@ class HybridAgent:
         policy's state). ``mask``, a boolean ``(N,)`` array, resets only the rows where it is
         true (a vector env's autoreset); ``None`` resets every row. The thread that calls
         :meth:`choose` next owns the episode (see the class docstring)."""
-        rows = None if mask is None else _masked_rows(mask)
+        rows = None if mask is None else _masked_rows(mask, self._width)
         with self._one_thread(starts_episode=rows is None):
             if rows is None:
                 self._planned_last_step.clear()
@@ -396,6 +398,7 @@ class HybridAgent:
     def _choose_rows(self, states: Tensor, label: bool, slots: list[int]) -> list[Choice]:
         """Imagine, gate and plan for ``states (N, S)``, row ``n`` the env ``slots[n]``; an
         adaptive model first learns the transition that led here (after its surprise is taken)."""
+        self._width = max(self._width or 0, max(slots) + 1)
         surprises, surprise_rows = self._surprise(states, slots)
         if isinstance(self.model, AdaptiveDynamics) and slots[0] in self._previous_step:
             previous_state, previous_action = self._previous_step[slots[0]]
@@ -415,7 +418,8 @@ class HybridAgent:
             )
             for proposal, surprise in zip(proposals, surprises, strict=True)
         ]
-        decisions = [self.gate.decide(proposal) for proposal in proposals]
+        decided = [self._decide(proposal) for proposal in proposals]
+        decisions = [decision for decision, _ in decided]
         policy_actions = [proposal.actions[0].detach().cpu().numpy() for proposal in proposals]
         choices: list[Choice | None] = [None] * len(states)
         planning: dict[int, tuple[Proposal | None, str]] = {}
@@ -434,9 +438,10 @@ class HybridAgent:
                 if slots[n] in self._planned_last_step:
                     self._reset_planner([slots[n]])  # its warm start assumes consecutive planning steps
                 self._planned_last_step.discard(slots[n])
+                failure = decided[n][1]
                 choices[n] = Choice(
-                    self._valid(self._compensated(states[n], action)), "policy", decision.score,
-                    None, 0.0, proposal=proposal,
+                    self._valid(self._compensated(states[n], action)), "fallback" if failure else "policy",
+                    decision.score, None, 0.0, failure, proposal,
                 )  # fmt: skip
         if planning:
             planned = self._think(states, slots, planning, [decisions[n].score for n in planning])
@@ -498,10 +503,25 @@ class HybridAgent:
                 for n, score in zip(rows, scores, strict=True)
             }
         planner_ms = (time.perf_counter() - start) * 1e3 / len(rows)
+        if not isinstance(plans, list | tuple) or len(plans) != len(rows):
+            count = len(plans) if isinstance(plans, list | tuple) else type(plans).__name__
+            reason = f"the planner returned {count} plans for {len(rows)} rows"
+            return {
+                n: self._policy_fallback(
+                    slots[n], planning[n][0], score, None, planner_ms, planning[n][1], reason
+                )
+                for n, score in zip(rows, scores, strict=True)
+            }
         choices = {}
         for n, plan, score in zip(rows, plans, scores, strict=True):
             proposal, why = planning[n]
             self._planned_last_step.add(slots[n])
+            malformed = self._malformed(plan)
+            if malformed:
+                choices[n] = self._policy_fallback(
+                    slots[n], proposal, score, None, planner_ms, why, malformed
+                )
+                continue
             action = plan.actions[0].detach().cpu().numpy()
             if not np.isfinite(action).all():
                 reason = f"the planner returned a non-finite action ({plan.reason})"
@@ -511,6 +531,42 @@ class HybridAgent:
             reasons = "; ".join(r for r in (why, plan.reason) if r)
             choices[n] = Choice(self._valid(action), source, score, plan, planner_ms, reasons, proposal)
         return choices
+
+    def _decide(self, proposal: Proposal) -> tuple[GateDecision, str]:
+        """The gate's decision on ``proposal`` and ``""``; for a gate that raises or returns
+        anything but a :class:`~hybrid.core.GateDecision` of a bool and a real score, keep the
+        policy's action (``GateDecision(False, nan)``) and the reason."""
+        try:
+            decision = self.gate.decide(proposal)
+        except Exception as error:  # a user's gate must not take the agent down either
+            return GateDecision(False, math.nan), f"the gate raised {type(error).__name__}: {error}"
+        if not (
+            isinstance(decision, GateDecision)
+            and isinstance(decision.use_planner, bool | np.bool_)
+            and isinstance(decision.score, int | float | np.floating | np.integer)
+            and not isinstance(decision.score, bool)
+        ):
+            what = type(decision).__name__
+            return GateDecision(
+                False, math.nan
+            ), f"the gate returned a {what}, not a GateDecision(bool, float)"
+        return GateDecision(bool(decision.use_planner), float(decision.score)), ""
+
+    def _malformed(self, plan: object) -> str:
+        """Why ``plan`` (a planner's result for one row) cannot be acted on, ``""`` when it can:
+        a :class:`~hybrid.core.Plan` whose ``actions`` is a real ``(H, A)`` tensor, ``H >= 1``."""
+        if not isinstance(plan, Plan):
+            return f"the planner returned a {type(plan).__name__}, not a Plan"
+        actions, size = plan.actions, self.low.shape[0]
+        if not isinstance(actions, Tensor):
+            return f"the planner's Plan.actions is a {type(actions).__name__}, not a torch tensor"
+        if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != size or actions.is_complex():
+            return f"the planner's Plan.actions has shape {tuple(actions.shape)}, not (H >= 1, {size})"
+        if not (actions.is_floating_point() and actions.device.type != "meta"):
+            return f"the planner's Plan.actions is {actions.dtype} on {actions.device}, not real numbers"
+        if not isinstance(plan.reason, str):
+            return f"the planner's Plan.reason is a {type(plan.reason).__name__}, not a str"
+        return ""
 
     def _policy_fallback(
         self,
@@ -581,6 +637,7 @@ class HybridAgent:
         where = f"checkpoint {checkpoint.directory}"
         record = read_record(checkpoint)
         env = make_recorded_env(record, where, trust_env_module)
+        record.check_gate_inputs(where)
         action_space = typing.cast(gym.spaces.Box, env.action_space)  # Box spaces: checked
         S, A = math.prod(record.spaces.observation.shape), action_space.shape[0]
         low, high = torch.as_tensor(action_space.low), torch.as_tensor(action_space.high)
@@ -703,9 +760,21 @@ def _is_batch(obs: object) -> bool:
         return False
 
 
-def _masked_rows(mask: object) -> list[int]:
-    """The rows where a boolean ``(N,)`` reset mask is true, else :class:`InputError`."""
-    array = np.asarray(mask)
+def _masked_rows(mask: object, width: int | None) -> list[int]:
+    """The rows where a boolean ``(N,)`` reset mask is true, else :class:`InputError`; ``N``
+    must be ``width`` (the envs of the batches so far) once it is known."""
+    if isinstance(mask, np.ma.MaskedArray) or (hasattr(mask, "detach") and getattr(mask, "is_meta", False)):
+        raise InputError("reset(mask) needs a plain boolean (N,) array, not a masked array or a meta tensor")
+    try:
+        array = np.asarray(mask.detach().cpu() if hasattr(mask, "detach") else mask)
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise InputError(
+            f"reset(mask) needs a boolean (N,) array, got {type(mask).__name__}: {error}"
+        ) from error
     if array.ndim != 1 or array.dtype != np.bool_:
         raise InputError(f"reset(mask) needs a boolean (N,) array, got {array.dtype} of shape {array.shape}")
+    if width is not None and len(array) != width:
+        raise InputError(
+            f"reset(mask) has {len(array)} entries, but this agent acts for {width} envs (its batches so far)"
+        )
     return [int(n) for n in np.flatnonzero(array)]

@@ -32,9 +32,11 @@ So reading trusts nothing it reads: manifest names must be plain file names of t
 above; only regular files are opened (never a symlink, a FIFO or a device), each size-checked
 against :class:`ReadLimits` before it is read or hashed; ``.npz`` members must be stored
 (uncompressed) ``.npy`` arrays whose headers match their sizes (no decompression bomb, no huge
-shape); JSON nesting is bounded; only the parts the caller asks for are read (an agent never
-reads the replay buffer). Listing sees only directories named like a checkpoint, not
-symlinked, holding a manifest: nothing else under ``checkpoints/`` is loaded or pruned.
+shape); JSON is parsed within limits (``hybrid.json_limits``); only the parts the caller asks
+for are read (an agent never reads the replay buffer); weights must have the dtype hybrid wrote
+(:func:`check_weights_fit`). Listing sees only directories named like a checkpoint, not
+symlinked, holding a manifest, in a ``checkpoints/`` that is no symlink: nothing else under
+``checkpoints/`` is loaded or pruned.
 """
 
 from __future__ import annotations
@@ -416,7 +418,7 @@ def read_checkpoint(
 
     Raises :class:`CheckpointCorruptError` naming the file for a manifest entry that is not a
     plain file name of the layout, a file that is missing, not a regular file, over its limit,
-    unreadable or not matching its sha256, unparsable or too deeply nested JSON, a malformed
+    unreadable or not matching its sha256, unparsable JSON or JSON over its limits, a malformed
     or compressed ``.npz`` and non-finite weights; :class:`CheckpointIncompatibleError` for a
     checkpoint written by a newer format.
     """
@@ -502,7 +504,7 @@ def _read_regular(path: Path, limit: int) -> bytes:
         )
     with os.fdopen(descriptor, "rb") as handle:
         try:
-            data = handle.read(limit + 1)
+            data = handle.read(min(limit, info.st_size) + 1)  # never a buffer of the limit's size
         except OSError as error:
             raise CheckpointCorruptError(f"{path}: cannot be read ({error})") from error
     if len(data) > limit:
@@ -574,7 +576,8 @@ def _arrays(path: Path, data: bytes) -> dict[str, np.ndarray]:
 def check_weights_fit(expected: dict[str, torch.Tensor], stored: dict[str, torch.Tensor], where: str) -> None:
     """Raise :class:`CheckpointIncompatibleError` unless ``stored`` has exactly the tensor names
     and shapes of ``expected`` (a module's ``state_dict()``, e.g. built on the ``meta`` device),
-    listing the first differences."""
+    listing the first differences, and :class:`CheckpointCorruptError` naming the tensor unless
+    each has the dtype ``expected`` has (the one hybrid wrote)."""
     shapes = {name: tuple(tensor.shape) for name, tensor in expected.items()}
     found = {name: tuple(tensor.shape) for name, tensor in stored.items()}
     problems = [f"{name} missing" for name in sorted(set(shapes) - set(found))]
@@ -588,3 +591,9 @@ def check_weights_fit(expected: dict[str, torch.Tensor], stored: dict[str, torch
         raise CheckpointIncompatibleError(
             f"{where} does not fit the architecture: " + "; ".join(problems[:4])
         )
+    for name, tensor in expected.items():
+        if stored[name].dtype != tensor.dtype:
+            raise CheckpointCorruptError(
+                f"{where}: tensor {name!r} is stored as {stored[name].dtype}, but hybrid writes it as "
+                f"{tensor.dtype} (a weight of another dtype is refused, never cast)"
+            )

@@ -6,7 +6,7 @@ Shapes: ``S`` observation size, ``A`` action size, ``E`` ensemble members, ``B``
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hybrid.errors import ConfigError
 from hybrid.models.dynamics import Prediction
 
 TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
@@ -189,3 +190,18 @@ __all__ = [
     "TransitionFunction",
     "ValueFunction",
 ]
+
+
+def check_registration(what: str, name: object, registry: Iterable[str], replace: bool) -> None:
+    """The one name rule of hybrid's registries (planners, signals, tasks): a non-empty name of
+    letters, digits, ``_`` (and, for a task's env id, ``-/:.``), not taken unless ``replace``;
+    else :class:`ConfigError`."""
+    allowed = "_-/:." if what == "task" else "_"
+    if not isinstance(name, str) or not name or not name.translate({ord(c): None for c in allowed}).isalnum():
+        raise ConfigError(f"a {what} name must be a non-empty identifier, got {name!r:.100}")
+    taken = tuple(registry)
+    if name in taken and not replace:
+        raise ConfigError(
+            f"the {what} name {name!r} is taken: choose another, or pass replace=True to replace it"
+            + (f" (taken: {', '.join(taken)})" if len(taken) <= 20 else "")
+        )

@@ -9,6 +9,7 @@ states), :func:`calibrate_fixed_point` on the gated agent's own states; a
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import math
 from collections import deque
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from hybrid.core import Gate, GateDecision, Proposal
+from hybrid.core import Gate, GateDecision, Proposal, check_registration
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.benefit import BenefitModel
 from hybrid.models.limits import check_seed
@@ -221,14 +222,26 @@ FIXED_GATES = ("random", "always", "never")
 """The gates that read no signal."""
 
 
-def register_signal(name: str, gate: type) -> None:
+def register_signal(name: str, gate: type, *, replace: bool = False) -> None:
     """Make ``gate`` (a class: ``gate(threshold)`` has ``decide(proposal) -> GateDecision``, its
     score compared with ``threshold``) the signal ``name`` of every part of hybrid. A name already
-    taken is refused."""
-    if not name or not name.replace("_", "").isalnum() or name in gate_names():
-        raise ConfigError(f"signal name {name!r} must be a new identifier (taken: {', '.join(gate_names())})")
+    taken is refused unless ``replace`` (the fitted and fixed gates' names never are); a gate that
+    is not a class, has no ``decide`` or cannot be made from a threshold alone is refused."""
+    fixed = (*FITTED_SIGNALS, *FIXED_GATES)
+    if name in fixed:
+        raise ConfigError(f"the signal name {name!r} is one of hybrid's own gates ({', '.join(fixed)})")
+    check_registration("signal", name, gate_names(), replace)
+    if not isinstance(gate, type):
+        raise ConfigError(f"register_signal({name!r}): pass the gate's class, not a {type(gate).__name__}")
     if not callable(getattr(gate, "decide", None)):
         raise ConfigError(f"a signal's gate needs decide(proposal), {gate!r} has none")
+    try:
+        inspect.signature(gate).bind(0.0)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(
+            f"register_signal({name!r}): {gate.__name__}(threshold) must work, as make_gate "
+            f"calls it ({error})"
+        ) from error
     SIGNALS[name] = gate
 
 

@@ -37,6 +37,7 @@ from hybrid.configs import AgentConfig, from_dict, to_dict
 from hybrid.core import Gate
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
 from hybrid.gates import (
+    FEATURE_SIGNALS,
     SIGNALS,
     AlwaysPlan,
     Budget,
@@ -231,6 +232,48 @@ class RunRecord:
             raise ConfigError(f"calibration_scores holds more than {MAX_CALIBRATION_SCORES} entries")
         if self.kind == "run" and (self.train is None or self.counters is None):
             raise ConfigError("a run's record needs its train settings and counters")
+
+    def check_gate_inputs(self, where: str) -> None:
+        """:class:`~hybrid.errors.CheckpointCorruptError` (at ``where``) unless the gate reads
+        only what the agent gives (checked once the spaces are known to be the env's): a
+        learned gate's stored signals are signals the agent has, in the one order its features
+        are built in, and its feature size is theirs plus the state and the action (else it
+        would raise on every act, or, with two signals swapped, be silently wrong); a value or
+        heads gate needs the value or the heads."""
+        try:
+            self._check_gate_inputs()
+        except ConfigError as error:
+            raise CheckpointCorruptError(f"{where}/record.json: {error}") from error
+
+    def _check_gate_inputs(self) -> None:
+        has = {"policy_disagreement": self.policy.heads > 1, "value_disagreement": self.value is not None}
+        if not has.get(self.gate.name, True):
+            raise ConfigError(
+                f"the gate {self.gate.name!r} reads what this agent does not have (no value, or "
+                "one policy head)"
+            )
+        benefit = self.gate.benefit
+        if benefit is None:
+            return
+        canonical = tuple(name for name in FEATURE_SIGNALS if name in benefit.signals)
+        if benefit.signals != canonical or len(set(benefit.signals)) != len(benefit.signals):
+            raise ConfigError(
+                f"the learned gate's signals {benefit.signals} are not in the order its features are built "
+                f"in ({', '.join(FEATURE_SIGNALS)}), or repeat one: its weights would read them wrong"
+            )
+        missing = [name for name in benefit.signals if not has.get(name, True)]
+        if missing:
+            raise ConfigError(f"the learned gate reads {missing}, which this agent does not have")
+        size = (
+            len(benefit.signals)
+            + math.prod(self.spaces.observation.shape)
+            + math.prod(self.spaces.action.shape)
+        )
+        if benefit.feature_size != size:
+            raise ConfigError(
+                f"the learned gate reads {benefit.feature_size} features, but its {len(benefit.signals)} "
+                f"signals, the state and the action give {size}"
+            )
 
     def to_json(self) -> dict[str, Any]:
         """The record as JSON-safe nested dicts (what ``record.json`` holds)."""

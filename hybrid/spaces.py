@@ -57,7 +57,14 @@ def observation_batch(obs: object, size: int) -> np.ndarray:
 def _checked(obs: object, shape: tuple[int] | None, size: int | None = None) -> np.ndarray:
     if isinstance(obs, tuple) and len(obs) == 2 and isinstance(obs[1], dict):
         raise InputError("got an (obs, info) tuple: pass the observation alone, e.g. obs, info = env.reset()")
+    if isinstance(obs, np.ma.MaskedArray):
+        raise ObservationTypeError(
+            "the observation is a masked array: hybrid would read its masked entries as numbers; "
+            "pass obs.filled(value) or the unmasked data"
+        )
     if hasattr(obs, "detach") and hasattr(obs, "cpu"):  # a torch tensor
+        if getattr(getattr(obs, "device", None), "type", None) == "meta":
+            raise ObservationTypeError("the observation is a tensor on the 'meta' device: it holds no values")
         tensor = obs.detach().cpu()
         if tensor.is_floating_point() and tensor.element_size() < 4:  # bfloat16, float16: no numpy dtype
             tensor = tensor.float()
@@ -70,7 +77,9 @@ def _checked(obs: object, shape: tuple[int] | None, size: int | None = None) -> 
         raise ObservationTypeError(f"the observation must hold real numbers, got dtype {array.dtype}")
     if shape is not None and array.shape != shape:
         raise ObservationError(f"expected an observation of shape {shape}, got shape {array.shape}")
-    if shape is None and (array.ndim != 2 or array.shape[0] == 0 or array.shape[1] != size):
+    if shape is None and array.ndim == 2 and array.shape[0] == 0:
+        raise ObservationError(f"the batch is empty (shape {array.shape}): pass at least one observation")
+    if shape is None and (array.ndim != 2 or array.shape[1] != size):
         raise ObservationError(
             f"expected a batch of observations of shape (N, {size}), got shape {array.shape}"
         )

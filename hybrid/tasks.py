@@ -19,7 +19,7 @@ import gymnasium as gym
 import torch
 from torch import Tensor
 
-from hybrid.core import Task, TransitionFunction
+from hybrid.core import Task, TransitionFunction, check_registration
 from hybrid.envs import DRONE_ENV_ID, perturb
 from hybrid.errors import ConfigError
 
@@ -103,15 +103,18 @@ KNOWN_TASKS: dict[str, Callable[[gym.Env], Task]] = {
 
 
 def register_task(
-    env_id: str, reward: TransitionFunction | None, termination: TransitionFunction | None
+    env_id: str,
+    reward: TransitionFunction | None,
+    termination: TransitionFunction | None,
+    *,
+    replace: bool = False,
 ) -> None:
     """Give hybrid the exact ``reward`` and ``termination`` of your own env ``env_id`` (batched
     torch functions of ``(obs, action, next_obs)``, see the module docstring; ``None`` keeps
     the model's learned head for that part). Planners, training and loaded agents then score
     imagined steps with them; ``hybrid-train`` stops learning a termination it is given.
-    Registering an id again replaces its task."""
-    if not isinstance(env_id, str) or not env_id:
-        raise ConfigError(f"env_id must be a non-empty string, got {env_id!r}")
+    An id that already has a task is refused unless ``replace`` (as in every registry of hybrid)."""
+    check_registration("task", env_id, KNOWN_TASKS, replace)
     for name, function in (("reward", reward), ("termination", termination)):
         if function is not None and not callable(function):
             raise ConfigError(f"{name} must be a function of (obs, action, next_obs) or None")

@@ -78,9 +78,9 @@ def test_registered_names_are_in_the_clis_and_taken_names_are_refused(registered
     config = parse(["--planner", "hold", "--gate", "first_action"])
     assert (config.planner, config.gate) == ("hold", "first_action")
     assert isinstance(make_gate("first_action", threshold=1.0), FirstActionGate)
-    with pytest.raises(ConfigError, match="must be a new identifier"):
+    with pytest.raises(ConfigError, match="is taken"):
         register_planner("cem", HoldPlanner, HoldPlanner)
-    with pytest.raises(ConfigError, match="must be a new identifier"):
+    with pytest.raises(ConfigError, match="one of hybrid's own gates"):
         register_signal("random", FirstActionGate)
     with pytest.raises(ConfigError, match="--planner must be one of"):
         dataclasses.replace(TINY, planner="unregistered")

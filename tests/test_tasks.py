@@ -105,5 +105,7 @@ def test_a_registered_task_is_what_task_for_gives_the_planners() -> None:
     task = task_for(env)
     obs = torch.tensor([[1.0, 0.0, 0.0]])
     assert task.reward(obs, torch.zeros(1, 1), obs).item() == 1.0 and task.termination is never_terminates
+    with pytest.raises(ConfigError, match="is taken"):
+        register_task("hybrid-test/PendulumOwnReward-v1", upright, None)
     with pytest.raises(ConfigError, match="reward must be a function"):
-        register_task("hybrid-test/PendulumOwnReward-v1", 3.0, None)
+        register_task("hybrid-test/PendulumOwnReward-v1", 3.0, None, replace=True)

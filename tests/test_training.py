@@ -197,7 +197,7 @@ def test_setup_errors_are_one_line_and_leave_the_folder_reusable(tmp_path, monke
         main(["--env", "NoSuchEnv-v0", "--out", str(out), "--no-progress"])
     message = str(exited.value.code)
     assert "not a registered gymnasium env" in message and "\n" not in message
-    assert [p.name for p in out.iterdir()] == [".hybrid-train.lock"]  # a new run may use it
+    assert not out.exists()  # a refused start leaves nothing (a new run may use the path)
 
     def no_mujoco(*args, **kwargs):
         raise gym.error.DependencyNotInstalled("MuJoCo is not installed")

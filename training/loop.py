@@ -100,9 +100,10 @@ class TrainConfig:
     CLI takes every setting from the checkpoint; flags given override it (see
     ``allow_changes``)."""
     overwrite: bool = False
-    """Train into a non-empty ``out``: removes only what hybrid wrote there (checkpoints,
-    TensorBoard event files, result files); other files stay. Without it a non-empty ``out``
-    is refused."""
+    """Train into a non-empty ``out`` holding a run: removes only what hybrid provably wrote
+    there (checkpoints by their manifests, result and event files by the run's ownership
+    record) and refuses, removing nothing, when anything else is there. Without it a non-empty
+    ``out`` is refused."""
     allow_changes: bool = False
     """With ``resume``: accept settings that differ from the checkpoint's and change what the
     remaining rounds do (the bit-for-bit resume guarantee then no longer holds); each change
@@ -995,6 +996,7 @@ class Trainer:
             raise CheckpointIncompatibleError(
                 f"{where} (resuming {self.run}) is incompatible: " + "; ".join(differences)
             )
+        record.check_gate_inputs(where)
         self._accept_changes(before, record)
         modules: list[tuple[torch.nn.Module, str]] = [(self.model, "dynamics"), (self.policy, "policy")]
         modules += [(self.value, "value")] if self.value is not None else []

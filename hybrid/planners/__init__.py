@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
-from hybrid.core import DynamicsModel, Planner, Task, ValueFunction
+from hybrid.core import DynamicsModel, Planner, Task, ValueFunction, check_registration
 from hybrid.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -84,12 +84,24 @@ def register_planner(
     build: PlannerBuilder,
     kind: type,
     settings: Callable[[Any], tuple[SamplingConfig, QPPlannerConfig]] | None = None,
+    *,
+    replace: bool = False,
 ) -> None:
-    """Make ``name`` a planner of every part of hybrid: ``build`` makes one, ``kind`` is its
-    class, ``settings`` gives a planner's settings to record (default: the defaults, for a
-    planner that keeps its own). A name already taken is refused."""
-    if not name or not name.replace("_", "").isalnum() or name in PLANNERS:
-        raise ConfigError(f"planner name {name!r} must be a new identifier (taken: {', '.join(PLANNERS)})")
+    """Make ``name`` a planner of every part of hybrid: ``build`` makes one (a callable of
+    ``(model, task, action_space, sampling, qp, value)``), ``kind`` is its class, ``settings``
+    gives a planner's settings to record (a callable; default: the defaults, for a planner that
+    keeps its own). A name already taken is refused unless ``replace`` (as in every registry of
+    hybrid: planners, signals, tasks)."""
+    check_registration("planner", name, PLANNERS, replace)
+    if not callable(build):
+        raise ConfigError(f"register_planner({name!r}): build must be callable, got {type(build).__name__}")
+    if not isinstance(kind, type):
+        raise ConfigError(f"register_planner({name!r}): kind must be the planner's class, got {kind!r}")
+    if settings is not None and not callable(settings):
+        raise ConfigError(
+            f"register_planner({name!r}): settings must be a callable of the planner, got "
+            f"{type(settings).__name__}"
+        )
     defaults = settings or (lambda planner: _default_settings())
     PLANNERS[name] = PlannerEntry(build, class_name(kind), defaults)
 

@@ -67,9 +67,9 @@ def _kill_while_writing(file_name: str, save_number: int) -> None:
     write, saves = checkpoint._write_file, [0]
 
     def writing(path: Path, data: bytes) -> None:
-        if path.name == checkpoint.MANIFEST:
+        if path.name == checkpoint.MANIFEST:  # a save's first file
             saves[0] += 1
-        if path.name == file_name and saves[0] == save_number - 1:
+        if path.name == file_name and saves[0] == save_number:
             write(path, data[: len(data) // 2])
             _kill()
         write(path, data)

@@ -1,4 +1,4 @@
-"""The Guarantees table (docs/guarantees.md) and the tests agree: every row of RELIABILITY.md (1-44) and the
+"""The Guarantees table (docs/guarantees.md) and the tests agree: every row of RELIABILITY.md (1-54) and the
 ``act()`` invariant has a test marked ``@pytest.mark.reliability(row)``, and every test the
 table names exists and carries that row's marker."""
 
@@ -13,7 +13,7 @@ import pytest
 
 HERE = Path(__file__).resolve().parent
 README = HERE.parents[1] / "docs" / "guarantees.md"
-ROWS: list[int | str] = ["invariant", *range(1, 45)]
+ROWS: list[int | str] = ["invariant", *range(1, 55)]
 
 
 def marked_tests() -> dict[int | str, set[str]]:

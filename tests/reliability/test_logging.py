@@ -20,7 +20,7 @@ def test_a_tensorboard_path_that_is_a_file_is_refused_at_start(tmp_path) -> None
     path = tmp_path / "tensorboard"
     path.write_text("not a directory")
     with pytest.raises(HybridError, match="is a file"):
-        TensorBoardLog(path, TINY)
+        TensorBoardLog(tmp_path, TINY)
 
 
 @pytest.mark.reliability(30)
@@ -28,7 +28,9 @@ def test_a_tensorboard_path_that_is_a_file_is_refused_at_start(tmp_path) -> None
     "ignore::pytest.PytestUnhandledThreadExceptionWarning"
 )  # tensorboard's own thread
 def test_a_deleted_tensorboard_directory_is_reported_once_and_never_stops_training(tmp_path, capsys) -> None:
-    log = TensorBoardLog(tmp_path / "tensorboard", TINY)
+    log = TensorBoardLog(tmp_path, TINY)
+    log({"rollout/return_mean": 0.0}, 0)  # the writer is made at the first metrics
+    assert log.writer is not None
     log.writer.flush()  # the writer thread has created its file: rmtree does not race with it
     shutil.rmtree(tmp_path / "tensorboard")
     for step in range(50):

@@ -227,4 +227,4 @@ def test_repeated_seeds_are_refused(trained, tmp_path, capsys) -> None:
         SweepConfig(seeds=(0, 0))
     with pytest.raises(SystemExit) as exited:
         hybrid_eval.main(["--run", str(trained.run), "--out", str(tmp_path), "--seeds", "0", "0"])
-    assert exited.value.code != 0 and "fakes statistical power" in capsys.readouterr().err
+    assert exited.value.code != 0 and "fakes statistical power" in str(exited.value.code)
