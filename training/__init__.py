@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
+from hybrid.training.config import TrainConfig
 from hybrid.training.data import Labels, Transitions
-from hybrid.training.loop import TrainConfig, Trainer, TrainResult
+from hybrid.training.loop import Trainer, TrainResult
 
 __all__ = ["Labels", "TrainConfig", "TrainResult", "Trainer", "Transitions"]

@@ -26,9 +26,11 @@ from hybrid.errors import HybridError, OutputError
 from hybrid.flags import parse_flags
 from hybrid.gates import signal_names
 from hybrid.planners import planner_names
-from hybrid.training.loop import TrainConfig, Trainer, TrainResult, config_changes, stored_config
+from hybrid.training.config import TrainConfig, config_changes
+from hybrid.training.loop import Trainer, TrainResult
 from hybrid.training.presets import NAMED, describe, with_preset
 from hybrid.training.run_folder import TENSORBOARD, Ownership, RunFolder
+from hybrid.training.run_state import stored_config
 
 T = TypeVar("T")
 

@@ -19,25 +19,24 @@ import dataclasses
 import json
 import math
 import time
-import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from hybrid.agent import ActingPolicy, AgentConfig, HybridAgent, imagine_batch, proposal_policy
-from hybrid.checkpoint import check_weights_fit, read_checkpoint, write_checkpoint
-from hybrid.configs import flatten_fields, from_dict, to_dict
+from hybrid.agent import ActingPolicy, HybridAgent, imagine_batch, proposal_policy
+from hybrid.checkpoint import write_checkpoint
+from hybrid.configs import to_dict
 from hybrid.core import Gate, Planner
 from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
-from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
+from hybrid.errors import ConfigError
 from hybrid.gate_learning import feature_signals, fit_gate
 from hybrid.gates import (
     SIGNALS,
@@ -49,255 +48,34 @@ from hybrid.gates import (
     combined_scores,
     make_gate,
     signal_features,
-    signal_names,
 )
 from hybrid.json_limits import parse_bounded
-from hybrid.models.benefit import BenefitConfig, BenefitFitConfig
 from hybrid.models.device import set_threads
-from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
-from hybrid.models.fitting import FitConfig
-from hybrid.models.limits import check_seed, offset_seed
-from hybrid.models.policy import Policy, PolicyConfig, PolicyFitConfig
-from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig
-from hybrid.planners import QPPlannerConfig, SamplingConfig, TrajectoryScorer, make_planner, planner_names
+from hybrid.models.dynamics import EnsembleDynamics
+from hybrid.models.limits import offset_seed
+from hybrid.models.policy import Policy, PolicyFitConfig
+from hybrid.models.value import ValueEnsemble
+from hybrid.planners import SamplingConfig, TrajectoryScorer, make_planner
 from hybrid.record import (
     Counters,
     PlannerRecord,
     RunRecord,
     Spaces,
-    benefit_builder,
-    checked_env_id,
     checked_env_kwargs,
     fit_record,
     gate_tensors,
     package_versions,
-    read_record,
 )
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
+from hybrid.training.config import TrainConfig
 from hybrid.training.data import Labels, Transitions
 from hybrid.training.presets import preset_row, with_preset
 from hybrid.training.run_folder import Ownership, RunFolder
+from hybrid.training.run_state import RunState, resumed_state
 
 Logger = Callable[[dict[str, float], int], None]
 """``(metrics, env_steps)``: where the loop reports (the CLI writes them to TensorBoard)."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything ``hybrid-train`` does; every field is a flag."""
-
-    env: str = "Pendulum-v1"
-    """Gymnasium id of a Box-observation, Box-action env (``your_module:YourEnv-v0`` imports
-    ``your_module`` first)."""
-    env_kwargs: str = "{}"
-    """Keyword arguments for ``gym.make`` as a JSON object of numbers, strings and booleans
-    (e.g. ``'{"max_episode_steps": 500}'``); recorded and reapplied when the run is loaded."""
-    out: str = "runs/hybrid"
-    """Run directory: checkpoints, TensorBoard logs, the final table."""
-    resume: str | None = None
-    """Continue the run in this directory from its newest checkpoint (replaces ``out``). The
-    CLI takes every setting from the checkpoint; flags given override it (see
-    ``allow_changes``)."""
-    overwrite: bool = False
-    """Train into a non-empty ``out`` holding a run: removes only what hybrid provably wrote
-    there (checkpoints by their manifests, result and event files by the run's ownership
-    record) and refuses, removing nothing, when anything else is there. Without it a non-empty
-    ``out`` is refused."""
-    allow_changes: bool = False
-    """With ``resume``: accept settings that differ from the checkpoint's and change what the
-    remaining rounds do (the bit-for-bit resume guarantee then no longer holds); each change
-    is recorded in the record's ``changes``."""
-    seed: int = 0
-    """Seeds everything (env resets, initialisation, fitting, sampling)."""
-    seed_steps: int = 200
-    """Random-action steps before the first fit."""
-    iterations: int = 6
-    """Act-fit-distil rounds."""
-    steps_per_iteration: int = 400
-    """Env steps acted per round (each round starts a fresh episode)."""
-    always_plan_iterations: int = 2
-    """The first rounds act with the planner on every step; later ones act with the gate."""
-    planner: str = "cem"
-    """System 2, by its name in the planner registry (``hybrid.planners.planner_names()``):
-    ``cem`` (CEM/MPPI on the ensemble), ``qp`` (the sequential QP on its linearisation), or one
-    you registered."""
-    gate: str = "combined"
-    """When to think once the policy is trained (default: ``combined``, which measured best:
-    docs/gates.md): a signal of the registry
-    (``hybrid.gates.signal_names()``: disagreement, policy_disagreement, surprise,
-    value_disagreement, one you registered, or the fitted ``combined`` and ``learned``) or
-    ``random``. The combined and learned gates are fitted every round whatever gate acts
-    (``learned_gate``), so every run can be evaluated with them."""
-    target_plan_rate: float = 0.2
-    """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
-    budget: bool = False
-    """Hold the gate to ``target_plan_rate`` online (:class:`~hybrid.gates.BudgetedGate`: the
-    signal's score ranked among its recent scores, the realised share kept within 5 points)
-    in the gated rounds and in the final agent, instead of a fixed calibrated threshold. The
-    calibration still runs (its threshold and scores are recorded)."""
-    calibration_episodes: int = 2
-    """Policy-only episodes after the last round whose gate scores (under the final models, on
-    states no model was fitted to) calibrate the final threshold; their steps count as data
-    used but are not trained on."""
-    hybrid_calibration_rounds: int = 0
-    """Then this many episodes of the hybrid agent itself (at most ``hybrid_calibration_steps``
-    steps each) move the threshold by bisection until the hybrid's own planner share is at
-    most ``target_plan_rate``: planning moves the env to states the policy alone never
-    visits, so a threshold calibrated on policy-only states can plan far more often
-    (InvertedPendulum: 81% for a 20% target). Their steps count as env steps too."""
-    hybrid_calibration_steps: int = 200
-    """Steps per hybrid calibration episode at most."""
-    eval_episodes: int = 20
-    """Evaluation episodes per agent at the end (0: skip)."""
-    eval_seed: int = 10_000
-    """Evaluation episode ``j`` resets with seed ``eval_seed + j``."""
-    keep_checkpoints: int = 3
-    """Newest checkpoints kept."""
-    max_env_failures: int = 3
-    """Consecutive steps on which the env may raise before training stops (each ends its episode)."""
-    progress: bool = True
-    """Show a tqdm bar."""
-    threads: int = 1
-    """torch threads of this process, set when training starts (``hybrid.set_threads``) and
-    recorded: one per process is fastest on a shared machine, and results differ with the
-    count (a resume with another count warns)."""
-    preset: str = "auto"
-    """Per-env defaults (``hybrid.training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
-    (flags override it), ``none`` keeps the plain defaults, ``smoke`` (any env) runs every stage
-    small, in well under a minute, to check a set-up. Once applied it holds the row's name."""
-    use_value: bool = False
-    """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
-    presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed
-    steps misled the first round's planner, see docs/value.md)."""
-    value_from_iteration: int = 0
-    """With ``use_value``: the first round whose planner adds the terminal value (it is fitted
-    from the start, and the final agent always plans with it). Earlier rounds plan on the
-    reward alone: a value fitted to short random episodes can reward a behaviour that merely
-    outlasts them (InvertedPendulum: leaning and running into the rail), and a planner that
-    maximises it collects only that behaviour; fitted to the value-free planner's longer
-    episodes instead, it learns what keeps the pole up (docs/value.md)."""
-    reanalyse: Literal["off", "on_value", "every_round"] = "off"
-    """Relabel stored DAgger states with the planner on the freshly fitted model and value
-    (EfficientZero's and BMPC's reanalyse), in batched cold-started plans of ``label_batch``
-    states, before the policy is distilled. ``"every_round"``: every state, every round (the
-    policy imitates one planner; costs a plan per stored state per round); ``"on_value"``:
-    once, when the planner first adds the value (round ``value_from_iteration``), so no label of
-    the value-free planner stays; ``"off"``: labels keep the planner that made them."""
-    labels: Literal["inline", "batched", "gated", "stride"] = "inline"
-    """Which of a round's states get DAgger labels, and how. ``"inline"``: the planner runs at
-    every step while acting (warm-started along the trajectory) and its plan is the step's
-    label. ``"gated"``: only where the acting gate plans, plus a random ``label_share`` of the
-    other steps (for coverage); in the rounds that always plan, every step. ``"stride"``: every
-    ``label_stride``-th step of a round, plus wherever the gate plans. ``"batched"``: the
-    planner runs while acting only where the gate thinks (those plans are labels), and after
-    the round every other visited state is labelled in cold-started ``plan_batch`` calls of
-    ``label_batch`` states by the same planner (a failed plan gives no label). Batching pays
-    most for the QP planner (32 states in one call cost 5x one state's plan, against 27x for
-    CEM, docs/results.md)."""
-    label_share: float = 0.2
-    """With ``labels="gated"``: the share of the steps the gate does not plan at that are
-    planned for a label anyway (drawn from the run's seed and the round)."""
-    label_stride: int = 4
-    """With ``labels="stride"``: every this many steps of a round is labelled."""
-    label_batch: int = 64
-    """States per batched planner call of ``reanalyse`` and of ``labels="batched"``."""
-    dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
-    """The dynamics ensemble."""
-    dynamics_fit: FitConfig = field(default_factory=FitConfig)
-    """How the ensemble is fitted (its seed is offset by the iteration)."""
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    """The policy."""
-    policy_fit: PolicyFitConfig = field(default_factory=PolicyFitConfig)
-    """How the policy is distilled (its seed is offset by the iteration); ``value_weight`` > 0
-    (with the value) also lets it ascend ``r + gamma V(f(s, a))`` on the model."""
-    sampling: SamplingConfig = field(default_factory=SamplingConfig)
-    """CEM / MPPI settings (its seed is offset by the iteration)."""
-    qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
-    """QP planner settings."""
-    agent: AgentConfig = field(default_factory=AgentConfig)
-    """The hybrid agent (imagination horizon)."""
-    value: ValueConfig = field(default_factory=ValueConfig)
-    """The value ensemble (with ``use_value``)."""
-    value_fit: ValueFitConfig = field(default_factory=ValueFitConfig)
-    """How the value is fitted (its seed is offset by the iteration)."""
-    learned_gate: BenefitConfig = field(default_factory=BenefitConfig)
-    """The learned gate's network (:class:`~hybrid.gates.LearnedGate`)."""
-    learned_gate_fit: BenefitFitConfig = field(default_factory=BenefitFitConfig)
-    """How the learned gate is fitted every round, its labels included (its seed is offset by
-    the iteration; :mod:`hybrid.gate_learning`)."""
-
-    def __post_init__(self) -> None:
-        for name in ("seed", "eval_seed"):
-            check_seed("TrainConfig", name, getattr(self, name))
-        if isinstance(self.threads, bool) or not (
-            isinstance(self.threads, int) and 1 <= self.threads <= 1024
-        ):
-            raise ConfigError(f"--threads must be an integer in [1, 1024], got {self.threads!r}")
-        for name in ("seed_steps", "iterations", "steps_per_iteration"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
-        if self.hybrid_calibration_rounds < 0 or self.hybrid_calibration_steps < 1:
-            raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
-        if not 0.0 <= self.target_plan_rate <= 1.0:
-            raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
-        if self.planner not in planner_names():
-            raise ConfigError(f"--planner must be one of {', '.join(planner_names())}, got {self.planner!r}")
-        if self.gate not in (*signal_names(), "random"):
-            raise ConfigError(
-                f"--gate must be one of {', '.join((*signal_names(), 'random'))}, got {self.gate!r}"
-            )
-        if self.reanalyse not in ("off", "on_value", "every_round"):
-            raise ConfigError(f"--reanalyse must be off, on_value or every_round, got {self.reanalyse!r}")
-        if self.labels not in ("inline", "batched", "gated", "stride"):
-            raise ConfigError(f"--labels must be inline, batched, gated or stride, got {self.labels!r}")
-        if not (isinstance(self.label_share, float | int) and 0.0 <= self.label_share <= 1.0):
-            raise ConfigError(f"--label-share must be in [0, 1], got {self.label_share!r}")
-        if not (isinstance(self.label_stride, int) and 1 <= self.label_stride <= 10_000):
-            raise ConfigError(f"--label-stride must be an integer in [1, 10000], got {self.label_stride!r}")
-        if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
-            raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
-        counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
-        if min(counts) < 0 or self.keep_checkpoints < 1:
-            raise ConfigError(
-                "--eval-episodes, --always-plan-iterations and --value-from-iteration >= 0, "
-                "--keep-checkpoints >= 1"
-            )
-        checked_env_kwargs(parse_bounded(self.env_kwargs, "--env-kwargs"), "--env-kwargs")
-        if self.budget and self.gate == "random":
-            raise ConfigError(
-                "--budget holds a signal's gate to its share; --gate random has its rate already"
-            )
-        labelled = self.iterations * self.steps_per_iteration
-        if self.gate == "learned" and labelled < self.learned_gate_fit.least_states:
-            raise ConfigError(
-                f"--gate learned needs at least {self.learned_gate_fit.least_states} labelled states "
-                f"(--learned-gate-fit.least-states), but {self.iterations} rounds of "
-                f"{self.steps_per_iteration} steps label at most {labelled}"
-            )
-        if self.gate == "value_disagreement" and not self.use_value:
-            raise ConfigError("--gate value_disagreement needs the value: add --use-value")
-
-
-@dataclass
-class RunState:
-    """What one iteration hands the next (and a checkpoint stores)."""
-
-    buffer: Transitions
-    labels: Labels
-    scores: np.ndarray
-    """Gate scores at the states of the last round (computed before the model saw them)."""
-    threshold: float | None
-    iteration: int = 0
-    episodes: int = 0
-    calibration_steps: int = 0
-    """Env steps of the final calibration rollouts (0 until they ran)."""
-
-    @property
-    def env_steps(self) -> int:
-        """Every env step taken: training data plus calibration rollouts."""
-        return len(self.buffer) + self.calibration_steps
 
 
 @dataclass(frozen=True)
@@ -355,37 +133,6 @@ def check_step_api(
                 )
     finally:
         env.close()
-
-
-HARMLESS_CHANGES = frozenset(
-    {"progress", "keep_checkpoints", "eval_episodes", "eval_seed", "max_env_failures", "threads"}
-)
-"""Settings a resume may change freely: the remaining rounds do not read them (``threads``
-changes floating-point sums, so a resume with another count warns)."""
-_BOOKKEEPING = frozenset({"resume", "out", "overwrite", "allow_changes"})
-"""Fields that say where and how to run, never compared on resume."""
-
-
-def stored_config(run: str | Path, trust_env_module: bool = False) -> TrainConfig:
-    """The :class:`TrainConfig` of the newest checkpoint of ``run`` (what ``--resume`` starts
-    from), with ``resume`` set to ``run``. Its env id is checked like any id read from a file
-    (:func:`~hybrid.record.checked_env_id`: no ``module:`` import unless ``trust_env_module``)."""
-    checkpoint = read_checkpoint(run, parts=())
-    where = f"checkpoint {checkpoint.directory}"
-    config = _train_config(read_record(checkpoint), where)
-    checked_env_id(config.env, where, trust_env_module)
-    return dataclasses.replace(config, resume=str(run))
-
-
-def config_changes(before: TrainConfig, after: TrainConfig) -> dict[str, tuple[Any, Any]]:
-    """``{dotted field: (before, after)}`` for every setting that differs (bookkeeping
-    fields such as ``out`` and ``resume`` excluded)."""
-    old, new = flatten_fields(to_dict(before)), flatten_fields(to_dict(after))
-    return {
-        key: (old.get(key), value)
-        for key, value in new.items()
-        if key.split(".")[0] not in _BOOKKEEPING and old.get(key) != value
-    }
 
 
 class Trainer:
@@ -947,90 +694,12 @@ class Trainer:
             keep=self.config.keep_checkpoints,
         )
 
-    def _accept_changes(self, before: TrainConfig, record: RunRecord) -> None:
-        """Refuse settings that differ from the checkpoint's and change the remaining rounds
-        (unless ``allow_changes``); record every difference as a change at this iteration."""
-        changes = config_changes(before, self.config)
-        breaking = sorted(key for key in changes if key not in HARMLESS_CHANGES)
-        if breaking and not self.config.allow_changes:
-            listed = "; ".join(f"{key}: {changes[key][0]!r} -> {changes[key][1]!r}" for key in breaking)
-            raise CheckpointIncompatibleError(
-                f"resuming {self.run} with settings that differ from its checkpoint ({listed}): the "
-                "remaining rounds would not be those of the run. Drop those flags, or pass "
-                "--allow-changes to accept them (recorded in the record's changes)"
-            )
-        if "threads" in changes:
-            warnings.warn(
-                f"resuming {self.run} on {self.config.threads} torch thread(s), the run used "
-                f"{changes['threads'][0]}: results will differ from an uninterrupted run",
-                stacklevel=3,
-            )
-        iteration = record.counters.iteration if record.counters is not None else 0
-        self.changes = [
-            *record.changes,
-            *(
-                {"iteration": iteration, "field": key, "from": old, "to": new}
-                for key, (old, new) in changes.items()
-            ),
-        ]
-
     def _resume(self) -> RunState:
-        """The state of the newest checkpoint of the run being resumed."""
-        checkpoint = read_checkpoint(self.run)
-        where = f"checkpoint {checkpoint.directory}"
-        record = read_record(checkpoint)
-        if record.kind != "run" or record.counters is None:
-            raise CheckpointCorruptError(
-                f"{where}/record.json: an agent saved alone, not a run: nothing to resume"
-            )
-        before = _train_config(record, where)
-        compared = ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate", "use_value")
-        differences = [
-            f"train.{name}: checkpoint has {getattr(before, name)!r}, expected {getattr(self.config, name)!r}"
-            for name in compared
-            if getattr(before, name) != getattr(self.config, name)
-        ]
-        if record.spaces != self.spaces:
-            differences.append(f"spaces: checkpoint has {record.spaces}, expected {self.spaces}")
-        if differences:
-            raise CheckpointIncompatibleError(
-                f"{where} (resuming {self.run}) is incompatible: " + "; ".join(differences)
-            )
-        record.check_gate_inputs(where)
-        self._accept_changes(before, record)
-        modules: list[tuple[torch.nn.Module, str]] = [(self.model, "dynamics"), (self.policy, "policy")]
-        modules += [(self.value, "value")] if self.value is not None else []
-        build_benefit = benefit_builder(record.gate)
-        benefit = build_benefit(self.dynamics_config.device) if build_benefit is not None else None
-        modules += [(benefit, "gate")] if benefit is not None else []
-        for module, key in modules:
-            if key not in checkpoint.tensors:
-                raise CheckpointCorruptError(f"{checkpoint.directory}: no {key}.safetensors")
-            weights = f"{checkpoint.directory / key}.safetensors"
-            check_weights_fit(module.state_dict(), checkpoint.tensors[key], weights)
-            module.load_state_dict(checkpoint.tensors[key])
-        signals = record.gate.benefit.signals if record.gate.benefit is not None else ()
-        self.gate_fit = GateFit(record.gate.scales, benefit.eval() if benefit else None, signals)
-        try:
-            labels = checkpoint.arrays["labels"]
-            return RunState(
-                Transitions.from_arrays(checkpoint.arrays["buffer"]),
-                Labels(labels["obs"], labels["action"]),
-                checkpoint.arrays["scores"]["scores"],
-                record.gate.threshold,
-                record.counters.iteration,
-                record.counters.episodes,
-                record.counters.calibration_steps,
-            )
-        except (KeyError, TypeError, ValueError, AttributeError) as error:
-            raise CheckpointCorruptError(
-                f"{checkpoint.directory}: the arrays lack what a resume needs ({error!r})"
-            ) from error
-
-
-def _train_config(record: RunRecord, where: str) -> TrainConfig:
-    """The run's :class:`TrainConfig` of ``record``, checked."""
-    try:
-        return from_dict(TrainConfig, record.train)
-    except ConfigError as error:
-        raise CheckpointCorruptError(f"{where}/record.json: train: {error}") from error
+        """The state of the newest checkpoint of the run being resumed (``run_state.resumed_state``)."""
+        modules: dict[str, torch.nn.Module] = {"dynamics": self.model, "policy": self.policy}
+        if self.value is not None:
+            modules["value"] = self.value
+        state, self.changes, self.gate_fit = resumed_state(
+            self.run, self.config, self.spaces, modules, self.dynamics_config.device
+        )
+        return state

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 from hybrid.errors import ConfigError
 
 if TYPE_CHECKING:
-    from hybrid.training.loop import TrainConfig
+    from hybrid.training.config import TrainConfig
 
 _BALANCING: dict[str, Any] = {
     # Alive reward: every short future looks the same until the cart meets its rail, so the

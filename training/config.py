@@ -1,0 +1,237 @@
+"""``TrainConfig``: everything ``hybrid-train`` does, one frozen dataclass whose fields (and
+those of the configs nested in it) are the flags; and which of its changes a resume accepts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from hybrid.configs import AgentConfig, flatten_fields, to_dict
+from hybrid.errors import ConfigError
+from hybrid.gates import signal_names
+from hybrid.json_limits import parse_bounded
+from hybrid.models.benefit import BenefitConfig, BenefitFitConfig
+from hybrid.models.dynamics import EnsembleConfig
+from hybrid.models.fitting import FitConfig
+from hybrid.models.limits import check_seed
+from hybrid.models.policy import PolicyConfig, PolicyFitConfig
+from hybrid.models.value import ValueConfig, ValueFitConfig
+from hybrid.planners import QPPlannerConfig, SamplingConfig, planner_names
+from hybrid.record import checked_env_kwargs
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything ``hybrid-train`` does; every field is a flag."""
+
+    env: str = "Pendulum-v1"
+    """Gymnasium id of a Box-observation, Box-action env (``your_module:YourEnv-v0`` imports
+    ``your_module`` first)."""
+    env_kwargs: str = "{}"
+    """Keyword arguments for ``gym.make`` as a JSON object of numbers, strings and booleans
+    (e.g. ``'{"max_episode_steps": 500}'``); recorded and reapplied when the run is loaded."""
+    out: str = "runs/hybrid"
+    """Run directory: checkpoints, TensorBoard logs, the final table."""
+    resume: str | None = None
+    """Continue the run in this directory from its newest checkpoint (replaces ``out``). The
+    CLI takes every setting from the checkpoint; flags given override it (see
+    ``allow_changes``)."""
+    overwrite: bool = False
+    """Train into a non-empty ``out`` holding a run: removes only what hybrid provably wrote
+    there (checkpoints by their manifests, result and event files by the run's ownership
+    record) and refuses, removing nothing, when anything else is there. Without it a non-empty
+    ``out`` is refused."""
+    allow_changes: bool = False
+    """With ``resume``: accept settings that differ from the checkpoint's and change what the
+    remaining rounds do (the bit-for-bit resume guarantee then no longer holds); each change
+    is recorded in the record's ``changes``."""
+    seed: int = 0
+    """Seeds everything (env resets, initialisation, fitting, sampling)."""
+    seed_steps: int = 200
+    """Random-action steps before the first fit."""
+    iterations: int = 6
+    """Act-fit-distil rounds."""
+    steps_per_iteration: int = 400
+    """Env steps acted per round (each round starts a fresh episode)."""
+    always_plan_iterations: int = 2
+    """The first rounds act with the planner on every step; later ones act with the gate."""
+    planner: str = "cem"
+    """System 2, by its name in the planner registry (``hybrid.planners.planner_names()``):
+    ``cem`` (CEM/MPPI on the ensemble), ``qp`` (the sequential QP on its linearisation), or one
+    you registered."""
+    gate: str = "combined"
+    """When to think once the policy is trained (default: ``combined``, which measured best:
+    docs/gates.md): a signal of the registry
+    (``hybrid.gates.signal_names()``: disagreement, policy_disagreement, surprise,
+    value_disagreement, one you registered, or the fitted ``combined`` and ``learned``) or
+    ``random``. The combined and learned gates are fitted every round whatever gate acts
+    (``learned_gate``), so every run can be evaluated with them."""
+    target_plan_rate: float = 0.2
+    """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
+    budget: bool = False
+    """Hold the gate to ``target_plan_rate`` online (:class:`~hybrid.gates.BudgetedGate`: the
+    signal's score ranked among its recent scores, the realised share kept within 5 points)
+    in the gated rounds and in the final agent, instead of a fixed calibrated threshold. The
+    calibration still runs (its threshold and scores are recorded)."""
+    calibration_episodes: int = 2
+    """Policy-only episodes after the last round whose gate scores (under the final models, on
+    states no model was fitted to) calibrate the final threshold; their steps count as data
+    used but are not trained on."""
+    hybrid_calibration_rounds: int = 0
+    """Then this many episodes of the hybrid agent itself (at most ``hybrid_calibration_steps``
+    steps each) move the threshold by bisection until the hybrid's own planner share is at
+    most ``target_plan_rate``: planning moves the env to states the policy alone never
+    visits, so a threshold calibrated on policy-only states can plan far more often
+    (InvertedPendulum: 81% for a 20% target). Their steps count as env steps too."""
+    hybrid_calibration_steps: int = 200
+    """Steps per hybrid calibration episode at most."""
+    eval_episodes: int = 20
+    """Evaluation episodes per agent at the end (0: skip)."""
+    eval_seed: int = 10_000
+    """Evaluation episode ``j`` resets with seed ``eval_seed + j``."""
+    keep_checkpoints: int = 3
+    """Newest checkpoints kept."""
+    max_env_failures: int = 3
+    """Consecutive steps on which the env may raise before training stops (each ends its episode)."""
+    progress: bool = True
+    """Show a tqdm bar."""
+    threads: int = 1
+    """torch threads of this process, set when training starts (``hybrid.set_threads``) and
+    recorded: one per process is fastest on a shared machine, and results differ with the
+    count (a resume with another count warns)."""
+    preset: str = "auto"
+    """Per-env defaults (``hybrid.training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
+    (flags override it), ``none`` keeps the plain defaults, ``smoke`` (any env) runs every stage
+    small, in well under a minute, to check a set-up. Once applied it holds the row's name."""
+    use_value: bool = False
+    """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
+    presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed
+    steps misled the first round's planner, see docs/value.md)."""
+    value_from_iteration: int = 0
+    """With ``use_value``: the first round whose planner adds the terminal value (it is fitted
+    from the start, and the final agent always plans with it). Earlier rounds plan on the
+    reward alone: a value fitted to short random episodes can reward a behaviour that merely
+    outlasts them (InvertedPendulum: leaning and running into the rail), and a planner that
+    maximises it collects only that behaviour; fitted to the value-free planner's longer
+    episodes instead, it learns what keeps the pole up (docs/value.md)."""
+    reanalyse: Literal["off", "on_value", "every_round"] = "off"
+    """Relabel stored DAgger states with the planner on the freshly fitted model and value
+    (EfficientZero's and BMPC's reanalyse), in batched cold-started plans of ``label_batch``
+    states, before the policy is distilled. ``"every_round"``: every state, every round (the
+    policy imitates one planner; costs a plan per stored state per round); ``"on_value"``:
+    once, when the planner first adds the value (round ``value_from_iteration``), so no label of
+    the value-free planner stays; ``"off"``: labels keep the planner that made them."""
+    labels: Literal["inline", "batched", "gated", "stride"] = "inline"
+    """Which of a round's states get DAgger labels, and how. ``"inline"``: the planner runs at
+    every step while acting (warm-started along the trajectory) and its plan is the step's
+    label. ``"gated"``: only where the acting gate plans, plus a random ``label_share`` of the
+    other steps (for coverage); in the rounds that always plan, every step. ``"stride"``: every
+    ``label_stride``-th step of a round, plus wherever the gate plans. ``"batched"``: the
+    planner runs while acting only where the gate thinks (those plans are labels), and after
+    the round every other visited state is labelled in cold-started ``plan_batch`` calls of
+    ``label_batch`` states by the same planner (a failed plan gives no label). Batching pays
+    most for the QP planner (32 states in one call cost 5x one state's plan, against 27x for
+    CEM, docs/results.md)."""
+    label_share: float = 0.2
+    """With ``labels="gated"``: the share of the steps the gate does not plan at that are
+    planned for a label anyway (drawn from the run's seed and the round)."""
+    label_stride: int = 4
+    """With ``labels="stride"``: every this many steps of a round is labelled."""
+    label_batch: int = 64
+    """States per batched planner call of ``reanalyse`` and of ``labels="batched"``."""
+    dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """The dynamics ensemble."""
+    dynamics_fit: FitConfig = field(default_factory=FitConfig)
+    """How the ensemble is fitted (its seed is offset by the iteration)."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """The policy."""
+    policy_fit: PolicyFitConfig = field(default_factory=PolicyFitConfig)
+    """How the policy is distilled (its seed is offset by the iteration); ``value_weight`` > 0
+    (with the value) also lets it ascend ``r + gamma V(f(s, a))`` on the model."""
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    """CEM / MPPI settings (its seed is offset by the iteration)."""
+    qp: QPPlannerConfig = field(default_factory=QPPlannerConfig)
+    """QP planner settings."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """The hybrid agent (imagination horizon)."""
+    value: ValueConfig = field(default_factory=ValueConfig)
+    """The value ensemble (with ``use_value``)."""
+    value_fit: ValueFitConfig = field(default_factory=ValueFitConfig)
+    """How the value is fitted (its seed is offset by the iteration)."""
+    learned_gate: BenefitConfig = field(default_factory=BenefitConfig)
+    """The learned gate's network (:class:`~hybrid.gates.LearnedGate`)."""
+    learned_gate_fit: BenefitFitConfig = field(default_factory=BenefitFitConfig)
+    """How the learned gate is fitted every round, its labels included (its seed is offset by
+    the iteration; :mod:`hybrid.gate_learning`)."""
+
+    def __post_init__(self) -> None:
+        for name in ("seed", "eval_seed"):
+            check_seed("TrainConfig", name, getattr(self, name))
+        if isinstance(self.threads, bool) or not (
+            isinstance(self.threads, int) and 1 <= self.threads <= 1024
+        ):
+            raise ConfigError(f"--threads must be an integer in [1, 1024], got {self.threads!r}")
+        for name in ("seed_steps", "iterations", "steps_per_iteration"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        if self.hybrid_calibration_rounds < 0 or self.hybrid_calibration_steps < 1:
+            raise ConfigError("--hybrid-calibration-rounds >= 0 and --hybrid-calibration-steps >= 1")
+        if not 0.0 <= self.target_plan_rate <= 1.0:
+            raise ConfigError(f"--target-plan-rate must be in [0, 1], got {self.target_plan_rate}")
+        if self.planner not in planner_names():
+            raise ConfigError(f"--planner must be one of {', '.join(planner_names())}, got {self.planner!r}")
+        if self.gate not in (*signal_names(), "random"):
+            raise ConfigError(
+                f"--gate must be one of {', '.join((*signal_names(), 'random'))}, got {self.gate!r}"
+            )
+        if self.reanalyse not in ("off", "on_value", "every_round"):
+            raise ConfigError(f"--reanalyse must be off, on_value or every_round, got {self.reanalyse!r}")
+        if self.labels not in ("inline", "batched", "gated", "stride"):
+            raise ConfigError(f"--labels must be inline, batched, gated or stride, got {self.labels!r}")
+        if not (isinstance(self.label_share, float | int) and 0.0 <= self.label_share <= 1.0):
+            raise ConfigError(f"--label-share must be in [0, 1], got {self.label_share!r}")
+        if not (isinstance(self.label_stride, int) and 1 <= self.label_stride <= 10_000):
+            raise ConfigError(f"--label-stride must be an integer in [1, 10000], got {self.label_stride!r}")
+        if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
+            raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
+        counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
+        if min(counts) < 0 or self.keep_checkpoints < 1:
+            raise ConfigError(
+                "--eval-episodes, --always-plan-iterations and --value-from-iteration >= 0, "
+                "--keep-checkpoints >= 1"
+            )
+        checked_env_kwargs(parse_bounded(self.env_kwargs, "--env-kwargs"), "--env-kwargs")
+        if self.budget and self.gate == "random":
+            raise ConfigError(
+                "--budget holds a signal's gate to its share; --gate random has its rate already"
+            )
+        labelled = self.iterations * self.steps_per_iteration
+        if self.gate == "learned" and labelled < self.learned_gate_fit.least_states:
+            raise ConfigError(
+                f"--gate learned needs at least {self.learned_gate_fit.least_states} labelled states "
+                f"(--learned-gate-fit.least-states), but {self.iterations} rounds of "
+                f"{self.steps_per_iteration} steps label at most {labelled}"
+            )
+        if self.gate == "value_disagreement" and not self.use_value:
+            raise ConfigError("--gate value_disagreement needs the value: add --use-value")
+
+
+HARMLESS_CHANGES = frozenset(
+    {"progress", "keep_checkpoints", "eval_episodes", "eval_seed", "max_env_failures", "threads"}
+)
+"""Settings a resume may change freely: the remaining rounds do not read them (``threads``
+changes floating-point sums, so a resume with another count warns)."""
+_BOOKKEEPING = frozenset({"resume", "out", "overwrite", "allow_changes"})
+"""Fields that say where and how to run, never compared on resume."""
+
+
+def config_changes(before: TrainConfig, after: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """``{dotted field: (before, after)}`` for every setting that differs (bookkeeping
+    fields such as ``out`` and ``resume`` excluded)."""
+    old, new = flatten_fields(to_dict(before)), flatten_fields(to_dict(after))
+    return {
+        key: (old.get(key), value)
+        for key, value in new.items()
+        if key.split(".")[0] not in _BOOKKEEPING and old.get(key) != value
+    }
