@@ -47,6 +47,11 @@ the plain CEM it replaced (30,000). Each setting within its own limit can still 
 10^11 rows (horizon 1000 x population 100,000 x iterations 1000: hours a plan), so the product
 is what is checked. A plan of this many rows of the default 3 x 200 ensemble is about 1.7e11
 FLOP: seconds to a minute on one CPU core."""
+MAX_PLAN_FLOP = 2 * 10**11
+"""Model FLOP one plan may spend at most: its row bound times two FLOP per parameter of one
+member (a model that is a ``torch.nn.Module``). 1.2 million rows of the default 3 x 200
+ensemble, 125,000 of a 4 x 512 one: the row budget alone let the widest network the limits
+allow (4,096 wide, 16 layers) plan for hours."""
 MAX_SOLVER_ITERATIONS = 100_000
 """ProxSuite's outer and inner iteration caps (``max_iter``, ``max_iter_in``), each."""
 MAX_QP_WORK = 10**10
@@ -55,6 +60,18 @@ in one plan (each inner iteration is at least quadratic in the ``H A`` condensed
 7,400x the default QP planner's (3 x 200 x 100 x 15^2)."""
 MAX_STEP_SIZES = 16
 """Line-search steps of one SQP iteration (each is scored on the model)."""
+
+
+def check_plan_flops(owner: str, rows: int, model: object) -> None:
+    """Raise :class:`ConfigError` unless ``rows`` rows of ``model`` stay within
+    :data:`MAX_PLAN_FLOP` (two FLOP per parameter of one member a row; a model that is not a
+    ``torch.nn.Module`` is counted by its rows alone)."""
+    parameters = getattr(model, "parameters", None)
+    members = getattr(model, "ensemble_size", 1)
+    if not callable(parameters) or not isinstance(members, int) or members < 1:
+        return
+    per_row = 2 * sum(p.numel() for p in parameters()) // members
+    check_work(owner, f"model FLOP (rows x {per_row:,} FLOP a row)", rows * per_row, MAX_PLAN_FLOP)
 
 
 def check_work(owner: str, what: str, value: int, maximum: int) -> None:

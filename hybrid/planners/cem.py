@@ -48,6 +48,7 @@ from hybrid.models.limits import (
     MAX_PLAN_ROWS,
     MAX_POPULATION,
     check_count,
+    check_plan_flops,
     check_seed,
     check_work,
 )
@@ -274,9 +275,10 @@ class CEMPlanner:
         self.config = config if config is not None else SamplingConfig()
         self.model = model
         config = self.config
+        rows = config.sequence_steps() * (model.ensemble_size if config.propagation == "all" else 1)
         if config.propagation == "all":
-            what = "sequence steps x members (propagation 'all')"
-            check_work("CEMPlanner", what, config.sequence_steps() * model.ensemble_size, MAX_PLAN_ROWS)
+            check_work("CEMPlanner", "sequence steps x members (propagation 'all')", rows, MAX_PLAN_ROWS)
+        check_plan_flops("CEMPlanner", rows, model)
         self.scorer = TrajectoryScorer(
             model,
             task,

@@ -52,6 +52,7 @@ from hybrid.models.limits import (
     MAX_QP_WORK,
     MAX_STEP_SIZES,
     check_count,
+    check_plan_flops,
     check_work,
 )
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
@@ -232,6 +233,7 @@ class QPPlanner:
         check_work(
             "QPPlanner", "model rows (SQP iterations x horizon x members x passes)", rows, MAX_PLAN_ROWS
         )
+        check_plan_flops("QPPlanner", rows, self.model)
         settings = config.settings
         work = config.sqp_iterations * settings.max_iter * settings.max_iter_in * (H * A) ** 2
         what = "sqp_iterations x max_iter x max_iter_in x (horizon x actions)^2"

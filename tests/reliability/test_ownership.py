@@ -20,7 +20,7 @@ from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.errors import CheckpointCorruptError, RunFolderError
 from hybrid.training import cli
 from hybrid.training.loop import Trainer
-from hybrid.training.run_folder import LOCK, OWNERSHIP
+from hybrid.training.run_folder import LOCK, OWNERSHIP, overwrite_plan
 from tests.runs import TINY, tiny_flags
 from tests.tree import tree_state
 
@@ -95,10 +95,11 @@ def test_overwrite_removes_exactly_what_hybrid_wrote_and_trains(finished, tmp_pa
     assert tree_state(neighbour) == before
     old_events = set(os.listdir(finished / "tensorboard"))
     assert not old_events & set(os.listdir(run / "tensorboard")), "the old event files were removed"
-    # what the new run wrote is proven hybrid's in its turn: a second overwrite is accepted
-    Trainer(dataclasses.replace(ONE_ROUND, out=str(run), overwrite=True, seed=4)).train()
-    assert read_checkpoint(run, parts=()).record["train"]["seed"] == 4
     assert not (run / LOCK).exists()
+    # what the new run wrote is proven hybrid's in its turn (the plan of a second overwrite
+    # removes it all; test_run_folders.py overwrites a run it trained, end to end)
+    remove, blocked = overwrite_plan(run)
+    assert blocked == [] and {p.name for p in remove} >= {"config.json", *os.listdir(run / "tensorboard")}
 
 
 @pytest.mark.reliability(45)

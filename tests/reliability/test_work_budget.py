@@ -22,8 +22,9 @@ import hybrid.json_limits
 from hybrid.agent import HybridAgent
 from hybrid.errors import CheckpointCorruptError, ConfigError, HybridError
 from hybrid.json_limits import JsonLimits
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.limits import MAX_PLAN_ROWS
-from hybrid.planners import CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
+from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import MAX_CALIBRATION_SCORES
 from hybrid.training import cli
 from tests.reliability.test_untrusted_checkpoints import copied, rehash, with_record
@@ -103,6 +104,13 @@ def test_the_work_budget_bounds_the_rows_a_plan_really_spends(trained) -> None:
             agent.action_space,
             SamplingConfig(horizon=1000, population=400, elites=40, propagation="all"),
         )
+    wide = EnsembleDynamics(
+        model.observation_size, model.action_size, EnsembleConfig(hidden_size=1024, hidden_layers=4)
+    )
+    plain = SamplingConfig(population=600, elites=40, iterations=5, **PLAIN_CEM)  # 48,600 rows
+    CEMPlanner(model, task, agent.action_space, plain)
+    with pytest.raises(ConfigError, match=r"model FLOP \(rows x 6,\d{3},\d{3} FLOP a row\)"):
+        CEMPlanner(wide, task, agent.action_space, plain)
 
 
 @pytest.mark.reliability(48)
