@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -45,10 +46,13 @@ def output_folder(directory: str | Path) -> Iterator[Path]:
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write ``path`` complete or not at all: a temporary file beside it, flushed and fsynced,
-    then renamed over it (a full disk or a kill leaves the old file, or none, never a part)."""
+    then renamed over it (a full disk or a kill leaves the old file, or none, never a part).
+    The file gets the mode a plain ``open`` would give it (``0o666`` less the umask)."""
     path = Path(path)
     payload = data.encode() if isinstance(data, str) else data
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
+    temporary = str(path.parent / f".{path.name}-{secrets.token_hex(8)}")
+    # 0o666 less the umask, as open() gives a new file (mkstemp's 0o600 hid results from others)
+    descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
     try:
         with os.fdopen(descriptor, "wb") as handle:
             handle.write(payload)

@@ -119,3 +119,34 @@ def test_a_users_own_models_eval_and_training_modules_do_not_clash(tmp_path) -> 
     )
     assert shown.returncode == 0, shown.stderr[-2000:]
     assert shown.stdout.strip() == "the user (models)|the user (eval)|the user (training)|HybridAgent"
+
+
+@pytest.mark.timeout(120)
+def test_the_sdist_carries_the_license_the_docs_and_the_test_helpers(tmp_path) -> None:
+    """What the README links (docs/) and what the tests import (conftest, runs, fixtures, the
+    reliability suite) travel in the sdist, with the LICENSE; ``hybrid.eval`` is a regular
+    package, not a namespace one."""
+    import tarfile
+
+    root = Path(__file__).resolve().parents[1]
+    script = (
+        f"import os; os.chdir({str(root)!r}); from setuptools import build_meta; "
+        f"print(build_meta.build_sdist({str(tmp_path)!r}))"
+    )
+    built = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    name = built.stdout.strip().splitlines()[-1]
+    with tarfile.open(tmp_path / name) as archive:
+        members = {member.split("/", 1)[1] for member in archive.getnames() if "/" in member}
+    for needed in (
+        "LICENSE",
+        "docs/guarantees.md",
+        "tests/conftest.py",
+        "tests/runs.py",
+        "tests/builders.py",
+        "tests/reliability/test_guarantees.py",
+        "tests/fixtures/run_v1",
+        "hybrid/eval/__init__.py",
+        "hybrid/eval/benchmarks/__init__.py",
+    ):
+        assert needed in members, f"the sdist lacks {needed}"
+    assert not any("__pycache__" in member for member in members)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import stat
 
 import gymnasium as gym
 import numpy as np
@@ -338,3 +340,12 @@ def test_stride_and_gated_labels_plan_exactly_the_states_they_name(trained, tmp_
     assert len(nothing["obs"]) == steps  # the round that always plans, and none of the gated one
     with pytest.raises(ConfigError, match="--label-share"):
         dataclasses.replace(TINY, labels="gated", label_share=1.5)
+
+
+def test_result_files_get_the_mode_open_gives(trained) -> None:
+    """``config.json`` (and every file written atomically) has ``0o666`` less the umask, as a
+    file ``open()`` makes, not the owner-only mode of a temporary file."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("config.json", ".hybrid-owned.json"):
+        assert stat.S_IMODE((trained.run / name).stat().st_mode) == 0o666 & ~umask, name
