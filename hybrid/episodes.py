@@ -55,16 +55,18 @@ class EvalReport:
     termination, not by the time limit), and ``score_<signal>`` for each of ``signals``."""
 
     def metrics(self, prefix: str = "eval") -> dict[str, float]:
-        """``{prefix}/return_mean`` and friends, for TensorBoard and JSON."""
+        """``{prefix}/return_mean`` and friends, for TensorBoard; the bare names
+        (``return_mean``, ...) with ``prefix=""``, as ``evaluation.json`` holds them."""
+        lead = f"{prefix}/" if prefix else ""
         return {
-            f"{prefix}/return_mean": float(self.returns.mean()),
-            f"{prefix}/return_std": float(self.returns.std()),
-            f"{prefix}/planner_share": self.planner_share,
-            f"{prefix}/fallback_share": self.fallback_share,
-            f"{prefix}/ms_per_step": self.ms_per_step,
-            f"{prefix}/ms_p95": self.ms_p95,
-            f"{prefix}/model_rows_per_step": self.model_rows_per_step,
-            f"{prefix}/faults": float(self.faults),
+            f"{lead}return_mean": float(self.returns.mean()),
+            f"{lead}return_std": float(self.returns.std()),
+            f"{lead}planner_share": self.planner_share,
+            f"{lead}fallback_share": self.fallback_share,
+            f"{lead}ms_per_step": self.ms_per_step,
+            f"{lead}ms_p95": self.ms_p95,
+            f"{lead}model_rows_per_step": self.model_rows_per_step,
+            f"{lead}faults": float(self.faults),
         }
 
 

@@ -135,7 +135,10 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
     events.Reload()
     assert {"value/td_error", "value/mean", "dynamics/val_mse"} <= set(events.Tags()["scalars"])
     assert (out / "result.txt").read_text().strip() == text.strip()
-    assert json.loads((out / "evaluation.json").read_text())["hybrid"]["returns"]
+    evaluation = json.loads((out / "evaluation.json").read_text())["hybrid"]
+    assert evaluation["returns"] and {"return_mean", "planner_share", "model_rows_per_step"} <= set(
+        evaluation
+    )
     assert json.loads((out / "config.json").read_text())["use_value"] is True
     assert "final/hybrid" in events.Tags()["scalars"]  # the hparams beside the final returns
     assert f"checkpoints in {out / 'checkpoints'}" in captured.err

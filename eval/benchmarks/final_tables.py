@@ -52,8 +52,8 @@ def collect(entries: Sequence[str], baselines: Sequence[str]) -> dict[str, Any]:
                 "agents": {
                     agent: {
                         "returns": evaluation[agent]["returns"],
-                        "planner_share": evaluation[agent]["/planner_share"],
-                        "model_rows_per_step": evaluation[agent].get("/model_rows_per_step"),
+                        "planner_share": _metric(evaluation[agent], "planner_share"),
+                        "model_rows_per_step": _metric(evaluation[agent], "model_rows_per_step"),
                     }
                     for agent in AGENTS
                     if agent in evaluation
@@ -61,6 +61,11 @@ def collect(entries: Sequence[str], baselines: Sequence[str]) -> dict[str, Any]:
             }
         )
     return {"runs": runs, "baselines": list(baselines)}
+
+
+def _metric(metrics: dict[str, Any], name: str) -> Any:
+    """``name`` of one agent's entry in ``evaluation.json`` (hybrid < 0.7.0 wrote it ``/name``)."""
+    return metrics.get(name, metrics.get(f"/{name}"))
 
 
 def render(results: dict[str, Any]) -> str:
