@@ -134,6 +134,8 @@ def test_cli_writes_tensorboard_and_the_result_table(tmp_path, capsys) -> None:
     events = EventAccumulator(str(out / "tensorboard"))
     events.Reload()
     assert {"value/td_error", "value/mean", "dynamics/val_mse"} <= set(events.Tags()["scalars"])
+    for tag in events.Tags()["scalars"]:  # a metric with nothing to say is left out, never NaN
+        assert all(np.isfinite(event.value) for event in events.Scalars(tag)), tag
     assert (out / "result.txt").read_text().strip() == text.strip()
     evaluation = json.loads((out / "evaluation.json").read_text())["hybrid"]
     assert evaluation["returns"] and {"return_mean", "planner_share", "model_rows_per_step"} <= set(

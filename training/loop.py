@@ -390,20 +390,21 @@ class Trainer:
             np.array(label_obs, np.float32).reshape(-1, self.S),
             np.array(label_actions, np.float32).reshape(-1, self.A),
         )
-        label_ms = float("nan")
-        if unlabelled:
-            batched, label_ms = self._label(np.array(unlabelled, np.float32), state.iteration)
-            labels = labels + batched
         steps = len(planner_ms)
         metrics = {
             "rollout/planner_share": planned / steps,
-            "rollout/return_mean": float(np.mean(returns)) if returns else float("nan"),
             "planner/ms": float(np.mean(planner_ms)),
-            "policy/label_share": len(labels) / steps,
-            "policy/batched_label_ms": label_ms,
             "rollout/env_faults": float(faults.raised),
             "rollout/rejected_steps": float(faults.rejected),
         }
+        if returns:  # a round shorter than an episode finishes none: no point, rather than NaN
+            metrics["rollout/return_mean"] = float(np.mean(returns))
+        if unlabelled:
+            batched, metrics["policy/batched_label_ms"] = self._label(
+                np.array(unlabelled, np.float32), state.iteration
+            )
+            labels = labels + batched
+        metrics["policy/label_share"] = len(labels) / steps
         arrays = {name: np.array(values, dtype=np.float64) for name, values in scores.items()}
         return transitions, labels, arrays, metrics
 
