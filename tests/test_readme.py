@@ -37,6 +37,7 @@ def test_the_quick_start_loads_a_smoke_run_and_acts(tmp_path, monkeypatch) -> No
         exec(compile(block, str(README), "exec"), namespace)
     choice, env = namespace["choice"], namespace["env"]
     assert choice.source in ("policy", "planner") and env.action_space.contains(choice.action)
+    assert namespace["done"]  # the loop ran the episode to its end (termination or time limit)
 
 
 @pytest.mark.timeout(120)
