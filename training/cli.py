@@ -159,7 +159,8 @@ def parse(argv: Sequence[str] | None) -> TrainConfig:
         defaults = with_preset(TrainConfig(env=known.env, preset=preset), named)
     registered = f" Planners: {', '.join(planner_names())}. Gates: {', '.join((*signal_names(), 'random'))}."
     description = __doc__.splitlines()[0] + registered
-    config = parse_flags(TrainConfig, arguments, default=defaults, description=description)
+    shown = defaults if known.resume is not None else dataclasses.replace(defaults, preset=known.preset)
+    config = parse_flags(TrainConfig, arguments, default=shown, description=description)  # --help: auto
     return dataclasses.replace(config, preset=defaults.preset)
 
 
