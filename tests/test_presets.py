@@ -56,3 +56,18 @@ def test_smoke_is_a_named_row_for_any_env_and_flags_still_override_it() -> None:
     on_mujoco = parse(["--env", "InvertedPendulum-v5", "--preset", "smoke"])
     assert not on_mujoco.use_value and on_mujoco.iterations == NAMED["smoke"]["iterations"]  # not the env row
     assert with_preset(smoke) == smoke and describe(smoke).startswith("preset smoke: --seed-steps 100")
+
+
+def test_a_config_that_asks_for_a_preset_gets_it_under_the_fields_it_sets() -> None:
+    """``TrainConfig(preset="smoke")`` from Python runs the smoke row (it used to run the full
+    defaults while its config said smoke); a field set by hand is kept, and a config that holds
+    its row already (what hybrid-train passes, overrides included) is left as it is."""
+    asked = with_preset(TrainConfig(preset="smoke", seed=3, iterations=4))
+    assert (asked.seed, asked.iterations) == (3, 4)
+    assert asked.seed_steps == NAMED["smoke"]["seed_steps"] and asked.dynamics.hidden_size == 32
+    assert with_preset(asked) == asked
+    mine = with_preset(TrainConfig(env="InvertedPendulum-v5", iterations=3))
+    assert mine.iterations == 3 and mine.seed_steps == ROW["seed_steps"]
+    from hybrid.training.loop import Trainer
+
+    assert Trainer(TrainConfig(preset="smoke")).config.iterations == NAMED["smoke"]["iterations"]

@@ -102,7 +102,9 @@ class TrainConfig:
     preset: str = "auto"
     """Per-env defaults (``hybrid.training.presets.PRESETS``): ``auto`` applies the ``--env``'s row
     (flags override it), ``none`` keeps the plain defaults, ``smoke`` (any env) runs every stage
-    small, in well under a minute, to check a set-up. Once applied it holds the row's name."""
+    small, in well under a minute, to check a set-up. Once applied it holds the row's name.
+    From Python, ``Trainer`` applies the row a config names to the fields left at their defaults
+    (``TrainConfig(preset="smoke", seed=3)`` is the smoke row with seed 3)."""
     use_value: bool = False
     """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
     presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed

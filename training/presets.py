@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING, Any
 
+from hybrid.configs import flatten_fields, to_dict
 from hybrid.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -86,23 +87,38 @@ def preset_row(name: str) -> dict[str, Any]:
 
 def with_preset(config: TrainConfig, row: str | None = None) -> TrainConfig:
     """``config`` with a row applied and ``preset`` set to the row's name: the named ``row`` of
-    :data:`NAMED` when given, else, when ``config.preset == "auto"``, its env's row (``"none"``
-    where the env has none). A config whose preset is already a row's name (its values are in
-    the config) or ``"none"`` is returned as it is, so applying twice changes nothing."""
+    :data:`NAMED` when given (over every field: ``hybrid-train`` applies it to the defaults,
+    then its flags); else the row ``config.preset`` asks for (``"auto"``: its env's row,
+    ``"none"`` where the env has none), filling only the fields still at their defaults, so a
+    field you set yourself is kept (``TrainConfig(preset="smoke", seed=3)``).
+
+    A config that already holds its row (any of the row's values that differ from the
+    defaults is in it: what ``hybrid-train`` and a resume pass) or whose preset is ``"none"``
+    is returned as it is, so applying twice changes nothing."""
     if row is not None:
         if row not in NAMED:
             raise ConfigError(f"unknown preset {row!r}; the named ones: {', '.join(NAMED)}")
         return dataclasses.replace(_applied(config, NAMED[row]), preset=row)
-    if config.preset != "auto":
-        if config.preset != "none" and not preset_row(config.preset):
-            raise ConfigError(
-                f"unknown preset {config.preset!r}; use auto, none or {', '.join(NAMED)} "
-                f"(env rows: {', '.join(PRESETS)})"
-            )
-        return config
-    if config.env not in PRESETS:
-        return dataclasses.replace(config, preset="none")
-    return dataclasses.replace(_applied(config, PRESETS[config.env]), preset=config.env)
+    name = config.preset
+    if name == "auto":
+        name = config.env if config.env in PRESETS else "none"
+    elif name != "none" and not preset_row(name):
+        raise ConfigError(
+            f"unknown preset {name!r}; use auto, none or {', '.join(NAMED)} (env rows: {', '.join(PRESETS)})"
+        )
+    values = preset_row(name)
+    defaults = _flat(type(config)())
+    current = _flat(config)
+    distinct = {key: value for key, value in values.items() if defaults[key] != value}
+    if config.preset != "auto" and any(current[key] == value for key, value in distinct.items()):
+        return config  # the row is in it already
+    unset = {key: value for key, value in values.items() if current[key] == defaults[key]}
+    return dataclasses.replace(_applied(config, unset), preset=name)
+
+
+def _flat(config: Any) -> dict[str, Any]:
+    """A config's fields by their dotted names."""
+    return flatten_fields(to_dict(config))
 
 
 def describe(config: TrainConfig) -> str:
