@@ -354,3 +354,12 @@ def test_result_files_get_the_mode_open_gives(trained) -> None:
     os.umask(umask)
     for name in ("config.json", ".hybrid-owned.json"):
         assert stat.S_IMODE((trained.run / name).stat().st_mode) == 0o666 & ~umask, name
+
+
+def test_the_run_seed_reaches_every_fitting_and_sampling_stream() -> None:
+    """Training seeds are independent replicates: ``--seed`` moves the sampling and fitting
+    streams of every round (seed 0 keeps the streams it always had)."""
+    first, second = (Trainer(dataclasses.replace(TINY, seed=seed)) for seed in (0, 1))
+    assert first._sampling(2).seed == TINY.sampling.seed + 2
+    assert second._sampling(2).seed == TINY.sampling.seed + 2 + 1_000_003
+    assert first._stream(TINY.dynamics_fit.seed, 3) != second._stream(TINY.dynamics_fit.seed, 3)

@@ -46,7 +46,8 @@ class TrainConfig:
     remaining rounds do (the bit-for-bit resume guarantee then no longer holds); each change
     is recorded in the record's ``changes``."""
     seed: int = 0
-    """Seeds everything (env resets, initialisation, fitting, sampling)."""
+    """Seeds everything: env resets, initialisation, and every fitting and sampling stream (each
+    its own ``seed`` offset by the round and by this one)."""
     seed_steps: int = 200
     """Random-action steps before the first fit."""
     iterations: int = 6

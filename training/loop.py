@@ -324,7 +324,7 @@ class Trainer:
         metrics.update(self._fit_value(state, i))
         if self._relabels(i):
             state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
-        policy_fit = dataclasses.replace(config.policy_fit, seed=offset_seed(config.policy_fit.seed, i))
+        policy_fit = dataclasses.replace(config.policy_fit, seed=self._stream(config.policy_fit.seed, i))
         metrics.update(self._fit_policy(state, policy_fit))
         metrics.update(self._fit_gate(state, round_scores, i))
         scores = self._gate_scores(round_scores)
@@ -429,7 +429,7 @@ class Trainer:
         labels' benefits under the freshly fitted models (:func:`~hybrid.gate_learning.fit_gate`)."""
         config = self.config
         fit = dataclasses.replace(
-            config.learned_gate_fit, seed=offset_seed(config.learned_gate_fit.seed, iteration + 1)
+            config.learned_gate_fit, seed=self._stream(config.learned_gate_fit.seed, iteration + 1)
         )
         propose = proposal_policy(self.policy, self.model)
         self.gate_fit, metrics = fit_gate(
@@ -499,7 +499,7 @@ class Trainer:
 
     def _fit_dynamics(self, state: RunState, iteration: int) -> dict[str, float]:
         fit = dataclasses.replace(
-            self.config.dynamics_fit, seed=offset_seed(self.config.dynamics_fit.seed, iteration + 1)
+            self.config.dynamics_fit, seed=self._stream(self.config.dynamics_fit.seed, iteration + 1)
         )
         metrics = self.model.fit(state.buffer, fit)
         return {k: v for k, v in metrics.items() if "/member_" not in k}
@@ -577,16 +577,22 @@ class Trainer:
         if self.value is None:
             return {}
         fit = dataclasses.replace(
-            self.config.value_fit, seed=offset_seed(self.config.value_fit.seed, iteration + 1)
+            self.config.value_fit, seed=self._stream(self.config.value_fit.seed, iteration + 1)
         )
         return self.value.fit(state.buffer, fit)
 
     # -- parts --------------------------------------------------------------------------------
 
+    def _stream(self, seed: int, offset: int) -> int:
+        """The seed of a fitting or sampling stream in a round: its own ``seed`` offset by the
+        round and by the run's ``--seed`` (``1_000_003`` apart per run seed), so that training
+        seeds are independent replicates; run seed 0 keeps the streams of hybrid < 0.7."""
+        return offset_seed(seed, self.config.seed * 1_000_003 + offset)
+
     def _sampling(self, iteration: int) -> SamplingConfig:
         """The sampling settings of ``iteration``: its seed offset by the iteration."""
         return dataclasses.replace(
-            self.config.sampling, seed=offset_seed(self.config.sampling.seed, iteration)
+            self.config.sampling, seed=self._stream(self.config.sampling.seed, iteration)
         )
 
     def _planner(self, iteration: int) -> Planner:
