@@ -223,12 +223,15 @@ class Trainer:
         bar.update(len(state.buffer))
         while state.iteration < config.iterations:
             self._iterate(state, bar)
-        bar.close()
         if state.calibration_steps == 0 and config.calibration_episodes and config.gate != "random":
+            bar.set_description(f"hybrid-train: calibrating on {config.calibration_episodes} episodes")
             self._calibrate(state)
             self._save(state, suffix="_calibrated")
         agent = self._agent(self._gate(state), state.iteration)
+        if config.eval_episodes:
+            bar.set_description(f"hybrid-train: evaluating 3 agents on {config.eval_episodes} episodes")
         evaluations = self._evaluate(state) if config.eval_episodes else {}
+        bar.close()
         return TrainResult(self.run, agent, state.env_steps, evaluations)
 
     def _calibrate(self, state: RunState) -> None:
