@@ -176,13 +176,12 @@ def overwrite_plan(run: Path) -> tuple[list[Path], list[str]]:
         elif entry.name == TENSORBOARD and entry.is_dir(follow_symlinks=False):
             for inner in sorted(os.scandir(path), key=lambda e: e.name):
                 relative = f"{TENSORBOARD}/{inner.name}"
-                (
+                if ownership.owns(relative):
                     remove.append(Path(inner.path))
-                    if ownership.owns(relative)
-                    else blocked.append(
+                else:
+                    blocked.append(
                         f"{relative}: not an event file hybrid wrote (its record does not prove it)"
                     )
-                )
         elif entry.name in RESULT_FILES and ownership.owns(entry.name):
             remove.append(path)
         else:
