@@ -287,8 +287,8 @@ def test_batched_labels_label_every_visited_state_and_leave_planned_rounds_as_th
     assert len(labels["batched"]["obs"]) == len(labels["inline"]["obs"]) == TINY.iterations * steps
     for column in ("obs", "action"):
         np.testing.assert_array_equal(labels["batched"][column][:steps], labels["inline"][column][:steps])
-    rounds = [m for m in logged if "policy/batched_label_ms" in m]
-    assert np.isnan(rounds[0]["policy/batched_label_ms"])  # planned on every step: nothing left
+    rounds = [m for m in logged if "rollout/planner_share" in m]
+    assert "policy/batched_label_ms" not in rounds[0]  # planned on every step: nothing left
     assert rounds[1]["rollout/planner_share"] < 1.0 and rounds[1]["policy/batched_label_ms"] > 0.0
     with pytest.raises(ConfigError, match="--labels"):
         dataclasses.replace(TINY, labels="later")
