@@ -105,3 +105,12 @@ def test_the_adaptation_benchmark_times_every_adaptation_the_agent_makes() -> No
     policy_alone = HybridAgent.from_checkpoint(FIXTURE_RUN, gate="never", adaptation=adaptation)
     _, _, compensations = play(policy_alone, gym.make(env_id, **env_kwargs), 12)
     assert len(compensations) == 11 and all(ms > 0 for ms in compensations)  # from the first fit on
+
+
+def test_the_record_bounds_benchmark_loads_the_largest_record_and_refuses_the_junk(trained, capsys) -> None:
+    from hybrid.eval.benchmarks import record_bounds
+
+    record_bounds.main(["--run", str(trained.run)])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3 and "loaded" in lines[0]
+    assert all("refused (CheckpointCorruptError)" in line for line in lines[1:])
