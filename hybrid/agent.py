@@ -546,10 +546,8 @@ class HybridAgent:
             and isinstance(decision.score, int | float | np.floating | np.integer)
             and not isinstance(decision.score, bool)
         ):
-            what = type(decision).__name__
-            return GateDecision(
-                False, math.nan
-            ), f"the gate returned a {what}, not a GateDecision(bool, float)"
+            reason = f"the gate returned a {type(decision).__name__}, not a GateDecision(bool, float)"
+            return GateDecision(False, math.nan), reason
         return GateDecision(bool(decision.use_planner), float(decision.score)), ""
 
     def _malformed(self, plan: object) -> str:

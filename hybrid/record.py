@@ -65,8 +65,9 @@ JSONScalar = bool | int | float | str | None
 MAX_CALIBRATION_SCORES = 200_000
 """Most gate scores a record may store (one per step of the calibration episodes: 2,000 for
 two 1,000-step episodes; the JSON element limit, ``hybrid.json_limits``, sits above it)."""
-MAX_SPACE_SIZE = 1_000_000
-"""Most entries an observation or action space may have."""
+MAX_SPACE_SIZE = 100_000
+"""Most entries an observation or action space may have (its bounds are two lists of this
+length in the record, within the JSON element limit of ``hybrid.json_limits``)."""
 
 
 @dataclass(frozen=True)
@@ -74,8 +75,8 @@ class BoxRecord:
     """A ``gymnasium.spaces.Box``: shape, flattened bounds, dtype name."""
 
     shape: tuple[int, ...]
-    low: tuple[float, ...]
-    high: tuple[float, ...]
+    low: tuple[float, ...] = field(metadata={"max_length": MAX_SPACE_SIZE})
+    high: tuple[float, ...] = field(metadata={"max_length": MAX_SPACE_SIZE})
     dtype: str
 
     def __post_init__(self) -> None:

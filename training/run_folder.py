@@ -300,6 +300,12 @@ class RunFolder:
         self._created = []
 
     def _check(self) -> None:
+        holder = self._holder()
+        if holder is not None:
+            raise RunFolderError(
+                f"another hybrid-train (pid {holder}) is writing {self.path}; wait for it or "
+                "choose another --out"
+            )
         if self.mode == "resume":
             if (self.path / CHECKPOINTS).is_symlink():
                 raise RunFolderError(
@@ -330,6 +336,27 @@ class RunFolder:
                 f"{self.path} is not empty ({shown}): --resume {self.path} continues the run "
                 f"in it, --overwrite replaces a run hybrid wrote there, or choose another --out"
             )
+
+    def _holder(self) -> str | None:
+        """The pid another process holding the folder's lock wrote, ``None`` when none holds it
+        (read only: a shared ``flock`` tried and let go; nothing is created)."""
+        if self._handle is not None:
+            return None
+        try:
+            handle = os.open(
+                self.path / LOCK, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+            )
+        except OSError:
+            return None
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            return os.pread(handle, 32, 0).decode(errors="replace").strip() or "unknown"
+        else:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            return None
+        finally:
+            os.close(handle)
 
     def _refusal(self, blocked: list[str]) -> str:
         shown = "; ".join(blocked[:8]) + (f"; and {len(blocked) - 8} more" if len(blocked) > 8 else "")
