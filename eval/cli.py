@@ -66,15 +66,14 @@ class EvalArgs:
     ``RUN/perturb/<id>``."""
     study_episodes: int = 10
     """With ``--perturb``: episodes of the change-point study (per agent and world)."""
-
-    def __post_init__(self) -> None:
-        if isinstance(self.study_episodes, bool) or not 1 <= self.study_episodes <= 10_000:
-            raise ConfigError(f"--study-episodes must be an integer in [1, 10000], got {self.study_episodes}")
-
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
     """torch threads of this process (cells on workers always use one each)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.study_episodes, bool) or not 1 <= self.study_episodes <= 10_000:
+            raise ConfigError(f"--study-episodes must be an integer in [1, 10000], got {self.study_episodes}")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
