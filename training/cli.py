@@ -66,8 +66,7 @@ class TensorBoardLog:
         result = write()
         mine = set(os.listdir(self.directory)) - before | self._files
         self._files = mine
-        for name in sorted(mine):
-            self.ownership.record_appended(f"{TENSORBOARD}/{name}")
+        self.ownership.record_appended(f"{TENSORBOARD}/{name}" for name in sorted(mine))
         return result
 
     def __call__(self, metrics: dict[str, float], step: int) -> None:

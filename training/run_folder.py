@@ -29,6 +29,7 @@ import hashlib
 import json
 import os
 import stat
+from collections.abc import Iterable
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
@@ -99,12 +100,13 @@ class Ownership:
             return None
         return {str(name): entry for name, entry in files.items() if isinstance(entry, dict)}
 
-    def owns(self, relative: str) -> bool:
-        """Whether ``RUN/relative`` is a file hybrid wrote (see the class docstring)."""
-        entry = (self.entries() or {}).get(relative)
+    def proves(self, entries: dict[str, dict[str, object]], relative: str) -> bool:
+        """Whether ``RUN/relative`` is a file hybrid wrote, by its entry in ``entries`` (what
+        :meth:`entries` read; see the class docstring)."""
+        entry = entries.get(relative)
         size = entry.get("size") if entry else None
         hashes = entry.get("sha256") if entry else None
-        if not (isinstance(size, int) and isinstance(hashes, list)):
+        if not (entry and isinstance(size, int) and isinstance(hashes, list)):
             return False
         path = self.run / relative
         try:
@@ -121,26 +123,26 @@ class Ownership:
         payload = data.encode() if isinstance(data, str) else data
         digest = hashlib.sha256(payload).hexdigest()
         entries = self.entries() or {}
-        before = entries.get(relative, {}).get("sha256", [])
-        kept = [h for h in before if isinstance(h, str)][:1] if self.owns(relative) else []
-        self._save({**entries, relative: {"sha256": [*kept, digest], "size": len(payload), "append": False}})
+        kept = list(entries[relative]["sha256"])[:1] if self.proves(entries, relative) else []  # type: ignore[call-overload]
+        entry = {"sha256": [*kept, digest], "size": len(payload), "append": False}
+        self._save({**entries, relative: entry})
         write_atomic(self.run / relative, payload)
-        self._save(
-            {**(self.entries() or {}), relative: {"sha256": [digest], "size": len(payload), "append": False}}
-        )
+        self._save({**entries, relative: {**entry, "sha256": [digest]}})
 
-    def record_appended(self, relative: str) -> None:
-        """Record ``RUN/relative``, a file hybrid created and appends to, as it is now."""
-        path = self.run / relative
-        try:
-            size = os.lstat(path).st_size
-        except OSError:
-            return
-        digest = _prefix_sha256(path, size)
-        if digest is not None:
-            self._save(
-                {**(self.entries() or {}), relative: {"sha256": [digest], "size": size, "append": True}}
-            )
+    def record_appended(self, relatives: Iterable[str]) -> None:
+        """Record each ``RUN/relative`` of ``relatives``, files hybrid created and appends to,
+        as they are now (one read and one write of the record for all of them)."""
+        entries = self.entries() or {}
+        for relative in relatives:
+            path = self.run / relative
+            try:
+                size = os.lstat(path).st_size
+            except OSError:
+                continue
+            digest = _prefix_sha256(path, size)
+            if digest is not None:
+                entries[relative] = {"sha256": [digest], "size": size, "append": True}
+        self._save(entries)
 
     def forget(self, relatives: list[str]) -> None:
         """Drop the entries of files removed."""
@@ -158,8 +160,10 @@ def overwrite_plan(run: Path) -> tuple[list[Path], list[str]]:
     ownership = Ownership(run)
     remove: list[Path] = []
     blocked: list[str] = []
-    if ownership.entries() is None:
+    read = ownership.entries()
+    if read is None:
         blocked.append(f"{OWNERSHIP}: not an ownership record hybrid wrote")
+    entries = read or {}
     for entry in sorted(os.scandir(run), key=lambda e: e.name):
         path = Path(entry.path)
         if entry.name in (LOCK, OWNERSHIP):
@@ -176,13 +180,13 @@ def overwrite_plan(run: Path) -> tuple[list[Path], list[str]]:
         elif entry.name == TENSORBOARD and entry.is_dir(follow_symlinks=False):
             for inner in sorted(os.scandir(path), key=lambda e: e.name):
                 relative = f"{TENSORBOARD}/{inner.name}"
-                if ownership.owns(relative):
+                if ownership.proves(entries, relative):
                     remove.append(Path(inner.path))
                 else:
                     blocked.append(
                         f"{relative}: not an event file hybrid wrote (its record does not prove it)"
                     )
-        elif entry.name in RESULT_FILES and ownership.owns(entry.name):
+        elif entry.name in RESULT_FILES and ownership.proves(entries, entry.name):
             remove.append(path)
         else:
             blocked.append(f"{entry.name}: not written by this run's hybrid-train (no proof it is hybrid's)")
