@@ -39,6 +39,7 @@ from hybrid.errors import (
     NoValidActionError,
 )
 from hybrid.gates import GateFit, PolicyDisagreementGate, ValueDisagreementGate, calibrate, make_gate
+from hybrid.models.critic import PolicyValue, QEnsemble
 from hybrid.models.device import resolve_device
 from hybrid.models.dynamics import EnsembleDynamics
 from hybrid.models.policy import Policy
@@ -631,7 +632,7 @@ class HybridAgent:
         planner and the imagination plan on it), so that it adapts within each episode.
         """
         resolve_device(device)  # an unavailable device fails before anything is read
-        checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value", "gate"))
+        checkpoint = read_checkpoint(path, parts=("dynamics", "policy", "value", "critic", "gate"))
         where = f"checkpoint {checkpoint.directory}"
         record = read_record(checkpoint)
         env = make_recorded_env(record, where, trust_env_module)
@@ -646,11 +647,18 @@ class HybridAgent:
         if record.value is not None:
             value_config = record.value
             builders["value"] = lambda on: ValueEnsemble(S, dataclasses.replace(value_config, device=on))
+        if record.critic is not None:
+            critic_config = record.critic
+            builders["critic"] = lambda on: QEnsemble(
+                S, low, high, dataclasses.replace(critic_config, device=on)
+            )
         benefit = benefit_builder(record.gate)
         if benefit is not None:
             builders["gate"] = benefit
         modules = {key: _load_module(build, checkpoint, key, device) for key, build in builders.items()}
         model, policy, value = modules["dynamics"], modules["policy"], modules.get("value")
+        if "critic" in modules:
+            value = PolicyValue(typing.cast(QEnsemble, modules["critic"]), typing.cast(Policy, policy))
         if adaptation is not None:
             model = AdaptiveDynamics(model, adaptation)
         gate_fit = GateFit(

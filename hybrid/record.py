@@ -50,6 +50,7 @@ from hybrid.gates import (
     signal_names,
 )
 from hybrid.models.benefit import MAX_FEATURES, BenefitConfig, BenefitModel
+from hybrid.models.critic import CriticConfig, PolicyValue
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.limits import check_count, check_seed
 from hybrid.models.policy import Policy, PolicyConfig
@@ -205,6 +206,9 @@ class RunRecord:
     """Keyword arguments of ``gym.make``, reapplied when the agent is loaded."""
     value: ValueConfig | None = None
     """The learned value's architecture (its weights are ``value.safetensors``), or none."""
+    critic: CriticConfig | None = None
+    """The critic's architecture (its weights, online and target, are ``critic.safetensors``;
+    the agent's value is then ``Q(s, pi(s))``), or none. At most one of ``value`` and ``critic``."""
     calibration_scores: tuple[float, ...] = field(default=(), metadata={"max_length": MAX_CALIBRATION_SCORES})
     """The gate scores the threshold was calibrated on (``target_rate`` recalibrates on them)."""
     threads: int | None = None
@@ -231,6 +235,8 @@ class RunRecord:
             raise ConfigError("the gate's threshold, rate and calibration scores must be finite")
         if len(self.calibration_scores) > MAX_CALIBRATION_SCORES:
             raise ConfigError(f"calibration_scores holds more than {MAX_CALIBRATION_SCORES} entries")
+        if self.value is not None and self.critic is not None:
+            raise ConfigError("a record holds a value or a critic, not both")
         if self.kind == "run" and (self.train is None or self.counters is None):
             raise ConfigError("a run's record needs its train settings and counters")
 
@@ -247,7 +253,10 @@ class RunRecord:
             raise CheckpointCorruptError(f"{where}/record.json: {error}") from error
 
     def _check_gate_inputs(self) -> None:
-        has = {"policy_disagreement": self.policy.heads > 1, "value_disagreement": self.value is not None}
+        has = {
+            "policy_disagreement": self.policy.heads > 1,
+            "value_disagreement": self.value is not None or self.critic is not None,
+        }
         if not has.get(self.gate.name, True):
             raise ConfigError(
                 f"the gate {self.gate.name!r} reads what this agent does not have (no value, or "
@@ -474,10 +483,13 @@ def agent_checkpoint(
         raise ConfigError(f"cannot save an agent whose model is a {type(model).__name__}{advice}")
     if not isinstance(policy, Policy):
         raise ConfigError(f"cannot save an agent whose policy is a {type(policy).__name__}: needs a Policy")
-    if value is not None and not isinstance(value, ValueEnsemble):
+    if value is not None and not isinstance(value, ValueEnsemble | PolicyValue):
         raise ConfigError(
-            f"cannot save an agent whose value is a {type(value).__name__}: needs a ValueEnsemble"
+            f"cannot save an agent whose value is a {type(value).__name__}: needs a ValueEnsemble "
+            "or a PolicyValue"
         )
+    if isinstance(value, PolicyValue) and value.policy is not policy:
+        raise ConfigError("cannot save an agent whose PolicyValue is of another policy than the agent's")
     if planner is None:
         planned = PlannerRecord("cem")
     else:
@@ -521,11 +533,14 @@ def agent_checkpoint(
         gate=gate_record(agent.gate, agent.gate_fit),
         agent=agent.config,
         env_kwargs=env_kwargs,
-        value=value.config if value is not None else None,
+        value=value.config if isinstance(value, ValueEnsemble) else None,
+        critic=value.critic.config if isinstance(value, PolicyValue) else None,
         threads=torch.get_num_threads(),
         versions=package_versions(),
     )
     tensors = {"dynamics": model.state_dict(), "policy": policy.state_dict(), **gate_tensors(agent.gate_fit)}
-    if value is not None:
+    if isinstance(value, ValueEnsemble):
         tensors["value"] = value.state_dict()
+    if isinstance(value, PolicyValue):
+        tensors["critic"] = value.critic.state_dict()
     return record, tensors

@@ -1,9 +1,18 @@
 """``models``: torch modules only (no gymnasium): the dynamics ensemble and its fitting, the policy,
-the value ensemble and normalisers (and the error types of :mod:`hybrid.errors` they raise)."""
+the critic of the current policy, the value ensemble and normalisers (and the error types of
+:mod:`hybrid.errors` they raise)."""
 
 from __future__ import annotations
 
 from hybrid.errors import ConfigError, HybridError, InputError
+from hybrid.models.critic import (
+    ActorCriticFitConfig,
+    CriticConfig,
+    PolicyValue,
+    QEnsemble,
+    actor_critic_updates,
+    critic_update,
+)
 from hybrid.models.device import resolve_device, set_threads
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction
 from hybrid.models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
@@ -13,7 +22,9 @@ from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig
 
 __all__ = [
     "ActionObjective",
+    "ActorCriticFitConfig",
     "ConfigError",
+    "CriticConfig",
     "EnsembleConfig",
     "EnsembleDynamics",
     "EnsembleLinear",
@@ -25,11 +36,15 @@ __all__ = [
     "Policy",
     "PolicyConfig",
     "PolicyFitConfig",
+    "PolicyValue",
     "Prediction",
+    "QEnsemble",
     "TransitionData",
     "ValueConfig",
     "ValueEnsemble",
     "ValueFitConfig",
+    "actor_critic_updates",
+    "critic_update",
     "fit_ensemble",
     "resolve_device",
     "set_threads",

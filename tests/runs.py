@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from hybrid.configs import flatten_fields, to_dict
+from hybrid.models.critic import ActorCriticFitConfig, CriticConfig
 from hybrid.models.dynamics import EnsembleConfig
 from hybrid.models.fitting import FitConfig
 from hybrid.models.policy import PolicyConfig, PolicyFitConfig
@@ -33,6 +34,15 @@ TINY = TrainConfig(
 
 TINY_VALUE = dataclasses.replace(TINY, use_value=True)
 """:data:`TINY` with the learned value (its checkpoints hold ``value.safetensors``)."""
+
+TINY_CRITIC = dataclasses.replace(
+    TINY,
+    use_critic=True,
+    exploration_noise=0.1,
+    critic=CriticConfig(ensemble_size=3, hidden_size=32),
+    critic_fit=ActorCriticFitConfig(batch_size=32),
+)
+""":data:`TINY` with the critic (its checkpoints hold ``critic.safetensors``)."""
 
 
 def tiny_flags(out: str, config: TrainConfig = TINY) -> list[str]:

@@ -13,7 +13,7 @@ from hybrid.episodes import evaluate
 from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
 from hybrid.eval.benchmarks.act_path import files_entered
 from hybrid.eval.benchmarks.adaptation import play
-from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, summary
+from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, render
 from hybrid.eval.benchmarks.planners import TimedModel, main, value_study
 from hybrid.eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
 from hybrid.gates import AlwaysPlan, NeverPlan
@@ -70,8 +70,34 @@ def test_the_learning_benchmark_scores_policies_on_the_evaluation_start_states()
 
     returns = episode_returns(Constant().act, "Pendulum-v1", 2)
     np.testing.assert_allclose(returns, evaluate(Constant(), "Pendulum-v1", 2, EVAL_SEED).returns)
-    mean, low, high = summary(np.array([[[1.0, 3.0], [0.0, 0.0]], [[5.0, 5.0], [2.0, 4.0]]]))
-    np.testing.assert_allclose([mean, low, high], [[3.5, 1.5], [2.0, 0.0], [5.0, 3.0]])
+
+
+def test_the_learning_table_reads_each_budget_at_the_last_round_within_it() -> None:
+    """Two training seeds: at 150 env steps the rounds ending at 100 count, at 250 those at
+    200; each cell is the t-interval of the seeds' means (t_0.975 with 1 degree of freedom is
+    12.706: the means 1 and 3 give 2.0 [-10.7, 14.7])."""
+
+    def run(policy: list[list[float]], final: float) -> dict:
+        rows = {"policy alone": [final], "planner always": [final + 1], "hybrid": [final + 2]}
+        return {
+            "steps": [100, 200],
+            "policy": policy,
+            "final": rows,
+            "hybrid_planner_share": 0.25,
+            "env_steps": 230,
+        }
+
+    document = {
+        "env": "Pendulum-v1",
+        "episodes": 2,
+        "runs": [run([[0.0, 2.0], [5.0, 5.0]], 10.0), run([[2.0, 4.0], [7.0, 7.0]], 20.0)],
+        "sac": {"steps": [150, 250], "runs": [{"sac": [[1.0], [4.0]]}, {"sac": [[3.0], [4.0]]}]},
+    }
+    lines = render(document).splitlines()
+    assert "| 150 | 2.0 [-10.7, 14.7] (n = 2) | 2.0 [-10.7, 14.7] (n = 2) |" in lines
+    assert "| 250 | 6.0 [-6.7, 18.7] (n = 2) | 4.0 [4.0, 4.0] (n = 2) |" in lines
+    assert "| hybrid | 17.0 [-46.5, 80.5] (n = 2) | 25% |" in lines
+    assert "| SAC at 150 | 2.0 [-10.7, 14.7] (n = 2) | |" in lines  # the last point within 230 steps
 
 
 def test_one_policy_step_crosses_seven_files_and_planning_reaches_the_planner() -> None:

@@ -3,6 +3,7 @@ those of the configs nested in it) are the flags; and which of its changes a res
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -11,6 +12,7 @@ from hybrid.errors import ConfigError
 from hybrid.gates import signal_names
 from hybrid.json_limits import parse_bounded
 from hybrid.models.benefit import BenefitConfig, BenefitFitConfig
+from hybrid.models.critic import ActorCriticFitConfig, CriticConfig
 from hybrid.models.dynamics import EnsembleConfig
 from hybrid.models.fitting import FitConfig
 from hybrid.models.limits import check_seed
@@ -110,13 +112,24 @@ class TrainConfig:
     """Learn a value and give the planners the terminal value ``gamma^H V(s_H)`` (on in the
     presets that need it; off by default: on Pendulum-v1 a value fitted to the 200 random seed
     steps misled the first round's planner, see docs/value.md)."""
+    use_critic: bool = False
+    """Learn a critic of the current policy (``hybrid.models.critic``: an ensemble of ``Q(s, a)``
+    with TD targets from the policy's action at ``s'``): the planners add ``gamma^H Q(s_H,
+    pi(s_H))``, the value-disagreement signal reads its members, and the policy ascends it at
+    every replay state besides imitating the planner's labels (``critic_fit``). Replaces
+    ``use_value`` (not both)."""
+    exploration_noise: float = 0.0
+    """Std of the Gaussian added to every action acted in a training round, as a share of the
+    action's half-range (clipped to the box; what is stored is what was acted): TD3's
+    exploration for the critic. 0: none."""
     value_from_iteration: int = 0
-    """With ``use_value``: the first round whose planner adds the terminal value (it is fitted
-    from the start, and the final agent always plans with it). Earlier rounds plan on the
-    reward alone: a value fitted to short random episodes can reward a behaviour that merely
-    outlasts them (InvertedPendulum: leaning and running into the rail), and a planner that
-    maximises it collects only that behaviour; fitted to the value-free planner's longer
-    episodes instead, it learns what keeps the pole up (docs/value.md)."""
+    """With ``use_value`` or ``use_critic``: the first round whose planner adds the terminal
+    value (it is fitted from the start, and the final agent always plans with it). Earlier
+    rounds plan on the reward alone: a value fitted to short random episodes can reward a
+    behaviour that merely outlasts them (InvertedPendulum: leaning and running into the
+    rail), and a planner that maximises it collects only that behaviour; fitted to the
+    value-free planner's longer episodes instead, it learns what keeps the pole up
+    (docs/value.md)."""
     reanalyse: Literal["off", "on_value", "every_round"] = "off"
     """Relabel stored DAgger states with the planner on the freshly fitted model and value
     (EfficientZero's and BMPC's reanalyse), in batched cold-started plans of ``label_batch``
@@ -161,6 +174,11 @@ class TrainConfig:
     """The value ensemble (with ``use_value``)."""
     value_fit: ValueFitConfig = field(default_factory=ValueFitConfig)
     """How the value is fitted (its seed is offset by the iteration)."""
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    """The critic (with ``use_critic``)."""
+    critic_fit: ActorCriticFitConfig = field(default_factory=ActorCriticFitConfig)
+    """How the critic and the policy train together every round (with ``use_critic``; its seed
+    is offset by the iteration); replaces ``policy_fit`` then."""
     learned_gate: BenefitConfig = field(default_factory=BenefitConfig)
     """The learned gate's network (:class:`~hybrid.gates.LearnedGate`)."""
     learned_gate_fit: BenefitFitConfig = field(default_factory=BenefitFitConfig)
@@ -216,8 +234,12 @@ class TrainConfig:
                 f"(--learned-gate-fit.least-states), but {self.iterations} rounds of "
                 f"{self.steps_per_iteration} steps label at most {labelled}"
             )
-        if self.gate == "value_disagreement" and not self.use_value:
-            raise ConfigError("--gate value_disagreement needs the value: add --use-value")
+        if self.gate == "value_disagreement" and not (self.use_value or self.use_critic):
+            raise ConfigError("--gate value_disagreement needs a value: add --use-value or --use-critic")
+        if self.use_value and self.use_critic:
+            raise ConfigError("--use-value and --use-critic are two values for one place: pick one")
+        if not (math.isfinite(self.exploration_noise) and 0.0 <= self.exploration_noise <= 10.0):
+            raise ConfigError(f"--exploration-noise must be in [0, 10], got {self.exploration_noise}")
 
 
 HARMLESS_CHANGES = frozenset(

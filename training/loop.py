@@ -50,10 +50,11 @@ from hybrid.gates import (
     signal_features,
 )
 from hybrid.json_limits import parse_bounded
+from hybrid.models.critic import PolicyValue, QEnsemble, actor_critic_updates
 from hybrid.models.device import set_threads
 from hybrid.models.dynamics import EnsembleDynamics
 from hybrid.models.limits import offset_seed
-from hybrid.models.policy import Policy, PolicyFitConfig
+from hybrid.models.policy import Policy
 from hybrid.models.value import ValueEnsemble
 from hybrid.planners import SamplingConfig, TrajectoryScorer, make_planner
 from hybrid.record import (
@@ -179,8 +180,19 @@ class Trainer:
         self.dynamics_config = dynamics_config
         self.model = EnsembleDynamics(self.S, self.A, dynamics_config)
         low = torch.as_tensor(self.env.action_space.low)
-        self.policy = Policy(self.S, low, torch.as_tensor(self.env.action_space.high), config.policy)
-        self.value = ValueEnsemble(self.S, config.value) if config.use_value else None
+        high = torch.as_tensor(self.env.action_space.high)
+        self.policy = Policy(self.S, low, high, config.policy)
+        self.critic = QEnsemble(self.S, low, high, config.critic) if config.use_critic else None
+        """The critic of the current policy (``use_critic``), trained with the policy."""
+        self.value: ValueEnsemble | PolicyValue | None = (
+            PolicyValue(self.critic, self.policy)
+            if self.critic is not None
+            else ValueEnsemble(self.S, config.value)
+            if config.use_value
+            else None
+        )
+        """What the planners, the agent and the gate read as the value: the critic's
+        ``Q(s, pi(s))``, the value of the data (``use_value``), or none."""
         self.gate_fit: GateFit | None = None
         """The combined and learned gates' fit of the last round (:meth:`_fit_gate`)."""
         needs = {"policy_disagreement": config.policy.heads > 1, "value_disagreement": self.value is not None}
@@ -219,7 +231,10 @@ class Trainer:
                 0,
                 1,
             )
-            self.log({**self._fit_dynamics(state, -1), **self._fit_value(state, -1)}, len(buffer))
+            metrics = {**self._fit_dynamics(state, -1), **self._fit_value(state, -1)}
+            if self.critic is not None:  # the critic learns from the seed steps, as SAC's does
+                metrics.update(self._fit_policy(state, -1, len(buffer)))
+            self.log(metrics, len(buffer))
         bar.update(len(state.buffer))
         while state.iteration < config.iterations:
             self._iterate(state, bar)
@@ -327,8 +342,7 @@ class Trainer:
         metrics.update(self._fit_value(state, i))
         if self._relabels(i):
             state.labels, metrics["policy/relabel_ms"] = self._reanalyse(state.labels, i + 1)
-        policy_fit = dataclasses.replace(config.policy_fit, seed=self._stream(config.policy_fit.seed, i))
-        metrics.update(self._fit_policy(state, policy_fit))
+        metrics.update(self._fit_policy(state, i, len(transitions)))
         metrics.update(self._fit_gate(state, round_scores, i))
         scores = self._gate_scores(round_scores)
         state.scores = scores
@@ -354,6 +368,7 @@ class Trainer:
         faults = self._env_faults()
         labelled = self._labelled_steps(state.iteration)
         unlabelled: list[np.ndarray] = []
+        noise = np.random.default_rng([self.config.seed, state.iteration, 13])
         for step in range(self.config.steps_per_iteration):
             choice = agent.choose(obs, label=bool(labelled[step]))
             assert choice.proposal is not None
@@ -368,7 +383,8 @@ class Trainer:
                 label_actions.append(choice.plan.actions[0].detach().cpu().float().numpy())
             elif choice.plan is None and self.config.labels == "batched":
                 unlabelled.append(obs)
-            result = faults.step(self.env, choice.action)
+            action = self._explore(choice.action, noise)
+            result = faults.step(self.env, action)
             if result is None:
                 if rows:
                     rows[-1] = (*rows[-1][:5], True)  # the episode so far ends truncated
@@ -378,7 +394,7 @@ class Trainer:
                 continue
             next_obs, reward, terminated, truncated, learnable = result
             if learnable:
-                rows.append((obs, choice.action, next_obs, reward, terminated, truncated))
+                rows.append((obs, action, next_obs, reward, terminated, truncated))
                 episode_return += reward
             bar.update(1)
             if terminated or truncated:
@@ -410,6 +426,16 @@ class Trainer:
         metrics["policy/label_share"] = len(labels) / steps
         arrays = {name: np.array(values, dtype=np.float64) for name, values in scores.items()}
         return transitions, labels, arrays, metrics
+
+    def _explore(self, action: np.ndarray, noise: np.random.Generator) -> np.ndarray:
+        """``action (A,)`` plus Gaussian noise of ``exploration_noise`` half-ranges, clipped to the
+        box (the action itself when the noise is 0)."""
+        if self.config.exploration_noise == 0.0:
+            return action
+        space = self.env.action_space
+        half = 0.5 * (space.high - space.low)
+        noisy = action + self.config.exploration_noise * half * noise.standard_normal(len(action))
+        return np.clip(noisy, space.low, space.high).astype(action.dtype)
 
     def _labelled_steps(self, iteration: int) -> np.ndarray:
         """``(steps_per_iteration,)`` bool: the steps of round ``iteration`` planned for a label
@@ -560,10 +586,25 @@ class Trainer:
                     ok[first + offset] = True
         return actions, ok, (time.perf_counter() - start) * 1e3 / max(len(obs), 1)
 
-    def _fit_policy(self, state: RunState, config: PolicyFitConfig) -> dict[str, float]:
-        """Distil the labels into the policy; with a value and ``value_weight`` > 0 it also
-        ascends the one-step model return ``r + gamma V(s')`` (model and value held fixed)."""
-        if self.value is None or config.value_weight == 0.0:
+    def _fit_policy(self, state: RunState, iteration: int, new_steps: int) -> dict[str, float]:
+        """Train the policy after round ``iteration`` (-1: the seed steps), which added
+        ``new_steps`` transitions. With the critic: ``updates_per_step`` gradient steps per new
+        step of the critic and the policy together (the policy ascends the critic at replay
+        states and imitates the labels, :func:`~hybrid.models.critic.actor_critic_updates`).
+        Else the labels are distilled into it; with the value of the data and ``value_weight``
+        > 0 it also ascends the one-step model return ``r + gamma V(s')`` (model and value held
+        fixed)."""
+        if self.critic is not None:
+            fit = dataclasses.replace(
+                self.config.critic_fit, seed=self._stream(self.config.critic_fit.seed, iteration + 1)
+            )
+            updates = max(1, round(fit.updates_per_step * new_steps))
+            labels = (state.labels.obs, state.labels.action)
+            return actor_critic_updates(self.critic, self.policy, state.buffer.arrays(), labels, updates, fit)
+        config = dataclasses.replace(
+            self.config.policy_fit, seed=self._stream(self.config.policy_fit.seed, iteration)
+        )
+        if not isinstance(self.value, ValueEnsemble) or config.value_weight == 0.0:
             return self.policy.fit(state.labels.obs, state.labels.action, config)
         scorer = TrajectoryScorer(self.model, self.task, value=self.value)
         held = [p for p in (*self.model.parameters(), *self.value.parameters()) if p.requires_grad]
@@ -576,8 +617,9 @@ class Trainer:
                 parameter.requires_grad_(True)
 
     def _fit_value(self, state: RunState, iteration: int) -> dict[str, float]:
-        """Refit the value (warm start) on the whole buffer; ``{}`` without a value."""
-        if self.value is None:
+        """Refit the value of the data (warm start) on the whole buffer; ``{}`` without one
+        (the critic trains with the policy, :meth:`_fit_policy`)."""
+        if not isinstance(self.value, ValueEnsemble):
             return {}
         fit = dataclasses.replace(
             self.config.value_fit, seed=self._stream(self.config.value_fit.seed, iteration + 1)
@@ -675,7 +717,8 @@ class Trainer:
                 budget=self._budget(state) if state.threshold is not None else None,
             ),
             agent=config.agent,
-            value=config.value if self.value is not None else None,
+            value=config.value if isinstance(self.value, ValueEnsemble) else None,
+            critic=config.critic if self.critic is not None else None,
             calibration_scores=tuple(float(s) for s in state.scores),
             threads=torch.get_num_threads(),
             versions=package_versions(),
@@ -693,7 +736,8 @@ class Trainer:
             {
                 "dynamics": self.model.state_dict(),
                 "policy": self.policy.state_dict(),
-                **({"value": self.value.state_dict()} if self.value is not None else {}),
+                **({"value": self.value.state_dict()} if isinstance(self.value, ValueEnsemble) else {}),
+                **({"critic": self.critic.state_dict()} if self.critic is not None else {}),
                 **gate_tensors(self.gate_fit),
             },
             {
@@ -707,8 +751,10 @@ class Trainer:
     def _resume(self) -> RunState:
         """The state of the newest checkpoint of the run being resumed (``run_state.resumed_state``)."""
         modules: dict[str, torch.nn.Module] = {"dynamics": self.model, "policy": self.policy}
-        if self.value is not None:
+        if isinstance(self.value, ValueEnsemble):
             modules["value"] = self.value
+        if self.critic is not None:
+            modules["critic"] = self.critic
         state, self.changes, self.gate_fit = resumed_state(
             self.run, self.config, self.spaces, modules, self.dynamics_config.device
         )

@@ -43,10 +43,23 @@ _BALANCING: dict[str, Any] = {
 }
 """The row of the MuJoCo balancing tasks (alive bonus, termination when the pole falls)."""
 
+_DOUBLE_PENDULUM: dict[str, Any] = {
+    # The balancing row with the critic of the current policy in place of the value of the data:
+    # with that value the policy stalled at about 450 from 5,500 env steps on (docs/results.md),
+    # since it only imitated the planner. The critic's policy ascends Q at every replay state, and
+    # TD3's exploration noise feeds the critic. 500 + 13 x 1,000 steps plus the calibration
+    # episodes stay within 15,000 env steps.
+    **{key: value for key, value in _BALANCING.items() if key not in ("use_value", "reanalyse")},
+    "use_critic": True,
+    "exploration_noise": 0.1,
+    "critic_fit.imitation_weight": 0.0,
+    "iterations": 13,
+}
+"""The row of InvertedDoublePendulum-v5."""
+
 PRESETS: dict[str, dict[str, Any]] = {
     "InvertedPendulum-v5": _BALANCING,
-    # the same kind of task: measured only by eval/benchmarks/learning.py (docs/results.md)
-    "InvertedDoublePendulum-v5": _BALANCING,
+    "InvertedDoublePendulum-v5": _DOUBLE_PENDULUM,
 }
 """Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""
 

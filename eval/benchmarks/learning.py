@@ -1,25 +1,27 @@
-"""Learning curves of ``hybrid-train`` against SAC (stable-baselines3) at the same env steps.
+"""Learning curves of ``hybrid-train`` against SAC (stable-baselines3) on the same start states.
 
-    python -m hybrid.eval.benchmarks.learning [--env InvertedPendulum-v5] [--seeds 0 1 2] [--episodes 20]
-        [--workers 2] [--out docs]
-    python -m hybrid.eval.benchmarks.learning --sac-only --steps 5000 10000 ... [--env ...] [--out ...]
+    python -m hybrid.eval.benchmarks.learning --env ENV --runs RUN [RUN ...] --sac SAC.json [--out DIR]
+    python -m hybrid.eval.benchmarks.learning --env ENV --seeds 0 1 2 [--workers 2] --sac SAC.json [--out DIR]
+    python -m hybrid.eval.benchmarks.learning --sac-only --env ENV --seeds 0 1 2 --steps 5000 10000 ...
+    python -m hybrid.eval.benchmarks.learning --render DIR/learning_<env>.json
 
-For every training seed, ``hybrid-train`` runs (in its own process) with the env's preset
-(``hybrid.training.presets``), every round's checkpoint kept. After each round, the System 1 policy
-*alone* (no imagination, no planning: what the amortised policy has learned) is evaluated on
-``--episodes`` start states
-(reset seeds ``10_000 + j``, never used in training); after the last round the hybrid agent
-(its calibrated gate, planning when unsure) too. SAC with stable-baselines3's defaults
-(``pip install -e ".[bench]"``) trains with the same seed for as many env steps, and its
-deterministic policy is evaluated at the hybrid's round boundaries on the same start states.
-Every job runs in its own process on one torch thread (``--workers`` at a time).
+``--runs`` reads finished ``hybrid-train`` runs (one per training seed, trained with
+``--keep-checkpoints`` large enough to keep every round, and its final evaluation on): after
+every round the System 1 policy *alone* (no imagination, no planning: what the amortised policy
+has learned) is evaluated on ``--episodes`` start states (reset seeds ``10_000 + j``, never used
+in training); the final three rows (policy alone, planner always, the hybrid at its calibrated
+share) are the run's own ``evaluation.json`` (the same start states: ``hybrid-train``'s
+``--eval-seed`` is 10,000). ``--seeds`` trains those runs first (each in its own process, the
+env's preset, ``--workers`` at a time). ``--sac-only`` trains SAC (stable-baselines3's defaults,
+``pip install -e ".[bench]"``) on each seed and evaluates its deterministic policy at ``--steps``
+on the same start states: ``DIR/learning_sac_<env>.json``, the reference a hybrid curve is read
+against (``--sac``).
 
-Prints a table (mean return over training seeds, its min and max, and ``n``) and writes
-``OUT/learning_<env>.png`` (the mean with a min-max band over training seeds) and
-``OUT/learning_<env>.json`` (every episode's return).
-
-``--sac-only`` trains and evaluates SAC alone at the given ``--steps`` (the reference curve of an
-env, measured once and read by later runs of the hybrid): ``OUT/learning_sac_<env>.json``.
+Writes ``DIR/learning_<env>.json`` (every episode's return) and ``DIR/learning_<env>.png``
+(means over training seeds with their 95% t-intervals), and prints the table that ``--render``
+prints again from the JSON: at each SAC evaluation point, the hybrid's policy alone at its last
+round within that many env steps, and SAC there; then the final three rows. Every interval is
+a Student-t interval over the training seeds' mean returns, with ``n`` beside it.
 """
 
 from __future__ import annotations
@@ -41,10 +43,14 @@ import torch
 
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
-from hybrid.episodes import evaluate
+from hybrid.eval.stats import mean_interval
+from hybrid.json_limits import parse_bounded
+from hybrid.outputs import write_atomic
 
 EVAL_SEED = 10_000
 """Evaluation episode ``j`` resets with seed ``EVAL_SEED + j`` (the training runs use others)."""
+AGENTS = ("policy alone", "planner always", "hybrid")
+"""The final rows, as ``hybrid-train``'s ``evaluation.json`` names them."""
 
 
 class PolicyActor:
@@ -77,31 +83,46 @@ def episode_returns(act: Any, env_id: str, episodes: int) -> list[float]:
     return returns
 
 
-def hybrid_curve(env_id: str, seed: int, episodes: int) -> dict[str, Any]:
-    """One training seed of ``hybrid-train`` (its own process, the env's preset, every round's
-    checkpoint kept), evaluated after every round."""
+def run_curve(run: str | Path, env_id: str, episodes: int) -> dict[str, Any]:
+    """One finished run: the policy alone after every round, and the run's final evaluation."""
     torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as directory:
-        command = [sys.executable, "-m", "hybrid.training.cli", "--env", env_id, "--seed", str(seed)]
-        command += ["--out", directory, "--eval-episodes", "0", "--keep-checkpoints", "1000", "--no-progress"]
-        subprocess.run(command, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True)
-        checkpoints = list_checkpoints(directory)
-        steps, policy_returns = [], []
-        for checkpoint in checkpoints:
-            if checkpoint.name.endswith("_calibrated"):
-                continue
-            steps.append(int(read_checkpoint(checkpoint, parts=()).record["counters"]["env_steps"]))
-            policy = HybridAgent.from_checkpoint(checkpoint, gate="never").policy
-            policy_returns.append(episode_returns(PolicyActor(policy).act, env_id, episodes))
-        final = read_checkpoint(checkpoints[-1], parts=()).record["counters"]["env_steps"]
-        hybrid = evaluate(HybridAgent.from_checkpoint(checkpoints[-1]), env_id, episodes, EVAL_SEED)
+    run = Path(run)
+    evaluation = parse_bounded((run / "evaluation.json").read_text(), f"{run}/evaluation.json")
+    missing = [name for name in AGENTS if name not in evaluation]
+    if missing:
+        raise SystemExit(f"{run}/evaluation.json lacks {missing}: train with --eval-episodes > 0")
+    config = parse_bounded((run / "config.json").read_text(), f"{run}/config.json")
+    if config.get("env") != env_id or config.get("eval_seed") != EVAL_SEED:
+        raise SystemExit(f"{run} trained {config.get('env')} evaluated from seed {config.get('eval_seed')}")
+    steps, policy_returns = [], []
+    checkpoints = list_checkpoints(run)
+    for checkpoint in checkpoints:
+        if checkpoint.name.endswith("_calibrated"):
+            continue
+        steps.append(int(read_checkpoint(checkpoint, parts=()).record["counters"]["env_steps"]))
+        policy = HybridAgent.from_checkpoint(checkpoint, gate="never").policy
+        policy_returns.append(episode_returns(PolicyActor(policy).act, env_id, episodes))
+    final = read_checkpoint(checkpoints[-1], parts=()).record["counters"]["env_steps"]
     return {
+        "seed": config["seed"],
         "steps": steps,
         "policy": policy_returns,
-        "hybrid": hybrid.returns.tolist(),
-        "hybrid_planner_share": hybrid.planner_share,
+        "final": {name: evaluation[name]["returns"] for name in AGENTS},
+        "hybrid_planner_share": evaluation["hybrid"]["planner_share"],
         "env_steps": int(final),
     }
+
+
+def train_and_curve(env_id: str, seed: int, episodes: int) -> dict[str, Any]:
+    """One training seed of ``hybrid-train`` (its own process, the env's preset, every round's
+    checkpoint kept, the final evaluation on ``episodes`` start states), then :func:`run_curve`."""
+    with tempfile.TemporaryDirectory() as directory:
+        command = [sys.executable, "-m", "hybrid.training.cli", "--env", env_id, "--seed", str(seed)]
+        command += ["--out", directory, "--eval-episodes", str(episodes), "--keep-checkpoints", "1000"]
+        command += ["--eval-seed", str(EVAL_SEED), "--no-progress"]
+        environment = {**os.environ, "OMP_NUM_THREADS": "1"}
+        subprocess.run(command, check=True, env=environment, capture_output=True)
+        return run_curve(directory, env_id, episodes)
 
 
 def sac_curve(env_id: str, seed: int, steps: Sequence[int], episodes: int) -> dict[str, Any]:
@@ -122,27 +143,94 @@ def sac_curve(env_id: str, seed: int, steps: Sequence[int], episodes: int) -> di
     return {"steps": list(steps), "sac": returns}
 
 
-def summary(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``curves (seeds, points, episodes)`` -> mean, min and max over seeds of each seed's mean."""
-    per_seed = curves.mean(axis=2)
-    return per_seed.mean(axis=0), per_seed.min(axis=0), per_seed.max(axis=0)
+def cell(per_seed: Sequence[float]) -> str:
+    """``mean [low, high] (n = k)``: the 95% t-interval over training seeds."""
+    interval = mean_interval(list(per_seed))
+    return f"{interval.mean:,.1f} [{interval.low:,.1f}, {interval.high:,.1f}] (n = {interval.n})"
 
 
-def plot(path: Path, env_id: str, steps: list[int], series: dict[str, np.ndarray], seeds: int) -> None:
+def _at_most(steps: Sequence[int], budget: int) -> int | None:
+    """Index of the last of ``steps`` that is at most ``budget``."""
+    within = [index for index, step in enumerate(steps) if step <= budget]
+    return within[-1] if within else None
+
+
+def render(document: dict[str, Any]) -> str:
+    """The markdown table of a ``learning_<env>.json``."""
+    runs, sac = document["runs"], document["sac"]
+    episodes, env_id = document["episodes"], document["env"]
+    lines = [
+        f"{env_id}: mean return of {episodes} evaluation episodes (start states {EVAL_SEED}-"
+        f"{EVAL_SEED + episodes - 1}) per training seed; 95% t-interval over training seeds",
+        "",
+        "| env steps (at most) | hybrid: policy alone | SAC (stable-baselines3) |",
+        "|---:|---:|---:|",
+    ]
+    for index, budget in enumerate(sac["steps"]):
+        rounds = [_at_most(run["steps"], budget) for run in runs]
+        hybrid = (
+            cell([np.mean(run["policy"][r]) for run, r in zip(runs, rounds, strict=True)])
+            if None not in rounds
+            else "(no round yet)"
+        )
+        sac_cell = cell([np.mean(seed["sac"][index]) for seed in sac["runs"]])
+        lines.append(f"| {budget:,} | {hybrid} | {sac_cell} |")
+    used = [run["env_steps"] for run in runs]
+    share = float(np.mean([run["hybrid_planner_share"] for run in runs]))
+    lines += [
+        "",
+        f"After the last round ({min(used):,}-{max(used):,} env steps, calibration included):",
+        "",
+        "| agent | return | planner share |",
+        "|---|---:|---:|",
+    ]
+    for name in AGENTS:
+        planned = {"policy alone": "0%", "planner always": "100%", "hybrid": f"{share:.0%}"}[name]
+        lines.append(f"| {name} | {cell([np.mean(run['final'][name]) for run in runs])} | {planned} |")
+    budget_index = _at_most(sac["steps"], max(used))
+    if budget_index is not None:
+        step = sac["steps"][budget_index]
+        lines.append(
+            f"| SAC at {step:,} | {cell([np.mean(s['sac'][budget_index]) for s in sac['runs']])} | |"
+        )
+    return "\n".join(lines)
+
+
+def plot(path: Path, document: dict[str, Any]) -> None:
+    """Means over training seeds with their t-intervals: the hybrid's policy alone per round,
+    SAC at its points, and the final three rows at the last round's env steps."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot
 
+    runs, sac = document["runs"], document["sac"]
     figure, axes = pyplot.subplots(figsize=(6.4, 4.0))
-    for name, curves in series.items():
-        mean, low, high = summary(curves)
-        axes.plot(steps, mean, marker="o", label=name)
-        axes.fill_between(steps, low, high, alpha=0.2)
+    steps = runs[0]["steps"]
+    series = {
+        "hybrid: policy alone": (
+            steps,
+            [[np.mean(run["policy"][i]) for run in runs] for i in range(len(steps))],
+        ),
+        "SAC (stable-baselines3)": (
+            sac["steps"],
+            [[np.mean(seed["sac"][i]) for seed in sac["runs"]] for i in range(len(sac["steps"]))],
+        ),
+    }
+    for name, (xs, per_point) in series.items():
+        intervals = [mean_interval(values) for values in per_point]
+        axes.plot(xs, [i.mean for i in intervals], marker="o", label=name)
+        axes.fill_between(xs, [i.low for i in intervals], [i.high for i in intervals], alpha=0.2)
+    last = max(run["env_steps"] for run in runs)
+    for name, marker in (("planner always", "s"), ("hybrid", "D")):
+        interval = mean_interval([np.mean(run["final"][name]) for run in runs])
+        errors = [[interval.mean - interval.low], [interval.high - interval.mean]]
+        axes.errorbar([last], [interval.mean], yerr=errors, marker=marker, capsize=3, label=f"{name} (final)")
     axes.set_xlabel("env steps")
-    axes.set_ylabel(f"return (mean of {curves.shape[2]} episodes)")
-    axes.set_title(f"{env_id}\nmean and min-max over n = {seeds} training seeds", fontsize=10)
-    axes.legend()
+    axes.set_ylabel(f"return (mean of {document['episodes']} episodes)")
+    n = len(runs)
+    axes.set_title(f"{document['env']}\nmean and 95% t-interval over n = {n} training seeds", fontsize=10)
+    axes.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     pyplot.close(figure)
@@ -151,32 +239,36 @@ def plot(path: Path, env_id: str, steps: list[int], series: dict[str, np.ndarray
 def sac_reference(
     env_id: str, seeds: Sequence[int], steps: Sequence[int], episodes: int, workers: int, out: Path
 ) -> None:
-    """SAC alone on ``seeds``, evaluated at ``steps``: prints the table, writes
+    """SAC alone on ``seeds``, evaluated at ``steps``: prints each point, writes
     ``out/learning_sac_<env>.json`` (every episode's return)."""
     with ProcessPoolExecutor(workers) as pool:
         runs = [job.result() for job in [pool.submit(sac_curve, env_id, s, steps, episodes) for s in seeds]]
-    returns = np.array([run["sac"] for run in runs])
-    print(f"{env_id}: SAC, {episodes} evaluation episodes per point, n = {len(seeds)} training seeds")
+    print(f"{env_id}: SAC, {episodes} evaluation episodes per point")
     for index, step in enumerate(steps):
-        mean, low, high = (v[index] for v in summary(returns))
-        print(f"{step:>9}  {mean:8.1f} [{low:7.1f}, {high:7.1f}]")
+        print(f"{step:>9,}  {cell([np.mean(run['sac'][index]) for run in runs])}")
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"learning_sac_{env_id.replace('/', '_')}.json"
     document = {"env": env_id, "seeds": list(seeds), "steps": list(steps), "episodes": episodes, "sac": runs}
-    path.write_text(json.dumps(document, indent=1))
+    write_atomic(path, json.dumps(document, indent=1))
     print(f"wrote {path}")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="InvertedPendulum-v5")
+    parser.add_argument("--env", default="InvertedDoublePendulum-v5")
+    parser.add_argument("--runs", nargs="+", help="finished hybrid-train runs, one per training seed")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per point")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default="docs")
+    parser.add_argument("--sac", help="learning_sac_<env>.json: the SAC reference (from --sac-only)")
+    parser.add_argument("--out", default="docs/results")
     parser.add_argument("--sac-only", action="store_true", help="SAC alone, evaluated at --steps")
     parser.add_argument("--steps", type=int, nargs="+", help="with --sac-only: the evaluation points")
+    parser.add_argument("--render", help="print the table of a learning_<env>.json")
     args = parser.parse_args(argv)
+    if args.render:
+        print(render(parse_bounded(Path(args.render).read_text(), args.render)))
+        return
     if len(set(args.seeds)) != len(args.seeds):
         parser.error(f"--seeds must be distinct, got {args.seeds}")
     if args.sac_only:
@@ -184,43 +276,33 @@ def main(argv: Sequence[str] | None = None) -> None:
             parser.error(f"--sac-only needs increasing positive --steps, got {args.steps}")
         sac_reference(args.env, args.seeds, args.steps, args.episodes, args.workers, Path(args.out))
         return
+    if not args.sac:
+        parser.error("--sac learning_sac_<env>.json is needed (make one with --sac-only)")
+    sac = parse_bounded(Path(args.sac).read_text(), args.sac)
+    if sac["env"] != args.env or sac["episodes"] != args.episodes:
+        parser.error(f"{args.sac} is SAC on {sac['env']} with {sac['episodes']} episodes a point")
     with ProcessPoolExecutor(args.workers) as pool:
-        hybrid = [pool.submit(hybrid_curve, args.env, s, args.episodes) for s in args.seeds]
-        hybrid = [job.result() for job in hybrid]
-        steps = hybrid[0]["steps"]
-        if any(run["steps"] != steps for run in hybrid):
-            raise RuntimeError(
-                f"the runs ended their rounds at different steps: {[r['steps'] for r in hybrid]}"
-            )
-        sac = [pool.submit(sac_curve, args.env, s, steps, args.episodes) for s in args.seeds]
-        sac = [job.result() for job in sac]
-    policy = np.array([run["policy"] for run in hybrid])
-    sac_returns = np.array([run["sac"] for run in sac])
-    n = len(args.seeds)
-    print(f"{args.env}: {args.episodes} evaluation episodes per point, n = {n} training seeds")
-    print(f"{'env steps':>9}  {'hybrid: policy alone':>26}  {'SAC':>26}")
-    for index, step in enumerate(steps):
-        cells = []
-        for curves in (policy, sac_returns):
-            mean, low, high = (v[index] for v in summary(curves))
-            cells.append(f"{mean:8.1f} [{low:7.1f}, {high:7.1f}]")
-        print(f"{step:>9}  {cells[0]:>26}  {cells[1]:>26}")
-    final = np.array([np.mean(run["hybrid"]) for run in hybrid])
-    share = np.mean([run["hybrid_planner_share"] for run in hybrid])
-    used = [run["env_steps"] for run in hybrid]
-    print(
-        f"hybrid agent after the last round ({min(used)}-{max(used)} env steps, calibration included): "
-        f"{final.mean():.1f} [{final.min():.1f}, {final.max():.1f}] (n = {n}), "
-        f"planning on {share:.0%} of steps"
-    )
+        if args.runs:
+            jobs = [pool.submit(run_curve, run, args.env, args.episodes) for run in args.runs]
+        else:
+            jobs = [pool.submit(train_and_curve, args.env, seed, args.episodes) for seed in args.seeds]
+        runs = [job.result() for job in jobs]
+    if len({tuple(run["steps"]) for run in runs}) != 1:
+        raise SystemExit(f"the runs ended their rounds at different steps: {[r['steps'] for r in runs]}")
+    document = {
+        "env": args.env,
+        "seeds": [run["seed"] for run in runs],
+        "episodes": args.episodes,
+        "runs": runs,
+        "sac": {"steps": sac["steps"], "runs": sac["sac"], "source": Path(args.sac).name},
+    }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     name = args.env.replace("/", "_")
-    series = {"hybrid: policy alone": policy, "SAC (stable-baselines3)": sac_returns}
-    plot(out / f"learning_{name}.png", args.env, steps, series, n)
-    document = {"env": args.env, "seeds": args.seeds, "steps": steps, "hybrid": hybrid, "sac": sac}
-    (out / f"learning_{name}.json").write_text(json.dumps(document, indent=1))
-    print(f"wrote {out / f'learning_{name}.png'}, {out / f'learning_{name}.json'}")
+    write_atomic(out / f"learning_{name}.json", json.dumps(document, indent=1))
+    plot(out / f"learning_{name}.png", document)
+    print(render(document))
+    print(f"wrote {out / f'learning_{name}.json'}, {out / f'learning_{name}.png'}")
 
 
 if __name__ == "__main__":

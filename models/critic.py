@@ -1,0 +1,431 @@
+"""A critic of the current policy: ``E`` action values ``Q_e(s, a)`` learned off-policy from the
+replay, and the policy's value ``V_e(s) = Q_e(s, pi(s))`` that the planners add at the horizon.
+
+**Why.** :class:`~hybrid.models.value.ValueEnsemble` is ``V(s)`` of the agents that collected the
+data (random steps, older agents). A ``Q`` with TD targets bootstrapped by the *current* policy's
+action at ``s'`` corrects that off-policy (the policy-evaluation half of SAC, TD3, TD-MPC2 and
+LOOP), and ``Q(s, pi(s))`` is what a policy can ascend at every replay state, not only where the
+planner left a label.
+
+**Targets** (:meth:`QEnsemble.td_targets`): ``y = r + gamma (1 - terminated) min_{e in I}
+Q'_e(s', a')`` with ``a' = pi(s')`` plus clipped Gaussian noise in the ``[-1, 1]`` action scale
+(TD3's target-policy smoothing, ``target_noise``), ``I`` a random subset of ``target_subset``
+members drawn per update (REDQ; TD-MPC2 takes 2 of 5), ``Q'`` the target network, a Polyak
+average of the online one (``Q' <- (1 - tau) Q' + tau Q`` after every update). A time limit
+(``truncated``) bootstraps, a termination does not: only ``terminated`` enters. Every member
+regresses onto the same target.
+
+**The policy's objective** (:func:`actor_critic_updates`): ``-critic_weight Q(s, pi(s)) / |Q| +
+imitation_weight * sum_k |pi_k(s_l) - a_l|^2``. ``pi(s)`` is the acting action (the mean of the
+heads) at replay states ``s``, ``Q`` the mean of ``target_subset`` online members drawn per
+update (TD-MPC2's), scaled by a running mean of ``|Q|`` (scale-free, as TD3+BC's
+``lambda = alpha / mean |Q|`` and TD-MPC2's running scale); the second term is each head's
+squared error to the planner's labels ``a_l`` at their states ``s_l`` in the ``[-1, 1]`` action
+scale, each head on its own draw of the labels (so the heads keep the spread the gate reads).
+``imitation_weight = 0`` is TD3's actor; without labels the imitation term is 0. The critic
+term is on the acting action, not on each head: that is the action the agent takes, and one
+critic call per row instead of ``K`` keeps an update at about the cost of SAC's. The policy is
+deterministic (its heads' spread is a gate signal), so there is no entropy bonus as in SAC and
+TD-MPC2: exploration is TD3's, Gaussian noise on the acted action
+(``TrainConfig.exploration_noise``) and the target smoothing above.
+
+The networks are MLPs on the normalised observation and the action in ``[-1, 1]``, with a layer
+norm (no affine) after every hidden layer, run as one batched matmul per layer for all members.
+Each call of :func:`actor_critic_updates` makes fresh Adam optimisers, so everything the next call
+reads is in the weights (online and target) and a checkpoint resumes bit for bit.
+
+Shapes: ``S`` observation size, ``A`` action size, ``E`` members, ``K`` policy heads, ``B`` batch,
+``N`` stored transitions, ``L`` labels.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import typing
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.nn import functional
+from tqdm.auto import tqdm
+
+from hybrid.errors import ConfigError, InputError
+from hybrid.models.device import resolve_device
+from hybrid.models.layers import EnsembleLinear, Normalizer, refit_input_statistics
+from hybrid.models.limits import check_count, check_network, check_seed
+
+if typing.TYPE_CHECKING:
+    from hybrid.models.policy import Policy
+
+MAX_UPDATES_PER_STEP = 64
+"""Gradient steps per new env step at most (REDQ's update-to-data ratio is 20)."""
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """Architecture, discount and target network of :class:`QEnsemble`."""
+
+    ensemble_size: int = 5
+    """Number of action values ``E``."""
+    hidden_size: int = 256
+    """Width of every hidden layer."""
+    hidden_layers: int = 2
+    """Number of hidden layers (SiLU after a layer norm)."""
+    discount: float = 0.99
+    """``gamma``: ``Q`` is of ``sum_k gamma^k r_{t+k}``; the planners use it for ``gamma^H``."""
+    target_subset: int = 2
+    """Members whose minimum makes each TD target (drawn anew per update; at most ``E``)."""
+    polyak: float = 0.005
+    """``tau``: the target network moves this share of the way to the online one per update."""
+    device: str = "auto"
+    """``"auto"`` (CUDA when available, else CPU), or a torch device string."""
+
+    def __post_init__(self) -> None:
+        check_network(self, "ensemble_size")
+        check_count(type(self).__name__, "target_subset", self.target_subset, self.ensemble_size)
+        if not (math.isfinite(self.discount) and 0.0 < self.discount < 1.0):
+            raise ConfigError(f"CriticConfig.discount must be in (0, 1), got {self.discount}")
+        if not (math.isfinite(self.polyak) and 0.0 < self.polyak <= 1.0):
+            raise ConfigError(f"CriticConfig.polyak must be in (0, 1], got {self.polyak}")
+
+
+@dataclass(frozen=True)
+class ActorCriticFitConfig:
+    """How :func:`actor_critic_updates` trains the critic and the policy together."""
+
+    updates_per_step: float = 1.0
+    """Gradient steps (each: one critic step, one policy step, one target update) per env step
+    added since the last call (SAC's and TD3's ratio is 1)."""
+    batch_size: int = 256
+    """Replay rows per gradient step (and label rows per policy head)."""
+    critic_learning_rate: float = 3e-4
+    """Adam step size of the critic."""
+    policy_learning_rate: float = 3e-4
+    """Adam step size of the policy."""
+    imitation_weight: float = 1.0
+    """Weight of the squared error to the planner's labels against the scaled ``-Q`` term."""
+    critic_weight: float = 1.0
+    """Weight of the scaled ``-Q`` term (0: the policy only imitates, the critic still learns:
+    the ablation of the critic term)."""
+    target_noise: float = 0.2
+    """Std of the Gaussian added to ``pi(s')`` in the targets, in the ``[-1, 1]`` action scale."""
+    target_noise_clip: float = 0.5
+    """The target noise is clipped to ``[-clip, clip]``."""
+    seed: int = 0
+    """Seeds the minibatches, the target subsets and the target noise."""
+    progress: bool = False
+    """Show a tqdm bar."""
+
+    def __post_init__(self) -> None:
+        owner = type(self).__name__
+        if not (math.isfinite(self.updates_per_step) and 0.0 < self.updates_per_step <= MAX_UPDATES_PER_STEP):
+            raise ConfigError(
+                f"{owner}.updates_per_step must be in (0, {MAX_UPDATES_PER_STEP}], "
+                f"got {self.updates_per_step}"
+            )
+        check_count(owner, "batch_size", self.batch_size, 1_000_000)
+        for name in ("critic_learning_rate", "policy_learning_rate"):
+            rate = getattr(self, name)
+            if not (math.isfinite(rate) and rate > 0.0):
+                raise ConfigError(f"{owner}.{name} must be finite and > 0, got {rate}")
+        for name in ("imitation_weight", "critic_weight", "target_noise", "target_noise_clip"):
+            number = getattr(self, name)
+            if not (math.isfinite(number) and number >= 0.0):
+                raise ConfigError(f"{owner}.{name} must be finite and >= 0, got {number}")
+        check_seed(owner, "seed", self.seed)
+
+
+class _QNetworks(nn.Module):
+    """``E`` MLPs on ``[normalised obs, action in [-1, 1]]`` -> ``(E, B)``."""
+
+    def __init__(self, observation_size: int, action_size: int, config: CriticConfig) -> None:
+        super().__init__()
+        E, width = config.ensemble_size, config.hidden_size
+        sizes = [observation_size + action_size] + [width] * config.hidden_layers
+        self.hidden = nn.ModuleList(EnsembleLinear(E, a, b) for a, b in itertools.pairwise(sizes))
+        self.head = EnsembleLinear(E, width, 1)
+
+    def forward(self, features: Tensor, members: Tensor | None = None) -> Tensor:
+        """``features (M, B, S + A)`` -> ``(M, B)``: the ``M`` members ``members`` (indices; all
+        ``E`` when ``None``)."""
+
+        def affine(layer: EnsembleLinear, x: Tensor) -> Tensor:
+            if members is None:
+                return layer(x)
+            return torch.baddbmm(layer.bias[members], x, layer.weight[members])
+
+        h = features
+        for layer in self.hidden:
+            h = affine(typing.cast(EnsembleLinear, layer), h)
+            h = functional.silu(functional.layer_norm(h, h.shape[-1:]))
+        return affine(self.head, h)[..., 0]
+
+
+class QEnsemble(nn.Module):
+    """``E`` action values ``Q_e(s, a)`` and their target network (see the module docstring).
+
+    Args:
+        observation_size: ``S``.
+        low, high: the action box ``(A,)``, finite, ``low < high``.
+        config: the architecture, discount and target network.
+    """
+
+    low: Tensor
+    high: Tensor
+
+    def __init__(
+        self, observation_size: int, low: Tensor, high: Tensor, config: CriticConfig | None = None
+    ) -> None:
+        super().__init__()
+        if not (isinstance(observation_size, int) and observation_size >= 1):
+            raise ConfigError(f"observation_size must be an integer >= 1, got {observation_size!r}")
+        low = torch.as_tensor(low, dtype=torch.float32, device="cpu")
+        high = torch.as_tensor(high, dtype=torch.float32, device="cpu")
+        if low.ndim != 1 or low.shape != high.shape or not bool((low < high).all()):
+            raise ConfigError(f"low and high must be (A,) bounds with low < high, got {low} and {high}")
+        if not bool(torch.isfinite(low).all() & torch.isfinite(high).all()):
+            raise ConfigError(f"low and high must be finite, got {low.tolist()} and {high.tolist()}")
+        self.config = config if config is not None else CriticConfig()
+        self.observation_size, self.action_size = observation_size, int(low.shape[0])
+        self.ensemble_size, self.discount = self.config.ensemble_size, self.config.discount
+        self.online = _QNetworks(observation_size, self.action_size, self.config)
+        self.target = _QNetworks(observation_size, self.action_size, self.config)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        self.input_normalizer = Normalizer(observation_size)
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+        self.to(resolve_device(self.config.device))
+
+    @property
+    def device(self) -> torch.device:
+        """Where the weights live."""
+        return self.online.head.weight.device
+
+    def _features(self, obs: Tensor, action: Tensor, members: Tensor | None) -> Tensor:
+        """``obs (B, S)``, ``action (B, A)`` in the box -> ``(M, B, S + A)``, ``M`` members."""
+        dtype = self.online.head.weight.dtype
+        scaled = 2.0 * (action.to(dtype) - self.low) / (self.high - self.low) - 1.0
+        joined = torch.cat([self.input_normalizer(obs.to(dtype)), scaled], dim=-1)
+        return joined.expand(self.ensemble_size if members is None else len(members), *joined.shape)
+
+    def _checked(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+        if obs.shape[-1:] != (self.observation_size,) or action.shape != (*obs.shape[:-1], self.action_size):
+            raise InputError(
+                f"expected obs (..., {self.observation_size}) and action (..., {self.action_size}) "
+                f"with one batch shape, got {tuple(obs.shape)} and {tuple(action.shape)}"
+            )
+        batch = obs.shape[:-1]
+        return obs.reshape(-1, self.observation_size), action.reshape(-1, self.action_size), batch
+
+    def q_values(self, obs: Tensor, action: Tensor, members: Tensor | None = None) -> Tensor:
+        """The online members' ``Q``: ``obs (..., S)``, ``action (..., A)`` -> ``(M, ...)``, every
+        member (``M = E``) or the indices ``members (M,)``; differentiable in both inputs."""
+        flat_obs, flat_action, batch = self._checked(obs, action)
+        features = self._features(flat_obs, flat_action, members)
+        return self.online(features, members).reshape(len(features), *batch)
+
+    def target_values(self, obs: Tensor, action: Tensor, members: Tensor | None = None) -> Tensor:
+        """The target members' ``Q'``: ``(..., S)``, ``(..., A)`` -> ``(M, ...)``, no gradient."""
+        flat_obs, flat_action, batch = self._checked(obs, action)
+        with torch.no_grad():
+            features = self._features(flat_obs, flat_action, members)
+            return self.target(features, members).reshape(len(features), *batch)
+
+    def td_targets(
+        self,
+        reward: Tensor,
+        terminated: Tensor,
+        next_obs: Tensor,
+        next_action: Tensor,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """``y = r + gamma (1 - terminated) min_{e in I} Q'_e(s', a')``: ``reward (B,)``,
+        ``terminated (B,)`` bool, ``next_obs (B, S)``, ``next_action (B, A)`` -> ``(B,)``; ``I`` is
+        ``target_subset`` members drawn from ``generator``."""
+        subset = torch.randperm(self.ensemble_size, generator=generator)[: self.config.target_subset]
+        bootstrap = self.target_values(next_obs, next_action, subset.to(self.device)).min(dim=0).values
+        alive = 1.0 - terminated.to(bootstrap.dtype)
+        return reward.to(bootstrap.dtype) + self.discount * alive * bootstrap
+
+    def update_target(self) -> None:
+        """``Q' <- (1 - tau) Q' + tau Q`` for every weight."""
+        with torch.no_grad():
+            for target, online in zip(self.target.parameters(), self.online.parameters(), strict=True):
+                target.lerp_(online, self.config.polyak)
+
+    def refit_statistics(self, obs: Tensor) -> None:
+        """New input statistics from ``obs (N, S)``, the observation rows of both networks' first
+        layer adjusted so that neither function changes (as
+        :func:`~hybrid.models.layers.refit_input_statistics` does for a network of the obs alone)."""
+        mean, std = self.input_normalizer.statistics(obs.to(self.online.head.weight.dtype))
+        old_mean, old_std, S = self.input_normalizer.mean, self.input_normalizer.std, self.observation_size
+        with torch.no_grad():
+            for networks in (self.online, self.target):
+                first = typing.cast(EnsembleLinear, networks.hidden[0])
+                first.bias.add_((((mean - old_mean) / old_std) @ first.weight[:, :S]).unsqueeze(1))
+                first.weight[:, :S].mul_((std / old_std)[None, :, None])
+        self.input_normalizer.set_statistics(mean, std)
+
+
+class PolicyValue:
+    """The policy's value under the critic, ``V_e(s) = Q_e(s, pi(s))`` with ``pi`` the policy's
+    acting action (the mean of its heads): a :class:`~hybrid.core.ValueFunction` the planners add
+    at the horizon and the value-disagreement signal reads.
+
+    Args:
+        critic: the action values.
+        policy: the policy whose value it is (read at every call: it follows the policy's training).
+    """
+
+    def __init__(self, critic: QEnsemble, policy: Policy) -> None:
+        if (critic.observation_size, critic.action_size) != (policy.observation_size, policy.action_size):
+            raise ConfigError(
+                f"the critic reads (S, A) = ({critic.observation_size}, {critic.action_size}), the "
+                f"policy ({policy.observation_size}, {policy.action_size})"
+            )
+        self.critic, self.policy = critic, policy
+        self.observation_size = critic.observation_size
+        self.ensemble_size = critic.ensemble_size
+        self.discount = critic.discount
+
+    def values(self, obs: Tensor) -> Tensor:
+        """Every member's ``Q(s, pi(s))``: ``obs (..., S)`` -> ``(E, ...)``; differentiable in ``obs``."""
+        if obs.shape[-1:] != (self.observation_size,):
+            raise InputError(f"expected obs (..., {self.observation_size}), got {tuple(obs.shape)}")
+        flat = obs.reshape(-1, self.observation_size)
+        action, _ = self.policy(flat)
+        return self.critic.q_values(flat, action).reshape(self.ensemble_size, *obs.shape[:-1])
+
+
+def critic_update(
+    critic: QEnsemble,
+    optimizer: torch.optim.Optimizer,
+    batch: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+    next_action: Tensor,
+    generator: torch.Generator | None = None,
+) -> float:
+    """One gradient step of every online member onto the TD targets of ``batch = (obs (B, S),
+    action (B, A), reward (B,), next_obs (B, S), terminated (B,))`` bootstrapped at
+    ``next_action (B, A)`` (:meth:`QEnsemble.td_targets`); the target network is not moved.
+    Returns the members' mean squared TD error before the step."""
+    obs, action, reward, next_obs, terminated = batch
+    targets = critic.td_targets(reward, terminated, next_obs, next_action, generator)
+    loss = ((critic.q_values(obs, action) - targets) ** 2).mean(dim=1).sum()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach()) / critic.ensemble_size
+
+
+def actor_critic_updates(
+    critic: QEnsemble,
+    policy: Policy,
+    replay: dict[str, np.ndarray],
+    labels: tuple[np.ndarray, np.ndarray],
+    updates: int,
+    config: ActorCriticFitConfig | None = None,
+) -> dict[str, float]:
+    """``updates`` gradient steps of the critic and the policy (the module docstring), each
+    followed by a target update; returns ``critic/...`` and ``policy/...`` metrics.
+
+    ``replay``: ``obs, action, next_obs (N, S | A)``, ``reward (N,)``, ``terminated (N,)``;
+    ``labels``: the planner's ``(obs (L, S), action (L, A))``, ``L`` may be 0. Both networks'
+    input statistics are refitted to the replay's observations first (their functions unchanged).
+    """
+    config = config if config is not None else ActorCriticFitConfig()
+    device = critic.device
+    columns = _replay_columns(replay, critic.observation_size, critic.action_size)
+    obs, action, next_obs, reward, terminated = (torch.as_tensor(c, device=device) for c in columns)
+    label_obs = torch.as_tensor(np.asarray(labels[0], np.float32), device=device)
+    label_action = torch.as_tensor(np.asarray(labels[1], np.float32), device=device)
+    if label_obs.shape[1:] != (critic.observation_size,) or label_action.shape != (
+        len(label_obs),
+        critic.action_size,
+    ):
+        raise InputError(
+            f"labels must be (L, S) and (L, A), got {tuple(label_obs.shape)} and {tuple(label_action.shape)}"
+        )
+    critic.refit_statistics(obs)
+    first = typing.cast(EnsembleLinear, policy.trunk[0])
+    refit_input_statistics(policy.input_normalizer, first, *policy.input_normalizer.statistics(obs))
+    label_targets = (2.0 * (label_action - policy.low) / (policy.high - policy.low) - 1.0).clamp(-1.0, 1.0)
+    critic_parameters = list(critic.online.parameters())
+    policy_parameters = list(policy.parameters())
+    critic_optimizer = torch.optim.Adam(critic_parameters, lr=config.critic_learning_rate)
+    policy_optimizer = torch.optim.Adam(policy_parameters, lr=config.policy_learning_rate)
+    generator = torch.Generator().manual_seed(config.seed)
+    n, heads = len(obs), policy.config.heads
+    half_range = 0.5 * (policy.high - policy.low)
+    scale = None
+    sums = {"td": 0.0, "q": 0.0, "imitation": 0.0}
+    for _ in tqdm(range(updates), desc="critic", disable=not config.progress, leave=False):
+        rows = torch.randint(n, (config.batch_size,), generator=generator).to(device)
+        with torch.no_grad():
+            squashed = policy.squashed(next_obs[rows]).mean(dim=0)
+            noise = torch.randn(squashed.shape, generator=generator).to(device) * config.target_noise
+            noise = noise.clamp(-config.target_noise_clip, config.target_noise_clip)
+            next_action = policy.low + ((squashed + noise).clamp(-1.0, 1.0) + 1.0) * half_range
+        batch = (obs[rows], action[rows], reward[rows], next_obs[rows], terminated[rows])
+        td_mse = critic_update(critic, critic_optimizer, batch, next_action, generator)
+        subset = torch.randperm(critic.ensemble_size, generator=generator)[: critic.config.target_subset]
+        acting, _ = policy(obs[rows])
+        q = critic.q_values(obs[rows], acting, subset.to(device)).mean(dim=0)  # (B,)
+        magnitude = float(q.detach().abs().mean())
+        scale = magnitude if scale is None else 0.99 * scale + 0.01 * magnitude
+        policy_loss = -config.critic_weight * (q / max(scale, 1e-6)).mean()
+        imitation = q.new_zeros(())
+        if len(label_obs) and config.imitation_weight > 0.0:
+            label_rows = torch.randint(len(label_obs), (heads, config.batch_size), generator=generator).to(
+                device
+            )
+            flat = policy.squashed(label_obs[label_rows.reshape(-1)])  # (K, K b, A)
+            own = flat.reshape(heads, heads, config.batch_size, -1)[torch.arange(heads), torch.arange(heads)]
+            imitation = ((own - label_targets[label_rows]) ** 2).mean(dim=(1, 2)).sum()
+            policy_loss = policy_loss + config.imitation_weight * imitation
+        gradients = torch.autograd.grad(policy_loss, policy_parameters)
+        for parameter, gradient in zip(policy_parameters, gradients, strict=True):
+            parameter.grad = gradient
+        policy_optimizer.step()
+        critic.update_target()
+        sums["td"] += td_mse
+        sums["q"] += float(q.detach().mean())
+        sums["imitation"] += float(imitation.detach()) / heads
+    count = max(updates, 1)
+    return {
+        "critic/td_mse": sums["td"] / count,
+        "critic/q_mean": sums["q"] / count,
+        "critic/updates": float(updates),
+        "policy/imitation_mse": sums["imitation"] / count,
+    }
+
+
+def _replay_columns(
+    replay: dict[str, np.ndarray], observation_size: int, action_size: int
+) -> tuple[np.ndarray, ...]:
+    """``obs, action, next_obs`` float32, ``reward`` float32, ``terminated`` bool, checked for
+    shape, length and finiteness."""
+    shapes = {
+        "obs": (observation_size,),
+        "action": (action_size,),
+        "next_obs": (observation_size,),
+        "reward": (),
+        "terminated": (),
+    }
+    columns = []
+    for name, shape in shapes.items():
+        if name not in replay:
+            raise InputError(f"replay has no {name!r} column")
+        column = np.asarray(replay[name])
+        if column.shape[1:] != shape:
+            raise InputError(
+                f"replay[{name!r}] must have shape (N, {', '.join(map(str, shape))}), got {column.shape}"
+            )
+        columns.append(column.astype(bool) if name == "terminated" else column.astype(np.float32))
+    if len({len(c) for c in columns}) != 1 or len(columns[0]) < 1:
+        raise InputError("replay columns must share one length N >= 1")
+    if not all(np.isfinite(c).all() for c in columns[:4]):
+        raise InputError("replay holds a non-finite entry; drop non-finite transitions first")
+    return tuple(columns)

@@ -1,0 +1,54 @@
+"""End to end (slow): on InvertedDoublePendulum-v5, where the distilled policy alone stalled (it
+only imitated the planner), a short run's policy with the critic term outlasts the same run's
+policy without it (the critic still learning and planning, the policy only imitating), on the
+same start states."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hybrid.agent import HybridAgent
+from hybrid.episodes import evaluate
+from hybrid.gates import NeverPlan
+from hybrid.models.critic import CriticConfig
+from hybrid.training.loop import TrainConfig, Trainer
+from hybrid.training.presets import with_preset
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+SHORT = dataclasses.replace(
+    with_preset(TrainConfig(env="InvertedDoublePendulum-v5")),
+    iterations=2,
+    labels="stride",
+    label_stride=10,
+    always_plan_iterations=0,
+    eval_episodes=0,
+    calibration_episodes=0,
+    hybrid_calibration_rounds=0,
+    critic=CriticConfig(hidden_size=128),
+    progress=False,
+)
+"""The preset cut to 2,500 steps, the planner labelling every tenth step (and where the gate
+plans), a narrower critic."""
+
+
+def policy_alone(agent: HybridAgent, episodes: int = 10) -> np.ndarray:
+    """Returns of the policy alone (no planning) from start states 10_000 + j: about 9.3 per step
+    the pendulum stays up, so a longer episode is a larger return."""
+    alone = HybridAgent(
+        agent.policy, agent.model, agent.planner, NeverPlan(), agent.action_space, agent.config, agent.value
+    )
+    return evaluate(alone, "InvertedDoublePendulum-v5", episodes, 10_000).returns
+
+
+def test_the_policy_with_the_critic_term_outlasts_the_policy_that_only_imitates(tmp_path) -> None:
+    with_term = Trainer(dataclasses.replace(SHORT, out=str(tmp_path / "critic"))).train().agent
+    only_imitation = dataclasses.replace(SHORT.critic_fit, critic_weight=0.0, imitation_weight=1.0)
+    imitating = dataclasses.replace(SHORT, out=str(tmp_path / "imitation"), critic_fit=only_imitation)
+    without = Trainer(imitating).train().agent
+    with_critic, imitation = policy_alone(with_term), policy_alone(without)
+    print(f"policy alone, returns: critic term {with_critic}, imitation only {imitation}")
+    assert with_critic.mean() > imitation.mean()
