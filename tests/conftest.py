@@ -19,19 +19,20 @@ from tests.runs import TINY, TINY_VALUE
 set_threads(1)
 
 RUN_FIRST = (
+    "tests/test_critic_end_to_end.py",
     "tests/test_value_end_to_end.py",
     "tests/test_learned_planning.py::test_pendulum_ensemble",
     "tests/test_learned_planning.py::test_drone_ensemble",
 )
-"""Collected first, in this order: the longest slow test (the value's end-to-end run, 200-220 s
-alone in the CI rehearsals of 2026-12-21), the pendulum's planning test (85-95 s) and the
-drone's (about 45 s); the README's quick start (95-115 s) and the smoke preset's (about 45 s)
-follow in file order. ``pytest -n 2 --dist loadgroup`` deals tests out one at a time to each
-worker in turn until each holds two, then the next to the first worker left with one: the
-value's run shares its worker with the drone's alone, and the other worker plays the pendulum's,
-the quick start and the smoke preset (each worker about 250 s; the slow suite 256-284 s). With
-only the value test moved first it shared a worker with the pendulum's and the slow suite took
-375 s on CI's two cores."""
+"""Collected first, in this order: the longest slow tests (the critic's end-to-end runs, 530 s
+with two other trainings on the 2 cores; the value's, 200-220 s alone in the CI rehearsals of
+2026-12-21), the pendulum's planning test (85-95 s) and the drone's (about 45 s); the README's
+quick start (95-115 s) and the smoke preset's (about 45 s) follow in file order. ``pytest -n 2
+--dist loadgroup`` deals tests out one at a time to each worker in turn until each holds two,
+then the next to the first worker left with one: the critic's run shares its worker with the
+pendulum's, and the other worker plays the value's, the drone's, the quick start and the smoke
+preset. (With only the value test moved first it shared a worker with the pendulum's and the
+slow suite took 375 s on CI's two cores, against 256-284 s when it moved the others too.)"""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

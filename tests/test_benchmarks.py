@@ -94,10 +94,13 @@ def test_the_learning_table_reads_each_budget_at_the_last_round_within_it() -> N
         "sac": {"steps": [150, 250], "runs": [{"sac": [[1.0], [4.0]]}, {"sac": [[3.0], [4.0]]}]},
     }
     lines = render(document).splitlines()
-    assert "| 150 | 2.0 [-10.7, 14.7] (n = 2) | 2.0 [-10.7, 14.7] (n = 2) |" in lines
-    assert "| 250 | 6.0 [-6.7, 18.7] (n = 2) | 4.0 [4.0, 4.0] (n = 2) |" in lines
-    assert "| hybrid | 17.0 [-46.5, 80.5] (n = 2) | 25% |" in lines
-    assert "| SAC at 150 | 2.0 [-10.7, 14.7] (n = 2) | |" in lines  # the last point within 230 steps
+    assert "| 150: policy alone | 2.0 [-10.7, 14.7] (n = 2) | 2.0 [-10.7, 14.7] (n = 2) |" in lines
+    assert "| 250: policy alone | 6.0 [-6.7, 18.7] (n = 2) | 4.0 [4.0, 4.0] (n = 2) |" in lines
+    assert "| final, 230: hybrid, 25% planning | 17.0 [-46.5, 80.5] (n = 2) |  |" in lines
+    # SAC beside the final policy: its first point with at least the hybrid's 230 steps
+    assert (
+        "| final, 230: policy alone | 15.0 [-48.5, 78.5] (n = 2) | 4.0 [4.0, 4.0] (n = 2) at 250 |" in lines
+    )
 
 
 def test_one_policy_step_crosses_seven_files_and_planning_reaches_the_planner() -> None:

@@ -14,6 +14,7 @@ from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import NeverPlan
 from hybrid.models.critic import CriticConfig
+from hybrid.models.fitting import FitConfig
 from hybrid.training.loop import TrainConfig, Trainer
 from hybrid.training.presets import with_preset
 
@@ -21,18 +22,20 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 SHORT = dataclasses.replace(
     with_preset(TrainConfig(env="InvertedDoublePendulum-v5")),
-    iterations=2,
+    iterations=3,
+    gate="random",
+    target_plan_rate=0.05,
     labels="stride",
     label_stride=10,
-    always_plan_iterations=0,
     eval_episodes=0,
     calibration_episodes=0,
     hybrid_calibration_rounds=0,
+    dynamics_fit=FitConfig(max_epochs=30),
     critic=CriticConfig(hidden_size=128),
     progress=False,
 )
-"""The preset cut to 2,500 steps, the planner labelling every tenth step (and where the gate
-plans), a narrower critic."""
+"""The preset cut to 3,500 steps: the planner on every step of round 0, then on a random 5% of
+the steps and every tenth (labels), a narrower critic, at most 30 epochs per model refit."""
 
 
 def policy_alone(agent: HybridAgent, episodes: int = 10) -> np.ndarray:

@@ -47,8 +47,9 @@ _DOUBLE_PENDULUM: dict[str, Any] = {
     # The balancing row with the critic of the current policy in place of the value of the data:
     # with that value the policy stalled at about 450 from 5,500 env steps on (docs/results.md),
     # since it only imitated the planner. The critic's policy ascends Q at every replay state, and
-    # TD3's exploration noise feeds the critic. 500 + 13 x 1,000 steps plus the calibration
-    # episodes stay within 15,000 env steps.
+    # TD3's exploration noise feeds the critic. Imitating the labels too (weight 1) left the
+    # policy alone at 409.8 against 9,352.9 without (training seed 0, 20 start states,
+    # docs/critic.md). 500 + 13 x 1,000 steps plus the calibration episodes: 14,900 env steps.
     **{key: value for key, value in _BALANCING.items() if key not in ("use_value", "reanalyse")},
     "use_critic": True,
     "exploration_noise": 0.1,
@@ -57,9 +58,32 @@ _DOUBLE_PENDULUM: dict[str, Any] = {
 }
 """The row of InvertedDoublePendulum-v5."""
 
+_LOCOMOTION: dict[str, Any] = {
+    # The double pendulum's critic for 50,000 env steps: 1,000 random steps, 48 rounds of 1,000,
+    # one calibration episode. The policy does not imitate (imitation 0 measured best on the
+    # double pendulum), so the planner runs only where the gate plans plus a tenth of the other
+    # steps (labels for the learned gate), and a refit of the warm-started ensemble stops after
+    # 30 epochs (the buffer grows to 50,000 rows). Measured only partly so far (docs/critic.md).
+    "use_critic": True,
+    "exploration_noise": 0.1,
+    "critic_fit.imitation_weight": 0.0,
+    "seed_steps": 1000,
+    "iterations": 48,
+    "steps_per_iteration": 1000,
+    "labels": "gated",
+    "label_share": 0.1,
+    "dynamics_fit.max_epochs": 30,
+    "calibration_episodes": 1,
+    "sampling.horizon": 5,
+    "qp.horizon": 5,
+    "agent.imagination_horizon": 5,
+}
+"""The row of Hopper-v5."""
+
 PRESETS: dict[str, dict[str, Any]] = {
     "InvertedPendulum-v5": _BALANCING,
     "InvertedDoublePendulum-v5": _DOUBLE_PENDULUM,
+    "Hopper-v5": _LOCOMOTION,
 }
 """Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""
 

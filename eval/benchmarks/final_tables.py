@@ -46,7 +46,14 @@ def collect(entries: Sequence[str], baselines: Sequence[str]) -> dict[str, Any]:
                 "wall_s": float(wall) if wall else None,
                 "config": {
                     key: config[key]
-                    for key in ("sampling", "labels", "label_share", "label_stride")
+                    for key in (
+                        "sampling",
+                        "labels",
+                        "label_share",
+                        "label_stride",
+                        "use_critic",
+                        "critic_fit",
+                    )
                     if key in config
                 },
                 "agents": {

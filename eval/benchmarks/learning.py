@@ -3,7 +3,7 @@
     python -m hybrid.eval.benchmarks.learning --env ENV --runs RUN [RUN ...] --sac SAC.json [--out DIR]
     python -m hybrid.eval.benchmarks.learning --env ENV --seeds 0 1 2 [--workers 2] --sac SAC.json [--out DIR]
     python -m hybrid.eval.benchmarks.learning --sac-only --env ENV --seeds 0 1 2 --steps 5000 10000 ...
-    python -m hybrid.eval.benchmarks.learning --render DIR/learning_<env>.json
+    python -m hybrid.eval.benchmarks.learning --render DIR/learning_<env>.json  # and its PNG
 
 ``--runs`` reads finished ``hybrid-train`` runs (one per training seed, trained with
 ``--keep-checkpoints`` large enough to keep every round, and its final evaluation on): after
@@ -20,7 +20,8 @@ against (``--sac``).
 Writes ``DIR/learning_<env>.json`` (every episode's return) and ``DIR/learning_<env>.png``
 (means over training seeds with their 95% t-intervals), and prints the table that ``--render``
 prints again from the JSON: at each SAC evaluation point, the hybrid's policy alone at its last
-round within that many env steps, and SAC there; then the final three rows. Every interval is
+round within that many env steps, and SAC there; then the final three rows, and SAC at its first
+point with at least the hybrid's env steps (else its last). Every interval is
 a Student-t interval over the training seeds' mean returns, with ``n`` beside it.
 """
 
@@ -156,15 +157,18 @@ def _at_most(steps: Sequence[int], budget: int) -> int | None:
 
 
 def render(document: dict[str, Any]) -> str:
-    """The markdown table of a ``learning_<env>.json``."""
+    """The markdown table of a ``learning_<env>.json``: a caption line, then a row per SAC point
+    (the hybrid's policy alone at its last round within that many env steps) and the final rows
+    (``hybrid-train``'s own evaluation after the last round; SAC at its first point with at least
+    the hybrid's env steps, else its last)."""
     runs, sac = document["runs"], document["sac"]
     episodes, env_id = document["episodes"], document["env"]
     lines = [
         f"{env_id}: mean return of {episodes} evaluation episodes (start states {EVAL_SEED}-"
         f"{EVAL_SEED + episodes - 1}) per training seed; 95% t-interval over training seeds",
         "",
-        "| env steps (at most) | hybrid: policy alone | SAC (stable-baselines3) |",
-        "|---:|---:|---:|",
+        "| env steps (at most) | hybrid | SAC (stable-baselines3) |",
+        "|---|---:|---:|",
     ]
     for index, budget in enumerate(sac["steps"]):
         rounds = [_at_most(run["steps"], budget) for run in runs]
@@ -174,31 +178,28 @@ def render(document: dict[str, Any]) -> str:
             else "(no round yet)"
         )
         sac_cell = cell([np.mean(seed["sac"][index]) for seed in sac["runs"]])
-        lines.append(f"| {budget:,} | {hybrid} | {sac_cell} |")
-    used = [run["env_steps"] for run in runs]
+        lines.append(f"| {budget:,}: policy alone | {hybrid} | {sac_cell} |")
+    used = max(run["env_steps"] for run in runs)
     share = float(np.mean([run["hybrid_planner_share"] for run in runs]))
-    lines += [
-        "",
-        f"After the last round ({min(used):,}-{max(used):,} env steps, calibration included):",
-        "",
-        "| agent | return | planner share |",
-        "|---|---:|---:|",
-    ]
+    at_least = [index for index, step in enumerate(sac["steps"]) if step >= used]
+    index = at_least[0] if at_least else len(sac["steps"]) - 1
+    sac_final = f"{cell([np.mean(seed['sac'][index]) for seed in sac['runs']])} at {sac['steps'][index]:,}"
+    names = {
+        "policy alone": "policy alone",
+        "planner always": "planner always",
+        "hybrid": f"hybrid, {share:.0%} planning",
+    }
     for name in AGENTS:
-        planned = {"policy alone": "0%", "planner always": "100%", "hybrid": f"{share:.0%}"}[name]
-        lines.append(f"| {name} | {cell([np.mean(run['final'][name]) for run in runs])} | {planned} |")
-    budget_index = _at_most(sac["steps"], max(used))
-    if budget_index is not None:
-        step = sac["steps"][budget_index]
+        hybrid = cell([np.mean(run["final"][name]) for run in runs])
         lines.append(
-            f"| SAC at {step:,} | {cell([np.mean(s['sac'][budget_index]) for s in sac['runs']])} | |"
+            f"| final, {used:,}: {names[name]} | {hybrid} | {sac_final if name == 'policy alone' else ''} |"
         )
     return "\n".join(lines)
 
 
 def plot(path: Path, document: dict[str, Any]) -> None:
-    """Means over training seeds with their t-intervals: the hybrid's policy alone per round,
-    SAC at its points, and the final three rows at the last round's env steps."""
+    """Means over training seeds with their t-intervals (each seed a thin line): the hybrid's
+    policy alone per round, SAC at its points, and the final rows at the last round's env steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -219,8 +220,10 @@ def plot(path: Path, document: dict[str, Any]) -> None:
     }
     for name, (xs, per_point) in series.items():
         intervals = [mean_interval(values) for values in per_point]
-        axes.plot(xs, [i.mean for i in intervals], marker="o", label=name)
-        axes.fill_between(xs, [i.low for i in intervals], [i.high for i in intervals], alpha=0.2)
+        line = axes.plot(xs, [i.mean for i in intervals], marker="o", label=name)[0]
+        axes.fill_between(xs, [i.low for i in intervals], [i.high for i in intervals], alpha=0.15)
+        for seed in zip(*per_point, strict=True):  # each training seed, thin
+            axes.plot(xs, seed, color=line.get_color(), linewidth=0.6, alpha=0.5)
     last = max(run["env_steps"] for run in runs)
     for name, marker in (("planner always", "s"), ("hybrid", "D")):
         interval = mean_interval([np.mean(run["final"][name]) for run in runs])
@@ -264,10 +267,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--out", default="docs/results")
     parser.add_argument("--sac-only", action="store_true", help="SAC alone, evaluated at --steps")
     parser.add_argument("--steps", type=int, nargs="+", help="with --sac-only: the evaluation points")
-    parser.add_argument("--render", help="print the table of a learning_<env>.json")
+    parser.add_argument("--render", help="print the table of a learning_<env>.json, redraw its PNG")
     args = parser.parse_args(argv)
     if args.render:
-        print(render(parse_bounded(Path(args.render).read_text(), args.render)))
+        document = parse_bounded(Path(args.render).read_text(), args.render)
+        print(render(document))
+        plot(Path(args.render).with_suffix(".png"), document)
         return
     if len(set(args.seeds)) != len(args.seeds):
         parser.error(f"--seeds must be distinct, got {args.seeds}")
