@@ -246,8 +246,8 @@ def test_the_planners_terminal_value_is_the_critic_at_the_last_state_and_the_pol
         final = torch.tensor([[4 * step]])
         action, _ = policy(final)
         expected = 0.9**4 * float(critic.q_values(final, action).mean().detach())
-        assert float(scores.returns[row]) == pytest.approx(expected, rel=1e-5)
-    assert float(scores.returns[2]) == 0.0  # terminated at step 2: no value added
+        assert float(scores.returns[row].detach()) == pytest.approx(expected, rel=1e-5)
+    assert float(scores.returns[2].detach()) == 0.0  # terminated at step 2: no value added
 
 
 def test_the_policy_value_is_differentiable_and_shaped_as_a_value() -> None:

@@ -4,7 +4,11 @@ labels into the policy -> calibrate the gate -> checkpoint -> repeat; then evalu
 
 The value (:class:`~hybrid.models.value.ValueEnsemble`, ``--use-value``; the InvertedPendulum-v5
 preset turns it on) is fitted to lambda-returns of the whole replay buffer every round; the
-planners add ``gamma^H V(s_H)`` to every candidate, so a short horizon sees past itself.
+planners add ``gamma^H V(s_H)`` to every candidate, so a short horizon sees past itself. With
+the critic instead (:mod:`~hybrid.models.critic`, ``--use-critic``; the InvertedDoublePendulum-v5
+and Hopper-v5 presets) the value is ``Q(s, pi(s))`` of the current policy, and the distillation
+step trains the critic and the policy together from the whole buffer (the policy ascending the
+critic besides imitating the labels), after the seed steps too.
 
 Every iteration is seeded from ``(seed, iteration)`` alone (env resets, fitting, sampling), and
 a checkpoint holds everything the next iteration reads (weights and normalisers, the replay
