@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
+import numpy as np
+import torch
+
+from hybrid.checkpoint import read_checkpoint
 from hybrid.configs import flatten_fields, to_dict
 from hybrid.models.critic import ActorCriticFitConfig, CriticConfig
 from hybrid.models.dynamics import EnsembleConfig
@@ -58,3 +63,17 @@ def tiny_flags(out: str, config: TrainConfig = TINY) -> list[str]:
         else:
             flags += [flag, str(value)]
     return flags
+
+
+def assert_same_run(actual: Path, expected: Path) -> None:
+    """The same data, labels, scores, counters, threshold and weights, bit for bit."""
+    got, want = read_checkpoint(actual), read_checkpoint(expected)
+    assert got.directory.name == want.directory.name
+    assert got.record["counters"] == want.record["counters"]
+    assert got.record["gate"] == want.record["gate"]
+    for group, arrays in want.arrays.items():
+        for name, array in arrays.items():
+            np.testing.assert_array_equal(got.arrays[group][name], array, err_msg=f"{group}.{name}")
+    for group, tensors in want.tensors.items():
+        for name, tensor in tensors.items():
+            assert torch.equal(got.tensors[group][name], tensor), f"{group}.{name}"

@@ -16,7 +16,7 @@ from hybrid.checkpoint import list_checkpoints, read_checkpoint, remove_checkpoi
 from hybrid.errors import CheckpointCorruptError, ConfigError
 from hybrid.models.critic import PolicyValue
 from hybrid.training.loop import TrainConfig, Trainer
-from tests.runs import TINY_CRITIC
+from tests.runs import TINY_CRITIC, assert_same_run
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -72,14 +72,8 @@ def test_a_resume_with_the_critic_ends_bit_for_bit_where_the_uninterrupted_run_e
         remove_checkpoint(checkpoint)
     assert [p.name for p in list_checkpoints(run)] == ["iteration_0001"]
     Trainer(dataclasses.replace(TINY_CRITIC, out=str(run), resume=str(run))).train()
-    got, want = read_checkpoint(run), read_checkpoint(trained_with_critic.run)
-    assert got.directory.name == want.directory.name == "iteration_0002_calibrated"
-    for group, arrays in want.arrays.items():
-        for name, array in arrays.items():
-            np.testing.assert_array_equal(got.arrays[group][name], array, err_msg=f"{group}.{name}")
-    for group, tensors in want.tensors.items():
-        for name, tensor in tensors.items():
-            assert torch.equal(got.tensors[group][name], tensor), f"{group}.{name}"
+    assert_same_run(run, trained_with_critic.run)
+    assert read_checkpoint(run).directory.name == "iteration_0002_calibrated"
 
 
 @pytest.mark.reliability(22)

@@ -11,13 +11,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint, write_checkpoint
 from tests.reliability.fault_driver import CHECKPOINT_TENSORS, record
+from tests.runs import assert_same_run
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -45,20 +45,6 @@ def uninterrupted(tmp_path_factory) -> Path:
     finished = drive("train", run)
     assert finished.returncode == 0, finished.stderr
     return run
-
-
-def assert_same_run(actual: Path, expected: Path) -> None:
-    """The same data, labels, scores, counters, threshold and weights, bit for bit."""
-    got, want = read_checkpoint(actual), read_checkpoint(expected)
-    assert got.directory.name == want.directory.name
-    assert got.record["counters"] == want.record["counters"]
-    assert got.record["gate"] == want.record["gate"]
-    for group, arrays in want.arrays.items():
-        for name, array in arrays.items():
-            np.testing.assert_array_equal(got.arrays[group][name], array, err_msg=f"{group}.{name}")
-    for group, tensors in want.tensors.items():
-        for name, tensor in tensors.items():
-            assert torch.equal(got.tensors[group][name], tensor), f"{group}.{name}"
 
 
 @pytest.mark.reliability(29)
