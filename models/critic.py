@@ -104,8 +104,10 @@ class ActorCriticFitConfig:
     """Adam step size of the critic."""
     policy_learning_rate: float = 3e-4
     """Adam step size of the policy."""
-    imitation_weight: float = 1.0
-    """Weight of the squared error to the planner's labels against the scaled ``-Q`` term."""
+    imitation_weight: float = 0.0
+    """Weight of the squared error to the planner's labels against the scaled ``-Q`` term (0: the
+    policy learns from the critic alone; weight 1 left InvertedDoublePendulum's policy at 409.8
+    against 9,352.9 with 0, docs/critic.md)."""
     critic_weight: float = 1.0
     """Weight of the scaled ``-Q`` term (0: the policy only imitates, the critic still learns:
     the ablation of the critic term)."""
