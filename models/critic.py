@@ -353,14 +353,13 @@ def actor_critic_updates(
     critic.refit_statistics(obs)
     first = typing.cast(EnsembleLinear, policy.trunk[0])
     refit_input_statistics(policy.input_normalizer, first, *policy.input_normalizer.statistics(obs))
-    label_targets = (2.0 * (label_action - policy.low) / (policy.high - policy.low) - 1.0).clamp(-1.0, 1.0)
+    label_targets = policy.to_unit(label_action)
     critic_parameters = list(critic.online.parameters())
     policy_parameters = list(policy.parameters())
     critic_optimizer = torch.optim.Adam(critic_parameters, lr=config.critic_learning_rate)
     policy_optimizer = torch.optim.Adam(policy_parameters, lr=config.policy_learning_rate)
     generator = torch.Generator().manual_seed(config.seed)
     n, heads = len(obs), policy.config.heads
-    half_range = 0.5 * (policy.high - policy.low)
     scale = None
     sums = {"td": 0.0, "q": 0.0, "imitation": 0.0}
     for _ in tqdm(range(updates), desc="critic", disable=not config.progress, leave=False):
@@ -369,7 +368,7 @@ def actor_critic_updates(
             squashed = policy.squashed(next_obs[rows]).mean(dim=0)
             noise = torch.randn(squashed.shape, generator=generator).to(device) * config.target_noise
             noise = noise.clamp(-config.target_noise_clip, config.target_noise_clip)
-            next_action = policy.low + ((squashed + noise).clamp(-1.0, 1.0) + 1.0) * half_range
+            next_action = policy.from_unit((squashed + noise).clamp(-1.0, 1.0))
         batch = (obs[rows], action[rows], reward[rows], next_obs[rows], terminated[rows])
         td_mse = critic_update(critic, critic_optimizer, batch, next_action, generator)
         subset = torch.randperm(critic.ensemble_size, generator=generator)[: critic.config.target_subset]

@@ -124,15 +124,23 @@ class Policy(nn.Module):
             h = functional.silu(layer(h))
         return torch.tanh(self.heads(h.expand(self.config.heads, -1, -1)))
 
+    def to_unit(self, actions: Tensor) -> Tensor:
+        """Actions in the box ``(..., A)`` -> the ``[-1, 1]`` scale the heads output (clamped)."""
+        return (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1.0, 1.0)
+
+    def from_unit(self, squashed: Tensor) -> Tensor:
+        """``[-1, 1]`` actions ``(..., A)`` -> the box."""
+        return self.low + (squashed + 1.0) * (0.5 * (self.high - self.low))
+
     def head_actions(self, obs: Tensor) -> Tensor:
         """Every head's action in the box: ``obs (B, S)`` -> ``(K, B, A)``."""
-        return self.low + (self.squashed(obs) + 1.0) * (0.5 * (self.high - self.low))
+        return self.from_unit(self.squashed(obs))
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """``obs (B, S)`` -> the acting action ``(B, A)`` (mean of the heads) and the heads'
         spread ``(B,)`` (std over heads as a fraction of the half-range, mean over ``A``; 0 for one head)."""
         squashed = self.squashed(obs)
-        action = self.low + (squashed.mean(dim=0) + 1.0) * (0.5 * (self.high - self.low))
+        action = self.from_unit(squashed.mean(dim=0))
         return action, squashed.std(dim=0, unbiased=False).mean(dim=-1)
 
     def fit(
@@ -168,7 +176,7 @@ class Policy(nn.Module):
             raise InputError(
                 f"need at least 2 finite labels, got {len(obs)} (non-finite rows must be dropped)"
             )
-        targets = (2.0 * (actions - self.low) / (self.high - self.low) - 1.0).clamp(-1.0, 1.0)
+        targets = self.to_unit(actions)
         first = typing.cast(EnsembleLinear, self.trunk[0])
         refit_input_statistics(self.input_normalizer, first, *self.input_normalizer.statistics(obs))
         generator = torch.Generator().manual_seed(config.seed)
@@ -198,7 +206,7 @@ class Policy(nn.Module):
             if weight == 0.0:
                 return squashed_actions.new_zeros(())
             assert objective is not None
-            acting = self.low + (squashed_actions + 1.0) * (0.5 * (self.high - self.low))
+            acting = self.from_unit(squashed_actions)
             K, b = acting.shape[:2]
             q = objective(rows_obs.reshape(K * b, -1), acting.reshape(K * b, -1)).reshape(K, b)
             return -weight * (q / scale).mean(dim=1).sum()
