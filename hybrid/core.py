@@ -15,7 +15,21 @@ import torch
 from torch import Tensor
 
 from hybrid.errors import ConfigError
-from hybrid.models.dynamics import Prediction
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One step of a dynamics model for a batch of ``(obs, action)`` pairs."""
+
+    mean: Tensor
+    """``(E, B, S)`` predicted mean of the next observation, per member."""
+    std: Tensor
+    """``(E, B, S)`` predicted (aleatoric) standard deviation of the next observation."""
+    reward: Tensor | None
+    """``(E, B)`` predicted reward, or ``None`` for a model that does not learn it."""
+    terminated: Tensor | None = None
+    """``(E, B)`` predicted probability that the step terminates, or ``None`` (never)."""
+
 
 TransitionFunction = Callable[[Tensor, Tensor, Tensor], Tensor]
 """``(obs (..., S), action (..., A), next_obs (..., S)) -> (...)``."""

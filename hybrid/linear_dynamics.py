@@ -11,9 +11,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from hybrid.core import Prediction
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.device import resolve_device
-from hybrid.models.dynamics import Prediction
 from hybrid.mpc import LinearModel
 
 

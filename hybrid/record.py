@@ -25,7 +25,7 @@ import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -34,7 +34,7 @@ import torch
 
 from hybrid.checkpoint import Checkpoint, read_checkpoint
 from hybrid.configs import AgentConfig, from_dict, to_dict
-from hybrid.core import Gate
+from hybrid.core import Actor, DynamicsModel, Gate, Planner, ValueFunction
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
 from hybrid.gates import (
     FEATURE_SIGNALS,
@@ -57,8 +57,19 @@ from hybrid.models.policy import Policy, PolicyConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble
 from hybrid.planners import PLAIN_CEM, PLANNERS, QPPlannerConfig, SamplingConfig
 
-if TYPE_CHECKING:
-    from hybrid.agent import HybridAgent
+
+class SavedAgent(Protocol):
+    """What :func:`agent_checkpoint` reads of an agent (a :class:`~hybrid.agent.HybridAgent`)."""
+
+    model: DynamicsModel
+    policy: Policy | Actor
+    value: ValueFunction | None
+    planner: Planner | None
+    gate: Gate
+    gate_fit: GateFit | None
+    action_space: gym.spaces.Box
+    config: AgentConfig
+
 
 JSONScalar = bool | int | float | str | None
 """A value of ``env_kwargs``: nothing that could name code or grow without bound."""
@@ -470,7 +481,7 @@ def benefit_builder(record: GateRecord) -> Callable[[str], BenefitModel] | None:
 
 
 def agent_checkpoint(
-    agent: HybridAgent, env_id: str | None, env_kwargs: dict[str, Any]
+    agent: SavedAgent, env_id: str | None, env_kwargs: dict[str, Any]
 ) -> tuple[RunRecord, dict[str, dict[str, torch.Tensor]]]:
     """The ``"agent"`` record and the weights of ``agent`` (see :meth:`HybridAgent.save`)."""
     model, policy, value, planner = agent.model, agent.policy, agent.value, agent.planner

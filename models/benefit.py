@@ -12,7 +12,6 @@ Shapes: ``D`` features, ``N`` labelled states.
 
 from __future__ import annotations
 
-import copy
 import itertools
 import math
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from torch.nn import functional
 
 from hybrid.errors import InputError
 from hybrid.models.device import resolve_device
-from hybrid.models.fitting import FitSchedule
+from hybrid.models.fitting import EarlyStopping, FitSchedule
 from hybrid.models.layers import Normalizer
 from hybrid.models.limits import MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_HORIZON, check_count
 
@@ -155,8 +154,8 @@ class BenefitModel(nn.Module):
             with torch.no_grad():
                 return float(functional.smooth_l1_loss(self.standardized(x[validation]), scaled[validation]))
 
-        best, best_state, stale, epochs = validation_loss(), copy.deepcopy(self.state_dict()), 0, 0
-        for _ in range(config.max_epochs):
+        stopping, epochs = EarlyStopping(self, validation_loss(), config.patience), 0
+        for epoch in range(config.max_epochs):
             self.train()
             shuffled = train[torch.randperm(len(train), generator=generator).to(self.device)]
             for start in range(0, len(shuffled), config.batch_size):
@@ -166,14 +165,10 @@ class BenefitModel(nn.Module):
                 loss.backward()
                 optimizer.step()
             epochs += 1
-            current = validation_loss()
-            if current < best:
-                best, best_state, stale = current, copy.deepcopy(self.state_dict()), 0
-            else:
-                stale += 1
-                if stale >= config.patience:
-                    break
-        self.load_state_dict(best_state)
+            stopping.update(validation_loss(), epoch)
+            if stopping.done:
+                break
+        stopping.restore()
         self.eval()
         with torch.no_grad():
             predicted = self.standardized(x[validation])

@@ -21,25 +21,12 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
+from hybrid.core import Prediction
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.device import resolve_device
 from hybrid.models.fitting import FitConfig, TransitionData, fit_ensemble
 from hybrid.models.layers import EnsembleLinear, Normalizer, refit_input_statistics
 from hybrid.models.limits import check_network
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """One step of a dynamics model for a batch of ``(obs, action)`` pairs."""
-
-    mean: Tensor
-    """``(E, B, S)`` predicted mean of the next observation, per member."""
-    std: Tensor
-    """``(E, B, S)`` predicted (aleatoric) standard deviation of the next observation."""
-    reward: Tensor | None
-    """``(E, B)`` predicted reward, or ``None`` for a model that does not learn it."""
-    terminated: Tensor | None = None
-    """``(E, B)`` predicted probability that the step terminates, or ``None`` (never)."""
 
 
 @dataclass(frozen=True)

@@ -30,18 +30,28 @@ if TYPE_CHECKING:
 
 
 class TransitionData(Protocol):
-    """Anything with these array-likes (numpy arrays or tensors) of ``N`` transitions."""
+    """Anything with these array-likes (numpy arrays or tensors) of ``N`` transitions (read-only
+    attributes do: a frozen dataclass such as ``hybrid.training.Transitions``)."""
 
-    obs: object
-    """``(N, S)``"""
-    action: object
-    """``(N, A)``"""
-    next_obs: object
-    """``(N, S)``"""
-    reward: object
-    """``(N,)``"""
-    terminated: object
-    """``(N,)`` bool"""
+    @property
+    def obs(self) -> object:
+        """``(N, S)``"""
+
+    @property
+    def action(self) -> object:
+        """``(N, A)``"""
+
+    @property
+    def next_obs(self) -> object:
+        """``(N, S)``"""
+
+    @property
+    def reward(self) -> object:
+        """``(N,)``"""
+
+    @property
+    def terminated(self) -> object:
+        """``(N,)`` bool"""
 
 
 @dataclass(frozen=True)
@@ -96,6 +106,45 @@ class FitConfig(FitSchedule):
         weight = self.log_variance_bound_weight
         if not (math.isfinite(weight) and weight >= 0.0):
             raise ConfigError(f"FitConfig.log_variance_bound_weight must be finite and >= 0, got {weight}")
+
+
+class EarlyStopping:
+    """Early stopping for one module: its best parameters are kept, and training is over once it
+    has gone ``patience`` epochs without improving (:class:`MemberEarlyStopping` does this per
+    member of an ensemble).
+
+    Args:
+        module: the module trained.
+        best_score: the score to beat (the score before the first epoch).
+        patience: epochs without an improvement after which training is done.
+    """
+
+    def __init__(self, module: torch.nn.Module, best_score: float, patience: int) -> None:
+        self.module, self.best_score, self.patience = module, best_score, patience
+        self.best_epoch = -1
+        """The epoch of the best parameters (-1: none beat ``best_score``)."""
+        self.stale = 0
+        self.best_state = {name: value.detach().clone() for name, value in module.named_parameters()}
+
+    def update(self, score: float, epoch: int) -> bool:
+        """Record epoch ``epoch``'s ``score``; whether it improved."""
+        if score < self.best_score:
+            self.best_score, self.best_epoch, self.stale = score, epoch, 0
+            self.best_state = {name: value.detach().clone() for name, value in self.module.named_parameters()}
+            return True
+        self.stale += 1
+        return False
+
+    @property
+    def done(self) -> bool:
+        """It has run out of patience."""
+        return self.stale >= self.patience
+
+    def restore(self) -> None:
+        """Put the best parameters back."""
+        with torch.no_grad():
+            for name, value in self.module.named_parameters():
+                value.copy_(self.best_state[name])
 
 
 class MemberEarlyStopping:

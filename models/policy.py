@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.device import resolve_device
-from hybrid.models.fitting import FitSchedule
+from hybrid.models.fitting import EarlyStopping, FitSchedule
 from hybrid.models.layers import EnsembleLinear, Normalizer, refit_input_statistics
 from hybrid.models.limits import check_network
 
@@ -220,8 +220,7 @@ class Policy(nn.Module):
                     score += float(objective_term(rows_obs, squashed)) / self.config.heads
             return score
 
-        best_score, best_epoch, stale, epochs = validation_score(), -1, 0, 0
-        best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
+        stopping, epochs = EarlyStopping(self, validation_score(), config.patience), 0
         for epoch in tqdm(range(config.max_epochs), desc="policy", disable=not config.progress, leave=False):
             shuffle = torch.argsort(torch.rand(K, n_train, generator=generator), dim=1).to(self.device)
             epoch_rows = torch.gather(head_rows, 1, shuffle)
@@ -234,23 +233,16 @@ class Policy(nn.Module):
                 loss.backward()
                 optimizer.step()
             epochs = epoch + 1
-            score = validation_score()
-            if score < best_score:
-                best_score, best_epoch, stale = score, epoch, 0
-                best_state = {name: value.detach().clone() for name, value in self.named_parameters()}
-            else:
-                stale += 1
-                if stale >= config.patience:
-                    break
-        with torch.no_grad():
-            for name, value in self.named_parameters():
-                value.copy_(best_state[name])
+            stopping.update(validation_score(), epoch)
+            if stopping.done:
+                break
+        stopping.restore()
         return {
             "policy/train_mse": self._validation_mse(obs[train], targets[train]),
             "policy/val_mse": self._validation_mse(obs[validation], targets[validation]),
-            "policy/val_loss": best_score,
+            "policy/val_loss": stopping.best_score,
             "policy/epochs": float(epochs),
-            "policy/best_epoch": float(best_epoch),
+            "policy/best_epoch": float(stopping.best_epoch),
             "policy/labels": float(n),
         }
 

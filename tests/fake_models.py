@@ -8,8 +8,8 @@ import time
 import torch
 from torch import Tensor
 
+from hybrid.core import Prediction
 from hybrid.linear_dynamics import LinearDynamics
-from hybrid.models.dynamics import Prediction
 
 
 class ScaledEnsemble:

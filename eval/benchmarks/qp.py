@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from proxsuite import proxqp
@@ -92,6 +93,7 @@ def floor(mpc: LinearMPC, first: Problem) -> Callable[[Problem], object]:
     qp = boxed_qp(mpc, first)  # solved once: ProxSuite 0.8 segfaults on a warm start before that
     qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
     condensation = mpc._fixed
+    assert condensation is not None  # boxed_qp condensed the fixed problem
     from_x, from_reference = condensation.f_from_x, condensation.f_from_reference
     from_u, constant = condensation.f_from_u_prev, condensation.f_constant
 
@@ -118,8 +120,9 @@ def modelling_layer(mpc: LinearMPC) -> Callable[[Problem], object]:
         qp_data = mpc.condense(*problem)
         U = cp.Variable(len(qp_data.f))
         objective = 0.5 * cp.quad_form(U, cp.psd_wrap(qp_data.H)) + qp_data.f @ U
-        constraints = [qp_data.u_lower <= U, qp_data.u_upper >= U]
+        constraints: list[Any] = [qp_data.u_lower <= U, qp_data.u_upper >= U]
         cp.Problem(cp.Minimize(objective), constraints).solve(solver=cp.CLARABEL)
+        assert U.value is not None  # Clarabel solved the box QP
         return U.value[0]
 
     return solve

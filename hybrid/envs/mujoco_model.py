@@ -18,10 +18,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hybrid.core import Prediction
 from hybrid.envs.exact_model import ExactModel
 from hybrid.envs.perturb import _body_ids
 from hybrid.errors import ConfigError, InputError
-from hybrid.models.dynamics import Prediction
 
 
 class MujocoEquations(ExactModel):

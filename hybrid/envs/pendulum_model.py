@@ -15,9 +15,9 @@ import math
 import torch
 from torch import Tensor
 
+from hybrid.core import Prediction
 from hybrid.envs.exact_model import ExactModel
 from hybrid.errors import ConfigError
-from hybrid.models.dynamics import Prediction
 
 MAX_SPEED, MAX_TORQUE = 8.0, 2.0
 """Pendulum-v1's velocity and torque bounds."""

@@ -4,18 +4,38 @@ checks of the weights and bounds that go into it."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from hybrid.errors import ConfigError
 from hybrid.mpc.model import LinearModel, prediction_matrices
 
-if TYPE_CHECKING:
-    from hybrid.mpc.solver import LinearMPC
+
+class CondensingSettings(Protocol):
+    """The horizon, weights and bounds a :class:`Condensation` reads (a
+    :class:`~hybrid.mpc.LinearMPC` has them)."""
+
+    horizon: int
+    M: np.ndarray
+    """``(N nu, N nu)`` the difference matrix: ``M U - b`` are the control changes."""
+    Sbar: np.ndarray
+    """``(N nu, N nu)`` block-diagonal weight of the control changes."""
+    Rbar: np.ndarray
+    """``(N nu, N nu)`` block-diagonal weight of the controls."""
+    du_bounded: np.ndarray
+    """``(nu,)`` bool: which control changes have a finite bound."""
+    y_bounded: np.ndarray
+    """``(ny,)`` bool: which outputs have a finite bound."""
+    du_min: np.ndarray
+    du_max: np.ndarray
+    y_min: np.ndarray
+    y_max: np.ndarray
+    boxed: bool
+    """Whether the controls have a finite box bound."""
 
 
-def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
+def block_diagonal(blocks: np.ndarray) -> np.ndarray:
     """``(N, d, d)`` blocks -> ``(N d, N d)`` block-diagonal matrix."""
     n, d, _ = blocks.shape
     out = np.zeros((n * d, n * d))
@@ -24,7 +44,7 @@ def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
     return out
 
 
-def _check_psd(name: str, matrix: np.ndarray) -> None:
+def check_psd(name: str, matrix: np.ndarray) -> None:
     if not np.allclose(matrix, np.swapaxes(matrix, -1, -2), rtol=1e-10, atol=1e-12):
         raise ConfigError(f"{name} must be symmetric, got {matrix!r}")
     eigenvalues = np.linalg.eigvalsh(matrix)
@@ -50,7 +70,7 @@ def _bound_vector(name: str, value: object, size: int, fill: float) -> np.ndarra
     return array
 
 
-def _bound_pair(name: str, lower: object, upper: object, size: int) -> tuple[np.ndarray, np.ndarray]:
+def bound_pair(name: str, lower: object, upper: object, size: int) -> tuple[np.ndarray, np.ndarray]:
     low = _bound_vector(f"{name}_min", lower, size, -np.inf)
     high = _bound_vector(f"{name}_max", upper, size, np.inf)
     if (low > high).any():
@@ -110,7 +130,7 @@ class CondensedQP:
         return float(error @ self.Qbar @ error + change @ self.Sbar @ change + U @ self.Rbar @ U)
 
 
-class _Condensation:
+class Condensation:
     """Everything of the QP that depends on the model and the weights but not on ``x``.
 
     ``f = f_from_x x + f_from_reference R + f_from_u_prev u_prev + f_constant``; the general
@@ -118,7 +138,7 @@ class _Condensation:
     bound that the controls can move (a row of ``Phi`` that is all zero is fixed by ``x``).
     """
 
-    def __init__(self, mpc: LinearMPC, model: LinearModel, Qbar: np.ndarray) -> None:
+    def __init__(self, mpc: CondensingSettings, model: LinearModel, Qbar: np.ndarray) -> None:
         N, nu, self.ny = mpc.horizon, model.nu, model.ny
         self.Qbar = Qbar
         self.Lambda, self.Phi, self.affine = prediction_matrices(model, N)

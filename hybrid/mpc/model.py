@@ -10,7 +10,7 @@ import numpy as np
 from hybrid.errors import ConfigError
 
 
-def _as_matrix(name: str, value: object, shape: tuple[int, ...] | None = None) -> np.ndarray:
+def as_matrix(name: str, value: object, shape: tuple[int, ...] | None = None) -> np.ndarray:
     array = np.array(value, dtype=np.float64)
     if shape is not None and array.shape != shape:
         raise ConfigError(f"{name} must have shape {shape}, got {array.shape}")
@@ -22,7 +22,7 @@ def _as_matrix(name: str, value: object, shape: tuple[int, ...] | None = None) -
 
 def _sequence_or_constant(name: str, value: object, ndim: int) -> np.ndarray:
     """A constant matrix/vector (``ndim`` dims) or a sequence of them (``ndim + 1`` dims)."""
-    array = _as_matrix(name, value)
+    array = as_matrix(name, value)
     if array.ndim not in (ndim, ndim + 1):
         raise ConfigError(
             f"{name} must have {ndim} dims (constant) or {ndim + 1} (one per step of the "
@@ -50,7 +50,7 @@ class LinearModel:
     def __post_init__(self) -> None:
         A = _sequence_or_constant("A", self.A, 2)
         B = _sequence_or_constant("B", self.B, 2)
-        C = _as_matrix("C", self.C)
+        C = as_matrix("C", self.C)
         if C.ndim != 2:
             raise ConfigError(f"C must be a (ny, nx) matrix, got shape {C.shape}")
         nx, nu, ny = A.shape[-1], B.shape[-1], C.shape[0]
@@ -60,7 +60,7 @@ class LinearModel:
             raise ConfigError(f"B must have {nx} rows like A, got shape {B.shape}")
         if C.shape[1] != nx:
             raise ConfigError(f"C must have {nx} columns like A, got shape {C.shape}")
-        D = _as_matrix("D", np.zeros((ny, nu)) if self.D is None else self.D, (ny, nu))
+        D = as_matrix("D", np.zeros((ny, nu)) if self.D is None else self.D, (ny, nu))
         c = _sequence_or_constant("c", np.zeros(nx) if self.c is None else self.c, 1)
         if c.shape[-1] != nx:
             raise ConfigError(f"c must have {nx} entries like A, got shape {c.shape}")

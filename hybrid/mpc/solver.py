@@ -15,8 +15,8 @@ from proxsuite import proxqp
 
 from hybrid.errors import ConfigError, InputError
 from hybrid.models.limits import MAX_HORIZON, MAX_SOLVER_ITERATIONS
-from hybrid.mpc.condensing import CondensedQP, _block_diagonal, _bound_pair, _check_psd, _Condensation
-from hybrid.mpc.model import LinearModel, _as_matrix, difference_matrix
+from hybrid.mpc.condensing import Condensation, CondensedQP, block_diagonal, bound_pair, check_psd
+from hybrid.mpc.model import LinearModel, as_matrix, difference_matrix
 
 _UNBOUNDED = 1e20
 """Stand-in for an infinite bound: ProxSuite is never handed ``inf``."""
@@ -219,20 +219,20 @@ class LinearMPC:
         self._state_shape, self._control_shape = (model.nx,), (model.nu,)
         self.settings = settings if settings is not None else QPSettings()
         N, nu, ny = self.horizon, model.nu, model.ny
-        S = _as_matrix("S", S, (nu, nu))
-        R = _as_matrix("R", np.zeros((nu, nu)) if R is None else R, (nu, nu))
+        S = as_matrix("S", S, (nu, nu))
+        R = as_matrix("R", np.zeros((nu, nu)) if R is None else R, (nu, nu))
         for name, matrix in (("S", S), ("R", R)):
-            _check_psd(name, matrix)
+            check_psd(name, matrix)
         self.Q, self.S, self.R = self._checked_weights(Q), S, R
-        self.Qbar = _block_diagonal(np.broadcast_to(self.Q, (N, ny, ny)))
+        self.Qbar = block_diagonal(np.broadcast_to(self.Q, (N, ny, ny)))
         self.Sbar = np.kron(np.eye(N), S)
         self.Rbar = np.kron(np.eye(N), R)
         self.M = difference_matrix(N, nu)
         self._weights_u = bool(np.any(R))
 
-        self.u_min, self.u_max = _bound_pair("u", u_min, u_max, nu)
-        self.du_min, self.du_max = _bound_pair("du", du_min, du_max, nu)
-        self.y_min, self.y_max = _bound_pair("y", y_min, y_max, ny)
+        self.u_min, self.u_max = bound_pair("u", u_min, u_max, nu)
+        self.du_min, self.du_max = bound_pair("du", du_min, du_max, nu)
+        self.y_min, self.y_max = bound_pair("y", y_min, y_max, ny)
         self.du_bounded = np.isfinite(self.du_min) | np.isfinite(self.du_max)
         self.y_bounded = np.isfinite(self.y_min) | np.isfinite(self.y_max)
         self.u_lower, self.u_upper = np.tile(self.u_min, N), np.tile(self.u_max, N)
@@ -242,7 +242,7 @@ class LinearMPC:
         finite_bounds = np.abs(np.concatenate([self.u_min, self.u_max]))
         self._box_scale = 1.0 + float(finite_bounds[np.isfinite(finite_bounds)].max(initial=0.0))
 
-        self._fixed = None if model.horizon is not None else _Condensation(self, model, self.Qbar)
+        self._fixed = None if model.horizon is not None else Condensation(self, model, self.Qbar)
         if self._fixed is not None and self._fixed.H_finite:
             condition = float(np.linalg.cond(self._fixed.H))
             if condition > _WARN_CONDITION:
@@ -255,7 +255,7 @@ class LinearMPC:
                     stacklevel=2,
                 )
         self._qp: proxqp.dense.QP | None = None
-        self._qp_condensation: _Condensation | None = None
+        self._qp_condensation: Condensation | None = None
         """The condensation whose ``H`` (and constraint rows) the kept QP holds."""
         self._qp_rows = 0
         """Its number of general constraint rows."""
@@ -268,10 +268,10 @@ class LinearMPC:
     def _checked_weights(self, Q: object) -> np.ndarray:
         """``Q`` as ``(ny, ny)`` or ``(N, ny, ny)``, PSD, else :class:`ConfigError`."""
         ny, N = self.model.ny, self.horizon
-        Q = _as_matrix("Q", Q)
+        Q = as_matrix("Q", Q)
         if Q.shape not in ((ny, ny), (N, ny, ny)):
             raise ConfigError(f"Q must have shape ({ny}, {ny}) or ({N}, {ny}, {ny}), got {Q.shape}")
-        _check_psd("Q", Q)
+        check_psd("Q", Q)
         return Q
 
     def reset(self) -> None:
@@ -405,7 +405,7 @@ class LinearMPC:
             _finite_vector("reference", reference, reference.shape)  # raises, naming the entry
         return x, reference.reshape(-1) if reference.ndim else np.full(ny, reference), u_prev
 
-    def _condensation(self, model: LinearModel | None, Q: np.ndarray | None) -> _Condensation:
+    def _condensation(self, model: LinearModel | None, Q: np.ndarray | None) -> Condensation:
         if model is None and Q is None and self._fixed is not None:
             return self._fixed
         if model is not None and (model.nx, model.nu, model.ny) != (
@@ -420,12 +420,12 @@ class LinearMPC:
         Qbar = self.Qbar
         if Q is not None:
             weights = np.broadcast_to(self._checked_weights(Q), (self.horizon, self.model.ny, self.model.ny))
-            Qbar = _block_diagonal(weights)
-        return _Condensation(self, self.model if model is None else model, Qbar)
+            Qbar = block_diagonal(weights)
+        return Condensation(self, self.model if model is None else model, Qbar)
 
     def _run_proxsuite(
         self,
-        condensation: _Condensation,
+        condensation: Condensation,
         f: np.ndarray,
         free_outputs: np.ndarray,
         u_prev: np.ndarray,
@@ -493,7 +493,7 @@ class LinearMPC:
         return U, status, f"{status.value}, but residuals within tolerance", iterations
 
     def _set_initial_guess(
-        self, qp: proxqp.dense.QP, condensation: _Condensation, advance: bool, x_only: bool
+        self, qp: proxqp.dense.QP, condensation: Condensation, advance: bool, x_only: bool
     ) -> None:
         """Warm start from the previous solution, shifted by one step when ``advance``.
 
@@ -522,7 +522,7 @@ class LinearMPC:
 
     def _new_qp(
         self,
-        condensation: _Condensation,
+        condensation: Condensation,
         f: np.ndarray,
         lower: np.ndarray | None,
         upper: np.ndarray | None,
@@ -556,7 +556,7 @@ class LinearMPC:
             qp.settings.max_iter, qp.settings.max_iter_in = max_iter, max_iter_in
         return limited
 
-    def _build_refusal(self, condensation: _Condensation) -> str:
+    def _build_refusal(self, condensation: Condensation) -> str:
         """Under a time budget, before a QP is built: ProxSuite factorises a matrix of the
         condensed Hessian's size when it builds the QP and again as it iterates, so one timed
         Cholesky factorisation of it (once per problem size) is the estimate of an iteration's
