@@ -31,7 +31,7 @@ import numpy as np
 from hybrid.agent import HybridAgent
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import auroc
-from hybrid.gates import AlwaysPlan, NeverPlan, make_gate, signal_names
+from hybrid.gates import AlwaysPlan, NeverPlan, scorable_signals, signal_scorer
 from hybrid.models.policy import Policy
 
 ORACLE_SEED_BASE = 700_000
@@ -169,19 +169,6 @@ def regret(scores: np.ndarray, benefit: np.ndarray, rate: float) -> float:
     return float((best - chosen) / len(benefit))
 
 
-def available_signals(agent: HybridAgent) -> list[str]:
-    """The names of :func:`hybrid.gates.signal_names` that ``agent`` can score: the policy's
-    spread needs heads, the value's a value, ``combined`` and ``learned`` the run's fit."""
-    fit = agent.gate_fit
-    needs = {
-        "value_disagreement": agent.value is not None,
-        "policy_disagreement": isinstance(agent.policy, Policy),
-        "combined": fit is not None and bool(fit.scales),
-        "learned": fit is not None and fit.benefit is not None,
-    }
-    return [name for name in signal_names() if needs.get(name, True)]
-
-
 def oracle(
     agent: HybridAgent,
     env_id: str,
@@ -191,18 +178,18 @@ def oracle(
 ) -> OracleReport:
     """Sample states along policy-driven episodes of ``env_id`` and measure the benefit of
     thinking at each (see the module docstring). ``agent`` provides the policy, the model, the
-    value and the planner; its own gate is not used. ``signals`` defaults to every signal of
-    the signal registry the agent has (``hybrid.gates.signal_names()``; ``value_disagreement``
-    needs a value)."""
+    value and the planner; its own gate is not used. ``signals`` defaults to every signal the
+    agent can score (:func:`~hybrid.gates.scorable_signals`)."""
     if signals is None:
-        signals = [name for name in signal_names() if name != "value_disagreement" or agent.value is not None]
+        heads = isinstance(agent.policy, Policy) and agent.policy.config.heads > 1
+        signals = scorable_signals(heads, agent.value is not None, agent.gate_fit)
     check_cloneable(env_id, env_kwargs=env_kwargs)
     parts = (agent.action_space, agent.config, agent.value)
     policy = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
     # plays the cloned continuations, so that ``policy`` only ever sees consecutive real steps
     continuer = HybridAgent(agent.policy, agent.model, None, NeverPlan(), *parts)
     thinker = HybridAgent(agent.policy, agent.model, agent.planner, AlwaysPlan(), *parts)
-    scorers = {name: make_gate(name, threshold=0.0, fit=agent.gate_fit) for name in signals}
+    scorers = {name: signal_scorer(name, agent.gate_fit) for name in signals}
     env = gym.make(env_id, **(env_kwargs or {}))
     benefits: list[float] = []
     scores: dict[str, list[float]] = {name: [] for name in signals}
@@ -216,7 +203,7 @@ def oracle(
             if step % spacing == 0:
                 assert choice.proposal is not None
                 for name, scorer in scorers.items():
-                    scores[name].append(scorer.decide(choice.proposal).score)
+                    scores[name].append(scorer(choice.proposal))
                 thinker.reset()
                 planned = thinker.choose(obs).action
                 with_plan = continued_return(clone(env), planned, continuer, config.horizon)

@@ -23,7 +23,7 @@ from hybrid.agent import HybridAgent
 from hybrid.core import Actor
 from hybrid.env_faults import EnvFaults
 from hybrid.errors import ConfigError, EnvFailureError
-from hybrid.gates import make_gate
+from hybrid.gates import signal_scorer
 
 
 @dataclass(frozen=True)
@@ -171,9 +171,7 @@ class _Lockstep:
         for _ in range(width):
             self.envs.append(make())
         self.faults = [EnvFaults(env_id, max_env_failures, "; the evaluation stopped") for _ in range(width)]
-        self.scorers = {
-            name: make_gate(name, threshold=0.0, fit=getattr(agent, "gate_fit", None)) for name in signals
-        }
+        self.scorers = {name: signal_scorer(name, getattr(agent, "gate_fit", None)) for name in signals}
         self.obs: list[np.ndarray | None] = [None] * width
         self.episode: list[int | None] = [None] * width
         self.total = [0.0] * width
@@ -243,7 +241,7 @@ class _Lockstep:
                 choice.action,
                 choice.source,
                 choice.score,
-                [s.decide(choice.proposal).score for s in self.scorers.values()] if choice.proposal else none,
+                [score(choice.proposal) for score in self.scorers.values()] if choice.proposal else none,
                 choice.model_rows,
             )
             for choice in choices

@@ -24,7 +24,14 @@ from torch import Tensor
 
 from hybrid.agent import ProposalPolicy, imagine_batch
 from hybrid.core import DynamicsModel, Task, ValueFunction
-from hybrid.gates import COMBINED_QUANTILE, FEATURE_SIGNALS, SIGNALS, GateFit, signal_features
+from hybrid.gates import (
+    COMBINED_QUANTILE,
+    FEATURE_SIGNALS,
+    SIGNALS,
+    GateFit,
+    scorable_signals,
+    signal_features,
+)
 from hybrid.models.benefit import BenefitConfig, BenefitFitConfig, BenefitModel
 from hybrid.planners.rollout import CHUNK_ROWS, TrajectoryScorer
 
@@ -74,10 +81,10 @@ def combined_scales(scores: Mapping[str, np.ndarray]) -> dict[str, float]:
 
 
 def feature_signals(policy_heads: bool, has_value: bool) -> tuple[str, ...]:
-    """The :data:`~hybrid.gates.FEATURE_SIGNALS` an agent can give: disagreement, the policy
-    heads' spread (a policy with several heads), the value's spread (an agent with a value)."""
-    present = {"disagreement": True, "policy_disagreement": policy_heads, "value_disagreement": has_value}
-    return tuple(name for name in FEATURE_SIGNALS if present[name])
+    """The :data:`~hybrid.gates.FEATURE_SIGNALS` an agent can give (of
+    :func:`~hybrid.gates.scorable_signals`), in their feature order."""
+    scorable = scorable_signals(policy_heads, has_value)
+    return tuple(name for name in FEATURE_SIGNALS if name in scorable)
 
 
 @torch.no_grad()

@@ -112,7 +112,7 @@ def signal_features(proposal: Proposal, signals: Sequence[str]) -> torch.Tensor:
     """A :class:`LearnedGate`'s input: ``log(score + 1e-8)`` of each of ``signals`` (names of
     :data:`FEATURE_SIGNALS`), then the state ``states[0] (S,)`` and the policy's action
     ``actions[0] (A,)`` -> ``(len(signals) + S + A,)`` float64 on the proposal's device."""
-    scores = [SIGNALS[name](0.0).decide(proposal).score for name in signals]
+    scores = [signal_scorer(name)(proposal) for name in signals]
     logs = torch.log(torch.tensor(scores, dtype=torch.float64).clamp_min(0.0) + _LOG_FLOOR)
     state, action = proposal.states[0].double().cpu(), proposal.actions[0].double().cpu()
     return torch.cat([logs, state, action]).to(proposal.states.device)
@@ -164,7 +164,7 @@ class CombinedGate:
         GateFit(scales=self.scales)  # the same checks
 
     def decide(self, proposal: Proposal) -> GateDecision:
-        scores = {name: np.float64(SIGNALS[name](0.0).decide(proposal).score) for name in self.scales}
+        scores = {name: np.float64(signal_scorer(name)(proposal)) for name in self.scales}
         score = float(combined_scores(scores, self.scales))
         return GateDecision(not score <= self.threshold, score)  # a NaN score plans
 
@@ -515,6 +515,26 @@ def calibration_episodes(target_rate: float, tolerance: float, episode_steps: in
         raise ConfigError(f"a tolerance in (0, 1] and episode_steps >= 1, got {tolerance}, {episode_steps}")
     steps = 4.0 * target_rate * (1.0 - target_rate) / tolerance**2
     return max(least, math.ceil(steps / episode_steps - 1e-9))
+
+
+def signal_scorer(name: str, fit: GateFit | None = None) -> Callable[[Proposal], float]:
+    """``proposal -> score`` of the signal ``name`` (a registered signal, or ``combined`` /
+    ``learned`` with the run's ``fit``): what its gate compares with its threshold. The
+    registry's contract is a gate class, so the score is its gate's at threshold 0."""
+    gate = make_gate(name, threshold=0.0, fit=fit)
+    return lambda proposal: gate.decide(proposal).score
+
+
+def scorable_signals(policy_heads: bool, has_value: bool, fit: GateFit | None = None) -> tuple[str, ...]:
+    """The names of :func:`signal_names` an agent can score: the policy heads' spread needs
+    several heads, the value's spread a value, ``combined`` and ``learned`` what ``fit`` holds."""
+    present = {
+        "policy_disagreement": policy_heads,
+        "value_disagreement": has_value,
+        "combined": fit is not None and bool(fit.scales),
+        "learned": fit is not None and fit.benefit is not None,
+    }
+    return tuple(name for name in signal_names() if present.get(name, True))
 
 
 def make_gate(
