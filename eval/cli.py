@@ -19,6 +19,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import tyro
 from torch.utils.tensorboard import SummaryWriter
@@ -111,7 +112,7 @@ def report_sweep(args: EvalArgs, out: Path) -> None:
     partial = out / PARTIAL_ROWS
     partial.unlink(missing_ok=True)
 
-    def keep(row: dict[str, object]) -> None:
+    def keep(row: dict[str, Any]) -> None:
         append_line(partial, json.dumps(row))
 
     rows = sweep(args.run, args.sweep, args.progress, world.env_id if world else None, keep)

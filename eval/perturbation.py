@@ -74,7 +74,7 @@ def _per_step(report: EvalReport, column: str, steps: int) -> np.ndarray:
     return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
 
 
-def _split(report: EvalReport, change_step: int) -> dict[str, float]:
+def _split(report: EvalReport, change_step: int) -> dict[str, Any]:
     """Returns before and after the change, and what happened after it."""
     assert report.trace is not None
     trace = report.trace

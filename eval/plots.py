@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
-def pareto_plot(summary: list[dict[str, object]], path: Path, title: str) -> Path:
+def pareto_plot(summary: list[dict[str, Any]], path: Path, title: str) -> Path:
     """``pareto.png``: mean return (95% CI over seeds) against planner share and against ms per
     step, one line per gate with its random control dashed and planner-never/-always as markers;
     and each gate's paired advantage over its matched random control against planner share."""
@@ -61,7 +61,7 @@ def pareto_plot(summary: list[dict[str, object]], path: Path, title: str) -> Pat
     return path
 
 
-def _errorbar(axis, lines: list[dict[str, object]], x: str, y: str, low: str, high: str, style: dict) -> None:
+def _errorbar(axis, lines: list[dict[str, Any]], x: str, y: str, low: str, high: str, style: dict) -> None:
     """``lines[x]`` against ``lines[y]`` with asymmetric error bars from ``low`` and ``high``."""
     ys = [float(line[y]) for line in lines]
     errors = [
@@ -71,7 +71,7 @@ def _errorbar(axis, lines: list[dict[str, object]], x: str, y: str, low: str, hi
     axis.errorbar([float(line[x]) for line in lines], ys, yerr=errors, **style)
 
 
-def format_table(summary: list[dict[str, object]]) -> str:
+def format_table(summary: list[dict[str, Any]]) -> str:
     """The sweep as a terminal table, one line per gate and target; ``n`` is the number of seeds
     each interval rests on (a t-interval over the seeds; the paired one over the per-seed
     differences on the same episodes, with how many of them were positive)."""

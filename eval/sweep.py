@@ -188,7 +188,7 @@ BUDGETED = "budgeted:"
 """The prefix of a budgeted gate's rows (``budgeted:disagreement``)."""
 
 
-def run_cell(cell: Cell) -> dict[str, object]:
+def run_cell(cell: Cell) -> dict[str, Any]:
     """Evaluate one cell in this process; returns its row (see :data:`COLUMNS`)."""
     name = cell.gate.split("@")[0]
     agent = HybridAgent.from_checkpoint(
@@ -215,7 +215,7 @@ def _reseed_planner(agent: HybridAgent, seed: int) -> None:
         reseed(seed)
 
 
-def _row(cell: Cell, report: EvalReport) -> dict[str, object]:
+def _row(cell: Cell, report: EvalReport) -> dict[str, Any]:
     return {
         "gate": cell.gate,
         "target": cell.target,
@@ -285,13 +285,13 @@ def self_calibrated(
     return calibrate_fixed_point(play, rate, start).threshold
 
 
-def run_cell_on_one_thread(cell: Cell) -> dict[str, object]:
+def run_cell_on_one_thread(cell: Cell) -> dict[str, Any]:
     """:func:`run_cell` on one torch thread (what pool and Ray workers run)."""
     torch.set_num_threads(1)
     return run_cell(cell)
 
 
-Row = dict[str, object]
+Row = dict[str, Any]
 
 
 def _map(cells: list[Cell], config: SweepConfig, progress: Callable[[Row], None]) -> list[Row]:
@@ -325,7 +325,7 @@ def _map_on_ray(cells: list[Cell], config: SweepConfig, progress: Callable[[Row]
         raise ConfigError('the ray backend needs Ray: pip install -e ".[ray]"') from error
     started = not ray.is_initialized()
     if started:
-        resources = {} if config.address else {"num_cpus": config.workers}
+        resources: dict[str, Any] = {} if config.address else {"num_cpus": config.workers}
         ray.init(address=config.address, include_dashboard=False, log_to_driver=False, **resources)
     try:
         task = ray.remote(num_cpus=1)(run_cell_on_one_thread)
@@ -346,7 +346,7 @@ def sweep(
     show_progress: bool = True,
     env_id: str | None = None,
     on_row: Callable[[Row], None] | None = None,
-) -> list[dict[str, object]]:
+) -> list[dict[str, Any]]:
     """All rows of the sweep: gate cells, never and always, then the gate cells' matched random
     controls (a control at share 0 or 1 is the never or always row of its seed, reused).
     ``on_row`` gets each row as it finishes (``hybrid-eval`` appends it to a file at once, so
@@ -414,12 +414,12 @@ def sweep(
     rows = _map(gate_cells + bounds, config, finished)
     bound_rows = {(str(row["gate"]), int(row["seed"])): row for row in rows[len(gate_cells) :]}
     controls, reused = [], {}
-    for index, (cell, row) in enumerate(zip(gate_cells, rows, strict=False)):
+    for index, (gate_cell, row) in enumerate(zip(gate_cells, rows, strict=False)):
         share = float(row["planner_share"])
-        control = dataclasses.replace(cell, gate=f"random@{cell.gate}", threshold=None, rate=share)
+        control = dataclasses.replace(gate_cell, gate=f"random@{gate_cell.gate}", threshold=None, rate=share)
         if share in (0.0, 1.0):  # RandomGate(0) is exactly never, RandomGate(1) exactly always
-            bound = bound_rows[("never" if share == 0.0 else "always", cell.seed)]
-            reused[index] = {**bound, "gate": control.gate, "target": cell.target}
+            bound = bound_rows[("never" if share == 0.0 else "always", gate_cell.seed)]
+            reused[index] = {**bound, "gate": control.gate, "target": gate_cell.target}
             finished(reused[index])
         else:
             controls.append((index, control))
@@ -435,7 +435,7 @@ def sweep(
     return rows
 
 
-def same_rows(first: dict[str, object], second: dict[str, object], ignore: set[str]) -> bool:
+def same_rows(first: dict[str, Any], second: dict[str, Any], ignore: set[str]) -> bool:
     """Whether two rows agree on every column but ``ignore`` (NaN equals NaN)."""
 
     def same(a: object, b: object) -> bool:
@@ -448,7 +448,7 @@ TIMING_COLUMNS = {"ms_per_step", "ms_p95"}
 """Columns that depend on the machine, not on the seeds."""
 
 
-def write_rows(rows: list[dict[str, object]], directory: Path) -> None:
+def write_rows(rows: list[dict[str, Any]], directory: Path) -> None:
     """``sweep.csv`` and ``sweep.json`` with the :data:`COLUMNS`, each written atomically."""
     directory.mkdir(parents=True, exist_ok=True)
     table = io.StringIO(newline="")
@@ -459,29 +459,29 @@ def write_rows(rows: list[dict[str, object]], directory: Path) -> None:
     write_atomic(directory / "sweep.json", json.dumps({"columns": list(COLUMNS), "rows": rows}, indent=1))
 
 
-def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One line per (gate, target) over seeds: mean return and its 95% t-interval over the
     seeds (:func:`~hybrid.eval.stats.mean_interval`), mean share and ms, and for a gate its
     paired advantage over its matched random control: the per-seed return difference on the
     same episodes, its mean, 95% t-interval and how many seeds were positive
     (:func:`~hybrid.eval.stats.paired_difference`; NaN and 0 otherwise)."""
-    groups: dict[tuple[str, float | None], list[dict[str, object]]] = {}
+    groups: dict[tuple[str, float | None], list[dict[str, Any]]] = {}
     for row in rows:
         target = float(row["target"])  # NaN for never / always: grouped under None
         groups.setdefault((str(row["gate"]), None if math.isnan(target) else target), []).append(row)
     by_seed = {(str(r["gate"]), float(r["target"]), int(r["seed"])): float(r["return_mean"]) for r in rows}
     lines = []
-    for (gate, target), group in groups.items():
+    for (gate, grouped_target), group in groups.items():
         returns = np.array([float(r["return_mean"]) for r in group])
         interval = mean_interval(returns)
         advantage = PairedDifference(math.nan, math.nan, math.nan, 0, 0)
         controls = [by_seed.get((f"random@{gate}", float(r["target"]), int(r["seed"]))) for r in group]
-        if target is not None and all(c is not None for c in controls):
+        if grouped_target is not None and all(c is not None for c in controls):
             advantage = paired_difference(returns, np.array(controls, dtype=np.float64))
         lines.append(
             {
                 "gate": gate,
-                "target": float("nan") if target is None else target,
+                "target": float("nan") if grouped_target is None else grouped_target,
                 "return": interval.mean,
                 "ci_low": interval.low,
                 "ci_high": interval.high,

@@ -70,7 +70,8 @@ MAX_GRADIENT_STEPS = 1_000
 """The most gradient steps per refit a config takes."""
 MIN_RESTART_WINDOW = 8
 """Transitions with a known surprise the window holds before ``AdaptationConfig.restart`` is read."""
-KINDS = ("bias", "linear", "gradient")
+AdaptationKind = Literal["bias", "linear", "gradient"]
+KINDS: tuple[AdaptationKind, ...] = ("bias", "linear", "gradient")
 """The adaptation kinds, in the order of ``AdaptationConfig.kind``'s docstring."""
 
 
@@ -78,7 +79,7 @@ KINDS = ("bias", "linear", "gradient")
 class AdaptationConfig:
     """How :class:`AdaptiveDynamics` adapts (see the module docstring)."""
 
-    kind: Literal["bias", "linear", "gradient"] = "bias"
+    kind: AdaptationKind = "bias"
     """``bias``: a constant disturbance per state dimension; ``linear``: a ridge-regressed
     residual linear in the state and the action; ``gradient``: Adam steps on a copy of the
     network."""

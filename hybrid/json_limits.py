@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from hybrid.errors import ConfigError
 
@@ -98,8 +99,8 @@ def _check_shape(value: object, where: str, limits: JsonLimits) -> None:
         stack.extend((child, depth + 1) for child in children if isinstance(child, dict | list | str))  # type: ignore[attr-defined]
 
 
-def parse_object(data: bytes | str, where: str, limits: JsonLimits | None = None) -> dict[str, object]:
-    """:func:`parse_bounded`, which must give a JSON object."""
+def parse_object(data: bytes | str, where: str, limits: JsonLimits | None = None) -> dict[str, Any]:
+    """:func:`parse_bounded`, which must give a JSON object (its values are JSON values)."""
     value = parse_bounded(data, where, limits)
     if not isinstance(value, dict):
         raise ConfigError(f"{where}: expected a JSON object, got {type(value).__name__}")

@@ -10,7 +10,7 @@ import pytest
 from hybrid.envs.perturb import VARIANTS, variant
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models.device import set_threads
-from hybrid.training.loop import Trainer, TrainResult
+from hybrid.training import Trainer, TrainResult
 from tests.runs import TINY, TINY_VALUE
 
 # One torch thread for the whole session, as training sets it: with torch's default two, the slow

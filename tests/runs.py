@@ -16,7 +16,7 @@ from hybrid.models.fitting import FitConfig
 from hybrid.models.policy import PolicyConfig, PolicyFitConfig
 from hybrid.models.value import ValueConfig, ValueFitConfig
 from hybrid.planners import SamplingConfig
-from hybrid.training.loop import TrainConfig
+from hybrid.training import TrainConfig
 
 TINY = TrainConfig(
     env="hybrid/DroneAltitude-v0",

@@ -15,7 +15,7 @@ from hybrid.episodes import evaluate
 from hybrid.gates import NeverPlan
 from hybrid.models.critic import CriticConfig
 from hybrid.models.fitting import FitConfig
-from hybrid.training.loop import TrainConfig, Trainer
+from hybrid.training import TrainConfig, Trainer
 from hybrid.training.presets import with_preset
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]

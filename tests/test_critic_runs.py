@@ -15,7 +15,8 @@ from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint, remove_checkpoint
 from hybrid.errors import CheckpointCorruptError, ConfigError
 from hybrid.models.critic import PolicyValue
-from hybrid.training.loop import TrainConfig, Trainer
+from hybrid.training import TrainConfig, Trainer
+from hybrid.training.collect import explore
 from tests.runs import TINY_CRITIC, assert_same_run
 
 pytestmark = pytest.mark.timeout(300)
@@ -95,14 +96,12 @@ def test_the_critic_and_the_value_of_the_data_are_not_both_asked_for() -> None:
         TrainConfig(exploration_noise=-0.1)
 
 
-def test_exploration_noise_is_a_share_of_the_half_range_clipped_to_the_box(tmp_path) -> None:
-    trainer = Trainer(dataclasses.replace(TINY_CRITIC, out=str(tmp_path / "run"), exploration_noise=0.5))
-    space = trainer.env.action_space
+def test_exploration_noise_is_a_share_of_the_half_range_clipped_to_the_box() -> None:
+    space = gym.spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0], np.float32))
     action = np.asarray(space.high * 0.9, dtype=np.float32)
     draws = np.random.default_rng(3).standard_normal(len(action))
     expected = np.clip(action + 0.5 * 0.5 * (space.high - space.low) * draws, space.low, space.high)
-    explored = trainer._explore(action, np.random.default_rng(3))
+    explored = explore(action, np.random.default_rng(3), space, 0.5)
     np.testing.assert_allclose(explored, expected, rtol=1e-6)
     assert explored.dtype == action.dtype
-    quiet = Trainer(dataclasses.replace(TINY_CRITIC, out=str(tmp_path / "quiet"), exploration_noise=0.0))
-    assert quiet._explore(action, np.random.default_rng(3)) is action
+    assert explore(action, np.random.default_rng(3), space, 0.0) is action

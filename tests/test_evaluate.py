@@ -17,7 +17,7 @@ from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models import Policy, PolicyConfig
 from hybrid.planners import CEMPlanner, SamplingConfig
 from hybrid.tasks import drone_task
-from hybrid.training.loop import Trainer
+from hybrid.training import Trainer
 from tests.reliability.test_env_faults import FaultyDrone, register
 from tests.runs import TINY
 from tests.test_agent import RaisingPlanner

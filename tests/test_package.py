@@ -121,22 +121,34 @@ def test_a_users_own_models_eval_and_training_modules_do_not_clash(tmp_path) -> 
     assert shown.stdout.strip() == "the user (models)|the user (eval)|the user (training)|HybridAgent"
 
 
-@pytest.mark.timeout(120)
-def test_the_sdist_carries_the_license_the_docs_and_the_test_helpers(tmp_path) -> None:
-    """What the README links (docs/) and what the tests import (conftest, runs, fixtures, the
-    reliability suite) travel in the sdist, with the LICENSE; ``hybrid.eval`` is a regular
-    package, not a namespace one."""
-    import tarfile
+ROOT = Path(__file__).resolve().parents[1]
+PARTS = {"hybrid": "hybrid", "models": "hybrid/models", "training": "hybrid/training", "eval": "hybrid/eval"}
+"""Each source folder of the repository and where its modules install (pyproject.toml's package-dir)."""
 
-    root = Path(__file__).resolve().parents[1]
+
+def build(kind: str, source: Path, out: Path) -> Path:
+    """Build an sdist or a wheel of ``source`` into ``out`` with setuptools' PEP 517 backend."""
     script = (
-        f"import os; os.chdir({str(root)!r}); from setuptools import build_meta; "
-        f"print(build_meta.build_sdist({str(tmp_path)!r}))"
+        f"import os; os.chdir({str(source)!r}); from setuptools import build_meta; "
+        f"print(build_meta.build_{kind}({str(out)!r}))"
     )
     built = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
-    name = built.stdout.strip().splitlines()[-1]
-    with tarfile.open(tmp_path / name) as archive:
+    return out / built.stdout.strip().splitlines()[-1]
+
+
+@pytest.mark.timeout(180)
+def test_the_sdist_carries_the_docs_and_tests_and_its_wheel_every_module(tmp_path) -> None:
+    """What the README links (docs/) and what the tests import (conftest, runs, fixtures, the
+    reliability suite) travel in the sdist, with the LICENSE; the wheel built from that sdist
+    installs every module of hybrid/, models/, training/ and eval/ under ``hybrid`` (each a
+    regular package, no namespace one), and nothing else."""
+    import tarfile
+    import zipfile
+
+    sdist = build("sdist", ROOT, tmp_path)
+    with tarfile.open(sdist) as archive:
         members = {member.split("/", 1)[1] for member in archive.getnames() if "/" in member}
+        archive.extractall(tmp_path / "unpacked", filter="data")
     for needed in (
         "LICENSE",
         "docs/guarantees.md",
@@ -145,8 +157,29 @@ def test_the_sdist_carries_the_license_the_docs_and_the_test_helpers(tmp_path) -
         "tests/builders.py",
         "tests/reliability/test_guarantees.py",
         "tests/fixtures/run_v1",
-        "hybrid/eval/__init__.py",
-        "hybrid/eval/benchmarks/__init__.py",
+        "eval/__init__.py",
+        "eval/benchmarks/__init__.py",
     ):
         assert needed in members, f"the sdist lacks {needed}"
     assert not any("__pycache__" in member for member in members)
+    (unpacked,) = (tmp_path / "unpacked").iterdir()
+    wheel = build("wheel", unpacked, tmp_path)
+    with zipfile.ZipFile(wheel) as archive:
+        installed = {name for name in archive.namelist() if name.endswith(".py")}
+    expected = {
+        f"{target}/{path.relative_to(ROOT / folder).as_posix()}"
+        for folder, target in PARTS.items()
+        for path in (ROOT / folder).rglob("*.py")
+    }
+    assert installed == expected
+    packages = {str(Path(name).parent) for name in expected}
+    assert all(f"{package}/__init__.py" in installed for package in packages)
+
+
+def test_the_repository_holds_no_symlink() -> None:
+    """Symlinks break on Windows checkouts and in some archive tools (git's mode 120000)."""
+    listed = subprocess.run(["git", "ls-files", "-s"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout (an unpacked sdist)")
+    assert [line for line in listed.stdout.splitlines() if line.startswith("120000")] == []
+    assert [path for path in ROOT.rglob("*") if path.is_symlink() and ".venv" not in path.parts] == []

@@ -7,8 +7,8 @@ import dataclasses
 import pytest
 
 from hybrid.errors import ConfigError
+from hybrid.training import TrainConfig
 from hybrid.training.cli import parse
-from hybrid.training.loop import TrainConfig
 from hybrid.training.presets import NAMED, PRESETS, describe, with_preset
 
 pytestmark = pytest.mark.timeout(30)

@@ -30,7 +30,7 @@ from hybrid.models.value import ValueConfig, ValueEnsemble
 from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
 from hybrid.record import migrate, read_record
 from hybrid.tasks import task_for
-from hybrid.training.loop import Trainer
+from hybrid.training import Trainer
 from hybrid.training.run_state import stored_config
 from tests.runs import TINY
 

@@ -17,8 +17,8 @@ from hybrid.eval.cli import main as eval_main
 from hybrid.eval.sweep import SweepConfig, sweep
 from hybrid.gates import SIGNALS, checked_threshold, make_gate, register_signal
 from hybrid.planners import PLANNERS, register_planner
+from hybrid.training import Trainer
 from hybrid.training.cli import parse
-from hybrid.training.loop import Trainer
 from tests.runs import TINY
 
 pytestmark = pytest.mark.timeout(300)

@@ -19,8 +19,9 @@ from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from hybrid.gates import BudgetedGate
 from hybrid.record import stored_env
+from hybrid.training import RoundEnd, TrainConfig, Trainer
 from hybrid.training.cli import main
-from hybrid.training.loop import TrainConfig, Trainer
+from hybrid.training.labelling import relabels
 from tests.runs import TINY, TINY_VALUE
 
 pytestmark = pytest.mark.timeout(300)
@@ -83,7 +84,34 @@ def test_a_run_stores_what_it_promises(trained) -> None:
         "gate",
     }  # gate: the learned gate
     assert record["preset"] == {"name": "none", "overrides": {}}  # the drone has no preset row
-    assert (trained.run / "tensorboard").exists() is False  # only the CLI owns a writer
+    events = EventAccumulator(str(trained.run / "tensorboard"))  # from Python as from the CLI
+    events.Reload()
+    assert {"dynamics/val_mse", "rollout/planner_share", "gate/threshold"} <= set(events.Tags()["scalars"])
+
+
+@pytest.mark.timeout(120)
+def test_a_callback_sees_every_round_and_can_stop_the_run(tmp_path) -> None:
+    """``on_round_end`` callbacks: each sees the round's checkpoint, metrics and an agent of
+    the models as they are; one answering ``False`` stops the run after that round, which then
+    calibrates (and a ``--resume`` would go on)."""
+    seen: list[tuple[int, int, bool]] = []
+
+    def watch(end: RoundEnd) -> None:
+        action = end.agent().act(np.zeros(end.parts.observation_size, np.float32))
+        assert end.parts.action_space.contains(action)
+        loaded = HybridAgent.from_checkpoint(end.checkpoint)
+        seen.append(
+            (end.rounds, end.env_steps, loaded.policy is not None and "dynamics/val_mse" in end.metrics)
+        )
+
+    config = dataclasses.replace(TINY, out=str(tmp_path), iterations=3)
+    result = Trainer(
+        config, log=lambda metrics, step: None, callbacks=[watch, lambda end: end.rounds < 2]
+    ).train()
+    assert seen == [(1, 300, True), (2, 400, True)]  # the first callback sees the stopping round too
+    names = [path.name for path in list_checkpoints(result.run)]
+    assert names == ["iteration_0001", "iteration_0002", "iteration_0002_calibrated"]
+    assert not (tmp_path / "tensorboard").exists()  # a log given replaces TensorBoard
 
 
 def test_a_run_with_the_value_stores_it(trained_with_value) -> None:
@@ -176,16 +204,16 @@ def test_hybrid_calibration_bisects_to_the_lowest_threshold_that_keeps_the_share
 def test_the_planner_adds_the_value_from_value_from_iteration_on(tmp_path, monkeypatch) -> None:
     """Rounds before ``value_from_iteration`` plan on the reward alone; later rounds, the
     calibration, the evaluation and the saved agent plan with the value."""
-    import hybrid.training.loop as loop
+    import hybrid.training.parts as parts
 
     given: list[tuple[int, bool]] = []
-    make = loop.make_planner
+    make = parts.make_planner
 
     def recording(name, model, task, space, sampling, qp, value):
         given.append((sampling.seed - TINY_VALUE.sampling.seed, value is not None))
         return make(name, model, task, space, sampling, qp, value)
 
-    monkeypatch.setattr(loop, "make_planner", recording)
+    monkeypatch.setattr(parts, "make_planner", recording)
     config = dataclasses.replace(
         TINY_VALUE, out=str(tmp_path), iterations=3, value_from_iteration=2, eval_episodes=1
     )
@@ -309,11 +337,11 @@ def test_reanalyse_on_value_relabels_once_when_the_value_joins_the_planner(tmp_p
     config = dataclasses.replace(
         TINY_VALUE, out=str(tmp_path), iterations=4, value_from_iteration=2, reanalyse="on_value"
     )
-    assert [Trainer(config)._relabels(i) for i in range(4)] == [False, True, False, False]
+    assert [relabels(config, i) for i in range(4)] == [False, True, False, False]
     every = dataclasses.replace(config, reanalyse="every_round")
-    assert [Trainer(every)._relabels(i) for i in range(4)] == [True] * 4
+    assert [relabels(every, i) for i in range(4)] == [True] * 4
     blind = dataclasses.replace(config, use_value=False)
-    assert not any(Trainer(blind)._relabels(i) for i in range(4))
+    assert not any(relabels(blind, i) for i in range(4))
     with pytest.raises(ConfigError, match="reanalyse"):
         dataclasses.replace(config, reanalyse="always")
     with pytest.raises(ConfigError, match="label-batch"):
@@ -360,6 +388,6 @@ def test_the_run_seed_reaches_every_fitting_and_sampling_stream() -> None:
     """Training seeds are independent replicates: ``--seed`` moves the sampling and fitting
     streams of every round (seed 0 keeps the streams it always had)."""
     first, second = (Trainer(dataclasses.replace(TINY, seed=seed)) for seed in (0, 1))
-    assert first._sampling(2).seed == TINY.sampling.seed + 2
-    assert second._sampling(2).seed == TINY.sampling.seed + 2 + 1_000_003
-    assert first._stream(TINY.dynamics_fit.seed, 3) != second._stream(TINY.dynamics_fit.seed, 3)
+    assert first.parts.sampling(2).seed == TINY.sampling.seed + 2
+    assert second.parts.sampling(2).seed == TINY.sampling.seed + 2 + 1_000_003
+    assert first.parts.stream(TINY.dynamics_fit.seed, 3) != second.parts.stream(TINY.dynamics_fit.seed, 3)

@@ -14,7 +14,7 @@ from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan
 from hybrid.planners import CEMPlanner
-from hybrid.training.loop import TrainConfig, Trainer
+from hybrid.training import TrainConfig, Trainer
 from hybrid.training.presets import with_preset
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from hybrid.training.config import TrainConfig
 from hybrid.training.data import Labels, Transitions
-from hybrid.training.loop import Trainer, TrainResult
+from hybrid.training.evaluation import TrainResult
+from hybrid.training.loop import RoundCallback, RoundEnd, Trainer
 
-__all__ = ["Labels", "TrainConfig", "TrainResult", "Trainer", "Transitions"]
+__all__ = ["Labels", "RoundCallback", "RoundEnd", "TrainConfig", "TrainResult", "Trainer", "Transitions"]

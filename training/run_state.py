@@ -27,7 +27,8 @@ COMPARED = ("env", "seed", "seed_steps", "steps_per_iteration", "planner", "gate
 
 @dataclass
 class RunState:
-    """What one iteration hands the next (and a checkpoint stores)."""
+    """What one iteration hands the next (and a checkpoint stores); the stages of the loop read
+    and update it."""
 
     buffer: Transitions
     labels: Labels
@@ -38,6 +39,10 @@ class RunState:
     episodes: int = 0
     calibration_steps: int = 0
     """Env steps of the final calibration rollouts (0 until they ran)."""
+    gate_fit: GateFit | None = None
+    """The combined and learned gates' fit of the last round (``fitting.fit_gate``)."""
+    changes: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    """Settings changed by resumes: ``{"iteration", "field", "from", "to"}``, oldest first."""
 
     @property
     def env_steps(self) -> int:
@@ -97,7 +102,7 @@ def accepted_changes(
 
 def resumed_state(
     run: Path, config: TrainConfig, spaces: Spaces, modules: dict[str, torch.nn.Module], device: str
-) -> tuple[RunState, list[dict[str, Any]], GateFit]:
+) -> RunState:
     """The state of the newest checkpoint of ``run``, its weights loaded into ``modules``
     (``{"dynamics": ..., "policy": ..., "value": ...}``, built as the run builds them; the
     learned gate is built here, on ``device``), with the run's changes and its fitted gates."""
@@ -143,9 +148,11 @@ def resumed_state(
             record.counters.iteration,
             record.counters.episodes,
             record.counters.calibration_steps,
+            gate_fit,
+            changes,
         )
     except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise CheckpointCorruptError(
             f"{checkpoint.directory}: the arrays lack what a resume needs ({error!r})"
         ) from error
-    return state, changes, gate_fit
+    return state

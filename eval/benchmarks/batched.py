@@ -90,7 +90,7 @@ def planning_table(batches: Sequence[int], repeats: int) -> list[str]:
         f"{'planner':<22} {'B':>3} {'ms/call':>9} {'x one plan':>10} {'model GFLOP/s':>14} {'of (a)':>7} "
         f"{'of (b)':>7}",
     ]
-    planners = {
+    planners: dict[str, CEMPlanner | QPPlanner] = {
         "CEM (P400 E40 I5 H15)": CEMPlanner(model, task, env.action_space, SamplingConfig()),
         "QP planner H10": QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10)),
     }

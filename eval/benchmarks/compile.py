@@ -16,6 +16,7 @@ plans within float tolerance) is applied and printed.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from collections.abc import Callable, Sequence
 
@@ -59,8 +60,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     with torch.no_grad():
         for rows in ROWS_PER_MEMBER:
             obs, action = torch.randn(5, rows, 3), torch.rand(5, rows, 1) * 4 - 2
-            eager_s = best_seconds(lambda obs=obs, action=action: model.predict(obs, action), args.repeats)
-            compiled_s = best_seconds(lambda obs=obs, action=action: compiled(obs, action), args.repeats)
+            eager_s = best_seconds(functools.partial(model.predict, obs, action), args.repeats)
+            compiled_s = best_seconds(functools.partial(compiled, obs, action), args.repeats)
             difference = float((model.predict(obs, action).mean - compiled(obs, action).mean).abs().max())
             worst = max(worst, difference)
             ratios.append(eager_s / compiled_s)

@@ -45,7 +45,7 @@ import torch
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.eval.stats import mean_interval
-from hybrid.json_limits import parse_bounded
+from hybrid.json_limits import parse_object
 from hybrid.outputs import write_atomic
 
 EVAL_SEED = 10_000
@@ -88,11 +88,11 @@ def run_curve(run: str | Path, env_id: str, episodes: int) -> dict[str, Any]:
     """One finished run: the policy alone after every round, and the run's final evaluation."""
     torch.set_num_threads(1)
     run = Path(run)
-    evaluation = parse_bounded((run / "evaluation.json").read_text(), f"{run}/evaluation.json")
+    evaluation = parse_object((run / "evaluation.json").read_text(), f"{run}/evaluation.json")
     missing = [name for name in AGENTS if name not in evaluation]
     if missing:
         raise SystemExit(f"{run}/evaluation.json lacks {missing}: train with --eval-episodes > 0")
-    config = parse_bounded((run / "config.json").read_text(), f"{run}/config.json")
+    config = parse_object((run / "config.json").read_text(), f"{run}/config.json")
     if config.get("env") != env_id or config.get("eval_seed") != EVAL_SEED:
         raise SystemExit(f"{run} trained {config.get('env')} evaluated from seed {config.get('eval_seed')}")
     steps, policy_returns = [], []
@@ -270,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--render", help="print the table of a learning_<env>.json, redraw its PNG")
     args = parser.parse_args(argv)
     if args.render:
-        document = parse_bounded(Path(args.render).read_text(), args.render)
+        document = parse_object(Path(args.render).read_text(), args.render)
         print(render(document))
         plot(Path(args.render).with_suffix(".png"), document)
         return
@@ -283,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if not args.sac:
         parser.error("--sac learning_sac_<env>.json is needed (make one with --sac-only)")
-    sac = parse_bounded(Path(args.sac).read_text(), args.sac)
+    sac = parse_object(Path(args.sac).read_text(), args.sac)
     if sac["env"] != args.env or sac["episodes"] != args.episodes:
         parser.error(f"{args.sac} is SAC on {sac['env']} with {sac['episodes']} episodes a point")
     with ProcessPoolExecutor(args.workers) as pool:

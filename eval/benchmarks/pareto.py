@@ -111,9 +111,9 @@ def measure(run: str, names: Sequence[str], episodes: int, seed: int) -> dict[st
             base.model,
             planner,
             AlwaysPlan(),
-            env.action_space,
+            base.action_space,
             base.config,
-            base.value,  # type: ignore[arg-type]
+            base.value,
         )
         report = evaluate(agent, env_id, episodes, seed, env_kwargs)
         rows.append(

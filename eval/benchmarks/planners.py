@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from hybrid.agent import HybridAgent
-from hybrid.core import DynamicsModel, Prediction
+from hybrid.core import Prediction
 from hybrid.eval.stats import mean_interval
 from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
@@ -146,10 +146,10 @@ def run(plans: int) -> tuple[float, float, list[Timing]]:
     ensemble = EnsembleDynamics(
         3, 1, EnsembleConfig(ensemble_size=5, hidden_size=200, hidden_layers=3, device="cpu")
     )
-    model: DynamicsModel = TimedModel(ensemble)
+    model = TimedModel(ensemble)
     square = matmul_gflops((2048, 2048, 2048), repeats=5)
     layer = matmul_gflops((5, 80, 200, 200))
-    configs = [
+    configs: list[tuple[str, CEMPlanner | QPPlanner]] = [
         ("iCEM default (P48 E6 I4 H15)", CEMPlanner(model, task, env.action_space, SamplingConfig())),
         (
             "CEM until 0.6 (P400 E40 I5 H15)",
@@ -214,9 +214,11 @@ def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
         raise SystemExit(f"{run_dir} was trained without a value (--no-use-value): nothing to compare")
     env_id = stored_env(run_dir)[0]
     env = gym.make(env_id)
+    if not isinstance(agent.model, EnsembleDynamics):
+        raise SystemExit(f"{run_dir}: the value study times hybrid's own EnsembleDynamics")
     task, model = task_for(env), TimedModel(agent.model)
     sampling = SamplingConfig(choose="final_mean")
-    configs = [
+    configs: list[tuple[str, CEMPlanner | QPPlanner]] = [
         ("CEM H15, no value", CEMPlanner(model, task, env.action_space, sampling)),
         ("CEM H15 + V", CEMPlanner(model, task, env.action_space, sampling, agent.value)),
         (

@@ -24,7 +24,7 @@ from hybrid.errors import (
     CheckpointIncompatibleError,
     CheckpointWriteError,
 )
-from hybrid.training.loop import Trainer
+from hybrid.training import Trainer
 from tests.runs import TINY
 
 

@@ -11,7 +11,7 @@ import pytest
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.errors import ConfigError, EnvFailureError
-from hybrid.training.loop import Trainer
+from hybrid.training import Trainer
 from tests.runs import TINY
 
 pytestmark = pytest.mark.timeout(300)

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from hybrid.errors import HybridError
-from hybrid.training.cli import TensorBoardLog
+from hybrid.training.tensorboard import TensorBoardLog
 from tests.runs import TINY
 
 # tensorboard's own writer thread dies with the deleted directory, whichever test is running then

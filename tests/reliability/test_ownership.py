@@ -18,8 +18,7 @@ import pytest
 from hybrid.agent import HybridAgent
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.errors import CheckpointCorruptError, RunFolderError
-from hybrid.training import cli
-from hybrid.training.loop import Trainer
+from hybrid.training import Trainer, cli
 from hybrid.training.run_folder import LOCK, OWNERSHIP, overwrite_plan
 from tests.runs import TINY, tiny_flags
 from tests.tree import tree_state

@@ -25,7 +25,7 @@ from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.episodes import evaluate
 from hybrid.errors import ConcurrentUseError, ConfigError, EnvFailureError, HybridError
 from hybrid.eval.sweep import SweepConfig
-from hybrid.training.loop import Trainer, TrainResult
+from hybrid.training import Trainer, TrainResult
 from tests.reliability.test_env_faults import FaultyDrone, register
 from tests.runs import TINY
 

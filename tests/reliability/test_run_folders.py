@@ -19,8 +19,7 @@ import torch
 
 from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.errors import RunFolderError
-from hybrid.training import cli
-from hybrid.training.loop import Trainer
+from hybrid.training import Trainer, cli
 from hybrid.training.run_folder import LOCK
 from tests.runs import TINY, tiny_flags
 
