@@ -14,8 +14,8 @@ from hybrid.models.critic import (
     critic_update,
 )
 from hybrid.models.device import resolve_device, set_threads
-from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction
-from hybrid.models.fitting import FitConfig, FitSchedule, TransitionData, fit_ensemble
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics, Prediction, fit_ensemble
+from hybrid.models.fitting import FitConfig, FitSchedule, TransitionData
 from hybrid.models.layers import EnsembleLinear, Normalizer
 from hybrid.models.policy import ActionObjective, Policy, PolicyConfig, PolicyFitConfig
 from hybrid.models.value import ValueConfig, ValueEnsemble, ValueFitConfig

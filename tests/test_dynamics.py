@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from hybrid.models import ConfigError, EnsembleConfig, EnsembleDynamics, FitConfig, InputError, fitting
+from hybrid.models import ConfigError, EnsembleConfig, EnsembleDynamics, FitConfig, InputError, dynamics
 from tests.transitions import RandomTransitions, random_transitions
 
 SMALL = EnsembleConfig(ensemble_size=4, hidden_size=64, hidden_layers=2)
@@ -209,7 +209,7 @@ def test_evaluation_in_chunks_gives_the_same_metrics(monkeypatch) -> None:
         return EnsembleDynamics(3, 1, SMALL).fit(data, FitConfig(max_epochs=3))
 
     whole = metrics()
-    monkeypatch.setattr(fitting, "_EVALUATION_ROWS", 7)
+    monkeypatch.setattr(dynamics, "_EVALUATION_ROWS", 7)
     chunked = metrics()
     assert whole.keys() == chunked.keys()
     for key, value in whole.items():
