@@ -25,6 +25,7 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 from hybrid.agent import HybridAgent
+from hybrid.envs import importable_from_working_directory
 from hybrid.envs.perturb import variant
 from hybrid.errors import ConfigError, HybridError, OutputError
 from hybrid.eval.oracle import OracleConfig, oracle
@@ -78,6 +79,7 @@ class EvalArgs:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    importable_from_working_directory()  # --env your_module:YourEnv-v0 from this folder
     registered = f" Gate signals: {', '.join(signal_names())}. Planners: {', '.join(planner_names())}."
     try:
         args = parse_flags(
@@ -161,7 +163,7 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
         world = variant(args.perturb)
         check_variant(args.run, world)
         env_id, env_kwargs = world.env_id, {}
-    report = oracle(agent, env_id, args.oracle_config, args.sweep.gates, env_kwargs)
+    report = oracle(agent, env_id, args.oracle_config, args.sweep.gates or None, env_kwargs)
     document = {
         "states": len(report.benefit),
         "helped_share": float((report.benefit > 0).mean()),

@@ -36,13 +36,14 @@ from tqdm.auto import tqdm
 
 from hybrid.adaptation import KINDS, AdaptationConfig
 from hybrid.agent import HybridAgent
+from hybrid.checkpoint import read_checkpoint
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import PairedDifference, mean_interval, paired_difference
 from hybrid.gates import Budget, calibrate, calibrate_fixed_point, make_gate, signal_names
 from hybrid.models.limits import shown_number
 from hybrid.outputs import write_atomic
-from hybrid.record import stored_env
+from hybrid.record import read_record, stored_env
 
 EVAL_SEED_BASE = 20_000
 """Evaluation episodes reset with seeds from here (training and calibration use others)."""
@@ -78,10 +79,11 @@ class SweepConfig:
     and 1 are the never and always rows every sweep has)."""
     thresholds: tuple[float, ...] = ()
     """Explicit thresholds instead of ``rates`` (when given)."""
-    gates: tuple[str, ...] = ("disagreement",)
+    gates: tuple[str, ...] = ()
     """Gate signals to sweep, by their names in the signal registry
     (``hybrid.gates.signal_names()``: ``disagreement``, ``policy_disagreement``, ``surprise``,
-    ``value_disagreement``, or one you registered)."""
+    ``value_disagreement``, ``combined``, ``learned``, or one you registered); none given: the
+    run's own gate (:func:`run_gates`)."""
     planner: str | None = None
     """A registered planner's name (``cem``, ``qp``, ...); ``None``: the planner the run was
     trained with."""
@@ -122,10 +124,8 @@ class SweepConfig:
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.gates) - set(signal_names()))
-        if unknown or not self.gates:
-            raise ConfigError(
-                f"gates must be a non-empty subset of the signals {signal_names()}, got {self.gates}"
-            )
+        if unknown:
+            raise ConfigError(f"gates must be signals of {signal_names()}, got {self.gates}")
         if not self.thresholds and not self.rates:
             raise ConfigError("give target rates or thresholds")
         if self.budgeted and not self.rates:
@@ -340,6 +340,20 @@ def _map_on_ray(cells: list[Cell], config: SweepConfig, progress: Callable[[Row]
             ray.shutdown()
 
 
+DEFAULT_SIGNAL = "disagreement"
+"""What a sweep studies when neither ``--gates`` nor the run names a signal (a run whose gate
+is random, or that never calibrated one)."""
+
+
+def run_gates(run: str | Path, gates: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """``gates`` when given, else the gate the run was trained with (its newest checkpoint's
+    record), else :data:`DEFAULT_SIGNAL`: so the default sweep studies the gate the run uses."""
+    if gates:
+        return gates
+    trained = read_record(read_checkpoint(run, parts=())).gate.name
+    return (trained,) if trained in signal_names() else (DEFAULT_SIGNAL,)
+
+
 def sweep(
     run: str | Path,
     config: SweepConfig,
@@ -357,6 +371,7 @@ def sweep(
     only world the agent knows."""
     run = str(run)
     trained_on, trained_kwargs = stored_env(run, config.trust_env_module)
+    config = dataclasses.replace(config, gates=run_gates(run, config.gates))
     kwargs = trained_kwargs if env_id is None else {}  # a changed world keeps its own settings
     env_id = env_id or trained_on
     trust, adapted = config.trust_env_module, config.adaptation

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import sysconfig
+from pathlib import Path
 
 import pytest
 import torch
@@ -53,3 +55,42 @@ def test_an_unknown_env_id_says_how_to_name_a_custom_env(tmp_path) -> None:
     result = train_in_a_new_process(["--env", "NoSuchEnv-v0", "--out", "run", "--no-progress"], tmp_path)
     line = one_line_error(result)
     assert "not a registered gymnasium env" in line and "your_module:YourEnv-v0" in line
+
+
+TINY_ENV_MODULE = '''
+import gymnasium as gym
+import numpy as np
+
+
+class Coin(gym.Env):
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+gym.register(id="Coin-v0", entry_point="coinenv:Coin")
+'''
+
+
+def test_the_console_script_finds_an_env_module_in_the_working_folder(tmp_path) -> None:
+    """``hybrid-train --env coinenv:Coin-v0`` run in the folder of ``coinenv.py`` imports it, as
+    ``python -m`` would (a console script's path holds only its bin folder): the env is then
+    refused for its Discrete actions, not for a module that cannot be found."""
+    (tmp_path / "coinenv.py").write_text(TINY_ENV_MODULE)
+    script = Path(sysconfig.get_path("scripts")) / "hybrid-train"
+    result = subprocess.run(
+        [str(script), "--env", "coinenv:Coin-v0", "--out", "run", "--no-progress"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+    )
+    line = one_line_error(result)
+    assert "Box" in line and "Discrete" in line, line
+    assert not (tmp_path / "run").exists()

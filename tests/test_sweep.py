@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -22,15 +23,19 @@ from hybrid.eval.sweep import (
     EVAL_SEED_BASE,
     TIMING_COLUMNS,
     SweepConfig,
+    run_gates,
     same_rows,
     summarise,
     sweep,
 )
 from hybrid.gates import make_gate
+from hybrid.training import TrainConfig
 
 pytestmark = pytest.mark.timeout(300)
 
 SMALL_FLAGS = (
+    "--gates",
+    "disagreement",
     "--rates",
     "0.3",
     "--seeds",
@@ -42,7 +47,9 @@ SMALL_FLAGS = (
     "--no-progress",
 )
 """A one-cell sweep on the command line."""
-SMALL = SweepConfig(rates=(0.3,), seeds=(0, 1), episodes=1, calibration_episodes=1, workers=1)
+SMALL = SweepConfig(
+    gates=("disagreement",), rates=(0.3,), seeds=(0, 1), episodes=1, calibration_episodes=1, workers=1
+)
 
 
 ROWS = pytest.mark.xdist_group("sweep_rows")
@@ -122,6 +129,7 @@ def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
     assert [line[n_column] for line in lines] == ["2", "2", "2"]
     with pytest.raises(ConfigError):
         SweepConfig(gates=("sometimes",))
+    assert SweepConfig().gates == ()  # the run's own gate (test_the_default_sweep_studies_the_runs_gate)
     with pytest.raises(ConfigError):
         SweepConfig(rates=(1.5,))
 
@@ -141,7 +149,7 @@ def test_ray_and_the_local_pool_give_identical_rows(trained, rows) -> None:
 def test_controls_at_share_one_reuse_the_always_row(trained) -> None:
     rows = sweep(
         trained.run,
-        SweepConfig(rates=(1.0,), seeds=(0,), episodes=1, calibration_episodes=1, workers=1),
+        dataclasses.replace(SMALL, rates=(1.0,), seeds=(0,)),
         show_progress=False,
     )
     by_gate = {row["gate"]: row for row in rows}
@@ -152,9 +160,7 @@ def test_controls_at_share_one_reuse_the_always_row(trained) -> None:
 
 
 def test_a_budgeted_sweep_holds_each_share_and_has_its_matched_controls(trained) -> None:
-    config = SweepConfig(
-        rates=(0.3,), seeds=(0, 1), episodes=2, calibration_episodes=1, workers=1, budgeted=True
-    )
+    config = dataclasses.replace(SMALL, episodes=2, budgeted=True)
     by_cell = {(row["gate"], row["seed"]): row for row in sweep(trained.run, config, show_progress=False)}
     for seed in (0, 1):
         budgeted = by_cell[("budgeted:disagreement", seed)]
@@ -230,3 +236,13 @@ def test_an_adapted_sweep_plays_every_cell_on_the_adaptive_model(trained, short_
     uncorrected = SweepConfig(adapt="bias", compensate=False).adaptation
     assert uncorrected == AdaptationConfig("bias", compensate=False)
     assert SweepConfig().adaptation is None
+
+
+def test_the_default_sweep_studies_the_runs_own_gate(trained) -> None:
+    """Without ``--gates`` hybrid-eval sweeps the gate the run was trained with (the drone's
+    TINY run: ``combined``, hybrid-train's default; the stored run of 0.1: ``disagreement``),
+    not a signal the run does not use."""
+    assert TrainConfig().gate == "combined"
+    assert run_gates(trained.run) == ("combined",)
+    assert run_gates(trained.run, ("surprise",)) == ("surprise",)
+    assert run_gates(Path(__file__).parent / "fixtures" / "run_v1") == ("disagreement",)

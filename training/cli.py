@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from hybrid.checkpoint import CHECKPOINTS, list_checkpoints
+from hybrid.envs import importable_from_working_directory
 from hybrid.errors import HybridError, OutputError
 from hybrid.flags import parse_flags
 from hybrid.gates import signal_names
@@ -79,6 +80,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     ``--trust-env-module`` (with ``--resume``) allows a stored env id that names a module.
     """
+    importable_from_working_directory()  # --env your_module:YourEnv-v0 from this folder
     try:
         config = parse(argv)
     except HybridError as error:

@@ -10,6 +10,8 @@
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -98,6 +100,15 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+def importable_from_working_directory() -> None:
+    """Put the working directory first on ``sys.path``, as ``python -m`` does, so that
+    ``--env your_module:YourEnv-v0`` finds ``your_module.py`` in the folder a command runs in
+    (a console script's own path holds only its bin folder). The CLIs call it at start."""
+    here = os.getcwd()
+    if here not in sys.path and "" not in sys.path:
+        sys.path.insert(0, here)
+
+
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, **kwargs)``, with a one-line :class:`ConfigError` that says what to
     do for an unknown id, a missing dependency (MuJoCo: ``pip install -e ".[mujoco]"``) or a
@@ -128,6 +139,7 @@ __all__ = [
     "DroneAltitudeEnv",
     "DroneConfig",
     "Registration",
+    "importable_from_working_directory",
     "make_env",
     "perturb",
 ]

@@ -30,7 +30,19 @@ from tests.reliability.test_env_faults import FaultyDrone, register
 from tests.runs import TINY
 
 pytestmark = pytest.mark.timeout(180)
-SMALL_SWEEP = ["--rates", "0.5", "--seeds", "0", "1", "--episodes", "1", "--calibration-episodes", "1"]
+SMALL_SWEEP = [
+    "--gates",
+    "disagreement",
+    "--rates",
+    "0.5",
+    "--seeds",
+    "0",
+    "1",
+    "--episodes",
+    "1",
+    "--calibration-episodes",
+    "1",
+]
 SMALL_SWEEP += ["--workers", "1", "--no-progress"]
 
 
