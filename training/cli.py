@@ -2,8 +2,9 @@
 
     hybrid-train [--env Pendulum-v1] [--out runs/hybrid] [--resume DIR] [--FIELD VALUE ...]
 
-Every field of :class:`~hybrid.training.loop.TrainConfig` (and of the configs nested in it) is a flag;
-``hybrid-train --help`` lists them with their defaults.
+Every field of :class:`~hybrid.training.config.TrainConfig` (and of the configs nested in it) is a
+flag; ``hybrid-train --help`` shows the ones a user sets, in groups, with the defaults that apply,
+``--help-advanced`` every one.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from hybrid.gates import signal_names
 from hybrid.planners import planner_names
 from hybrid.training.config import TrainConfig, config_changes
 from hybrid.training.evaluation import TrainResult
+from hybrid.training.help import ADVANCED, short_help
 from hybrid.training.loop import Trainer
 from hybrid.training.presets import NAMED, describe, with_preset
 from hybrid.training.run_folder import TENSORBOARD, Mode, RunFolder
@@ -71,7 +73,11 @@ def parse(argv: Sequence[str] | None) -> TrainConfig:
     registered = f" Planners: {', '.join(planner_names())}. Gates: {', '.join((*signal_names(), 'random'))}."
     description = __doc__.splitlines()[0] + registered
     shown = defaults if known.resume is not None else dataclasses.replace(defaults, preset=known.preset)
-    config = parse_flags(TrainConfig, arguments, default=shown, description=description)  # --help: auto
+    if "-h" in arguments or "--help" in arguments:  # the flags a user sets; --help-advanced: all
+        print(short_help(shown, description))
+        sys.exit(0)
+    arguments = ["--help" if argument == ADVANCED else argument for argument in arguments]
+    config = parse_flags(TrainConfig, arguments, default=shown, description=description)
     return dataclasses.replace(config, preset=defaults.preset)
 
 

@@ -63,7 +63,7 @@ class TrainConfig:
     ``cem`` (CEM/MPPI on the ensemble), ``qp`` (the sequential QP on its linearisation), or one
     you registered."""
     gate: str = "combined"
-    """When to think once the policy is trained (default: ``combined``, which measured best:
+    """When to think once the policy is trained (``combined`` measured best:
     docs/gates.md): a signal of the registry
     (``hybrid.gates.signal_names()``: disagreement, policy_disagreement, surprise,
     value_disagreement, one you registered, or the fitted ``combined`` and ``learned``) or
