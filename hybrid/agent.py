@@ -235,6 +235,8 @@ class HybridAgent:
         """Per row, the previous step's ``(state (S,), action (A,))`` (for ``surprise``)."""
         self._width: int | None = None
         """The envs this agent acts for: one more than the highest row its calls have had."""
+        self._resetting_next_step: np.ndarray | None = None
+        """``NEXT_STEP`` autoreset: the rows whose episode ended at the last step (:meth:`after_step`)."""
         self._calls = threading.Lock()
         self._episode_thread: int | None = None
         """The thread whose episode is in progress (``None`` after :meth:`reset`)."""
@@ -292,6 +294,7 @@ class HybridAgent:
             if rows is None:
                 self._planned_last_step.clear()
                 self._previous_step.clear()
+                self._resetting_next_step = None
                 if isinstance(self.model, AdaptiveDynamics):
                     self.model.reset()
                 if not isinstance(self.policy, Policy):
@@ -301,6 +304,40 @@ class HybridAgent:
                 self._previous_step.pop(row, None)
             if rows is None or rows:
                 self._reset_planner(rows)
+
+    def after_step(
+        self,
+        terminated: object,
+        truncated: object,
+        autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.NEXT_STEP,
+    ) -> None:
+        """Tell the agent the ``(N,)`` flags of the vector env's step just taken, so that it
+        resets each row when that row's new episode starts and never compares a new episode's
+        first observation with the old one's last (a false surprise, which plans).
+
+        ``NEXT_STEP`` (gymnasium's default): a row that ended is reset by the *next* step (its
+        action ignored, the reset observation returned), so the agent resets it after that
+        step. ``SAME_STEP``: the observation returned is already the new episode's, so the row
+        is reset now. ``DISABLED`` is refused: you reset those envs yourself, so call
+        :meth:`reset` with their mask when you do."""
+        try:
+            mode = gym.vector.AutoresetMode(autoreset_mode)
+        except ValueError as error:
+            modes = ", ".join(m.name for m in gym.vector.AutoresetMode)
+            raise ConfigError(
+                f"after_step: an autoreset mode is one of {modes}, got {autoreset_mode!r}"
+            ) from error
+        if mode == gym.vector.AutoresetMode.DISABLED:
+            raise ConfigError(
+                "after_step with autoreset disabled: you reset the envs yourself, so call reset(mask) then"
+            )
+        ended = np.logical_or(np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool))
+        if mode == gym.vector.AutoresetMode.SAME_STEP:
+            self.reset(ended)
+            return
+        if self._resetting_next_step is not None:
+            self.reset(self._resetting_next_step)
+        self._resetting_next_step = ended
 
     def _reset_planner(self, rows: list[int] | None) -> None:
         """Clear the warm start of ``rows`` (all when ``None``); a planner without ``plan_batch``
