@@ -11,21 +11,35 @@ import matplotlib
 matplotlib.use("Agg")  # files only; never a window
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 
 def pareto_plot(summary: list[dict[str, Any]], path: Path, title: str) -> Path:
-    """``pareto.png``: mean return (95% CI over seeds) against planner share and against ms per
-    step, one line per gate with its random control dashed and planner-never/-always as markers;
-    and each gate's paired advantage over its matched random control against planner share."""
+    """Write :func:`pareto_figure` to ``path`` (``pareto.png``)."""
+    figure = pareto_figure(summary, title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def pareto_figure(summary: list[dict[str, Any]], title: str) -> Figure:
+    """Mean return (95% CI over seeds) against planner share and against ms per step, one line
+    per gate (filled markers, solid) with its matched random control in the same colour (hollow
+    markers, dashed) and planner-never/-always as black markers; and each gate's paired
+    advantage over its matched random control against planner share. A legend on every panel."""
     figure, (by_share, by_time, paired) = plt.subplots(1, 3, figsize=(16, 4.4))
     gates = sorted({str(line["gate"]) for line in summary} - {"never", "always"})
     colours = {g: f"C{i}" for i, g in enumerate(g for g in gates if not g.startswith("random@"))}
     for gate in gates:
         lines = sorted((x for x in summary if x["gate"] == gate), key=lambda x: float(x["planner_share"]))
+        control = gate.startswith("random@")
+        colour = colours.get(gate.split("@")[-1], "grey")
         style = {
-            "color": colours.get(gate.split("@")[-1], "grey"),
-            "linestyle": "--" if gate.startswith("random@") else "-",
+            "color": colour,
+            "linestyle": "--" if control else "-",
             "marker": "o",
+            "markerfacecolor": "white" if control else colour,
             "capsize": 3,
             "label": gate,
         }
@@ -39,9 +53,13 @@ def pareto_plot(summary: list[dict[str, Any]], path: Path, title: str) -> Path:
     for name, marker in (("never", "s"), ("always", "^")):
         for line in (x for x in summary if x["gate"] == name):
             for axis, key in ((by_share, "planner_share"), (by_time, "ms_per_step")):
-                label = f"planner {name}" if axis is by_share else None
                 axis.plot(
-                    float(line[key]), float(line["return"]), marker, color="black", markersize=8, label=label
+                    float(line[key]),
+                    float(line["return"]),
+                    marker,
+                    color="black",
+                    markersize=8,
+                    label=f"planner {name}",
                 )
     by_time.sharey(by_share)
     by_share.set_xlabel("planner share (realised)")
@@ -52,13 +70,11 @@ def pareto_plot(summary: list[dict[str, Any]], path: Path, title: str) -> Path:
     paired.set_ylabel("return minus matched random (paired, 95% CI)")
     for axis in (by_share, by_time, paired):
         axis.grid(alpha=0.3)
-    by_share.legend(fontsize=8)
+        if axis.get_legend_handles_labels()[0]:
+            axis.legend(fontsize=8)
     figure.suptitle(title)
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return figure
 
 
 def _errorbar(axis, lines: list[dict[str, Any]], x: str, y: str, low: str, high: str, style: dict) -> None:

@@ -16,7 +16,7 @@ from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.cli import main
-from hybrid.eval.plots import format_table
+from hybrid.eval.plots import format_table, pareto_figure
 from hybrid.eval.sweep import (
     CALIBRATION_SEED_BASE,
     COLUMNS,
@@ -246,3 +246,21 @@ def test_the_default_sweep_studies_the_runs_own_gate(trained) -> None:
     assert run_gates(trained.run) == ("combined",)
     assert run_gates(trained.run, ("surprise",)) == ("surprise",)
     assert run_gates(Path(__file__).parent / "fixtures" / "run_v1") == ("disagreement",)
+
+
+def test_the_pareto_figure_tells_each_gate_from_its_control_on_every_panel(rows) -> None:
+    """Each gate and its matched random control share a colour, the gate filled and solid, the
+    control hollow and dashed; every panel has a legend."""
+    figure = pareto_figure(summarise(rows), "sweep")
+    for axis in figure.axes:
+        assert axis.get_legend() is not None
+    share = figure.axes[0]
+    by_label = {container.get_label(): container.lines[0] for container in share.containers}
+    by_label.update(
+        {line.get_label(): line for line in share.get_lines() if line.get_label().startswith("planner")}
+    )
+    gate, control = by_label["disagreement"], by_label["random@disagreement"]
+    assert gate.get_color() == control.get_color()
+    assert (gate.get_linestyle(), control.get_linestyle()) == ("-", "--")
+    assert gate.get_markerfacecolor() != control.get_markerfacecolor() == "white"
+    assert {"planner never", "planner always"} <= set(by_label)
