@@ -57,7 +57,7 @@ def test_an_unknown_env_id_says_how_to_name_a_custom_env(tmp_path) -> None:
     assert "not a registered gymnasium env" in line and "your_module:YourEnv-v0" in line
 
 
-TINY_ENV_MODULE = '''
+TINY_ENV_MODULE = """
 import gymnasium as gym
 import numpy as np
 
@@ -75,7 +75,7 @@ class Coin(gym.Env):
 
 
 gym.register(id="Coin-v0", entry_point="coinenv:Coin")
-'''
+"""
 
 
 def test_the_console_script_finds_an_env_module_in_the_working_folder(tmp_path) -> None:
