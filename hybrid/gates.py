@@ -520,8 +520,10 @@ def calibration_episodes(target_rate: float, tolerance: float, episode_steps: in
 def signal_scorer(name: str, fit: GateFit | None = None) -> Callable[[Proposal], float]:
     """``proposal -> score`` of the signal ``name`` (a registered signal, or ``combined`` /
     ``learned`` with the run's ``fit``): what its gate compares with its threshold. The
-    registry's contract is a gate class, so the score is its gate's at threshold 0."""
-    gate = make_gate(name, threshold=0.0, fit=fit)
+    registry's contract is a gate class, so the score is its gate's at threshold 0 (a
+    registered signal's class is called directly: the combined and learned gates call this on
+    every decision)."""
+    gate = SIGNALS[name](0.0) if name in SIGNALS else make_gate(name, threshold=0.0, fit=fit)
     return lambda proposal: gate.decide(proposal).score
 
 

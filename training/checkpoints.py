@@ -4,6 +4,7 @@ replay data, the labels and the gate's scores), and the state a resume reads bac
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import torch
 
@@ -60,9 +61,9 @@ def modules(parts: RunParts) -> dict[str, torch.nn.Module]:
     return named
 
 
-def save(parts: RunParts, state: RunState, suffix: str = "") -> None:
-    """Checkpoint ``iteration_NNNN{suffix}`` (keeping the newest ``keep_checkpoints``)."""
-    write_checkpoint(
+def save(parts: RunParts, state: RunState, suffix: str = "") -> Path:
+    """Checkpoint ``iteration_NNNN{suffix}`` (keeping the newest ``keep_checkpoints``); its folder."""
+    return write_checkpoint(
         parts.run,
         f"iteration_{state.iteration:04d}{suffix}",
         run_record(parts, state).to_json(),

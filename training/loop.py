@@ -34,7 +34,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from hybrid.agent import HybridAgent
-from hybrid.checkpoint import CHECKPOINTS
 from hybrid.configs import to_dict
 from hybrid.core import Gate
 from hybrid.gates import AlwaysPlan, calibrate
@@ -200,15 +199,8 @@ class Trainer:
         state.threshold = calibrate(scores, config.target_plan_rate) if len(scores) else None
         metrics["gate/threshold"] = state.threshold if state.threshold is not None else float("nan")
         state.iteration = i + 1
-        save(parts, state)
+        checkpoint = save(parts, state)
         log(metrics, len(state.buffer))
-        end = RoundEnd(
-            state.iteration,
-            state.env_steps,
-            metrics,
-            self.run / CHECKPOINTS / f"iteration_{state.iteration:04d}",
-            parts,
-            state,
-        )
+        end = RoundEnd(state.iteration, state.env_steps, metrics, checkpoint, parts, state)
         answers = [callback(end) for callback in self.callbacks]  # each callback sees every round
         return all(answer is not False for answer in answers)
