@@ -94,8 +94,15 @@ def floor(mpc: LinearMPC, first: Problem) -> Callable[[Problem], object]:
     qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
     condensation = mpc._fixed
     assert condensation is not None  # boxed_qp condensed the fixed problem
-    from_x, from_reference = condensation.f_from_x, condensation.f_from_reference
-    from_u, constant = condensation.f_from_u_prev, condensation.f_constant
+    from_x, from_reference, from_u, constant = (
+        np.ascontiguousarray(part)  # column blocks of one matrix in the Condensation
+        for part in (
+            condensation.f_from_x,
+            condensation.f_from_reference,
+            condensation.f_from_u_prev,
+            condensation.f_constant,
+        )
+    )
 
     def solve(problem: Problem) -> object:
         x, reference, u_prev = problem

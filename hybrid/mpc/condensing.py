@@ -133,24 +133,34 @@ class CondensedQP:
 class Condensation:
     """Everything of the QP that depends on the model and the weights but not on ``x``.
 
-    ``f = f_from_x x + f_from_reference R + f_from_u_prev u_prev + f_constant``; the general
+    ``f = f_from_x x + f_from_reference R + f_from_u_prev u_prev + f_constant`` (the first three
+    are column blocks of :attr:`f_from_inputs`, so a solve makes ``f`` in one product); the general
     inequality rows are the ``du`` rows with a finite bound, then the ``y`` rows with a finite
     bound that the controls can move (a row of ``Phi`` that is all zero is fixed by ``x``).
     """
 
     def __init__(self, mpc: CondensingSettings, model: LinearModel, Qbar: np.ndarray) -> None:
-        N, nu, self.ny = mpc.horizon, model.nu, model.ny
+        N, nu = mpc.horizon, model.nu
         self.Qbar = Qbar
         self.Lambda, self.Phi, self.affine = prediction_matrices(model, N)
         weighted_phi = self.Phi.T @ Qbar
         self.H = 2.0 * (weighted_phi @ self.Phi + mpc.M.T @ mpc.Sbar @ mpc.M + mpc.Rbar)
         self.H = 0.5 * (self.H + self.H.T)
         self.H_finite = bool(np.isfinite(self.H).all())
-        self.f_from_x = 2.0 * weighted_phi @ self.Lambda
-        self.f_from_reference = -2.0 * weighted_phi
-        self.f_from_held_reference = self.f_from_reference.reshape(-1, N, model.ny).sum(axis=1)
-        self.f_constant = 2.0 * weighted_phi @ self.affine
-        self.f_from_u_prev = -2.0 * (mpc.M.T @ mpc.Sbar)[:, :nu]
+        from_x = 2.0 * weighted_phi @ self.Lambda
+        from_reference = -2.0 * weighted_phi
+        from_held_reference = from_reference.reshape(-1, N, model.ny).sum(axis=1)
+        from_u_prev = -2.0 * (mpc.M.T @ mpc.Sbar)[:, :nu]
+        constant = 2.0 * weighted_phi @ self.affine
+        self.f_from_inputs = np.hstack([from_x, from_reference, from_u_prev, constant[:, None]])
+        """``(n, nx + N ny + nu + 1)``: ``f`` from ``[x, reference, u_prev, 1]``, one product a solve."""
+        self.f_from_held_inputs = np.hstack([from_x, from_held_reference, from_u_prev, constant[:, None]])
+        """``(n, nx + ny + nu + 1)``: the same with one reference ``(ny,)`` held over the horizon."""
+        nx, end = model.nx, model.nx + N * model.ny
+        self.f_from_x = self.f_from_inputs[:, :nx]
+        self.f_from_reference = self.f_from_inputs[:, nx:end]
+        self.f_from_u_prev = self.f_from_inputs[:, end:-1]
+        self.f_constant = self.f_from_inputs[:, -1]
 
         du_rows = np.flatnonzero(np.tile(mpc.du_bounded, N))
         controllable = np.abs(self.Phi).max(axis=1) > 0
@@ -175,10 +185,11 @@ class Condensation:
         """Slices of ProxSuite's duals ``z`` (du rows, y rows, box) and their entries per step."""
         self.first_du_rows, self.first_du_components = np.flatnonzero(first_step), du_rows[first_step]
 
-    def linear_term(self, x: np.ndarray, reference: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """``f (n,)``; ``reference`` is ``(N ny,)``, or ``(ny,)`` for one held over the horizon."""
-        from_reference = self.f_from_reference if len(reference) > self.ny else self.f_from_held_reference
-        return self.f_from_x @ x + from_reference @ reference + self.f_from_u_prev @ u_prev + self.f_constant
+    def linear_term(self, inputs: np.ndarray) -> np.ndarray:
+        """``f (n,)`` from ``inputs = [x, reference, u_prev, 1]``: ``(nx + N ny + nu + 1,)``, or
+        ``(nx + ny + nu + 1,)`` for one reference held over the horizon."""
+        held = len(inputs) == self.f_from_held_inputs.shape[1]
+        return np.dot(self.f_from_held_inputs if held else self.f_from_inputs, inputs)
 
     def constraint_bounds(
         self, free_outputs: np.ndarray, u_prev: np.ndarray

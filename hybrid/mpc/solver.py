@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import enum
 import functools
+import math
 import time
 import warnings
 from collections.abc import Callable
@@ -58,6 +59,21 @@ class SolveStatus(enum.Enum):
     NOT_RUN = "not_run"
     """ProxSuite reported that it did not run."""
 
+
+_ONE = np.ones(1)
+"""The last entry of a solve's inputs: the constant term's column of ``f``."""
+
+_FLOAT64 = np.dtype(np.float64)
+"""numpy's float64 dtype: the one object every float64 array of native byte order holds."""
+
+_smallest, _largest, _total = np.minimum.reduce, np.maximum.reduce, np.add.reduce
+"""The reductions of a solve, called as ufunc methods (``U.min()`` adds a Python wrapper)."""
+
+_X_WARM_START = proxqp.InitialGuess.WARM_START
+_RESULT_WARM_START = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+_SOLVED = proxqp.PROXQP_SOLVED
+"""ProxSuite's status of a solved QP (one object: tested by identity before the table)."""
 
 _STATUS_FROM_PROXSUITE = {
     proxqp.PROXQP_SOLVED: SolveStatus.SOLVED,
@@ -131,12 +147,14 @@ class QPSettings:
                 raise ConfigError(f"{name} must be positive and finite or None, got {value}")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class MPCSolution:
-    """Result of :meth:`LinearMPC.solve`. ``u`` is always finite and inside its box.
+    """Result of :meth:`LinearMPC.solve`. ``u`` is always finite and inside its box (and
+    read-only: it is the warm start of the next solve).
 
     The predicted outputs ``y`` and the cost are computed when first read (the closed loop
-    that only applies ``u[0]`` never pays for them).
+    that only applies ``u[0]`` never pays for them). Not frozen: a frozen dataclass's
+    ``__init__`` alone was a tenth of a 30-step solve (``python -m hybrid.eval.benchmarks.qp``).
     """
 
     u: np.ndarray
@@ -217,6 +235,7 @@ class LinearMPC:
             )
         self.model, self.horizon = model, int(horizon)
         self._state_shape, self._control_shape = (model.nx,), (model.nu,)
+        self._reference_shapes = ((), (model.ny,), (int(horizon), model.ny))
         self.settings = settings if settings is not None else QPSettings()
         N, nu, ny = self.horizon, model.nu, model.ny
         S = as_matrix("S", S, (nu, nu))
@@ -239,6 +258,8 @@ class LinearMPC:
         self._box_lower = np.maximum(self.u_lower, -_UNBOUNDED)
         self._box_upper = np.minimum(self.u_upper, _UNBOUNDED)
         self.boxed: bool = bool(np.isfinite(self.u_lower).any() or np.isfinite(self.u_upper).any())
+        self._box_inner = (float(self.u_min.max()), float(self.u_max.min()))
+        """The box every control's own box contains: a ``U`` between these is inside."""
         finite_bounds = np.abs(np.concatenate([self.u_min, self.u_max]))
         self._box_scale = 1.0 + float(finite_bounds[np.isfinite(finite_bounds)].max(initial=0.0))
 
@@ -255,6 +276,8 @@ class LinearMPC:
                     stacklevel=2,
                 )
         self._qp: proxqp.dense.QP | None = None
+        self._qp_solution = self._qp_duals = np.empty(0)
+        """Views of the kept QP's ``results.x`` and ``results.z``."""
         self._qp_condensation: Condensation | None = None
         """The condensation whose ``H`` (and constraint rows) the kept QP holds."""
         self._qp_rows = 0
@@ -301,6 +324,7 @@ class LinearMPC:
         lower, upper = condensation.constraint_bounds(free_outputs, u_prev)
         b = np.zeros(self.horizon * self.model.nu)
         b[: self.model.nu] = u_prev
+        inputs = np.concatenate([x, reference_vector, u_prev, _ONE])
         return CondensedQP(
             Lambda=condensation.Lambda,
             Phi=condensation.Phi,
@@ -312,7 +336,7 @@ class LinearMPC:
             Sbar=self.Sbar,
             Rbar=self.Rbar,
             H=condensation.H,
-            f=condensation.linear_term(x, reference_vector, u_prev),
+            f=condensation.linear_term(inputs),
             u_lower=self.u_lower,
             u_upper=self.u_upper,
             constraint_matrix=condensation.constraint_matrix,
@@ -350,60 +374,85 @@ class LinearMPC:
         (shifted by one step when ``advance``), else ``u_prev`` held, clipped to the box.
         """
         start = time.perf_counter()
-        x, reference_vector, u_prev = self._validated(x, reference, u_prev)
-        condensation = self._condensation(model, Q)
-        free_outputs = condensation.Lambda @ x + condensation.affine
-        f = condensation.linear_term(x, reference_vector, u_prev)
-        if condensation.H_finite and np.isfinite(f).all():
-            U, status, reason, iterations = self._run_proxsuite(
-                condensation, f, free_outputs, u_prev, advance
-            )
+        inputs = self._inputs(x, reference, u_prev)  # a copy: the caller's arrays may change
+        if model is None and Q is None and self._fixed is not None:
+            condensation = self._fixed
+        else:
+            condensation = self._condensation(model, Q)
+        f = condensation.linear_term(inputs)
+        nx, nu = self._state_shape[0], self._control_shape[0]
+        # a finite sum has finite terms (one reduction); an overflowing one asks entry-wise
+        f_finite = math.isfinite(_total(f)) or bool(np.isfinite(f).all())
+        if not f_finite:
+            # NaN or inf in an input makes every entry of f so (IEEE: 0 * inf is NaN), so the
+            # one check of f stands for the inputs' own: this names the entry, or passes
+            self._validated(x, reference, u_prev)
+        if condensation.H_finite and f_finite:
+            U, status, reason, iterations = self._run_proxsuite(condensation, f, inputs, advance)
         else:
             U, status, reason, iterations = None, SolveStatus.NONFINITE, "H or f is not finite", 0
         ok = U is not None
         if U is None:
             self._warm_ready = False
-            U = self._fallback(u_prev, advance)
-        U = np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
-        U.flags.writeable = False
+            U = self._fallback(inputs[-nu - 1 : -1], advance)
+            np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
+        U.setflags(write=False)
         self._previous_u = U
-        nu, ny = self._control_shape[0], self.model.ny
-        reference_vector, u_prev = reference_vector.copy(), u_prev.copy()  # the caller's may change
 
         def evaluate() -> tuple[np.ndarray, float]:
-            outputs = free_outputs + condensation.Phi @ U
+            ny = self.model.ny
+            outputs = condensation.Lambda @ inputs[:nx] + condensation.affine + condensation.Phi @ U
+            reference_vector = inputs[nx : -nu - 1]
             error = (outputs.reshape(-1, ny) - reference_vector.reshape(-1, ny)).reshape(-1)
             change = self.M @ U
-            change[:nu] -= u_prev
+            change[:nu] -= inputs[-nu - 1 : -1]
             cost = error @ (condensation.Qbar @ error) + change @ (self.Sbar @ change)
             if self._weights_u:
                 cost += U @ (self.Rbar @ U)
             return outputs.reshape(self.horizon, ny), float(cost)
 
-        return MPCSolution(
-            u=U.reshape(self.horizon, nu),
-            ok=ok,
-            status=status,
-            reason=reason,
-            iterations=iterations,
-            solve_ms=(time.perf_counter() - start) * 1e3,
-            evaluate=evaluate,
-        )
+        solve_ms = (time.perf_counter() - start) * 1e3
+        return MPCSolution(U.reshape(self.horizon, nu), ok, status, reason, iterations, solve_ms, evaluate)
+
+    def _inputs(self, x: object, reference: object, u_prev: object) -> np.ndarray:
+        """``[x, reference, u_prev, 1]`` as one new float64 vector (what
+        :meth:`Condensation.linear_term` takes), ``reference`` flattened (``(ny,)`` for a scalar
+        or one held over the horizon); :class:`InputError` for a wrong shape. Finiteness is
+        checked on ``f`` (:meth:`solve`)."""
+        if (
+            type(x) is np.ndarray
+            and type(reference) is np.ndarray
+            and type(u_prev) is np.ndarray
+            and x.dtype is _FLOAT64
+            and reference.dtype is _FLOAT64
+            and u_prev.dtype is _FLOAT64
+            and x.shape == self._state_shape
+            and u_prev.shape == self._control_shape
+            and reference.shape in self._reference_shapes[1:]
+        ):  # the closed loop's case, checked at the cost of one numpy call
+            return np.concatenate((x, reference.ravel(), u_prev, _ONE))
+        ny, N = self.model.ny, self.horizon
+        x = _vector("x", x, self._state_shape)
+        u_prev = _vector("u_prev", u_prev, self._control_shape)
+        if type(reference) is not np.ndarray or reference.dtype != np.float64:
+            reference = _vector("reference", reference, None)
+        if reference.shape not in self._reference_shapes:
+            raise InputError(
+                f"reference must be a scalar, ({ny},) or ({N}, {ny}), got shape {reference.shape}"
+            )
+        reference_vector = reference.reshape(-1) if reference.ndim else np.full(ny, reference)
+        return np.concatenate((x, reference_vector, u_prev, _ONE))
 
     def _validated(
         self, x: object, reference: object, u_prev: object
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        ny, N = self.model.ny, self.horizon
-        x = _finite_vector("x", x, self._state_shape)
-        u_prev = _finite_vector("u_prev", u_prev, self._control_shape)
-        reference = np.asarray(reference, dtype=np.float64)
-        if reference.shape not in ((), (ny,), (N, ny)):
-            raise InputError(
-                f"reference must be a scalar, ({ny},) or ({N}, {ny}), got shape {reference.shape}"
-            )
-        if not np.isfinite(reference).all():
-            _finite_vector("reference", reference, reference.shape)  # raises, naming the entry
-        return x, reference.reshape(-1) if reference.ndim else np.full(ny, reference), u_prev
+        """``(x, reference vector, u_prev)`` as :meth:`_inputs` makes them (new arrays), or
+        :class:`InputError` for a wrong shape or for NaN/inf, naming the entry."""
+        inputs = self._inputs(x, reference, u_prev)
+        for name, value in (("x", x), ("reference", reference), ("u_prev", u_prev)):
+            _check_finite(name, _vector(name, value, None))
+        nx, nu = self.model.nx, self.model.nu
+        return inputs[:nx], inputs[nx : -nu - 1], inputs[-nu - 1 : -1]
 
     def _condensation(self, model: LinearModel | None, Q: np.ndarray | None) -> Condensation:
         if model is None and Q is None and self._fixed is not None:
@@ -427,74 +476,108 @@ class LinearMPC:
         self,
         condensation: Condensation,
         f: np.ndarray,
-        free_outputs: np.ndarray,
-        u_prev: np.ndarray,
+        inputs: np.ndarray,
         advance: bool,
     ) -> tuple[np.ndarray | None, SolveStatus, str, int]:
-        """Solve and verify; returns ``(U or None, status, reason, iterations)``."""
+        """Solve and verify at ``inputs`` (:meth:`_inputs`); returns ``(U or None, status,
+        reason, iterations)``, ``U`` a new array clipped to the box."""
         G = condensation.constraint_matrix
+        rows = len(G)
         lower: np.ndarray | None = None
         upper: np.ndarray | None = None
         lower_finite: np.ndarray | None = None
         upper_finite: np.ndarray | None = None
-        if len(G):
-            lower, upper = condensation.constraint_bounds(free_outputs, u_prev)
+        if rows:
+            free_outputs = condensation.Lambda @ inputs[: self.model.nx] + condensation.affine
+            lower, upper = condensation.constraint_bounds(free_outputs, inputs[-self.model.nu - 1 : -1])
             lower_finite, upper_finite = np.maximum(lower, -_UNBOUNDED), np.minimum(upper, _UNBOUNDED)
-        # Rebuilt rather than updated when its stored result is stale (a failure, a reset) or
-        # its constraint rows changed: an updated ProxSuite QP then ran into MAX_ITER far
-        # outside its box from a cold or an x-only warm start, where a new one solved (tested).
-        builds = self._qp is None or not self._warm_ready or self._qp_rows != len(G)
-        refusal = self._build_refusal(condensation) if builds else ""
-        if refusal:
-            return None, SolveStatus.TIME_LIMIT, refusal, 0
-        if builds or self._qp is None:
-            qp = self._qp = self._new_qp(condensation, f, lower_finite, upper_finite)
-            self._qp_rows = len(G)
-        elif condensation is self._qp_condensation:
-            qp = self._qp
-            qp.update(g=f, l=lower_finite, u=upper_finite)
-        else:  # a new model or weights: the same QP object, a new Hessian
-            qp = self._qp
-            constraints = {"C": G, "l": lower_finite, "u": upper_finite} if len(G) else {}
-            qp.update(H=condensation.H, g=f, update_preconditioner=True, **constraints)
-        new_hessian = builds or condensation is not self._qp_condensation
-        self._qp_condensation = condensation
-        budget_limited = self._apply_iteration_caps(qp)
-        self._set_initial_guess(qp, condensation, advance, x_only=new_hessian)
-        started = time.perf_counter()
-        if qp.settings.initial_guess is proxqp.InitialGuess.WARM_START:
+        qp = self._qp
+        if (
+            qp is not None
+            and self._warm_ready
+            and condensation is self._qp_condensation
+            and self._qp_rows == rows
+        ):  # the receding horizon's lean path: the kept QP, a new g (and bounds), its own result
+            if rows:
+                qp.update(g=f, l=lower_finite, u=upper_finite)
+            else:
+                qp.update(g=f)
+            guess = self._set_initial_guess(qp, condensation, advance, x_only=False)
+        else:
+            builds = qp is None or not self._warm_ready or self._qp_rows != rows
+            refusal = self._build_refusal(condensation) if builds else ""
+            if refusal:
+                return None, SolveStatus.TIME_LIMIT, refusal, 0
+            qp = self._prepared_qp(condensation, f, lower_finite, upper_finite, builds)
+            guess = self._set_initial_guess(qp, condensation, advance, x_only=True)
+        budgeted = self.settings.time_budget_ms is not None
+        budget_limited = budgeted and self._apply_iteration_caps(qp)
+        started = time.perf_counter() if budgeted else 0.0
+        if guess is _X_WARM_START:
             previous = self._previous_u
             assert previous is not None
             qp.solve(_shifted(previous, self.model.nu) if advance else previous, None, None)
         else:
             qp.solve()
-        elapsed = time.perf_counter() - started
-        info = qp.results.info
+        results = qp.results
+        info = results.info
         iterations = int(info.iter)
-        self._record_iteration_cost(elapsed, iterations)
-        status = _STATUS_FROM_PROXSUITE[info.status]
+        if budgeted:
+            self._record_iteration_cost(time.perf_counter() - started, iterations)
+        raw_status = info.status
+        status = SolveStatus.SOLVED if raw_status is _SOLVED else _STATUS_FROM_PROXSUITE[raw_status]
         if status is SolveStatus.MAX_ITER and budget_limited:
             status = SolveStatus.TIME_LIMIT
         if status not in (SolveStatus.SOLVED, SolveStatus.MAX_ITER, SolveStatus.TIME_LIMIT):
-            return None, status, f"ProxSuite returned {info.status.name}", iterations
-        U = qp.results.x.copy()
-        violation = self._bound_violation(U, G, lower, upper)
-        if violation is not None:
-            if status is SolveStatus.SOLVED:
-                status = SolveStatus.INACCURATE
-            return None, status, f"{info.status.name} but {violation}", iterations
+            return None, status, f"ProxSuite returned {raw_status.name}", iterations
+        U = self._qp_solution.copy()
+        # inside every entry's box at the cost of two reductions (False for NaN), else the
+        # entry-wise check and the clip
+        floor, ceiling = self._box_inner
+        inside_box = _smallest(U) >= floor and _largest(U) <= ceiling
+        if not inside_box or lower is not None:
+            violation = self._bound_violation(U, G, lower, upper)
+            if violation is not None:
+                if status is SolveStatus.SOLVED:
+                    status = SolveStatus.INACCURATE
+                return None, status, f"{raw_status.name} but {violation}", iterations
         if status is not SolveStatus.SOLVED:
-            stationarity = self._stationarity(condensation.H, f, G, U, qp.results.z)
+            stationarity = self._stationarity(condensation.H, f, G, U, self._qp_duals)
             if not stationarity <= self.settings.dual_tolerance:
                 return None, status, f"{status.value}: stationarity residual {stationarity:.2e}", iterations
+        if not inside_box:
+            np.minimum(np.maximum(U, self.u_lower, out=U), self.u_upper, out=U)
         self._warm_ready = True  # the kept QP now holds the previous solution
         if status is SolveStatus.SOLVED:
             return U, status, "solved, bounds verified", iterations
         return U, status, f"{status.value}, but residuals within tolerance", iterations
 
+    def _prepared_qp(
+        self,
+        condensation: Condensation,
+        f: np.ndarray,
+        lower: np.ndarray | None,
+        upper: np.ndarray | None,
+        builds: bool,
+    ) -> proxqp.dense.QP:
+        """The kept QP with a new ``H`` (a new model or weights), or, when ``builds``, a new QP:
+        where the kept one's result is stale (a failure, a reset) or its constraint rows changed,
+        an updated ProxSuite QP ran into MAX_ITER far outside its box from a cold or an x-only
+        warm start, where a new one solved (tested)."""
+        G = condensation.constraint_matrix
+        qp = self._qp
+        if builds or qp is None:
+            qp = self._qp = self._new_qp(condensation, f, lower, upper)
+            self._qp_rows = len(G)
+        else:
+            constraints = {"C": G, "l": lower, "u": upper} if len(G) else {}
+            qp.update(H=condensation.H, g=f, update_preconditioner=True, **constraints)
+        self._qp_condensation = condensation
+        return qp
+
     def _set_initial_guess(
         self, qp: proxqp.dense.QP, condensation: Condensation, advance: bool, x_only: bool
-    ) -> None:
+    ) -> proxqp.InitialGuess:
         """Warm start from the previous solution, shifted by one step when ``advance``.
 
         On the kept QP that produced the previous verified solution with the same ``H``, its
@@ -506,19 +589,22 @@ class LinearMPC:
         50 ms instead of 0.4) on 64 of 200 drone SQP plans, where an ``x`` warm start solved
         them all. Without a previous solution (or after ``reset``): cold start.
         """
-        guess = proxqp.InitialGuess
         if not self.settings.warm_start or self._previous_u is None:
-            qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            guess = proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
         elif x_only:
-            qp.settings.initial_guess = guess.WARM_START
+            guess = _X_WARM_START
         else:
             if advance:
-                results = qp.results
-                _shift_in_place(results.x, self._control_shape[0])
-                z = results.z
+                nu = self._control_shape[0]
+                solution = self._qp_solution
+                solution[:-nu] = solution[nu:]  # numpy buffers overlapping copies
                 for block, step in condensation.dual_blocks:
-                    _shift_in_place(z[block], step)
-            qp.settings.initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT
+                    _shift_in_place(self._qp_duals[block], step)
+            guess = _RESULT_WARM_START
+        settings = qp.settings
+        if settings.initial_guess is not guess:
+            settings.initial_guess = guess
+        return guess
 
     def _new_qp(
         self,
@@ -532,6 +618,8 @@ class LinearMPC:
         self.settings.configure(qp)
         box = {"l_box": self._box_lower, "u_box": self._box_upper} if self.boxed else {}
         qp.init(H=condensation.H, g=f, A=None, b=None, C=G if len(G) else None, l=lower, u=upper, **box)
+        # views of ProxSuite's result vectors: they keep their memory through update and solve
+        self._qp_solution, self._qp_duals = qp.results.x, qp.results.z
         return qp
 
     def _apply_iteration_caps(self, qp: proxqp.dense.QP) -> bool:
@@ -638,18 +726,21 @@ def _shift_in_place(values: np.ndarray, step: int) -> None:
         values[:-step] = values[step:]  # numpy buffers overlapping copies
 
 
-def _finite_vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a float64 array of ``shape``, all finite, else :class:`InputError`."""
-    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape:
-        array = value  # the closed loop's case: no conversion
-    else:
-        try:
-            array = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as error:
-            raise InputError(f"{name} must be numeric with shape {shape}, got {value!r}") from error
-        if array.shape != shape:
-            raise InputError(f"{name} must have shape {shape}, got {array.shape}")
-    if not np.isfinite(array).all():
-        index = np.unravel_index(int(np.argmin(np.isfinite(array))), shape)
-        raise InputError(f"{name} must be finite, got {array[index]} at index {tuple(map(int, index))}")
+def _vector(name: str, value: object, shape: tuple[int, ...] | None) -> np.ndarray:
+    """``value`` as a float64 array of ``shape`` (any shape for ``None``), else :class:`InputError`."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and shape in (None, value.shape):
+        return value  # the closed loop's case: no conversion
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be numeric with shape {shape}, got {value!r:.80}") from error
+    if shape is not None and array.shape != shape:
+        raise InputError(f"{name} must have shape {shape}, got {array.shape}")
     return array
+
+
+def _check_finite(name: str, array: np.ndarray) -> None:
+    """:class:`InputError` naming the first NaN/inf entry of ``array``, if it has one."""
+    if not np.isfinite(array).all():
+        index = np.unravel_index(int(np.argmin(np.isfinite(array))), array.shape)
+        raise InputError(f"{name} must be finite, got {array[index]} at index {tuple(map(int, index))}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import time
 import warnings
 from collections.abc import Callable
@@ -81,6 +82,40 @@ def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.
 
 
 @pytest.mark.reliability(6)
+@pytest.mark.timeout(5)
+@pytest.mark.parametrize("bad", ["x", "reference", "u_prev"])
+def test_a_nonfinite_input_that_carries_no_weight_still_raises(bad: str) -> None:
+    """``solve`` checks finiteness once, on ``f``: an entry whose weight is zero (a zero column of
+    ``f``'s matrix: ``Q``'s second output, ``S = 0``, a state the outputs never see) must
+    still make ``f`` non-finite (IEEE: ``0 * inf`` and ``0 * nan`` are NaN), and so raise."""
+    model = LinearModel(A=np.diag([0.9, 0.5]), B=[[1.0], [0.0]], C=np.eye(2))
+    weights = {"Q": np.diag([1.0, 0.0]), "S": np.zeros((1, 1))}
+    mpc = LinearMPC(model, 4, weights["Q"], weights["S"], u_min=-1, u_max=1)
+    x, reference, u_prev = np.zeros(2), np.zeros((4, 2)), np.zeros(1)
+    zero_weight = {"x": (x, (1,)), "reference": (reference, (2, 1)), "u_prev": (u_prev, (0,))}
+    array, index = zero_weight[bad]
+    for value in (np.nan, np.inf):
+        array[index] = value
+        with pytest.raises(
+            InputError, match=re.escape(f"{bad} must be finite, got {value} at index {index}")
+        ):
+            mpc.solve(x, reference, u_prev)
+        array[index] = 0.0
+    assert mpc.solve(x, reference, u_prev).ok
+
+
+@pytest.mark.reliability(6)
+def test_finite_inputs_whose_linear_term_overflows_are_not_sent_to_the_solver() -> None:
+    model = LinearModel(A=np.eye(1) * 0.5, B=np.ones((1, 1)), C=np.eye(1))
+    mpc = LinearMPC(model, 3, np.eye(1) * 1e10, np.eye(1), u_min=-1, u_max=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        solution = mpc.solve(np.array([1e300]), 0.0, np.array([0.5]))
+    assert solution.status is SolveStatus.NONFINITE and not solution.ok
+    np.testing.assert_array_equal(solution.u, 0.5)
+
+
+@pytest.mark.reliability(6)
 def test_overflowing_model_is_not_sent_to_the_solver() -> None:
     model = LinearModel(A=np.eye(1) * 1e200, B=np.ones((1, 1)) * 1e200, C=np.eye(1))
     with warnings.catch_warnings():
@@ -116,7 +151,8 @@ def test_bad_configuration_raises_at_construction(arguments: dict, message: str)
 
 
 class ForcedResult:
-    """Wraps a real ProxSuite QP; after each real solve, reports a chosen status and ``x``."""
+    """Wraps a real ProxSuite QP; after each real solve, reports a chosen status and ``x`` (written
+    into the real result's memory, which ``LinearMPC`` reads through a view)."""
 
     def __init__(self, qp: proxqp.dense.QP, status: object, x: np.ndarray | None) -> None:
         self._qp, self._status, self._x = qp, status, x
@@ -128,9 +164,10 @@ class ForcedResult:
     def solve(self, *args: object) -> None:
         self._qp.solve(*args)
         real = self._qp.results
-        x = real.x.copy() if self._x is None else self._x.copy()
+        if self._x is not None:
+            real.x[:] = self._x
         info = SimpleNamespace(status=self._status, iter=real.info.iter, name="forced")
-        self.results = SimpleNamespace(x=x, z=real.z.copy(), info=info)
+        self.results = SimpleNamespace(x=real.x, z=real.z, info=info)
 
 
 @pytest.mark.reliability(7, 8, 9, 10, 11)
