@@ -30,7 +30,17 @@ from torch import Tensor
 from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.checkpoint import Checkpoint, check_weights_fit, read_checkpoint, write_checkpoint_folder
 from hybrid.configs import AgentConfig
-from hybrid.core import Actor, DynamicsModel, Gate, GateDecision, Plan, Planner, Proposal, ValueFunction
+from hybrid.core import (
+    Actor,
+    DynamicsModel,
+    Gate,
+    GateDecision,
+    Plan,
+    Planner,
+    Proposal,
+    StatefulGate,
+    ValueFunction,
+)
 from hybrid.errors import (
     CheckpointCorruptError,
     ConcurrentUseError,
@@ -241,15 +251,40 @@ class HybridAgent:
         self._episode_thread: int | None = None
         """The thread whose episode is in progress (``None`` after :meth:`reset`)."""
 
+    @property
+    def gate(self) -> Gate:
+        """The gate (setting it is :meth:`set_gate`)."""
+        return self._gate
+
+    @gate.setter
+    def gate(self, gate: Gate) -> None:
+        self.set_gate(gate)
+
     def set_gate(self, gate: Gate) -> None:
         """Make ``gate`` the agent's gate (e.g. one built with ``make_gate(..., fit=agent.gate_fit)``
-        for a loaded agent); :class:`ConfigError` for a gate that needs what the agent lacks."""
+        for a loaded agent); :class:`ConfigError` for a gate that needs what the agent lacks.
+
+        A :class:`~hybrid.core.StatefulGate` (a :class:`~hybrid.gates.BudgetedGate`) decides for
+        the first env row the agent sees; every other row gets its ``fresh()`` copy, and
+        :meth:`reset` resets the rows' gates with their episodes."""
         signal = getattr(gate, "signal", gate)  # a BudgetedGate's
         if isinstance(signal, PolicyDisagreementGate) and not isinstance(self.policy, Policy):
             raise ConfigError("PolicyDisagreementGate needs a models.Policy with heads, got an Actor")
         if isinstance(signal, ValueDisagreementGate) and self.value is None:
             raise ConfigError("ValueDisagreementGate needs the agent's value: HybridAgent(..., value=...)")
-        self.gate = gate
+        self._gate = gate
+        self._row_gates: dict[int, StatefulGate] = {}
+        """Per env row, its own :class:`~hybrid.core.StatefulGate` (empty for a stateless gate)."""
+
+    def gate_of(self, row: int) -> Gate:
+        """The gate that decides for env row ``row``: :attr:`gate`, or for a
+        :class:`~hybrid.core.StatefulGate` that row's own (its budget's realised share, say)."""
+        gate = self._gate
+        if not isinstance(gate, StatefulGate):
+            return gate
+        if row not in self._row_gates:
+            self._row_gates[row] = gate.fresh() if self._row_gates else gate
+        return self._row_gates[row]
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -257,6 +292,9 @@ class HybridAgent:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        if "gate" in state:  # pickled before the gate was a property
+            state = {**state, "_gate": state["gate"], "_row_gates": {}}
+            del state["gate"]
         self.__dict__.update({"_width": None, **state})
         self._calls = threading.Lock()
 
@@ -286,8 +324,9 @@ class HybridAgent:
 
     def reset(self, mask: object = None) -> None:
         """Start an episode: forget the planner's warm start and the previous step (and the
-        policy's state). ``mask``, a boolean ``(N,)`` array, resets only the rows where it is
-        true (a vector env's autoreset); ``None`` resets every row. The thread that calls
+        policy's state, and the gate's where it holds any: a :class:`~hybrid.core.StatefulGate`).
+        ``mask``, a boolean ``(N,)`` array, resets only the rows where it is true (a vector
+        env's autoreset); ``None`` resets every row. The thread that calls
         :meth:`choose` next owns the episode (see the class docstring)."""
         rows = None if mask is None else _masked_rows(mask, self._width)
         with self._one_thread(starts_episode=rows is None):
@@ -302,6 +341,9 @@ class HybridAgent:
             for row in rows or ():
                 self._planned_last_step.discard(row)
                 self._previous_step.pop(row, None)
+            for row, gate in self._row_gates.items():
+                if rows is None or row in rows:
+                    gate.reset()
             if rows is None or rows:
                 self._reset_planner(rows)
 
@@ -456,7 +498,7 @@ class HybridAgent:
             )
             for proposal, surprise in zip(proposals, surprises, strict=True)
         ]
-        decided = [self._decide(proposal) for proposal in proposals]
+        decided = [self._decide(proposal, slot) for proposal, slot in zip(proposals, slots, strict=True)]
         decisions = [decision for decision, _ in decided]
         policy_actions = [proposal.actions[0].detach().cpu().numpy() for proposal in proposals]
         choices: list[Choice | None] = [None] * len(states)
@@ -570,12 +612,12 @@ class HybridAgent:
             choices[n] = Choice(self._valid(action), source, score, plan, planner_ms, reasons, proposal)
         return choices
 
-    def _decide(self, proposal: Proposal) -> tuple[GateDecision, str]:
-        """The gate's decision on ``proposal`` and ``""``; for a gate that raises or returns
-        anything but a :class:`~hybrid.core.GateDecision` of a bool and a real score, keep the
-        policy's action (``GateDecision(False, nan)``) and the reason."""
+    def _decide(self, proposal: Proposal, row: int) -> tuple[GateDecision, str]:
+        """Env row ``row``'s gate's decision on ``proposal`` and ``""``; for a gate that raises or
+        returns anything but a :class:`~hybrid.core.GateDecision` of a bool and a real score,
+        keep the policy's action (``GateDecision(False, nan)``) and the reason."""
         try:
-            decision = self.gate.decide(proposal)
+            decision = self.gate_of(row).decide(proposal)
         except Exception as error:  # a user's gate must not take the agent down either
             return GateDecision(False, math.nan), f"the gate raised {type(error).__name__}: {error}"
         if not (

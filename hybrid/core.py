@@ -191,6 +191,22 @@ class Gate(Protocol):
         ...
 
 
+@runtime_checkable
+class StatefulGate(Gate, Protocol):
+    """A gate whose decisions depend on the ones before (a planning budget). A
+    :class:`~hybrid.agent.HybridAgent` keeps one per env row (the gate it was given for the
+    first row it sees, :meth:`fresh` copies for the others), so that no row's decisions depend
+    on its index or on the other rows, and resets a row's gate when the row's episode starts."""
+
+    def reset(self) -> None:
+        """Forget the decisions seen (an episode starts)."""
+        ...
+
+    def fresh(self) -> StatefulGate:
+        """A gate of the same settings that has seen nothing."""
+        ...
+
+
 __all__ = [
     "Actor",
     "DynamicsModel",
@@ -200,6 +216,7 @@ __all__ = [
     "Planner",
     "Prediction",
     "Proposal",
+    "StatefulGate",
     "Task",
     "TransitionFunction",
     "ValueFunction",

@@ -12,9 +12,11 @@ from __future__ import annotations
 import inspect
 import itertools
 import math
+import typing
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -279,6 +281,10 @@ MAX_BUDGET_STEPS = 1_000_000
 """The longest window, history or cap span a :class:`Budget` takes (a record is untrusted input)."""
 
 
+BudgetController = Literal["integral", "proportional"]
+"""How a :class:`Budget` steers the share (see :attr:`Budget.controller`)."""
+
+
 @dataclass(frozen=True)
 class Budget:
     """What a :class:`BudgetedGate` holds: plan on ``target`` of the steps.
@@ -295,9 +301,21 @@ class Budget:
     """The ceiling's margin: more than ``target + tolerance`` of any ``window`` decisions never plan."""
     history: int = 100
     """Past scores a new score is ranked among (a short memory follows a shifted distribution)."""
+    controller: BudgetController = "integral"
+    """How the ranked share that plans follows the budget. ``"integral"``: a quantile ``q``
+    (``target`` at the start) that every decision moves by ``step (target - planned)``, so each
+    plan lowers it a little and each step without one raises it a little (adaptive conformal
+    inference's update, Gibbs and Candes 2021: over ``T`` unblocked decisions the share is
+    within ``(1 + step) / (step T)`` of ``target``). ``"proportional"``: the top ``target +
+    gain (target - realised)`` of the ranked scores, the realised share over ``window`` (what
+    records written before the integral controller hold: at gain 10 it stops planning 2
+    points above the target and plans everything 8 below it)."""
+    step: float = 0.07
+    """The integral controller's step: measured on simulated streams (``python -m
+    hybrid.eval.benchmarks.budget``, docs/gates.md), 0.07 held every window of 200 within 5
+    points of 10, 20 and 30% and picked the top scores more often than gain 10 did."""
     gain: float = 10.0
-    """How hard the share is pulled back to ``target``: the gate plans on the top ``target +
-    gain (target - realised)`` of the ranked scores."""
+    """The proportional controller's gain."""
     cap: tuple[int, int] | None = None
     """``(k, w)``: at most ``k`` plans in any ``w`` consecutive decisions (``None``: no cap)."""
     seed: int = 0
@@ -315,6 +333,12 @@ class Budget:
             raise ConfigError(f"a budget's window and history must be at most {MAX_BUDGET_STEPS}")
         if not (0.0 <= self.tolerance <= 1.0) or not (math.isfinite(self.gain) and self.gain >= 0.0):
             raise ConfigError("a budget needs a tolerance in [0, 1] and a finite gain >= 0")
+        if self.controller not in typing.get_args(BudgetController):
+            raise ConfigError(
+                f"a budget's controller is 'integral' or 'proportional', got {self.controller!r:.40}"
+            )
+        if not (math.isfinite(self.step) and 0.0 < self.step <= 1.0):
+            raise ConfigError(f"a budget's step must be in (0, 1], got {self.step!r}")
         if self.cap is not None:
             k, w = self.cap
             if not (isinstance(k, int) and isinstance(w, int) and 0 <= k <= w and 1 <= w <= MAX_BUDGET_STEPS):
@@ -343,26 +367,34 @@ class BudgetedGate:
     the scores' scale shifts (a changed world, a new region of the state space).
 
     It holds state (the recent scores and decisions): one gate per stream of decisions, its
-    decisions in the order they are asked for; :meth:`reset` forgets them."""
+    decisions in the order they are asked for; :meth:`reset` forgets them. A
+    :class:`~hybrid.core.StatefulGate`: an agent on a vector env keeps one per env."""
 
     signal: Gate
     """The gate whose score is ranked (its own threshold is not used)."""
     budget: Budget
     _scores: deque[float] = field(init=False, repr=False)
     _decisions: deque[bool] = field(init=False, repr=False)
+    _quantile: float = field(init=False, repr=False)
     _rng: np.random.Generator = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not callable(getattr(self.signal, "decide", None)):
             raise ConfigError(f"BudgetedGate needs a gate with decide(proposal), got {self.signal!r}")
+        self._rng = np.random.default_rng(self.budget.seed)
         self.reset()
 
     def reset(self) -> None:
-        """Forget the scores and decisions seen (and restart the tie-breaking stream)."""
+        """Forget the scores and decisions seen (an episode starts); the tie-breaking stream
+        goes on, so that every episode does not repeat the last one's draws."""
         budget = self.budget
         self._scores = deque(maxlen=budget.history)
         self._decisions = deque(maxlen=max(budget.window, budget.cap[1] if budget.cap else 1))
-        self._rng = np.random.default_rng(budget.seed)
+        self._quantile = budget.target
+
+    def fresh(self) -> BudgetedGate:
+        """A gate of the same signal and budget that has seen nothing (another env's)."""
+        return BudgetedGate(self.signal, self.budget)
 
     @property
     def realised_share(self) -> float:
@@ -380,6 +412,11 @@ class BudgetedGate:
         if math.isfinite(score):
             self._scores.append(score)
         self._decisions.append(plan)
+        budget = self.budget
+        moved = self._quantile + budget.step * (budget.target - plan)
+        # within [-step, 1 + step], where every rank already plans (or none does): a ceiling or
+        # cap that blocks a wanted plan must not wind the quantile up
+        self._quantile = min(max(moved, -budget.step), 1.0 + budget.step)
         return GateDecision(plan, score)
 
     def _wants(self, score: float) -> bool:
@@ -393,6 +430,8 @@ class BudgetedGate:
         tied = np.abs(recent - score) <= TIE_TOLERANCE * np.maximum(np.abs(recent), abs(score))
         above = float(np.mean((recent > score) & ~tied))
         rank = above + draw * float(np.mean(tied))  # a random place among the ties
+        if budget.controller == "integral":
+            return rank < self._quantile
         share = self.realised_share if self._decisions else budget.target
         return rank < budget.target + budget.gain * (budget.target - share)
 

@@ -14,6 +14,10 @@ Format versions (``hybrid.checkpoint.FORMAT_VERSION``, in the manifest and the r
 2. ``kind`` says what wrote the record: ``"run"`` (training: ``train``, ``counters``,
    ``preset`` and ``changes`` are set) or ``"agent"`` (:meth:`HybridAgent.save`: they are
    not). Version 1 records are migrated on read (:func:`migrate`); the files are not rewritten.
+
+Fields added within a version keep what the older records meant (:func:`migrate`): sampling
+settings without the iCEM fields are plain CEM; a planning budget without a ``controller`` is
+the proportional one it was written with.
 """
 
 from __future__ import annotations
@@ -303,7 +307,8 @@ class RunRecord:
 
 def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
     """A record of format ``version`` as a version 2 record (module docstring); sampling
-    settings without the iCEM fields keep the plain CEM they were written for (:data:`PLAIN_CEM`)."""
+    settings without the iCEM fields keep the plain CEM they were written for (:data:`PLAIN_CEM`),
+    a budget without a controller the proportional one."""
     record = {key: value for key, value in record.items() if key != "format_version"}
     if version == 1:
         record["kind"] = "run"
@@ -313,6 +318,9 @@ def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
         settings = record.get(part)
         if isinstance(settings, dict) and isinstance(settings.get("sampling"), dict):
             record[part] = {**settings, "sampling": {**PLAIN_CEM, **settings["sampling"]}}
+    gate = record.get("gate")
+    if isinstance(gate, dict) and isinstance(gate.get("budget"), dict):
+        record["gate"] = {**gate, "budget": {"controller": "proportional", **gate["budget"]}}
     return record
 
 

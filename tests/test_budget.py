@@ -119,3 +119,90 @@ def test_the_calibration_episode_count_follows_the_binomial_rule() -> None:
     assert calibration_episodes(0.2, 0.05, episode_steps=1000) == 5  # at least five start states
     with pytest.raises(ConfigError):
         calibration_episodes(0.2, 0.0, episode_steps=200)
+
+
+def longest_run(flags: np.ndarray) -> int:
+    best = current = 0
+    for flag in flags:
+        current = current + 1 if flag else 0
+        best = max(best, current)
+    return best
+
+
+@pytest.mark.parametrize("target", [0.1, 0.2, 0.3])
+def test_the_integral_controller_holds_the_share_without_long_all_or_nothing_stretches(target) -> None:
+    """On the jump streams and on constant scores: every window of 200 after the first within
+    the tolerance, and no stretch of plans or of non-plans after the first 200 longer than
+    twice what a Bernoulli(target) stream of the same length has in expectation
+    (``ln n / -ln p``, ``p`` the target or one minus it: 35-78 steps without, 2-7 with)."""
+    for seed in range(3):
+        base = np.random.default_rng(seed).lognormal(0.0, 1.0, 4000)
+        for scores in (base * np.r_[np.ones(2000), np.full(2000, 100.0)], base * 0.0 + 1.0):
+            planned = decisions(scores, Budget(target))
+            settled = planned[200:]
+            shares = window_shares(settled, 200)
+            assert np.all(np.abs(shares - target) <= 0.05 + 1e-9), (seed, shares.min(), shares.max())
+            expected = math.log(len(settled))
+            assert longest_run(settled) <= 2 * expected / -math.log(target)
+            assert longest_run(~settled) <= 2 * expected / -math.log(1 - target)
+
+
+def test_the_proportional_controller_of_older_records_still_acts_as_written() -> None:
+    """Budgets stored before the integral controller load as proportional (record.migrate) and
+    act as the bang-bang rule did: just above the target it plans nothing, however high the score."""
+    gate = BudgetedGate(Scripted(np.r_[STREAM[:300], 1e9]), Budget(0.2, controller="proportional"))
+    for _ in range(300):
+        gate.decide(None)  # type: ignore[arg-type]
+    share = gate.realised_share
+    wanted = gate.decide(None).use_planner  # type: ignore[arg-type]  # the highest score seen
+    assert wanted == (0.2 + 10.0 * (0.2 - share) > 0.0)
+    from hybrid.record import migrate
+
+    record = {"gate": {"name": "disagreement", "budget": {"target": 0.2}}}
+    assert migrate(record, 2)["gate"]["budget"]["controller"] == "proportional"
+    new = {"gate": {"name": "disagreement", "budget": {"target": 0.2, "controller": "integral"}}}
+    assert migrate(new, 2)["gate"]["budget"]["controller"] == "integral"
+
+
+class HeightScore:
+    """A signal gate scoring a proposal by its first state's height (the drone's row 0)."""
+
+    def decide(self, proposal) -> GateDecision:
+        return GateDecision(False, float(proposal.states[0, 0]))
+
+
+def lockstep_plans(drone, heights: np.ndarray) -> tuple[np.ndarray, object]:
+    """Which rows planned at each of ``heights (T, N)``'s steps, one lockstep batch a step."""
+    from tests.builders import make_agent
+
+    agent = make_agent(drone, BudgetedGate(HeightScore(), Budget(0.3, window=20, history=30, seed=1)))
+    planned = []
+    for row_heights in heights:
+        obs = np.stack([[h, 0.0, 2.0] for h in row_heights]).astype(np.float32)
+        planned.append([choice.source == "planner" for choice in agent.choose_batch(obs)])
+    return np.array(planned), agent
+
+
+def test_a_lockstep_batchs_gate_decisions_do_not_depend_on_the_row_order(drone) -> None:
+    """Each env row has its own budget: permuting the rows permutes the decisions and shares."""
+    rng = np.random.default_rng(0)
+    heights = rng.uniform(0.5, 4.0, (40, 4)) * np.array([1.0, 2.0, 0.5, 1.5])  # rows differ in scale
+    planned, agent = lockstep_plans(drone, heights)
+    permutation = np.array([2, 0, 3, 1])
+    permuted, _ = lockstep_plans(drone, heights[:, permutation])
+    np.testing.assert_array_equal(permuted, planned[:, permutation])
+    for row in range(4):  # every row near its own 30%, though their scales differ 4x
+        assert abs(planned[20:, row].mean() - 0.3) <= 0.15
+        assert agent.gate_of(row).realised_share == pytest.approx(planned[-20:, row].mean())
+
+
+def test_reset_resets_the_gates_of_the_rows_it_names(drone) -> None:
+    heights = np.random.default_rng(1).uniform(0.5, 4.0, (15, 3))
+    _, agent = lockstep_plans(drone, heights)
+    before = [agent.gate_of(row).realised_share for row in range(3)]
+    assert all(math.isfinite(share) for share in before)
+    agent.reset(np.array([False, True, False]))
+    assert math.isnan(agent.gate_of(1).realised_share)
+    assert [agent.gate_of(row).realised_share for row in (0, 2)] == [before[0], before[2]]
+    agent.reset()
+    assert all(math.isnan(agent.gate_of(row).realised_share) for row in range(3))

@@ -79,12 +79,13 @@ _LOCOMOTION: dict[str, Any] = {
     "qp.horizon": 5,
     "agent.imagination_horizon": 5,
 }
-"""The row of Hopper-v5."""
+"""The row of the MuJoCo locomotion tasks (Hopper-v5, HalfCheetah-v5)."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "InvertedPendulum-v5": _BALANCING,
     "InvertedDoublePendulum-v5": _DOUBLE_PENDULUM,
     "Hopper-v5": _LOCOMOTION,
+    "HalfCheetah-v5": _LOCOMOTION,
 }
 """Env id -> ``{dotted field: value}``. Measured figures of each row are in the README."""
 
