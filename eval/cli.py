@@ -15,6 +15,8 @@ calibrated in the nominal one), then the change-point study (``perturb.json``,
 from __future__ import annotations
 
 import json
+import math
+import re
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -105,9 +107,33 @@ def main(argv: Sequence[str] | None = None) -> None:
         sys.exit(f"hybrid-eval: {error}")
 
 
+def write_tensorboard(summary: list[dict[str, Any]], directory: Path) -> None:
+    """The sweep's lines as TensorBoard hyperparameter runs (the HPARAMS tab: one sub-run per
+    gate and target, no x-axis, since a sweep has no env steps), their metrics named as
+    ``sweep.csv``'s columns (``sweep/return_mean``, ``sweep/planner_share``, ...; a NaN one
+    left out) plus the paired advantage over the matched random control (``sweep/vs_random``),
+    and the table as text. The never and always lines have targets 0 and 1 (their shares)."""
+    writer = SummaryWriter(str(directory))
+    for line in summary:
+        target = line["target"] if math.isfinite(line["target"]) else float(line["gate"] == "always")
+        metrics = {
+            "sweep/return_mean": line["return"],
+            "sweep/planner_share": line["planner_share"],
+            "sweep/ms_per_step": line["ms_per_step"],
+            "sweep/model_rows_per_step": line["model_rows_per_step"],
+            "sweep/vs_random": line["vs_random"],
+        }
+        finite = {name: float(value) for name, value in metrics.items() if math.isfinite(value)}
+        run = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{line['gate']}_{target:g}".replace("@", "_vs_"))
+        writer.add_hparams({"gate": line["gate"], "target": float(target)}, finite, run_name=run)
+    writer.add_text("sweep", "```\n" + format_table(summary) + "\n```")
+    writer.close()
+
+
 def report_sweep(args: EvalArgs, out: Path) -> None:
     """Run the sweep, appending each finished row to ``sweep.rows.jsonl``; print the table,
-    then write ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars."""
+    then write ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard's hyperparameter
+    table (:func:`write_tensorboard`)."""
     world = variant(args.perturb) if args.perturb else None
     if world is not None:
         check_variant(args.run, world)
@@ -124,13 +150,7 @@ def report_sweep(args: EvalArgs, out: Path) -> None:
     try:
         write_rows(rows, out)
         pareto_plot(summary, out / "pareto.png", f"gate sweep of {args.run}{where}")
-        writer = SummaryWriter(str(out / "tensorboard"))
-        for line in summary:
-            tag = f"eval/{line['gate']}".replace("@", "_vs_")
-            share = round(1000 * float(line["planner_share"]))
-            writer.add_scalar(f"{tag}/return", float(line["return"]), share)
-        writer.add_text("sweep", "```\n" + format_table(summary) + "\n```")
-        writer.close()
+        write_tensorboard(summary, out / "tensorboard")
     except OSError as error:
         raise OutputError(
             f"the table above is the sweep's result, but writing {out} failed ({error}); every "

@@ -1,16 +1,18 @@
 """Online adaptation: the dynamics model learns the changed world within the episode.
 
 :class:`AdaptiveDynamics` wraps a trained :class:`~hybrid.core.DynamicsModel` and adds a
-residual fitted to the last ``window`` real transitions of the episode: offset-free MPC for a
-learned model. Each transition ``(s, a, s')`` gives the residual ``r = s' - mean_e f_e(s, a)``
-of the *trained* model (never of the adapted one, so the fit cannot chase itself), and
+residual fitted to the last ``window`` real transitions of the episode. Each transition
+``(s, a, s')`` gives the residual ``r = s' - mean_e f_e(s, a)`` of the *trained* model (never
+of the adapted one, so the fit cannot chase itself), and
 
-- ``kind="bias"``: the residual is their mean, an additive disturbance per state dimension
-  (the primer's affine term ``c`` corrected: a constant force, a bias in the drift);
-- ``kind="linear"``: a ridge regression ``r ~ W [s, a] + b`` on the window (columns
-  standardised, ``b`` unpenalised): a disturbance that depends on the state and the action (a
-  heavier body scales the action's effect), offset-free MPC with a linear residual model. It is
-  evaluated at inputs clipped to 3 window stds around the window's mean (no extrapolation).
+- ``kind="bias"``: a windowed estimate of an additive state disturbance, the residuals' mean
+  per state dimension (the primer's affine term ``c`` corrected: a constant force, a bias in
+  the drift). It is the disturbance model of offset-free MPC, but with no steady-state target
+  recalculation: the planner's reward, not a tracked setpoint, decides where to go;
+- ``kind="linear"``: a local linear residual, a ridge regression ``r ~ W [s, a] + b`` on the
+  window (columns standardised, ``b`` unpenalised): a disturbance that depends on the state
+  and the action (a heavier body scales the action's effect). It is evaluated at inputs clipped
+  to 3 window stds around the window's mean (no extrapolation).
 
 For these two, every member's predicted mean gets the same residual (the ensemble's spread,
 and with it disagreement, is the trained model's); the std, the learned reward and termination
@@ -25,9 +27,13 @@ heads are the trained model's.
   with the shared layers.
 
 A change point empties the window (``AdaptationConfig.restart``): a transition whose surprise is
-far above the window's typical surprise comes from another world than the window's older
+far above the window's typical surprise, and above an absolute floor
+(``AdaptationConfig.restart_floor``), comes from another world than the window's older
 transitions, and a residual fitted over them would lag the change by up to ``window`` steps
 (a window mean of a constant force knows ``k / window`` of it ``k`` steps after it starts).
+The window then refills from the change point's transition on: the first refit after it
+reads that one transition (exact for a constant force on the exact drone, noisy on a learned
+model, where ``linear``'s ridge keeps a few rows' slopes small).
 
 With ``AdaptationConfig.compensate`` (on by default) System 1 adapts too: the agent corrects
 the policy's action so that the adapted model reaches the state the policy meant to reach in the
@@ -109,6 +115,13 @@ class AdaptationConfig:
     transitions are of another world, and a window mean over them lags the change by up to
     ``window`` steps). Read once the window holds :data:`MIN_RESTART_WINDOW` transitions with
     a known surprise; ``None``: never."""
+    restart_floor: float | None = None
+    """The change point's absolute floor: its surprise must also exceed this. The window's
+    surprises come from the adapted model, so once it explains the window their median is near 0
+    and ``restart`` times it alone is hair-trigger. ``None``: ``restart`` times the trained
+    model's surprise on its own training data where the wrapper is told it
+    (``AdaptiveDynamics(..., nominal_surprise=...)``; ``HybridAgent.from_checkpoint`` passes the
+    run's 0.9 quantile of surprise over its last training round), else no floor."""
     keep_across_episodes: bool = False
     """Keep the window and the residual when an episode starts (a world that stays changed)."""
     compensate: bool = True
@@ -140,6 +153,12 @@ class AdaptationConfig:
             raise ConfigError(
                 f"AdaptationConfig.budget_ms must be None or finite and > 0, got {self.budget_ms!r}"
             )
+        if self.restart_floor is not None and not (
+            math.isfinite(self.restart_floor) and self.restart_floor >= 0.0
+        ):
+            raise ConfigError(
+                f"AdaptationConfig.restart_floor must be None or finite and >= 0, got {self.restart_floor!r}"
+            )
         if self.restart is not None and not (math.isfinite(self.restart) and self.restart > 1.0):
             raise ConfigError(
                 f"AdaptationConfig.restart must be None or finite and > 1, got {self.restart!r}"
@@ -167,12 +186,26 @@ class AdaptiveDynamics:
     Args:
         model: the trained model (not modified).
         config: how to adapt.
+        nominal_surprise: the trained model's typical surprise on its training data (the floor
+            of a change point is ``restart`` times it unless ``config.restart_floor`` is set).
     """
 
-    def __init__(self, model: DynamicsModel, config: AdaptationConfig | None = None) -> None:
+    def __init__(
+        self,
+        model: DynamicsModel,
+        config: AdaptationConfig | None = None,
+        nominal_surprise: float | None = None,
+    ) -> None:
         if not isinstance(model, DynamicsModel):
             raise ConfigError(f"AdaptiveDynamics wraps a DynamicsModel, got {type(model).__name__}")
+        if nominal_surprise is not None and not (math.isfinite(nominal_surprise) and nominal_surprise >= 0):
+            raise ConfigError(f"nominal_surprise must be None or finite and >= 0, got {nominal_surprise!r}")
         self.base, self.config = model, config if config is not None else AdaptationConfig()
+        floor, restart = self.config.restart_floor, self.config.restart
+        if floor is None:
+            floor = restart * nominal_surprise if restart is not None and nominal_surprise else 0.0
+        self.restart_floor = floor
+        """The surprise a change point must exceed whatever the window's median (0: none)."""
         if self.config.kind == "gradient" and not isinstance(model, nn.Module):
             raise ConfigError(
                 f"AdaptationConfig(kind='gradient') needs a torch network, got {type(model).__name__}; "
@@ -355,8 +388,9 @@ class AdaptiveDynamics:
             window.clear()
 
     def _is_change_point(self, surprise: float) -> bool:
-        """Whether ``surprise`` is ``restart`` times the window's median surprise."""
-        if self.config.restart is None or not math.isfinite(surprise):
+        """Whether ``surprise`` exceeds ``restart`` times the window's median surprise and
+        :attr:`restart_floor`."""
+        if self.config.restart is None or not math.isfinite(surprise) or surprise <= self.restart_floor:
             return False
         known = [value for value in self._surprises if not math.isnan(value)]
         if len(known) < MIN_RESTART_WINDOW:

@@ -739,7 +739,7 @@ class HybridAgent:
         if "critic" in modules:
             value = PolicyValue(typing.cast(QEnsemble, modules["critic"]), typing.cast(Policy, policy))
         if adaptation is not None:
-            model = AdaptiveDynamics(model, adaptation)
+            model = AdaptiveDynamics(model, adaptation, nominal_surprise=record.gate.scales.get("surprise"))
         gate_fit = GateFit(
             record.gate.scales,
             modules.get("gate"),

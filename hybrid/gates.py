@@ -290,9 +290,10 @@ class Budget:
     """What a :class:`BudgetedGate` holds: plan on ``target`` of the steps.
 
     The realised share over the last ``window`` decisions is kept within ``target +-
-    tolerance`` once the window is full (a hard ceiling at ``target + tolerance``, a controller
-    below it); ``cap = (k, w)`` also forbids more than ``k`` plans in any ``w`` consecutive steps,
-    a compute guarantee whatever the scores do."""
+    tolerance`` once the window is full (a hard ceiling at ``target + tolerance``, which holds
+    on shorter stretches since a reset too, and a controller below it); ``cap = (k, w)`` also
+    forbids more than ``k`` plans in any ``w`` consecutive steps, a compute guarantee whatever
+    the scores do."""
 
     target: float
     window: int = 200
@@ -436,10 +437,15 @@ class BudgetedGate:
         return rank < budget.target + budget.gain * (budget.target - share)
 
     def _allowed(self) -> bool:
-        """Whether one more plan keeps the ceiling (at most ``target + tolerance`` of any
-        ``window`` steps) and the cap (at most ``k`` of any ``w`` steps), this step included."""
+        """Whether one more plan keeps the ceiling and the cap (at most ``k`` of any ``w``
+        steps), this step included. The ceiling: at most ``target + tolerance`` of the last
+        ``window`` decisions, and of every stretch since :meth:`reset` while fewer have been
+        made (an episode shorter than the window keeps the share too; its first decision may
+        always plan when ``target > 0``)."""
         budget = self.budget
-        limits = [(budget.window, math.floor((budget.target + budget.tolerance) * budget.window + 1e-9))]
+        span = min(len(self._decisions) + 1, budget.window)
+        most = math.floor((budget.target + budget.tolerance) * span + 1e-9) or int(budget.target > 0)
+        limits = [(span, most)]
         if budget.cap is not None:
             limits.append((budget.cap[1], budget.cap[0]))
         return all(self._plans_in_last(span - 1) + 1 <= most for span, most in limits)

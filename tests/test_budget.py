@@ -58,6 +58,23 @@ def test_the_hard_cap_is_never_exceeded() -> None:
     assert not decisions(STREAM[:300], Budget(0.3, cap=(0, 5))).any()
 
 
+def test_the_ceiling_holds_on_episodes_shorter_than_the_window() -> None:
+    """Reset every 15 decisions (an episode; a reset forgets the scores too, so each episode's
+    first 10 decisions are the warm-up's draws at the target), on rising scores (each the
+    highest yet, so every ranked one wants to plan): at most 35% of each episode plans, and an
+    episode's first decision may."""
+    gate = BudgetedGate(Scripted(np.linspace(0.0, 1.0, 300)), Budget(0.3))
+    firsts = []
+    for _ in range(20):
+        gate.reset()
+        planned = [gate.decide(None).use_planner for _ in range(15)]  # type: ignore[arg-type]
+        assert sum(planned) <= math.floor(0.35 * 15)
+        firsts.append(planned[0])
+    assert any(firsts)
+    never = BudgetedGate(Scripted(np.linspace(0.0, 1.0, 20)), Budget(0.0, tolerance=0.0))
+    assert not any(never.decide(None).use_planner for _ in range(20))  # type: ignore[arg-type]
+
+
 def test_ties_go_to_random_and_near_ties_are_still_ranked() -> None:
     tied = np.full(2000, 0.7)  # exact repeats (a surprise of 0 at every episode's first step)
     planned = decisions(tied, Budget(0.2, seed=3))

@@ -10,6 +10,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
 
 from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
@@ -98,6 +99,18 @@ def test_cli_writes_the_documented_files(trained, tmp_path, capsys) -> None:
     assert document["columns"] == list(COLUMNS) and all(set(row) == set(COLUMNS) for row in document["rows"])
     assert (out / "pareto.png").stat().st_size > 10_000
     assert "random@disagreement" in capsys.readouterr().out
+    # TensorBoard: one hyperparameter run per line, its metrics named as the CSV's columns and
+    # equal to the summary's, none NaN (a sweep has no env-step axis)
+    events = EventMultiplexer().AddRunsFromDirectory(str(out / "tensorboard"))
+    events.Reload()
+    written = {run: tags["scalars"] for run, tags in events.Runs().items() if tags["scalars"]}
+    assert set(written) == {"disagreement_0.3", "never_0", "always_1", "random_vs_disagreement_0.3"}
+    summary = {line["gate"]: line for line in summarise(document["rows"])}
+    for run, gate in (("disagreement_0.3", "disagreement"), ("never_0", "never")):
+        values = {tag: events.Scalars(run, tag)[0].value for tag in written[run]}
+        assert {"sweep/return_mean", "sweep/planner_share"} <= set(values)
+        assert all(math.isfinite(value) for value in values.values())
+        assert values["sweep/return_mean"] == pytest.approx(summary[gate]["return"], rel=1e-6)
 
 
 def test_summary_pairs_each_gate_with_its_control_seed_by_seed() -> None:
@@ -165,7 +178,7 @@ def test_a_budgeted_sweep_holds_each_share_and_has_its_matched_controls(trained)
     for seed in (0, 1):
         budgeted = by_cell[("budgeted:disagreement", seed)]
         assert math.isnan(float(budgeted["threshold"])) and budgeted["target"] == 0.3
-        # the ceiling: at most 0.3 + 0.05 of any 200 decisions (the drone's episodes are 200 steps)
+        # the ceiling: at most 0.3 + 0.05 of any 200 decisions, and of each (short) episode
         assert 0.0 < float(budgeted["planner_share"]) <= 0.35
         assert ("random@budgeted:disagreement", seed) in by_cell
     lines = {line["gate"]: line for line in summarise(list(by_cell.values()))}

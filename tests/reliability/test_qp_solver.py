@@ -62,6 +62,7 @@ def test_infeasible_y_bounds_fall_back_within_the_box() -> None:
 
 @pytest.mark.reliability(6)
 @pytest.mark.timeout(5)
+@pytest.mark.filterwarnings("ignore:invalid value encountered")  # numpy's, on the NaN product
 @pytest.mark.parametrize("bad", ["x", "reference", "u_prev"])
 def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.MonkeyPatch) -> None:
     model = LinearModel(A=np.eye(2), B=np.ones((2, 1)), C=np.eye(2))
@@ -83,6 +84,7 @@ def test_nonfinite_input_raises_before_the_solver(bad: str, monkeypatch: pytest.
 
 @pytest.mark.reliability(6)
 @pytest.mark.timeout(5)
+@pytest.mark.filterwarnings("ignore:cond\\(H\\)", "ignore:invalid value encountered")
 @pytest.mark.parametrize("bad", ["x", "reference", "u_prev"])
 def test_a_nonfinite_input_that_carries_no_weight_still_raises(bad: str) -> None:
     """``solve`` checks finiteness once, on ``f``: an entry whose weight is zero (a zero column of
@@ -107,9 +109,9 @@ def test_a_nonfinite_input_that_carries_no_weight_still_raises(bad: str) -> None
 @pytest.mark.reliability(6)
 def test_finite_inputs_whose_linear_term_overflows_are_not_sent_to_the_solver() -> None:
     model = LinearModel(A=np.eye(1) * 0.5, B=np.ones((1, 1)), C=np.eye(1))
-    mpc = LinearMPC(model, 3, np.eye(1) * 1e10, np.eye(1), u_min=-1, u_max=1)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore")  # the weights' condition number, then the overflow
+        mpc = LinearMPC(model, 3, np.eye(1) * 1e10, np.eye(1), u_min=-1, u_max=1)
         solution = mpc.solve(np.array([1e300]), 0.0, np.array([0.5]))
     assert solution.status is SolveStatus.NONFINITE and not solution.ok
     np.testing.assert_array_equal(solution.u, 0.5)
