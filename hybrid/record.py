@@ -17,7 +17,8 @@ Format versions (``hybrid.checkpoint.FORMAT_VERSION``, in the manifest and the r
 
 Fields added within a version keep what the older records meant (:func:`migrate`): sampling
 settings without the iCEM fields are plain CEM; a planning budget without a ``controller`` is
-the proportional one it was written with.
+the proportional one it was written with; a training config's ``env_kwargs`` written as JSON
+text (before 0.9) is read as the object it holds.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ from hybrid.gates import (
     RandomGate,
     signal_names,
 )
+from hybrid.json_limits import parse_bounded
 from hybrid.models.benefit import MAX_FEATURES, BenefitConfig, BenefitModel
 from hybrid.models.critic import CriticConfig, PolicyValue
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
@@ -318,6 +320,9 @@ def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
         settings = record.get(part)
         if isinstance(settings, dict) and isinstance(settings.get("sampling"), dict):
             record[part] = {**settings, "sampling": {**PLAIN_CEM, **settings["sampling"]}}
+    train = record.get("train")
+    if isinstance(train, dict) and isinstance(train.get("env_kwargs"), str):
+        record["train"] = {**train, "env_kwargs": parse_bounded(train["env_kwargs"], "train.env_kwargs")}
     gate = record.get("gate")
     if isinstance(gate, dict) and isinstance(gate.get("budget"), dict):
         record["gate"] = {**gate, "budget": {"controller": "proportional", **gate["budget"]}}

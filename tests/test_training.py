@@ -18,7 +18,7 @@ from hybrid.checkpoint import list_checkpoints, read_checkpoint
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from hybrid.gates import BudgetedGate
-from hybrid.record import stored_env
+from hybrid.record import migrate, stored_env
 from hybrid.training import RoundEnd, TrainConfig, Trainer
 from hybrid.training.cli import main
 from hybrid.training.labelling import relabels
@@ -250,6 +250,12 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
     assert 1 <= result.evaluations["hybrid"].steps <= 40  # the evaluation ran in the limited env
     record = read_checkpoint(tmp_path, parts=()).record
     assert record["env_kwargs"] == {"max_episode_steps": 40}
+    # stored one way: a JSON object in config.json, in the record's training config, on top
+    assert json.loads((tmp_path / "config.json").read_text())["env_kwargs"] == {"max_episode_steps": 40}
+    assert record["train"]["env_kwargs"] == {"max_episode_steps": 40}
+    assert dataclasses.replace(config, env_kwargs={"max_episode_steps": 40}) == config  # dict or text
+    old = {"train": {"env_kwargs": '{"max_episode_steps": 40}'}}  # a record written before 0.9
+    assert migrate(old, 2)["train"]["env_kwargs"] == {"max_episode_steps": 40}
 
     assert stored_env(tmp_path) == ("hybrid/DroneAltitude-v0", {"max_episode_steps": 40})
     # the env made from the record ends a hovering episode at 40 steps, not the registered 200

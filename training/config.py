@@ -3,9 +3,12 @@ those of the configs nested in it) are the flags; and which of its changes a res
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+
+from tyro.constructors import PrimitiveConstructorSpec
 
 from hybrid.configs import AgentConfig, flatten_fields, to_dict
 from hybrid.errors import ConfigError
@@ -21,6 +24,18 @@ from hybrid.models.value import ValueConfig, ValueFitConfig
 from hybrid.planners import QPPlannerConfig, SamplingConfig, planner_names
 from hybrid.record import checked_env_kwargs
 
+EnvKwargs = Annotated[
+    dict[str, Any],
+    PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="JSON",
+        instance_from_str=lambda args: args[0],  # parsed and checked by TrainConfig itself
+        is_instance=lambda value: isinstance(value, dict | str),
+        str_from_instance=lambda value: [value if isinstance(value, str) else json.dumps(value)],
+    ),
+]
+"""``TrainConfig.env_kwargs``: a dict, read from one JSON flag (``--env-kwargs '{...}'``)."""
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -29,9 +44,10 @@ class TrainConfig:
     env: str = "Pendulum-v1"
     """Gymnasium id of a Box-observation, Box-action env (``your_module:YourEnv-v0`` imports
     ``your_module`` first)."""
-    env_kwargs: str = "{}"
-    """Keyword arguments for ``gym.make`` as a JSON object of numbers, strings and booleans
-    (e.g. ``'{"max_episode_steps": 500}'``); recorded and reapplied when the run is loaded."""
+    env_kwargs: EnvKwargs = field(default_factory=dict)
+    """Keyword arguments for ``gym.make``: numbers, strings and booleans, on the command line
+    as a JSON object (e.g. ``'{"max_episode_steps": 500}'``; in Python a dict, or that text);
+    recorded and reapplied when the run is loaded."""
     out: str = "runs/hybrid"
     """Run directory: checkpoints, TensorBoard logs, the final table."""
     resume: str | None = None
@@ -222,7 +238,10 @@ class TrainConfig:
                 "--eval-episodes, --always-plan-iterations and --value-from-iteration >= 0, "
                 "--keep-checkpoints >= 1"
             )
-        checked_env_kwargs(parse_bounded(self.env_kwargs, "--env-kwargs"), "--env-kwargs")
+        kwargs: object = self.env_kwargs
+        if isinstance(kwargs, str):  # the flag's text (or a string given in Python)
+            kwargs = parse_bounded(kwargs, "--env-kwargs")
+        object.__setattr__(self, "env_kwargs", checked_env_kwargs(kwargs, "--env-kwargs"))
         if self.budget and self.gate == "random":
             raise ConfigError(
                 "--budget holds a signal's gate to its share; --gate random has its rate already"

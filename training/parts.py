@@ -23,14 +23,13 @@ from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.gate_learning import feature_signals
 from hybrid.gates import Budget, make_gate, scorable_signals
-from hybrid.json_limits import parse_bounded
 from hybrid.models.critic import PolicyValue, QEnsemble
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.limits import offset_seed
 from hybrid.models.policy import Policy
 from hybrid.models.value import ValueEnsemble
 from hybrid.planners import SamplingConfig, make_planner
-from hybrid.record import Spaces, checked_env_kwargs
+from hybrid.record import Spaces
 from hybrid.spaces import box_bounds
 from hybrid.tasks import task_for
 from hybrid.training.config import TrainConfig
@@ -114,7 +113,7 @@ class RunParts:
     def build(config: TrainConfig, env_factory: Callable[[], gym.Env] | None = None) -> RunParts:
         """The parts of a run of ``config`` (its preset already applied): the env checked
         (a box action space, the gymnasium step API), fresh models seeded by ``config.seed``."""
-        env_kwargs = checked_env_kwargs(parse_bounded(config.env_kwargs, "--env-kwargs"), "--env-kwargs")
+        env_kwargs = dict(config.env_kwargs)  # checked by TrainConfig
         env = env_factory() if env_factory is not None else make_env(config.env, **env_kwargs)
         box_bounds(env.action_space)
         check_step_api(config.env, env_kwargs, env_factory)
