@@ -313,7 +313,7 @@ class Budget:
     points above the target and plans everything 8 below it)."""
     step: float = 0.07
     """The integral controller's step: measured on simulated streams (``python -m
-    hybrid.eval.benchmarks.budget``, docs/gates.md), 0.07 held every window of 200 within 5
+    hybrid.eval.benchmarks.budget``, docs/gates_measured.md), 0.07 held every window of 200 within 5
     points of 10, 20 and 30% and picked the top scores more often than gain 10 did."""
     gain: float = 10.0
     """The proportional controller's gain."""
@@ -356,7 +356,7 @@ TIE_TOLERANCE = 1e-12
 """Relative difference below which two scores are a tie (rounding, and exact repeats such as a
 surprise of 0 at every episode's first step). Scores that differ further are ranked: the drone's
 hover scores differ only in the 6th significant digit, yet a threshold on them beat its matched
-random control on 10 of 10 seeds (docs/gates.md)."""
+random control on 10 of 10 seeds (docs/gates_measured.md)."""
 
 
 @dataclass

@@ -389,7 +389,7 @@ def hard_pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
     """InvertedPendulum-v5 (MuJoCo) whose pole is pushed sideways by a constant 7 N at its
     centre of mass from step 20: the pole must lean about 0.14 rad into it (of the 0.2 allowed)
     and the cart's motor must hold the push, or the cart drifts into its rail; a planner on a
-    trained model fell about 40 steps after it (docs/gates.md)."""
+    trained model fell about 40 steps after it (docs/gates_measured.md)."""
     return _pole_pushed_by(7.0, at_step, kwargs)
 
 
