@@ -18,6 +18,7 @@ rows whatever the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -40,7 +42,16 @@ from hybrid.checkpoint import read_checkpoint
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import PairedDifference, mean_interval, paired_difference
-from hybrid.gates import Budget, calibrate, calibrate_fixed_point, make_gate, signal_names
+from hybrid.gates import (
+    CALIBRATION_TOLERANCE,
+    Budget,
+    calibrate,
+    calibrate_fixed_point,
+    calibration_episodes,
+    episode_steps,
+    make_gate,
+    signal_names,
+)
 from hybrid.models.limits import shown_number
 from hybrid.outputs import write_atomic
 from hybrid.record import read_record, stored_env
@@ -92,8 +103,10 @@ class SweepConfig:
     seeds: tuple[int, ...] = tuple(range(10))
     """Evaluation seeds (each a different set of start states and planner samples); ten by
     default, the fewest whose 95% interval is more than the seeds' [min, max]."""
-    calibration_episodes: int = 3
-    """Policy-only episodes whose gate scores calibrate the thresholds."""
+    calibration_episodes: int | None = None
+    """Policy-only episodes whose gate scores calibrate the thresholds; ``None``: the binomial
+    rule's count for the hardest of ``rates`` at a tolerance of 2 points on the run's env
+    (:func:`hybrid.gates.calibration_episodes`; 13 of 200-step episodes for a share of 50%)."""
     calibration: Literal["policy", "fixed_point"] = "policy"
     """``policy``: each threshold is a quantile of the policy-only episodes' scores.
     ``fixed_point``: from there, :func:`~hybrid.gates.calibrate_fixed_point` on the gated
@@ -133,8 +146,9 @@ class SweepConfig:
         if any(not 0.0 <= r <= 1.0 for r in self.rates):
             raise ConfigError(f"rates must lie in [0, 1], got {self.rates}")
         for name in ("episodes", "calibration_episodes", "workers"):
-            if not 1 <= getattr(self, name) <= 10_000:
-                raise ConfigError(f"{name} must be in [1, 10000], got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not (value is None and name == "calibration_episodes") and not 1 <= value <= 10_000:
+                raise ConfigError(f"{name} must be in [1, 10000], got {value}")
         if not self.seeds:
             raise ConfigError("give at least one seed")
         if any(isinstance(s, bool) or not 0 <= s < MAX_EVAL_SEED for s in self.seeds):
@@ -260,7 +274,10 @@ def self_calibrated(
     env_kwargs: dict[str, Any] | None = None,
 ) -> float:
     """The threshold of ``gate`` for share ``rate`` calibrated on the gated agent's own
-    ``calibration_episodes`` (held-out seeds), from the policy-calibrated ``start``."""
+    ``calibration_episodes`` (held-out seeds; resolved by :func:`sweep`), from the
+    policy-calibrated ``start``."""
+    episodes = config.calibration_episodes
+    assert episodes is not None  # sweep() resolved the rule's count
 
     def play(threshold: float) -> tuple[np.ndarray, np.ndarray]:
         agent = HybridAgent.from_checkpoint(
@@ -273,7 +290,7 @@ def self_calibrated(
         report = evaluate(
             agent,
             env_id,
-            config.calibration_episodes,
+            episodes,
             CALIBRATION_SEED_BASE,
             env_kwargs,
             trace=True,
@@ -372,6 +389,14 @@ def sweep(
     run = str(run)
     trained_on, trained_kwargs = stored_env(run, config.trust_env_module)
     config = dataclasses.replace(config, gates=run_gates(run, config.gates))
+    calibrating = config.calibration_episodes
+    if calibrating is None:
+        with contextlib.closing(gym.make(trained_on, **trained_kwargs)) as made:
+            steps = episode_steps(made)
+        calibrating = max(
+            calibration_episodes(r, CALIBRATION_TOLERANCE, steps) for r in config.rates or (0.5,)
+        )
+        config = dataclasses.replace(config, calibration_episodes=calibrating)
     kwargs = trained_kwargs if env_id is None else {}  # a changed world keeps its own settings
     env_id = env_id or trained_on
     trust, adapted = config.trust_env_module, config.adaptation
@@ -379,9 +404,7 @@ def sweep(
     if config.thresholds:
         targets = [(g, t, t) for g in config.gates for t in config.thresholds]
     else:
-        scores = calibration_scores(
-            run, trained_on, config.gates, config.calibration_episodes, trust, trained_kwargs
-        )
+        scores = calibration_scores(run, trained_on, config.gates, calibrating, trust, trained_kwargs)
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
         if config.calibration == "fixed_point":
             targets = [

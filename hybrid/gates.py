@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -549,6 +550,22 @@ def calibrate_fixed_point(
         tuple(shares),
         abs(shares[best] - target_rate) <= tolerance,
     )
+
+
+CALIBRATION_TOLERANCE = 0.02
+"""How close to its target a default calibration places the share: ``hybrid-train`` and
+``hybrid-eval`` calibrate on :func:`calibration_episodes` of the target at this tolerance."""
+
+UNKNOWN_EPISODE_STEPS = 1000
+"""The episode length :func:`episode_steps` assumes for an env without a time limit."""
+
+
+def episode_steps(env: gym.Env) -> int:
+    """The length of ``env``'s episodes: its time limit (the spec's ``max_episode_steps``), else
+    :data:`UNKNOWN_EPISODE_STEPS`."""
+    spec = env.spec
+    limit = spec.max_episode_steps if spec is not None else None
+    return int(limit) if limit else UNKNOWN_EPISODE_STEPS
 
 
 def calibration_episodes(target_rate: float, tolerance: float, episode_steps: int, least: int = 5) -> int:

@@ -138,6 +138,29 @@ def test_the_calibration_episode_count_follows_the_binomial_rule() -> None:
         calibration_episodes(0.2, 0.0, episode_steps=200)
 
 
+@pytest.mark.timeout(60)
+def test_the_default_calibration_count_is_the_rules_on_the_envs_episodes() -> None:
+    """``hybrid-train`` and ``hybrid-eval`` calibrate on the rule's count unless told a number:
+    the share within 2 points on the env's own episode length."""
+    import gymnasium as gym
+
+    from hybrid.eval.sweep import SweepConfig
+    from hybrid.gates import episode_steps
+    from hybrid.training import TrainConfig
+    from hybrid.training.parts import RunParts
+
+    parts = RunParts.build(TrainConfig(env="Pendulum-v1"))
+    assert episode_steps(parts.env) == 200
+    assert parts.calibration_episodes() == calibration_episodes(0.2, 0.02, episode_steps=200) == 8
+    assert RunParts.build(TrainConfig(env="Pendulum-v1", calibration_episodes=3)).calibration_episodes() == 3
+    assert episode_steps(gym.make("Pendulum-v1").unwrapped) == 1000  # the raw env: no time limit
+    assert SweepConfig().calibration_episodes is None
+    with pytest.raises(ConfigError, match="calibration_episodes"):
+        SweepConfig(calibration_episodes=0)
+    with pytest.raises(ConfigError, match="calibration-episodes"):
+        TrainConfig(calibration_episodes=-1)
+
+
 def longest_run(flags: np.ndarray) -> int:
     best = current = 0
     for flag in flags:

@@ -13,14 +13,14 @@ from hybrid.training.run_state import RunState
 
 
 def calibrate_threshold(parts: RunParts, state: RunState, log: Logger) -> None:
-    """Set ``state.threshold`` (and ``scores``) from ``calibration_episodes`` policy-only
+    """Set ``state.threshold`` (and ``scores``) from :meth:`RunParts.calibration_episodes` policy-only
     episodes, in lockstep, under the env-fault rule of :func:`~hybrid.episodes.evaluate`; their
     steps count in ``state.calibration_steps``."""
     config = parts.config
     signal = config.gate
     agent = parts.agent(NeverPlan(), state)
     seed = config.seed * RUN_SEED_STRIDE + 500_000
-    report = parts.episodes(agent, config.calibration_episodes, seed, signals=(signal,), calibrating=True)
+    report = parts.episodes(agent, parts.calibration_episodes(), seed, signals=(signal,), calibrating=True)
     assert report.trace is not None
     state.calibration_steps += report.steps
     state.scores = np.asarray(report.trace[f"score_{signal}"], dtype=np.float64)

@@ -92,10 +92,12 @@ class TrainConfig:
     signal's score ranked among its recent scores, the realised share kept within 5 points)
     in the gated rounds and in the final agent, instead of a fixed calibrated threshold. The
     calibration still runs (its threshold and scores are recorded)."""
-    calibration_episodes: int = 2
+    calibration_episodes: int | None = None
     """Policy-only episodes after the last round whose gate scores (under the final models, on
     states no model was fitted to) calibrate the final threshold; their steps count as data
-    used but are not trained on."""
+    used but are not trained on. ``None``: the binomial rule,
+    ``hybrid.gates.calibration_episodes(target_plan_rate, 0.02, the env's episode length)``
+    (8 of Pendulum's 200-step episodes at 20%: the share within 2 points); 0: no calibration."""
     hybrid_calibration_rounds: int = 0
     """Then this many episodes of the hybrid agent itself (at most ``hybrid_calibration_steps``
     steps each) move the threshold by bisection until the hybrid's own planner share is at
@@ -232,6 +234,9 @@ class TrainConfig:
             raise ConfigError(f"--label-stride must be an integer in [1, 10000], got {self.label_stride!r}")
         if not (isinstance(self.label_batch, int) and 1 <= self.label_batch <= 4096):
             raise ConfigError(f"--label-batch must be an integer in [1, 4096], got {self.label_batch!r}")
+        episodes = self.calibration_episodes
+        if episodes is not None and not (isinstance(episodes, int) and 0 <= episodes <= 10_000):
+            raise ConfigError(f"--calibration-episodes must be an integer in [0, 10000], got {episodes!r}")
         counts = (self.eval_episodes, self.always_plan_iterations, self.value_from_iteration)
         if min(counts) < 0 or self.keep_checkpoints < 1:
             raise ConfigError(

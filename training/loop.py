@@ -144,8 +144,9 @@ class Trainer:
         while state.iteration < config.iterations:
             if not self._round(state, bar, log):
                 break
-        if state.calibration_steps == 0 and config.calibration_episodes and config.gate != "random":
-            bar.set_description(f"hybrid-train: calibrating on {config.calibration_episodes} episodes")
+        calibrating = parts.calibration_episodes()
+        if state.calibration_steps == 0 and calibrating and config.gate != "random":
+            bar.set_description(f"hybrid-train: calibrating on {calibrating} episodes")
             calibrate_threshold(parts, state, log)
             save(parts, state, suffix="_calibrated")
         agent = parts.agent(parts.gate(state), state)

@@ -22,7 +22,14 @@ from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
 from hybrid.gate_learning import feature_signals
-from hybrid.gates import Budget, make_gate, scorable_signals
+from hybrid.gates import (
+    CALIBRATION_TOLERANCE,
+    Budget,
+    calibration_episodes,
+    episode_steps,
+    make_gate,
+    scorable_signals,
+)
 from hybrid.models.critic import PolicyValue, QEnsemble
 from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
 from hybrid.models.limits import offset_seed
@@ -229,6 +236,14 @@ class RunParts:
             f"; finished rounds are saved in {self.run}: fix the env, then hybrid-train --resume {self.run}"
         )
         return EnvFaults(self.config.env, self.config.max_env_failures, advice)
+
+    def calibration_episodes(self) -> int:
+        """``config.calibration_episodes``, or where it is ``None`` the binomial rule's count for
+        the target share on this env's episodes (:func:`hybrid.gates.calibration_episodes`)."""
+        if self.config.calibration_episodes is not None:
+            return self.config.calibration_episodes
+        steps = episode_steps(self.env)
+        return calibration_episodes(self.config.target_plan_rate, CALIBRATION_TOLERANCE, steps)
 
     def episodes(
         self,
