@@ -9,23 +9,29 @@ difference: what the change costs even a planner that knows it exactly, of the r
 ``recovered`` (:func:`hybrid.eval.perturbation.recovery`) measures against the nominal world.
 
 The exact models (:data:`WORLDS`): ``hybrid/PendulumHeavy-v1`` on
-:class:`~hybrid.envs.pendulum_model.PendulumEquations` (the bob 1.5 times heavier), and the pushed
-InvertedPendulum-v5 worlds on :class:`~hybrid.envs.mujoco_model.MujocoEquations` (the env's own
-MuJoCo physics, the push switched on). ``--run`` plans with that run's CEM settings and its
+:class:`~hybrid.envs.pendulum_model.PendulumEquations` (the bob 1.5 times heavier), the drone's
+payload and downdraft on its exact linear model (:class:`~hybrid.linear_dynamics.LinearDynamics`
+of the changed physics), and the pushed InvertedPendulum-v5 worlds on
+:class:`~hybrid.envs.mujoco_model.MujocoEquations` (the env's own MuJoCo physics, the push
+switched on). The heavier pole (``hybrid/InvertedPendulumHeavyPole-v5``) has none yet.
+``--run`` plans with that run's CEM settings and its
 learned value (InvertedPendulum's 5-step planner needs the value even in the nominal world);
 without it, with the default CEM and no value.
 
     python -m hybrid.eval.ceiling [--world hybrid/PendulumHeavy-v1] [--run RUN] [--episodes 20]
-        [--seed 20000] [--horizon H]
+        [--seed 20000] [--horizon H] [--out FILE.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import sys
+import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -34,11 +40,14 @@ from tqdm import tqdm
 
 import hybrid  # noqa: F401  (registers the changed worlds)
 from hybrid.core import DynamicsModel, ValueFunction
+from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.pendulum_model import PendulumEquations
-from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, ExternalForce, variant
+from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, ExternalForce, MassScale, variant
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import mean_interval, paired_difference
+from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models.device import set_threads
+from hybrid.outputs import write_atomic
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.tasks import task_for
 
@@ -47,6 +56,8 @@ CHANGED = "hybrid/PendulumHeavy-v1"
 
 Switch = Callable[[bool], None]
 """Puts an exact model in the changed world (``True``) or the nominal one."""
+
+W = TypeVar("W", bound=gym.Wrapper)
 
 
 def _heavier_pendulum(env: gym.Env) -> tuple[DynamicsModel, Switch]:
@@ -73,16 +84,65 @@ def _pushed_pole(env: gym.Env) -> tuple[DynamicsModel, Switch]:
 
 def _external_force(env: gym.Env) -> ExternalForce:
     """The :class:`ExternalForce` among ``env``'s wrappers."""
+    return _wrapper(env, ExternalForce)
+
+
+def _wrapper(env: gym.Env, kind: type[W]) -> W:
+    """The wrapper of type ``kind`` among ``env``'s layers."""
     layer: Any = env
     while isinstance(layer, gym.Wrapper):
-        if isinstance(layer, ExternalForce):
+        if isinstance(layer, kind):
             return layer
         layer = layer.env
-    raise ConfigError(f"{env} is not pushed by an ExternalForce")
+    raise ConfigError(f"{env} has no {kind.__name__} wrapper")
+
+
+class _Switched:
+    """The drone's exact model of the nominal world or of the changed one (a
+    :class:`~hybrid.core.DynamicsModel` by delegation to the active one)."""
+
+    def __init__(self, nominal: DynamicsModel, changed: DynamicsModel) -> None:
+        self.nominal, self.changed, self.active = nominal, changed, nominal
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.active, name)
+
+
+def _changed_drone(env: gym.Env) -> tuple[DynamicsModel, Switch]:
+    """The drone's exact observation model before and after its world's change: the payload of a
+    :class:`MassScale` or the force of an :class:`ExternalForce`, as the wrapper applies it."""
+    raw = typing.cast(DroneAltitudeEnv, env.unwrapped)
+    changed_drone = DroneAltitudeEnv(raw.config)
+    if isinstance(_outermost_change(env), MassScale):
+        scale = _wrapper(env, MassScale).scale
+        changed_drone.change_physics(payload=raw.config.payload + (scale - 1.0) * raw.config.mass)
+    else:
+        force = float(_external_force(env).force)
+        changed_drone.change_physics(disturbance=raw.config.disturbance + force)
+    switched = _Switched(
+        LinearDynamics(raw.observation_model()), LinearDynamics(changed_drone.observation_model())
+    )
+
+    def switch(changed: bool) -> None:
+        switched.active = switched.changed if changed else switched.nominal
+
+    return typing.cast(DynamicsModel, switched), switch
+
+
+def _outermost_change(env: gym.Env) -> gym.Wrapper:
+    """The outermost :class:`MassScale` or :class:`ExternalForce` of ``env``."""
+    layer: Any = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, MassScale | ExternalForce):
+            return layer
+        layer = layer.env
+    raise ConfigError(f"{env} is changed by neither a MassScale nor an ExternalForce")
 
 
 WORLDS: dict[str, Callable[[gym.Env], tuple[DynamicsModel, Switch]]] = {
     CHANGED: _heavier_pendulum,
+    "hybrid/DroneAltitudePayload-v0": _changed_drone,
+    "hybrid/DroneAltitudeWind-v0": _changed_drone,
     "hybrid/InvertedPendulumPushedPole-v5": _pushed_pole,
     "hybrid/InvertedPendulumHardPush-v5": _pushed_pole,
 }
@@ -154,6 +214,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--episodes", type=_at_least_two, default=20)
     parser.add_argument("--seed", type=int, default=20_000)
     parser.add_argument("--horizon", type=int, default=None, help="default: the run's (or CEM's default)")
+    parser.add_argument("--out", default=None, help="also write the returns and summary to this JSON")
     args = parser.parse_args(argv)
     set_threads(1)
     try:
@@ -185,6 +246,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"the changed world keeps {kept:.1%} of the nominal world's return (mean over mean)")
     broken = int(np.sum(np.asarray(changed) < np.asarray(nominal) - 10.0))
     print(f"episodes the change costs more than 10: {broken} of {len(changed)}")
+    if args.out:
+        document = {
+            "command": " ".join(["python -m hybrid.eval.ceiling", *(sys.argv[1:] if argv is None else argv)]),
+            "world": args.world,
+            "planner": planner,
+            "seeds": [args.seed + j for j in range(args.episodes)],
+            "changed": changed,
+            "nominal": nominal,
+            "changed_minus_nominal": dataclasses.asdict(difference),
+        }
+        write_atomic(Path(args.out), json.dumps(document, indent=1))
 
 
 if __name__ == "__main__":

@@ -43,6 +43,30 @@ def test_the_equations_predict_the_heavier_worlds_every_step_as_the_study_switch
     assert max(nominal_errors[world.change_step :]) > 1e-3
 
 
+@pytest.mark.parametrize("world_id", ["hybrid/DroneAltitudePayload-v0", "hybrid/DroneAltitudeWind-v0"])
+def test_the_drones_switched_model_predicts_its_changed_world_on_both_sides_of_the_change(world_id) -> None:
+    """The ceiling's exact drone models (the payload's, the downdraft's), switched at the
+    change step as the study switches them, predict every next observation of the changed env
+    (float32 observations: 1e-4); the nominal one alone misses after the change."""
+    world = variant(world_id)
+    env = gym.make(world_id)
+    model, switch = ceiling.WORLDS[world_id](gym.make(world_id))
+    obs, _ = env.reset(seed=2)
+    rng = np.random.default_rng(2)
+    nominal_misses = []
+    for step in range(world.change_step + 20):
+        switch(False)
+        action = rng.uniform(5.0, 15.0, size=1).astype(np.float32)
+        inputs = torch.as_tensor(obs)[None], torch.as_tensor(action)[None]
+        nominal = model.predict(*inputs).mean[0, 0].numpy()
+        switch(step >= world.change_step)
+        predicted = model.predict(*inputs).mean[0, 0].numpy()
+        obs, *_ = env.step(action)
+        np.testing.assert_allclose(predicted, obs, atol=1e-4)
+        nominal_misses.append(float(np.abs(nominal - obs).max()))
+    assert max(nominal_misses[: world.change_step]) < 1e-4 < min(nominal_misses[world.change_step :])
+
+
 def test_the_equations_refuse_a_mass_that_is_not_finite_and_positive() -> None:
     for mass in (0.0, -1.0, math.nan, math.inf):
         with pytest.raises(ConfigError, match="mass must be finite and > 0"):
