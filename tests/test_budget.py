@@ -11,6 +11,7 @@ import pytest
 
 from hybrid.core import GateDecision
 from hybrid.errors import ConfigError
+from hybrid.eval.benchmarks.budget import longest_run
 from hybrid.gates import Budget, BudgetedGate, calibrate, calibrate_fixed_point, calibration_episodes
 
 pytestmark = pytest.mark.timeout(120)
@@ -159,14 +160,6 @@ def test_the_default_calibration_count_is_the_rules_on_the_envs_episodes() -> No
         SweepConfig(calibration_episodes=0)
     with pytest.raises(ConfigError, match="calibration-episodes"):
         TrainConfig(calibration_episodes=-1)
-
-
-def longest_run(flags: np.ndarray) -> int:
-    best = current = 0
-    for flag in flags:
-        current = current + 1 if flag else 0
-        best = max(best, current)
-    return best
 
 
 @pytest.mark.parametrize("target", [0.1, 0.2, 0.3])
