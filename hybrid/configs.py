@@ -48,14 +48,19 @@ def _plain(value: object) -> object:
     return value
 
 
-def flatten_fields(values: dict, prefix: str = "") -> dict[str, object]:
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: a config's fields by their dotted flag names."""
+def flatten_fields(config: object, prefix: str = "") -> dict[str, object]:
+    """A config's fields by their dotted flag names (``{"sampling.horizon": 15, ...}``), valued
+    as :func:`to_dict` values them: a nested config's fields are named under its own, every
+    other value is one field, a dict among them (``env_kwargs``: data, not a config)."""
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        raise ConfigError(f"expected a dataclass instance, got {type(config).__name__}")
     flat: dict[str, object] = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            flat.update(flatten_fields(value, f"{prefix}{key}."))
+    for entry in dataclasses.fields(config):
+        value = getattr(config, entry.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            flat.update(flatten_fields(value, f"{prefix}{entry.name}."))
         else:
-            flat[f"{prefix}{key}"] = value
+            flat[f"{prefix}{entry.name}"] = _plain(value)
     return flat
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from hybrid.checkpoint import read_checkpoint
-from hybrid.configs import flatten_fields, to_dict
+from hybrid.configs import flatten_fields
 from hybrid.models.critic import ActorCriticFitConfig, CriticConfig
 from hybrid.models.dynamics import EnsembleConfig
 from hybrid.models.fitting import FitConfig
@@ -52,7 +52,7 @@ TINY_CRITIC = dataclasses.replace(
 
 def tiny_flags(out: str, config: TrainConfig = TINY) -> list[str]:
     """``hybrid-train`` flags that give ``config`` (the fields that differ from the defaults)."""
-    values, defaults = flatten_fields(to_dict(config)), flatten_fields(to_dict(TrainConfig()))
+    values, defaults = flatten_fields(config), flatten_fields(TrainConfig())
     flags = ["--out", out]
     for key, value in values.items():
         if key in ("out", "resume") or value == defaults[key]:

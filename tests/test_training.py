@@ -21,6 +21,7 @@ from hybrid.gates import BudgetedGate
 from hybrid.record import migrate, stored_env
 from hybrid.training import RoundEnd, TrainConfig, Trainer
 from hybrid.training.cli import main
+from hybrid.training.config import config_changes
 from hybrid.training.labelling import relabels
 from tests.runs import TINY, TINY_VALUE
 
@@ -254,6 +255,10 @@ def test_env_kwargs_are_applied_recorded_and_reapplied_on_load(tmp_path) -> None
     assert json.loads((tmp_path / "config.json").read_text())["env_kwargs"] == {"max_episode_steps": 40}
     assert record["train"]["env_kwargs"] == {"max_episode_steps": 40}
     assert dataclasses.replace(config, env_kwargs={"max_episode_steps": 40}) == config  # dict or text
+    # a resume compares them as one setting, an emptied dict included
+    assert config_changes(config, dataclasses.replace(config, env_kwargs={})) == {
+        "env_kwargs": ({"max_episode_steps": 40}, {})
+    }
     old = {"train": {"env_kwargs": '{"max_episode_steps": 40}'}}  # a record written before 0.9
     assert migrate(old, 2)["train"]["env_kwargs"] == {"max_episode_steps": 40}
 

@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 from tyro.constructors import PrimitiveConstructorSpec
 
-from hybrid.configs import AgentConfig, flatten_fields, to_dict
+from hybrid.configs import AgentConfig, flatten_fields
 from hybrid.errors import ConfigError
 from hybrid.gates import signal_names
 from hybrid.json_limits import parse_bounded
@@ -278,7 +278,7 @@ _BOOKKEEPING = frozenset({"resume", "out", "overwrite", "allow_changes"})
 def config_changes(before: TrainConfig, after: TrainConfig) -> dict[str, tuple[Any, Any]]:
     """``{dotted field: (before, after)}`` for every setting that differs (bookkeeping
     fields such as ``out`` and ``resume`` excluded)."""
-    old, new = flatten_fields(to_dict(before)), flatten_fields(to_dict(after))
+    old, new = flatten_fields(before), flatten_fields(after)
     return {
         key: (old.get(key), value)
         for key, value in new.items()

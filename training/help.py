@@ -10,7 +10,7 @@ import itertools
 import re
 import textwrap
 
-from hybrid.configs import flatten_fields, to_dict
+from hybrid.configs import flatten_fields
 from hybrid.training.config import TrainConfig
 
 GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -73,7 +73,7 @@ def short_help(config: TrainConfig, description: str) -> str:
             lines.extend(f"{'':30}{more}" for more in wrapped[1:])
             shown += 1
         lines.append("")
-    hidden = len(flatten_fields(to_dict(config))) - shown
+    hidden = len(flatten_fields(config)) - shown
     lines.append(
         f"{hidden} more flags (--dynamics.*, --policy.*, --critic.*, --sampling.*, --qp.*, fitting "
         f"schedules, calibration, labelling): hybrid-train {ADVANCED}"

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING, Any
 
-from hybrid.configs import flatten_fields, to_dict
+from hybrid.configs import flatten_fields
 from hybrid.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -157,7 +157,7 @@ def with_preset(config: TrainConfig, row: str | None = None) -> TrainConfig:
 
 def _flat(config: Any) -> dict[str, Any]:
     """A config's fields by their dotted names."""
-    return flatten_fields(to_dict(config))
+    return flatten_fields(config)
 
 
 def describe(config: TrainConfig) -> str:

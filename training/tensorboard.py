@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, TypeVar
 
 from torch.utils.tensorboard import SummaryWriter
 
-from hybrid.configs import flatten_fields, to_dict
+from hybrid.configs import flatten_fields
 from hybrid.errors import HybridError
 from hybrid.training.config import TrainConfig
 from hybrid.training.run_folder import TENSORBOARD, Ownership
@@ -43,7 +43,7 @@ class TensorBoardLog:
     def _open(self) -> SummaryWriter:
         if self.writer is None:
             self.writer = self._owned(lambda: SummaryWriter(str(self.directory)))
-            table = "\n".join(f"|{k}|{v}|" for k, v in flatten_fields(to_dict(self.config)).items())
+            table = "\n".join(f"|{k}|{v}|" for k, v in flatten_fields(self.config).items())
             self.writer.add_text("config", "|field|value|\n|-|-|\n" + table)
         return self.writer
 
@@ -75,7 +75,7 @@ class TensorBoardLog:
         """The run's scalar settings beside its final returns (TensorBoard's HPARAMS tab)."""
         settings = {
             key: value
-            for key, value in flatten_fields(to_dict(config)).items()
+            for key, value in flatten_fields(config).items()
             if isinstance(value, bool | int | float | str)
         }
         finals = {
