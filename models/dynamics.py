@@ -168,6 +168,35 @@ class EnsembleDynamics(nn.Module):
         terminated = torch.sigmoid(logits) if logits is not None else None
         return Prediction(next_obs, target_std[..., :S], reward, terminated)
 
+    @torch.no_grad()
+    def mean_jacobian(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """The members' mean next observation of ``obs (B, S)``, ``action (B, A)`` and its
+        Jacobian with respect to ``[obs, action]``: ``((B, S), (B, S, S + A))``, in forward mode:
+        the ``S + A`` tangent directions ride through each layer as extra rows of the same
+        batched matmul (``d silu(a) = silu'(a) da``), one pass instead of a forward and ``S``
+        reverse passes of autograd. The same numbers as autograd's Jacobian of the mean of
+        :meth:`predict`'s means (tested)."""
+        E, S = self.ensemble_size, self.observation_size
+        B, n = obs.shape[0], S + self.action_size
+        inputs = self.normalized_inputs(obs, action)  # (E, B, n)
+        # d normalized / d [obs, action] = diag(1 / std): the tangent rows of each input row
+        tangents = torch.diag_embed(1.0 / self.input_normalizer.std).to(inputs.dtype)  # (n, n)
+        tangents = tangents.expand(E, B, n, n)
+        h = inputs
+        for layer in self.hidden:
+            linear = typing.cast(EnsembleLinear, layer)
+            a = layer(h)  # (E, B, W)
+            da = (tangents.reshape(E, B * n, -1) @ linear.weight).reshape(E, B, n, -1)
+            sigmoid = torch.sigmoid(a)
+            slope = sigmoid * (1.0 + a * (1.0 - sigmoid))  # silu'(a)
+            h, tangents = a * sigmoid, da * slope[:, :, None, :]
+        head = typing.cast(EnsembleLinear, self.head)
+        change = self.target_normalizer.denormalize(head(h)[..., : self.target_size])[..., :S]
+        d_out = (tangents.reshape(E, B * n, -1) @ head.weight[..., :S]).reshape(E, B, n, S)
+        jacobian = (d_out * self.target_normalizer.std[:S]).transpose(2, 3)  # (E, B, S, n)
+        jacobian = jacobian + torch.eye(S, n, dtype=jacobian.dtype, device=jacobian.device)  # obs + change
+        return (obs.to(self.dtype) + change).mean(dim=0), jacobian.mean(dim=0)
+
     def renormalize(
         self, input_mean: Tensor, input_std: Tensor, target_mean: Tensor, target_std: Tensor
     ) -> None:

@@ -214,3 +214,46 @@ def test_evaluation_in_chunks_gives_the_same_metrics(monkeypatch) -> None:
     assert whole.keys() == chunked.keys()
     for key, value in whole.items():
         assert chunked[key] == pytest.approx(value, rel=1e-5, abs=1e-9), key
+
+
+def test_the_forward_mode_jacobian_is_autograds_and_the_qp_planner_plans_the_same_with_it() -> None:
+    """``mean_jacobian`` (one forward pass with the tangents as extra rows) against autograd's
+    Jacobian of the members' mean prediction, on normalisers that are not the identity; the QP
+    planner, which uses it for an ``EnsembleDynamics``, plans the same actions as with autograd."""
+    import gymnasium as gym
+
+    from hybrid.planners import QPPlanner, QPPlannerConfig
+    from hybrid.planners.qp import row_jacobians
+    from hybrid.tasks import task_for
+
+    torch.manual_seed(0)
+    model = EnsembleDynamics(3, 1, EnsembleConfig(ensemble_size=4, hidden_size=32, hidden_layers=3))
+    model.input_normalizer.set_statistics(
+        torch.tensor([0.1, -0.2, 0.3, 0.5]), torch.tensor([0.7, 1.3, 2.0, 0.9])
+    )
+    model.target_normalizer.set_statistics(
+        torch.tensor([0.01, 0.02, -0.03, 0.4]), torch.tensor([0.5, 0.2, 1.5, 3.0])
+    )
+    z = torch.randn(12, 4)
+    expected, values = row_jacobians(lambda rows: model.predict(rows[:, :3], rows[:, 3:]).mean.mean(dim=0), z)
+    next_obs, jacobian = model.mean_jacobian(z[:, :3], z[:, 3:])
+    torch.testing.assert_close(next_obs, values, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(jacobian, expected, rtol=1e-5, atol=1e-6)
+
+    env = gym.make("Pendulum-v1")
+    config = QPPlannerConfig(horizon=6, sqp_iterations=2)
+    forward = QPPlanner(model, task_for(env), env.action_space, config).plan(torch.tensor([0.8, 0.6, 0.3]))
+
+    class Autograd:  # the same model without mean_jacobian: the planner's reverse passes
+        def __init__(self, inner: EnsembleDynamics) -> None:
+            self.inner = inner
+
+        def __getattr__(self, name: str) -> object:
+            if name == "mean_jacobian":
+                raise AttributeError(name)
+            return getattr(self.inner, name)
+
+    reverse = QPPlanner(Autograd(model), task_for(env), env.action_space, config)  # type: ignore[arg-type]
+    backward = reverse.plan(torch.tensor([0.8, 0.6, 0.3]))
+    assert forward.ok and backward.ok
+    torch.testing.assert_close(forward.actions, backward.actions, rtol=1e-4, atol=1e-4)

@@ -4,7 +4,9 @@ Each iteration, around a nominal action sequence ``U_bar (H, A)`` and its ensemb
 trajectory ``x_bar (H + 1, S)``:
 
 1. **Linearise** the ensemble-mean dynamics ``f(x, u) = mean_e f_e(x, u)`` at every
-   ``(x_bar_t, u_bar_t)`` in one batched call (one reverse pass per state dimension):
+   ``(x_bar_t, u_bar_t)`` in one batched call: in forward mode where the model has
+   ``mean_jacobian`` (:meth:`~hybrid.models.dynamics.EnsembleDynamics.mean_jacobian`: the
+   ``S + A`` tangents as extra rows of one pass), else one reverse pass per state dimension:
    ``x_{t+1} ~ A_t x_t + B_t u_t + c_t`` with ``c_t = f(x_bar_t, u_bar_t) - A_t x_bar_t - B_t u_bar_t``.
 2. **Quadratise** the stage cost ``l_t(z) = -discount^t r(x, u, f(x, u))`` in ``z = (x, u)``
    (two reverse passes per row dimension): gradient ``g_t`` and Hessian ``W_t``, projected onto the
@@ -422,9 +424,14 @@ class QPPlanner:
                     states.append(self._mean_step(torch.cat([states[-1], nominal[:, t]], dim=1)))
             paths = torch.stack(states, dim=1)
         z = torch.cat([paths.to(nominal.dtype), nominal], dim=2).reshape(L * H, -1)
-        jacobian, next_states = row_jacobians(self._mean_step, z)
         E = self.model.ensemble_size
-        self.rows_spent += S * z.shape[0] * E  # one reverse pass per state dimension
+        forward_mode = getattr(self.model, "mean_jacobian", None)
+        if callable(forward_mode):  # EnsembleDynamics: the tangents ride along one forward pass
+            next_states, jacobian = forward_mode(z[:, :S], z[:, S:])
+            self.rows_spent += (1 + z.shape[1]) * z.shape[0] * E  # each row and its tangent rows
+        else:
+            jacobian, next_states = row_jacobians(self._mean_step, z)
+            self.rows_spent += S * z.shape[0] * E  # one reverse pass per state dimension
         A, B = jacobian[..., :S], jacobian[..., S:]
         c = next_states - torch.einsum("tij,tj->ti", jacobian, z)
         if self.task.reward is not None:
