@@ -190,7 +190,7 @@ class EnsembleDynamics(nn.Module):
             sigmoid = torch.sigmoid(a)
             slope = sigmoid * (1.0 + a * (1.0 - sigmoid))  # silu'(a)
             h, tangents = a * sigmoid, da * slope[:, :, None, :]
-        head = typing.cast(EnsembleLinear, self.head)
+        head = self.head
         change = self.target_normalizer.denormalize(head(h)[..., : self.target_size])[..., :S]
         d_out = (tangents.reshape(E, B * n, -1) @ head.weight[..., :S]).reshape(E, B, n, S)
         jacobian = (d_out * self.target_normalizer.std[:S]).transpose(2, 3)  # (E, B, S, n)
