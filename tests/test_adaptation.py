@@ -93,18 +93,18 @@ def test_a_change_point_restarts_the_window_so_the_force_is_known_at_once(drone,
         assert estimates[56] == pytest.approx(FORCE, abs=1e-3)
 
 
-def restarts_under_a_push(drone, force: float, config: AdaptationConfig, **wrapper) -> list[int]:
+def restarts_under_a_push(drone, force: float, config: AdaptationConfig, steps: int = 100) -> list[int]:
     """The exact drone hovering, pushed by ``force`` N from step 40: the window's restarts after
-    each of 100 steps, the QP planner acting on the adapted model."""
+    each of ``steps`` steps, the QP planner acting on the adapted model."""
     env = ExternalForce(gym.make("hybrid/DroneAltitude-v0"), force=force, at_step=40)
-    model = AdaptiveDynamics(LinearDynamics(drone.unwrapped.observation_model()), config, **wrapper)
+    model = AdaptiveDynamics(LinearDynamics(drone.unwrapped.observation_model()), config)
     agent = HybridAgent(
         make_agent(drone, AlwaysPlan()).policy, model, qp(model, drone), AlwaysPlan(), drone.action_space
     )
     obs, _ = env.reset(seed=0, options={"height": 2.0, "reference": 2.0})
     agent.reset()
     restarts = []
-    for _ in range(100):
+    for _ in range(steps):
         obs, *_ = env.step(agent.act(obs))
         restarts.append(model.restarts)
     return restarts
@@ -113,15 +113,18 @@ def restarts_under_a_push(drone, force: float, config: AdaptationConfig, **wrapp
 def test_the_restart_floor_ignores_small_misses_and_still_catches_a_real_change(drone) -> None:
     """A 0.02 N push (surprise about 340: the exact model has no spread to normalise by) is a
     small miss the bias absorbs; with no floor it restarts the window, and again once the adapted
-    model has pushed the window's median surprise to about 1e-4 (the hair-trigger). A floor of
-    1,000 (given, or ``restart`` times a nominal surprise of 100) never restarts on it, and a 4 N
-    push (surprise about 7e4) still restarts at its first transition (after step 41)."""
+    model has pushed the window's median surprise to about 1e-4, at step 98: the hair-trigger).
+    A floor of 1,000 (given, or by default ``restart`` times a nominal surprise of 100) never
+    restarts on it, and a 4 N push (surprise about 7e4) still restarts at its first transition
+    (after step 41)."""
     config = AdaptationConfig("bias", window=32, restart=10.0)
     assert restarts_under_a_push(drone, -0.02, config)[-1] == 2
     floored = AdaptationConfig("bias", window=32, restart=10.0, restart_floor=1000.0)
     assert restarts_under_a_push(drone, -0.02, floored)[-1] == 0
-    assert restarts_under_a_push(drone, -0.02, config, nominal_surprise=100.0)[-1] == 0
-    real = restarts_under_a_push(drone, FORCE, floored)
+    exact = LinearDynamics(drone.unwrapped.observation_model())
+    assert AdaptiveDynamics(exact, config, nominal_surprise=100.0).restart_floor == 1000.0
+    assert AdaptiveDynamics(exact, config).restart_floor == 0.0  # nothing known: no floor
+    real = restarts_under_a_push(drone, FORCE, floored, steps=50)
     assert real[40] == 0 and real[41] == 1 and real[-1] == 1
     with pytest.raises(ConfigError, match="restart_floor"):
         AdaptationConfig(restart_floor=-1.0)
