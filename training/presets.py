@@ -63,8 +63,9 @@ _LOCOMOTION: dict[str, Any] = {
     # one calibration episode. The policy does not imitate (imitation 0 measured best on the
     # double pendulum), so the planner runs only where the gate plans plus a tenth of the other
     # steps (labels for the learned gate), and a refit of the warm-started ensemble stops after
-    # 30 epochs (the buffer grows to 50,000 rows). Measured on one training seed: the policy
-    # alone 317.4 at 49,129 env steps, planner always 256.4, SAC 495.5 (docs/critic.md).
+    # 30 epochs (the buffer grows to 50,000 rows). Measured on one training seed each: Hopper,
+    # the policy alone 317.4 at 49,129 env steps, planner always 256.4, SAC 495.5; HalfCheetah,
+    # the policy alone 2,658.6 at 50,000, planner always 2,870.8, SAC 1,435.7 (docs/critic.md).
     "use_critic": True,
     "exploration_noise": 0.1,
     "critic_fit.imitation_weight": 0.0,
