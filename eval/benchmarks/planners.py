@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -71,12 +72,30 @@ class TimedModel:
         self.calls += 1
         return prediction
 
+    def mean_jacobian(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """The inner model's forward-mode Jacobian (what the QP planner linearises with),
+        timed and counted as ``1 + S + A`` rows a row and member."""
+        start = time.perf_counter()
+        result = self.model.mean_jacobian(obs, action)
+        self.seconds += time.perf_counter() - start
+        rows = obs.shape[0] * (1 + self.observation_size + self.action_size)
+        self.flops += self.flops_per_row * rows * self.ensemble_size
+        self.calls += 1
+        return result
+
     def rows_per_member_call(self) -> int:
         """The mean rows one member evaluated per ``predict`` call since :meth:`clear`."""
         return max(1, round(self.flops / self.flops_per_row / self.ensemble_size / max(self.calls, 1)))
 
     def clear(self) -> None:
         self.seconds, self.flops, self.calls = 0.0, 0, 0
+
+
+class ReverseModeTimedModel(TimedModel):
+    """:class:`TimedModel` without ``mean_jacobian``: the QP planner linearises it by autograd's
+    reverse passes (the path of every model but ``EnsembleDynamics``)."""
+
+    mean_jacobian = None  # type: ignore[assignment]
 
 
 def matmul_gflops(shape: tuple[int, ...], repeats: int = 20) -> float:
@@ -170,10 +189,17 @@ def run(plans: int) -> tuple[float, float, list[Timing]]:
             ),
         ),
         ("QP planner H10", QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10))),
+        (
+            "QP planner H10, reverse mode",
+            QPPlanner(ReverseModeTimedModel(ensemble), task, env.action_space, QPPlannerConfig(horizon=10)),
+        ),
         ("QP planner H30", QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=30))),
     ]
     with torch.no_grad():
-        timings = [time_planner(name, planner, model, plans) for name, planner in configs]
+        timings = [
+            time_planner(name, planner, typing.cast(TimedModel, planner.model), plans)
+            for name, planner in configs
+        ]
     return square, layer, timings
 
 
