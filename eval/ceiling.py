@@ -87,14 +87,14 @@ def _external_force(env: gym.Env) -> ExternalForce:
     return _wrapper(env, ExternalForce)
 
 
-def _wrapper(env: gym.Env, kind: type[W]) -> W:
-    """The wrapper of type ``kind`` among ``env``'s layers."""
+def _wrapper(env: gym.Env, kind: type[W] | tuple[type[W], ...]) -> W:
+    """The outermost wrapper of type ``kind`` (or of one of the types) among ``env``'s layers."""
     layer: Any = env
     while isinstance(layer, gym.Wrapper):
         if isinstance(layer, kind):
             return layer
         layer = layer.env
-    raise ConfigError(f"{env} has no {kind.__name__} wrapper")
+    raise ConfigError(f"{env} has no {kind} wrapper")
 
 
 class _Switched:
@@ -113,11 +113,11 @@ def _changed_drone(env: gym.Env) -> tuple[DynamicsModel, Switch]:
     :class:`MassScale` or the force of an :class:`ExternalForce`, as the wrapper applies it."""
     raw = typing.cast(DroneAltitudeEnv, env.unwrapped)
     changed_drone = DroneAltitudeEnv(raw.config)
-    if isinstance(_outermost_change(env), MassScale):
-        scale = _wrapper(env, MassScale).scale
-        changed_drone.change_physics(payload=raw.config.payload + (scale - 1.0) * raw.config.mass)
+    change: gym.Wrapper = _wrapper(env, (MassScale, ExternalForce))
+    if isinstance(change, MassScale):
+        changed_drone.change_physics(payload=raw.config.payload + (change.scale - 1.0) * raw.config.mass)
     else:
-        force = float(_external_force(env).force)
+        force = float(typing.cast(ExternalForce, change).force)
         changed_drone.change_physics(disturbance=raw.config.disturbance + force)
     switched = _Switched(
         LinearDynamics(raw.observation_model()), LinearDynamics(changed_drone.observation_model())
@@ -127,16 +127,6 @@ def _changed_drone(env: gym.Env) -> tuple[DynamicsModel, Switch]:
         switched.active = switched.changed if changed else switched.nominal
 
     return typing.cast(DynamicsModel, switched), switch
-
-
-def _outermost_change(env: gym.Env) -> gym.Wrapper:
-    """The outermost :class:`MassScale` or :class:`ExternalForce` of ``env``."""
-    layer: Any = env
-    while isinstance(layer, gym.Wrapper):
-        if isinstance(layer, MassScale | ExternalForce):
-            return layer
-        layer = layer.env
-    raise ConfigError(f"{env} is changed by neither a MassScale nor an ExternalForce")
 
 
 WORLDS: dict[str, Callable[[gym.Env], tuple[DynamicsModel, Switch]]] = {

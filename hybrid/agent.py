@@ -273,6 +273,9 @@ class HybridAgent:
         if isinstance(signal, ValueDisagreementGate) and self.value is None:
             raise ConfigError("ValueDisagreementGate needs the agent's value: HybridAgent(..., value=...)")
         self._gate = gate
+        self._stateful_gate = isinstance(gate, StatefulGate)
+        """Whether each env row decides with its own copy (checked once: a protocol check is
+        no cheap thing on every decision)."""
         self._row_gates: dict[int, StatefulGate] = {}
         """Per env row, its own :class:`~hybrid.core.StatefulGate` (empty for a stateless gate)."""
 
@@ -280,10 +283,11 @@ class HybridAgent:
         """The gate that decides for env row ``row``: :attr:`gate`, or for a
         :class:`~hybrid.core.StatefulGate` that row's own (its budget's realised share, say)."""
         gate = self._gate
-        if not isinstance(gate, StatefulGate):
+        if not self._stateful_gate:
             return gate
         if row not in self._row_gates:
-            self._row_gates[row] = gate.fresh() if self._row_gates else gate
+            stateful = typing.cast(StatefulGate, gate)
+            self._row_gates[row] = stateful.fresh() if self._row_gates else stateful
         return self._row_gates[row]
 
     def __getstate__(self) -> dict[str, Any]:
@@ -292,11 +296,11 @@ class HybridAgent:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        if "gate" in state:  # pickled before the gate was a property
-            state = {**state, "_gate": state["gate"], "_row_gates": {}}
-            del state["gate"]
+        legacy_gate = state.pop("gate", None)  # pickled before the gate was a property
         self.__dict__.update({"_width": None, **state})
         self._calls = threading.Lock()
+        if legacy_gate is not None:
+            self.set_gate(legacy_gate)
 
     @contextlib.contextmanager
     def _one_thread(self, starts_episode: bool = False) -> Iterator[None]:

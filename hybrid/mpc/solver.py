@@ -235,7 +235,8 @@ class LinearMPC:
             )
         self.model, self.horizon = model, int(horizon)
         self._state_shape, self._control_shape = (model.nx,), (model.nu,)
-        self._reference_shapes = ((), (model.ny,), (int(horizon), model.ny))
+        self._array_references = ((model.ny,), (int(horizon), model.ny))
+        """The shapes of a reference array the solve reads as it is (a scalar is held over ``ny``)."""
         self.settings = settings if settings is not None else QPSettings()
         N, nu, ny = self.horizon, model.nu, model.ny
         S = as_matrix("S", S, (nu, nu))
@@ -428,7 +429,7 @@ class LinearMPC:
             and u_prev.dtype is _FLOAT64
             and x.shape == self._state_shape
             and u_prev.shape == self._control_shape
-            and reference.shape in self._reference_shapes[1:]
+            and reference.shape in self._array_references
         ):  # the closed loop's case, checked at the cost of one numpy call
             return np.concatenate((x, reference.ravel(), u_prev, _ONE))
         ny, N = self.model.ny, self.horizon
@@ -436,7 +437,7 @@ class LinearMPC:
         u_prev = _vector("u_prev", u_prev, self._control_shape)
         if type(reference) is not np.ndarray or reference.dtype != np.float64:
             reference = _vector("reference", reference, None)
-        if reference.shape not in self._reference_shapes:
+        if reference.shape != () and reference.shape not in self._array_references:
             raise InputError(
                 f"reference must be a scalar, ({ny},) or ({N}, {ny}), got shape {reference.shape}"
             )
@@ -595,9 +596,7 @@ class LinearMPC:
             guess = _X_WARM_START
         else:
             if advance:
-                nu = self._control_shape[0]
-                solution = self._qp_solution
-                solution[:-nu] = solution[nu:]  # numpy buffers overlapping copies
+                _shift_in_place(self._qp_solution, self._control_shape[0])
                 for block, step in condensation.dual_blocks:
                     _shift_in_place(self._qp_duals[block], step)
             guess = _RESULT_WARM_START
