@@ -3,13 +3,17 @@
     hybrid-eval --run DIR [--rates 0.05 0.1 0.2 0.3 0.5] [--thresholds ...] [--gates ...]
                 [--budgeted] [--planner cem|qp] [--episodes 5] [--seeds 0 1 ... 9] [--workers 2]
                 [--out DIR/sweep] [--oracle] [--perturb ENV_ID] [--report]
+                [--constraint NAME [--constraint-margin M]] [--task NAME [--task-floor F]]
+                [--constraint-episodes N]
 
 Writes ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars into ``--out``
 and prints the table. ``--oracle`` instead measures the true benefit of thinking at sampled
 states and prints each signal's AUROC and regret (``oracle.json``). ``--perturb ENV_ID`` runs
 the sweep (or the oracle) in a changed world of :mod:`hybrid.envs.perturb` (thresholds
 calibrated in the nominal one), then the change-point study (``perturb.json``,
-``perturb.png``). ``--report`` writes ``RUN/report.md`` from the studies already run.
+``perturb.png``). ``--constraint NAME`` instead plays the safety study under a registered
+constraint set the policy never saw, ``--task NAME`` the new-task study (:mod:`hybrid.eval.safety`:
+``safety.json``, ``safety.png``). ``--report`` writes ``RUN/report.md`` from the studies already run.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from hybrid.eval.oracle import OracleConfig, oracle
 from hybrid.eval.perturbation import change_point_study, check_variant, format_study
 from hybrid.eval.plots import change_point_plot, format_table, pareto_plot
 from hybrid.eval.report import write_report
+from hybrid.eval.safety import SafetyConfig, format_safety, safety_study, write_study
 from hybrid.eval.sweep import SweepConfig, summarise, sweep, write_rows
 from hybrid.flags import parse_flags
 from hybrid.gates import signal_names
@@ -70,6 +75,21 @@ class EvalArgs:
     ``RUN/perturb/<id>``."""
     study_episodes: int = 10
     """With ``--perturb``: episodes of the change-point study (per agent and world)."""
+    constraint: str | None = None
+    """Play the safety study under this registered constraint set instead of the sweep
+    (``hybrid.constraint_sets.CONSTRAINT_SETS``: ``cart_position`` for InvertedPendulum-v5,
+    ``vertical_speed`` for the drone, ``angular_speed`` for Pendulum-v1); default ``--out``:
+    ``RUN/safety/<NAME>``."""
+    constraint_margin: float = 0.0
+    """With ``--constraint``: the safety gate plans when the imagined margin falls below this."""
+    task: str | None = None
+    """Play the new-task study on this task the policy never trained on
+    (``hybrid.tasks.NEW_TASKS``: ``cart_target`` for InvertedPendulum-v5); with ``--constraint``,
+    the safety study on it. Default ``--out``: ``RUN/safety/<NAME>``."""
+    task_floor: float = 0.8
+    """With ``--task``: the task gate plans when the imagined mean reward falls below this."""
+    constraint_episodes: int = 20
+    """With ``--constraint`` or ``--task``: start states per agent row."""
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
@@ -92,6 +112,21 @@ def main(argv: Sequence[str] | None = None) -> None:
             return
         set_threads(args.threads)
         stored_env(args.run, args.sweep.trust_env_module)  # a run hybrid can load, before any folder
+        if args.constraint is not None or args.task is not None:
+            safety = SafetyConfig(
+                args.constraint,
+                args.task,
+                task_floor=args.task_floor,
+                episodes=args.constraint_episodes,
+                margin=args.constraint_margin,
+                trust_env_module=args.sweep.trust_env_module,
+            )
+            name = "+".join(part for part in (args.constraint, args.task) if part)
+            with output_folder(args.out or Path(args.run) / "safety" / name) as out:
+                study = safety_study(args.run, safety)
+                print(format_safety(study))
+                print("wrote " + ", ".join(str(path) for path in write_study(study, out)))
+            return
         if args.perturb:
             check_variant(args.run, variant(args.perturb))
             default = Path(args.run) / "perturb" / args.perturb.replace("/", "_")

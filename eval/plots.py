@@ -13,6 +13,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
+from hybrid.eval.stats import mean_interval
+
 
 def pareto_plot(summary: list[dict[str, Any]], path: Path, title: str) -> Path:
     """Write :func:`pareto_figure` to ``path`` (``pareto.png``)."""
@@ -153,6 +155,33 @@ def change_point_plot(study: dict[str, Any], path: Path) -> Path:
         axis.axvline(0, color="k", lw=0.8)
         axis.legend(fontsize=8)
     figure.suptitle(f"{study['variant']}: {study['episodes']} episodes per agent", fontsize=10)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def safety_plot(study: dict[str, Any], path: Path) -> Path:
+    """The run-time study's rows (:mod:`hybrid.eval.safety`), one marker each with its 95% t
+    interval over the episodes: with constraints, violating steps per episode against the
+    planning share beside the return against it; else the return alone: ``path`` (PNG)."""
+    constrained = study["constraint"] is not None
+    panels = ("violating_steps", "returns") if constrained else ("returns",)
+    figure, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.5), squeeze=False)
+    for index, (name, row) in enumerate(study["rows"].items()):
+        share = 100 * row["planner_share"]
+        for axis, panel in zip(axes[0], panels, strict=True):
+            interval = mean_interval(row[panel])
+            spread = [[interval.mean - interval.low], [interval.high - interval.mean]]
+            error = None if math.isnan(interval.low) else spread
+            axis.errorbar(share, interval.mean, yerr=error, fmt="o", color=f"C{index}", capsize=3, label=name)
+    for axis, panel in zip(axes[0], panels, strict=True):
+        axis.set_ylabel("violating steps per episode" if panel == "violating_steps" else "return")
+        axis.set_xlabel("planning share (% of steps)")
+        axis.legend(fontsize=8)
+    held = study["constraint"] if constrained else study["task"]
+    figure.suptitle(f"{study['env']}, {held!r}: {study['episodes']} start states per agent", fontsize=10)
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)

@@ -20,6 +20,8 @@ import hybrid.envs  # noqa: F401  (registers hybrid's env ids; imports no env co
 if TYPE_CHECKING:
     from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
     from hybrid.agent import AgentConfig, Choice, HybridAgent, imagine, imagine_batch
+    from hybrid.constraint_sets import constraints_for, register_constraints
+    from hybrid.constraints import Constraints
     from hybrid.core import (
         Actor,
         DynamicsModel,
@@ -54,6 +56,7 @@ if TYPE_CHECKING:
         Budget,
         BudgetedGate,
         CombinedGate,
+        ConstraintGate,
         DisagreementGate,
         GateFit,
         LearnedGate,
@@ -61,6 +64,7 @@ if TYPE_CHECKING:
         PolicyDisagreementGate,
         RandomGate,
         SurpriseGate,
+        TaskRewardGate,
         ValueDisagreementGate,
         calibrate,
         calibrate_fixed_point,
@@ -79,7 +83,7 @@ if TYPE_CHECKING:
         register_planner,
     )
     from hybrid.record import RunRecord, read_record
-    from hybrid.tasks import Task, register_task, task_for
+    from hybrid.tasks import Task, new_task, register_task, task_for
 
 __version__ = "0.9.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
@@ -105,6 +109,9 @@ _EXPORTS = {
     "Choice": "hybrid.agent",
     "ConcurrentUseError": "hybrid.errors",
     "ConfigError": "hybrid.errors",
+    "ConstraintGate": "hybrid.gates",
+    "Constraints": "hybrid.constraints",
+    "constraints_for": "hybrid.constraint_sets",
     "DisagreementGate": "hybrid.gates",
     "DRONE_ENV_ID": "hybrid.envs",
     "DroneAltitudeEnv": "hybrid.envs",
@@ -127,6 +134,7 @@ _EXPORTS = {
     "make_planner": "hybrid.planners",
     "MPCSolution": "hybrid.mpc",
     "NeverPlan": "hybrid.gates",
+    "new_task": "hybrid.tasks",
     "NoValidActionError": "hybrid.errors",
     "ObservationError": "hybrid.errors",
     "ObservationTypeError": "hybrid.errors",
@@ -141,6 +149,7 @@ _EXPORTS = {
     "QPSettings": "hybrid.mpc",
     "RandomGate": "hybrid.gates",
     "read_record": "hybrid.record",
+    "register_constraints": "hybrid.constraint_sets",
     "register_planner": "hybrid.planners",
     "register_signal": "hybrid.gates",
     "register_task": "hybrid.tasks",
@@ -151,6 +160,7 @@ _EXPORTS = {
     "SolveStatus": "hybrid.mpc",
     "SurpriseGate": "hybrid.gates",
     "Task": "hybrid.tasks",
+    "TaskRewardGate": "hybrid.gates",
     "task_for": "hybrid.tasks",
     "ValueDisagreementGate": "hybrid.gates",
     "ValueFunction": "hybrid.core",
@@ -189,6 +199,8 @@ __all__ = [
     "CombinedGate",
     "ConcurrentUseError",
     "ConfigError",
+    "ConstraintGate",
+    "Constraints",
     "DisagreementGate",
     "DroneAltitudeEnv",
     "DroneConfig",
@@ -226,17 +238,21 @@ __all__ = [
     "SolveStatus",
     "SurpriseGate",
     "Task",
+    "TaskRewardGate",
     "ValueDisagreementGate",
     "ValueFunction",
     "__version__",
     "calibrate",
     "calibrate_fixed_point",
+    "constraints_for",
     "evaluate",
     "imagine",
     "imagine_batch",
     "make_gate",
     "make_planner",
+    "new_task",
     "read_record",
+    "register_constraints",
     "register_planner",
     "register_signal",
     "register_task",

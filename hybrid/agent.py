@@ -30,6 +30,7 @@ from torch import Tensor
 from hybrid.adaptation import AdaptationConfig, AdaptiveDynamics
 from hybrid.checkpoint import Checkpoint, check_weights_fit, read_checkpoint, write_checkpoint_folder
 from hybrid.configs import AgentConfig
+from hybrid.constraints import Constraints, Objective
 from hybrid.core import (
     Actor,
     DynamicsModel,
@@ -39,6 +40,7 @@ from hybrid.core import (
     Planner,
     Proposal,
     StatefulGate,
+    Task,
     ValueFunction,
 )
 from hybrid.errors import (
@@ -58,7 +60,7 @@ from hybrid.planners import make_planner
 from hybrid.planners.common import batch_rows
 from hybrid.record import agent_checkpoint, benefit_builder, make_recorded_env, read_record
 from hybrid.spaces import box_bounds, observation_array, observation_batch
-from hybrid.tasks import task_for
+from hybrid.tasks import checked_task, task_for
 
 Source = Literal["policy", "planner", "fallback"]
 
@@ -101,6 +103,8 @@ def imagine(
     obs: Tensor,
     horizon: int,
     value: ValueFunction | None = None,
+    constraints: Constraints | None = None,
+    task: Task | None = None,
 ) -> Proposal:
     """Roll the policy ``horizon`` steps through the ensemble mean from ``obs (S,)``.
 
@@ -108,9 +112,11 @@ def imagine(
     ``(s_t, a_t)``; their std (mean over state dimensions) is the step's disagreement and their
     mean is ``s_{t+1}``. Costs ``horizon`` policy calls and ``horizon`` one-row model calls
     (``horizon x E`` model rows, :attr:`Proposal.model_rows`), plus one value call on all
-    ``horizon + 1`` states when a ``value`` is given.
+    ``horizon + 1`` states when a ``value`` is given. With ``constraints``, each step's worst
+    member margin (:attr:`Proposal.constraint_margin`), and with a ``task`` whose reward is
+    known, its reward of each step (:attr:`Proposal.task_rewards`), from the same model calls.
     """
-    return imagine_batch(policy, model, obs[None], horizon, value)[0]
+    return imagine_batch(policy, model, obs[None], horizon, value, constraints, task)[0]
 
 
 @torch.no_grad()
@@ -120,11 +126,13 @@ def imagine_batch(
     obs: Tensor,
     horizon: int,
     value: ValueFunction | None = None,
+    constraints: Constraints | None = None,
+    task: Task | None = None,
 ) -> list[Proposal]:
     """:func:`imagine` from each row of ``obs (N, S)``, all rows in one policy call and one model
     call per imagined step (and one value call): ``N`` proposals."""
     state = obs.to(model.dtype)
-    states, actions, disagreement, spreads = [state], [], [], []
+    states, actions, disagreement, spreads, margins, rewards = [state], [], [], [], [], []
     model_rows = 0  # per observation
     for _ in range(horizon):
         action, spread = policy(state)
@@ -137,6 +145,11 @@ def imagine_batch(
             disagreement.append(members.new_zeros(members.shape[1]))
         spreads.append(spread)
         actions.append(action)
+        if constraints is not None:
+            margin = constraints.margin(members, action.expand(members.shape[0], -1, -1)).amin(dim=0)
+            margins.append(torch.nan_to_num(margin, nan=-math.inf))  # a NaN prediction is no margin
+        if task is not None and task.reward is not None:
+            rewards.append(task.reward(state, action, members.mean(dim=0)).to(model.dtype))
         state = members.mean(dim=0)
         states.append(state)
     imagined = torch.stack(states, dim=1)  # (N, H + 1, S)
@@ -144,6 +157,8 @@ def imagine_batch(
     action_spread = torch.stack(known, dim=1).to(model.dtype) if len(known) == len(spreads) else None
     values = None if value is None else value.values(imagined).permute(1, 2, 0).to(model.dtype)
     planned_actions, steps_disagreement = torch.stack(actions, dim=1), torch.stack(disagreement, dim=1)
+    steps_margin = torch.stack(margins, dim=1) if margins else None
+    steps_reward = torch.stack(rewards, dim=1) if rewards else None
     return [
         Proposal(
             planned_actions[n],
@@ -152,6 +167,8 @@ def imagine_batch(
             None if action_spread is None else action_spread[n],
             values=None if values is None else values[n],
             model_rows=model_rows,
+            constraint_margin=None if steps_margin is None else steps_margin[n],
+            task_rewards=None if steps_reward is None else steps_reward[n],
         )
         for n in range(len(obs))
     ]
@@ -233,6 +250,12 @@ class HybridAgent:
             raise ConfigError(f"value must be a hybrid.core.ValueFunction, got {type(value).__name__}")
         self.policy, self.model, self.planner = policy, model, planner
         self.value, self.gate_fit = value, gate_fit
+        self.constraints: Constraints | None = None
+        """What :meth:`constrain` gave: the proposals' margins and the planner's constraints."""
+        self.task: Task | None = None
+        """What :meth:`set_task` gave (``None``: the planner's task as built)."""
+        self._built_task: Task | None = None
+        """The planner's task before the first :meth:`set_task` (what ``set_task(None)`` restores)."""
         self.set_gate(gate)
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
@@ -279,6 +302,54 @@ class HybridAgent:
         self._row_gates: dict[int, StatefulGate] = {}
         """Per env row, its own :class:`~hybrid.core.StatefulGate` (empty for a stateless gate)."""
 
+    def constrain(self, constraints: Constraints | None, objective: Objective = "filter") -> None:
+        """Act under ``constraints`` given now, which the policy never saw (``None`` lifts them):
+        every proposal carries its imagined trajectory's worst-member margin
+        (:attr:`~hybrid.core.Proposal.constraint_margin`, what :class:`~hybrid.gates.ConstraintGate`
+        plans on), and the planner enforces them (``planner.constrain(constraints, objective)``:
+        ``"filter"`` the action nearest the policy's that keeps every member feasible,
+        ``"planner"`` the best return that does; lifting them restores the return). The gate
+        is not changed: set a ``ConstraintGate`` to plan where the margin runs out.
+        :class:`ConfigError` for sets of the wrong sizes, or a planner that takes none."""
+        if constraints is not None:
+            if not isinstance(constraints, Constraints):
+                raise ConfigError(
+                    f"constraints must be hybrid.constraints.Constraints, got {type(constraints).__name__}"
+                )
+            constraints.check_sizes(self.model.observation_size, self.model.action_size)
+        if self.planner is not None:
+            constrain = getattr(self.planner, "constrain", None)
+            if not callable(constrain):
+                raise ConfigError(
+                    f"{type(self.planner).__name__} takes no constraints (no constrain(constraints, "
+                    "objective)): use the CEM planner"
+                )
+            constrain(constraints, objective if constraints is not None else "planner")
+        self.constraints = constraints
+        self._reset_planner(None)  # a warm start planned without them is no start under them
+
+    def set_task(self, task: Task | None) -> None:
+        """Give System 2 another objective at run time (``None``: the planner's own again): the
+        planner's reward and termination become ``task``'s (``planner.set_task``; its terminal
+        value, if any, stays the trained task's), every proposal carries the task's reward of
+        each imagined step (:attr:`~hybrid.core.Proposal.task_rewards`, what
+        :class:`~hybrid.gates.TaskRewardGate` plans on), and the policy is unchanged: it acts
+        where the gate keeps it. :class:`ConfigError` for a task whose functions do not take
+        this agent's observation and action sizes (probed once on zeros), or a planner without
+        ``set_task``."""
+        if task is not None:
+            checked_task(task, self.model)
+        if self.planner is not None:
+            set_task = getattr(self.planner, "set_task", None)
+            scorer = getattr(self.planner, "scorer", None)
+            if not callable(set_task) or scorer is None:
+                raise ConfigError(f"{type(self.planner).__name__} has no set_task(task)")
+            if self._built_task is None:
+                self._built_task = scorer.task
+            set_task(task if task is not None else self._built_task)
+        self.task = task
+        self._reset_planner(None)
+
     def gate_of(self, row: int) -> Gate:
         """The gate that decides for env row ``row``: :attr:`gate`, or for a
         :class:`~hybrid.core.StatefulGate` that row's own (its budget's realised share, say)."""
@@ -297,7 +368,9 @@ class HybridAgent:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         legacy_gate = state.pop("gate", None)  # pickled before the gate was a property
-        self.__dict__.update({"_width": None, **state})
+        self.__dict__.update(
+            {"_width": None, "constraints": None, "task": None, "_built_task": None, **state}
+        )
         self._calls = threading.Lock()
         if legacy_gate is not None:
             self.set_gate(legacy_gate)
@@ -405,7 +478,13 @@ class HybridAgent:
     def propose(self, obs: object) -> Proposal:
         """The policy's imagined trajectory from ``obs`` (what the gate decides on)."""
         return imagine(
-            self._propose, self.model, self._state(obs), self.config.imagination_horizon, self.value
+            self._propose,
+            self.model,
+            self._state(obs),
+            self.config.imagination_horizon,
+            self.value,
+            self.constraints,
+            self.task,
         )
 
     def _state(self, obs: object) -> Tensor:
@@ -492,7 +571,13 @@ class HybridAgent:
                 math.inf if surprise is None else float(surprise),
             )  # fmt: skip
         proposals = imagine_batch(
-            self._propose, self.model, states, self.config.imagination_horizon, self.value
+            self._propose,
+            self.model,
+            states,
+            self.config.imagination_horizon,
+            self.value,
+            self.constraints,
+            self.task,
         )
         proposals = [
             dataclasses.replace(

@@ -125,6 +125,17 @@ class Proposal:
     model_rows: int = 0
     """The dynamics model's row evaluations spent on this proposal: ``H x E`` for the imagined
     steps, plus ``E`` for :attr:`surprise` (see :attr:`Plan.model_rows`)."""
+    constraint_margin: Tensor | None = None
+    """``(H,)`` for an agent under constraints (:meth:`~hybrid.agent.HybridAgent.constrain`):
+    at each imagined step, the smallest :meth:`~hybrid.constraints.Constraints.margin` of the
+    transition over the members' predictions of the next state (the worst member, from the
+    mean path's state and the policy's action); ``None`` without constraints. What
+    :class:`~hybrid.gates.ConstraintGate` reads."""
+    task_rewards: Tensor | None = None
+    """``(H,)`` for an agent given a task at run time (:meth:`~hybrid.agent.HybridAgent.set_task`):
+    that task's reward of each imagined step (the mean path's state, the policy's action and
+    the members' mean next state); ``None`` otherwise. What :class:`~hybrid.gates.TaskRewardGate`
+    reads."""
 
 
 @dataclass(frozen=True)

@@ -17,10 +17,12 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from hybrid.adaptation import AdaptiveDynamics
 from hybrid.agent import HybridAgent
-from hybrid.core import Actor
+from hybrid.constraints import Constraints
+from hybrid.core import Actor, TransitionFunction
 from hybrid.env_faults import EnvFaults
 from hybrid.errors import ConfigError, EnvFailureError
 from hybrid.gates import signal_scorer
@@ -48,11 +50,19 @@ class EvalReport:
     faults: int = 0
     """Episodes that ended in an env fault (a raising step, a NaN or inf observation or
     reward): their returns are left out of :attr:`returns`, never averaged into a table."""
+    violations: np.ndarray | None = None
+    """With ``evaluate(..., constraints=...)``: ``(episodes - faults,)`` per episode, as
+    :attr:`returns`, the steps whose transition broke a bound (``Constraints.violation`` of the
+    next observation and the action taken above the set's ``tolerance``); ``None`` without
+    constraints."""
+    largest_violation: np.ndarray | None = None
+    """``(episodes - faults,)`` each episode's largest violation of one step (0: none)."""
     trace: dict[str, np.ndarray] | None = None
     """With ``evaluate(..., trace=True)``: one entry per step, ``(steps,)`` arrays ``episode``,
     ``step`` (within its episode), ``reward``, ``score`` (the gate's), ``system2`` (the action
     came from the planner or its fallback), ``terminated`` (the step ended its episode by
-    termination, not by the time limit), and ``score_<signal>`` for each of ``signals``."""
+    termination, not by the time limit), ``violation`` (with constraints, else 0) and
+    ``score_<signal>`` for each of ``signals``."""
 
     def metrics(self, prefix: str = "eval") -> dict[str, float]:
         """``{prefix}/return_mean`` and friends, for TensorBoard; the bare names
@@ -83,6 +93,8 @@ def evaluate(
     env_factory: Callable[[], gym.Env] | None = None,
     max_steps: int | None = None,
     replace_faults: bool = False,
+    constraints: Constraints | None = None,
+    reward: TransitionFunction | None = None,
 ) -> EvalReport:
     """Run ``episodes`` episodes, episode ``j`` reset with seed ``seed + j``: the same start
     states for every agent evaluated with the same ``seed``. A plain :class:`Actor` counts as
@@ -110,7 +122,11 @@ def evaluate(
     many steps, as a time limit would (its return so far counts). With ``replace_faults`` (for
     calibration, which wants ``episodes`` clean episodes), a faulted episode is replaced by one
     more from the next seed, and ``max_env_failures`` faulted episodes with no clean one between
-    them raise :class:`~hybrid.errors.EnvFailureError`."""
+    them raise :class:`~hybrid.errors.EnvFailureError`. With ``constraints``, every step's
+    violation is measured on the real transition (:attr:`EvalReport.violations`). With
+    ``reward`` (a task's, ``(obs, action, next_obs) -> (...)`` in torch), every real transition
+    is scored by it instead of the env's reward (a task given at run time; the episodes still
+    end as the env ends them)."""
     if max_steps is not None and max_steps < 1:
         raise ConfigError(f"max_steps must be >= 1 or None, got {max_steps}")
     if lockstep is None:
@@ -126,6 +142,7 @@ def evaluate(
     runner = _Lockstep(
         agent, env_id, make, episodes, seed, signals, max_env_failures, lockstep, max_steps, replace_faults
     )
+    runner.constraints, runner.reward = constraints, reward
     try:
         runner.run()
     finally:
@@ -178,6 +195,10 @@ class _Lockstep:
         self.step_in_episode = [0] * width
         self.next_episode, self.faulted = 0, 0
         self.returns: dict[int, float] = {}
+        self.constraints: Constraints | None = None
+        self.reward: TransitionFunction | None = None
+        self.violations: dict[int, list[float]] = {}
+        """Per episode, the violation of each of its steps (with constraints)."""
         self.sources: list[str] = []
         self.milliseconds: list[float] = []
         self.model_rows: list[int] = []
@@ -265,8 +286,21 @@ class _Lockstep:
                     )
                 self.episodes += 1  # one more episode, from the next seed
             return True
+        before = self.obs[slot]
         obs, reward, terminated, truncated, _ = result
+        if self.reward is not None:
+            reward = self._task_reward(before, action, obs)
         self.total[slot] += reward
+        violation = 0.0
+        if self.constraints is not None:
+            with torch.no_grad():
+                violation = float(
+                    self.constraints.violation(
+                        torch.as_tensor(np.asarray(obs, dtype=np.float64)),
+                        torch.as_tensor(np.asarray(action, dtype=np.float64)),
+                    )
+                )
+            self.violations.setdefault(episode, []).append(violation)
         row = (
             episode,
             self.step_in_episode[slot],
@@ -274,6 +308,7 @@ class _Lockstep:
             score,
             source != "policy",
             bool(terminated),
+            violation,
         )
         self.rows.append((*row, *signal_scores))
         self.step_in_episode[slot] += 1
@@ -284,6 +319,16 @@ class _Lockstep:
             return True
         return False
 
+    def _task_reward(self, before: np.ndarray | None, action: np.ndarray, after: np.ndarray) -> float:
+        """:attr:`reward` of one real transition."""
+        assert self.reward is not None and before is not None
+
+        def row(values: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(values, dtype=np.float64))[None]
+
+        with torch.no_grad():
+            return float(self.reward(row(before), row(action), row(after))[0])
+
     def report(self, trace: bool) -> EvalReport:
         steps = max(len(self.sources), 1)
         columns = (
@@ -293,6 +338,7 @@ class _Lockstep:
             "score",
             "system2",
             "terminated",
+            "violation",
             *(f"score_{n}" for n in self.scorers),
         )
         rows = sorted(self.rows, key=lambda row: (row[0], row[1]))  # episode by episode
@@ -300,8 +346,12 @@ class _Lockstep:
             {name: np.array([row[i] for row in rows]) for i, name in enumerate(columns)} if trace else None
         )
         milliseconds = self.milliseconds
+        clean = sorted(self.returns)
+        counted = self.constraints is not None
+        tolerance = self.constraints.tolerance if self.constraints is not None else 0.0
+        per_episode = [np.asarray(self.violations.get(episode, [0.0])) for episode in clean]
         return EvalReport(
-            returns=np.array([self.returns[episode] for episode in sorted(self.returns)]),
+            returns=np.array([self.returns[episode] for episode in clean]),
             planner_share=sum(s != "policy" for s in self.sources) / steps,
             fallback_share=sum(s == "fallback" for s in self.sources) / steps,
             ms_per_step=float(np.mean(milliseconds)) if milliseconds else 0.0,
@@ -309,5 +359,7 @@ class _Lockstep:
             steps=len(self.sources),
             model_rows_per_step=float(np.mean(self.model_rows)) if self.model_rows else 0.0,
             faults=self.faulted,
+            violations=np.array([int((v > tolerance).sum()) for v in per_episode]) if counted else None,
+            largest_violation=np.array([float(v.max()) for v in per_episode]) if counted else None,
             trace=traced,
         )

@@ -452,6 +452,73 @@ class BudgetedGate:
         return all(self._plans_in_last(span - 1) + 1 <= most for span, most in limits)
 
 
+@dataclass
+class ConstraintGate:
+    """The safety gate: plans when the policy's imagined trajectory comes within ``margin`` of
+    a constraint on its worst member (the smallest :attr:`Proposal.constraint_margin` along
+    the horizon is below ``margin``, or not a number), and otherwise asks ``otherwise`` (an
+    uncertainty gate, so that an unsure model plans too; ``None``: keep the policy). The score
+    is that smallest margin (in the constraint outputs' units). A stateful ``otherwise`` (a
+    :class:`BudgetedGate`) sees only the steps this gate leaves to it, and resets with it.
+
+    Needs an agent under constraints (:meth:`~hybrid.agent.HybridAgent.constrain`)."""
+
+    margin: float
+    otherwise: Gate | None = None
+
+    def __post_init__(self) -> None:
+        self.margin = checked_threshold(self.margin)
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        margins = proposal.constraint_margin
+        if margins is None:
+            raise InputError(
+                "ConstraintGate needs the proposal's constraint_margin: give the agent its "
+                "constraints with agent.constrain(...)"
+            )
+        nearest = float(margins.min()) if margins.numel() else math.inf
+        if not nearest >= self.margin:  # NaN plans
+            return GateDecision(True, nearest)
+        if self.otherwise is not None and self.otherwise.decide(proposal).use_planner:
+            return GateDecision(True, nearest)
+        return GateDecision(False, nearest)
+
+    def reset(self) -> None:
+        """Reset ``otherwise`` where it keeps state (a budget)."""
+        reset = getattr(self.otherwise, "reset", None)
+        if callable(reset):
+            reset()
+
+    def fresh(self) -> ConstraintGate:
+        """The same gate whose ``otherwise`` has seen nothing."""
+        fresh = getattr(self.otherwise, "fresh", None)
+        return ConstraintGate(self.margin, fresh() if callable(fresh) else self.otherwise)
+
+
+@dataclass(frozen=True)
+class TaskRewardGate:
+    """Plans when the policy's imagined trajectory earns too little under a task given at run
+    time: the score is the mean of :attr:`Proposal.task_rewards`, and the gate plans when it is
+    below ``floor`` (or not a number). Needs an agent given a task
+    (:meth:`~hybrid.agent.HybridAgent.set_task`) whose reward is known."""
+
+    floor: float
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.floor)):
+            raise ConfigError(f"TaskRewardGate.floor must be finite, got {self.floor!r}")
+
+    def decide(self, proposal: Proposal) -> GateDecision:
+        rewards = proposal.task_rewards
+        if rewards is None:
+            raise InputError(
+                "TaskRewardGate needs the proposal's task_rewards: give the agent a task with a "
+                "known reward, agent.set_task(...)"
+            )
+        score = float(rewards.mean())
+        return GateDecision(not score >= self.floor, score)
+
+
 class AlwaysPlan:
     """Plans on every step (System 2 only)."""
 

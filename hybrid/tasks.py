@@ -7,6 +7,10 @@ shapes ``obs (..., S)``, ``action (..., A)``, ``next_obs (..., S)`` with any lea
 
 ``task_for(env)`` returns the :class:`Task` of a gymnasium env; for an env it does not know, both
 functions are ``None`` and the planner uses the model's learned reward and termination heads.
+
+Tasks given at run time, which the policy never trained on (``HybridAgent.set_task``), are in
+:data:`NEW_TASKS` (``hybrid-eval --task NAME``); :func:`checked_task` is the check a task must
+pass before an agent takes it.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import gymnasium as gym
 import torch
 from torch import Tensor
 
-from hybrid.core import Task, TransitionFunction, check_registration
+from hybrid.core import DynamicsModel, Task, TransitionFunction, check_registration
 from hybrid.envs import DRONE_ENV_ID, perturb
 from hybrid.errors import ConfigError
 
@@ -123,6 +127,76 @@ def register_task(
         return Task(env_id, reward, termination)
 
     KNOWN_TASKS[env_id] = build
+
+
+def checked_task(task: object, model: DynamicsModel) -> Task:
+    """``task`` if its functions take ``model``'s sizes: each is called once on zeros (``obs``
+    and ``next_obs (1, S)``, ``action (1, A)``) and must return a finite ``(1,)`` (the reward)
+    or a bool ``(1,)`` (the termination); else :class:`ConfigError` naming the part."""
+    if not isinstance(task, Task):
+        raise ConfigError(f"a task must be a hybrid.core.Task, got {type(task).__name__}")
+    S, A = model.observation_size, model.action_size
+    obs = torch.zeros(1, S, dtype=model.dtype, device=model.device)
+    action = torch.zeros(1, A, dtype=model.dtype, device=model.device)
+    for part, function in (("reward", task.reward), ("termination", task.termination)):
+        if function is None:
+            continue
+        if not callable(function):
+            raise ConfigError(f"task {task.env_id!r}: its {part} is not a function")
+        try:
+            value = function(obs, action, obs)
+        except Exception as error:  # any failure on a well-formed probe: the task does not fit
+            raise ConfigError(
+                f"task {task.env_id!r}: its {part} fails on observations of size {S} and actions of "
+                f"size {A} ({type(error).__name__}: {error})"
+            ) from error
+        if not isinstance(value, Tensor) or tuple(value.shape) != (1,):
+            shape = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+            raise ConfigError(
+                f"task {task.env_id!r}: its {part} of one (obs (1, {S}), action (1, {A})) transition "
+                f"must be a tensor of shape (1,), got {shape}"
+            )
+        if part == "reward" and not bool(torch.isfinite(value).all()):
+            raise ConfigError(f"task {task.env_id!r}: its reward is not finite at the zero state")
+        if part == "termination" and value.dtype != torch.bool:
+            raise ConfigError(f"task {task.env_id!r}: its termination must be bool, got {value.dtype}")
+    return task
+
+
+def cart_target_task(env: gym.Env, target: float = 0.2, width: float = 0.2) -> Task:
+    """InvertedPendulum-v5 with the cart held at ``x = target``: per step that does not
+    terminate, ``1 - min(1, |x' - target| / width)`` (1 on the target, 0 from ``width`` away);
+    the env's termination."""
+    termination = inverted_pendulum_task(env).termination
+    assert termination is not None
+    falls: TransitionFunction = termination
+
+    def reward(obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        closeness = 1.0 - ((next_obs[..., 0] - target).abs() / width).clamp(max=1.0)
+        return closeness * (~falls(obs, action, next_obs)).to(next_obs.dtype)
+
+    return Task("InvertedPendulum-v5:cart_target", reward, falls)
+
+
+NEW_TASKS: dict[str, Callable[[gym.Env], Task]] = {"cart_target": cart_target_task}
+"""Name -> builder of a task the policy never trained on (``hybrid-eval --task NAME``).
+``cart_target``: InvertedPendulum-v5 balancing with the cart at ``x = 0.2`` m (:func:`cart_target_task`)."""
+
+NEW_TASK_ENVS: dict[str, str] = {"cart_target": "InvertedPendulum-v5"}
+"""The env each of :data:`NEW_TASKS` was written for."""
+
+
+def new_task(name: str, env: gym.Env) -> Task:
+    """The task ``name`` of :data:`NEW_TASKS` for ``env``; :class:`ConfigError` for an unknown
+    name or another env."""
+    if name not in NEW_TASKS:
+        raise ConfigError(f"unknown task {name!r}; known: {', '.join(NEW_TASKS)}")
+    env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    if env_id in perturb.VARIANTS:
+        env_id = perturb.VARIANTS[env_id].nominal
+    if NEW_TASK_ENVS.get(name, env_id) != env_id:
+        raise ConfigError(f"the task {name!r} is for {NEW_TASK_ENVS[name]}, not {env_id}")
+    return NEW_TASKS[name](env)
 
 
 def task_for(env: gym.Env) -> Task:

@@ -40,6 +40,7 @@ import gymnasium as gym
 import torch
 from torch import Tensor
 
+from hybrid.constraints import Constraints, Objective
 from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.models.limits import (
@@ -68,6 +69,12 @@ MAX_NOISE_EXPONENT = 6.0
 PlanChoice = Literal["best_sample", "final_mean"]
 PolicyFunction = Callable[[Tensor], Tensor]
 """``states (R, S) -> actions (R, A)``: the policy whose rollouts are CEM's policy sequences."""
+
+
+FILTER_BLENDS = 16
+"""Points on the segment from the policy's first action to the filter's best feasible one that
+the filter scores last (:meth:`CEMPlanner._toward_the_policy`): the least change it finds is
+within 1/15 of that segment of the least change along it."""
 
 
 PLAIN_CEM: dict[str, float | bool | int] = {
@@ -293,8 +300,41 @@ class CEMPlanner:
         self.generators = RowGenerators(self.config.seed, model.device)
         """Slot ``r``'s random stream, seeded ``row_seed(config.seed, r)`` (slot 0: ``config.seed``)."""
         self.policy = policy
+        self.constraints: Constraints | None = None
+        self.objective: Objective = "planner"
         self._elites: dict[int, Tensor] = {}
         """Per slot, the kept elites ``(k, H, A)`` of its last plan (``shift_elites``)."""
+
+    def constrain(self, constraints: Constraints | None, objective: Objective = "planner") -> None:
+        """Plan under ``constraints`` from now on (``None``: none, as built): every candidate is
+        rolled out on every member (``"all"`` propagation, ``E`` times the model rows of
+        ``"split"``) and ranked feasible first, on its worst member's violation, then by
+        ``objective``: ``"planner"`` the predicted return, ``"filter"`` the closeness of its
+        first action to the policy's (the proposal's ``actions[0]``; a row planned without a
+        proposal ranks by return), the predictive safety filter's minimal change. When no
+        candidate is feasible, the least violating one is the plan, and its
+        :attr:`~hybrid.core.Plan.reason` says so."""
+        if objective not in ("planner", "filter"):
+            raise ConfigError(f"objective must be 'planner' or 'filter', got {objective!r}")
+        if objective == "filter" and constraints is None:
+            raise ConfigError(
+                "the filter objective needs constraints (without, it keeps the policy's action)"
+            )
+        config = self.config
+        propagation: Propagation = config.propagation if constraints is None else "all"
+        if propagation == "all":
+            rows = config.sequence_steps() * self.model.ensemble_size
+            check_work(
+                "CEMPlanner", "sequence steps x members (constraints: every member)", rows, MAX_PLAN_ROWS
+            )
+        self.scorer = self.scorer.rebuilt(self.scorer.task, propagation, constraints)
+        self.constraints, self.objective = constraints, objective
+
+    def set_task(self, task: Task) -> None:
+        """Score sequences with ``task``'s reward and termination from now on (a ``None`` part:
+        the model's learned head); the constraints and the terminal value stay. The caller
+        checks the task fits (:meth:`hybrid.agent.HybridAgent.set_task` does)."""
+        self.scorer = self.scorer.rebuilt(task, self.scorer.propagation, self.constraints)
 
     def attach_policy(self, policy: PolicyFunction | None) -> None:
         """Roll ``policy`` (``states (R, S) -> actions (R, A)``) out for the policy sequences."""
@@ -352,13 +392,15 @@ class CEMPlanner:
         )
         std = (config.initial_std * self.half_range).expand_as(mean).clone()
         best_actions, best_return = mean.clone(), mean.new_full((B,), -math.inf)
+        best_objective, best_violation = best_return.clone(), mean.new_full((B,), math.inf)
+        references = self._filter_references(proposals, mean)
         completed, reason = 0, ""
         finite_share = torch.zeros(B)
         elite_history: list[Tensor] = []
         carried = self._shifted_elites(slots)
         policy_noise = self._policy_noise(obs, slots)
         policy_candidates = None  # (B, N, H, A) once rolled out
-        if policy_noise is not None and config.propagation != "split":
+        if policy_noise is not None and self.scorer.propagation != "split":
             looped = ClosedLoop(self._policy(), policy_noise, self.memory.clip)
             policy_candidates = self.scorer.policy_sequences(obs, looped)
         kept_count = round(config.keep_elites * config.elites)
@@ -382,24 +424,44 @@ class CEMPlanner:
             returns = scores.returns
             finite = torch.isfinite(returns)
             finite_share = finite.float().mean(dim=1).cpu()
-            top = torch.topk(returns, config.elites, dim=1)  # -inf ranks last
-            elite_history.append(self._elite_means(top.values))
-            improved = top.values[:, 0] > best_return
-            chosen = population[torch.arange(B), top.indices[:, 0]]
-            best_actions = torch.where(improved[:, None, None], chosen, best_actions)
-            best_return = torch.where(improved, top.values[:, 0], best_return)
-            carried = (
-                population[torch.arange(B)[:, None], top.indices[:, :kept_count]] if kept_count else None
+            objective = self._objective(returns, population, references)
+            violation = self._violation(scores.violation, returns)
+            top = self._ranked(returns, objective, violation)[:, : config.elites]  # -inf ranks last
+            elite_history.append(self._elite_means(returns.gather(1, top)))
+            first = top[:, :1]
+            candidate_objective = objective.gather(1, first)[:, 0]
+            candidate_violation = violation.gather(1, first)[:, 0]
+            improved = ((candidate_violation < best_violation) & torch.isfinite(candidate_objective)) | (
+                (candidate_violation == best_violation) & (candidate_objective > best_objective)
             )
+            chosen = population[torch.arange(B), top[:, 0]]
+            best_actions = torch.where(improved[:, None, None], chosen, best_actions)
+            best_return = torch.where(improved, returns.gather(1, first)[:, 0], best_return)
+            best_objective = torch.where(improved, candidate_objective, best_objective)
+            best_violation = torch.where(improved, candidate_violation, best_violation)
+            carried = population[torch.arange(B)[:, None], top[:, :kept_count]] if kept_count else None
             if config.update != "random_shooting":
-                mean, std = self._update(mean, std, population, returns, top.indices, finite.sum(dim=1))
+                weighed = self._weighed(objective, violation)
+                mean, std = self._update(mean, std, population, weighed, top, finite.sum(dim=1))
         if config.choose == "final_mean" and not reason:
             final = self.memory.clip(mean)
             scored = self.scorer.score_batch(obs, final[:, None], deadline)
             if scored is not None:
-                better = torch.isfinite(scored.returns[:, 0]) & torch.isfinite(best_return)
+                final_violation = self._violation(scored.violation, scored.returns)[:, 0]
+                better = (
+                    torch.isfinite(scored.returns[:, 0])
+                    & torch.isfinite(best_return)
+                    & (final_violation <= best_violation)
+                )
+                best_violation = torch.where(better, final_violation, best_violation)
                 best_actions = torch.where(better[:, None, None], final, best_actions)
                 best_return = torch.where(better, scored.returns[:, 0], best_return)
+        if references is not None and not reason:
+            refined = self._toward_the_policy(
+                obs, best_actions, best_return, best_violation, references, deadline
+            )
+            if refined is not None:
+                best_actions, best_return, best_violation = refined
         self._keep_elites(carried, slots)
         milliseconds = (time.perf_counter() - start) * 1e3
         model_rows = (self.scorer.rows_spent - rows_before) // B
@@ -414,6 +476,8 @@ class CEMPlanner:
                     0 if policy_candidates is None else policy_candidates.shape[1]
                 ),
             }
+            if self.constraints is not None:
+                stats["planner/violation"] = float(best_violation[b])
             firsts = [float(h[b]) for h in elite_history if math.isfinite(float(h[b]))]
             if firsts:
                 stats["planner/elite_return_first"] = firsts[0]
@@ -428,10 +492,100 @@ class CEMPlanner:
                 plans.append(Plan(fallback, -math.inf, False, why, stats, model_rows))
                 continue
             self.memory.remember(best_actions[b], row)
-            plans.append(
-                Plan(best_actions[b].clone(), float(best_return[b]), True, reason, stats, model_rows)
-            )
+            why = reason
+            if self.constraints is not None and float(best_violation[b]) > 0.0:
+                infeasible = (
+                    f"no sequence kept {self.constraints.name!r} on every member: the least violating "
+                    f"(predicted violation {float(best_violation[b]):.4g})"
+                )
+                why = f"{reason}; {infeasible}" if reason else infeasible
+            plans.append(Plan(best_actions[b].clone(), float(best_return[b]), True, why, stats, model_rows))
         return plans
+
+    def _toward_the_policy(
+        self,
+        obs: Tensor,
+        best: Tensor,
+        best_return: Tensor,
+        violation: Tensor,
+        references: Tensor,
+        deadline: float | None,
+    ) -> tuple[Tensor, Tensor, Tensor] | None:
+        """The filter's last step: for each row whose best sequence ``best (B, H, A)`` is
+        feasible (``violation (B,)`` 0), its first action moved back toward the policy's
+        (``FILTER_BLENDS`` points on the segment from the policy's action to it, the rest of
+        the sequence kept) and the feasible one nearest the policy's taken: ``(actions (B, H,
+        A), returns (B,), violation (B,))``, ``best_return`` where none is; ``None`` if time
+        ran out (then the sequences stay as they are)."""
+        B = best.shape[0]
+        blend = torch.linspace(0.0, 1.0, FILTER_BLENDS, dtype=best.dtype, device=best.device)
+        known = torch.where(torch.isnan(references), best[:, 0], references)  # a row without: unchanged
+        firsts = known[:, None] + blend[None, :, None] * (best[:, None, 0] - known[:, None])
+        candidates = best[:, None].repeat(1, FILTER_BLENDS, 1, 1)
+        candidates[:, :, 0] = firsts
+        scores = self.scorer.score_batch(obs, candidates, deadline)
+        if scores is None:
+            return None
+        objective = self._objective(scores.returns, candidates, references)
+        blended_violation = self._violation(scores.violation, scores.returns)
+        # only feasible blends count; the last blend is the best sequence itself
+        usable = (blended_violation <= 0.0) & torch.isfinite(objective) & (violation <= 0.0)[:, None]
+        pick = torch.where(usable, objective, torch.full_like(objective, -math.inf)).argmax(dim=1)
+        take = usable[torch.arange(B), pick]
+        chosen = candidates[torch.arange(B), pick]
+        return (
+            torch.where(take[:, None, None], chosen, best),
+            torch.where(take, scores.returns[torch.arange(B), pick], best_return),
+            torch.where(take, blended_violation[torch.arange(B), pick], violation),
+        )
+
+    def _filter_references(self, proposals: list[Proposal | None], like: Tensor) -> Tensor | None:
+        """``(B, A)`` the policy's first actions the filter stays near (NaN for a row without a
+        proposal, which then ranks by return); ``None`` for the planner's objective."""
+        if self.objective != "filter":
+            return None
+        missing = torch.full_like(like[0, 0], math.nan)
+        return torch.stack([missing if p is None else p.actions[0].to(like) for p in proposals])
+
+    def _objective(self, returns: Tensor, population: Tensor, references: Tensor | None) -> Tensor:
+        """``(B, P)`` what ranks candidates of equal violation, higher first: the return, or
+        (the filter) minus the squared distance of the first action to the row's reference in
+        half-ranges; ``-inf`` wherever the return is not finite (a broken rollout)."""
+        if references is None:
+            return returns
+        distance = (((population[:, :, 0] - references[:, None]) / self.half_range) ** 2).sum(dim=-1)
+        objective = torch.where(torch.isnan(references[:, :1]), returns, -distance)
+        return torch.where(torch.isfinite(returns), objective, torch.full_like(returns, -math.inf))
+
+    @staticmethod
+    def _violation(violation: Tensor | None, returns: Tensor) -> Tensor:
+        """``(B, P)`` each candidate's violation, NaN read as ``inf``; zeros without constraints."""
+        if violation is None:
+            return torch.zeros_like(returns)
+        return torch.nan_to_num(violation, nan=math.inf)
+
+    def _ranked(self, returns: Tensor, objective: Tensor, violation: Tensor) -> Tensor:
+        """``(B, P)`` candidate indices best first: the least violation (a non-finite objective
+        last), then the highest objective, then the highest return. Without constraints and
+        with the planner's objective, ``topk`` of the returns."""
+        if self.constraints is None and self.objective == "planner":
+            return torch.topk(returns, self.config.elites, dim=1).indices
+        order = torch.argsort(returns, dim=1, descending=True, stable=True)
+        order = order.gather(
+            1, torch.argsort(objective.gather(1, order), dim=1, descending=True, stable=True)
+        )
+        primary = torch.where(torch.isfinite(objective), violation, torch.full_like(violation, math.inf))
+        return order.gather(1, torch.argsort(primary.gather(1, order), dim=1, stable=True))
+
+    @staticmethod
+    def _weighed(objective: Tensor, violation: Tensor) -> Tensor:
+        """``(B, P)`` what MPPI weighs: the objective of the feasible candidates (``-inf`` for
+        the others) in a row that has one, minus the violation in a row that has none."""
+        feasible = violation <= 0.0
+        some = feasible.any(dim=1, keepdim=True)
+        return torch.where(
+            some, torch.where(feasible, objective, torch.full_like(objective, -math.inf)), -violation
+        )
 
     def _shifted_elites(self, slots: list[int]) -> Tensor | None:
         """``(B, k, H, A)``: each slot's kept elites of its previous plan, advanced one step (the

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hybrid.constraints import Constraints, Objective
 from hybrid.core import DynamicsModel, Plan, Proposal, Task, ValueFunction
 from hybrid.errors import ConfigError
 from hybrid.models.limits import (
@@ -65,6 +66,7 @@ from hybrid.planners.common import (
     validated_batch,
     validated_obs,
 )
+from hybrid.planners.qp_constraints import constraint_rows, solve_soft
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 
 
@@ -94,6 +96,10 @@ class QPPlannerConfig:
     """Wall-clock budget per plan, checked between iterations and inside the line search."""
     settings: QPSettings = field(default_factory=QPSettings)
     """ProxSuite tolerances and iteration caps of each QP."""
+    constraint_penalty: float = 1e4
+    """Under constraints (:meth:`QPPlanner.constrain`): the exact l1 penalty per unit of
+    violation of the linearised constraints (``hybrid.planners.qp_constraints``); it must
+    exceed their multipliers for a feasible linearisation to be solved as the hard problem."""
 
     def __post_init__(self) -> None:
         for name, maximum in (("horizon", MAX_HORIZON), ("sqp_iterations", MAX_ITERATIONS)):
@@ -114,6 +120,8 @@ class QPPlannerConfig:
             raise ConfigError(f"relative_tolerance must be finite and >= 0, got {self.relative_tolerance}")
         if not (math.isfinite(self.value_pessimism) and self.value_pessimism >= 0.0):
             raise ConfigError(f"value_pessimism must be finite and >= 0, got {self.value_pessimism}")
+        if not (math.isfinite(self.constraint_penalty) and self.constraint_penalty > 0.0):
+            raise ConfigError(f"constraint_penalty must be finite and > 0, got {self.constraint_penalty}")
         if self.time_budget_ms is not None and not (
             math.isfinite(self.time_budget_ms) and self.time_budget_ms > 0
         ):
@@ -223,6 +231,29 @@ class QPPlanner:
         self.rows_spent = 0
         """The model's row evaluations of the linearisations (forward rows, and one per row of
         each reverse pass); the scorer counts the line search's."""
+        self.constraints: Constraints | None = None
+
+    def constrain(self, constraints: Constraints | None, objective: Objective = "planner") -> None:
+        """Plan under ``constraints`` from now on (``None``: none): each SQP iteration's QP
+        takes them on its linearisation, soft with an exact penalty
+        (``hybrid.planners.qp_constraints``), and every comparison of sequences (the first
+        nominal, the line search, the acceptance of a step) ranks the least violation on the
+        worst member first, then the return. When no sequence is feasible the least violating
+        is the plan, and its reason says so. Only the ``"planner"`` objective: the QP filter
+        is not built (:class:`ConfigError`; ``CEMPlanner`` has both)."""
+        if objective != "planner":
+            raise ConfigError(
+                f"QPPlanner plans under constraints for return only (objective 'planner'), got "
+                f"{objective!r}: the filter is CEMPlanner's"
+            )
+        self.scorer = self.scorer.rebuilt(self.task, self.config.propagation, constraints)
+        self.constraints = constraints
+
+    def set_task(self, task: Task) -> None:
+        """Quadratise and score with ``task``'s reward and termination from now on (a ``None``
+        reward: the model's learned head); the constraints and the terminal value stay."""
+        self.scorer = self.scorer.rebuilt(task, self.config.propagation, self.constraints)
+        self.task = task
 
     def _check_work(self, S: int, A: int, members: int) -> None:
         """Refuse settings whose plan would exceed the work budget (``hybrid.models.limits``): an
@@ -294,7 +325,7 @@ class QPPlanner:
         if first is None:
             why = f"{out_of_time} before any sequence was scored"
             return [self._fallback(priors[b], slots[b], why, stats[b], start, spent[b]) for b in range(B)]
-        nominal, paths, returns = first
+        nominal, paths, returns, violations = first
         rho = [config.regularization] * B
         reasons, solved, iterating = [""] * B, [False] * B, list(range(B))
         programs: dict[int, LinearMPC] = {}
@@ -330,14 +361,15 @@ class QPPlanner:
                 for b in searched:
                     reasons[b] = f"{out_of_time} in the line search of iteration {iteration + 1}"
                 break
-            for b, (step_return, step, path) in zip(searched, steps, strict=True):
+            for b, (step_return, step_violation, step, path) in zip(searched, steps, strict=True):
                 gain = step_return - returns[b]
-                if gain > 0:
-                    returns[b] = step_return
+                less_violation = step_violation < violations[b]
+                if less_violation or (step_violation == violations[b] and gain > 0):
+                    returns[b], violations[b] = step_return, step_violation
                     nominal[b], paths[b] = step, path
                 else:
                     rho[b] *= config.regularization_growth
-                if not 0 <= gain <= config.relative_tolerance * (1 + abs(returns[b])):
+                if less_violation or not 0 <= gain <= config.relative_tolerance * (1 + abs(returns[b])):
                     iterating.append(b)
         plans = []
         for b in range(B):
@@ -349,15 +381,24 @@ class QPPlanner:
                 plans.append(self._fallback(priors[b], slots[b], why, stats[b], start, spent[b]))
                 continue
             self.memory.remember(nominal[b], slots[b])
-            plans.append(Plan(nominal[b].clone(), returns[b], True, reasons[b], stats[b], spent[b]))
+            why = reasons[b]
+            if self.constraints is not None:
+                stats[b]["planner/violation"] = violations[b]
+                if violations[b] > 0.0:
+                    infeasible = (
+                        f"no sequence kept {self.constraints.name!r} on every member: the least "
+                        f"violating (predicted violation {violations[b]:.4g})"
+                    )
+                    why = f"{why}; {infeasible}" if why else infeasible
+            plans.append(Plan(nominal[b].clone(), returns[b], True, why, stats[b], spent[b]))
         return plans
 
     def _first_nominals(
         self, obs: Tensor, priors: list[Tensor | None], slots: list[int], deadline: float | None
-    ) -> tuple[Tensor, Tensor, list[float]] | None:
-        """Per row the best-scored of its proposal and its shifted previous plan (else the box
-        middle), all rows scored in one call: ``(nominals (B, H, A), their ensemble-mean paths
-        (B, H, S), returns)``; ``None`` past the deadline."""
+    ) -> tuple[Tensor, Tensor, list[float], list[float]] | None:
+        """Per row the best-scored (:meth:`_best`) of its proposal and its shifted previous plan
+        (else the box middle), all rows scored in one call: ``(nominals (B, H, A), their
+        ensemble-mean paths (B, H, S), returns, violations)``; ``None`` past the deadline."""
         rows = []
         for prior, slot in zip(priors, slots, strict=True):
             candidates = [c for c in (prior, self.memory.shifted(slot)) if c is not None]
@@ -369,10 +410,24 @@ class QPPlanner:
             scores = self.scorer.score_batch(obs, stacked, deadline, mean_paths=True)
         if scores is None or scores.mean_paths is None:
             return None
-        best = torch.argmax(scores.returns, dim=1)
+        best, violation = self._best(scores.returns, scores.violation)
         picked = stacked[torch.arange(len(rows)), best].clone()
         paths = scores.mean_paths[torch.arange(len(rows)), best]
-        return picked, paths, [float(scores.returns[b, int(best[b])]) for b in range(len(rows))]
+        returns = [float(scores.returns[b, int(best[b])]) for b in range(len(rows))]
+        return picked, paths, returns, violation
+
+    @staticmethod
+    def _best(returns: Tensor, violation: Tensor | None) -> tuple[Tensor, list[float]]:
+        """Per row of ``returns (L, K)`` the index of the best candidate, the first of the
+        highest return (without constraints), or the highest return among the least
+        ``violation (L, K)`` (a non-finite return counts as an infinite violation); and each
+        pick's violation (zeros without constraints)."""
+        if violation is None:
+            return torch.argmax(returns, dim=1), [0.0] * len(returns)
+        amount = torch.where(torch.isfinite(returns), torch.nan_to_num(violation, nan=math.inf), math.inf)
+        least = amount == amount.min(dim=1, keepdim=True).values
+        best = torch.argmax(torch.where(least, returns, torch.full_like(returns, -math.inf)), dim=1)
+        return best, [float(amount[row, int(i)]) for row, i in enumerate(best)]
 
     def _mean_step(self, z: Tensor) -> Tensor:
         """Ensemble-mean next observations ``(T, S)`` of rows ``z = (x, u)`` ``(T, S + A)``."""
@@ -509,6 +564,7 @@ class QPPlanner:
         linearisation = LinearModel(local.A, local.B, self._output_matrix, self._feedthrough, local.c)
         reference, first = z_bar - newton, nominal[0].double().cpu().numpy()
         program = programs.get(row)
+        x = obs.double().cpu().numpy()
         if program is None:
             program = programs[row] = LinearMPC(
                 linearisation,
@@ -519,27 +575,50 @@ class QPPlanner:
                 u_max=self.memory.high_numpy,
                 settings=self.config.settings,
             )
-            solution = program.solve(obs.double().cpu().numpy(), reference, first)
+            fresh = True
         else:
-            solution = program.solve(
-                obs.double().cpu().numpy(),
-                reference,
-                first,
-                model=linearisation,
-                Q=0.5 * weight,
-                advance=False,
-            )
+            fresh = False
+        if self.constraints is not None:
+            return self._solve_constrained(program, x, reference, first, linearisation, weight, local, stats)
+        if fresh:
+            solution = program.solve(x, reference, first)
+        else:
+            solution = program.solve(x, reference, first, model=linearisation, Q=0.5 * weight, advance=False)
         stats["planner/qp_ms"] += solution.solve_ms
         if not solution.ok:
             return None, f"{solution.status.value}: {solution.reason}"
         return torch.tensor(solution.u, dtype=self.model.dtype, device=self.model.device), ""
 
+    def _solve_constrained(
+        self,
+        program: LinearMPC,
+        x: np.ndarray,
+        reference: np.ndarray,
+        first: np.ndarray,
+        linearisation: LinearModel,
+        weight: np.ndarray,
+        local: LocalModel,
+        stats: dict[str, float],
+    ) -> tuple[Tensor | None, str]:
+        """:meth:`_solve` under :attr:`constraints`: the same condensed QP with the constraint
+        rows of the linearisation, soft (``hybrid.planners.qp_constraints``)."""
+        assert self.constraints is not None
+        start = time.perf_counter()
+        condensed = program.condense(x, reference, first, model=linearisation, Q=0.5 * weight)
+        rows = constraint_rows(self.constraints, local.A, local.B, local.c, condensed, x)
+        solution = solve_soft(condensed, rows, self.config.constraint_penalty, self.config.settings)
+        stats["planner/qp_ms"] += (time.perf_counter() - start) * 1e3
+        if not solution.ok:
+            return None, f"the constrained QP failed: {solution.reason}"
+        U = solution.U.reshape(self.config.horizon, self.model.action_size)
+        return torch.tensor(U, dtype=self.model.dtype, device=self.model.device), ""
+
     def _line_search(
         self, obs: Tensor, nominal: Tensor, candidate: Tensor, deadline: float | None
-    ) -> list[tuple[float, Tensor, Tensor]] | None:
-        """Per row of ``obs (L, S)`` the best ``(return, actions (H, A), its ensemble-mean path
-        (H, S))`` of the steps from ``nominal (L, H, A)`` toward ``candidate (L, H, A)``, all
-        scored in one call; ``None`` past the deadline."""
+    ) -> list[tuple[float, float, Tensor, Tensor]] | None:
+        """Per row of ``obs (L, S)`` the best (:meth:`_best`) ``(return, violation, actions (H,
+        A), its ensemble-mean path (H, S))`` of the steps from ``nominal (L, H, A)`` toward
+        ``candidate (L, H, A)``, all scored in one call; ``None`` past the deadline."""
         alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
         steps = nominal[:, None] + alphas[None, :, None, None] * (candidate - nominal)[:, None]
         steps = self.memory.clip(steps)
@@ -547,9 +626,9 @@ class QPPlanner:
             scores = self.scorer.score_batch(obs, steps, deadline, mean_paths=True)
         if scores is None or scores.mean_paths is None:
             return None
-        best = torch.argmax(scores.returns, dim=1)
+        best, violation = self._best(scores.returns, scores.violation)
         return [
-            (float(scores.returns[row, i]), steps[row, i], scores.mean_paths[row, i])
+            (float(scores.returns[row, i]), violation[row], steps[row, i], scores.mean_paths[row, i])
             for row, i in enumerate(best.tolist())
         ]
 

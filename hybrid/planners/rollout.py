@@ -41,6 +41,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from hybrid.constraints import Constraints
 from hybrid.core import DynamicsModel, Prediction, Task, ValueFunction
 from hybrid.errors import ConfigError
 
@@ -64,6 +65,8 @@ class _Rollout:
     """``(E, R)`` not terminated yet."""
     broken: Tensor
     """``(E, R)`` predicted a non-finite state while alive."""
+    violation: Tensor
+    """``(E, R)`` the constraints' summed violation of the transitions so far (zeros without)."""
     weight: float = 1.0
     """The next reward's discount weight."""
 
@@ -73,7 +76,7 @@ class _Rollout:
             return torch.full((members, rows), value, dtype=torch.bool, device=state.device)
 
         total = torch.zeros(members, rows, dtype=state.dtype, device=state.device)
-        return _Rollout(state, total, flags(True), flags(False))
+        return _Rollout(state, total, flags(True), flags(False), torch.zeros_like(total))
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,12 @@ class Scores:
     closed_loop_actions: Tensor | None = None
     """``(B, N, H, A)`` with ``score_batch(..., closed_loop=...)``: the actions the policy took
     as the last ``N`` candidates; ``None`` otherwise."""
+    violation: Tensor | None = None
+    """``(P,)`` (``(B, P)``) for a scorer with constraints: each candidate's summed violation
+    of them over its transitions while alive (each transition's within the set's tolerance
+    counted 0), the largest over the members that rolled it out
+    (with ``"all"`` every member, so a candidate is feasible, 0, only if every member keeps it
+    so); ``inf`` where a rollout broke; ``None`` without constraints."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +134,7 @@ class TrajectoryScorer:
         disagreement_penalty: subtracted per unit of summed disagreement (needs ``"all"``).
         value: the terminal value, or ``None`` (the horizon's rewards alone).
         value_pessimism: ``kappa`` of the terminal value ``mean - kappa std`` over its members.
+        constraints: scored on every imagined transition (:attr:`Scores.violation`), or ``None``.
     """
 
     def __init__(
@@ -136,6 +146,7 @@ class TrajectoryScorer:
         disagreement_penalty: float = 0.0,
         value: ValueFunction | None = None,
         value_pessimism: float = 0.0,
+        constraints: Constraints | None = None,
     ) -> None:
         if propagation not in ("split", "all"):
             raise ConfigError(f"propagation must be 'split' or 'all', got {propagation!r}")
@@ -177,9 +188,28 @@ class TrajectoryScorer:
         self.model, self.task, self.propagation = model, task, propagation
         self.discount, self.disagreement_penalty = discount, disagreement_penalty
         self.value, self.value_pessimism = value, value_pessimism
+        if constraints is not None:
+            constraints.check_sizes(model.observation_size, model.action_size)
+        self.constraints = constraints
         self.rows_spent = 0
         """The model's row evaluations of every rollout this scorer has run (one per member and
         row of each step): planners take the difference around a call as its cost."""
+
+    def rebuilt(
+        self, task: Task, propagation: Propagation, constraints: Constraints | None
+    ) -> TrajectoryScorer:
+        """A scorer of this one's model, discount, penalty and value with another ``task``,
+        ``propagation`` and ``constraints`` (what a planner's ``constrain`` and ``set_task`` make)."""
+        return TrajectoryScorer(
+            self.model,
+            task,
+            propagation,
+            self.discount,
+            self.disagreement_penalty,
+            self.value,
+            self.value_pessimism,
+            constraints,
+        )
 
     @staticmethod
     def _value_discount(value: ValueFunction, model: DynamicsModel, discount: float) -> float:
@@ -228,7 +258,10 @@ class TrajectoryScorer:
         """Score ``actions (P, H, A)`` from ``obs (S,)``; ``None`` if ``deadline``
         (a ``time.perf_counter()`` value) passes before the last step."""
         scores = self.score_batch(obs[None], actions[None], deadline)
-        return None if scores is None else Scores(scores.returns[0], scores.disagreement[0])
+        if scores is None:
+            return None
+        violation = None if scores.violation is None else scores.violation[0]
+        return Scores(scores.returns[0], scores.disagreement[0], violation=violation)
 
     def score_batch(
         self,
@@ -261,7 +294,12 @@ class TrajectoryScorer:
             if part is None:
                 return None
             parts.append(part)
-        return Scores(torch.cat([p.returns for p in parts]), torch.cat([p.disagreement for p in parts]))
+        violations = [p.violation for p in parts if p.violation is not None]
+        return Scores(
+            torch.cat([p.returns for p in parts]),
+            torch.cat([p.disagreement for p in parts]),
+            violation=torch.cat(violations) if violations else None,
+        )
 
     def _score_rows(
         self,
@@ -313,18 +351,25 @@ class TrajectoryScorer:
             if self.propagation == "all" and E > 1:
                 disagreement = disagreement + prediction.mean.std(dim=0).mean(dim=-1)
         total = self._close(rollout)
+        violation = None
+        if self.constraints is not None:  # a broken rollout's is unknown: never feasible
+            violation = torch.where(rollout.broken, torch.full_like(total, math.inf), rollout.violation)
         if self.propagation == "split":
             returns = total.reshape(E, B, rows).permute(1, 2, 0).reshape(B, rows * E)[:, :P]
             disagreement = torch.zeros_like(returns)
+            if violation is not None:
+                violation = violation.reshape(E, B, rows).permute(1, 2, 0).reshape(B, rows * E)[:, :P]
         else:
             disagreement = disagreement.reshape(B, P)
             returns = total.mean(dim=0).reshape(B, P) - self.disagreement_penalty * disagreement
+            if violation is not None:
+                violation = violation.amax(dim=0).reshape(B, P)
         returns = torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -math.inf))
         mean_states = torch.stack(paths, dim=1).reshape(B, P, H, -1) if mean_paths else None
         looped_actions = None
         if closed_loop is not None:
             looped_actions = member_actions[looped_members, looped_rows].reshape(B, -1, H, A)
-        return Scores(returns, disagreement, mean_states, looped_actions)
+        return Scores(returns, disagreement, mean_states, looped_actions, violation)
 
     def _step_with_path(
         self, rollout: _Rollout, action: Tensor, path: Tensor, path_action: Tensor
@@ -404,6 +449,11 @@ class TrajectoryScorer:
         rollout.total = rollout.total + rollout.weight * torch.where(
             rollout.alive, reward, torch.zeros_like(reward)
         )
+        if self.constraints is not None:  # the step that terminates counts: it happened
+            amount = self.constraints.feasible_violation(prediction.mean, action)
+            rollout.violation = rollout.violation + torch.where(
+                rollout.alive, amount, torch.zeros_like(amount)
+            )
         rollout.broken = rollout.broken | (rollout.alive & ~torch.isfinite(prediction.mean).all(dim=-1))
         rollout.alive = rollout.alive & ~terminated
         rollout.state = prediction.mean

@@ -1,0 +1,251 @@
+"""``hybrid-eval --constraint NAME`` and ``--task NAME``: what System 2 does with a task written
+down at run time, which the policy never saw.
+
+The run's agent plays the same start states (episode ``j`` from seed ``seed + j``) as each row.
+With ``--constraint NAME`` (the safety study), the registered constraint set ``NAME``
+(:mod:`hybrid.constraint_sets`) is counted on every real transition, and the rows are:
+
+- ``policy alone``: the policy as trained, blind to the constraints;
+- ``planner always, blind``: the planner on every step, the task's reward alone;
+- ``planner always``: the planner on every step under the constraints (best return among the
+  plans every member keeps feasible);
+- ``safety gate + filter``: the policy, until its imagined trajectory comes within ``margin``
+  of a bound on its worst member (:class:`~hybrid.gates.ConstraintGate`); then the action
+  nearest the policy's that keeps every member feasible (``objective="filter"``);
+- ``safety gate + planner``: the same gate, planning for return under the constraints;
+- ``random gate + filter``: the filter on a random share of the steps equal to the safety
+  gate's (the matched random control: does *where* it thinks matter).
+
+With ``--task NAME`` alone (the new-task study; ``hybrid.tasks.NEW_TASKS``), every return is the
+new task's reward of the real transitions, the planner plans for it (``agent.set_task``), and the
+rows are ``policy alone``, ``planner always``, ``task gate + planner`` (planning when the
+policy's imagined reward under the task falls below ``task_floor``:
+:class:`~hybrid.gates.TaskRewardGate`) and ``random gate + planner`` at its share. With both, the
+safety study's rows play under the new task.
+
+Per row: the return (95% t over the episodes, ``n`` printed), the planning share, with
+constraints the violating steps per episode (mean and t-interval), the episodes with any
+violation and the largest one, model rows per step, and the return paired with ``planner
+always`` on the start states.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from hybrid.agent import HybridAgent
+from hybrid.constraint_sets import constraints_for
+from hybrid.constraints import Objective
+from hybrid.core import Gate
+from hybrid.episodes import evaluate
+from hybrid.errors import ConfigError
+from hybrid.eval.plots import safety_plot
+from hybrid.eval.stats import mean_interval, paired_difference
+from hybrid.gates import AlwaysPlan, ConstraintGate, NeverPlan, RandomGate, TaskRewardGate, checked_threshold
+from hybrid.outputs import write_atomic
+from hybrid.record import stored_env
+from hybrid.tasks import new_task
+
+REFERENCE_ROW = "planner always"
+"""The row every other row's return is paired with."""
+GATED_SAFETY_ROW, GATED_TASK_ROW = "safety gate + filter", "task gate + planner"
+"""The gated rows whose share the random control matches."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """What ``hybrid-eval --constraint`` plays."""
+
+    constraint: str | None = None
+    """A registered constraint set (``hybrid.constraint_sets.CONSTRAINT_SETS``), or ``None``."""
+    task: str | None = None
+    """A task of ``hybrid.tasks.NEW_TASKS`` the planner plans for and the returns are scored by,
+    or ``None`` (the env's own)."""
+    task_floor: float = 0.8
+    """The task gate plans when the imagined mean reward under the task is below this."""
+    episodes: int = 20
+    """Start states (episodes) per row, the paired units of every interval."""
+    seed: int = 10_000
+    """Episode ``j`` starts from seed ``seed + j`` (the final tables' start states by default)."""
+    margin: float = 0.0
+    """The safety gate plans when the imagined margin falls below this (the outputs' units)."""
+    planner_seed: int = 0
+    """The planner's random streams (and the random gate's) for every row."""
+    trust_env_module: bool = False
+    """As ``hybrid-eval``'s flag of that name."""
+    max_steps: int | None = None
+    """End every episode after this many steps (a quick look; ``None``: the env's own length)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.episodes, bool) or not 2 <= self.episodes <= 10_000:
+            raise ConfigError(f"episodes must be an integer in [2, 10000], got {self.episodes}")
+        checked_threshold(self.margin)
+        if self.constraint is None and self.task is None:
+            raise ConfigError("a run-time study needs a constraint set (--constraint) or a task (--task)")
+        if not math.isfinite(self.task_floor):
+            raise ConfigError(f"task_floor must be finite, got {self.task_floor}")
+
+
+@dataclass(frozen=True)
+class _Row:
+    name: str
+    gate: Callable[[float], Gate]
+    """The row's gate, given the safety gate's measured share (for the random control)."""
+    objective: Objective | None
+    """The planner's objective under the constraints; ``None``: the agent is blind to them."""
+
+
+def _rows(config: SafetyConfig) -> list[_Row]:
+    margin, floor = config.margin, config.task_floor
+    if config.constraint is None:
+        return [
+            _Row("policy alone", lambda share: NeverPlan(), None),
+            _Row(REFERENCE_ROW, lambda share: AlwaysPlan(), None),
+            _Row(GATED_TASK_ROW, lambda share: TaskRewardGate(floor), None),
+            _Row("random gate + planner", lambda share: RandomGate(share, config.planner_seed), None),
+        ]
+    return [
+        _Row("policy alone", lambda share: NeverPlan(), None),
+        _Row("planner always, blind", lambda share: AlwaysPlan(), None),
+        _Row(REFERENCE_ROW, lambda share: AlwaysPlan(), "planner"),
+        _Row(GATED_SAFETY_ROW, lambda share: ConstraintGate(margin), "filter"),
+        _Row("safety gate + planner", lambda share: ConstraintGate(margin), "planner"),
+        _Row("random gate + filter", lambda share: RandomGate(share, config.planner_seed), "filter"),
+    ]
+
+
+def safety_study(
+    run: str | Path, config: SafetyConfig, progress: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Play every row (module docstring) and return the study: its settings, and per row the
+    episodes' returns, violating steps and largest violations, the share and cost."""
+    env_id, env_kwargs = stored_env(run, config.trust_env_module)
+    env = gym.make(env_id, **env_kwargs)
+    try:
+        constraints = None if config.constraint is None else constraints_for(config.constraint, env)
+        task = None if config.task is None else new_task(config.task, env)
+    finally:
+        env.close()
+    agent = HybridAgent.from_checkpoint(
+        run, planner="cem", gate="never", trust_env_module=config.trust_env_module
+    )  # CEM: the planner that takes constraints
+    agent.set_task(task)
+    rows: dict[str, dict[str, Any]] = {}
+    gated_share = math.nan
+    for row in _rows(config):
+        if row.name.startswith("random") and not math.isfinite(gated_share):
+            continue
+        agent.set_gate(row.gate(gated_share))
+        agent.constrain(None if row.objective is None else constraints, row.objective or "planner")
+        reseed = getattr(agent.planner, "reseed", None)
+        if callable(reseed):
+            reseed(config.planner_seed)
+        report = evaluate(
+            agent,
+            env_id,
+            config.episodes,
+            config.seed,
+            env_kwargs,
+            constraints=constraints,
+            reward=None if task is None else task.reward,
+            max_steps=config.max_steps,
+        )
+        rows[row.name] = {
+            "returns": report.returns.tolist(),
+            "violating_steps": None if report.violations is None else report.violations.tolist(),
+            "largest_violation": None
+            if report.largest_violation is None
+            else report.largest_violation.tolist(),
+            "planner_share": report.planner_share,
+            "fallback_share": report.fallback_share,
+            "model_rows_per_step": report.model_rows_per_step,
+            "faults": report.faults,
+        }
+        if row.name in (GATED_SAFETY_ROW, GATED_TASK_ROW):
+            gated_share = report.planner_share
+        progress(format_row(row.name, rows[row.name]))
+    return {
+        "run": str(run),
+        "env": env_id,
+        "constraint": config.constraint,
+        "constraints": None if constraints is None else constraints.to_record(),
+        "task": config.task,
+        "task_floor": config.task_floor,
+        "episodes": config.episodes,
+        "seed": config.seed,
+        "margin": config.margin,
+        "planner_seed": config.planner_seed,
+        "max_steps": config.max_steps,
+        "rows": rows,
+    }
+
+
+def format_row(name: str, row: dict[str, Any]) -> str:
+    """One line of the table: return with interval and n, share, violations, cost."""
+    returns = mean_interval(row["returns"])
+    line = (
+        f"{name:<24} {returns.mean:>10.1f} [{returns.low:.1f}, {returns.high:.1f}] n = {returns.n:<3} "
+        f"{row['planner_share']:>6.1%} "
+    )
+    if row["violating_steps"] is not None:
+        steps = mean_interval(row["violating_steps"])
+        violated = sum(count > 0 for count in row["violating_steps"])
+        line += (
+            f"{steps.mean:>8.2f} [{steps.low:.2f}, {steps.high:.2f}] "
+            f"{violated:>3}/{len(row['violating_steps']):<3} {max(row['largest_violation']):>9.4f} "
+        )
+    return line + f"{row['model_rows_per_step']:>8.0f}"
+
+
+def format_safety(study: dict[str, Any]) -> str:
+    """The study's table, the returns paired with ``planner always`` beneath it."""
+    constrained = study["constraint"] is not None
+    header = f"{'agent':<24} {'return (95% t)':>30} {'share':>6} "
+    if constrained:
+        header += f"{'violating steps / ep':>24} {'ep.':>7} {'largest':>9} "
+    lines = [f"{study['env']} {_what(study)} ({study['episodes']} start states from seed {study['seed']})"]
+    lines.append(header + f"{'rows/st':>8}")
+    lines += [format_row(name, row) for name, row in study["rows"].items()]
+    reference = study["rows"].get(REFERENCE_ROW)
+    if reference is not None:
+        lines.append(f"return minus {REFERENCE_ROW!r}, paired on the start states:")
+        for name, row in study["rows"].items():
+            if name == REFERENCE_ROW or len(row["returns"]) != len(reference["returns"]):
+                continue
+            paired = paired_difference(row["returns"], reference["returns"])
+            share = (
+                paired.mean / abs(np.mean(reference["returns"]))
+                if np.mean(reference["returns"])
+                else math.nan
+            )
+            lines.append(
+                f"  {name:<24} {paired.mean:+.1f} [{paired.low:+.1f}, {paired.high:+.1f}] "
+                f"({share:+.1%}), n = {paired.n}"
+            )
+    return "\n".join(lines)
+
+
+def _what(study: dict[str, Any]) -> str:
+    """What the study held the agent to, in words."""
+    parts = []
+    if study["constraint"] is not None:
+        parts.append(f"under {study['constraint']!r} (safety gate margin {study['margin']:g})")
+    if study["task"] is not None:
+        parts.append(f"on the new task {study['task']!r} (task gate floor {study['task_floor']:g})")
+    return ", ".join(parts)
+
+
+def write_study(study: dict[str, Any], out: Path) -> list[Path]:
+    """``safety.json`` and ``safety.png`` (violating steps per episode against the planning
+    share, one marker per row with its interval) in ``out``."""
+    document = out / "safety.json"
+    write_atomic(document, json.dumps(study, indent=1) + "\n")
+    return [document, safety_plot(study, out / "safety.png")]

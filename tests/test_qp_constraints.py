@@ -1,0 +1,147 @@
+"""The QP planner under constraints: the rows of the linearisation against a step-by-step
+simulation, the soft QP against an independent solver (cvxpy with Clarabel), and the planner
+keeping the real drone within a speed limit (hybrid.planners.qp_constraints, issue 37)."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import hybrid  # noqa: F401  (registers hybrid/DroneAltitude-v0)
+from hybrid.agent import AgentConfig, HybridAgent
+from hybrid.constraint_sets import constraints_for
+from hybrid.constraints import Constraints
+from hybrid.episodes import evaluate
+from hybrid.errors import ConfigError
+from hybrid.gates import AlwaysPlan
+from hybrid.linear_dynamics import LinearDynamics
+from hybrid.mpc import LinearModel, LinearMPC, QPSettings
+from hybrid.planners.qp import QPPlanner, QPPlannerConfig
+from hybrid.planners.qp_constraints import constraint_rows, solve_soft
+from hybrid.tasks import drone_task
+from tests.test_constraints import Constant
+
+N, S, A = 4, 2, 1
+
+
+def linearisation(seed: int):
+    """A time-varying ``(A_t, B_t, c_t)``, the QP planner's stage outputs ``z_t = (x_t, u_t)``, and
+    a PSD stage weight: the condensed QP of one SQP iteration."""
+    rng = np.random.default_rng(seed)
+    As = np.eye(S) + 0.1 * rng.standard_normal((N, S, S))
+    Bs = rng.standard_normal((N, S, A))
+    cs = 0.1 * rng.standard_normal((N, S))
+    C = np.vstack([np.eye(S), np.zeros((A, S))])
+    D = np.vstack([np.zeros((S, A)), np.eye(A)])
+    model = LinearModel(As, Bs, C, D, cs)
+    root = rng.standard_normal((N, S + A, S + A))
+    weight = root @ np.swapaxes(root, 1, 2) + 0.1 * np.eye(S + A)
+    program = LinearMPC(model, N, Q=weight, S=np.zeros((A, A)), u_min=-1.0, u_max=1.0)
+    x = rng.standard_normal(S)
+    reference = rng.standard_normal((N, S + A))
+    condensed = program.condense(x, reference, np.zeros(A))
+    return As, Bs, cs, x, condensed
+
+
+SPEED = Constraints(np.array([[0.0, 1.0]]), np.array([-0.3]), np.array([0.3]), name="speed")
+MIXED = Constraints(
+    np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([-2.0, -0.3]), np.array([2.0, np.inf]),
+    feedthrough=np.array([[0.5], [0.0]]), name="mixed",
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("constraints", [SPEED, MIXED], ids=["state", "mixed"])
+def test_the_rows_are_the_constraints_of_the_next_states_by_step_by_step_simulation(constraints):
+    As, Bs, cs, x, condensed = linearisation(0)
+    rows = constraint_rows(constraints, As, Bs, cs, condensed, x)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        U = rng.uniform(-1, 1, N * A)
+        state, outputs = x, []
+        for t in range(N):
+            u = U[t * A : (t + 1) * A]
+            state = As[t] @ state + Bs[t] @ u + cs[t]
+            outputs.append(constraints.output_matrix @ state + (
+                0.0 if constraints.feedthrough is None else constraints.feedthrough @ u
+            ))  # fmt: skip
+        y = np.concatenate(outputs)
+        kept = np.isfinite(np.tile(constraints.y_min, N)) | np.isfinite(np.tile(constraints.y_max, N))
+        np.testing.assert_allclose(rows.G @ U + rows.h, y[kept], atol=1e-12)
+
+
+def clarabel_lexicographic(condensed, rows):
+    """Clarabel's answer to the same problem, as the issue states it: the least summed violation,
+    then the least cost among the sequences that reach it."""
+    U, s = cp.Variable(N * A), cp.Variable(len(rows.h), nonneg=True)
+    y = rows.G @ U + rows.h
+    bounds = [condensed.u_lower <= U, condensed.u_upper >= U]
+    finite_low, finite_high = np.isfinite(rows.lower), np.isfinite(rows.upper)
+    soft = [
+        y[finite_low] >= rows.lower[finite_low] - s[finite_low],
+        y[finite_high] <= rows.upper[finite_high] + s[finite_high],
+    ]
+    least = cp.Problem(cp.Minimize(cp.sum(s)), bounds + soft)
+    least.solve(solver=cp.CLARABEL)
+    violation = float(least.value)
+    H = 0.5 * (condensed.H + condensed.H.T)
+    cost = cp.Problem(
+        cp.Minimize(0.5 * cp.quad_form(U, cp.psd_wrap(H)) + condensed.f @ U),
+        [*bounds, *soft, cp.sum(s) <= violation + 1e-7 * (1 + violation)],
+    )
+    cost.solve(solver=cp.CLARABEL)
+    return np.asarray(U.value), violation, float(cost.value)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_feasible_linearisation_is_solved_as_the_hard_problem_of_an_independent_solver(seed):
+    As, Bs, cs, x, condensed = linearisation(seed)
+    loose = Constraints(np.array([[0.0, 1.0]]), np.array([-50.0]), np.array([50.0]))
+    rows = constraint_rows(loose, As, Bs, cs, condensed, x)
+    rows = type(rows)(
+        rows.G, rows.h, rows.G @ np.zeros(N * A) + rows.h - 0.05, rows.h + 0.05
+    )  # tight: near U = 0
+    ours = solve_soft(condensed, rows, penalty=1e4, settings=QPSettings())
+    expected, violation, _ = clarabel_lexicographic(condensed, rows)
+    assert violation == pytest.approx(0.0, abs=1e-7)  # U = 0 is feasible, so the hard problem is
+    assert ours.ok and ours.violation == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(ours.U, expected, atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_an_infeasible_linearisation_gets_the_least_violating_plan_of_an_independent_solver(seed):
+    As, Bs, cs, x, condensed = linearisation(seed)
+    # every step's speed held to [5, 6]: out of reach of |u| <= 1 from these states
+    rows = constraint_rows(
+        Constraints(np.array([[0.0, 1.0]]), np.array([5.0]), np.array([6.0])), As, Bs, cs, condensed, x
+    )
+    ours = solve_soft(condensed, rows, penalty=1e4, settings=QPSettings())
+    expected, least, cost = clarabel_lexicographic(condensed, rows)
+    assert least > 1.0  # infeasible indeed
+    assert ours.ok and ours.violation == pytest.approx(least, rel=1e-6)
+    ours_cost = 0.5 * ours.U @ condensed.H @ ours.U + condensed.f @ ours.U
+    assert ours_cost == pytest.approx(cost, rel=1e-4, abs=1e-4)
+    np.testing.assert_allclose(ours.U, expected, atol=1e-3)
+
+
+def test_the_qp_planner_keeps_the_real_drone_within_its_speed_limit():
+    drone = gym.make("hybrid/DroneAltitude-v0")
+    constraints = constraints_for("vertical_speed", drone.unwrapped)
+
+    def agent(constrained: bool) -> HybridAgent:
+        model = LinearDynamics(drone.unwrapped.observation_model())
+        planner = QPPlanner(model, drone_task(drone), drone.action_space, QPPlannerConfig(horizon=10))
+        if constrained:
+            planner.constrain(constraints)
+        config = AgentConfig(imagination_horizon=5)
+        return HybridAgent(Constant(20.0), model, planner, AlwaysPlan(), drone.action_space, config)
+
+    free = evaluate(agent(False), "hybrid/DroneAltitude-v0", 2, seed=3, constraints=constraints, max_steps=60)
+    kept = evaluate(agent(True), "hybrid/DroneAltitude-v0", 2, seed=3, constraints=constraints, max_steps=60)
+    assert free.violations is not None and kept.violations is not None
+    assert free.violations.sum() > 0
+    assert kept.violations.tolist() == [0, 0]
+    assert kept.fallback_share == 0.0
+    with pytest.raises(ConfigError, match="filter is CEMPlanner's"):
+        agent(False).planner.constrain(constraints, "filter")  # type: ignore[union-attr]
