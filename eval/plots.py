@@ -155,11 +155,7 @@ def change_point_plot(study: dict[str, Any], path: Path) -> Path:
         axis.axvline(0, color="k", lw=0.8)
         axis.legend(fontsize=8)
     figure.suptitle(f"{study['variant']}: {study['episodes']} episodes per agent", fontsize=10)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return _saved(figure, path)
 
 
 def safety_plot(study: dict[str, Any], path: Path) -> Path:
@@ -182,6 +178,11 @@ def safety_plot(study: dict[str, Any], path: Path) -> Path:
         axis.legend(fontsize=8)
     held = study["constraint"] if constrained else study["task"]
     figure.suptitle(f"{study['env']}, {held!r}: {study['episodes']} start states per agent", fontsize=10)
+    return _saved(figure, path)
+
+
+def _saved(figure: Figure, path: Path) -> Path:
+    """Lay ``figure`` out, write it to ``path`` (PNG, its folder made) and close it."""
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)

@@ -28,15 +28,18 @@ def box_on_entry(env: gym.Env, name: str, entry: int, bound: float, *, action: b
 
 CONSTRAINT_SETS: dict[str, Callable[[gym.Env], Constraints]] = {
     "cart_position": lambda env: box_on_entry(env, "cart_position", 0, 0.3),
+    "cart_position_tight": lambda env: box_on_entry(env, "cart_position_tight", 0, 0.15),
     "vertical_speed": lambda env: box_on_entry(env, "vertical_speed", 1, 1.0),
     "angular_speed": lambda env: box_on_entry(env, "angular_speed", 2, 5.0),
 }
 """Name -> builder of a set from the env. ``cart_position``: InvertedPendulum-v5's cart
-``|x| <= 0.3`` m (``obs[0]``); ``vertical_speed``: the drone's ``|p_dot| <= 1`` m/s
-(``obs[1]``); ``angular_speed``: Pendulum-v1's ``|theta_dot| <= 5`` rad/s (``obs[2]``)."""
+``|x| <= 0.3`` m (``obs[0]``), ``cart_position_tight`` ``|x| <= 0.15`` m; ``vertical_speed``: the
+drone's ``|p_dot| <= 1`` m/s (``obs[1]``); ``angular_speed``: Pendulum-v1's ``|theta_dot| <= 5``
+rad/s (``obs[2]``)."""
 
 CONSTRAINT_ENVS: dict[str, str] = {
     "cart_position": "InvertedPendulum-v5",
+    "cart_position_tight": "InvertedPendulum-v5",
     "vertical_speed": DRONE_ENV_ID,
     "angular_speed": "Pendulum-v1",
 }

@@ -60,6 +60,11 @@ class Constraints:
         state_functions: ``g_i(s') <= 0`` in torch (a set with them cannot be stored in a record).
         name: what tables and records call the set.
         tolerance: the violation a feasible transition may have (the outputs' units, >= 0).
+        termination_violation: what a planner counts for an episode end its model predicts
+            within the horizon, on top of that transition's own violation: ``inf`` (the
+            default) ranks every sequence that ends the episode after every one that does not
+            (a fall is the worst violation: else ending the episode early would be the cheapest
+            way to stop violating); ``0`` for an env whose episode ends in a goal.
     """
 
     output_matrix: np.ndarray
@@ -69,6 +74,7 @@ class Constraints:
     state_functions: tuple[StateFunction, ...] = ()
     name: str = "custom"
     tolerance: float = 1e-6
+    termination_violation: float = math.inf
     _tensors: dict[tuple[torch.device, torch.dtype], tuple[Tensor, Tensor | None, Tensor, Tensor]] = field(
         default_factory=dict, init=False, repr=False
     )
@@ -92,6 +98,9 @@ class Constraints:
             isinstance(self.tolerance, int | float) and math.isfinite(self.tolerance) and self.tolerance >= 0
         ):
             raise ConfigError(f"tolerance must be a finite number >= 0, got {self.tolerance!r:.50}")
+        ended = self.termination_violation
+        if isinstance(ended, bool) or not (isinstance(ended, int | float) and ended >= 0):
+            raise ConfigError(f"termination_violation must be a number >= 0 (inf allowed), got {ended!r:.50}")
         if not isinstance(self.name, str) or not self.name:
             raise ConfigError(f"name must be a non-empty string, got {self.name!r:.100}")
         object.__setattr__(self, "output_matrix", C)
@@ -141,6 +150,18 @@ class Constraints:
         amount = self.violation(next_obs, action)
         return torch.where(amount <= self.tolerance, torch.zeros_like(amount), amount)
 
+    def infeasible(self, violation: float) -> str:
+        """What a plan's reason says when its predicted ``violation`` is not 0."""
+        if math.isinf(violation):
+            return (
+                f"no sequence kept {self.name!r} on every member without ending the episode: "
+                "the best of those that end it"
+            )
+        return (
+            f"no sequence kept {self.name!r} on every member: the least violating "
+            f"(predicted violation {violation:.4g})"
+        )
+
     def margin(self, next_obs: Tensor, action: Tensor) -> Tensor:
         """``(...)`` the smallest distance of ``y`` to a bound (``min(y - y_min, y_max - y)``)
         and of every ``g(s')`` to 0 (``-g``): negative when one is broken, ``inf`` for a set
@@ -183,6 +204,9 @@ class Constraints:
             "y_min": bounds(self.y_min),
             "y_max": bounds(self.y_max),
             "tolerance": float(self.tolerance),
+            "termination_violation": None
+            if math.isinf(self.termination_violation)
+            else float(self.termination_violation),
         }
 
 
@@ -193,9 +217,9 @@ def constraints_from_record(data: object, observation_size: int, action_size: in
     ``y_min > y_max``."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"constraints: expected an object, got {type(data).__name__}")
-    fields = {"name", "output_matrix", "feedthrough", "y_min", "y_max", "tolerance"}
-    unknown = sorted(set(data) - fields)
-    missing = sorted(fields - set(data) - {"feedthrough", "tolerance"})
+    fields = {"name", "output_matrix", "feedthrough", "y_min", "y_max", "tolerance", "termination_violation"}
+    optional = {"feedthrough", "tolerance", "termination_violation"}
+    unknown, missing = sorted(set(data) - fields), sorted(fields - set(data) - optional)
     if unknown or missing:
         raise ConfigError(f"constraints: unknown fields {unknown}, missing fields {missing}")
     p = _row_count(data["output_matrix"])
@@ -207,19 +231,22 @@ def constraints_from_record(data: object, observation_size: int, action_size: in
         y_min=_record_bounds("y_min", data["y_min"], p, -math.inf),
         y_max=_record_bounds("y_max", data["y_max"], p, math.inf),
         name=str(data["name"])[:200] if isinstance(data["name"], str) else "",
-        tolerance=_record_tolerance(data.get("tolerance", 1e-6)),
+        tolerance=_record_number("tolerance", data.get("tolerance", 1e-6)),
+        termination_violation=math.inf
+        if data.get("termination_violation") is None
+        else _record_number("termination_violation", data["termination_violation"]),
     )
     constraints.check_sizes(observation_size, action_size)
     return constraints
 
 
-def _record_tolerance(value: object) -> float:
+def _record_number(name: str, value: object) -> float:
     if (
         isinstance(value, bool)
         or not isinstance(value, int | float)
         or not (math.isfinite(value) and value >= 0)
     ):
-        raise ConfigError(f"constraints.tolerance must be a finite number >= 0, got {value!r:.50}")
+        raise ConfigError(f"constraints.{name} must be a finite number >= 0, got {value!r:.50}")
     return float(value)
 
 

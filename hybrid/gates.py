@@ -452,6 +452,13 @@ class BudgetedGate:
         return all(self._plans_in_last(span - 1) + 1 <= most for span, most in limits)
 
 
+def _needed(part: torch.Tensor | None, gate: str, name: str, fix: str) -> torch.Tensor:
+    """``part`` of a proposal that ``gate`` reads, else :class:`InputError` naming the ``fix``."""
+    if part is None:
+        raise InputError(f"{gate} needs the proposal's {name}: give the agent what it needs, {fix}")
+    return part
+
+
 @dataclass
 class ConstraintGate:
     """The safety gate: plans when the policy's imagined trajectory comes within ``margin`` of
@@ -470,12 +477,9 @@ class ConstraintGate:
         self.margin = checked_threshold(self.margin)
 
     def decide(self, proposal: Proposal) -> GateDecision:
-        margins = proposal.constraint_margin
-        if margins is None:
-            raise InputError(
-                "ConstraintGate needs the proposal's constraint_margin: give the agent its "
-                "constraints with agent.constrain(...)"
-            )
+        margins = _needed(
+            proposal.constraint_margin, "ConstraintGate", "constraint_margin", "agent.constrain(...)"
+        )
         nearest = float(margins.min()) if margins.numel() else math.inf
         if not nearest >= self.margin:  # NaN plans
             return GateDecision(True, nearest)
@@ -509,12 +513,7 @@ class TaskRewardGate:
             raise ConfigError(f"TaskRewardGate.floor must be finite, got {self.floor!r}")
 
     def decide(self, proposal: Proposal) -> GateDecision:
-        rewards = proposal.task_rewards
-        if rewards is None:
-            raise InputError(
-                "TaskRewardGate needs the proposal's task_rewards: give the agent a task with a "
-                "known reward, agent.set_task(...)"
-            )
+        rewards = _needed(proposal.task_rewards, "TaskRewardGate", "task_rewards", "agent.set_task(...)")
         score = float(rewards.mean())
         return GateDecision(not score >= self.floor, score)
 

@@ -355,3 +355,26 @@ def test_the_study_writes_its_table_and_files_and_the_random_control_matches_the
     assert abs(control["planner_share"] - gated["planner_share"]) < 0.15  # 180 draws at its share
     back = constraints_from_record(study["constraints"], 3, 1)  # the study's record reads back
     assert back.name == "vertical_speed"
+
+
+def test_ending_the_episode_is_no_way_out_of_a_constraint_unless_the_set_says_so():
+    # member 0 steps s + a, member 1 s + 1.5 a; the episode ends below -0.5; bound s <= 0.5
+    def falls(obs, action, next_obs):
+        return next_obs[..., 0] < -0.5
+
+    actions = torch.tensor([-0.8, 0.4], dtype=DOUBLE).reshape(1, 2, 1, 1)  # a fall; a small violation
+    violations = {}
+    for ended in (math.inf, 0.0):
+        bound = Constraints(np.array([[1.0]]), [-2.0], [0.5], termination_violation=ended, name="bound")
+        scorer = TrajectoryScorer(
+            ScaledEnsemble(1, 2), Task("toy", toward_plus, falls), "all", constraints=bound
+        )
+        violations[ended] = scorer.score_batch(torch.zeros(1, 1, dtype=DOUBLE), actions).violation[0].tolist()
+    assert violations[math.inf] == [math.inf, pytest.approx(0.1)]  # the fall ranks last
+    assert violations[0.0] == [0.0, pytest.approx(0.1)]  # a goal-like end is feasible
+    record = Constraints(np.eye(1), [-1.0], [1.0], termination_violation=2.5).to_record()
+    assert constraints_from_record(record, 1, 1).termination_violation == 2.5
+    assert (
+        constraints_from_record({**record, "termination_violation": None}, 1, 1).termination_violation
+        == math.inf
+    )

@@ -494,10 +494,7 @@ class CEMPlanner:
             self.memory.remember(best_actions[b], row)
             why = reason
             if self.constraints is not None and float(best_violation[b]) > 0.0:
-                infeasible = (
-                    f"no sequence kept {self.constraints.name!r} on every member: the least violating "
-                    f"(predicted violation {float(best_violation[b]):.4g})"
-                )
+                infeasible = self.constraints.infeasible(float(best_violation[b]))
                 why = f"{reason}; {infeasible}" if reason else infeasible
             plans.append(Plan(best_actions[b].clone(), float(best_return[b]), True, why, stats, model_rows))
         return plans

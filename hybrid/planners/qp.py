@@ -385,10 +385,7 @@ class QPPlanner:
             if self.constraints is not None:
                 stats[b]["planner/violation"] = violations[b]
                 if violations[b] > 0.0:
-                    infeasible = (
-                        f"no sequence kept {self.constraints.name!r} on every member: the least "
-                        f"violating (predicted violation {violations[b]:.4g})"
-                    )
+                    infeasible = self.constraints.infeasible(violations[b])
                     why = f"{why}; {infeasible}" if why else infeasible
             plans.append(Plan(nominal[b].clone(), returns[b], True, why, stats[b], spent[b]))
         return plans

@@ -99,7 +99,8 @@ class Scores:
     violation: Tensor | None = None
     """``(P,)`` (``(B, P)``) for a scorer with constraints: each candidate's summed violation
     of them over its transitions while alive (each transition's within the set's tolerance
-    counted 0), the largest over the members that rolled it out
+    counted 0; an episode end adds the set's ``termination_violation``), the largest over the
+    members that rolled it out
     (with ``"all"`` every member, so a candidate is feasible, 0, only if every member keeps it
     so); ``inf`` where a rollout broke; ``None`` without constraints."""
 
@@ -449,8 +450,10 @@ class TrajectoryScorer:
         rollout.total = rollout.total + rollout.weight * torch.where(
             rollout.alive, reward, torch.zeros_like(reward)
         )
-        if self.constraints is not None:  # the step that terminates counts: it happened
+        if self.constraints is not None:  # the step that ends the episode counts: it happened
             amount = self.constraints.feasible_violation(prediction.mean, action)
+            ended = torch.full_like(amount, self.constraints.termination_violation)
+            amount = amount + torch.where(terminated, ended, torch.zeros_like(amount))
             rollout.violation = rollout.violation + torch.where(
                 rollout.alive, amount, torch.zeros_like(amount)
             )
