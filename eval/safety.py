@@ -230,6 +230,17 @@ def format_safety(study: dict[str, Any]) -> str:
                 f"  {name:<24} {paired.mean:+.1f} [{paired.low:+.1f}, {paired.high:+.1f}] "
                 f"({share:+.1%}), n = {paired.n}"
             )
+    rows = study["rows"]
+    for gated, control in (
+        (GATED_SAFETY_ROW, "random gate + filter"),
+        (GATED_TASK_ROW, "random gate + planner"),
+    ):
+        if gated in rows and control in rows and len(rows[gated]["returns"]) == len(rows[control]["returns"]):
+            paired = paired_difference(rows[gated]["returns"], rows[control]["returns"])
+            lines.append(
+                f"{gated} minus its matched random control, paired: {paired.mean:+.1f} "
+                f"[{paired.low:+.1f}, {paired.high:+.1f}], {paired.positive} of n = {paired.n} positive"
+            )
     return "\n".join(lines)
 
 

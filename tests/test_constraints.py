@@ -378,3 +378,12 @@ def test_ending_the_episode_is_no_way_out_of_a_constraint_unless_the_set_says_so
         constraints_from_record({**record, "termination_violation": None}, 1, 1).termination_violation
         == math.inf
     )
+    # every sequence ends the episode: the plan says so, not a number
+    planner = CEMPlanner(
+        ScaledEnsemble(1, 2),
+        Task("toy", toward_plus, lambda o, a, n: n[..., 0] < 100.0),
+        gym.spaces.Box(-1, 1, (1,)),
+    )
+    planner.constrain(Constraints(np.eye(1), [-2.0], [0.5], name="bound"))
+    plan = planner.plan(torch.zeros(1))
+    assert "without ending the episode" in plan.reason and plan.stats["planner/violation"] == math.inf

@@ -559,7 +559,7 @@ class CEMPlanner:
         """``(B, P)`` each candidate's violation, NaN read as ``inf``; zeros without constraints."""
         if violation is None:
             return torch.zeros_like(returns)
-        return torch.nan_to_num(violation, nan=math.inf)
+        return torch.where(torch.isnan(violation), math.inf, violation)
 
     def _ranked(self, returns: Tensor, objective: Tensor, violation: Tensor) -> Tensor:
         """``(B, P)`` candidate indices best first: the least violation (a non-finite objective
