@@ -147,7 +147,7 @@ def imagine_batch(
         actions.append(action)
         if constraints is not None:
             margin = constraints.margin(members, action.expand(members.shape[0], -1, -1)).amin(dim=0)
-            margins.append(torch.where(torch.isnan(margin), -math.inf, margin))  # a NaN prediction is no margin
+            margins.append(torch.where(torch.isnan(margin), -math.inf, margin))  # NaN: no margin
         if task is not None and task.reward is not None:
             rewards.append(task.reward(state, action, members.mean(dim=0)).to(model.dtype))
         state = members.mean(dim=0)

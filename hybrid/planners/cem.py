@@ -26,6 +26,10 @@ iCEM (Pinneri et al. 2020) is the default: samples drawn with coloured noise alo
 ``shift_elites``, shifted one step into the slot's next plan; on top, ``policy_sequences``
 closed-loop rollouts of the planner's policy through the model are candidates of every
 iteration (TD-MPC2). Every plan counts its cost in model rows (:attr:`hybrid.core.Plan.model_rows`).
+
+Under constraints given at run time (:meth:`CEMPlanner.constrain`, docs/safety.md) candidates
+rank feasible first on every member, then by return or (the safety filter) by the closeness of
+their first action to the policy's.
 """
 
 from __future__ import annotations

@@ -421,7 +421,8 @@ class QPPlanner:
         pick's violation (zeros without constraints)."""
         if violation is None:
             return torch.argmax(returns, dim=1), [0.0] * len(returns)
-        amount = torch.where(torch.isfinite(returns), torch.where(torch.isnan(violation), math.inf, violation), math.inf)
+        known = torch.where(torch.isnan(violation), math.inf, violation)
+        amount = torch.where(torch.isfinite(returns), known, math.inf)
         least = amount == amount.min(dim=1, keepdim=True).values
         best = torch.argmax(torch.where(least, returns, torch.full_like(returns, -math.inf)), dim=1)
         return best, [float(amount[row, int(i)]) for row, i in enumerate(best)]

@@ -28,6 +28,11 @@ with ``value_pessimism = kappa``. A value fixes the discount: rewards are discou
 value makes the return ``-inf``, like a non-finite state: for an alive candidate, and for one
 that terminated earlier but ended on a finite state (the value failed on a valid input; else
 a broken value would make crashing the best plan). Without a value, nothing changes.
+
+**Constraints.** Given :class:`~hybrid.constraints.Constraints`, every imagined transition
+while alive adds its violation (0 within the set's tolerance; an episode end adds the set's
+``termination_violation``) to the candidate's, and :attr:`Scores.violation` is the largest over
+the members that rolled it out; the returns are unchanged.
 """
 
 from __future__ import annotations
