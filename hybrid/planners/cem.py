@@ -445,7 +445,7 @@ class CEMPlanner:
             best_violation = torch.where(improved, candidate_violation, best_violation)
             carried = population[torch.arange(B)[:, None], top[:, :kept_count]] if kept_count else None
             if config.update != "random_shooting":
-                weighed = self._weighed(objective, violation)
+                weighed = objective if self.constraints is None else self._weighed(objective, violation)
                 mean, std = self._update(mean, std, population, weighed, top, finite.sum(dim=1))
         if config.choose == "final_mean" and not reason:
             final = self.memory.clip(mean)
