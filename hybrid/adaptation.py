@@ -132,7 +132,7 @@ class AdaptationConfig:
     fallback after a failed plan (the chain's last link relies on nothing the model says). On by
     default: the corrected policy did at least as well as the uncorrected one on every changed
     world measured (98-99% of what the change cost the policy won back on the pushed and the
-    loaded drone) and within 0.1% of it in unchanged worlds (docs/gates_measured.md); ``False``: only
+    loaded drone) and within 0.1% of it in unchanged worlds (docs/adaptation_policy.md); ``False``: only
     the planners and the proposal see the adapted model."""
     gradient_steps: int = 1
     """``gradient``: Adam steps per refit."""

@@ -25,7 +25,7 @@ it hybrid's (a deletion removes the manifest last). The newest ``keep`` are kept
 Reading verifies every file against the manifest before anything is parsed; nothing is ever
 unpickled.
 
-A checkpoint hybrid did not write is untrusted input (docs/guarantees.md, "Trust"). The
+A checkpoint hybrid did not write is untrusted input (docs/trust.md). The
 manifest's sha256 sums prove *integrity* (every file is the one the manifest lists: no torn
 write, no bit rot), not *authenticity*: whoever can write the folder can rewrite the manifest.
 So reading trusts nothing it reads: manifest names must be plain file names of the layout

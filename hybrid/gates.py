@@ -314,7 +314,7 @@ class Budget:
     points above the target and plans everything 8 below it)."""
     step: float = 0.07
     """The integral controller's step: measured on simulated streams (``python -m
-    hybrid.eval.benchmarks.budget``, docs/gates_measured.md), 0.07 held every window of 200 within 5
+    hybrid.eval.benchmarks.budget``, docs/gates_sweeps.md), 0.07 held every window of 200 within 5
     points of 10, 20 and 30% and picked the top scores more often than gain 10 did."""
     gain: float = 10.0
     """The proportional controller's gain."""

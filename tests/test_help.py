@@ -35,6 +35,7 @@ def test_help_shows_the_grouped_flags_with_the_defaults_that_apply(capsys) -> No
             block = re.split(r"\n  --|\n\n", text[text.index(line) :], maxsplit=1)[0]
             shown = " ".join(block.split()).rsplit("(default: ", 1)[1].removesuffix(")")
             assert shown == repr(value if name != "preset" else "auto"), name
+            assert value is not True or "this flag turns it off" in " ".join(block.split()), name
         hidden = len(flatten_fields(TrainConfig())) - len(names)
         assert f"{hidden} more flags" in text and "--help-advanced" in text
         assert text.count("\n  --") == len(names)

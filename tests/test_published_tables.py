@@ -30,8 +30,14 @@ def references() -> list[tuple[str, str, str]]:
 
 def test_the_docs_name_the_render_commands_of_their_tables() -> None:
     names = {(doc, module) for doc, module, _ in references()}
-    assert {("README.md", "learning"), ("results.md", "final_tables"), ("critic.md", "final_tables")} <= names
-    assert ("gates_measured.md", "budget") in names
+    assert {
+        ("README.md", "learning"),
+        ("results_system2.md", "final_tables"),
+        ("results_system2.md", "pareto"),
+        ("critic.md", "final_tables"),
+        ("gates_sweeps.md", "budget"),
+        ("safety_measured.md", "safety"),
+    } <= names
 
 
 @pytest.mark.timeout(120)

@@ -97,3 +97,12 @@ def test_every_link_of_the_readme_and_docs_stays_in_the_repository_and_resolves(
             if not inside or not resolved.exists() or (anchor and anchor not in heading_anchors(resolved)):
                 broken.append(f"{page.name}: {link}")
     assert broken == []
+
+
+@pytest.mark.timeout(30)
+def test_the_readme_and_every_page_of_the_docs_stay_short() -> None:
+    """The README within 10 KB, each page of docs/ within 15 KB (decimal kilobytes): a guide a
+    newcomer reads, not a notebook; a longer topic splits into pages linked from its index."""
+    sizes = {page.name: len(page.read_bytes()) for page in (ROOT / "docs").glob("*.md")}
+    assert len(README.read_bytes()) <= 10_000
+    assert {name: size for name, size in sizes.items() if size > 15_000} == {}

@@ -165,7 +165,7 @@ class TrainConfig:
     the round every other visited state is labelled in cold-started ``plan_batch`` calls of
     ``label_batch`` states by the same planner (a failed plan gives no label). Batching pays
     most for the QP planner (32 states in one call cost 5x one state's plan, against 27x for
-    CEM, docs/results.md)."""
+    CEM, docs/results_speed.md)."""
     label_share: float = 0.2
     """With ``labels="gated"``: the share of the steps the gate does not plan at that are
     planned for a label anyway (drawn from the run's seed and the round)."""

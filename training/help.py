@@ -67,7 +67,10 @@ def short_help(config: TrainConfig, description: str) -> str:
         lines.append(f"{title}:")
         for name in names:
             value = getattr(config, name)
-            text = f"{first_sentence(docs[name])} (default: {value!r})"
+            sentence = first_sentence(docs[name])
+            if value is True:  # shown as --no-NAME, whose doc would read as its opposite
+                sentence = f"{sentence.removesuffix('.')}; this flag turns it off."
+            text = f"{sentence} (default: {value!r})"
             wrapped = textwrap.wrap(text, 100 - 30)
             lines.append(f"  {flag_names(name, value):<28}{wrapped[0]}")
             lines.extend(f"{'':30}{more}" for more in wrapped[1:])

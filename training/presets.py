@@ -45,7 +45,7 @@ _BALANCING: dict[str, Any] = {
 
 _DOUBLE_PENDULUM: dict[str, Any] = {
     # The balancing row with the critic of the current policy in place of the value of the data:
-    # with that value the policy stalled at about 450 from 5,500 env steps on (docs/results.md),
+    # with that value the policy stalled at about 450 from 5,500 env steps on (docs/results_training.md),
     # since it only imitated the planner. The critic's policy ascends Q at every replay state, and
     # TD3's exploration noise feeds the critic. Imitating the labels too (weight 1) left the
     # policy alone at 409.8 against 9,352.9 without (training seed 0, 20 start states,

@@ -7,8 +7,8 @@ rewritten (and the manifest re-hashed, as an attacker who can write the folder w
 the most calibration scores a record may hold (200,000), with 124,000 objects under an unknown
 key, and with a list of 5 million zeros (10 MB, under the 16 MB record limit). Each is loaded
 with ``HybridAgent.from_checkpoint`` twice: once timed (``time.process_time``), once under
-``tracemalloc`` for the peak of Python objects. Prints one line per case (docs/guarantees.md,
-"Trust", quotes them).
+``tracemalloc`` for the peak of Python objects. Prints one line per case (docs/trust.md
+quotes them).
 """
 
 from __future__ import annotations

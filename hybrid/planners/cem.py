@@ -96,7 +96,7 @@ written before them planned with; :func:`hybrid.record.migrate` fills them in so
 class SamplingConfig:
     """Settings of :class:`CEMPlanner`. The defaults are iCEM's (48 samples decaying by 1.25
     over 4 iterations, 8 policy sequences: 3,000 model rows a plan on a 5-member ensemble at
-    ``H = 15``), chosen on the measured return / cost front (docs/results.md, "System 2 at a
+    ``H = 15``), chosen on the measured return / cost front (docs/results_system2.md, "System 2 at a
     tenth of the cost"); plain CEM as it was the default is ``SamplingConfig(population=400,
     elites=40, iterations=5, **PLAIN_CEM)``."""
 

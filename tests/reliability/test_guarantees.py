@@ -1,4 +1,5 @@
-"""The Guarantees table (docs/guarantees.md) and the tests agree: every row of RELIABILITY.md (1-54) and the
+"""The Guarantees table (docs/guarantees.md, continued in docs/guarantees_more.md) and the tests
+agree: every row of RELIABILITY.md (1-54) and the
 ``act()`` invariant has a test marked ``@pytest.mark.reliability(row)``, and every test the
 table names exists and carries that row's marker."""
 
@@ -12,7 +13,7 @@ from pathlib import Path
 import pytest
 
 HERE = Path(__file__).resolve().parent
-README = HERE.parents[1] / "docs" / "guarantees.md"
+PAGES = [HERE.parents[1] / "docs" / name for name in ("guarantees.md", "guarantees_more.md")]
 ROWS: list[int | str] = ["invariant", *range(1, 55)]
 
 
@@ -32,10 +33,10 @@ def marked_tests() -> dict[int | str, set[str]]:
 
 
 def readme_table() -> dict[int | str, set[str]]:
-    """``{row: {"module.py::test_name", ...}}`` from the Guarantees table of docs/guarantees.md."""
-    section = README.read_text().split("## Guarantees", 1)[1].split("\n## ", 1)[0]
+    """``{row: {"module.py::test_name", ...}}`` from the Guarantees table of both pages."""
+    sections = [page.read_text().split("## Guarantees", 1)[1].split("\n## ", 1)[0] for page in PAGES]
     rows: dict[int | str, set[str]] = {}
-    for line in section.splitlines():
+    for line in "\n".join(sections).splitlines():
         cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
         if len(cells) < 3 or not re.fullmatch(r"\d+|invariant", cells[0]):
             continue
