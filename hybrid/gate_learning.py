@@ -1,14 +1,21 @@
 """Fitting the combined and learned gates from what training already has.
 
-**Labels of the learned gate** (:func:`thinking_benefit`). Every DAgger-labelled state ``s`` of
-a run holds the planner's action ``a_plan``; the policy proposes ``a_pi = pi(s)``. The model and
-the value estimate what each is worth: ``Q(s, a)`` is ``a`` then the policy in closed loop for
-``horizon - 1`` model steps on every ensemble member, discounted rewards plus ``gamma^H V`` of the
-end state (:meth:`~hybrid.planners.rollout.TrajectoryScorer.policy_returns`), and the label is
-``Q(s, a_plan) - Q(s, a_pi)``: the return thinking at ``s`` is predicted to gain, the same
-quantity the oracle measures on the true env (``hybrid.eval.oracle``). Only training-time data
-enters: the stored label states and actions, the run's model, value, policy and known reward;
-no env is stepped.
+**Labels of the learned gate** (:func:`thinking_benefit`, :func:`fit_gate`). At states ``s``
+of the newest round, which no fit of the policy has seen yet (the fit stage labels them before
+the policy is trained on the round), the planner makes a *fresh* plan on some of the ensemble's
+members (:meth:`~hybrid.models.dynamics.EnsembleDynamics.members`), and the label is scored on
+the *other* members: ``Q(s, a)`` is ``a`` then the policy in closed loop for ``horizon - 1``
+model steps on every scoring member, discounted rewards plus ``gamma^H V`` of the end state
+(:meth:`~hybrid.planners.rollout.TrajectoryScorer.policy_returns`), and the label is
+``Q(s, a_plan) - Q(s, pi(s))``: the return thinking at ``s`` is predicted to gain, the same
+quantity the oracle measures on the true env (``hybrid.eval.oracle``).
+
+Why so: labels at the states the policy was just distilled on are in-sample residuals that
+shrink toward zero, and a plan scored on the members it was optimised against is rewarded for
+the errors it exploited. The features the network reads are computed by the same models and
+policy the labels are (the round's refitted ensemble, the policy before its fit on the round).
+Only training-time data enters: the round's states and the run's model, value, policy, planner
+and known reward; no env is stepped.
 
 **Scales of the combined gate** (:func:`combined_scales`): each signal's
 :data:`~hybrid.gates.COMBINED_QUANTILE` over a training round's steps.
@@ -16,14 +23,15 @@ no env is stepped.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from hybrid.agent import ProposalPolicy, imagine_batch
-from hybrid.core import DynamicsModel, Task, ValueFunction
+from hybrid.core import DynamicsModel, Planner, Task, ValueFunction
+from hybrid.fresh_plans import plan_states
 from hybrid.gates import (
     COMBINED_QUANTILE,
     FEATURE_SIGNALS,
@@ -107,37 +115,66 @@ def gate_features(
     return torch.stack(rows)
 
 
+def split_models(model: DynamicsModel, seed: int) -> tuple[DynamicsModel, DynamicsModel, int]:
+    """``(planning model, scoring model, scoring members)``: an ensemble with ``E >= 2`` and
+    :meth:`~hybrid.models.dynamics.EnsembleDynamics.members` split at random (seeded) into
+    ``ceil(E / 2)`` planning members and the rest; any other model plans and scores on itself
+    (scoring members 0: an exact model has no errors for a plan to exploit)."""
+    members = getattr(model, "members", None)
+    if not callable(members) or model.ensemble_size < 2:
+        return model, model, 0
+    order = torch.randperm(model.ensemble_size, generator=torch.Generator().manual_seed(seed)).tolist()
+    half = (model.ensemble_size + 1) // 2
+    return members(sorted(order[:half])), members(sorted(order[half:])), model.ensemble_size - half
+
+
 def fit_gate(
     model: DynamicsModel,
     task: Task,
     value: ValueFunction | None,
     policy: ProposalPolicy,
     imagination_horizon: int,
-    label_obs: np.ndarray,
-    label_actions: np.ndarray,
+    planner_for: Callable[[DynamicsModel], Planner],
+    obs: np.ndarray,
     round_scores: Mapping[str, np.ndarray],
     signals: tuple[str, ...],
     config: BenefitConfig,
     fit: BenefitFitConfig,
+    plan_batch: int = 64,
 ) -> tuple[GateFit, dict[str, float]]:
     """The run's :class:`~hybrid.gates.GateFit`: the combined gate's scales from
-    ``round_scores``, the learned gate's network (reading ``signals``, see
-    :func:`feature_signals`) regressed on the benefit labels of the newest ``fit.max_states``
-    of ``label_obs (N, S)`` / ``label_actions (N, A)`` (none with fewer than
-    ``fit.least_states`` finite labels); and ``gate/...`` metrics."""
+    ``round_scores``, and the learned gate's network (reading ``signals``, see
+    :func:`feature_signals`) regressed on the benefit labels (module docstring) at
+    ``fit.max_states`` states evenly spaced over ``obs (N, S)``, the states of the newest round
+    that the policy has not been fitted on; fresh plans by ``planner_for(planning model)``
+    (:func:`split_models`, seeded by ``fit.seed``), ``plan_batch`` states per batch of
+    plans. No network with fewer than ``fit.least_states`` finite labels. Returns the fit and
+    ``gate/...`` metrics."""
     scales = combined_scales(round_scores)
-    obs = torch.as_tensor(label_obs[-fit.max_states :], dtype=model.dtype, device=model.device)
-    planned = torch.as_tensor(label_actions[-fit.max_states :], dtype=model.dtype, device=model.device)
-    metrics: dict[str, float] = {"gate/benefit_rows": float(len(obs))}
-    if len(obs) < fit.least_states:
+    picked = np.unique(np.linspace(0, len(obs) - 1, min(len(obs), fit.max_states)).round().astype(int))
+    states = torch.as_tensor(
+        np.asarray(obs)[picked] if len(obs) else obs, dtype=model.dtype, device=model.device
+    )
+    metrics: dict[str, float] = {"gate/benefit_rows": float(len(states))}
+    if len(states) < fit.least_states:
         return GateFit(scales), metrics
-    benefit = thinking_benefit(model, task, value, policy, obs, planned, fit.horizon)
-    finite = torch.isfinite(benefit)
+    planning, scoring, scoring_members = split_models(model, fit.seed)
+    metrics["gate/label_scoring_members"] = float(scoring_members)
+    planned, ok = plan_states(
+        planner_for(planning), policy, planning, states, imagination_horizon, plan_batch
+    )
+    benefit = thinking_benefit(
+        scoring, task, value, policy, states, planned.to(model.device, model.dtype), fit.horizon
+    )
+    finite = torch.isfinite(benefit) & ok.to(benefit.device)
+    metrics["gate/benefit_rows"] = float(finite.sum())
     if int(finite.sum()) < fit.least_states:
-        return GateFit(scales), {**metrics, "gate/benefit_rows": float(finite.sum())}
-    obs, benefit = obs[finite], benefit[finite]
-    features = gate_features(policy, model, value, obs, imagination_horizon, signals)
-    network = BenefitModel(features.shape[1], config)
+        return GateFit(scales), metrics
+    states, benefit = states[finite], benefit[finite]
+    features = gate_features(policy, model, value, states, imagination_horizon, signals)
+    with torch.random.fork_rng(devices=[]):  # the initial weights from the fit's seed alone
+        torch.manual_seed(fit.seed)
+        network = BenefitModel(features.shape[1], config)
     metrics.update(network.fit(features, benefit, fit))
     metrics["gate/benefit_positive_share"] = float((benefit > 0).double().mean())
     return GateFit(scales, network, signals), metrics

@@ -55,8 +55,9 @@ class BenefitFitConfig(FitSchedule):
     horizon: int = 20
     """Model steps of the two returns a label compares (the planner's first action or the
     policy's, then the policy), before the value's tail."""
-    max_states: int = 4096
-    """The newest labelled states a fit uses at most (the last rounds', nearest the final policy)."""
+    max_states: int = 256
+    """States of the newest round a fit labels at most (evenly spaced over the round): each
+    label costs a fresh plan (:mod:`hybrid.gate_learning`)."""
     least_states: int = 32
     """Fewer finite labels than this fit no model (the learned gate is then unavailable)."""
 

@@ -22,9 +22,11 @@ Shapes: ``S`` observation size, ``A`` action size, ``E`` members, ``B`` batch, `
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -221,6 +223,31 @@ class EnsembleDynamics(nn.Module):
             self.min_log_variance.add_(shift)
             self.max_log_variance.add_(shift)
         self.target_normalizer.set_statistics(target_mean, target_std)
+
+    def members(self, indices: Sequence[int]) -> EnsembleDynamics:
+        """A new ensemble of the members ``indices`` (copies of their weights, the same
+        normalisers, device and dtype): ``E' = len(indices)`` members that predict exactly as
+        those members of this one do. Planning on some members and scoring the plan on the
+        others keeps the score from rewarding the errors the plan exploited."""
+        chosen = [int(index) for index in indices]
+        if (
+            not chosen
+            or len(set(chosen)) != len(chosen)
+            or not all(0 <= i < self.ensemble_size for i in chosen)
+        ):
+            raise InputError(
+                f"members must be distinct indices in [0, {self.ensemble_size}), got {list(indices)}"
+            )
+        config = dataclasses.replace(self.config, ensemble_size=len(chosen), device=str(self.device))
+        subset = EnsembleDynamics(self.observation_size, self.action_size, config).to(self.dtype)
+        rows = torch.as_tensor(chosen, device=self.device)
+        per_member = ("hidden.", "head.", "min_log_variance", "max_log_variance")
+        state = {
+            key: value.index_select(0, rows) if key.startswith(per_member) else value
+            for key, value in self.state_dict().items()
+        }
+        subset.load_state_dict(state)
+        return subset
 
     def fit(self, transitions: TransitionData, config: FitConfig | None = None) -> dict[str, float]:
         """Train on ``transitions`` and return metrics; see :func:`fit_ensemble`."""

@@ -3,15 +3,18 @@ against a random gate on a known benefit, training-time data only, and the saved
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
+from hybrid import gate_learning
 from hybrid.agent import HybridAgent
 from hybrid.core import Proposal, Task
 from hybrid.errors import ConfigError
-from hybrid.gate_learning import combined_scales, fit_gate, thinking_benefit
+from hybrid.gate_learning import combined_scales, fit_gate, split_models, thinking_benefit
 from hybrid.gates import (
     COMBINED_QUANTILE,
     CombinedGate,
@@ -22,8 +25,14 @@ from hybrid.gates import (
     signal_features,
 )
 from hybrid.models.benefit import BenefitConfig, BenefitFitConfig, BenefitModel
+from hybrid.models.dynamics import EnsembleConfig, EnsembleDynamics
+from hybrid.models.policy import Policy
+from hybrid.planners import SamplingConfig, make_planner
 from hybrid.tasks import drone_task
+from hybrid.training import Trainer
+from hybrid.training import fitting as training_fitting
 from tests.fake_models import KnownValue, ScaledEnsemble
+from tests.runs import TINY
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -134,14 +143,19 @@ def test_the_learned_gate_beats_a_random_gate_at_the_same_share_on_a_known_benef
     assert test_benefit[planned].mean() > test_benefit[by_disagreement].mean()
 
 
+def small_cem(drone):
+    """A CEM planner factory on any model of the drone (the learned gate's fresh plans)."""
+    sampling = SamplingConfig(population=40, elites=5, iterations=2, horizon=8)
+    return lambda model: make_planner("cem", model, drone_task(drone), drone.action_space, sampling)
+
+
 def test_fit_gate_learns_from_training_data_alone(drone, exact, monkeypatch) -> None:
     def no_env(*args, **kwargs):
         raise AssertionError("fitting the learned gate made an env: its labels must not see one")
 
     monkeypatch.setattr(gym, "make", no_env)
     rng = np.random.default_rng(0)
-    label_obs = (rng.random((300, 3)) * [4.0, 2.0, 4.0]).astype(np.float32)
-    label_actions = (rng.random((300, 1)) * 20.0).astype(np.float32)
+    round_obs = (rng.random((300, 3)) * [4.0, 2.0, 4.0]).astype(np.float32)
     round_scores = {"disagreement": rng.random(50), "surprise": np.r_[np.zeros(10), rng.random(40)]}
     fit, metrics = fit_gate(
         exact,
@@ -149,25 +163,87 @@ def test_fit_gate_learns_from_training_data_alone(drone, exact, monkeypatch) -> 
         None,
         linear_policy,
         3,
-        label_obs,
-        label_actions,
+        small_cem(drone),
+        round_obs,
         round_scores,
         ("disagreement",),
         BenefitConfig(hidden_size=16),
         BenefitFitConfig(max_epochs=20, max_states=200),
     )
     assert fit.benefit is not None and fit.benefit_signals == ("disagreement",)
-    assert metrics["gate/benefit_rows"] == 200  # the newest max_states labels only
+    assert metrics["gate/benefit_rows"] == 200  # max_states of the round's states, each planned
+    assert metrics["gate/label_scoring_members"] == 0  # the exact model plans and scores on itself
     for name, scores in round_scores.items():
         assert fit.scales[name] == pytest.approx(np.quantile(scores, COMBINED_QUANTILE))
-    few_obs, few_actions = label_obs[:5], label_actions[:5]
     too_few, _ = fit_gate(
-        exact, drone_task(drone), None, linear_policy, 3, few_obs, few_actions, {}, ("disagreement",),
-        BenefitConfig(), BenefitFitConfig(),
+        exact, drone_task(drone), None, linear_policy, 3, small_cem(drone), round_obs[:5], {},
+        ("disagreement",), BenefitConfig(), BenefitFitConfig(),
     )  # fmt: skip
     assert too_few.benefit is None
     with pytest.raises(ConfigError, match="benefit model"):
         make_gate("learned", threshold=0.1, fit=too_few)
+
+
+def test_the_labels_plan_on_some_members_and_are_scored_on_the_others(drone, monkeypatch) -> None:
+    torch.manual_seed(0)
+    model = EnsembleDynamics(3, 1, EnsembleConfig(ensemble_size=4, hidden_size=16, hidden_layers=2))
+    planning, scoring, count = split_models(model, seed=3)
+    assert (planning.ensemble_size, scoring.ensemble_size, count) == (2, 2, 2)
+    obs = torch.rand(6, 3, dtype=torch.float32) * 4.0
+    action = torch.rand(6, 1) * 20.0
+    every = model.predict(obs, action).mean
+
+    def members_of(part) -> set[int]:
+        means = part.predict(obs, action).mean
+        return {e for e in range(4) for row in means if torch.allclose(row, every[e])}
+
+    plan_members, score_members = members_of(planning), members_of(scoring)
+    assert len(plan_members) == len(score_members) == 2 and plan_members.isdisjoint(score_members)
+    planned_on, scored_on = [], []
+    factory = small_cem(drone)
+
+    def recording_planner(part):
+        planned_on.append(members_of(part))
+        return factory(part)
+
+    real_benefit = gate_learning.thinking_benefit
+
+    def recording_benefit(part, *args, **kwargs):
+        scored_on.append(members_of(part))
+        return real_benefit(part, *args, **kwargs)
+
+    monkeypatch.setattr(gate_learning, "thinking_benefit", recording_benefit)
+    rng = np.random.default_rng(1)
+    round_obs = (rng.random((40, 3)) * [4.0, 2.0, 4.0]).astype(np.float32)
+    fit_gate(
+        model, drone_task(drone), None, linear_policy, 3, recording_planner, round_obs, {},
+        ("disagreement",), BenefitConfig(hidden_size=8),
+        BenefitFitConfig(max_epochs=2, least_states=8, seed=3),
+    )  # fmt: skip
+    assert planned_on == [plan_members] and scored_on == [score_members]
+
+
+@pytest.mark.timeout(300)
+def test_the_learned_gates_labels_are_at_states_no_policy_fit_has_seen(tmp_path, monkeypatch) -> None:
+    """In training, every round's benefit labels are at states the policy was never fitted on
+    (before that round's fit, which then does see them)."""
+    seen: set[bytes] = set()
+    overlaps: list[int] = []
+    real_fit, real_gate_fit = Policy.fit, training_fitting.fit_gates
+
+    def recording_fit(policy, obs, *args, **kwargs):
+        seen.update(row.tobytes() for row in np.asarray(obs, np.float32))
+        return real_fit(policy, obs, *args, **kwargs)
+
+    def recording_gate_fit(*args, **kwargs):
+        labelled = {row.tobytes() for row in np.asarray(args[6], np.float32)}
+        overlaps.append(len(labelled & seen) if labelled else -1)
+        return real_gate_fit(*args, **kwargs)
+
+    monkeypatch.setattr(Policy, "fit", recording_fit)
+    monkeypatch.setattr(training_fitting, "fit_gates", recording_gate_fit)
+    Trainer(dataclasses.replace(TINY, iterations=3, out=str(tmp_path / "run"))).train()
+    assert overlaps == [0, 0, 0] and seen  # three rounds, none of their states fitted before
 
 
 def test_the_combined_gate_thinks_when_any_signal_is_high_for_itself() -> None:

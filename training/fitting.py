@@ -4,6 +4,7 @@ gates are refitted on the whole replay buffer and the labels, each stream seeded
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import torch
@@ -14,6 +15,7 @@ from hybrid.gates import SIGNALS, combined_scores
 from hybrid.models.critic import actor_critic_updates
 from hybrid.models.value import ValueEnsemble
 from hybrid.planners import TrajectoryScorer
+from hybrid.training.collect import Round
 from hybrid.training.parts import RunParts
 from hybrid.training.run_state import RunState
 
@@ -67,29 +69,32 @@ def fit_policy(parts: RunParts, state: RunState, iteration: int, new_steps: int)
             parameter.requires_grad_(True)
 
 
-def fit_gate(
-    parts: RunParts, state: RunState, round_scores: dict[str, np.ndarray], iteration: int
-) -> dict[str, float]:
+def fit_gate(parts: RunParts, state: RunState, collected: Round, iteration: int) -> dict[str, float]:
     """Fit the combined gate's scales to the round's scores and the learned gate to the
-    labels' benefits under the freshly fitted models (:func:`~hybrid.gate_learning.fit_gate`),
-    into ``state.gate_fit``."""
+    benefit of thinking at the round's states (:func:`~hybrid.gate_learning.fit_gate`), into
+    ``state.gate_fit``. Runs after the ensemble's and the value's refits and *before* the
+    policy's, so that no fit of the policy has seen those states; the fresh plans are the next
+    round's planner's on half the ensemble. ``gate/fit_ms`` is the stage's wall time."""
     config = parts.config
     fit = dataclasses.replace(
         config.learned_gate_fit, seed=parts.stream(config.learned_gate_fit.seed, iteration + 1)
     )
+    start = time.perf_counter()
     state.gate_fit, metrics = fit_gates(
         parts.model,
         parts.task,
         parts.value,
         proposal_policy(parts.policy, parts.model),
         config.agent.imagination_horizon,
-        state.labels.obs,
-        state.labels.action,
-        {name: round_scores[name] for name in parts.round_signals},
+        lambda model: parts.planner(iteration + 1, model),
+        collected.transitions.obs,
+        {name: collected.scores[name] for name in parts.round_signals},
         parts.feature_signals,
         config.learned_gate,
         fit,
+        config.label_batch,
     )
+    metrics["gate/fit_ms"] = (time.perf_counter() - start) * 1e3
     return metrics
 
 

@@ -8,8 +8,9 @@ import time
 import numpy as np
 import torch
 
-from hybrid.agent import ActingPolicy, imagine_batch, proposal_policy
+from hybrid.agent import proposal_policy
 from hybrid.errors import ConfigError
+from hybrid.fresh_plans import plan_states as fresh_plans
 from hybrid.training.config import TrainConfig
 from hybrid.training.data import Labels
 from hybrid.training.parts import RunParts
@@ -43,29 +44,19 @@ def label(parts: RunParts, obs: np.ndarray, iteration: int) -> tuple[Labels, flo
 def plan_states(parts: RunParts, obs: np.ndarray, iteration: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Round ``iteration``'s planner on every row of ``obs (N, S)``, ``label_batch`` states
     per cold-started ``plan_batch`` call, seeded by the current policy's proposals (and, for
-    CEM, its sequences), as the acting agent's plans are:
+    CEM, its sequences), as the acting agent's plans are (:func:`hybrid.fresh_plans.plan_states`):
     ``(first actions (N, A), plan ok (N,), ms per state)``."""
     config = parts.config
     planner = parts.planner(iteration)
-    propose = proposal_policy(parts.policy, parts.model)
-    attach = getattr(planner, "attach_policy", None)
-    if callable(attach):  # CEM's policy sequences: the policy that acted in the round
-        attach(ActingPolicy(propose))
-    plan_batch = getattr(planner, "plan_batch", None)
-    if not callable(plan_batch):
+    if not callable(getattr(planner, "plan_batch", None)):
         raise ConfigError(
             f"--labels batched and --reanalyse need a planner with plan_batch; {config.planner} has none"
         )
-    actions = np.zeros((len(obs), parts.action_size), np.float32)
-    ok = np.zeros(len(obs), dtype=bool)
     start = time.perf_counter()
-    batch = config.label_batch
-    for first in range(0, len(obs), batch):
-        rows = torch.as_tensor(obs[first : first + batch], dtype=torch.float64)
-        planner.reset()
-        proposals = imagine_batch(propose, parts.model, rows, config.agent.imagination_horizon)
-        for offset, plan in enumerate(plan_batch(rows, proposals)):
-            if plan.ok:
-                actions[first + offset] = plan.actions[0].detach().cpu().float().numpy()
-                ok[first + offset] = True
-    return actions, ok, (time.perf_counter() - start) * 1e3 / max(len(obs), 1)
+    propose = proposal_policy(parts.policy, parts.model)
+    rows = torch.as_tensor(obs, dtype=torch.float64)
+    actions, ok = fresh_plans(
+        planner, propose, parts.model, rows, config.agent.imagination_horizon, config.label_batch
+    )
+    milliseconds = (time.perf_counter() - start) * 1e3 / max(len(obs), 1)
+    return actions.float().numpy().reshape(len(obs), parts.action_size), ok.numpy(), milliseconds

@@ -192,8 +192,8 @@ class Trainer:
         metrics.update(fit_value(parts, state, i))
         if relabels(config, i):
             state.labels, metrics["policy/relabel_ms"] = reanalyse(parts, state.labels, i + 1)
+        metrics.update(fit_gate(parts, state, collected, i))  # before the policy sees the round
         metrics.update(fit_policy(parts, state, i, len(collected.transitions)))
-        metrics.update(fit_gate(parts, state, collected.scores, i))
         scores = gate_scores(parts, state, collected.scores)
         state.scores = scores
         metrics["gate/score_mean"] = float(np.mean(scores)) if len(scores) else float("nan")

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from hybrid.agent import HybridAgent
-from hybrid.core import Gate, Planner, Task
+from hybrid.core import DynamicsModel, Gate, Planner, Task
 from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
 from hybrid.episodes import EvalReport, evaluate
@@ -185,14 +185,15 @@ class RunParts:
             self.config.sampling, seed=self.stream(self.config.sampling.seed, iteration)
         )
 
-    def planner(self, iteration: int) -> Planner:
+    def planner(self, iteration: int, model: DynamicsModel | None = None) -> Planner:
         """Round ``iteration``'s planner (``iteration == iterations``: the final agent's), with
-        the terminal value from round ``value_from_iteration`` on."""
+        the terminal value from round ``value_from_iteration`` on; on ``model`` when given (the
+        learned gate's labels plan on some of the members), else the run's ensemble."""
         config = self.config
         planning_value = min(config.value_from_iteration, config.iterations) <= iteration
         return make_planner(
             config.planner,
-            self.model,
+            self.model if model is None else model,
             self.task,
             self.action_space,
             self.sampling(iteration),
