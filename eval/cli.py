@@ -221,7 +221,8 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
     report = oracle(agent, env_id, args.oracle_config, args.sweep.gates or None, env_kwargs)
     document = {
         "states": len(report.benefit),
-        "helped_share": float((report.benefit > 0).mean()),
+        "helped_share": float(report.helped.mean()),
+        "helped_margin": args.oracle_config.helped_margin,
         "benefit_mean": float(report.benefit.mean()),
         "auroc": report.auroc,
         "regret": {

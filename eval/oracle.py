@@ -4,7 +4,9 @@ At sampled states of real policy-driven episodes the env is cloned twice; one co
 policy's action, the other the planner's, then both continue with the policy for ``horizon - 1``
 steps in the *true* env. The difference of the two returns is the true benefit of thinking at
 that state. For each gate signal we report the AUROC of its score against "thinking helped"
-(benefit > 0; 0.5 is chance) and, at each planner share, the regret of planning on the
+(a benefit above ``helped_margin`` of the policy's own return from the state, in magnitude:
+rounding-level gains at a state where both actions do the same are not "helped"; 0.5 is
+chance) and, at each planner share, the regret of planning on the
 highest-scored states instead of on the states where thinking helps most (the oracle).
 
 Cloning (:func:`clone`) is ``copy.deepcopy`` of the env (its wrappers, counters and random
@@ -50,11 +52,17 @@ class OracleConfig:
     """Steps of true-env return compared after the first action (policy after it)."""
     rates: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3, 0.5)
     """Planner shares at which the regret is reported."""
+    helped_margin: float = 0.01
+    """Thinking helped at a state when the benefit exceeds this share of ``|return|`` of the
+    policy's own action there (0: any gain, however small; on a default Pendulum run 84% of the
+    states gained between 0 and 0.002 of a 20-step return of about -10)."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "states_per_episode", "horizon"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"OracleConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.helped_margin) and self.helped_margin >= 0.0):
+            raise ConfigError(f"OracleConfig.helped_margin must be finite and >= 0, got {self.helped_margin}")
 
 
 @dataclass(frozen=True)
@@ -63,10 +71,12 @@ class OracleReport:
 
     benefit: np.ndarray
     """``(n,)`` true return with the planner's first action minus with the policy's."""
+    helped: np.ndarray
+    """``(n,)`` bool: the benefit exceeds ``helped_margin`` of the policy's ``|return|``."""
     scores: dict[str, np.ndarray]
     """Signal name -> ``(n,)`` gate scores at the same states."""
     auroc: dict[str, float]
-    """Signal name -> AUROC of its score against ``benefit > 0`` (NaN if one class is empty)."""
+    """Signal name -> AUROC of its score against :attr:`helped` (NaN if one class is empty)."""
     regret: dict[str, dict[float, float]]
     """Signal name -> planner share -> mean benefit per state that the oracle's choice gains
     over the signal's (0 is perfect)."""
@@ -192,6 +202,7 @@ def oracle(
     scorers = {name: signal_scorer(name, agent.gate_fit) for name in signals}
     env = gym.make(env_id, **(env_kwargs or {}))
     benefits: list[float] = []
+    baselines: list[float] = []
     scores: dict[str, list[float]] = {name: [] for name in signals}
     limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 200
     spacing = max(1, limit // config.states_per_episode)
@@ -209,15 +220,18 @@ def oracle(
                 with_plan = continued_return(clone(env), planned, continuer, config.horizon)
                 without = continued_return(clone(env), choice.action, continuer, config.horizon)
                 benefits.append(with_plan - without)
+                baselines.append(without)
             obs, _, terminated, truncated, _ = env.step(choice.action)
             if terminated or truncated:
                 break
     benefit = np.array(benefits)
+    helped = benefit > config.helped_margin * np.abs(np.array(baselines))
     score_arrays = {name: np.array(values) for name, values in scores.items()}
     return OracleReport(
         benefit=benefit,
+        helped=helped,
         scores=score_arrays,
-        auroc={name: auroc(values, benefit > 0) for name, values in score_arrays.items()},
+        auroc={name: auroc(values, helped) for name, values in score_arrays.items()},
         regret={
             name: {r: regret(values, benefit, r) for r in config.rates}
             for name, values in score_arrays.items()

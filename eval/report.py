@@ -62,20 +62,26 @@ def _section(run: Path, folder: Path) -> list[str]:
             "",
         ]
     if (folder / "oracle.json").is_file():
-        lines += _oracle_lines(json.loads((folder / "oracle.json").read_text()))
+        lines += oracle_lines(json.loads((folder / "oracle.json").read_text()))
     if (folder / "perturb.png").is_file():
         lines += ["Change point (signals, planner use and reward per step):", ""]
         lines += [f"![change point]({relative.as_posix()}/perturb.png)", ""]
     return lines
 
 
-def _oracle_lines(document: dict) -> list[str]:
+def _margin(document: dict) -> str:
+    """How "helped" was counted, for an oracle file that says (files before 0.9.1 do not: any gain)."""
+    margin = document.get("helped_margin")
+    return f" (by more than {float(margin):g} of the policy's |return|)" if margin else ""
+
+
+def oracle_lines(document: dict) -> list[str]:
     """The oracle's AUROC and regret per signal as a Markdown table."""
     rates = sorted({rate for values in document["regret"].values() for rate in values}, key=float)
     lines = [
         f"Oracle: n = {document['states']} sampled states, thinking helped at "
-        f"{document['helped_share']:.0%} of them (AUROC of each signal against that; NaN when no "
-        "state, or every state, was helped).",
+        f"{document['helped_share']:.0%} of them{_margin(document)} (AUROC of each signal against "
+        "that; NaN when no state, or every state, was helped).",
         "",
         "| signal | AUROC | " + " | ".join(f"regret @ {float(rate):g}" for rate in rates) + " |",
         "|---|---:|" + "---:|" * len(rates),

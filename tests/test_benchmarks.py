@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,12 +12,17 @@ import torch
 from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
+from hybrid.errors import ConfigError
+from hybrid.eval.benchmarks import gate_studies
 from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
 from hybrid.eval.benchmarks.act_path import files_entered
 from hybrid.eval.benchmarks.adaptation import play
 from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, render
 from hybrid.eval.benchmarks.planners import TimedModel, main, value_study
 from hybrid.eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
+from hybrid.eval.plots import format_table
+from hybrid.eval.report import oracle_lines
+from hybrid.eval.sweep import summarise
 from hybrid.gates import AlwaysPlan, NeverPlan
 from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.record import stored_env
@@ -143,3 +150,39 @@ def test_the_record_bounds_benchmark_loads_the_largest_record_and_refuses_the_ju
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3 and "loaded" in lines[0]
     assert all("refused (CheckpointCorruptError)" in line for line in lines[1:])
+
+
+def test_the_gate_study_render_prints_what_hybrid_eval_and_the_report_show(tmp_path, capsys) -> None:
+    rows = []
+    for seed in range(3):
+        cells = (("never", float("nan"), 0.0, -10.0), ("disagreement", 0.2, 0.2, -9.0))
+        for gate, target, share, value in cells:
+            rows.append(
+                {
+                    "gate": gate,
+                    "target": target,
+                    "seed": seed,
+                    "return_mean": value + seed,
+                    "planner_share": share,
+                    "ms_per_step": 1.0,
+                    "model_rows_per_step": 10.0,
+                }
+            )
+        rows.append({"gate": "random@disagreement", "target": 0.2, "seed": seed, "return_mean": -9.5 + seed,
+                     "planner_share": 0.2, "ms_per_step": 1.0, "model_rows_per_step": 10.0})  # fmt: skip
+    sweep_file = tmp_path / "sweep.json"
+    sweep_file.write_text(json.dumps({"columns": ["gate"], "rows": rows}))
+    gate_studies.main(["--render", str(sweep_file)])
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0] == "gate sweep sweep.json (9 cells, 3 seeds)"
+    assert printed[1:] == format_table(summarise(rows)).splitlines()
+    oracle_file = tmp_path / "oracle.json"
+    document = {"states": 4, "helped_share": 0.5, "helped_margin": 0.01, "auroc": {"disagreement": 0.75},
+                "regret": {"disagreement": {"0.1": 0.5}}}  # fmt: skip
+    oracle_file.write_text(json.dumps(document))
+    gate_studies.main(["--render", str(oracle_file)])
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[1:] == oracle_lines(document)[:-1] and "| disagreement | 0.750 | 0.5000 |" in printed
+    oracle_file.write_text(json.dumps({"rows": "not a list"}))
+    with pytest.raises(ConfigError, match="neither a sweep"):
+        gate_studies.main(["--render", str(oracle_file)])

@@ -55,6 +55,10 @@ def test_the_real_planner_changes_outcomes(trained) -> None:
     assert np.any(report.benefit != 0.0) and np.isfinite(report.benefit).all()
     for values in report.scores.values():
         assert values.shape == report.benefit.shape and (values >= 0).all()
+    assert not np.any(report.helped & (report.benefit <= 0.0))  # helped means a gain, by a margin
+    strict = OracleConfig(episodes=1, states_per_episode=8, horizon=10, helped_margin=1e12)
+    never_helped = oracle(agent, "hybrid/DroneAltitude-v0", strict)
+    assert not never_helped.helped.any() and all(np.isnan(v) for v in never_helped.auroc.values())
 
 
 SHARED_NOISE = np.random.default_rng(0)

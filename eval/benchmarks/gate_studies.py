@@ -1,0 +1,50 @@
+"""The tables of ``hybrid-eval``'s gate studies, printed again from their files: a gate sweep
+(``RUN/sweep/sweep.json``) or an oracle (``RUN/sweep/oracle.json``), as ``RUN/report.md`` shows
+them. The docs publish a study by committing its file under ``docs/results/`` and quoting:
+
+    python -m hybrid.eval.benchmarks.gate_studies --render docs/results/FILE.json
+
+A sweep's table: per gate and target, the return over the evaluation seeds (95% t-interval,
+``n`` seeds), the realised planner share and the paired difference to the matched random
+control (k of n seeds > 0). An oracle's: each signal's AUROC against "thinking helped" at the
+sampled states, and its regret at each planning share.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from hybrid.errors import ConfigError
+from hybrid.eval.plots import format_table
+from hybrid.eval.report import oracle_lines
+from hybrid.eval.sweep import summarise
+
+
+def render(document: dict[str, Any], name: str) -> str:
+    """A caption naming ``name``, then the study's table (a sweep's or an oracle's)."""
+    if isinstance(document.get("rows"), list):
+        rows = document["rows"]
+        seeds = len({row["seed"] for row in rows})
+        return f"gate sweep {name} ({len(rows)} cells, {seeds} seeds)\n" + format_table(summarise(rows))
+    if isinstance(document.get("auroc"), dict) and isinstance(document.get("regret"), dict):
+        return f"oracle {name}\n" + "\n".join(oracle_lines(document)).rstrip("\n")
+    raise ConfigError(f"{name}: neither a sweep (rows) nor an oracle (auroc, regret) of hybrid-eval")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--render", required=True, help="a sweep.json or oracle.json of hybrid-eval")
+    args = parser.parse_args(argv)
+    path = Path(args.render)
+    document = json.loads(path.read_text())  # sweep.json keeps NaN targets (never / always rows)
+    if not isinstance(document, dict):
+        raise ConfigError(f"{args.render}: expected a JSON object, got {type(document).__name__}")
+    print(render(document, path.name))
+
+
+if __name__ == "__main__":
+    main()
