@@ -230,6 +230,7 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
             for name, values in report.regret.items()
         },
         "benefit": report.benefit.tolist(),
+        "policy_return": report.policy_return.tolist(),
         "scores": {name: values.tolist() for name, values in report.scores.items()},
     }
     print(

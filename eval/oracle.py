@@ -4,9 +4,9 @@ At sampled states of real policy-driven episodes the env is cloned twice; one co
 policy's action, the other the planner's, then both continue with the policy for ``horizon - 1``
 steps in the *true* env. The difference of the two returns is the true benefit of thinking at
 that state. For each gate signal we report the AUROC of its score against "thinking helped"
-(a benefit above ``helped_margin`` of the policy's own return from the state, in magnitude:
-rounding-level gains at a state where both actions do the same are not "helped"; 0.5 is
-chance) and, at each planner share, the regret of planning on the
+(a benefit above ``helped_margin`` of the policy's typical return over the horizon, the mean
+``|return|`` over the sampled states: rounding-level gains where both actions do the same are
+not "helped"; 0.5 is chance) and, at each planner share, the regret of planning on the
 highest-scored states instead of on the states where thinking helps most (the oracle).
 
 Cloning (:func:`clone`) is ``copy.deepcopy`` of the env (its wrappers, counters and random
@@ -53,9 +53,10 @@ class OracleConfig:
     rates: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3, 0.5)
     """Planner shares at which the regret is reported."""
     helped_margin: float = 0.01
-    """Thinking helped at a state when the benefit exceeds this share of ``|return|`` of the
-    policy's own action there (0: any gain, however small; on a default Pendulum run 84% of the
-    states gained between 0 and 0.002 of a 20-step return of about -10)."""
+    """Thinking helped at a state when the benefit exceeds this share of the policy's mean
+    ``|return|`` over the sampled states (0: any gain, however small; on a default Pendulum run
+    84% of the states gained between 0 and 0.002, near the upright where a 20-step return is
+    nearly 0)."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "states_per_episode", "horizon"):
@@ -72,7 +73,9 @@ class OracleReport:
     benefit: np.ndarray
     """``(n,)`` true return with the planner's first action minus with the policy's."""
     helped: np.ndarray
-    """``(n,)`` bool: the benefit exceeds ``helped_margin`` of the policy's ``|return|``."""
+    """``(n,)`` bool: the benefit exceeds ``helped_margin`` of the policy's mean ``|return|``."""
+    policy_return: np.ndarray
+    """``(n,)`` the true return with the policy's own action (the benefit's baseline)."""
     scores: dict[str, np.ndarray]
     """Signal name -> ``(n,)`` gate scores at the same states."""
     auroc: dict[str, float]
@@ -225,11 +228,13 @@ def oracle(
             if terminated or truncated:
                 break
     benefit = np.array(benefits)
-    helped = benefit > config.helped_margin * np.abs(np.array(baselines))
+    baseline = np.array(baselines)
+    helped = benefit > config.helped_margin * float(np.abs(baseline).mean()) if len(baseline) else benefit > 0
     score_arrays = {name: np.array(values) for name, values in scores.items()}
     return OracleReport(
         benefit=benefit,
         helped=helped,
+        policy_return=baseline,
         scores=score_arrays,
         auroc={name: auroc(values, helped) for name, values in score_arrays.items()},
         regret={
