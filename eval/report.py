@@ -72,7 +72,7 @@ def _section(run: Path, folder: Path) -> list[str]:
 def _margin(document: dict) -> str:
     """How "helped" was counted, for an oracle file that says (files before 0.9.1 do not: any gain)."""
     margin = document.get("helped_margin")
-    return f" (by more than {float(margin):g} of the policy's mean |return|)" if margin else ""
+    return f", by more than {float(margin):g} of the policy's mean |return|" if margin else ""
 
 
 def oracle_lines(document: dict) -> list[str]:

@@ -4,6 +4,9 @@ them. The docs publish a study by committing its file under ``docs/results/`` an
 
     python -m hybrid.eval.benchmarks.gate_studies --render docs/results/FILE.json
 
+A sweep's render also redraws its return / share / ms front beside the file (``FILE.png``, the
+``pareto.png`` of ``hybrid-eval``).
+
 A sweep's table: per gate and target, the return over the evaluation seeds (95% t-interval,
 ``n`` seeds), the realised planner share and the paired difference to the matched random
 control (k of n seeds > 0). An oracle's: each signal's AUROC against "thinking helped" at the
@@ -19,17 +22,21 @@ from pathlib import Path
 from typing import Any
 
 from hybrid.errors import ConfigError
-from hybrid.eval.plots import format_table
+from hybrid.eval.plots import format_table, pareto_plot
 from hybrid.eval.report import oracle_lines
 from hybrid.eval.sweep import summarise
 
 
-def render(document: dict[str, Any], name: str) -> str:
-    """A caption naming ``name``, then the study's table (a sweep's or an oracle's)."""
+def render(document: dict[str, Any], name: str, figure: Path | None = None) -> str:
+    """A caption naming ``name``, then the study's table (a sweep's or an oracle's); a sweep's
+    front is drawn to ``figure`` when given."""
     if isinstance(document.get("rows"), list):
         rows = document["rows"]
         seeds = len({row["seed"] for row in rows})
-        return f"gate sweep {name} ({len(rows)} cells, {seeds} seeds)\n" + format_table(summarise(rows))
+        summary = summarise(rows)
+        if figure is not None:
+            pareto_plot(summary, figure, f"gate sweep {name}")
+        return f"gate sweep {name} ({len(rows)} cells, {seeds} seeds)\n" + format_table(summary)
     if isinstance(document.get("auroc"), dict) and isinstance(document.get("regret"), dict):
         return f"oracle {name}\n" + "\n".join(oracle_lines(document)).rstrip("\n")
     raise ConfigError(f"{name}: neither a sweep (rows) nor an oracle (auroc, regret) of hybrid-eval")
@@ -43,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     document = json.loads(path.read_text())  # sweep.json keeps NaN targets (never / always rows)
     if not isinstance(document, dict):
         raise ConfigError(f"{args.render}: expected a JSON object, got {type(document).__name__}")
-    print(render(document, path.name))
+    print(render(document, path.name, path.with_suffix(".png")))
 
 
 if __name__ == "__main__":
