@@ -225,6 +225,7 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
         "helped_margin": args.oracle_config.helped_margin,
         "benefit_mean": float(report.benefit.mean()),
         "auroc": report.auroc,
+        "rank_correlation": report.rank_correlation,
         "regret": {
             name: {str(rate): value for rate, value in values.items()}
             for name, values in report.regret.items()
@@ -238,10 +239,11 @@ def report_oracle(args: EvalArgs, out: Path) -> None:
         f"mean benefit {document['benefit_mean']:.3f}"
     )
     rates = args.oracle_config.rates
-    print(f"{'signal':<22} {'AUROC':>6} " + " ".join(f"{'regret@' + format(r, 'g'):>11}" for r in rates))
+    header = f"{'signal':<22} {'AUROC':>6} {'Spearman':>8} "
+    print(header + " ".join(f"{'regret@' + format(r, 'g'):>11}" for r in rates))
     for name in report.auroc:
         print(
-            f"{name:<22} {report.auroc[name]:>6.3f} "
+            f"{name:<22} {report.auroc[name]:>6.3f} {report.rank_correlation[name]:>8.3f} "
             + " ".join(f"{report.regret[name][r]:>11.4f}" for r in rates)
         )
     try:

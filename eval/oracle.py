@@ -32,7 +32,7 @@ import numpy as np
 
 from hybrid.agent import HybridAgent
 from hybrid.errors import ConfigError
-from hybrid.eval.stats import auroc
+from hybrid.eval.stats import auroc, rank_correlation
 from hybrid.gates import AlwaysPlan, NeverPlan, scorable_signals, signal_scorer
 from hybrid.models.policy import Policy
 
@@ -80,6 +80,8 @@ class OracleReport:
     """Signal name -> ``(n,)`` gate scores at the same states."""
     auroc: dict[str, float]
     """Signal name -> AUROC of its score against :attr:`helped` (NaN if one class is empty)."""
+    rank_correlation: dict[str, float]
+    """Signal name -> Spearman's correlation of its score with ``benefit`` (every state)."""
     regret: dict[str, dict[float, float]]
     """Signal name -> planner share -> mean benefit per state that the oracle's choice gains
     over the signal's (0 is perfect)."""
@@ -237,6 +239,7 @@ def oracle(
         policy_return=baseline,
         scores=score_arrays,
         auroc={name: auroc(values, helped) for name, values in score_arrays.items()},
+        rank_correlation={name: rank_correlation(values, benefit) for name, values in score_arrays.items()},
         regret={
             name: {r: regret(values, benefit, r) for r in config.rates}
             for name, values in score_arrays.items()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from hybrid.errors import ConfigError
 from hybrid.eval.plots import format_table
+from hybrid.eval.stats import rank_correlation
 from hybrid.eval.sweep import summarise
 from hybrid.outputs import write_atomic
 
@@ -76,18 +77,31 @@ def _margin(document: dict) -> str:
 
 
 def oracle_lines(document: dict) -> list[str]:
-    """The oracle's AUROC and regret per signal as a Markdown table."""
+    """The oracle's AUROC, Spearman correlation (from the file's, or from its benefits and
+    scores) and regret per signal as a Markdown table."""
     rates = sorted({rate for values in document["regret"].values() for rate in values}, key=float)
+    correlations = dict(document.get("rank_correlation") or {})
+    if not correlations and "benefit" in document and isinstance(document.get("scores"), dict):
+        benefit = document["benefit"]
+        correlations = {
+            name: rank_correlation(values, benefit) for name, values in document["scores"].items()
+        }
     lines = [
         f"Oracle: n = {document['states']} sampled states, thinking helped at "
         f"{document['helped_share']:.0%} of them{_margin(document)} (AUROC of each signal against "
-        "that; NaN when no state, or every state, was helped).",
+        "that; NaN when no state, or every state, was helped; Spearman: its rank correlation with "
+        "the benefit at every state).",
         "",
-        "| signal | AUROC | " + " | ".join(f"regret @ {float(rate):g}" for rate in rates) + " |",
-        "|---|---:|" + "---:|" * len(rates),
+        "| signal | AUROC | Spearman | " + " | ".join(f"regret @ {float(rate):g}" for rate in rates) + " |",
+        "|---|---:|---:|" + "---:|" * len(rates),
     ]
     for name, value in document["auroc"].items():
-        shown = "NaN" if value is None or math.isnan(float(value)) else f"{float(value):.3f}"
         regrets = " | ".join(f"{float(document['regret'][name][rate]):.4f}" for rate in rates)
-        lines.append(f"| {name} | {shown} | {regrets} |")
+        lines.append(f"| {name} | {_shown(value)} | {_shown(correlations.get(name))} | {regrets} |")
     return [*lines, ""]
+
+
+def _shown(value: object) -> str:
+    """A statistic to 3 decimals, ``NaN`` for a missing or NaN one."""
+    number = float(value) if isinstance(value, int | float) else math.nan
+    return "NaN" if math.isnan(number) else f"{number:.3f}"

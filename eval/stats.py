@@ -80,3 +80,12 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
         return math.nan
     statistic = stats.mannwhitneyu(scores[positive], scores[~positive], alternative="two-sided").statistic
     return float(statistic) / (int(positive.sum()) * int((~positive).sum()))
+
+
+def rank_correlation(scores: np.ndarray, benefit: np.ndarray) -> float:
+    """Spearman's correlation of ``scores (n,)`` and ``benefit (n,)`` (ties ranked by their mean
+    rank); NaN for fewer than 3 pairs or a constant side."""
+    scores, benefit = np.asarray(scores, dtype=np.float64), np.asarray(benefit, dtype=np.float64)
+    if len(scores) < 3 or np.ptp(scores) == 0.0 or np.ptp(benefit) == 0.0:
+        return math.nan
+    return float(stats.spearmanr(scores, benefit).statistic)

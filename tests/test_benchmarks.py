@@ -182,7 +182,7 @@ def test_the_gate_study_render_prints_what_hybrid_eval_and_the_report_show(tmp_p
     oracle_file.write_text(json.dumps(document))
     gate_studies.main(["--render", str(oracle_file)])
     printed = capsys.readouterr().out.splitlines()
-    assert printed[1:] == oracle_lines(document)[:-1] and "| disagreement | 0.750 | 0.5000 |" in printed
+    assert printed[1:] == oracle_lines(document)[:-1] and "| disagreement | 0.750 | NaN | 0.5000 |" in printed
     oracle_file.write_text(json.dumps({"rows": "not a list"}))
     with pytest.raises(ConfigError, match="neither a sweep"):
         gate_studies.main(["--render", str(oracle_file)])

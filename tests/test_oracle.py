@@ -56,6 +56,7 @@ def test_the_real_planner_changes_outcomes(trained) -> None:
     for values in report.scores.values():
         assert values.shape == report.benefit.shape and (values >= 0).all()
     assert not np.any(report.helped & (report.benefit <= 0.0))  # helped means a gain, by a margin
+    assert set(report.rank_correlation) == set(report.auroc)
     strict = OracleConfig(episodes=1, states_per_episode=8, horizon=10, helped_margin=1e12)
     never_helped = oracle(agent, "hybrid/DroneAltitude-v0", strict)
     assert not never_helped.helped.any() and all(np.isnan(v) for v in never_helped.auroc.values())

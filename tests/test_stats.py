@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hybrid.eval.stats import auroc, mean_interval, paired_difference
+from hybrid.eval.stats import auroc, mean_interval, paired_difference, rank_correlation
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -61,3 +61,24 @@ def test_auroc_equals_the_pairwise_probability() -> None:
     assert auroc(scores, positive) == pytest.approx(brute)
     assert auroc(np.arange(10.0), np.arange(10) >= 5) == 1.0
     assert np.isnan(auroc(np.arange(3.0), np.zeros(3, bool)))
+
+
+def test_rank_correlation_is_pearsons_of_the_ranks() -> None:
+    rng = np.random.default_rng(3)
+    scores, benefit = rng.normal(size=40), rng.normal(size=40)
+    benefit[:5] = 0.0  # ties, ranked by their mean rank
+
+    def ranks(values: np.ndarray) -> np.ndarray:
+        order = np.argsort(values, kind="stable")
+        ranked = np.empty(len(values))
+        ranked[order] = np.arange(len(values), dtype=float)
+        for value in np.unique(values):  # ties share their mean rank
+            ranked[values == value] = ranked[values == value].mean()
+        return ranked
+
+    expected = np.corrcoef(ranks(scores), ranks(benefit))[0, 1]
+    assert rank_correlation(scores, benefit) == pytest.approx(expected, abs=1e-12)
+    assert rank_correlation(scores, 2.0 * scores + 1.0) == pytest.approx(1.0)
+    assert math.isnan(rank_correlation(scores, np.zeros(40))) and math.isnan(
+        rank_correlation([1.0, 2.0], [1.0, 2.0])
+    )
