@@ -152,9 +152,7 @@ def fit_gate(
     ``gate/...`` metrics."""
     scales = combined_scales(round_scores)
     picked = np.unique(np.linspace(0, len(obs) - 1, min(len(obs), fit.max_states)).round().astype(int))
-    states = torch.as_tensor(
-        np.asarray(obs)[picked] if len(obs) else obs, dtype=model.dtype, device=model.device
-    )
+    states = torch.as_tensor(np.asarray(obs)[picked], dtype=model.dtype, device=model.device)
     metrics: dict[str, float] = {"gate/benefit_rows": float(len(states))}
     if len(states) < fit.least_states:
         return GateFit(scales), metrics

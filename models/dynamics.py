@@ -239,7 +239,8 @@ class EnsembleDynamics(nn.Module):
                 f"members must be distinct indices in [0, {self.ensemble_size}), got {list(indices)}"
             )
         config = dataclasses.replace(self.config, ensemble_size=len(chosen), device=str(self.device))
-        subset = EnsembleDynamics(self.observation_size, self.action_size, config).to(self.dtype)
+        with torch.random.fork_rng(devices=[]):  # its initial weights are replaced: draw none
+            subset = EnsembleDynamics(self.observation_size, self.action_size, config).to(self.dtype)
         rows = torch.as_tensor(chosen, device=self.device)
         per_member = ("hidden.", "head.", "min_log_variance", "max_log_variance")
         state = {

@@ -257,3 +257,22 @@ def test_the_forward_mode_jacobian_is_autograds_and_the_qp_planner_plans_the_sam
     backward = reverse.plan(torch.tensor([0.8, 0.6, 0.3]))
     assert forward.ok and backward.ok
     torch.testing.assert_close(forward.actions, backward.actions, rtol=1e-4, atol=1e-4)
+
+
+def test_a_members_subset_predicts_as_those_members_and_refuses_bad_indices() -> None:
+    torch.manual_seed(0)
+    model = EnsembleDynamics(3, 2, EnsembleConfig(ensemble_size=5, hidden_size=16, hidden_layers=2))
+    for parameter in model.parameters():
+        torch.nn.init.normal_(parameter, std=0.3)
+    obs, action = torch.randn(7, 3), torch.randn(7, 2)
+    every = model.predict(obs, action)
+    state = torch.random.get_rng_state()
+    subset = model.members([4, 1])
+    assert torch.equal(torch.random.get_rng_state(), state)  # the caller's random stream untouched
+    part = subset.predict(obs, action)
+    assert subset.ensemble_size == 2
+    for name in ("mean", "std", "reward"):
+        torch.testing.assert_close(getattr(part, name), getattr(every, name)[[4, 1]])
+    for bad in ([], [1, 1], [5], [-1]):
+        with pytest.raises(InputError, match="distinct indices"):
+            model.members(bad)
