@@ -35,7 +35,7 @@ def plan_states(
     actions: list[Tensor] = []
     ok: list[bool] = []
     for first in range(0, len(obs), batch):
-        rows = obs[first : first + batch].to(model.dtype)
+        rows = obs[first : first + batch]  # the planner casts (to its model's dtype) as it plans
         planner.reset()
         proposals = imagine_batch(policy, model, rows, imagination_horizon)
         if callable(plan_batch):

@@ -10,6 +10,7 @@ import torch
 
 from hybrid.checkpoint import read_checkpoint
 from hybrid.configs import flatten_fields
+from hybrid.models.benefit import BenefitFitConfig
 from hybrid.models.critic import ActorCriticFitConfig, CriticConfig
 from hybrid.models.dynamics import EnsembleConfig
 from hybrid.models.fitting import FitConfig
@@ -34,6 +35,7 @@ TINY = TrainConfig(
     sampling=SamplingConfig(population=100, elites=10, iterations=3),
     value=ValueConfig(ensemble_size=3, hidden_size=32),
     value_fit=ValueFitConfig(target_updates=4, max_epochs=3),
+    learned_gate_fit=BenefitFitConfig(max_states=48),
 )
 
 

@@ -13,6 +13,7 @@ import pytest
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import NeverPlan
+from hybrid.models.benefit import BenefitFitConfig
 from hybrid.models.critic import CriticConfig
 from hybrid.models.fitting import FitConfig
 from hybrid.training import TrainConfig, Trainer
@@ -32,6 +33,7 @@ SHORT = dataclasses.replace(
     hybrid_calibration_rounds=0,
     dynamics_fit=FitConfig(max_epochs=30),
     critic=CriticConfig(hidden_size=128),
+    learned_gate_fit=BenefitFitConfig(max_states=48),  # these runs use no learned gate
     progress=False,
 )
 """The preset cut to 3,500 steps: the planner on every step of round 0, then on a random 5% of

@@ -13,6 +13,7 @@ import pytest
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.gates import AlwaysPlan
+from hybrid.models.benefit import BenefitFitConfig
 from hybrid.planners import CEMPlanner
 from hybrid.training import TrainConfig, Trainer
 from hybrid.training.presets import with_preset
@@ -27,6 +28,7 @@ SHORT = dataclasses.replace(
     eval_episodes=0,
     hybrid_calibration_rounds=0,
     reanalyse="every_round",
+    learned_gate_fit=BenefitFitConfig(max_states=48),  # these runs use no learned gate
     progress=False,
 )
 """The preset (5-step CEM, the value from round 2) cut to 1,200 steps, every stored state

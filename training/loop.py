@@ -1,5 +1,6 @@
 """The outer loop: random seed steps -> fit the ensemble and the value -> act (planning, later
-gated) with DAgger labels from the planner -> refit the ensemble and the value -> distil the
+gated) with DAgger labels from the planner -> refit the ensemble and the value -> fit the gates
+(the learned gate's labels at the round's states, before the policy sees them) -> distil the
 labels into the policy -> calibrate the gate -> checkpoint -> repeat; then evaluate.
 
 :class:`Trainer` composes the stages, each a module of ``hybrid.training`` taking the run's

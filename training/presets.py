@@ -107,6 +107,7 @@ _SMOKE: dict[str, Any] = {
     "policy.heads": 2,
     "policy.hidden_size": 32,
     "policy_fit.max_epochs": 20,
+    "learned_gate_fit.max_states": 48,
     "sampling.horizon": 10,
     "sampling.population": 100,
     "sampling.elites": 10,
