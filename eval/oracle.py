@@ -231,7 +231,8 @@ def oracle(
                 break
     benefit = np.array(benefits)
     baseline = np.array(baselines)
-    helped = benefit > config.helped_margin * float(np.abs(baseline).mean()) if len(baseline) else benefit > 0
+    typical = float(np.abs(baseline).mean()) if len(baseline) else 0.0
+    helped = benefit > config.helped_margin * typical
     score_arrays = {name: np.array(values) for name, values in scores.items()}
     return OracleReport(
         benefit=benefit,

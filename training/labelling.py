@@ -59,4 +59,4 @@ def plan_states(parts: RunParts, obs: np.ndarray, iteration: int) -> tuple[np.nd
         planner, propose, parts.model, rows, config.agent.imagination_horizon, config.label_batch
     )
     milliseconds = (time.perf_counter() - start) * 1e3 / max(len(obs), 1)
-    return actions.float().numpy().reshape(len(obs), parts.action_size), ok.numpy(), milliseconds
+    return actions.float().numpy(), ok.numpy(), milliseconds
