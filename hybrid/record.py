@@ -18,7 +18,9 @@ Format versions (``hybrid.checkpoint.FORMAT_VERSION``, in the manifest and the r
 Fields added within a version keep what the older records meant (:func:`migrate`): sampling
 settings without the iCEM fields are plain CEM; a planning budget without a ``controller`` is
 the proportional one it was written with; a training config's ``env_kwargs`` written as JSON
-text (before 0.9) is read as the object it holds.
+text (before 0.9) is read as the object it holds. A field retired since is dropped on read: the QP
+planner's ``regularization_growth`` (before 0.10, when each SQP iteration had its own line
+search).
 """
 
 from __future__ import annotations
@@ -310,7 +312,8 @@ class RunRecord:
 def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
     """A record of format ``version`` as a version 2 record (module docstring); sampling
     settings without the iCEM fields keep the plain CEM they were written for (:data:`PLAIN_CEM`),
-    a budget without a controller the proportional one."""
+    a budget without a controller the proportional one; the QP settings lose the retired
+    ``regularization_growth``."""
     record = {key: value for key, value in record.items() if key != "format_version"}
     if version == 1:
         record["kind"] = "run"
@@ -320,6 +323,10 @@ def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
         settings = record.get(part)
         if isinstance(settings, dict) and isinstance(settings.get("sampling"), dict):
             record[part] = {**settings, "sampling": {**PLAIN_CEM, **settings["sampling"]}}
+        settings = record.get(part)
+        if isinstance(settings, dict) and isinstance(settings.get("qp"), dict):
+            retired = {key: value for key, value in settings["qp"].items() if key != "regularization_growth"}
+            record[part] = {**settings, "qp": retired}
     train = record.get("train")
     if isinstance(train, dict) and isinstance(train.get("env_kwargs"), str):
         record["train"] = {**train, "env_kwargs": parse_bounded(train["env_kwargs"], "train.env_kwargs")}

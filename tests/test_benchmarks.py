@@ -13,7 +13,7 @@ from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
-from hybrid.eval.benchmarks import gate_studies
+from hybrid.eval.benchmarks import gate_studies, pareto
 from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
 from hybrid.eval.benchmarks.act_path import files_entered
 from hybrid.eval.benchmarks.adaptation import play
@@ -65,6 +65,41 @@ def test_the_value_study_compares_every_configuration_on_the_same_episodes(train
     rows = {line.split("  ")[0].strip(): line for line in lines[2:]}
     assert set(rows) == {"CEM H15, no value", "CEM H15 + V", "CEM H5 + V", "QP H15, no value", "QP H5 + V"}
     assert "1.00x" in rows["CEM H15, no value"] and "0.33x" in rows["CEM H5 + V"]  # a third of the rows
+
+
+def test_the_front_pairs_cem_and_the_qp_planner_on_the_same_starts_and_renders_from_its_file(
+    trained, tmp_path
+) -> None:
+    """The pareto benchmark's QP rows: each episode's return is that of the same agent evaluated
+    by hand from the same start state, the rows per plan are the planner's own count, and the
+    file it writes renders the table it printed."""
+    out = tmp_path / "front.json"
+    with torch.no_grad():
+        results = pareto.measure(str(trained.run), ["icem-32x3+pi8", "qp-h10-k1"], 2, 20_000)
+    out.write_text(json.dumps(results))
+    cem_row, qp_row = results["rows"]
+    assert qp_row["qp"] == {"horizon": 10, "sqp_iterations": 1} and "sampling" in cem_row
+    base = HybridAgent.from_checkpoint(str(trained.run))
+    env = gym.make(stored_env(str(trained.run))[0])
+    planner = pareto.CountingPlanner(
+        pareto.QPPlanner(
+            base.model,
+            pareto.task_for(env),
+            env.action_space,
+            pareto.QPPlannerConfig(horizon=10, sqp_iterations=1, discount=base.planner.config.discount),
+            base.value,
+        )
+    )
+    agent = HybridAgent(
+        base.policy, base.model, planner, AlwaysPlan(), base.action_space, base.config, base.value
+    )
+    with torch.no_grad():
+        by_hand = evaluate(agent, stored_env(str(trained.run))[0], 2, 20_000)
+    np.testing.assert_allclose(qp_row["returns"], by_hand.returns, rtol=1e-5)
+    assert qp_row["model_rows_per_plan"] == planner.model_rows / planner.plans
+    table = pareto.render(json.loads(out.read_text())).splitlines()
+    assert table[2].startswith("icem-32x3+pi8") and "1.000x" in table[2]
+    assert table[3].startswith("qp-h10-k1") and f"{qp_row['model_rows_per_plan']:,.0f}" in table[3]
 
 
 def test_the_learning_benchmark_scores_policies_on_the_evaluation_start_states() -> None:

@@ -235,7 +235,9 @@ def test_the_forward_mode_jacobian_is_autograds_and_the_qp_planner_plans_the_sam
         torch.tensor([0.01, 0.02, -0.03, 0.4]), torch.tensor([0.5, 0.2, 1.5, 3.0])
     )
     z = torch.randn(12, 4)
-    expected, values = row_jacobians(lambda rows: model.predict(rows[:, :3], rows[:, 3:]).mean.mean(dim=0), z)
+    expected, values = row_jacobians(
+        lambda rows: model.predict(rows[:, :3], rows[:, 3:]).mean.mean(dim=0), z, outputs=3
+    )
     next_obs, jacobian = model.mean_jacobian(z[:, :3], z[:, 3:])
     torch.testing.assert_close(next_obs, values, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(jacobian, expected, rtol=1e-5, atol=1e-6)

@@ -211,13 +211,14 @@ def test_qp_model_rows_are_the_count_by_hand(propagation) -> None:
     Hq = config.horizon
 
     def scored(candidates: int) -> int:
-        """Scoring ``candidates``, each one's ensemble-mean path riding along on every member."""
-        per_member = -(-candidates // E) * E if propagation == "split" else candidates * E
-        return per_member * Hq + candidates * E * Hq
+        """Scoring ``candidates`` once: on every member, or spread over the members."""
+        return (-(-candidates // E) * E if propagation == "split" else candidates * E) * Hq
 
-    linearisation = Hq * E + S * Hq * E  # forward, one reverse pass per state (the path is scored)
-    quadratisation = Hq * E + (1 + S + A) * Hq * E  # the learned reward: forward, then 1 + (S + A) passes
-    by_hand = scored(1) + iterations * (linearisation + quadratisation + scored(2))
+    first_path = (Hq - 1) * E  # no warm start, no proposal: the box middle rolled out on the mean
+    linearisation = 2 * S * Hq * E  # forward and one reverse pass on S copies
+    quadratisation = 3 * (S + A) * Hq * E  # the learned reward: forward and two passes on S + A copies
+    final = scored(1 + iterations + 1)  # the box middle, each iterate, the half step toward the last
+    by_hand = first_path + iterations * (linearisation + quadratisation) + final
     assert plan.model_rows == by_hand
 
 

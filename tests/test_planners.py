@@ -223,7 +223,7 @@ def test_row_derivatives_match_torch_func_and_a_linear_cost_has_zero_curvature()
     net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.SiLU(), torch.nn.Linear(16, 3)).double()
     rows = torch.randn(6, 4, dtype=torch.float64)
     with torch.no_grad():
-        jacobians, values = row_jacobians(net, rows)
+        jacobians, values = row_jacobians(net, rows, outputs=3)
         cost = lambda x: (net(x) ** 2).sum(dim=1, keepdim=True)  # noqa: E731
         hessians, gradients = row_hessians(cost, rows)
         linear_hessians, linear_gradients = row_hessians(lambda x: x @ torch.ones(4, 1, dtype=x.dtype), rows)

@@ -5,7 +5,8 @@
     python -m hybrid.eval.benchmarks.pareto --render docs/results/pareto_ENV.json
 
 For each named setting of :data:`SETTINGS` (CEM as it was the default, a cheaper CEM, and iCEM
-at several sizes, with and without the policy's sequences), the run's own policy, model and
+at several sizes, with and without the policy's sequences) or of :data:`QP_SETTINGS` (the QP
+planner's horizon and SQP iterations, with the run's discount), the run's own policy, model and
 value act with the planner on every step of ``--episodes`` episodes, the same start states
 (seeds ``--seed + j``, never used in training) for every setting, in lockstep. Printed and
 written: the mean return with its 95% t-interval over the episodes (n printed), the paired
@@ -37,7 +38,7 @@ from hybrid.eval.stats import mean_interval, paired_difference
 from hybrid.gates import AlwaysPlan
 from hybrid.models.device import set_threads
 from hybrid.outputs import write_atomic
-from hybrid.planners import PLAIN_CEM, CEMPlanner
+from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig
 from hybrid.record import stored_env
 from hybrid.tasks import task_for
 
@@ -62,16 +63,27 @@ SETTINGS: dict[str, dict[str, Any]] = {
 """Setting name -> the :class:`~hybrid.planners.SamplingConfig` fields it sets (``icem-48x4+pi8``
 is the default since it was measured here; ``cem-400x5`` was the default before)."""
 
+QP_SETTINGS: dict[str, dict[str, Any]] = {
+    "qp-h10-k1": {"horizon": 10, "sqp_iterations": 1},
+    "qp-h10-k2": {"horizon": 10, "sqp_iterations": 2},
+    "qp-h10-k3": {"horizon": 10, "sqp_iterations": 3},
+    "qp-h15-k3": {"horizon": 15, "sqp_iterations": 3},
+}
+"""Setting name -> the :class:`~hybrid.planners.QPPlannerConfig` fields of a QP planner on the
+run's model and value (``qp-h15-k3`` is ``QPPlannerConfig()``'s horizon and iterations)."""
+
 
 class CountingPlanner:
     """Delegates to a planner and adds up its plans' model rows and wall time."""
 
-    def __init__(self, planner: CEMPlanner) -> None:
+    def __init__(self, planner: CEMPlanner | QPPlanner) -> None:
         self.planner = planner
         self.plans, self.model_rows, self.seconds = 0, 0, 0.0
 
     def attach_policy(self, policy: Any) -> None:
-        self.planner.attach_policy(policy)
+        """The CEM planner's policy sequences (a QP planner has none)."""
+        if isinstance(self.planner, CEMPlanner):
+            self.planner.attach_policy(policy)
 
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
         return self.plan_batch(obs[None], [proposal])[0]
@@ -102,10 +114,18 @@ def measure(run: str, names: Sequence[str], episodes: int, seed: int) -> dict[st
     env = gym.make(env_id, **env_kwargs)
     rows: list[dict[str, Any]] = []
     for name in names:
-        sampling = dataclasses.replace(base.planner.config, **SETTINGS[name])
-        planner = CountingPlanner(
-            CEMPlanner(base.model, task_for(env), env.action_space, sampling, base.value)
-        )
+        chosen: CEMPlanner | QPPlanner
+        if name in QP_SETTINGS:
+            settings = QPPlannerConfig(discount=base.planner.config.discount, **QP_SETTINGS[name])
+            chosen = QPPlanner(base.model, task_for(env), env.action_space, settings, base.value)
+            fields = {k: v for k, v in dataclasses.asdict(settings).items() if k in QP_SETTINGS[name]}
+        else:
+            sampling = dataclasses.replace(base.planner.config, **SETTINGS[name])
+            chosen = CEMPlanner(base.model, task_for(env), env.action_space, sampling, base.value)
+            fields = {
+                k: v for k, v in dataclasses.asdict(sampling).items() if k in SETTINGS[name] or k == "horizon"
+            }
+        planner = CountingPlanner(chosen)
         agent = HybridAgent(
             base.policy,
             base.model,
@@ -119,11 +139,7 @@ def measure(run: str, names: Sequence[str], episodes: int, seed: int) -> dict[st
         rows.append(
             {
                 "setting": name,
-                "sampling": {
-                    k: v
-                    for k, v in dataclasses.asdict(sampling).items()
-                    if k in SETTINGS[name] or k == "horizon"
-                },
+                "qp" if name in QP_SETTINGS else "sampling": fields,
                 "returns": report.returns.tolist(),
                 "model_rows_per_plan": planner.model_rows / max(planner.plans, 1),
                 "model_rows_per_step": report.model_rows_per_step,
@@ -178,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--render", help="print the table of a results file written by --out")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per setting")
     parser.add_argument("--seed", type=int, default=20_000, help="episode j resets with seed + j")
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=[*SETTINGS, *QP_SETTINGS])
     parser.add_argument("--out", help="write the results here (JSON)")
     args = parser.parse_args(argv)
     if args.render:

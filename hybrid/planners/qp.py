@@ -1,33 +1,51 @@
-"""The mission's "ProxSuite QP on a linearisation": sequential QP on the learned model.
+"""The mission's "ProxSuite QP on a linearisation": sequential QP on the learned model, in
+multiple shooting.
 
-Each iteration, around a nominal action sequence ``U_bar (H, A)`` and its ensemble-mean
-trajectory ``x_bar (H + 1, S)``:
+Each iteration, around a nominal action sequence ``U_bar (H, A)`` and states ``x_bar (H, S)``
+where it is linearised (not necessarily a rollout of ``U_bar``: multiple shooting lets each
+stage's linearisation point be its own):
 
 1. **Linearise** the ensemble-mean dynamics ``f(x, u) = mean_e f_e(x, u)`` at every
    ``(x_bar_t, u_bar_t)`` in one batched call: in forward mode where the model has
    ``mean_jacobian`` (:meth:`~hybrid.models.dynamics.EnsembleDynamics.mean_jacobian`: the
-   ``S + A`` tangents as extra rows of one pass), else one reverse pass per state dimension:
-   ``x_{t+1} ~ A_t x_t + B_t u_t + c_t`` with ``c_t = f(x_bar_t, u_bar_t) - A_t x_bar_t - B_t u_bar_t``.
+   ``S + A`` tangents as extra rows of one pass), else one reverse pass over ``S`` copies of
+   the rows (:func:`row_jacobians`): ``x_{t+1} ~ A_t x_t + B_t u_t + c_t`` with
+   ``c_t = f(x_bar_t, u_bar_t) - A_t x_bar_t - B_t u_bar_t``, so a defect between
+   ``f(x_bar_t, u_bar_t)`` and ``x_bar_{t+1}`` enters the QP through ``c_t``.
 2. **Quadratise** the stage cost ``l_t(z) = -discount^t r(x, u, f(x, u))`` in ``z = (x, u)``
-   (two reverse passes per row dimension): gradient ``g_t`` and Hessian ``W_t``, projected onto the
-   positive semi-definite cone (negative eigenvalues set to zero) plus ``regularization * I``,
-   a proximal term that keeps the step near the nominal where the model is trusted.
-3. **Solve** the time-varying condensed QP of :class:`~hybrid.mpc.LinearMPC` with outputs
-   ``y_t = z_t`` (``C = [I; 0]``, ``D = [0; I]``), ``Q_t = W_t / 2`` and reference
-   ``r_t = z_bar_t - W_t^{-1} g_t`` (so ``(y - r)^T Q (y - r)`` is the quadratic model up to a
-   constant), action bounds in ProxSuite's box.
-4. **Line search** on the model's predicted return (the
-   :class:`~hybrid.planners.rollout.TrajectoryScorer`): the steps ``U_bar + alpha (U_qp - U_bar)``
-   are scored in one batch; the best is kept if it beats the nominal, else the regularisation
-   grows and the iteration repeats.
+   (one call on ``S + A`` copies and two reverse passes, :func:`row_hessians`): gradient
+   ``g_t`` and Hessian ``W_t``, projected onto the positive semi-definite cone (negative
+   eigenvalues set to zero) plus ``regularization * I``, a proximal term that keeps the step
+   near the nominal where the model is trusted.
+3. **Solve** the time-varying condensed QP of :class:`~hybrid.mpc.LinearMPC` from the observed
+   ``x_0`` with outputs ``y_t = z_t`` (``C = [I; 0]``, ``D = [0; I]``), ``Q_t = W_t / 2`` and
+   reference ``r_t = z_bar_t - W_t^{-1} g_t`` (so ``(y - r)^T Q (y - r)`` is the quadratic
+   model up to a constant), action bounds in ProxSuite's box. Its solution ``U_k`` and the
+   states the linearisation predicts for it are the next iteration's nominal: no model call
+   between iterations (Gauss-Newton SQP with full steps; at a fixed point the states are a
+   rollout of the actions on the ensemble mean and the plan is a KKT point of the model's
+   problem).
+
+The iterations stop after ``sqp_iterations`` or when a QP moves no action by more than
+``relative_tolerance`` times ``1 + max |U|``. Then **one scoring on the model** (the
+:class:`~hybrid.planners.rollout.TrajectoryScorer`, one call per horizon step for every
+candidate) picks the plan among the known sequences (the proposal, the previous plan shifted
+by one), every iterate ``U_k``, and the steps ``U_0 + alpha (U_K - U_0)`` from the first
+nominal toward the last iterate: the plan is never predicted worse than the proposal or the
+warm start, and a QP that overshoots on a rough model costs only its candidate. A single-shooting SQP that
+rolled out and line-searched every iterate (hybrid <= 0.9) spent ``H`` sequential model calls
+per iteration for the same returns (docs/results_speed.md).
+
+The first nominal is the proposal, linearised along its imagined states, else the previous plan
+shifted by one along its path shifted (the plan's linear prediction, kept with it), else the box
+middle along a rollout on the ensemble mean.
 
 With a value ``V`` (:class:`~hybrid.core.ValueFunction`), the terminal cost ``-gamma^H V(x_H)``
 is quadratised at the nominal ``x_bar_H`` (its gradient and Hessian by autograd, the
 Hessian projected onto the PSD cone) and carried onto the last stage's ``z_{H-1}`` through
-``x_H ~ J_{H-1} z_{H-1} + c``: ``W_{H-1} += J^T W_V J``, ``g_{H-1} += J^T g_V``. The line search
-scores with the same terminal value (``hybrid.planners.rollout``).
+``x_H ~ J_{H-1} z_{H-1} + c``: ``W_{H-1} += J^T W_V J``, ``g_{H-1} += J^T g_V``. The scoring
+uses the same terminal value (``hybrid.planners.rollout``).
 
-The first nominal is the better-scored of the proposal and the previous plan shifted by one.
 When the first QP fails (non-finite linearisation, solver status other than solved) the plan
 falls back like ``LinearMPC``: previous plan shifted, else the proposal, else the box middle,
 with ``ok=False`` and the reason.
@@ -37,6 +55,7 @@ from __future__ import annotations
 
 import math
 import time
+import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -79,21 +98,20 @@ class QPPlannerConfig:
     sqp_iterations: int = 3
     """Linearise-solve-line-search rounds per plan."""
     step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
-    """Line-search steps ``alpha`` toward the QP solution, scored in one batch."""
+    """Steps ``alpha`` from the first nominal toward the last QP solution scored with the other
+    candidates (``alpha = 1`` is that solution, always scored)."""
     regularization: float = 1e-6
     """``rho``: added to the projected stage Hessians (a proximal pull toward the nominal)."""
-    regularization_growth: float = 100.0
-    """``rho`` is multiplied by this when no step improves the predicted return."""
     relative_tolerance: float = 1e-7
-    """Stop when a step improves the return by less than this times ``1 + |return|``."""
+    """Stop iterating when a QP moves no action by more than this times ``1 + max |U|``."""
     propagation: Propagation = "all"
-    """How the line search scores sequences on the ensemble (see ``hybrid.planners.rollout``)."""
+    """How the final scoring rolls sequences out on the ensemble (see ``hybrid.planners.rollout``)."""
     discount: float = 1.0
     """Per-step reward discount (with a value: its ``gamma``, see ``hybrid.planners.rollout``)."""
     value_pessimism: float = 0.0
     """``kappa``: the terminal value is the value members' ``mean - kappa std`` (with a value)."""
     time_budget_ms: float | None = None
-    """Wall-clock budget per plan, checked between iterations and inside the line search."""
+    """Wall-clock budget per plan, checked between iterations and inside every rollout."""
     settings: QPSettings = field(default_factory=QPSettings)
     """ProxSuite tolerances and iteration caps of each QP."""
     constraint_penalty: float = 1e4
@@ -112,10 +130,6 @@ class QPPlannerConfig:
             )
         if not (math.isfinite(self.regularization) and self.regularization > 0.0):
             raise ConfigError(f"regularization must be finite and > 0, got {self.regularization}")
-        if not (math.isfinite(self.regularization_growth) and self.regularization_growth > 1.0):
-            raise ConfigError(
-                f"regularization_growth must be finite and > 1, got {self.regularization_growth}"
-            )
         if not (math.isfinite(self.relative_tolerance) and self.relative_tolerance >= 0.0):
             raise ConfigError(f"relative_tolerance must be finite and >= 0, got {self.relative_tolerance}")
         if not (math.isfinite(self.value_pessimism) and self.value_pessimism >= 0.0):
@@ -147,45 +161,48 @@ class LocalModel:
 
 
 def row_jacobians(
-    function: Callable[[Tensor], Tensor], rows: Tensor, create_graph: bool = False
+    function: Callable[[Tensor], Tensor], rows: Tensor, outputs: int = 1, create_graph: bool = False
 ) -> tuple[Tensor, Tensor]:
-    """Jacobians ``(T, m, n)`` and values ``(T, m)`` of a row-wise ``function: (T, n) -> (T, m)``.
+    """Jacobians ``(T, m, n)`` and values ``(T, m)`` of a row-wise ``function: (T, n) -> (T, m)``
+    with ``m = outputs``.
 
-    One forward call for all ``T`` rows, then one reverse pass per output ``j``: row ``t`` of
-    the output depends only on row ``t`` of the input, so the gradient of output ``j`` summed
-    over the rows holds every row's ``j``-th Jacobian row. (The same numbers as
-    ``torch.func.jacrev`` of the summed function, which vmaps the ``m`` reverse passes: 2.5x
-    slower on the planner's ensemble at ``T = 10``, and ``vmap(jacrev(f))`` over single rows
-    copies the weights once per row and is ~10x slower on CPU.) With ``create_graph`` the
-    result is differentiable again (for :func:`row_hessians`). Works inside ``torch.no_grad``.
+    One call of ``function`` and one reverse pass for all ``T`` rows and ``m`` outputs:
+    ``function`` runs on the rows repeated ``m`` times, ``(m T, n)``, and the reverse pass is
+    of the sum of output ``j`` over the ``j``-th copy. Row ``t`` of the output depends only on
+    row ``t`` of the input, so that copy's gradient holds every row's ``j``-th Jacobian row.
+    (The numbers of ``torch.func.jacrev`` of each row, tested; a reverse pass per output, or
+    ``torch.func``'s vmapped passes, cost a call each, and on the planner's small rows a call's
+    dispatch is what costs.) With ``create_graph`` the result is differentiable again (for
+    :func:`row_hessians`). Works inside ``torch.no_grad``.
     """
+    T, m = rows.shape[0], outputs
     with torch.enable_grad():
         probe = rows if create_graph and rows.requires_grad else rows.detach().requires_grad_(True)
-        values = function(probe)
-        m = values.shape[1]
-        if not values.requires_grad:  # constant in the rows (e.g. the gradient of a linear cost)
-            zeros = torch.zeros(*values.shape, probe.shape[1], dtype=values.dtype, device=values.device)
+        copies = probe if m == 1 else probe.repeat(m, 1)  # copy j answers for output j
+        every = function(copies)
+        if every.shape != (m * T, m):
+            raise ValueError(f"function gave {tuple(every.shape)} for {m * T} rows, not ({m * T}, {m})")
+        values = every[:T]
+        if not every.requires_grad:  # constant in the rows (e.g. the gradient of a linear cost)
+            zeros = torch.zeros(T, m, rows.shape[1], dtype=values.dtype, device=values.device)
             return zeros, values.detach()
-        columns = [
-            torch.autograd.grad(
-                values[:, j].sum(),
-                probe,
-                retain_graph=create_graph or j < m - 1,
-                create_graph=create_graph,
-                materialize_grads=True,
-            )[0]
-            for j in range(m)
-        ]
-    return torch.stack(columns, dim=1), values if create_graph else values.detach()
+        diagonal = every.reshape(m, T, m).diagonal(dim1=0, dim2=2)  # (T, m): output j of copy j
+        (gradient,) = torch.autograd.grad(
+            diagonal.sum(), copies, create_graph=create_graph, materialize_grads=True
+        )
+        jacobians = gradient.reshape(m, T, -1).transpose(0, 1)  # (T, m, n)
+    return jacobians, values if create_graph else values.detach()
 
 
 def row_hessians(cost: Callable[[Tensor], Tensor], rows: Tensor) -> tuple[Tensor, Tensor]:
-    """Hessians ``(T, n, n)`` and gradients ``(T, n)`` of a row-wise scalar ``cost: (T, n) -> (T, 1)``."""
+    """Hessians ``(T, n, n)`` and gradients ``(T, n)`` of a row-wise scalar ``cost: (T, n) -> (T, 1)``:
+    :func:`row_jacobians` of the gradient, one call of ``cost`` on ``n T`` rows and two
+    reverse passes."""
 
     def gradients(x: Tensor) -> Tensor:
         return row_jacobians(cost, x, create_graph=True)[0][:, 0, :]
 
-    return row_jacobians(gradients, rows)
+    return row_jacobians(gradients, rows, outputs=rows.shape[1])
 
 
 class QPPlanner:
@@ -193,7 +210,7 @@ class QPPlanner:
 
     Args:
         model: the dynamics model; its ``predict`` must be differentiable by autograd.
-        task: known reward and termination (termination only enters the line search).
+        task: known reward and termination (termination only enters the scoring).
         action_space: a Box with finite bounds.
         config: the SQP settings.
         value: a terminal value (module docstring), or ``None``.
@@ -229,16 +246,21 @@ class QPPlanner:
         self._discounts = discount.to(model.device)
         """``(H + 1,)`` ``gamma^t``: the stages' weights, then the terminal value's."""
         self.rows_spent = 0
-        """The model's row evaluations of the linearisations (forward rows, and one per row of
-        each reverse pass); the scorer counts the line search's."""
+        """The model's row evaluations of the linearisations and the first rollouts (forward
+        rows, and one per row of each reverse pass); the scorer counts the final scoring's."""
         self.constraints: Constraints | None = None
+        self._scoring_seconds = 0.0
+        """How long the last final scoring took (one that ran out of time: at least as long as
+        the one before): the iterations stop where the time budget left would not cover it."""
+        self._paths: dict[int, Tensor] = {}
+        """Per slot where the plan :attr:`memory` keeps is linearised, ``(H, S)``: its linear
+        prediction (an iterate), interpolated (a step toward one), or its path (a known one)."""
 
     def constrain(self, constraints: Constraints | None, objective: Objective = "planner") -> None:
         """Plan under ``constraints`` from now on (``None``: none): each SQP iteration's QP
         takes them on its linearisation, soft with an exact penalty
-        (``hybrid.planners.qp_constraints``), and every comparison of sequences (the first
-        nominal, the line search, the acceptance of a step) ranks the least violation on the
-        worst member first, then the return. When no sequence is feasible the least violating
+        (``hybrid.planners.qp_constraints``), and the final scoring ranks the least violation
+        on the worst member first, then the return. When no sequence is feasible the least violating
         is the plan, and its reason says so. Only the ``"planner"`` objective: the QP filter
         is not built (:class:`ConfigError`; ``CEMPlanner`` has both)."""
         if objective != "planner":
@@ -257,12 +279,14 @@ class QPPlanner:
 
     def _check_work(self, S: int, A: int, members: int) -> None:
         """Refuse settings whose plan would exceed the work budget (``hybrid.models.limits``): an
-        upper bound of its model rows (per SQP iteration, a rollout, the reverse passes of the
-        linearisation and of a learned reward's quadratisation, and the line search's steps, on
-        every member) and of the solver's iterations times the condensed size squared."""
+        upper bound of its model rows (on every member and step: the first rollout; per SQP
+        iteration the linearisation's rows and passes and a learned reward's quadratisation;
+        the final scoring's candidates) and of the solver's iterations times the condensed size
+        squared."""
         config = self.config
-        H, steps = config.horizon, len(config.step_sizes)
-        rows = config.sqp_iterations * H * members * (1 + S + (2 + S + A) + steps + 1)
+        H, K, steps = config.horizon, config.sqp_iterations, len(config.step_sizes)
+        per_iteration = max(1 + S + A, 2 * S) + 3 * (S + A)
+        rows = H * members * (1 + K * per_iteration + 2 + K + steps)
         check_work(
             "QPPlanner", "model rows (SQP iterations x horizon x members x passes)", rows, MAX_PLAN_ROWS
         )
@@ -279,6 +303,10 @@ class QPPlanner:
     def reset(self, rows: Sequence[int] | None = None) -> None:
         """Forget the previous plan (the warm start) of ``rows``, of every slot when ``None``."""
         self.memory.clear(rows)
+        if rows is None:
+            self._paths.clear()
+        for row in rows or ():
+            self._paths.pop(int(row), None)
 
     def plan(self, obs: Tensor, proposal: Proposal | None = None) -> Plan:
         """Plan ``H`` actions from ``obs (S,)`` with slot 0's warm start, linearising first
@@ -293,9 +321,9 @@ class QPPlanner:
     ) -> list[Plan]:
         """Plan from each of ``obs (B, S)``, row ``b`` with warm-start slot ``rows[b]`` (default
         ``b``) and ``proposals[b]``: the plans :meth:`plan` gives row by row (up to the rounding
-        of larger model calls). The rows' SQP iterations run in lockstep: one rollout, one
-        linearisation and one line search for all rows still iterating, one ProxSuite QP per
-        row. A row stops on its own convergence or failure; the time budget is the batch's.
+        of larger model calls). The rows' SQP iterations run in lockstep: one linearisation for
+        all rows still iterating, one ProxSuite QP per row, then one scoring for all rows. A
+        row stops on its own convergence or failure; the time budget is the batch's.
         """
         obs = validated_batch(obs, self.model)
         return self._plan_rows(obs, batch_proposals(len(obs), proposals), batch_rows(len(obs), rows))
@@ -320,18 +348,25 @@ class QPPlanner:
                 spent[b] += each
 
         before = self._rows()
-        first = self._first_nominals(obs, priors, slots, deadline)
+        first = self._starts(obs, proposals, priors, slots, deadline)
         share(list(range(B)), before)
         if first is None:
-            why = f"{out_of_time} before any sequence was scored"
+            why = f"{out_of_time} before the first linearisation"
             return [self._fallback(priors[b], slots[b], why, stats[b], start, spent[b]) for b in range(B)]
-        nominal, paths, returns, violations = first
-        rho = [config.regularization] * B
-        reasons, solved, iterating = [""] * B, [False] * B, list(range(B))
+        known, starts = first
+        nominal = torch.stack([actions for actions, _ in starts])
+        paths = torch.stack([path for _, path in starts])
+        iterates: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(B)]
+        """Per row each iteration's QP solution ``(H, A)`` and its linear prediction ``(H, S)``."""
+        reasons, iterating = [""] * B, list(range(B))
         programs: dict[int, LinearMPC] = {}
         """Row ``b``'s QP: built at its first iteration, updated (new ``H``, warm start) after."""
         for iteration in range(config.sqp_iterations):
             if not iterating:
+                break
+            if deadline is not None and time.perf_counter() + self._scoring_seconds > deadline:
+                for b in iterating:  # the time left would not cover the final scoring
+                    reasons[b] = f"{out_of_time} after {iteration} iterations"
                 break
             before = self._rows()
             local = self.local_models(obs[iterating], nominal[iterating], deadline, paths[iterating])
@@ -340,78 +375,157 @@ class QPPlanner:
                 for b in iterating:
                     reasons[b] = f"{out_of_time} after {iteration} iterations"
                 break
-            candidates: dict[int, Tensor] = {}
+            still = []
             for b, row_model in zip(iterating, local, strict=True):
                 stats[b]["planner/sqp_iterations"] += 1
-                candidate, failure = self._solve(obs[b], nominal[b], row_model, rho[b], stats[b], programs, b)
+                candidate, failure = self._solve(
+                    obs[b], nominal[b], row_model, config.regularization, stats[b], programs, b
+                )
                 if candidate is None:
                     reasons[b] = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
-                else:
-                    solved[b], candidates[b] = True, candidate
-            searched = list(candidates)
-            iterating = []
-            if not searched:
-                break
-            before = self._rows()
-            steps = self._line_search(
-                obs[searched], nominal[searched], torch.stack(list(candidates.values())), deadline
-            )
-            share(searched, before)
-            if steps is None:
-                for b in searched:
-                    reasons[b] = f"{out_of_time} in the line search of iteration {iteration + 1}"
-                break
-            for b, (step_return, step_violation, step, path) in zip(searched, steps, strict=True):
-                gain = step_return - returns[b]
-                less_violation = step_violation < violations[b]
-                if less_violation or (step_violation == violations[b] and gain > 0):
-                    returns[b], violations[b] = step_return, step_violation
-                    nominal[b], paths[b] = step, path
-                else:
-                    rho[b] *= config.regularization_growth
-                if less_violation or not 0 <= gain <= config.relative_tolerance * (1 + abs(returns[b])):
-                    iterating.append(b)
+                    continue
+                change = float((candidate - nominal[b]).abs().max())
+                nominal[b] = candidate
+                paths[b] = self._predicted_states(obs[b], row_model, candidate)
+                iterates[b].append((candidate, paths[b].clone()))
+                if change > config.relative_tolerance * (1.0 + float(candidate.abs().max())):
+                    still.append(b)
+            iterating = still
+        before = self._rows()
+        final = [self._final_candidates(*row) for row in zip(known, starts, iterates, strict=True)]
+        width = max(len(row) for row in final)
+        # a row with fewer candidates repeats its first: argmax keeps the first of equal returns
+        padded = [row + row[:1] * (width - len(row)) for row in final]
+        candidates = torch.stack([torch.stack([actions for actions, _ in row]) for row in padded])
+        scoring = time.perf_counter()
+        with torch.no_grad():
+            scores = self.scorer.score_batch(obs, candidates, deadline)
+        elapsed = time.perf_counter() - scoring
+        self._scoring_seconds = elapsed if scores is not None else max(elapsed, self._scoring_seconds)
+        share(list(range(B)), before)
         plans = []
+        if scores is None:
+            best, violations = None, [0.0] * B
+        else:
+            best, violations = self._best(scores.returns, scores.violation)
         for b in range(B):
             stats[b]["planner/ms"] = (time.perf_counter() - start) * 1e3
-            stats[b]["planner/regularization"] = rho[b]
+            stats[b]["planner/regularization"] = config.regularization
             stats[b]["planner/batch"] = float(B)
-            if not solved[b] or returns[b] == -math.inf:
-                why = reasons[b] or "no action sequence had a finite predicted return"
-                plans.append(self._fallback(priors[b], slots[b], why, stats[b], start, spent[b]))
+            # a fallback is the first known sequence (the memory's order): its path is kept
+            if scores is None or best is None:
+                why = f"{out_of_time} in the final scoring"
+                plans.append(
+                    self._fallback(priors[b], slots[b], why, stats[b], start, spent[b], known[b][0][1])
+                )
                 continue
-            self.memory.remember(nominal[b], slots[b])
+            chosen = int(best[b])
+            value = float(scores.returns[b, chosen])
+            if not iterates[b] or value == -math.inf:
+                why = reasons[b] or "no action sequence had a finite predicted return"
+                plans.append(
+                    self._fallback(priors[b], slots[b], why, stats[b], start, spent[b], known[b][0][1])
+                )
+                continue
+            actions = candidates[b, chosen].clone()
+            self.memory.remember(actions, slots[b])
+            path = padded[b][chosen][1]
+            if path is None:
+                self._paths.pop(slots[b], None)
+            else:
+                self._paths[slots[b]] = path
             why = reasons[b]
             if self.constraints is not None:
                 stats[b]["planner/violation"] = violations[b]
                 if violations[b] > 0.0:
                     infeasible = self.constraints.infeasible(violations[b])
                     why = f"{why}; {infeasible}" if why else infeasible
-            plans.append(Plan(nominal[b].clone(), returns[b], True, why, stats[b], spent[b]))
+            plans.append(Plan(actions, value, True, why, stats[b], spent[b]))
         return plans
 
-    def _first_nominals(
-        self, obs: Tensor, priors: list[Tensor | None], slots: list[int], deadline: float | None
-    ) -> tuple[Tensor, Tensor, list[float], list[float]] | None:
-        """Per row the best-scored (:meth:`_best`) of its proposal and its shifted previous plan
-        (else the box middle), all rows scored in one call: ``(nominals (B, H, A), their
-        ensemble-mean paths (B, H, S), returns, violations)``; ``None`` past the deadline."""
-        rows = []
-        for prior, slot in zip(priors, slots, strict=True):
-            candidates = [c for c in (prior, self.memory.shifted(slot)) if c is not None]
-            rows.append(candidates or [self.memory.initial_mean(None, slot)])
-        width = max(len(candidates) for candidates in rows)
-        # a row with fewer candidates repeats its first: argmax keeps the first of equal returns
-        stacked = torch.stack([torch.stack(c + c[:1] * (width - len(c))) for c in rows])
-        with torch.no_grad():
-            scores = self.scorer.score_batch(obs, stacked, deadline, mean_paths=True)
-        if scores is None or scores.mean_paths is None:
+    def _starts(
+        self,
+        obs: Tensor,
+        proposals: list[Proposal | None],
+        priors: list[Tensor | None],
+        slots: list[int],
+        deadline: float | None,
+    ) -> tuple[list[list[tuple[Tensor, Tensor | None]]], list[tuple[Tensor, Tensor]]] | None:
+        """Per row of ``obs (B, S)``: the known sequences, each with the states ``(H, S)`` where
+        it is linearised (``None``: not known), and the first nominal, the last of them, with its
+        states; ``None`` when ``deadline`` passes.
+
+        The known sequences are the previous plan shifted one step (its path shifted) and the
+        proposal (its imagined states), each path padded with its last state and its first
+        replaced by the observation; else the box middle. The first nominal is the proposal,
+        made afresh from this state, else the shifted plan (the proposal measured better on
+        Pendulum: docs/results_speed.md); the first of them is what a fallback returns
+        (:meth:`SequenceMemory.fallback`). Where the first nominal's path is not known, the rows
+        that lack one roll it out on the ensemble mean (one model call per step for them all).
+        """
+        known: list[list[tuple[Tensor, Tensor | None]]] = []
+        for b, (proposal, prior, slot) in enumerate(zip(proposals, priors, slots, strict=True)):
+            row: list[tuple[Tensor, Tensor | None]] = []
+            shifted = self.memory.shifted(slot)
+            if shifted is not None:
+                previous = self._paths.get(slot)
+                row.append((shifted, None if previous is None else self._fitted_path(obs[b], previous[1:])))
+            if prior is not None and proposal is not None:
+                row.append((prior, self._fitted_path(obs[b], torch.as_tensor(proposal.states))))
+            known.append(row or [(self.memory.initial_mean(None, slot), None)])
+        unknown = [b for b, row in enumerate(known) if row[-1][1] is None]
+        if unknown:
+            nominal = torch.stack([known[b][-1][0] for b in unknown])
+            rolled = self._mean_paths(obs[unknown], nominal, deadline)
+            if rolled is None:
+                return None
+            for b, path in zip(unknown, rolled, strict=True):
+                known[b][-1] = (known[b][-1][0], path)
+        return known, [(row[-1][0], typing.cast(Tensor, row[-1][1])) for row in known]
+
+    def _fitted_path(self, obs: Tensor, path: Tensor) -> Tensor | None:
+        """``path (h, S)`` of states from ``obs (S,)`` on: its first replaced by ``obs``, cut or
+        padded (its last held) to ``(H, S)``; ``None`` when it is empty, misshapen or not finite."""
+        H = self.config.horizon
+        path = path.to(dtype=obs.dtype, device=obs.device)
+        if path.ndim != 2 or len(path) == 0 or path.shape[1:] != obs.shape:
             return None
-        best, violation = self._best(scores.returns, scores.violation)
-        picked = stacked[torch.arange(len(rows)), best].clone()
-        paths = scores.mean_paths[torch.arange(len(rows)), best]
-        returns = [float(scores.returns[b, int(best[b])]) for b in range(len(rows))]
-        return picked, paths, returns, violation
+        if not bool(torch.isfinite(path).all()):
+            return None
+        return torch.cat([obs[None], path[1:H], path[-1:].expand(max(0, H - len(path)), -1)])
+
+    @staticmethod
+    def _predicted_states(obs: Tensor, local: LocalModel, actions: Tensor) -> Tensor:
+        """``(H, S)`` the states ``x_0 = obs, x_{t+1} = A_t x_t + B_t u_t + c_t`` of ``actions (H,
+        A)`` on the linearisation ``local``: where the next iteration linearises."""
+        x = obs.double().cpu().numpy()
+        u = actions.double().cpu().numpy()
+        states = [x]
+        for t in range(len(u) - 1):
+            x = local.A[t] @ x + local.B[t] @ u[t] + local.c[t]
+            states.append(x)
+        return torch.as_tensor(np.stack(states), dtype=actions.dtype, device=actions.device)
+
+    def _final_candidates(
+        self,
+        known: list[tuple[Tensor, Tensor | None]],
+        start: tuple[Tensor, Tensor],
+        iterates: list[tuple[Tensor, Tensor]],
+    ) -> list[tuple[Tensor, Tensor | None]]:
+        """One row's sequences ``(H, A)`` to score, each with where it is linearised ``(H, S)``
+        when it is the next plan's warm start (``None``: rolled out then): the known sequences,
+        every iterate ``U_k`` (its linear prediction), and the steps ``start + alpha (U_K -
+        start)`` toward the last for each ``alpha < 1`` of :attr:`QPPlannerConfig.step_sizes`
+        (clipped to the box; the path interpolated alike)."""
+        if not iterates:
+            return known
+        (first, first_path), (last, last_path) = start, iterates[-1]
+        steps = [
+            (self.memory.clip(first + alpha * (last - first)), first_path + alpha * (last_path - first_path))
+            for alpha in self.config.step_sizes
+            if alpha < 1.0
+        ]
+        return [*known, *iterates, *steps]
 
     @staticmethod
     def _best(returns: Tensor, violation: Tensor | None) -> tuple[Tensor, list[float]]:
@@ -463,19 +577,14 @@ class QPPlanner:
         self, obs: Tensor, nominal: Tensor, deadline: float | None = None, paths: Tensor | None = None
     ) -> list[LocalModel] | None:
         """:meth:`local_model` for each row of ``obs (L, S)`` and ``nominal (L, H, A)``: one
-        model call per rollout step (none when the nominals' ensemble-mean ``paths (L, H, S)``
-        are given, as the line search returns them), one linearisation and one quadratisation
-        for all ``L H`` stages."""
+        model call per rollout step (none when the linearisation points ``paths (L, H, S)`` are
+        given), one linearisation and one quadratisation for all ``L H`` stages."""
         S = self.model.observation_size
         L, H = nominal.shape[:2]
         if paths is None:
-            states = [obs]
-            for t in range(H - 1):
-                if deadline is not None and time.perf_counter() > deadline:
-                    return None
-                with torch.no_grad():
-                    states.append(self._mean_step(torch.cat([states[-1], nominal[:, t]], dim=1)))
-            paths = torch.stack(states, dim=1)
+            paths = self._mean_paths(obs, nominal, deadline)
+            if paths is None:
+                return None
         z = torch.cat([paths.to(nominal.dtype), nominal], dim=2).reshape(L * H, -1)
         E = self.model.ensemble_size
         forward_mode = getattr(self.model, "mean_jacobian", None)
@@ -483,8 +592,8 @@ class QPPlanner:
             next_states, jacobian = forward_mode(z[:, :S], z[:, S:])
             self.rows_spent += (1 + z.shape[1]) * z.shape[0] * E  # each row and its tangent rows
         else:
-            jacobian, next_states = row_jacobians(self._mean_step, z)
-            self.rows_spent += S * z.shape[0] * E  # one reverse pass per state dimension
+            jacobian, next_states = row_jacobians(self._mean_step, z, outputs=S)
+            self.rows_spent += S * z.shape[0] * E  # one reverse pass over the S copies of the rows
         A, B = jacobian[..., :S], jacobian[..., S:]
         c = next_states - torch.einsum("tij,tj->ti", jacobian, z)
         if self.task.reward is not None:
@@ -497,7 +606,7 @@ class QPPlanner:
             g = (chain.transpose(1, 2) @ g[..., None])[..., 0]
         else:
             W, g = row_hessians(self._stage_costs, z)
-            self.rows_spent += (1 + z.shape[1]) * z.shape[0] * E  # the gradient's pass, then one per input
+            self.rows_spent += 2 * z.shape[1] * z.shape[0] * E  # the two reverse passes over the n copies
         n = z.shape[1]
         W = W.reshape(L, H, n, n) * self._discounts[:H, None, None]
         g = g.reshape(L, H, n) * self._discounts[:H, None]
@@ -517,6 +626,17 @@ class QPPlanner:
         )
         arrays = [v.detach().double().cpu().numpy() for v in parts]
         return [LocalModel(*(array[row] for array in arrays)) for row in range(L)]
+
+    def _mean_paths(self, obs: Tensor, nominal: Tensor, deadline: float | None) -> Tensor | None:
+        """``(L, H, S)`` the states ``s_0 = obs, s_{t+1} = mean_e f_e(s_t, a_t)`` of ``nominal (L,
+        H, A)`` from ``obs (L, S)``, one model call per step; ``None`` past ``deadline``."""
+        states = [obs]
+        for t in range(nominal.shape[1] - 1):
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            with torch.no_grad():
+                states.append(self._mean_step(torch.cat([states[-1], nominal[:, t]], dim=1)))
+        return torch.stack(states, dim=1)
 
     def _terminal_costs(self, terminal_states: Tensor) -> tuple[Tensor, Tensor]:
         """The terminal cost ``-V(x)`` at ``terminal_states (L, S)``: its Hessians ``(L, S, S)``
@@ -611,25 +731,6 @@ class QPPlanner:
         U = solution.U.reshape(self.config.horizon, self.model.action_size)
         return torch.tensor(U, dtype=self.model.dtype, device=self.model.device), ""
 
-    def _line_search(
-        self, obs: Tensor, nominal: Tensor, candidate: Tensor, deadline: float | None
-    ) -> list[tuple[float, float, Tensor, Tensor]] | None:
-        """Per row of ``obs (L, S)`` the best (:meth:`_best`) ``(return, violation, actions (H,
-        A), its ensemble-mean path (H, S))`` of the steps from ``nominal (L, H, A)`` toward
-        ``candidate (L, H, A)``, all scored in one call; ``None`` past the deadline."""
-        alphas = torch.tensor(self.config.step_sizes, dtype=nominal.dtype, device=nominal.device)
-        steps = nominal[:, None] + alphas[None, :, None, None] * (candidate - nominal)[:, None]
-        steps = self.memory.clip(steps)
-        with torch.no_grad():
-            scores = self.scorer.score_batch(obs, steps, deadline, mean_paths=True)
-        if scores is None or scores.mean_paths is None:
-            return None
-        best, violation = self._best(scores.returns, scores.violation)
-        return [
-            (float(scores.returns[row, i]), violation[row], steps[row, i], scores.mean_paths[row, i])
-            for row, i in enumerate(best.tolist())
-        ]
-
     def _fallback(
         self,
         prior: Tensor | None,
@@ -638,6 +739,13 @@ class QPPlanner:
         stats: dict[str, float],
         start: float,
         model_rows: int,
+        path: Tensor | None = None,
     ) -> Plan:
+        """The fallback plan (:meth:`SequenceMemory.fallback`, remembered), with ``path (H,
+        S)`` where it is linearised next if known."""
         stats["planner/ms"] = (time.perf_counter() - start) * 1e3
+        if path is None:
+            self._paths.pop(row, None)
+        else:
+            self._paths[row] = path
         return Plan(self.memory.fallback(prior, row), -math.inf, False, reason, stats, model_rows)
