@@ -13,7 +13,7 @@ from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
-from hybrid.eval.benchmarks import gate_studies, pareto
+from hybrid.eval.benchmarks import gate_studies, pareto, tightening
 from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
 from hybrid.eval.benchmarks.act_path import files_entered
 from hybrid.eval.benchmarks.adaptation import play
@@ -100,6 +100,53 @@ def test_the_front_pairs_cem_and_the_qp_planner_on_the_same_starts_and_renders_f
     table = pareto.render(json.loads(out.read_text())).splitlines()
     assert table[2].startswith("icem-32x3+pi8") and "1.000x" in table[2]
     assert table[3].startswith("qp-h10-k1") and f"{qp_row['model_rows_per_plan']:,.0f}" in table[3]
+
+
+def test_the_tightening_study_counts_each_kappas_violations_on_the_real_env(trained, tmp_path) -> None:
+    """Each kappa's violating steps are those the same constrained agent makes, checked by hand
+    on the real transitions of the same start states; the written file renders its rows."""
+    from hybrid.constraint_sets import constraints_for
+
+    with torch.no_grad():
+        results = tightening.measure(str(trained.run), "vertical_speed", [0.0, 2.0], 2, 20_000, 5)
+    assert [row["kappa"] for row in results["rows"]] == [0.0, 2.0]
+    env = gym.make("hybrid/DroneAltitude-v0")
+    constraints = constraints_for("vertical_speed", env)
+    base = HybridAgent.from_checkpoint(str(trained.run))
+    planner = pareto.QPPlanner(
+        base.model,
+        pareto.task_for(env),
+        env.action_space,
+        pareto.QPPlannerConfig(horizon=5, discount=base.planner.config.discount, constraint_tightening=2.0),
+        base.value,
+    )
+    planner.constrain(constraints)
+    agent = HybridAgent(
+        base.policy, base.model, planner, AlwaysPlan(), base.action_space, base.config, base.value
+    )
+    returns, counts = [], []
+    for j in range(2):
+        obs, _ = env.reset(seed=20_000 + j)
+        agent.reset()
+        total, violating, done = 0.0, 0, False
+        while not done:
+            action = agent.act(obs)
+            after, reward, terminated, truncated, _ = env.step(action)
+            step = constraints.violation(
+                torch.as_tensor(after, dtype=torch.float64)[None],
+                torch.as_tensor(action, dtype=torch.float64)[None],
+            )
+            violating += int(float(step[0]) > constraints.tolerance)
+            total, obs, done = total + float(reward), after, terminated or truncated
+        returns.append(total)
+        counts.append(violating)
+    tight = results["rows"][1]
+    assert tight["violating_steps"] == counts
+    np.testing.assert_allclose(tight["returns"], returns, rtol=1e-5)
+    out = tmp_path / "tightening.json"
+    out.write_text(json.dumps(results))
+    table = tightening.render(json.loads(out.read_text())).splitlines()
+    assert len(table) == 4 and table[3].split()[0] == "2"
 
 
 def test_the_learning_benchmark_scores_policies_on_the_evaluation_start_states() -> None:

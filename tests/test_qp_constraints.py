@@ -8,11 +8,13 @@ import cvxpy as cp
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import hybrid  # noqa: F401  (registers hybrid/DroneAltitude-v0)
 from hybrid.agent import AgentConfig, HybridAgent
 from hybrid.constraint_sets import constraints_for
 from hybrid.constraints import Constraints
+from hybrid.core import Prediction, Task
 from hybrid.episodes import evaluate
 from hybrid.errors import ConfigError
 from hybrid.gates import AlwaysPlan
@@ -145,3 +147,61 @@ def test_the_qp_planner_keeps_the_real_drone_within_its_speed_limit():
     assert kept.fallback_share == 0.0
     with pytest.raises(ConfigError, match="filter is CEMPlanner's"):
         agent(False).planner.constrain(constraints, "filter")  # type: ignore[union-attr]
+
+
+def test_margins_move_each_steps_bounds_inward_and_a_closed_interval_holds_its_middle():
+    As, Bs, cs, x, condensed = linearisation(0)
+    margins = np.array([[2.5, 0.1], [0.0, 0.2], [1.0, 0.3], [3.0, 0.0]])  # (N, p): MIXED's two outputs
+    plain = constraint_rows(MIXED, As, Bs, cs, condensed, x)
+    tight = constraint_rows(MIXED, As, Bs, cs, condensed, x, margins)
+    np.testing.assert_array_equal(tight.G, plain.G)
+    np.testing.assert_array_equal(tight.h, plain.h)
+    # output 0 in [-2, 2]: margins 2.5 and 3.0 close it, at its middle 0; output 1 in [-0.3, inf)
+    np.testing.assert_allclose(tight.lower, [0.0, -0.2, -2.0, -0.1, -1.0, 0.0, 0.0, -0.3])
+    np.testing.assert_allclose(tight.upper, [0.0, np.inf, 2.0, np.inf, 1.0, np.inf, 0.0, np.inf])
+
+
+class DisagreeingLine:
+    """Three members: ``x' = x + g_e u`` with gains 0.5, 1 and 1.5 (the mean's gain is 1)."""
+
+    observation_size, action_size, ensemble_size = 1, 1, 3
+    device, dtype = torch.device("cpu"), torch.float64
+    gains = torch.tensor([0.5, 1.0, 1.5], dtype=torch.float64)
+
+    def predict(self, obs, action):
+        obs = obs.to(self.dtype).expand(3, *obs.shape[-2:])
+        action = action.to(self.dtype).expand(3, *action.shape[-2:])
+        mean = obs + self.gains[:, None, None] * action
+        return Prediction(mean, torch.zeros_like(mean), None)
+
+
+def test_tightening_by_the_spread_keeps_the_iterate_inside_on_every_member():
+    """Reward pulls x to 2 from 0.5, the bound is x' <= 1, the members' gains are 0.5, 1, 1.5.
+    Iteration 1 (at u = 0, where the members agree) steps to the mean model's bound, u = 0.5,
+    where the member of gain 1.5 overshoots. Iteration 2 linearises there: the members' spread of
+    x' is sigma = 0.5 std(gains). Untightened it stays at 0.5 and the plan is the best feasible
+    step toward it (u = 0.25); tightened by kappa = 1 its iterate is u = 0.5 - sigma, inside on
+    every member, and the plan, with more predicted return."""
+    task = Task("line", lambda s, a, s2: -((s2[..., 0] - 2.0) ** 2), None)
+    space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float64)
+    bound = Constraints(np.array([[1.0]]), np.array([-np.inf]), np.array([1.0]), name="x_max")
+    obs = torch.tensor([0.5], dtype=torch.float64)
+    sigma = 0.5 * float(DisagreeingLine.gains.std(unbiased=False))
+
+    def planner(kappa: float) -> QPPlanner:
+        config = QPPlannerConfig(horizon=1, sqp_iterations=2, constraint_tightening=kappa)
+        chosen = QPPlanner(DisagreeingLine(), task, space, config)
+        chosen.constrain(bound)
+        return chosen
+
+    local = planner(1.0).local_model(obs, torch.full((1, 1), 0.5, dtype=torch.float64))
+    assert local is not None and local.output_spread is not None
+    np.testing.assert_allclose(local.output_spread, [[sigma]], rtol=1e-12)
+    assert planner(0.0).local_model(obs, torch.zeros(1, 1, dtype=torch.float64)).output_spread is None
+    plain, tight = planner(0.0).plan(obs), planner(1.0).plan(obs)
+    assert plain.ok and tight.ok
+    assert plain.stats["planner/violation"] == tight.stats["planner/violation"] == 0.0
+    assert float(plain.actions[0, 0]) == pytest.approx(0.25, abs=1e-6)
+    assert float(tight.actions[0, 0]) == pytest.approx(0.5 - sigma, abs=1e-6)
+    assert 0.5 + 1.5 * float(tight.actions[0, 0]) <= 1.0  # the worst member stays inside
+    assert tight.expected_return > plain.expected_return

@@ -87,11 +87,11 @@ def planning_table(batches: Sequence[int], repeats: int) -> list[str]:
     lines = [
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); matmul (a) 2048^3 fp32: "
         f"{square:.1f} GFLOP/s",
-        f"{'planner':<22} {'B':>3} {'ms/call':>9} {'x one plan':>10} {'model GFLOP/s':>14} {'of (a)':>7} "
+        f"{'planner':<28} {'B':>3} {'ms/call':>9} {'x one plan':>10} {'model GFLOP/s':>14} {'of (a)':>7} "
         f"{'of (b)':>7}",
     ]
     planners: dict[str, CEMPlanner | QPPlanner] = {
-        "CEM (P400 E40 I5 H15)": CEMPlanner(model, task, env.action_space, SamplingConfig()),
+        "iCEM default (P48 E6 I4 H15)": CEMPlanner(model, task, env.action_space, SamplingConfig()),
         "QP planner H10": QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10)),
     }
     with torch.no_grad():
@@ -102,7 +102,7 @@ def planning_table(batches: Sequence[int], repeats: int) -> list[str]:
                 layer = matmul_gflops((5, batch * 80, 200, 200), repeats=5) if name.startswith("CEM") else 0
                 shares = f"{gflops / square:>6.0%} {gflops / layer:>6.0%}" if layer else f"{'':>6} {'':>6}"
                 lines.append(
-                    f"{name:<22} {batch:>3} {ms:>9.1f} {ms / single:>9.1f}x {gflops:>14.1f} {shares}"
+                    f"{name:<28} {batch:>3} {ms:>9.1f} {ms / single:>9.1f}x {gflops:>14.1f} {shares}"
                 )
     return lines
 

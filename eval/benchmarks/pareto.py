@@ -104,6 +104,11 @@ class CountingPlanner:
     def reset(self, rows: Sequence[int] | None = None) -> None:
         self.planner.reset(rows)
 
+    def per_plan(self) -> dict[str, float]:
+        """The results file's cost fields: model rows and ms per plan so far."""
+        plans = max(self.plans, 1)
+        return {"model_rows_per_plan": self.model_rows / plans, "ms_per_plan": self.seconds * 1e3 / plans}
+
 
 def measure(run: str, names: Sequence[str], episodes: int, seed: int) -> dict[str, Any]:
     """The front of ``run`` over the settings ``names``: the results file's content."""
@@ -141,9 +146,8 @@ def measure(run: str, names: Sequence[str], episodes: int, seed: int) -> dict[st
                 "setting": name,
                 "qp" if name in QP_SETTINGS else "sampling": fields,
                 "returns": report.returns.tolist(),
-                "model_rows_per_plan": planner.model_rows / max(planner.plans, 1),
                 "model_rows_per_step": report.model_rows_per_step,
-                "ms_per_plan": planner.seconds * 1e3 / max(planner.plans, 1),
+                **planner.per_plan(),
             }
         )
         print(render_row(rows[-1], rows[0]), flush=True)
@@ -157,18 +161,36 @@ def measure(run: str, names: Sequence[str], episodes: int, seed: int) -> dict[st
     }
 
 
-def render_row(row: dict[str, Any], baseline: dict[str, Any]) -> str:
-    """One line of the table: return and interval, paired difference, rows and ms with ratios."""
+def return_columns(row: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """A row's ``returns``: the mean and its 95% t-interval, the paired difference to the
+    baseline's (the same start states) and its interval, and n."""
     returns = np.asarray(row["returns"])
     interval = mean_interval(returns)
     difference = paired_difference(returns, np.asarray(baseline["returns"]))
+    return (
+        f"{interval.mean:>9.1f} [{interval.low:>8.1f}, {interval.high:>8.1f}] "
+        f"{difference.mean:>+8.1f} [{difference.low:>+7.1f}, {difference.high:>+7.1f}] {len(returns):>3}"
+    )
+
+
+def cost_columns(row: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """A row's model rows and ms per plan, each with its ratio to the baseline's."""
     rows_ratio = row["model_rows_per_plan"] / baseline["model_rows_per_plan"]
     return (
-        f"{row['setting']:<22} {interval.mean:>9.1f} [{interval.low:>8.1f}, {interval.high:>8.1f}] "
-        f"{difference.mean:>+8.1f} [{difference.low:>+7.1f}, {difference.high:>+7.1f}] {len(returns):>3} "
         f"{row['model_rows_per_plan']:>9,.0f} {rows_ratio:>6.3f}x "
         f"{row['ms_per_plan']:>8.2f} {row['ms_per_plan'] / baseline['ms_per_plan']:>6.3f}x"
     )
+
+
+def render_row(row: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """One line of the table: return and interval, paired difference, rows and ms with ratios."""
+    return f"{row['setting']:<22} {return_columns(row, baseline)} {cost_columns(row, baseline)}"
+
+
+def write_results(path: str, results: dict[str, Any]) -> None:
+    """``results`` as indented JSON at ``path`` (its folder made, the file replaced atomically)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(Path(path), json.dumps(results, indent=1) + "\n")
 
 
 def render(results: dict[str, Any]) -> str:
@@ -207,8 +229,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         results = measure(args.run, args.settings, args.episodes, args.seed)
     print(render(results))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(Path(args.out), json.dumps(results, indent=1) + "\n")
+        write_results(args.out, results)
 
 
 if __name__ == "__main__":

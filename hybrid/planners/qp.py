@@ -57,7 +57,7 @@ import math
 import time
 import typing
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gymnasium as gym
 import numpy as np
@@ -118,6 +118,12 @@ class QPPlannerConfig:
     """Under constraints (:meth:`QPPlanner.constrain`): the exact l1 penalty per unit of
     violation of the linearised constraints (``hybrid.planners.qp_constraints``); it must
     exceed their multipliers for a feasible linearisation to be solved as the hard problem."""
+    constraint_tightening: float = 0.0
+    """``kappa``: under constraints, each output's bounds at step ``t`` move inward by ``kappa``
+    times the members' standard deviation of that output at the stage's linearisation point, so
+    that the mean model's QP keeps a margin where the members disagree (0: the bounds as given;
+    an interval that closes holds the output at its middle). The final scoring still ranks by
+    the bounds as given, on the worst member."""
 
     def __post_init__(self) -> None:
         for name, maximum in (("horizon", MAX_HORIZON), ("sqp_iterations", MAX_ITERATIONS)):
@@ -136,6 +142,10 @@ class QPPlannerConfig:
             raise ConfigError(f"value_pessimism must be finite and >= 0, got {self.value_pessimism}")
         if not (math.isfinite(self.constraint_penalty) and self.constraint_penalty > 0.0):
             raise ConfigError(f"constraint_penalty must be finite and > 0, got {self.constraint_penalty}")
+        if not (math.isfinite(self.constraint_tightening) and self.constraint_tightening >= 0.0):
+            raise ConfigError(
+                f"constraint_tightening must be finite and >= 0, got {self.constraint_tightening}"
+            )
         if self.time_budget_ms is not None and not (
             math.isfinite(self.time_budget_ms) and self.time_budget_ms > 0
         ):
@@ -158,6 +168,10 @@ class LocalModel:
     """``(H, S + A, S + A)`` stage-cost Hessians, before the PSD projection."""
     gradient: np.ndarray
     """``(H, S + A)`` stage-cost gradients."""
+    output_spread: np.ndarray | None = None
+    """``(H, p)`` the members' standard deviation of each constrained output ``C x_{t+1} + D
+    u_t`` at the stages (with constraints and :attr:`QPPlannerConfig.constraint_tightening`),
+    else ``None``."""
 
 
 def row_jacobians(
@@ -285,7 +299,7 @@ class QPPlanner:
         squared."""
         config = self.config
         H, K, steps = config.horizon, config.sqp_iterations, len(config.step_sizes)
-        per_iteration = max(1 + S + A, 2 * S) + 3 * (S + A)
+        per_iteration = max(1 + S + A, 2 * S) + 3 * (S + A) + 1  # (+ 1: the constraints' spread)
         rows = H * members * (1 + K * per_iteration + 2 + K + steps)
         check_work(
             "QPPlanner", "model rows (SQP iterations x horizon x members x passes)", rows, MAX_PLAN_ROWS
@@ -625,7 +639,21 @@ class QPPlanner:
             g,
         )
         arrays = [v.detach().double().cpu().numpy() for v in parts]
-        return [LocalModel(*(array[row] for array in arrays)) for row in range(L)]
+        models = [LocalModel(*(array[row] for array in arrays)) for row in range(L)]
+        if self.constraints is None or self.config.constraint_tightening == 0.0:
+            return models
+        spread = self._output_spread(z, self.constraints).reshape(L, H, -1).double().cpu().numpy()
+        return [replace(model, output_spread=spread[row]) for row, model in enumerate(models)]
+
+    def _output_spread(self, z: Tensor, constraints: Constraints) -> Tensor:
+        """``(T, p)`` the members' standard deviation of the constrained outputs ``C x' + D u``
+        of rows ``z = (x, u)`` ``(T, S + A)`` (``D u`` is every member's: only ``C x'`` spreads)."""
+        S = self.model.observation_size
+        with torch.no_grad():
+            members = self.model.predict(z[:, :S], z[:, S:]).mean  # (E, T, S)
+        self.rows_spent += members.shape[0] * members.shape[1]
+        C = torch.as_tensor(constraints.output_matrix, dtype=members.dtype, device=members.device)
+        return (members @ C.T).std(dim=0, unbiased=False)
 
     def _mean_paths(self, obs: Tensor, nominal: Tensor, deadline: float | None) -> Tensor | None:
         """``(L, H, S)`` the states ``s_0 = obs, s_{t+1} = mean_e f_e(s_t, a_t)`` of ``nominal (L,
@@ -723,7 +751,10 @@ class QPPlanner:
         assert self.constraints is not None
         start = time.perf_counter()
         condensed = program.condense(x, reference, first, model=linearisation, Q=0.5 * weight)
-        rows = constraint_rows(self.constraints, local.A, local.B, local.c, condensed, x)
+        margins = None
+        if local.output_spread is not None:
+            margins = self.config.constraint_tightening * local.output_spread
+        rows = constraint_rows(self.constraints, local.A, local.B, local.c, condensed, x, margins)
         solution = solve_soft(condensed, rows, self.config.constraint_penalty, self.config.settings)
         stats["planner/qp_ms"] += (time.perf_counter() - start) * 1e3
         if not solution.ok:

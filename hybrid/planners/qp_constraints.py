@@ -60,10 +60,13 @@ def constraint_rows(
     c: np.ndarray,
     condensed: CondensedQP,
     x: np.ndarray,
+    margins: np.ndarray | None = None,
 ) -> ConstraintRows:
     """The rows of ``constraints`` over the horizon of the linearisation ``A (N, S, S)``,
     ``B (N, S, A)``, ``c (N, S)`` whose stage outputs ``z_t`` are ``condensed``'s, from ``x (S,)``
-    (module docstring); rows with both sides open are left out."""
+    (module docstring); rows with both sides open are left out. ``margins (N, p) >= 0`` move each
+    step's bounds inward (the tightening by the ensemble's spread); where they close an
+    interval, its row holds the output at the interval's middle."""
     N, S, _ = A.shape
     C = constraints.output_matrix
     D = constraints.feedthrough if constraints.feedthrough is not None else np.zeros((C.shape[0], B.shape[2]))
@@ -78,6 +81,11 @@ def constraint_rows(
     G, h = Gbar @ condensed.Phi, Gbar @ free_stages + offsets
     lower, upper = np.tile(constraints.y_min, N), np.tile(constraints.y_max, N)
     kept = np.isfinite(lower) | np.isfinite(upper)
+    if margins is not None:
+        middle = 0.5 * (lower + upper)  # (inf where a side is open: such a row never closes)
+        lower, upper = lower + margins.reshape(-1), upper - margins.reshape(-1)
+        closed = lower > upper
+        lower, upper = np.where(closed, middle, lower), np.where(closed, middle, upper)
     return ConstraintRows(G[kept], h[kept], lower[kept], upper[kept])
 
 
