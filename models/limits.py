@@ -59,7 +59,7 @@ MAX_QP_WORK = 10**10
 in one plan (each inner iteration is at least quadratic in the ``H A`` condensed variables);
 7,400x the default QP planner's (3 x 200 x 100 x 15^2)."""
 MAX_STEP_SIZES = 16
-"""Line-search steps of one SQP iteration (each is scored on the model)."""
+"""The QP planner's ``step_sizes`` (each step toward the last QP solution is scored on the model)."""
 
 
 def check_plan_flops(owner: str, rows: int, model: object) -> None:

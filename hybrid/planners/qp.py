@@ -96,7 +96,7 @@ class QPPlannerConfig:
     horizon: int = 15
     """Planned steps ``H``."""
     sqp_iterations: int = 3
-    """Linearise-solve-line-search rounds per plan."""
+    """Linearise-and-solve rounds per plan (before the one scoring)."""
     step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
     """Steps ``alpha`` from the first nominal toward the last QP solution scored with the other
     candidates (``alpha = 1`` is that solution, always scored)."""
