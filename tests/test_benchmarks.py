@@ -52,11 +52,16 @@ def test_planner_benchmark_counts_the_ensemble_flops_and_passes_predictions_thro
     assert timed.seconds > 0
 
 
-def test_planner_benchmark_prints_every_configuration(capsys) -> None:
-    main(["--plans", "1"])
+def test_planner_benchmark_prints_every_configuration_and_renders_it_again_from_its_file(
+    capsys, tmp_path
+) -> None:
+    out_file = tmp_path / "planners.json"
+    main(["--plans", "1", "--out", str(out_file)])
     out = capsys.readouterr().out
-    for name in ("CEM default", "CEM PETS-like", "QP planner H10", "QP planner H30", "targets:"):
+    for name in ("iCEM default", "CEM PETS-like", "QP planner H10", "QP planner H30", "targets:"):
         assert name in out
+    main(["--render", str(out_file)])
+    assert capsys.readouterr().out == out
 
 
 @pytest.mark.timeout(300)  # the session's trained run may be built here

@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -38,6 +40,7 @@ from torch import Tensor
 
 from hybrid.agent import HybridAgent
 from hybrid.core import Prediction
+from hybrid.eval.benchmarks.pareto import write_results
 from hybrid.eval.stats import mean_interval
 from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig
@@ -272,6 +275,34 @@ def value_study(run_dir: str, episodes: int, max_steps: int) -> list[str]:
     return lines
 
 
+def render(results: dict[str, typing.Any]) -> str:
+    """The table of a results file (what ``--out`` wrote): every share against the matmul rates
+    measured in the same run."""
+    square, layer = results["square_gflops"], results["layer_gflops"]
+    lines = [
+        f"torch {results['torch']}, {results['threads']} threads",
+        f"matmul throughput: (a) 2048^3 fp32 {square:.1f} GFLOP/s; (b) ensemble layer bmm 5x(80x200x200) "
+        f"{layer:.1f} GFLOP/s",
+        f"{'configuration':<32} {'ms/plan':>8} {'model ms':>9} {'GFLOP/s':>8} {'of (a)':>7} {'of (b)':>7} "
+        f"{'of own':>7} {'outside model':>13}",
+    ]
+    timings = [Timing(**timing) for timing in results["timings"]]
+    for t in timings:
+        outside = 1 - t.model_ms / t.plan_ms
+        lines.append(
+            f"{t.name:<32} {t.plan_ms:>8.1f} {t.model_ms:>9.1f} {t.model_gflops:>8.1f} "
+            f"{t.model_gflops / square:>6.0%} {t.model_gflops / layer:>6.0%} "
+            f"{t.model_gflops / t.own_shape_gflops:>6.0%} {outside:>12.0%}  {t.details}"
+        )
+    cem = timings[0]
+    lines.append(
+        f"targets: the default iCEM's model rows at {cem.model_gflops / cem.own_shape_gflops:.0%} of the "
+        f"matmul rate of their own shape (>= 60%), {1 - cem.model_ms / cem.plan_ms:.0%} of the plan "
+        "outside the model"
+    )
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plans", type=int, default=5, help="plans timed per configuration")
@@ -281,7 +312,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("--episodes", type=int, default=10, help="episodes per configuration (with --run)")
     parser.add_argument("--max-steps", type=int, default=300, help="steps per episode at most (with --run)")
+    parser.add_argument("--out", default=None, help="write the timings here (JSON)")
+    parser.add_argument("--render", default=None, help="print the table of a results file written by --out")
     args = parser.parse_args(argv)
+    if args.render is not None:
+        print(render(json.loads(Path(args.render).read_text())))
+        return
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     if args.run is not None:
@@ -289,28 +325,17 @@ def main(argv: Sequence[str] | None = None) -> None:
             print("\n".join(value_study(args.run, args.episodes, args.max_steps)))
         return
     square, layer, timings = run(args.plans)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(
-        f"matmul throughput: (a) 2048^3 fp32 {square:.1f} GFLOP/s; (b) ensemble layer bmm 5x(80x200x200) "
-        f"{layer:.1f} GFLOP/s"
-    )
-    print(
-        f"{'configuration':<32} {'ms/plan':>8} {'model ms':>9} {'GFLOP/s':>8} {'of (a)':>7} {'of (b)':>7} "
-        f"{'of own':>7} {'outside model':>13}"
-    )
-    for t in timings:
-        outside = 1 - t.model_ms / t.plan_ms
-        print(
-            f"{t.name:<32} {t.plan_ms:>8.1f} {t.model_ms:>9.1f} {t.model_gflops:>8.1f} "
-            f"{t.model_gflops / square:>6.0%} {t.model_gflops / layer:>6.0%} "
-            f"{t.model_gflops / t.own_shape_gflops:>6.0%} {outside:>12.0%}  {t.details}"
-        )
-    cem = timings[0]
-    print(
-        f"targets: the default iCEM's model rows at {cem.model_gflops / cem.own_shape_gflops:.0%} of the "
-        f"matmul rate of their own shape (>= 60%), {1 - cem.model_ms / cem.plan_ms:.0%} of the plan "
-        "outside the model"
-    )
+    results = {
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "plans": args.plans,
+        "square_gflops": square,
+        "layer_gflops": layer,
+        "timings": [dataclasses.asdict(timing) for timing in timings],
+    }
+    print(render(results))
+    if args.out is not None:
+        write_results(args.out, results)
 
 
 if __name__ == "__main__":
