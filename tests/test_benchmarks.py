@@ -273,3 +273,24 @@ def test_the_gate_study_render_prints_what_hybrid_eval_and_the_report_show(tmp_p
     oracle_file.write_text(json.dumps({"rows": "not a list"}))
     with pytest.raises(ConfigError, match="neither a sweep"):
         gate_studies.main(["--render", str(oracle_file)])
+
+
+@pytest.mark.timeout(120)
+def test_the_batch_benchmark_renders_its_file_as_it_printed_it(capsys, tmp_path) -> None:
+    """Each planner's ratios are against its own one-state call, CEM's shares against the rates
+    measured with it; the file written by --out renders the same table."""
+    from hybrid.eval.benchmarks import batched
+
+    out_file = tmp_path / "batched.json"
+    batched.main(["--batches", "1", "2", "--repeats", "1", "--out", str(out_file)])
+    printed = capsys.readouterr().out
+    results = json.loads(out_file.read_text())
+    assert [(row["planner"], row["batch"]) for row in results["rows"]] == [
+        ("iCEM default (P48 E6 I4 H15)", 1), ("iCEM default (P48 E6 I4 H15)", 2),
+        ("QP planner H10", 1), ("QP planner H10", 2),
+    ]  # fmt: skip
+    lines = printed.splitlines()
+    assert lines[2].split()[-4] == "1.0x" and lines[2].endswith("%")  # CEM: its shares of the rates
+    assert lines[4].split()[-2] == "1.0x" and not lines[4].endswith("%")  # the QP planner: no shares
+    batched.main(["--render", str(out_file)])
+    assert capsys.readouterr().out == printed

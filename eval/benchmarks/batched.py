@@ -22,8 +22,11 @@ n printed).
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -31,6 +34,7 @@ import torch
 
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
+from hybrid.eval.benchmarks.pareto import write_results
 from hybrid.eval.benchmarks.planners import TimedModel, matmul_gflops
 from hybrid.gates import AlwaysPlan
 from hybrid.models import EnsembleConfig, EnsembleDynamics
@@ -74,8 +78,10 @@ def time_batches(
     return results
 
 
-def planning_table(batches: Sequence[int], repeats: int) -> list[str]:
-    """Part 1's lines."""
+def planning_results(batches: Sequence[int], repeats: int) -> dict[str, Any]:
+    """Part 1's measurements (the results file's content): per planner and ``B``, the best ms
+    per call and the model's GFLOP/s, with the matmul rates to compare them to (for CEM, the
+    ensemble layer's batched matmul at the batch's rows, measured beside it)."""
     env = gym.make("Pendulum-v1")
     torch.manual_seed(0)
     ensemble = EnsembleDynamics(
@@ -84,26 +90,49 @@ def planning_table(batches: Sequence[int], repeats: int) -> list[str]:
     model = TimedModel(ensemble)
     task = task_for(env)
     square = matmul_gflops((2048, 2048, 2048), repeats=5)
-    lines = [
-        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); matmul (a) 2048^3 fp32: "
-        f"{square:.1f} GFLOP/s",
-        f"{'planner':<28} {'B':>3} {'ms/call':>9} {'x one plan':>10} {'model GFLOP/s':>14} {'of (a)':>7} "
-        f"{'of (b)':>7}",
-    ]
     planners: dict[str, CEMPlanner | QPPlanner] = {
         "iCEM default (P48 E6 I4 H15)": CEMPlanner(model, task, env.action_space, SamplingConfig()),
         "QP planner H10": QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10)),
     }
+    rows = []
     with torch.no_grad():
         for name, planner in planners.items():
-            timings = time_batches(planner, model, batches, repeats)
-            single = timings[0][1] if timings[0][0] == 1 else float("nan")
-            for batch, ms, gflops in timings:
-                layer = matmul_gflops((5, batch * 80, 200, 200), repeats=5) if name.startswith("CEM") else 0
-                shares = f"{gflops / square:>6.0%} {gflops / layer:>6.0%}" if layer else f"{'':>6} {'':>6}"
-                lines.append(
-                    f"{name:<28} {batch:>3} {ms:>9.1f} {ms / single:>9.1f}x {gflops:>14.1f} {shares}"
+            for batch, ms, gflops in time_batches(planner, model, batches, repeats):
+                sampled = isinstance(planner, CEMPlanner)
+                layer = matmul_gflops((5, batch * 80, 200, 200), repeats=5) if sampled else None
+                rows.append(
+                    {"planner": name, "batch": batch, "ms": ms, "gflops": gflops, "layer_gflops": layer}
                 )
+    return {
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "square_gflops": square,
+        "rows": rows,
+    }
+
+
+def planning_table(results: dict[str, Any]) -> list[str]:
+    """Part 1's lines from :func:`planning_results`' content: every ratio against the same
+    planner's ``B = 1`` call, every share against the rates measured in the same run."""
+    square = results["square_gflops"]
+    lines = [
+        f"torch {results['torch']}, {results['threads']} thread(s); matmul (a) 2048^3 fp32: "
+        f"{square:.1f} GFLOP/s",
+        f"{'planner':<28} {'B':>3} {'ms/call':>9} {'x one plan':>10} {'model GFLOP/s':>14} {'of (a)':>7} "
+        f"{'of (b)':>7}",
+    ]
+    single: dict[str, float] = {}
+    for row in results["rows"]:
+        name, batch, ms, gflops, layer = (
+            row["planner"],
+            row["batch"],
+            row["ms"],
+            row["gflops"],
+            row["layer_gflops"],
+        )
+        one = single.setdefault(name, ms if batch == 1 else float("nan"))
+        shares = f"{gflops / square:>6.0%} {gflops / layer:>6.0%}" if layer else f"{'':>6} {'':>6}"
+        lines.append(f"{name:<28} {batch:>3} {ms:>9.1f} {ms / one:>9.1f}x {gflops:>14.1f} {shares}")
     return lines
 
 
@@ -138,14 +167,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--run", default=None, help="a trained run: lockstep against sequential episodes")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per agent (with --run)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--out", default=None, help="write part 1's measurements here (JSON)")
+    parser.add_argument("--render", default=None, help="print part 1's table from a file written by --out")
     args = parser.parse_args(argv)
+    if args.render is not None:
+        print("\n".join(planning_table(json.loads(Path(args.render).read_text()))))
+        return
     torch.set_num_threads(args.threads)
     if args.run is not None:
         print("\n".join(lockstep_table(args.run, args.episodes)))
         return
     if args.batches[0] != 1:
         raise SystemExit("--batches must start with 1 (the baseline every ratio is against)")
-    print("\n".join(planning_table(args.batches, args.repeats)))
+    results = planning_results(args.batches, args.repeats)
+    print("\n".join(planning_table(results)))
+    if args.out is not None:
+        write_results(args.out, results)
 
 
 if __name__ == "__main__":
