@@ -41,6 +41,19 @@ def test_qp_benchmark_variants_agree_on_the_first_control(horizon: int) -> None:
             assert solve(problem) == pytest.approx(expected, abs=1e-4)
 
 
+def test_the_qp_benchmark_renders_its_file_as_it_printed_it(capsys, tmp_path) -> None:
+    from hybrid.eval.benchmarks import qp
+
+    out_file = tmp_path / "qp.json"
+    qp.main(["--horizons", "5", "--steps", "10", "--rounds", "1", "--out", str(out_file)])
+    printed = capsys.readouterr().out
+    rows = printed.splitlines()[2:6]
+    assert [row.split()[1] for row in rows] == ["LinearMPC.solve", "(a)", "(b)", "(c)"]
+    assert rows[1].endswith("1.00x")  # every ratio is against (a), measured in the same run
+    qp.main(["--render", str(out_file)])
+    assert capsys.readouterr().out == printed
+
+
 def test_planner_benchmark_counts_the_ensemble_flops_and_passes_predictions_through() -> None:
     ensemble = EnsembleDynamics(3, 1, EnsembleConfig(ensemble_size=5, hidden_size=200, hidden_layers=3))
     timed = TimedModel(ensemble)

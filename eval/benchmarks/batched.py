@@ -34,7 +34,7 @@ import torch
 
 from hybrid.agent import HybridAgent
 from hybrid.episodes import evaluate
-from hybrid.eval.benchmarks.pareto import write_results
+from hybrid.eval.benchmarks import write_results
 from hybrid.eval.benchmarks.planners import TimedModel, matmul_gflops
 from hybrid.gates import AlwaysPlan
 from hybrid.models import EnsembleConfig, EnsembleDynamics

@@ -34,10 +34,10 @@ from torch import Tensor
 from hybrid.agent import HybridAgent
 from hybrid.core import Plan, Proposal
 from hybrid.episodes import evaluate
+from hybrid.eval.benchmarks import write_results
 from hybrid.eval.stats import mean_interval, paired_difference
 from hybrid.gates import AlwaysPlan
 from hybrid.models.device import set_threads
-from hybrid.outputs import write_atomic
 from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig
 from hybrid.record import stored_env
 from hybrid.tasks import task_for
@@ -185,12 +185,6 @@ def cost_columns(row: dict[str, Any], baseline: dict[str, Any]) -> str:
 def render_row(row: dict[str, Any], baseline: dict[str, Any]) -> str:
     """One line of the table: return and interval, paired difference, rows and ms with ratios."""
     return f"{row['setting']:<22} {return_columns(row, baseline)} {cost_columns(row, baseline)}"
-
-
-def write_results(path: str, results: dict[str, Any]) -> None:
-    """``results`` as indented JSON at ``path`` (its folder made, the file replaced atomically)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(Path(path), json.dumps(results, indent=1) + "\n")
 
 
 def render(results: dict[str, Any]) -> str:

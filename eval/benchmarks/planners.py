@@ -40,7 +40,7 @@ from torch import Tensor
 
 from hybrid.agent import HybridAgent
 from hybrid.core import Prediction
-from hybrid.eval.benchmarks.pareto import write_results
+from hybrid.eval.benchmarks import write_results
 from hybrid.eval.stats import mean_interval
 from hybrid.models import EnsembleConfig, EnsembleDynamics
 from hybrid.planners import PLAIN_CEM, CEMPlanner, QPPlanner, QPPlannerConfig, SamplingConfig

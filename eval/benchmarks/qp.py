@@ -22,14 +22,17 @@ over every fifth problem. Ratios are against (a). Targets:
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from proxsuite import proxqp
 
 from hybrid.envs.drone import DroneAltitudeEnv, DroneConfig
+from hybrid.eval.benchmarks import write_results
 from hybrid.mpc import LinearMPC
 
 Problem = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -153,24 +156,46 @@ def benchmark(horizon: int, steps: int, rounds: int) -> dict[str, float]:
     return best
 
 
+def render(results: dict[str, Any]) -> str:
+    """The table of a results file (what ``--out`` wrote): per horizon every variant's median
+    microseconds a solve and its ratio to (a) measured in the same run."""
+    lines = [
+        f"LinearMPC.solve on the drone's closed-loop problems ({results['steps']} steps, fastest of "
+        f"{results['rounds']} rounds)",
+        f"{'horizon':>7} {'variant':<16} {'us/solve':>10} {'vs (a)':>8}",
+    ]
+    for horizon, timings in results["horizons"].items():
+        base = timings["(a) floor"]
+        for name, micros in timings.items():
+            lines.append(f"{horizon:>7} {name:<16} {micros:>10.1f} {micros / base:>7.2f}x")
+        ratio_floor = timings["LinearMPC.solve"] / base
+        speedup = timings["(c) cvxpy"] / timings["LinearMPC.solve"]
+        lines.append(
+            f"{horizon:>7} LinearMPC.solve is {ratio_floor:.2f}x the floor (target <= 1.3x at N=30) "
+            f"and {speedup:.0f}x faster than cvxpy (target >= 10x)"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--horizons", type=int, nargs="+", default=[10, 30, 100])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--out", default=None, help="write the timings here (JSON)")
+    parser.add_argument("--render", default=None, help="print the table of a results file written by --out")
     args = parser.parse_args(argv)
-    print(f"{'horizon':>7} {'variant':<16} {'us/solve':>10} {'vs (a)':>8}")
-    for horizon in args.horizons:
-        results = benchmark(horizon, args.steps, args.rounds)
-        base = results["(a) floor"]
-        for name, micros in results.items():
-            print(f"{horizon:>7} {name:<16} {micros:>10.1f} {micros / base:>7.2f}x")
-        ratio_floor = results["LinearMPC.solve"] / base
-        speedup = results["(c) cvxpy"] / results["LinearMPC.solve"]
-        print(
-            f"{horizon:>7} LinearMPC.solve is {ratio_floor:.2f}x the floor (target <= 1.3x at N=30) "
-            f"and {speedup:.0f}x faster than cvxpy (target >= 10x)"
-        )
+    if args.render is not None:
+        print(render(json.loads(Path(args.render).read_text())))
+        return
+    results = {
+        "steps": args.steps,
+        "rounds": args.rounds,
+        "horizons": {str(horizon): benchmark(horizon, args.steps, args.rounds) for horizon in args.horizons},
+    }
+    print(render(results))
+    if args.out is not None:
+        write_results(args.out, results)
 
 
 if __name__ == "__main__":

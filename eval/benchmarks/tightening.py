@@ -30,7 +30,8 @@ import torch
 from hybrid.agent import HybridAgent
 from hybrid.constraint_sets import constraints_for
 from hybrid.episodes import evaluate
-from hybrid.eval.benchmarks.pareto import CountingPlanner, cost_columns, return_columns, write_results
+from hybrid.eval.benchmarks import write_results
+from hybrid.eval.benchmarks.pareto import CountingPlanner, cost_columns, return_columns
 from hybrid.gates import AlwaysPlan
 from hybrid.models.device import set_threads
 from hybrid.planners import QPPlanner, QPPlannerConfig
