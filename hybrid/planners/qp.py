@@ -443,11 +443,7 @@ class QPPlanner:
                 continue
             actions = candidates[b, chosen].clone()
             self.memory.remember(actions, slots[b])
-            path = padded[b][chosen][1]
-            if path is None:
-                self._paths.pop(slots[b], None)
-            else:
-                self._paths[slots[b]] = path
+            self._keep_path(slots[b], padded[b][chosen][1])
             why = reasons[b]
             if self.constraints is not None:
                 stats[b]["planner/violation"] = violations[b]
@@ -775,8 +771,13 @@ class QPPlanner:
         """The fallback plan (:meth:`SequenceMemory.fallback`, remembered), with ``path (H,
         S)`` where it is linearised next if known."""
         stats["planner/ms"] = (time.perf_counter() - start) * 1e3
-        if path is None:
-            self._paths.pop(row, None)
-        else:
-            self._paths[row] = path
+        self._keep_path(row, path)
         return Plan(self.memory.fallback(prior, row), -math.inf, False, reason, stats, model_rows)
+
+    def _keep_path(self, slot: int, path: Tensor | None) -> None:
+        """Keep ``path (H, S)`` as where slot ``slot``'s remembered plan is linearised next
+        (``None``: not known, so the next plan rolls it out)."""
+        if path is None:
+            self._paths.pop(slot, None)
+        else:
+            self._paths[slot] = path
