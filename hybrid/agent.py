@@ -89,6 +89,10 @@ class Choice:
     model_rows: int = 0
     """The dynamics model's row evaluations this step spent: the proposal's (imagination and
     surprise) plus the plan's (:attr:`hybrid.core.Plan.model_rows`)."""
+    rate_limited: bool = False
+    """Under constraints with rate bounds: the action chosen broke them against the row's
+    previous action and :attr:`action` is it moved into them (the nearest action that keeps
+    them, :meth:`~hybrid.constraints.Constraints.rate_limited`)."""
 
 
 ProposalPolicy = Callable[[Tensor], tuple[Tensor, Tensor | None]]
@@ -580,12 +584,15 @@ class HybridAgent:
             self.task,
         )
         proposals = [
-            dataclasses.replace(
-                proposal,
-                surprise=surprise,
-                model_rows=proposal.model_rows + (0 if surprise is None else surprise_rows),
+            self._with_previous_step(
+                dataclasses.replace(
+                    proposal,
+                    surprise=surprise,
+                    model_rows=proposal.model_rows + (0 if surprise is None else surprise_rows),
+                ),
+                slot,
             )
-            for proposal, surprise in zip(proposals, surprises, strict=True)
+            for proposal, surprise, slot in zip(proposals, surprises, slots, strict=True)
         ]
         decided = [self._decide(proposal, slot) for proposal, slot in zip(proposals, slots, strict=True)]
         decisions = [decision for decision, _ in decided]
@@ -619,10 +626,43 @@ class HybridAgent:
                     action = self._compensated(states[n], policy_actions[n])
                     choice = dataclasses.replace(choice, action=self._valid(action), source="policy")
                 choices[n] = choice
-        done = [_with_model_rows(choice) for choice in choices if choice is not None]
+        done = [
+            self._rate_kept(_with_model_rows(choice), slot)
+            for choice, slot in zip(choices, slots, strict=True)
+            if choice is not None
+        ]
         for n, choice in enumerate(done):
             self._previous_step[slots[n]] = (states[n], torch.as_tensor(choice.action, device=states.device))
         return done
+
+    def _with_previous_step(self, proposal: Proposal, slot: int) -> Proposal:
+        """``proposal`` with env row ``slot``'s previous action, and under rate bounds its
+        margin's rate part (:meth:`~hybrid.constraints.Constraints.rate_margin` of the policy's
+        imagined actions, the first from that action)."""
+        previous = self._previous_step.get(slot)
+        action = None if previous is None else previous[1].to(proposal.actions)
+        proposal = dataclasses.replace(proposal, previous_action=action)
+        constraints = self.constraints
+        if constraints is None or not constraints.rates or proposal.constraint_margin is None:
+            return proposal
+        margin = proposal.constraint_margin
+        rate = constraints.rate_margin(proposal.actions, action).to(margin)
+        return dataclasses.replace(proposal, constraint_margin=torch.minimum(margin, rate))
+
+    def _rate_kept(self, choice: Choice, slot: int) -> Choice:
+        """``choice`` with its action moved into the constraints' rate bounds around env row
+        ``slot``'s previous action where it breaks them (:attr:`Choice.rate_limited`): whatever
+        chose it (the policy, a plan, a fallback), every action keeps the rate bounds."""
+        constraints, previous = self.constraints, self._previous_step.get(slot)
+        if constraints is None or not constraints.rates or previous is None:
+            return choice
+        action = torch.as_tensor(choice.action, dtype=torch.float64)
+        before = previous[1].to(torch.float64)
+        if float(constraints.rate_violation(action[None], before)) <= 0.0:
+            return choice
+        low, high = torch.as_tensor(self.low), torch.as_tensor(self.high)
+        limited = constraints.rate_limited(action[None], before, low, high)[0].numpy()
+        return dataclasses.replace(choice, action=self._valid(limited), rate_limited=True)
 
     def _compensated(self, state: Tensor, action: np.ndarray) -> np.ndarray:
         """The policy's finite ``action`` corrected by an adaptive model with

@@ -6,6 +6,7 @@ NAME``, ``agent.constrain(constraints_for(NAME, env))``); :func:`register_constr
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -26,22 +27,38 @@ def box_on_entry(env: gym.Env, name: str, entry: int, bound: float, *, action: b
     return Constraints(C, np.array([-bound]), np.array([bound]), D if action else None, name=name)
 
 
+def with_rate(constraints: Constraints | None, env: gym.Env, name: str, rate: float) -> Constraints:
+    """``constraints`` (``None``: none) plus ``|a_t - a_{t-1}| <= rate`` on every action entry."""
+    low, high = np.full(1, -rate), np.full(1, rate)
+    if constraints is None:
+        S = int(np.prod(env.observation_space.shape or (0,)))
+        return Constraints(np.zeros((0, S)), np.zeros(0), np.zeros(0), name=name, du_min=low, du_max=high)
+    return dataclasses.replace(constraints, name=name, du_min=low, du_max=high)
+
+
 CONSTRAINT_SETS: dict[str, Callable[[gym.Env], Constraints]] = {
     "cart_position": lambda env: box_on_entry(env, "cart_position", 0, 0.3),
     "cart_position_tight": lambda env: box_on_entry(env, "cart_position_tight", 0, 0.15),
     "vertical_speed": lambda env: box_on_entry(env, "vertical_speed", 1, 1.0),
     "angular_speed": lambda env: box_on_entry(env, "angular_speed", 2, 5.0),
+    "thrust_rate": lambda env: with_rate(None, env, "thrust_rate", 1.0),
+    "vertical_speed_thrust_rate": lambda env: with_rate(
+        box_on_entry(env, "vertical_speed", 1, 1.0), env, "vertical_speed_thrust_rate", 1.0
+    ),
 }
 """Name -> builder of a set from the env. ``cart_position``: InvertedPendulum-v5's cart
 ``|x| <= 0.3`` m (``obs[0]``), ``cart_position_tight`` ``|x| <= 0.15`` m; ``vertical_speed``: the
 drone's ``|p_dot| <= 1`` m/s (``obs[1]``); ``angular_speed``: Pendulum-v1's ``|theta_dot| <= 5``
-rad/s (``obs[2]``)."""
+rad/s (``obs[2]``); ``thrust_rate``: the drone's thrust changes by at most 1 N a step
+(``|a_t - a_{t-1}| <= 1``), and ``vertical_speed_thrust_rate`` both."""
 
 CONSTRAINT_ENVS: dict[str, str] = {
     "cart_position": "InvertedPendulum-v5",
     "cart_position_tight": "InvertedPendulum-v5",
     "vertical_speed": DRONE_ENV_ID,
     "angular_speed": "Pendulum-v1",
+    "thrust_rate": DRONE_ENV_ID,
+    "vertical_speed_thrust_rate": DRONE_ENV_ID,
 }
 """The env each built-in set was written for (another env is refused: its entries mean other
 things)."""

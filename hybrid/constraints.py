@@ -3,7 +3,16 @@
 A :class:`Constraints` is the primer's output box ``y_min <= C s' + D a <= y_max`` on each
 transition ``(s, a) -> s'`` (``C (p, S)``, ``D (p, A)``: a row with ``D = 0`` bounds the state
 the action leads to, a row with ``C = 0`` the action), plus optional nonlinear state functions
-``g(s') <= 0`` written in torch. A bound of ``None`` (``inf`` in code) leaves that side open.
+``g(s') <= 0`` written in torch, plus the primer's rate bounds ``du_min <= a_t - a_{t-1} <=
+du_max`` between consecutive actions of an episode (``(A,)``, the action's units per step; an
+episode's first action has no predecessor and is not rate-bounded). A bound of ``None`` (``inf``
+in code) leaves that side open.
+
+**Rates.** ``du_min <= 0 <= du_max`` is required, so holding the previous action is always
+rate-feasible: a rate bound alone can always be kept, and :meth:`Constraints.rate_limited`
+keeps it (each action clipped into its predecessor's rate box and the action box, step by
+step). Every function on rates takes ``previous (..., A)``, the action applied before the
+sequence, with NaN (or ``None``) where there was none.
 
 **Which states it covers.** The transition's *next* state: the current one cannot be changed
 by the action taken now, so a violation there is not one the agent could have kept; the env
@@ -57,6 +66,7 @@ class Constraints:
         output_matrix: ``C (p, S)``.
         feedthrough: ``D (p, A)``; ``None`` is zeros (state constraints only).
         y_min, y_max: ``(p,)`` bounds, ``-inf`` / ``inf`` (or ``None`` in a record) for an open side.
+            ``p = 0`` (``output_matrix`` of shape ``(0, S)``) for a set of rate bounds only.
         state_functions: ``g_i(s') <= 0`` in torch (a set with them cannot be stored in a record).
         name: what tables and records call the set.
         tolerance: the violation a feasible transition may have (the outputs' units, >= 0).
@@ -65,6 +75,8 @@ class Constraints:
             default) ranks every sequence that ends the episode after every one that does not
             (a fall is the worst violation: else ending the episode early would be the cheapest
             way to stop violating); ``0`` for an env whose episode ends in a goal.
+        du_min, du_max: ``(A,)`` (or scalar) bounds on ``a_t - a_{t-1}``, ``du_min <= 0 <=
+            du_max``; ``None`` (both): no rate bound.
     """
 
     output_matrix: np.ndarray
@@ -75,6 +87,8 @@ class Constraints:
     name: str = "custom"
     tolerance: float = 1e-6
     termination_violation: float = math.inf
+    du_min: np.ndarray | None = None
+    du_max: np.ndarray | None = None
     _tensors: dict[tuple[torch.device, torch.dtype], tuple[Tensor, Tensor | None, Tensor, Tensor]] = field(
         default_factory=dict, init=False, repr=False
     )
@@ -82,8 +96,11 @@ class Constraints:
     def __post_init__(self) -> None:
         C = _matrix("output_matrix", self.output_matrix)
         p, _ = C.shape
-        if not 1 <= p <= MAX_OUTPUTS:
-            raise ConfigError(f"output_matrix must have 1 to {MAX_OUTPUTS} rows, got {p}")
+        rated = self.du_min is not None or self.du_max is not None
+        if not (0 if rated else 1) <= p <= MAX_OUTPUTS:
+            raise ConfigError(
+                f"output_matrix must have 1 to {MAX_OUTPUTS} rows (0 with rate bounds), got {p}"
+            )
         D = np.zeros((p, 0)) if self.feedthrough is None else _matrix("feedthrough", self.feedthrough)
         if self.feedthrough is not None and D.shape[0] != p:
             raise ConfigError(f"feedthrough must have {p} rows (as output_matrix), got {D.shape[0]}")
@@ -108,6 +125,16 @@ class Constraints:
         object.__setattr__(self, "y_min", low)
         object.__setattr__(self, "y_max", high)
         object.__setattr__(self, "state_functions", tuple(self.state_functions))
+        if rated:
+            size = D.shape[1] if self.feedthrough is not None else None
+            du_low, du_high = _rate_bounds(self.du_min, self.du_max, size)
+            object.__setattr__(self, "du_min", du_low)
+            object.__setattr__(self, "du_max", du_high)
+
+    @property
+    def rates(self) -> bool:
+        """Whether the set bounds ``a_t - a_{t-1}``."""
+        return self.du_min is not None
 
     @property
     def outputs(self) -> int:
@@ -127,6 +154,11 @@ class Constraints:
                 f"constraints {self.name!r}: feedthrough has {self.feedthrough.shape[1]} columns, "
                 f"the action has {action_size} entries"
             )
+        if self.du_min is not None and self.du_min.shape[0] not in (1, action_size):
+            raise ConfigError(
+                f"constraints {self.name!r}: du_min and du_max have {self.du_min.shape[0]} entries, "
+                f"the action has {action_size}"
+            )
 
     def outputs_of(self, next_obs: Tensor, action: Tensor) -> Tensor:
         """``y = C s' + D a``: ``(..., p)``."""
@@ -134,15 +166,82 @@ class Constraints:
         y = next_obs @ C.T
         return y if D is None else y + action.to(next_obs.dtype) @ D.T
 
-    def violation(self, next_obs: Tensor, action: Tensor) -> Tensor:
+    def violation(self, next_obs: Tensor, action: Tensor, previous: Tensor | None = None) -> Tensor:
         """``(...)`` the sum over outputs of how far ``y`` is outside ``[y_min, y_max]``, plus the
-        positive parts of every ``g(s')``; exactly 0 when all hold, NaN for a NaN state."""
+        positive parts of every ``g(s')``, plus (with ``previous (..., A)``, the action before
+        ``action``) how far ``action - previous`` is outside the rate bounds; exactly 0 when all
+        hold, NaN for a NaN state."""
         _, _, low, high = self._on(next_obs)
         y = self.outputs_of(next_obs, action)
         amount = (torch.relu(y - high) + torch.relu(low - y)).sum(dim=-1)
         for function in self.state_functions:
             amount = amount + torch.relu(function(next_obs).to(next_obs.dtype))
+        if previous is not None and self.rates:
+            step = self.rate_violation(action[..., None, :], previous)
+            amount = amount + step.to(amount.dtype)
         return amount
+
+    def rate_steps(self, actions: Tensor, previous: Tensor | None) -> Tensor:
+        """``(..., H, A)`` the changes ``a_t - a_{t-1}`` of ``actions (..., H, A)``, the first
+        from ``previous (..., A)`` (NaN where there is none, or for ``None``)."""
+        first = actions[..., :1, :] - (
+            torch.full_like(actions[..., :1, :], math.nan)
+            if previous is None
+            else previous[..., None, :].to(actions)
+        )
+        return torch.cat([first, actions[..., 1:, :] - actions[..., :-1, :]], dim=-2)
+
+    def rate_violation(self, actions: Tensor, previous: Tensor | None) -> Tensor:
+        """``(...)`` the summed amount by which the changes of ``actions (..., H, A)`` (the first
+        from ``previous``, :meth:`rate_steps`) break ``[du_min, du_max]``, each step's within
+        :attr:`tolerance` counted 0; zeros for a set without rates. A missing ``previous``
+        leaves the first step unbounded."""
+        if not self.rates:
+            return actions.new_zeros(actions.shape[:-2])
+        low, high = self._rate_tensors(actions)
+        steps = self.rate_steps(actions, previous)
+        amount = (torch.relu(steps - high) + torch.relu(low - steps)).nan_to_num(nan=0.0).sum(dim=-1)
+        return torch.where(amount <= self.tolerance, torch.zeros_like(amount), amount).sum(dim=-1)
+
+    def rate_margin(self, actions: Tensor, previous: Tensor | None) -> Tensor:
+        """``(..., H)`` each step's smallest distance of ``a_t - a_{t-1}`` to a rate bound
+        (negative when broken); ``inf`` for a set without rates and for a first step without
+        ``previous``."""
+        if not self.rates:
+            return torch.full(actions.shape[:-1], math.inf, dtype=actions.dtype, device=actions.device)
+        low, high = self._rate_tensors(actions)
+        steps = self.rate_steps(actions, previous)
+        return torch.minimum(steps - low, high - steps).nan_to_num(nan=math.inf).amin(dim=-1)
+
+    def rate_limited(self, actions: Tensor, previous: Tensor | None, low: Tensor, high: Tensor) -> Tensor:
+        """``actions (..., H, A)`` with each action clipped, step by step, into the rate box
+        around its predecessor (the first around ``previous``, where known) and then into the
+        action box ``[low, high] (A,)``: a sequence that keeps every rate bound (``du_min <= 0
+        <= du_max`` and a predecessor inside the box make the two boxes meet). ``actions``
+        itself for a set without rates."""
+        if not self.rates:
+            return actions
+        du_low, du_high = self._rate_tensors(actions)
+        low, high = low.to(actions), high.to(actions)
+        limited, before = [], None if previous is None else previous.to(actions)
+        for t in range(actions.shape[-2]):
+            action = actions[..., t, :]
+            if before is not None:
+                known = torch.isfinite(before)
+                clipped = torch.minimum(torch.maximum(action, before + du_low), before + du_high)
+                action = torch.where(known, clipped, action)
+            action = torch.minimum(torch.maximum(action, low), high)
+            limited.append(action)
+            before = action
+        return torch.stack(limited, dim=-2)
+
+    def _rate_tensors(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """``(du_min, du_max)`` as tensors of ``like``'s device and dtype."""
+        assert self.du_min is not None and self.du_max is not None
+        return (
+            torch.as_tensor(self.du_min, dtype=like.dtype, device=like.device),
+            torch.as_tensor(self.du_max, dtype=like.dtype, device=like.device),
+        )
 
     def feasible_violation(self, next_obs: Tensor, action: Tensor) -> Tensor:
         """:meth:`violation` with every amount within :attr:`tolerance` read as 0 (what planners
@@ -165,10 +264,13 @@ class Constraints:
     def margin(self, next_obs: Tensor, action: Tensor) -> Tensor:
         """``(...)`` the smallest distance of ``y`` to a bound (``min(y - y_min, y_max - y)``)
         and of every ``g(s')`` to 0 (``-g``): negative when one is broken, ``inf`` for a set
-        whose bounds are all open."""
+        whose bounds are all open (the rates' is :meth:`rate_margin`)."""
         _, _, low, high = self._on(next_obs)
         y = self.outputs_of(next_obs, action)
-        nearest = torch.minimum(y - low, high - y).amin(dim=-1)
+        if self.outputs:
+            nearest = torch.minimum(y - low, high - y).amin(dim=-1)
+        else:  # rate bounds only: no output to be near
+            nearest = torch.full(y.shape[:-1], math.inf, dtype=y.dtype, device=y.device)
         for function in self.state_functions:
             nearest = torch.minimum(nearest, -function(next_obs).to(next_obs.dtype))
         return nearest
@@ -207,6 +309,8 @@ class Constraints:
             "termination_violation": None
             if math.isinf(self.termination_violation)
             else float(self.termination_violation),
+            "du_min": None if self.du_min is None else bounds(self.du_min),
+            "du_max": None if self.du_max is None else bounds(self.du_max),
         }
 
 
@@ -217,12 +321,13 @@ def constraints_from_record(data: object, observation_size: int, action_size: in
     ``y_min > y_max``."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"constraints: expected an object, got {type(data).__name__}")
-    fields = {"name", "output_matrix", "feedthrough", "y_min", "y_max", "tolerance", "termination_violation"}
-    optional = {"feedthrough", "tolerance", "termination_violation"}
+    optional = {"feedthrough", "tolerance", "termination_violation", "du_min", "du_max"}
+    fields = {"name", "output_matrix", "y_min", "y_max"} | optional
     unknown, missing = sorted(set(data) - fields), sorted(fields - set(data) - optional)
     if unknown or missing:
         raise ConfigError(f"constraints: unknown fields {unknown}, missing fields {missing}")
-    p = _row_count(data["output_matrix"])
+    rated = data.get("du_min") is not None or data.get("du_max") is not None
+    p = _row_count(data["output_matrix"], rated)
     constraints = Constraints(
         output_matrix=_record_matrix("output_matrix", data["output_matrix"], (p, observation_size)),
         feedthrough=None
@@ -235,6 +340,8 @@ def constraints_from_record(data: object, observation_size: int, action_size: in
         termination_violation=math.inf
         if data.get("termination_violation") is None
         else _record_number("termination_violation", data["termination_violation"]),
+        du_min=_record_rates("du_min", data.get("du_min"), action_size, -math.inf) if rated else None,
+        du_max=_record_rates("du_max", data.get("du_max"), action_size, math.inf) if rated else None,
     )
     constraints.check_sizes(observation_size, action_size)
     return constraints
@@ -275,10 +382,43 @@ def _bounds(name: str, value: object, size: int, open_side: float) -> np.ndarray
     return bounds
 
 
-def _row_count(value: object) -> int:
-    if not isinstance(value, list) or not 1 <= len(value) <= MAX_OUTPUTS:
-        raise ConfigError(f"constraints.output_matrix must be a list of 1 to {MAX_OUTPUTS} rows")
+def _row_count(value: object, rated: bool) -> int:
+    least = 0 if rated else 1
+    if not isinstance(value, list) or not least <= len(value) <= MAX_OUTPUTS:
+        raise ConfigError(
+            f"constraints.output_matrix must be a list of {least} to {MAX_OUTPUTS} rows"
+            + (" (0 only with rate bounds)" if not rated else "")
+        )
     return len(value)
+
+
+def _rate_bounds(du_min: object, du_max: object, size: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(du_min, du_max)`` as ``(A,)`` float arrays (a scalar broadcast to ``size``, or kept as
+    one entry when the size is not known yet), ``du_min <= 0 <= du_max``, a missing side open."""
+    arrays = []
+    for name, value, open_side in (("du_min", du_min, -math.inf), ("du_max", du_max, math.inf)):
+        if value is None:
+            value = open_side
+        try:
+            array = np.atleast_1d(np.array(value, dtype=np.float64))
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"{name} must be a scalar or (A,) real numbers: {error}") from error
+        if array.ndim != 1 or not 1 <= array.shape[0] <= MAX_OUTPUTS:
+            raise ConfigError(f"{name} must be a scalar or a 1-D array, got shape {array.shape}")
+        if np.isnan(array).any():
+            raise ConfigError(f"{name}[{int(np.flatnonzero(np.isnan(array))[0])}] is NaN")
+        arrays.append(array)
+    low, high = np.broadcast_arrays(*arrays)
+    if size is not None and low.shape[0] == 1:
+        low, high = np.full(size, low[0]), np.full(size, high[0])
+    wrong = np.flatnonzero((low > 0) | (high < 0))
+    if wrong.size:
+        i = int(wrong[0])
+        raise ConfigError(
+            f"du_min[{i}] = {low[i]} and du_max[{i}] = {high[i]} must satisfy du_min <= 0 <= du_max "
+            "(holding the previous action must keep the rate bounds)"
+        )
+    return low.copy(), high.copy()
 
 
 def _record_matrix(name: str, value: object, shape: tuple[int, int]) -> np.ndarray:
@@ -293,7 +433,15 @@ def _record_matrix(name: str, value: object, shape: tuple[int, int]) -> np.ndarr
         for j, entry in enumerate(row):
             if isinstance(entry, bool) or not isinstance(entry, int | float) or not math.isfinite(entry):
                 raise ConfigError(f"constraints.{name}[{i}][{j}] must be a finite number, got {entry!r:.50}")
-    return np.array(rows, dtype=np.float64)
+    return np.array(rows, dtype=np.float64).reshape(shape)
+
+
+def _record_rates(name: str, value: object, size: int, open_side: float) -> np.ndarray:
+    """A record's rate bound: ``null`` (that side open), or a list of 1 or ``size`` entries."""
+    if value is None:
+        return np.full(size, open_side)
+    entries = len(value) if isinstance(value, list) and len(value) == 1 else size
+    return _record_bounds(name, value, entries, open_side)
 
 
 def _record_bounds(name: str, value: object, size: int, open_side: float) -> np.ndarray:

@@ -129,8 +129,14 @@ class Proposal:
     """``(H,)`` for an agent under constraints (:meth:`~hybrid.agent.HybridAgent.constrain`):
     at each imagined step, the smallest :meth:`~hybrid.constraints.Constraints.margin` of the
     transition over the members' predictions of the next state (the worst member, from the
-    mean path's state and the policy's action); ``None`` without constraints. What
+    mean path's state and the policy's action), and of the step's rate bounds
+    (:meth:`~hybrid.constraints.Constraints.rate_margin`, the first from
+    :attr:`previous_action`); ``None`` without constraints. What
     :class:`~hybrid.gates.ConstraintGate` reads."""
+    previous_action: Tensor | None = None
+    """``(A,)`` the action this env row took at the previous step (``None`` at an episode's
+    first step): where a planner's rate bounds (:attr:`~hybrid.constraints.Constraints.du_min`)
+    start, and the predecessor of :attr:`constraint_margin`'s first step."""
     task_rewards: Tensor | None = None
     """``(H,)`` for an agent given a task at run time (:meth:`~hybrid.agent.HybridAgent.set_task`):
     that task's reward of each imagined step (the mean path's state, the policy's action and

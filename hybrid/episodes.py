@@ -193,6 +193,8 @@ class _Lockstep:
         self.episode: list[int | None] = [None] * width
         self.total = [0.0] * width
         self.step_in_episode = [0] * width
+        self.previous_action: list[np.ndarray | None] = [None] * width
+        """Per env the action of its episode's previous step (rate bounds count from it)."""
         self.next_episode, self.faulted = 0, 0
         self.returns: dict[int, float] = {}
         self.constraints: Constraints | None = None
@@ -217,6 +219,7 @@ class _Lockstep:
         self.next_episode += 1
         self.obs[slot] = self.envs[slot].reset(seed=self.seed + episode)[0]
         self.episode[slot], self.total[slot], self.step_in_episode[slot] = episode, 0.0, 0
+        self.previous_action[slot] = None
 
     def run(self) -> None:
         for slot in range(len(self.envs)):
@@ -293,14 +296,17 @@ class _Lockstep:
         self.total[slot] += reward
         violation = 0.0
         if self.constraints is not None:
+            previous = self.previous_action[slot]
             with torch.no_grad():
                 violation = float(
                     self.constraints.violation(
                         torch.as_tensor(np.asarray(obs, dtype=np.float64)),
                         torch.as_tensor(np.asarray(action, dtype=np.float64)),
+                        None if previous is None else torch.as_tensor(previous, dtype=torch.float64),
                     )
                 )
             self.violations.setdefault(episode, []).append(violation)
+        self.previous_action[slot] = np.asarray(action, dtype=np.float64).reshape(-1)
         row = (
             episode,
             self.step_in_episode[slot],

@@ -465,8 +465,9 @@ class ConstraintGate:
     a constraint on its worst member (the smallest :attr:`Proposal.constraint_margin` along
     the horizon is below ``margin``, or not a number), and otherwise asks ``otherwise`` (an
     uncertainty gate, so that an unsure model plans too; ``None``: keep the policy). The score
-    is that smallest margin (in the constraint outputs' units). A stateful ``otherwise`` (a
-    :class:`BudgetedGate`) sees only the steps this gate leaves to it, and resets with it.
+    is that smallest margin (in the constraint outputs' units; a rate bound's in the action's).
+    A stateful ``otherwise`` (a :class:`BudgetedGate`) sees only the steps this gate leaves to
+    it, and resets with it.
 
     Needs an agent under constraints (:meth:`~hybrid.agent.HybridAgent.constrain`)."""
 

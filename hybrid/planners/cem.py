@@ -29,7 +29,8 @@ iteration (TD-MPC2). Every plan counts its cost in model rows (:attr:`hybrid.cor
 
 Under constraints given at run time (:meth:`CEMPlanner.constrain`, docs/safety.md) candidates
 rank feasible first on every member, then by return or (the safety filter) by the closeness of
-their first action to the policy's.
+their first action to the policy's; with rate bounds every sampled sequence is clipped into
+them, step by step from the row's previous action (``Proposal.previous_action``).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ from hybrid.planners.common import (
     SequenceMemory,
     batch_proposals,
     batch_rows,
+    previous_actions,
     validated_batch,
     validated_obs,
 )
@@ -398,6 +400,7 @@ class CEMPlanner:
         best_actions, best_return = mean.clone(), mean.new_full((B,), -math.inf)
         best_objective, best_violation = best_return.clone(), mean.new_full((B,), math.inf)
         references = self._filter_references(proposals, mean)
+        previous = previous_actions(proposals, mean)
         completed, reason = 0, ""
         finite_share = torch.zeros(B)
         elite_history: list[Tensor] = []
@@ -417,7 +420,10 @@ class CEMPlanner:
                 extra.append(torch.zeros_like(policy_noise))
             if extra:
                 population = torch.cat([population, *extra], dim=1)
-            scores = self.scorer.score_batch(obs, population, deadline, closed_loop=closed_loop)
+            population = self._rate_limited(population, previous)
+            scores = self.scorer.score_batch(
+                obs, population, deadline, closed_loop=closed_loop, previous_actions=previous
+            )
             if scores is None:
                 reason = f"time budget of {config.time_budget_ms} ms: stopped after {completed} iterations"
                 break
@@ -448,8 +454,8 @@ class CEMPlanner:
                 weighed = objective if self.constraints is None else self._weighed(objective, violation)
                 mean, std = self._update(mean, std, population, weighed, top, finite.sum(dim=1))
         if config.choose == "final_mean" and not reason:
-            final = self.memory.clip(mean)
-            scored = self.scorer.score_batch(obs, final[:, None], deadline)
+            final = self._rate_limited(self.memory.clip(mean)[:, None], previous)[:, 0]
+            scored = self.scorer.score_batch(obs, final[:, None], deadline, previous_actions=previous)
             if scored is not None:
                 final_violation = self._violation(scored.violation, scored.returns)[:, 0]
                 better = (
@@ -462,7 +468,7 @@ class CEMPlanner:
                 best_return = torch.where(better, scored.returns[:, 0], best_return)
         if references is not None and not reason:
             refined = self._toward_the_policy(
-                obs, best_actions, best_return, best_violation, references, deadline
+                obs, best_actions, best_return, best_violation, references, deadline, previous
             )
             if refined is not None:
                 best_actions, best_return, best_violation = refined
@@ -511,6 +517,7 @@ class CEMPlanner:
         violation: Tensor,
         references: Tensor,
         deadline: float | None,
+        previous: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor] | None:
         """The filter's last step: for each row whose best sequence ``best (B, H, A)`` is
         feasible (``violation (B,)`` 0), its first action moved back toward the policy's
@@ -524,7 +531,7 @@ class CEMPlanner:
         firsts = known[:, None] + blend[None, :, None] * (best[:, None, 0] - known[:, None])
         candidates = best[:, None].repeat(1, FILTER_BLENDS, 1, 1)
         candidates[:, :, 0] = firsts
-        scores = self.scorer.score_batch(obs, candidates, deadline)
+        scores = self.scorer.score_batch(obs, candidates, deadline, previous_actions=previous)
         if scores is None:
             return None
         objective = self._objective(scores.returns, candidates, references)
@@ -625,6 +632,15 @@ class CEMPlanner:
         )
         noise[:, 0] = 0.0
         return noise * config.prior_std * self.half_range
+
+    def _rate_limited(self, population: Tensor, previous: Tensor) -> Tensor:
+        """``population (B, P, H, A)`` kept inside the constraints' rate bounds, each row's
+        first step from ``previous (B, A)`` (:meth:`~hybrid.constraints.Constraints.rate_limited`):
+        without them most samples of a tight rate bound would be infeasible. Unchanged without
+        rate bounds; closed-loop candidates, made during the scoring, are scored as they are."""
+        if self.constraints is None or not self.constraints.rates:
+            return population
+        return self.constraints.rate_limited(population, previous[:, None], self.memory.low, self.memory.high)
 
     def _policy(self) -> PolicyFunction:
         assert self.policy is not None

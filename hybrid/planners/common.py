@@ -3,6 +3,7 @@ the per-row random streams of a batch."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import gymnasium as gym
@@ -56,6 +57,15 @@ def batch_proposals(batch: int, proposals: Sequence[Proposal | None] | None) -> 
     if len(proposals) != batch:
         raise InputError(f"got {len(proposals)} proposals for {batch} observations")
     return list(proposals)
+
+
+def previous_actions(proposals: Sequence[Proposal | None], like: Tensor) -> Tensor:
+    """``(B, A)`` each row's :attr:`~hybrid.core.Proposal.previous_action` (NaN for a row
+    without a proposal or one at an episode's first step), in ``like``'s dtype and device
+    (``like (..., A)``): where the constraints' rate bounds start."""
+    missing = torch.full(like.shape[-1:], math.nan, dtype=like.dtype, device=like.device)
+    known = [None if p is None else p.previous_action for p in proposals]
+    return torch.stack([missing if a is None else a.to(missing).reshape(missing.shape) for a in known])
 
 
 def row_seed(seed: int, row: int) -> int:

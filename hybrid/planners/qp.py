@@ -82,10 +82,11 @@ from hybrid.planners.common import (
     SequenceMemory,
     batch_proposals,
     batch_rows,
+    previous_actions,
     validated_batch,
     validated_obs,
 )
-from hybrid.planners.qp_constraints import constraint_rows, solve_soft
+from hybrid.planners.qp_constraints import ConstraintRows, constraint_rows, rate_rows, solve_soft
 from hybrid.planners.rollout import Propagation, TrajectoryScorer
 
 
@@ -349,6 +350,7 @@ class QPPlanner:
         deadline = None if config.time_budget_ms is None else start + config.time_budget_ms / 1e3
         B = obs.shape[0]
         priors = [self.memory.prior(proposal) for proposal in proposals]
+        previous = previous_actions(proposals, self.memory.low)
         stats = [
             {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0} for _ in range(B)
         ]
@@ -393,7 +395,7 @@ class QPPlanner:
             for b, row_model in zip(iterating, local, strict=True):
                 stats[b]["planner/sqp_iterations"] += 1
                 candidate, failure = self._solve(
-                    obs[b], nominal[b], row_model, config.regularization, stats[b], programs, b
+                    obs[b], nominal[b], row_model, config.regularization, stats[b], programs, b, previous[b]
                 )
                 if candidate is None:
                     reasons[b] = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
@@ -413,7 +415,7 @@ class QPPlanner:
         candidates = torch.stack([torch.stack([actions for actions, _ in row]) for row in padded])
         scoring = time.perf_counter()
         with torch.no_grad():
-            scores = self.scorer.score_batch(obs, candidates, deadline)
+            scores = self.scorer.score_batch(obs, candidates, deadline, previous_actions=previous)
         elapsed = time.perf_counter() - scoring
         self._scoring_seconds = elapsed if scores is not None else max(elapsed, self._scoring_seconds)
         share(list(range(B)), before)
@@ -636,9 +638,10 @@ class QPPlanner:
         )
         arrays = [v.detach().double().cpu().numpy() for v in parts]
         models = [LocalModel(*(array[row] for array in arrays)) for row in range(L)]
-        if self.constraints is None or self.config.constraint_tightening == 0.0:
+        constraints = self.constraints
+        if constraints is None or self.config.constraint_tightening == 0.0 or not constraints.outputs:
             return models
-        spread = self._output_spread(z, self.constraints).reshape(L, H, -1).double().cpu().numpy()
+        spread = self._output_spread(z, constraints).reshape(L, H, -1).double().cpu().numpy()
         return [replace(model, output_spread=spread[row]) for row, model in enumerate(models)]
 
     def _output_spread(self, z: Tensor, constraints: Constraints) -> Tensor:
@@ -689,8 +692,10 @@ class QPPlanner:
         stats: dict[str, float],
         programs: dict[int, LinearMPC],
         row: int,
+        previous: Tensor,
     ) -> tuple[Tensor | None, str]:
-        """The QP's action sequence ``(H, A)``, or ``(None, reason)``. Row ``row``'s QP is
+        """The QP's action sequence ``(H, A)``, or ``(None, reason)``, after the action
+        ``previous (A,)`` (NaN: none; where rate bounds start). Row ``row``'s QP is
         ``programs[row]``: built on its first call, then re-solved at the same step with the
         new linearisation and weights (one ProxSuite QP per row and plan, warm-started from
         the previous iteration's solution, under one time budget)."""
@@ -721,7 +726,10 @@ class QPPlanner:
         else:
             fresh = False
         if self.constraints is not None:
-            return self._solve_constrained(program, x, reference, first, linearisation, weight, local, stats)
+            rates = rate_rows(self.constraints, self.config.horizon, previous.double().cpu().numpy())
+            return self._solve_constrained(
+                program, x, reference, first, linearisation, weight, local, stats, rates
+            )
         if fresh:
             solution = program.solve(x, reference, first)
         else:
@@ -741,9 +749,11 @@ class QPPlanner:
         weight: np.ndarray,
         local: LocalModel,
         stats: dict[str, float],
+        rates: ConstraintRows,
     ) -> tuple[Tensor | None, str]:
         """:meth:`_solve` under :attr:`constraints`: the same condensed QP with the constraint
-        rows of the linearisation, soft (``hybrid.planners.qp_constraints``)."""
+        rows of the linearisation and the ``rates`` rows, soft
+        (``hybrid.planners.qp_constraints``)."""
         assert self.constraints is not None
         start = time.perf_counter()
         condensed = program.condense(x, reference, first, model=linearisation, Q=0.5 * weight)
@@ -751,7 +761,7 @@ class QPPlanner:
         if local.output_spread is not None:
             margins = self.config.constraint_tightening * local.output_spread
         rows = constraint_rows(self.constraints, local.A, local.B, local.c, condensed, x, margins)
-        solution = solve_soft(condensed, rows, self.config.constraint_penalty, self.config.settings)
+        solution = solve_soft(condensed, rows, self.config.constraint_penalty, self.config.settings, rates)
         stats["planner/qp_ms"] += (time.perf_counter() - start) * 1e3
         if not solution.ok:
             return None, f"the constrained QP failed: {solution.reason}"

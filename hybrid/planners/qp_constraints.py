@@ -17,6 +17,10 @@ The l1 penalty is exact: once ``penalty`` exceeds the largest multiplier of the 
 constraints, a linearisation that admits a feasible ``U`` gets the hard problem's solution
 (every slack zero), and one that admits none gets a ``U`` of the least summed violation,
 reported as such (:attr:`SoftSolution.violation`, measured on ``U``, not read off the slacks).
+
+Rate bounds ``du_min <= u_t - u_{t-1} <= du_max`` are rows of differences of ``U``
+(:func:`rate_rows`, the first from the action applied before), softened the same way: with
+``du_min <= 0 <= du_max`` and the previous action inside the box they are always feasible.
 """
 
 from __future__ import annotations
@@ -32,6 +36,13 @@ from hybrid.mpc.condensing import CondensedQP
 
 _UNBOUNDED = 1e20
 """Stand-in for an open bound: ProxSuite is never handed ``inf``."""
+
+
+SOFT_PRIMAL_INFEASIBLE = 1e-12
+"""ProxSuite's primal infeasibility tolerance for the soft QP, which is feasible by construction
+(free slacks, a box that meets the rate rows): any infeasibility it declares is false. At the
+solver's 1e-8 it declared one on a closed-loop drone step under speed and rate bounds
+(``tests/test_rate_bounds.py``); at 1e-10 and below it solved that QP."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +100,31 @@ def constraint_rows(
     return ConstraintRows(G[kept], h[kept], lower[kept], upper[kept])
 
 
+def rate_rows(constraints: Constraints, horizon: int, previous: np.ndarray) -> ConstraintRows:
+    """The rate bounds ``du_min <= u_t - u_{t-1} <= du_max`` as rows in ``U (horizon A,)``, the
+    first from ``previous (A,)`` (an entry that is NaN: no row); rows with both sides open are
+    left out, and a set without rates has none. Linear in ``U`` with no model in them, so
+    every linearisation keeps them exactly when it keeps them at all."""
+    A = previous.shape[0]
+    n = horizon * A
+    if not constraints.rates:
+        return ConstraintRows(np.zeros((0, n)), np.zeros(0), np.zeros(0), np.zeros(0))
+    assert constraints.du_min is not None and constraints.du_max is not None
+    G = np.zeros((n, n))
+    h = np.zeros(n)
+    for t in range(horizon):
+        for a in range(A):
+            G[t * A + a, t * A + a] = 1.0
+            if t > 0:
+                G[t * A + a, (t - 1) * A + a] = -1.0
+    h[:A] = -np.nan_to_num(previous, nan=0.0)
+    lower = np.tile(np.broadcast_to(constraints.du_min, (A,)), horizon)
+    upper = np.tile(np.broadcast_to(constraints.du_max, (A,)), horizon)
+    kept = np.isfinite(lower) | np.isfinite(upper)
+    kept[:A] &= np.isfinite(previous)
+    return ConstraintRows(G[kept], h[kept], lower[kept], upper[kept])
+
+
 @dataclass(frozen=True)
 class SoftSolution:
     """What :func:`solve_soft` found."""
@@ -104,23 +140,38 @@ class SoftSolution:
 
 
 def solve_soft(
-    condensed: CondensedQP, rows: ConstraintRows, penalty: float, settings: QPSettings
+    condensed: CondensedQP,
+    rows: ConstraintRows,
+    penalty: float,
+    settings: QPSettings,
+    hard: ConstraintRows | None = None,
 ) -> SoftSolution:
     """The soft-constrained QP of the module docstring on ProxSuite's dense solver (variables
-    ``[U, s]``, ``s`` boxed to ``[0, inf)``), built anew for each call."""
+    ``[U, s]``, ``s`` boxed to ``[0, inf)``), built anew for each call; ``hard`` rows (the
+    rates, always feasible) without slacks."""
     H, f = condensed.H, condensed.f
     n, m = len(f), len(rows.h)
+    if hard is None:
+        hard = ConstraintRows(np.zeros((0, n)), np.zeros(0), np.zeros(0), np.zeros(0))
+    k = len(hard.h)
     hessian = np.zeros((n + m, n + m))
     hessian[:n, :n] = H
     linear = np.concatenate([f, np.full(m, penalty)])
     identity = np.eye(m)
-    inequalities = np.block([[rows.G, identity], [rows.G, -identity]])
-    lower = np.concatenate([np.maximum(rows.lower - rows.h, -_UNBOUNDED), np.full(m, -_UNBOUNDED)])
-    upper = np.concatenate([np.full(m, _UNBOUNDED), np.minimum(rows.upper - rows.h, _UNBOUNDED)])
+    inequalities = np.block([[rows.G, identity], [rows.G, -identity], [hard.G, np.zeros((k, m))]])
+    lower = np.concatenate([
+        np.maximum(rows.lower - rows.h, -_UNBOUNDED), np.full(m, -_UNBOUNDED),
+        np.maximum(hard.lower - hard.h, -_UNBOUNDED),
+    ])  # fmt: skip
+    upper = np.concatenate([
+        np.full(m, _UNBOUNDED), np.minimum(rows.upper - rows.h, _UNBOUNDED),
+        np.minimum(hard.upper - hard.h, _UNBOUNDED),
+    ])  # fmt: skip
     box_lower = np.concatenate([np.maximum(condensed.u_lower, -_UNBOUNDED), np.zeros(m)])
     box_upper = np.concatenate([np.minimum(condensed.u_upper, _UNBOUNDED), np.full(m, _UNBOUNDED)])
-    qp = proxqp.dense.QP(n + m, 0, 2 * m, True)
+    qp = proxqp.dense.QP(n + m, 0, 2 * m + k, True)
     settings.configure(qp)
+    qp.settings.eps_primal_inf = min(qp.settings.eps_primal_inf, SOFT_PRIMAL_INFEASIBLE)
     qp.init(
         H=hessian,
         g=linear,
@@ -140,4 +191,4 @@ def solve_soft(
     if not np.isfinite(U).all():
         return SoftSolution(np.zeros(n), np.inf, False, "ProxSuite returned a non-finite U")
     reason = "" if status == proxqp.PROXQP_SOLVED else "max_iter: ProxSuite's iteration cap"
-    return SoftSolution(U, rows.violation(U), True, reason)
+    return SoftSolution(U, rows.violation(U) + hard.violation(U), True, reason)

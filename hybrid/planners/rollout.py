@@ -32,7 +32,9 @@ a broken value would make crashing the best plan). Without a value, nothing chan
 **Constraints.** Given :class:`~hybrid.constraints.Constraints`, every imagined transition
 while alive adds its violation (0 within the set's tolerance; an episode end adds the set's
 ``termination_violation``) to the candidate's, and :attr:`Scores.violation` is the largest over
-the members that rolled it out; the returns are unchanged.
+the members that rolled it out; the returns are unchanged. The set's rate bounds add each
+candidate's :meth:`~hybrid.constraints.Constraints.rate_violation` (member-independent), its
+first step from the ``previous_actions`` given to :meth:`TrajectoryScorer.score_batch`.
 """
 
 from __future__ import annotations
@@ -260,10 +262,14 @@ class TrajectoryScorer:
         alive = (~terminated).to(prediction.mean.dtype)
         return (reward + self.discount * alive * self.terminal_value(prediction.mean)).mean(dim=0)
 
-    def score(self, obs: Tensor, actions: Tensor, deadline: float | None = None) -> Scores | None:
-        """Score ``actions (P, H, A)`` from ``obs (S,)``; ``None`` if ``deadline``
-        (a ``time.perf_counter()`` value) passes before the last step."""
-        scores = self.score_batch(obs[None], actions[None], deadline)
+    def score(
+        self, obs: Tensor, actions: Tensor, deadline: float | None = None, previous: Tensor | None = None
+    ) -> Scores | None:
+        """Score ``actions (P, H, A)`` from ``obs (S,)`` (after the action ``previous (A,)``, for
+        rate bounds); ``None`` if ``deadline`` (a ``time.perf_counter()`` value) passes before
+        the last step."""
+        previous_actions = None if previous is None else previous[None]
+        scores = self.score_batch(obs[None], actions[None], deadline, previous_actions=previous_actions)
         if scores is None:
             return None
         violation = None if scores.violation is None else scores.violation[0]
@@ -276,6 +282,7 @@ class TrajectoryScorer:
         deadline: float | None = None,
         mean_paths: bool = False,
         closed_loop: ClosedLoop | None = None,
+        previous_actions: Tensor | None = None,
     ) -> Scores | None:
         """Score ``actions (B, P, H, A)``, row ``b``'s candidates from ``obs[b]`` (``obs (B, S)``),
         in one model call per horizon step -> :class:`Scores` of shape ``(B, P)``; ``None`` if
@@ -284,19 +291,23 @@ class TrajectoryScorer:
         ``mean_paths``, every candidate's ensemble-mean path rides along in the same model calls
         (``E`` more rows per candidate and step; :attr:`Scores.mean_paths`). With
         ``closed_loop`` (``"split"`` only), the last ``N`` candidates' actions are made by its
-        policy as they go (their entries in ``actions`` are not read; :attr:`Scores.closed_loop_actions`)."""
+        policy as they go (their entries in ``actions`` are not read; :attr:`Scores.closed_loop_actions`).
+        ``previous_actions (B, A)``: the action each row took before (NaN where none), where
+        the constraints' rate bounds start."""
         if closed_loop is not None and self.propagation != "split":
             raise ConfigError("closed-loop candidates need propagation='split' (one member each)")
         if mean_paths or closed_loop is not None:
-            return self._score_rows(obs, actions, deadline, mean_paths, closed_loop)
+            return self._score_rows(obs, actions, deadline, mean_paths, closed_loop, previous_actions)
         batch, population = actions.shape[:2]
         per_member = -(-population // self.model.ensemble_size) if self.propagation == "split" else population
         chunk = max(1, CHUNK_ROWS // per_member)  # observations whose rollouts share a model call
         if batch <= chunk:
-            return self._score_rows(obs, actions, deadline)
+            return self._score_rows(obs, actions, deadline, previous_actions=previous_actions)
         parts = []
         for first in range(0, batch, chunk):
-            part = self._score_rows(obs[first : first + chunk], actions[first : first + chunk], deadline)
+            rows = slice(first, first + chunk)
+            previous = None if previous_actions is None else previous_actions[rows]
+            part = self._score_rows(obs[rows], actions[rows], deadline, previous_actions=previous)
             if part is None:
                 return None
             parts.append(part)
@@ -314,6 +325,7 @@ class TrajectoryScorer:
         deadline: float | None,
         mean_paths: bool = False,
         closed_loop: ClosedLoop | None = None,
+        previous_actions: Tensor | None = None,
     ) -> Scores | None:
         """:meth:`score_batch` in one model call per step."""
         B, P, H, A = actions.shape
@@ -375,6 +387,12 @@ class TrajectoryScorer:
         looped_actions = None
         if closed_loop is not None:
             looped_actions = member_actions[looped_members, looped_rows].reshape(B, -1, H, A)
+        if violation is not None and self.constraints is not None and self.constraints.rates:
+            scored = candidates
+            if looped_actions is not None:
+                scored = torch.cat([candidates[:, : P - looped_actions.shape[1]], looped_actions], dim=1)
+            previous = None if previous_actions is None else previous_actions[:, None]
+            violation = violation + self.constraints.rate_violation(scored, previous).to(violation)
         return Scores(returns, disagreement, mean_states, looped_actions, violation)
 
     def _step_with_path(
