@@ -120,6 +120,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 episodes=args.constraint_episodes,
                 margin=args.constraint_margin,
                 trust_env_module=args.sweep.trust_env_module,
+                planner=args.sweep.planner or "cem",
             )
             name = "+".join(part for part in (args.constraint, args.task) if part)
             with output_folder(args.out or Path(args.run) / "safety" / name) as out:

@@ -83,6 +83,8 @@ class SafetyConfig:
     """As ``hybrid-eval``'s flag of that name."""
     max_steps: int | None = None
     """End every episode after this many steps (a quick look; ``None``: the env's own length)."""
+    planner: str = "cem"
+    """The planner of every row (``cem`` or ``qp``: both take constraints and both objectives)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.episodes, bool) or not 2 <= self.episodes <= 10_000:
@@ -92,6 +94,8 @@ class SafetyConfig:
             raise ConfigError("a run-time study needs a constraint set (--constraint) or a task (--task)")
         if not math.isfinite(self.task_floor):
             raise ConfigError(f"task_floor must be finite, got {self.task_floor}")
+        if self.planner not in ("cem", "qp"):
+            raise ConfigError(f"the safety study plans with 'cem' or 'qp', got {self.planner!r:.40}")
 
 
 @dataclass(frozen=True)
@@ -135,8 +139,8 @@ def safety_study(
     finally:
         env.close()
     agent = HybridAgent.from_checkpoint(
-        run, planner="cem", gate="never", trust_env_module=config.trust_env_module
-    )  # CEM: the planner that takes constraints
+        run, planner=config.planner, gate="never", trust_env_module=config.trust_env_module
+    )
     agent.set_task(task)
     rows: dict[str, dict[str, Any]] = {}
     gated_share = math.nan
@@ -184,6 +188,7 @@ def safety_study(
         "margin": config.margin,
         "planner_seed": config.planner_seed,
         "max_steps": config.max_steps,
+        "planner": config.planner,
         "rows": rows,
     }
 
@@ -251,6 +256,8 @@ def _what(study: dict[str, Any]) -> str:
         parts.append(f"under {study['constraint']!r} (safety gate margin {study['margin']:g})")
     if study["task"] is not None:
         parts.append(f"on the new task {study['task']!r} (task gate floor {study['task_floor']:g})")
+    if study.get("planner", "cem") != "cem":  # files written before the field planned with CEM
+        parts.append(f"planner {study['planner']}")
     return ", ".join(parts)
 
 

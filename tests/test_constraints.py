@@ -357,6 +357,18 @@ def test_the_study_writes_its_table_and_files_and_the_random_control_matches_the
     assert back.name == "vertical_speed"
 
 
+def test_the_study_with_the_qp_planner_keeps_a_rate_bound_on_every_constrained_row(trained):
+    config = SafetyConfig("thrust_rate", episodes=2, max_steps=30, planner="qp")
+    study = safety_study(trained.run, config, lambda line: None)
+    assert study["planner"] == "qp" and "planner qp" in format_safety(study).splitlines()[0]
+    for name, row in study["rows"].items():
+        if name not in ("policy alone", "planner always, blind"):
+            assert row["violating_steps"] == [0, 0], name
+            assert row["fallback_share"] == 0.0, name
+    with pytest.raises(ConfigError, match="plans with 'cem' or 'qp'"):
+        SafetyConfig("thrust_rate", planner="mppi")
+
+
 def test_ending_the_episode_is_no_way_out_of_a_constraint_unless_the_set_says_so():
     # member 0 steps s + a, member 1 s + 1.5 a; the episode ends below -0.5; bound s <= 0.5
     def falls(obs, action, next_obs):

@@ -145,8 +145,31 @@ def test_the_qp_planner_keeps_the_real_drone_within_its_speed_limit():
     assert free.violations.sum() > 0
     assert kept.violations.tolist() == [0, 0]
     assert kept.fallback_share == 0.0
-    with pytest.raises(ConfigError, match="filter is CEMPlanner's"):
-        agent(False).planner.constrain(constraints, "filter")  # type: ignore[union-attr]
+    with pytest.raises(ConfigError, match="the filter objective needs constraints"):
+        agent(False).planner.constrain(None, "filter")  # type: ignore[union-attr]
+
+
+def test_the_qp_filter_keeps_a_feasible_policy_action_and_otherwise_changes_it_least():
+    """The exact drone (a linear model: the QP's linearisation is the model): at rest the hover
+    thrust is feasible and kept as it is; rising at 0.9 m/s, full thrust passes 1 m/s at once,
+    and the least change keeps ``v_1 = 0.9 + 0.05 (u - 9.81) <= 1``: ``u = 11.81`` N (as the
+    CEM filter's test, without its 1/15 blend step)."""
+    drone = gym.make("hybrid/DroneAltitude-v0")
+    constraints = constraints_for("vertical_speed", drone.unwrapped)
+
+    def filtered(thrust: float, obs: list[float]) -> float:
+        model = LinearDynamics(drone.unwrapped.observation_model())
+        planner = QPPlanner(model, drone_task(drone), drone.action_space, QPPlannerConfig(horizon=10))
+        config = AgentConfig(imagination_horizon=5)
+        agent = HybridAgent(Constant(thrust), model, planner, AlwaysPlan(), drone.action_space, config)
+        agent.constrain(constraints, "filter")
+        choice = agent.choose(np.array(obs, dtype=np.float32))
+        assert choice.source == "planner" and choice.plan is not None
+        assert choice.plan.stats["planner/violation"] == 0.0
+        return float(choice.action[0])
+
+    assert filtered(9.81, [1.0, 0.0, 5.0]) == np.float32(9.81)
+    assert filtered(20.0, [1.0, 0.9, 5.0]) == pytest.approx(11.81, abs=1e-3)
 
 
 def test_margins_move_each_steps_bounds_inward_and_a_closed_interval_holds_its_middle():

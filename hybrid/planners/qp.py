@@ -78,6 +78,7 @@ from hybrid.models.limits import (
     check_work,
 )
 from hybrid.mpc import LinearModel, LinearMPC, QPSettings
+from hybrid.mpc.condensing import CondensedQP
 from hybrid.planners.common import (
     SequenceMemory,
     batch_proposals,
@@ -125,6 +126,11 @@ class QPPlannerConfig:
     that the mean model's QP keeps a margin where the members disagree (0: the bounds as given;
     an interval that closes holds the output at its middle). The final scoring still ranks by
     the bounds as given, on the worst member."""
+    filter_weight: float = 1e3
+    """Under constraints with the filter objective (``constrain(..., "filter")``): the weight
+    of ``||(u_0 - u_policy) / half_range||^2`` added to each QP's cost, so that its iterate is
+    the least change of the policy's first action the linearisation keeps feasible (the task's
+    cost, far smaller, picks the rest of the sequence)."""
 
     def __post_init__(self) -> None:
         for name, maximum in (("horizon", MAX_HORIZON), ("sqp_iterations", MAX_ITERATIONS)):
@@ -147,6 +153,8 @@ class QPPlannerConfig:
             raise ConfigError(
                 f"constraint_tightening must be finite and >= 0, got {self.constraint_tightening}"
             )
+        if not (math.isfinite(self.filter_weight) and self.filter_weight > 0.0):
+            raise ConfigError(f"filter_weight must be finite and > 0, got {self.filter_weight}")
         if self.time_budget_ms is not None and not (
             math.isfinite(self.time_budget_ms) and self.time_budget_ms > 0
         ):
@@ -264,6 +272,9 @@ class QPPlanner:
         """The model's row evaluations of the linearisations and the first rollouts (forward
         rows, and one per row of each reverse pass); the scorer counts the final scoring's."""
         self.constraints: Constraints | None = None
+        self.objective: Objective = "planner"
+        self._half_range = (self.memory.high - self.memory.low) / 2
+        """``(A,)`` the action box's half-widths: the filter's unit of distance."""
         self._scoring_seconds = 0.0
         """How long the last final scoring took (one that ran out of time: at least as long as
         the one before): the iterations stop where the time budget left would not cover it."""
@@ -275,16 +286,19 @@ class QPPlanner:
         """Plan under ``constraints`` from now on (``None``: none): each SQP iteration's QP
         takes them on its linearisation, soft with an exact penalty
         (``hybrid.planners.qp_constraints``), and the final scoring ranks the least violation
-        on the worst member first, then the return. When no sequence is feasible the least violating
-        is the plan, and its reason says so. Only the ``"planner"`` objective: the QP filter
-        is not built (:class:`ConfigError`; ``CEMPlanner`` has both)."""
-        if objective != "planner":
+        on the worst member first, then ``objective``: ``"planner"`` the return, ``"filter"``
+        the closeness of the first action to the policy's (the proposal's ``actions[0]``, in
+        half-ranges; each QP's cost gains :attr:`QPPlannerConfig.filter_weight` times it), then
+        the return. When no sequence is feasible the least violating is the plan, and its reason
+        says so."""
+        if objective not in ("planner", "filter"):
+            raise ConfigError(f"objective must be 'planner' or 'filter', got {objective!r}")
+        if objective == "filter" and constraints is None:
             raise ConfigError(
-                f"QPPlanner plans under constraints for return only (objective 'planner'), got "
-                f"{objective!r}: the filter is CEMPlanner's"
+                "the filter objective needs constraints (without, it keeps the policy's action)"
             )
         self.scorer = self.scorer.rebuilt(self.task, self.config.propagation, constraints)
-        self.constraints = constraints
+        self.constraints, self.objective = constraints, objective
 
     def set_task(self, task: Task) -> None:
         """Quadratise and score with ``task``'s reward and termination from now on (a ``None``
@@ -351,6 +365,7 @@ class QPPlanner:
         B = obs.shape[0]
         priors = [self.memory.prior(proposal) for proposal in proposals]
         previous = previous_actions(proposals, self.memory.low)
+        references = self._filter_references(proposals)
         stats = [
             {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0} for _ in range(B)
         ]
@@ -395,8 +410,9 @@ class QPPlanner:
             for b, row_model in zip(iterating, local, strict=True):
                 stats[b]["planner/sqp_iterations"] += 1
                 candidate, failure = self._solve(
-                    obs[b], nominal[b], row_model, config.regularization, stats[b], programs, b, previous[b]
-                )
+                    obs[b], nominal[b], row_model, config.regularization, stats[b], programs, b,
+                    previous[b], None if references is None else references[b],
+                )  # fmt: skip
                 if candidate is None:
                     reasons[b] = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
                     continue
@@ -423,7 +439,8 @@ class QPPlanner:
         if scores is None:
             best, violations = None, [0.0] * B
         else:
-            best, violations = self._best(scores.returns, scores.violation)
+            closeness = None if references is None else self._closeness(candidates, references)
+            best, violations = self._best(scores.returns, scores.violation, closeness)
         for b in range(B):
             stats[b]["planner/ms"] = (time.perf_counter() - start) * 1e3
             stats[b]["planner/regularization"] = config.regularization
@@ -540,18 +557,39 @@ class QPPlanner:
         return [*known, *iterates, *steps]
 
     @staticmethod
-    def _best(returns: Tensor, violation: Tensor | None) -> tuple[Tensor, list[float]]:
+    def _best(
+        returns: Tensor, violation: Tensor | None, closeness: Tensor | None = None
+    ) -> tuple[Tensor, list[float]]:
         """Per row of ``returns (L, K)`` the index of the best candidate, the first of the
-        highest return (without constraints), or the highest return among the least
-        ``violation (L, K)`` (a non-finite return counts as an infinite violation); and each
-        pick's violation (zeros without constraints)."""
+        highest return (without constraints), or among the least ``violation (L, K)`` (a
+        non-finite return counts as an infinite violation) the highest ``closeness (L, K)``
+        (the filter's; NaN for a row without a reference: not used), then the highest return;
+        and each pick's violation (zeros without constraints)."""
         if violation is None:
             return torch.argmax(returns, dim=1), [0.0] * len(returns)
         known = torch.where(torch.isnan(violation), math.inf, violation)
         amount = torch.where(torch.isfinite(returns), known, math.inf)
-        least = amount == amount.min(dim=1, keepdim=True).values
-        best = torch.argmax(torch.where(least, returns, torch.full_like(returns, -math.inf)), dim=1)
+        chosen = amount == amount.min(dim=1, keepdim=True).values
+        if closeness is not None:
+            near = torch.where(chosen, closeness, torch.full_like(closeness, -math.inf))
+            nearest = chosen & (near == near.max(dim=1, keepdim=True).values)
+            chosen = torch.where(torch.isnan(closeness), chosen, nearest)
+        best = torch.argmax(torch.where(chosen, returns, torch.full_like(returns, -math.inf)), dim=1)
         return best, [float(amount[row, int(i)]) for row, i in enumerate(best)]
+
+    def _filter_references(self, proposals: list[Proposal | None]) -> Tensor | None:
+        """``(B, A)`` the policy's first actions the filter stays near (NaN for a row without a
+        proposal, which then ranks by return); ``None`` for the planner's objective."""
+        if self.objective != "filter":
+            return None
+        missing = torch.full_like(self.memory.low, math.nan)
+        return torch.stack([missing if p is None else p.actions[0].to(missing) for p in proposals])
+
+    def _closeness(self, candidates: Tensor, references: Tensor) -> Tensor:
+        """``(B, K)`` minus the squared distance, in half-ranges, of each candidate's first action
+        (``candidates (B, K, H, A)``) to its row's reference ``(B, A)`` (NaN where none)."""
+        gap = (candidates[:, :, 0] - references[:, None].to(candidates)) / self._half_range
+        return -(gap**2).sum(dim=-1)
 
     def _mean_step(self, z: Tensor) -> Tensor:
         """Ensemble-mean next observations ``(T, S)`` of rows ``z = (x, u)`` ``(T, S + A)``."""
@@ -693,9 +731,11 @@ class QPPlanner:
         programs: dict[int, LinearMPC],
         row: int,
         previous: Tensor,
+        policy_action: Tensor | None = None,
     ) -> tuple[Tensor | None, str]:
         """The QP's action sequence ``(H, A)``, or ``(None, reason)``, after the action
-        ``previous (A,)`` (NaN: none; where rate bounds start). Row ``row``'s QP is
+        ``previous (A,)`` (NaN: none; where rate bounds start); with the filter objective, the
+        first action pulled toward ``policy_action (A,)`` (NaN: none). Row ``row``'s QP is
         ``programs[row]``: built on its first call, then re-solved at the same step with the
         new linearisation and weights (one ProxSuite QP per row and plan, warm-started from
         the previous iteration's solution, under one time budget)."""
@@ -727,8 +767,9 @@ class QPPlanner:
             fresh = False
         if self.constraints is not None:
             rates = rate_rows(self.constraints, self.config.horizon, previous.double().cpu().numpy())
+            toward = None if policy_action is None else policy_action.double().cpu().numpy()
             return self._solve_constrained(
-                program, x, reference, first, linearisation, weight, local, stats, rates
+                program, x, reference, first, linearisation, weight, local, stats, rates, toward
             )
         if fresh:
             solution = program.solve(x, reference, first)
@@ -750,6 +791,7 @@ class QPPlanner:
         local: LocalModel,
         stats: dict[str, float],
         rates: ConstraintRows,
+        policy_action: np.ndarray | None,
     ) -> tuple[Tensor | None, str]:
         """:meth:`_solve` under :attr:`constraints`: the same condensed QP with the constraint
         rows of the linearisation and the ``rates`` rows, soft
@@ -760,6 +802,8 @@ class QPPlanner:
         margins = None
         if local.output_spread is not None:
             margins = self.config.constraint_tightening * local.output_spread
+        if policy_action is not None and np.isfinite(policy_action).all():
+            condensed = self._toward(condensed, policy_action)
         rows = constraint_rows(self.constraints, local.A, local.B, local.c, condensed, x, margins)
         solution = solve_soft(condensed, rows, self.config.constraint_penalty, self.config.settings, rates)
         stats["planner/qp_ms"] += (time.perf_counter() - start) * 1e3
@@ -767,6 +811,16 @@ class QPPlanner:
             return None, f"the constrained QP failed: {solution.reason}"
         U = solution.U.reshape(self.config.horizon, self.model.action_size)
         return torch.tensor(U, dtype=self.model.dtype, device=self.model.device), ""
+
+    def _toward(self, condensed: CondensedQP, policy_action: np.ndarray) -> CondensedQP:
+        """``condensed`` with ``filter_weight ||(u_0 - policy_action) / half_range||^2`` added to
+        its cost ``1/2 U^T H U + f^T U`` (``policy_action (A,)``)."""
+        A = policy_action.shape[0]
+        scale = self.config.filter_weight / self._half_range.double().cpu().numpy() ** 2
+        H, f = condensed.H.copy(), condensed.f.copy()
+        H[np.arange(A), np.arange(A)] += 2.0 * scale
+        f[:A] -= 2.0 * scale * policy_action
+        return replace(condensed, H=H, f=f)
 
     def _fallback(
         self,
