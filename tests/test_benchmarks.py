@@ -307,3 +307,37 @@ def test_the_batch_benchmark_renders_its_file_as_it_printed_it(capsys, tmp_path)
     assert lines[4].split()[-2] == "1.0x" and not lines[4].endswith("%")  # the QP planner: no shares
     batched.main(["--render", str(out_file)])
     assert capsys.readouterr().out == printed
+
+
+def test_the_final_tables_collect_a_runs_version_and_render_each_return_with_its_interval(trained, tmp_path):
+    import shutil
+
+    from hybrid import __version__
+    from hybrid.eval.benchmarks import final_tables
+    from hybrid.eval.stats import mean_interval
+
+    run = tmp_path / "run"
+    shutil.copytree(trained.run, run)  # its config and checkpoints; an evaluation of known returns
+    rng = np.random.default_rng(0)
+    evaluation = {
+        agent: {
+            "returns": rng.normal(-100.0, 20.0, 20).tolist(),
+            "planner_share": share,
+            "model_rows_per_step": 80,
+        }
+        for agent, share in (("policy alone", 0.0), ("planner always", 1.0), ("hybrid", 0.2))
+    }
+    (run / "evaluation.json").write_text(json.dumps(evaluation))
+    out = tmp_path / "tables.json"
+    final_tables.main(["--collect", str(out), f"tiny={run}:90"])
+    results = json.loads(out.read_text())
+    (collected,) = results["runs"]
+    assert collected["version"] == __version__ and collected["wall_s"] == 90.0
+    table = final_tables.render(results).splitlines()
+    assert len(table) == 2 + 3
+    for line, (agent, row) in zip(table[2:], evaluation.items(), strict=True):
+        spread = mean_interval(row["returns"])
+        cells = [cell.strip() for cell in line.split("|")]
+        assert cells[1] == f"tiny ({__version__})" and cells[4] == "1.5 min" and cells[5] == agent
+        assert cells[6] == f"{spread.mean:.1f} [{spread.low:.1f}, {spread.high:.1f}] (n = 20)"
+        assert cells[7] == f"{row['planner_share']:.0%}"

@@ -32,7 +32,9 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
     names = {(doc, module) for doc, module, _ in references()}
     assert {
         ("README.md", "learning"),
-        ("results_system2.md", "final_tables"),
+        ("results_system2_training.md", "final_tables"),
+        ("results_training.md", "final_tables"),
+        ("results_training.md", "learning"),
         ("results_system2.md", "pareto"),
         ("critic.md", "final_tables"),
         ("gates_sweeps.md", "budget"),

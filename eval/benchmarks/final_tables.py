@@ -4,14 +4,15 @@
         [--baseline NAME]
     python -m hybrid.eval.benchmarks.final_tables --render OUT.json
 
-``--collect`` reads each run's ``evaluation.json`` and ``config.json`` (the runs themselves are
-not kept: they are rebuilt by the command in each row's ``config``) and writes one results
-file; ``WALL_S`` is the run's measured wall time in seconds, when one was taken. ``--render``
-prints the markdown table: per run and agent (policy alone, planner always, hybrid) the mean
-return over the evaluation episodes (the same start states for every run of an env: seeds
-``eval_seed + j``), the planner share, the model rows per step, and for each run that has a
-``--baseline`` of the same env and training seed, the paired difference of each agent's
-returns against the baseline's on the same start states (mean, 95% t-interval, n).
+``--collect`` reads each run's ``evaluation.json`` and ``config.json`` and the hybrid version of
+its newest checkpoint (the runs themselves are not kept: they are rebuilt by the command in each
+row's ``config``) and writes one results file; ``WALL_S`` is the run's measured wall time in
+seconds, when one was taken. ``--render`` prints the markdown table: per run and agent (policy
+alone, planner always, hybrid) the mean return over the evaluation episodes with its 95%
+t-interval and ``n`` (the same start states for every run of an env: seeds ``eval_seed + j``),
+the planner share, the model rows per step, and for each run that has a ``--baseline`` of the
+same env and training seed, the paired difference of each agent's returns against the
+baseline's on the same start states (mean, 95% t-interval, n).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from hybrid.eval.stats import paired_difference
+from hybrid.eval.stats import mean_interval, paired_difference
 from hybrid.outputs import write_atomic
 
 AGENTS = ("policy alone", "planner always", "hybrid")
@@ -41,6 +42,7 @@ def collect(entries: Sequence[str], baselines: Sequence[str]) -> dict[str, Any]:
         runs.append(
             {
                 "name": name,
+                "version": _trained_with(Path(folder)),
                 "env": config["env"],
                 "seed": config["seed"],
                 "wall_s": float(wall) if wall else None,
@@ -70,6 +72,14 @@ def collect(entries: Sequence[str], baselines: Sequence[str]) -> dict[str, Any]:
     return {"runs": runs, "baselines": list(baselines)}
 
 
+def _trained_with(folder: Path) -> str | None:
+    """The hybrid version that wrote the run's newest checkpoint (``None`` without one)."""
+    records = sorted((folder / "checkpoints").glob("iteration_*/record.json"))
+    if not records:
+        return None
+    return str(json.loads(records[-1].read_text())["versions"]["hybrid"])
+
+
 def _metric(metrics: dict[str, Any], name: str) -> Any:
     """``name`` of one agent's entry in ``evaluation.json`` (hybrid < 0.7.0 wrote it ``/name``)."""
     return metrics.get(name, metrics.get(f"/{name}"))
@@ -81,11 +91,13 @@ def render(results: dict[str, Any]) -> str:
         (run["env"], run["seed"]): run for run in results["runs"] if run["name"] in results["baselines"]
     }
     lines = [
-        "| run | env | seed | wall | agent | return | share | rows / step | vs baseline (paired, 95% t, n) |",
+        "| run | env | seed | wall | agent | return (95% t over episodes, n) | share | rows / step "
+        "| vs baseline (paired, 95% t, n) |",
         "|---|---|---:|---:|---|---:|---:|---:|---|",
     ]
     for run in results["runs"]:
         wall = "" if run["wall_s"] is None else f"{run['wall_s'] / 60:.1f} min"
+        name = run["name"] if run.get("version") is None else f"{run['name']} ({run['version']})"
         baseline = baselines.get((run["env"], run["seed"]))
         for agent, row in run["agents"].items():
             returns = np.asarray(row["returns"])
@@ -95,8 +107,10 @@ def render(results: dict[str, Any]) -> str:
                 interval = f"[{difference.low:+.1f}, {difference.high:+.1f}]"
                 paired = f"{difference.mean:+.1f} {interval}, n = {difference.n}"
             rows = row["model_rows_per_step"]
+            spread = mean_interval(returns)
+            interval = f"{spread.mean:.1f} [{spread.low:.1f}, {spread.high:.1f}] (n = {spread.n})"
             lines.append(
-                f"| {run['name']} | {run['env']} | {run['seed']} | {wall} | {agent} | {returns.mean():.1f} | "
+                f"| {name} | {run['env']} | {run['seed']} | {wall} | {agent} | {interval} | "
                 f"{row['planner_share']:.0%} | {'' if rows is None else f'{rows:,.0f}'} | {paired} |"
             )
     return "\n".join(lines)

@@ -156,11 +156,33 @@ def _at_most(steps: Sequence[int], budget: int) -> int | None:
     return within[-1] if within else None
 
 
+def upgraded(document: dict[str, Any]) -> dict[str, Any]:
+    """A results file of hybrid 0.2 (``hybrid``: per training seed ``steps``, ``policy``, the final
+    ``hybrid`` returns and its share; ``sac``: per seed ``sac`` at the shared ``steps``) in
+    today's layout; today's files as they are. The 0.2 files hold no final policy-alone or
+    planner-always rows."""
+    if "runs" in document:
+        return document
+    runs = [
+        {
+            "steps": run["steps"],
+            "policy": run["policy"],
+            "final": {"hybrid": run["hybrid"]},
+            "hybrid_planner_share": run["hybrid_planner_share"],
+            "env_steps": run["env_steps"],
+        }
+        for run in document["hybrid"]
+    ]
+    sac = {"steps": document["steps"], "runs": [{"sac": seed["sac"]} for seed in document["sac"]]}
+    return {"env": document["env"], "episodes": len(runs[0]["final"]["hybrid"]), "runs": runs, "sac": sac}
+
+
 def render(document: dict[str, Any]) -> str:
     """The markdown table of a ``learning_<env>.json``: a caption line, then a row per SAC point
     (the hybrid's policy alone at its last round within that many env steps) and the final rows
     (``hybrid-train``'s own evaluation after the last round; SAC at its first point with at least
     the hybrid's env steps, else its last)."""
+    document = upgraded(document)
     runs, sac = document["runs"], document["sac"]
     episodes, env_id = document["episodes"], document["env"]
     lines = [
@@ -189,7 +211,7 @@ def render(document: dict[str, Any]) -> str:
         "planner always": "planner always",
         "hybrid": f"hybrid, {share:.0%} planning",
     }
-    for name in AGENTS:
+    for name in [agent for agent in AGENTS if all(agent in run["final"] for run in runs)]:
         hybrid = cell([np.mean(run["final"][name]) for run in runs])
         lines.append(
             f"| final, {used:,}: {names[name]} | {hybrid} | {sac_final if name == 'policy alone' else ''} |"
@@ -205,6 +227,7 @@ def plot(path: Path, document: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     from matplotlib import pyplot
 
+    document = upgraded(document)
     runs, sac = document["runs"], document["sac"]
     figure, axes = pyplot.subplots(figsize=(6.4, 4.0))
     steps = runs[0]["steps"]
@@ -226,6 +249,8 @@ def plot(path: Path, document: dict[str, Any]) -> None:
             axes.plot(xs, seed, color=line.get_color(), linewidth=0.6, alpha=0.5)
     last = max(run["env_steps"] for run in runs)
     for name, marker in (("planner always", "s"), ("hybrid", "D")):
+        if not all(name in run["final"] for run in runs):
+            continue
         interval = mean_interval([np.mean(run["final"][name]) for run in runs])
         errors = [[interval.mean - interval.low], [interval.high - interval.mean]]
         axes.errorbar([last], [interval.mean], yerr=errors, marker=marker, capsize=3, label=f"{name} (final)")
