@@ -17,7 +17,7 @@ from hybrid.eval.benchmarks import gate_studies, pareto, tightening
 from hybrid.eval.benchmarks.act_path import FIXTURE as FIXTURE_RUN
 from hybrid.eval.benchmarks.act_path import files_entered
 from hybrid.eval.benchmarks.adaptation import play
-from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, render
+from hybrid.eval.benchmarks.learning import EVAL_SEED, episode_returns, plot, render
 from hybrid.eval.benchmarks.planners import TimedModel, main, value_study
 from hybrid.eval.benchmarks.qp import closed_loop_problems, drone_mpc, floor, fresh, modelling_layer, ours
 from hybrid.eval.plots import format_table
@@ -179,7 +179,7 @@ def test_the_learning_benchmark_scores_policies_on_the_evaluation_start_states()
     np.testing.assert_allclose(returns, evaluate(Constant(), "Pendulum-v1", 2, EVAL_SEED).returns)
 
 
-def test_the_learning_table_reads_each_budget_at_the_last_round_within_it() -> None:
+def test_the_learning_table_reads_each_budget_at_the_last_round_within_it(tmp_path) -> None:
     """Two training seeds: at 150 env steps the rounds ending at 100 count, at 250 those at
     200; each cell is the t-interval of the seeds' means (t_0.975 with 1 degree of freedom is
     12.706: the means 1 and 3 give 2.0 [-10.7, 14.7])."""
@@ -208,6 +208,14 @@ def test_the_learning_table_reads_each_budget_at_the_last_round_within_it() -> N
     assert (
         "| final, 230: policy alone | 15.0 [-48.5, 78.5] (n = 2) | 4.0 [4.0, 4.0] (n = 2) at 250 |" in lines
     )
+    # a third seed that kept only its last round's checkpoint counts where it has one: n says so
+    late = run([[9.0, 9.0]], 30.0)
+    late["steps"] = [200]
+    lines = render({**document, "runs": [*document["runs"], late]}).splitlines()
+    assert "| 150: policy alone | 2.0 [-10.7, 14.7] (n = 2) | 2.0 [-10.7, 14.7] (n = 2) |" in lines
+    assert any(line.startswith("| 250: policy alone | 7.0 [") and "(n = 3)" in line for line in lines)
+    plot(tmp_path / "curve.png", {**document, "runs": [*document["runs"], late]})
+    assert (tmp_path / "curve.png").stat().st_size > 0
 
 
 def test_one_policy_step_crosses_seven_files_and_planning_reaches_the_planner() -> None:

@@ -156,6 +156,18 @@ def _at_most(steps: Sequence[int], budget: int) -> int | None:
     return within[-1] if within else None
 
 
+def policy_at(runs: Sequence[dict[str, Any]], budget: int) -> list[float]:
+    """Per run that has a round within ``budget`` env steps, its policy alone's mean return at
+    the last such round (a run whose early checkpoints were not kept has none there, so ``n``
+    is the runs that do)."""
+    known = []
+    for run in runs:
+        index = _at_most(run["steps"], budget)
+        if index is not None:
+            known.append(float(np.mean(run["policy"][index])))
+    return known
+
+
 def upgraded(document: dict[str, Any]) -> dict[str, Any]:
     """A results file of hybrid 0.2 (``hybrid``: per training seed ``steps``, ``policy``, the final
     ``hybrid`` returns and its share; ``sac``: per seed ``sac`` at the shared ``steps``) in
@@ -193,12 +205,8 @@ def render(document: dict[str, Any]) -> str:
         "|---|---:|---:|",
     ]
     for index, budget in enumerate(sac["steps"]):
-        rounds = [_at_most(run["steps"], budget) for run in runs]
-        hybrid = (
-            cell([np.mean(run["policy"][r]) for run, r in zip(runs, rounds, strict=True)])
-            if None not in rounds
-            else "(no round yet)"
-        )
+        known = policy_at(runs, budget)
+        hybrid = cell(known) if known else "(no round yet)"
         sac_cell = cell([np.mean(seed["sac"][index]) for seed in sac["runs"]])
         lines.append(f"| {budget:,}: policy alone | {hybrid} | {sac_cell} |")
     used = max(run["env_steps"] for run in runs)
@@ -230,23 +238,26 @@ def plot(path: Path, document: dict[str, Any]) -> None:
     document = upgraded(document)
     runs, sac = document["runs"], document["sac"]
     figure, axes = pyplot.subplots(figsize=(6.4, 4.0))
-    steps = runs[0]["steps"]
+    budgets = [budget for budget in sac["steps"] if policy_at(runs, budget)]
     series = {
-        "hybrid: policy alone": (
-            steps,
-            [[np.mean(run["policy"][i]) for run in runs] for i in range(len(steps))],
-        ),
+        "hybrid: policy alone": (budgets, [policy_at(runs, budget) for budget in budgets]),
         "SAC (stable-baselines3)": (
             sac["steps"],
             [[np.mean(seed["sac"][i]) for seed in sac["runs"]] for i in range(len(sac["steps"]))],
         ),
     }
+    thin = {
+        "hybrid: policy alone": [(run["steps"], [np.mean(r) for r in run["policy"]]) for run in runs],
+        "SAC (stable-baselines3)": [
+            (sac["steps"], [np.mean(r) for r in seed["sac"]]) for seed in sac["runs"]
+        ],
+    }
     for name, (xs, per_point) in series.items():
         intervals = [mean_interval(values) for values in per_point]
         line = axes.plot(xs, [i.mean for i in intervals], marker="o", label=name)[0]
         axes.fill_between(xs, [i.low for i in intervals], [i.high for i in intervals], alpha=0.15)
-        for seed in zip(*per_point, strict=True):  # each training seed, thin
-            axes.plot(xs, seed, color=line.get_color(), linewidth=0.6, alpha=0.5)
+        for seed_steps, seed_returns in thin[name]:  # each training seed at its own points, thin
+            axes.plot(seed_steps, seed_returns, color=line.get_color(), linewidth=0.6, alpha=0.5)
     last = max(run["env_steps"] for run in runs)
     for name, marker in (("planner always", "s"), ("hybrid", "D")):
         if not all(name in run["final"] for run in runs):
