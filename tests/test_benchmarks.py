@@ -349,3 +349,16 @@ def test_the_final_tables_collect_a_runs_version_and_render_each_return_with_its
         assert cells[1] == f"tiny ({__version__})" and cells[4] == "1.5 min" and cells[5] == agent
         assert cells[6] == f"{spread.mean:.1f} [{spread.low:.1f}, {spread.high:.1f}] (n = 20)"
         assert cells[7] == f"{row['planner_share']:.0%}"
+
+
+def test_the_gate_study_lists_each_seeds_share_of_a_gate_and_their_spread() -> None:
+    from hybrid.eval.benchmarks.gate_studies import share_lines
+
+    rows = [
+        {"gate": "learned", "target": 0.2, "seed": seed, "planner_share": share}
+        for seed, share in ((1, 1.0), (0, 0.0), (2, 0.5))
+    ] + [{"gate": "never", "target": float("nan"), "seed": 0, "planner_share": 0.0}]
+    # in seed order 0, 100, 50 (%); sample sd of (0, 1, 0.5) is 0.5: 50.0 points
+    assert share_lines(rows, "learned")[1:] == ["  20%: 0, 100, 50% (sd 50.0 points, n = 3)"]
+    with pytest.raises(ConfigError, match="no rows of the gate 'combined'"):
+        share_lines(rows, "combined")

@@ -2,15 +2,17 @@
 (``RUN/sweep/sweep.json``) or an oracle (``RUN/sweep/oracle.json``), as ``RUN/report.md`` shows
 them. The docs publish a study by committing its file under ``docs/results/`` and quoting:
 
-    python -m hybrid.eval.benchmarks.gate_studies --render docs/results/FILE.json
+    python -m hybrid.eval.benchmarks.gate_studies --render docs/results/FILE.json [--shares GATE]
 
 A sweep's render also redraws its return / share / ms front beside the file (``FILE.png``, the
 ``pareto.png`` of ``hybrid-eval``).
 
 A sweep's table: per gate and target, the return over the evaluation seeds (95% t-interval,
 ``n`` seeds), the realised planner share and the paired difference to the matched random
-control (k of n seeds > 0). An oracle's: each signal's AUROC against "thinking helped" at the
-sampled states, and its regret at each planning share.
+control (k of n seeds > 0). ``--shares GATE`` adds, per target of that gate, the realised share
+on each seed and their standard deviation over seeds (how much a share varies between start
+states). An oracle's: each signal's AUROC against "thinking helped" at the sampled states, and its
+regret at each planning share.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from hybrid.errors import ConfigError
 from hybrid.eval.plots import format_table, pareto_plot
@@ -42,15 +46,39 @@ def render(document: dict[str, Any], name: str, figure: Path | None = None) -> s
     raise ConfigError(f"{name}: neither a sweep (rows) nor an oracle (auroc, regret) of hybrid-eval")
 
 
+def share_lines(rows: list[dict[str, Any]], gate: str) -> list[str]:
+    """Per target of ``gate`` in a sweep's ``rows``: its realised share on each seed (in seed
+    order, percent) and their standard deviation over seeds (points)."""
+    targets = sorted({row["target"] for row in rows if row["gate"] == gate})
+    if not targets:
+        raise ConfigError(f"the sweep has no rows of the gate {gate!r}")
+    lines = [f"{gate}: the realised share on each seed, in seed order; sd over seeds"]
+    for target in targets:
+        cells = sorted(
+            (row["seed"], row["planner_share"])
+            for row in rows
+            if row["gate"] == gate and row["target"] == target
+        )
+        shares = np.array([share for _, share in cells])
+        listed = ", ".join(f"{100 * share:.0f}" for share in shares)
+        lines.append(
+            f"  {target:.0%}: {listed}% (sd {100 * shares.std(ddof=1):.1f} points, n = {len(shares)})"
+        )
+    return lines
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--render", required=True, help="a sweep.json or oracle.json of hybrid-eval")
+    parser.add_argument("--shares", default=None, help="also each seed's realised share of this gate")
     args = parser.parse_args(argv)
     path = Path(args.render)
     document = json.loads(path.read_text())  # sweep.json keeps NaN targets (never / always rows)
     if not isinstance(document, dict):
         raise ConfigError(f"{args.render}: expected a JSON object, got {type(document).__name__}")
     print(render(document, path.name, path.with_suffix(".png")))
+    if args.shares is not None:
+        print("\n".join(share_lines(document["rows"], args.shares)))
 
 
 if __name__ == "__main__":
