@@ -267,7 +267,8 @@ def plot(path: Path, document: dict[str, Any]) -> None:
         axes.errorbar([last], [interval.mean], yerr=errors, marker=marker, capsize=3, label=f"{name} (final)")
     axes.set_xlabel("env steps")
     axes.set_ylabel(f"return (mean of {document['episodes']} episodes)")
-    n = len(runs)
+    counts = {len(policy_at(runs, budget)) for budget in budgets} | {len(runs)}
+    n = f"{min(counts)}-{max(counts)}" if len(counts) > 1 else f"{len(runs)}"
     axes.set_title(f"{document['env']}\nmean and 95% t-interval over n = {n} training seeds", fontsize=10)
     axes.legend(fontsize=8)
     figure.tight_layout()
@@ -328,8 +329,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         else:
             jobs = [pool.submit(train_and_curve, args.env, seed, args.episodes) for seed in args.seeds]
         runs = [job.result() for job in jobs]
-    if len({tuple(run["steps"]) for run in runs}) != 1:
-        raise SystemExit(f"the runs ended their rounds at different steps: {[r['steps'] for r in runs]}")
     document = {
         "env": args.env,
         "seeds": [run["seed"] for run in runs],
