@@ -584,14 +584,7 @@ class HybridAgent:
             self.task,
         )
         proposals = [
-            self._with_previous_step(
-                dataclasses.replace(
-                    proposal,
-                    surprise=surprise,
-                    model_rows=proposal.model_rows + (0 if surprise is None else surprise_rows),
-                ),
-                slot,
-            )
+            self._with_previous_step(proposal, surprise, surprise_rows, slot)
             for proposal, surprise, slot in zip(proposals, surprises, slots, strict=True)
         ]
         decided = [self._decide(proposal, slot) for proposal, slot in zip(proposals, slots, strict=True)]
@@ -635,19 +628,25 @@ class HybridAgent:
             self._previous_step[slots[n]] = (states[n], torch.as_tensor(choice.action, device=states.device))
         return done
 
-    def _with_previous_step(self, proposal: Proposal, slot: int) -> Proposal:
-        """``proposal`` with env row ``slot``'s previous action, and under rate bounds its
-        margin's rate part (:meth:`~hybrid.constraints.Constraints.rate_margin` of the policy's
-        imagined actions, the first from that action)."""
+    def _with_previous_step(
+        self, proposal: Proposal, surprise: Tensor | None, surprise_rows: int, slot: int
+    ) -> Proposal:
+        """``proposal`` with what env row ``slot``'s previous step tells: the surprise of its
+        transition (and the ``surprise_rows`` it cost, where there is one), its action, and under
+        rate bounds the rate part of the margin (:meth:`~hybrid.constraints.Constraints.rate_margin`
+        of the policy's imagined actions, the first from that action)."""
         previous = self._previous_step.get(slot)
         action = None if previous is None else previous[1].to(proposal.actions)
-        proposal = dataclasses.replace(proposal, previous_action=action)
-        constraints = self.constraints
-        if constraints is None or not constraints.rates or proposal.constraint_margin is None:
-            return proposal
-        margin = proposal.constraint_margin
-        rate = constraints.rate_margin(proposal.actions, action).to(margin)
-        return dataclasses.replace(proposal, constraint_margin=torch.minimum(margin, rate))
+        margin, constraints = proposal.constraint_margin, self.constraints
+        if constraints is not None and constraints.rates and margin is not None:
+            margin = torch.minimum(margin, constraints.rate_margin(proposal.actions, action).to(margin))
+        return dataclasses.replace(
+            proposal,
+            surprise=surprise,
+            model_rows=proposal.model_rows + (0 if surprise is None else surprise_rows),
+            previous_action=action,
+            constraint_margin=margin,
+        )
 
     def _rate_kept(self, choice: Choice, slot: int) -> Choice:
         """``choice`` with its action moved into the constraints' rate bounds around env row

@@ -63,6 +63,8 @@ from hybrid.planners.common import (
     SequenceMemory,
     batch_proposals,
     batch_rows,
+    first_action_distance,
+    policy_first_actions,
     previous_actions,
     validated_batch,
     validated_obs,
@@ -302,7 +304,7 @@ class CEMPlanner:
             config.value_pessimism,
         )
         self.memory = SequenceMemory(self.config.horizon, action_space, model)
-        self.half_range = (self.memory.high - self.memory.low) / 2
+        self.half_range = self.memory.half_range
         self.generators = RowGenerators(self.config.seed, model.device)
         """Slot ``r``'s random stream, seeded ``row_seed(config.seed, r)`` (slot 0: ``config.seed``)."""
         self.policy = policy
@@ -550,10 +552,7 @@ class CEMPlanner:
     def _filter_references(self, proposals: list[Proposal | None], like: Tensor) -> Tensor | None:
         """``(B, A)`` the policy's first actions the filter stays near (NaN for a row without a
         proposal, which then ranks by return); ``None`` for the planner's objective."""
-        if self.objective != "filter":
-            return None
-        missing = torch.full_like(like[0, 0], math.nan)
-        return torch.stack([missing if p is None else p.actions[0].to(like) for p in proposals])
+        return policy_first_actions(proposals, like) if self.objective == "filter" else None
 
     def _objective(self, returns: Tensor, population: Tensor, references: Tensor | None) -> Tensor:
         """``(B, P)`` what ranks candidates of equal violation, higher first: the return, or
@@ -561,7 +560,7 @@ class CEMPlanner:
         half-ranges; ``-inf`` wherever the return is not finite (a broken rollout)."""
         if references is None:
             return returns
-        distance = (((population[:, :, 0] - references[:, None]) / self.half_range) ** 2).sum(dim=-1)
+        distance = first_action_distance(population, references, self.half_range)
         objective = torch.where(torch.isnan(references[:, :1]), returns, -distance)
         return torch.where(torch.isfinite(returns), objective, torch.full_like(returns, -math.inf))
 

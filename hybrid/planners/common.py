@@ -68,6 +68,20 @@ def previous_actions(proposals: Sequence[Proposal | None], like: Tensor) -> Tens
     return torch.stack([missing if a is None else a.to(missing).reshape(missing.shape) for a in known])
 
 
+def policy_first_actions(proposals: Sequence[Proposal | None], like: Tensor) -> Tensor:
+    """``(B, A)`` each row's policy action (the proposal's ``actions[0]``; NaN for a row without
+    a proposal), in ``like``'s dtype and device (``like (..., A)``): what the safety filter stays
+    near."""
+    missing = torch.full(like.shape[-1:], math.nan, dtype=like.dtype, device=like.device)
+    return torch.stack([missing if p is None else p.actions[0].to(missing) for p in proposals])
+
+
+def first_action_distance(candidates: Tensor, references: Tensor, half_range: Tensor) -> Tensor:
+    """``(B, K)`` the squared distance, in half-ranges, of each candidate's first action
+    (``candidates (B, K, H, A)``) to its row's reference ``(B, A)`` (NaN where that is NaN)."""
+    return (((candidates[:, :, 0] - references[:, None].to(candidates)) / half_range) ** 2).sum(dim=-1)
+
+
 def row_seed(seed: int, row: int) -> int:
     """The seed of batch slot ``row``'s random stream: ``seed`` itself for slot 0 (a
     one-observation planner), a stream of its own for every other slot. A planner seeded with
@@ -116,6 +130,8 @@ class SequenceMemory:
         """``(A,)`` lower bounds."""
         self.high = torch.as_tensor(self.high_numpy, dtype=model.dtype, device=model.device)
         """``(A,)`` upper bounds."""
+        self.half_range = (self.high - self.low) / 2
+        """``(A,)`` the box's half-widths: the unit of sampling spreads and of the filter's distance."""
         self._previous: dict[int, Tensor] = {}
 
     def clear(self, rows: Sequence[int] | None = None) -> None:

@@ -83,6 +83,8 @@ from hybrid.planners.common import (
     SequenceMemory,
     batch_proposals,
     batch_rows,
+    first_action_distance,
+    policy_first_actions,
     previous_actions,
     validated_batch,
     validated_obs,
@@ -273,8 +275,6 @@ class QPPlanner:
         rows, and one per row of each reverse pass); the scorer counts the final scoring's."""
         self.constraints: Constraints | None = None
         self.objective: Objective = "planner"
-        self._half_range = (self.memory.high - self.memory.low) / 2
-        """``(A,)`` the action box's half-widths: the filter's unit of distance."""
         self._scoring_seconds = 0.0
         """How long the last final scoring took (one that ran out of time: at least as long as
         the one before): the iterations stop where the time budget left would not cover it."""
@@ -365,7 +365,11 @@ class QPPlanner:
         B = obs.shape[0]
         priors = [self.memory.prior(proposal) for proposal in proposals]
         previous = previous_actions(proposals, self.memory.low)
-        references = self._filter_references(proposals)
+        references = policy_first_actions(proposals, self.memory.low) if self.objective == "filter" else None
+        rates = None  # per row, the rate bounds' rows: they depend on its previous action only
+        if self.constraints is not None:
+            constraints, horizon = self.constraints, config.horizon
+            rates = [rate_rows(constraints, horizon, before.double().cpu().numpy()) for before in previous]
         stats = [
             {"planner/qp_solves": 0.0, "planner/qp_ms": 0.0, "planner/sqp_iterations": 0.0} for _ in range(B)
         ]
@@ -411,7 +415,7 @@ class QPPlanner:
                 stats[b]["planner/sqp_iterations"] += 1
                 candidate, failure = self._solve(
                     obs[b], nominal[b], row_model, config.regularization, stats[b], programs, b,
-                    previous[b], None if references is None else references[b],
+                    None if rates is None else rates[b], None if references is None else references[b],
                 )  # fmt: skip
                 if candidate is None:
                     reasons[b] = failure if iteration == 0 else f"iteration {iteration + 1}: {failure}"
@@ -439,7 +443,11 @@ class QPPlanner:
         if scores is None:
             best, violations = None, [0.0] * B
         else:
-            closeness = None if references is None else self._closeness(candidates, references)
+            closeness = (
+                None
+                if references is None
+                else -first_action_distance(candidates, references, self.memory.half_range)
+            )
             best, violations = self._best(scores.returns, scores.violation, closeness)
         for b in range(B):
             stats[b]["planner/ms"] = (time.perf_counter() - start) * 1e3
@@ -576,20 +584,6 @@ class QPPlanner:
             chosen = torch.where(torch.isnan(closeness), chosen, nearest)
         best = torch.argmax(torch.where(chosen, returns, torch.full_like(returns, -math.inf)), dim=1)
         return best, [float(amount[row, int(i)]) for row, i in enumerate(best)]
-
-    def _filter_references(self, proposals: list[Proposal | None]) -> Tensor | None:
-        """``(B, A)`` the policy's first actions the filter stays near (NaN for a row without a
-        proposal, which then ranks by return); ``None`` for the planner's objective."""
-        if self.objective != "filter":
-            return None
-        missing = torch.full_like(self.memory.low, math.nan)
-        return torch.stack([missing if p is None else p.actions[0].to(missing) for p in proposals])
-
-    def _closeness(self, candidates: Tensor, references: Tensor) -> Tensor:
-        """``(B, K)`` minus the squared distance, in half-ranges, of each candidate's first action
-        (``candidates (B, K, H, A)``) to its row's reference ``(B, A)`` (NaN where none)."""
-        gap = (candidates[:, :, 0] - references[:, None].to(candidates)) / self._half_range
-        return -(gap**2).sum(dim=-1)
 
     def _mean_step(self, z: Tensor) -> Tensor:
         """Ensemble-mean next observations ``(T, S)`` of rows ``z = (x, u)`` ``(T, S + A)``."""
@@ -730,12 +724,13 @@ class QPPlanner:
         stats: dict[str, float],
         programs: dict[int, LinearMPC],
         row: int,
-        previous: Tensor,
+        rates: ConstraintRows | None = None,
         policy_action: Tensor | None = None,
     ) -> tuple[Tensor | None, str]:
-        """The QP's action sequence ``(H, A)``, or ``(None, reason)``, after the action
-        ``previous (A,)`` (NaN: none; where rate bounds start); with the filter objective, the
-        first action pulled toward ``policy_action (A,)`` (NaN: none). Row ``row``'s QP is
+        """The QP's action sequence ``(H, A)``, or ``(None, reason)``; under constraints with the
+        rate bounds' ``rates`` rows (:func:`~hybrid.planners.qp_constraints.rate_rows`), and with
+        the filter objective the first action pulled toward ``policy_action (A,)`` (NaN: none).
+        Row ``row``'s QP is
         ``programs[row]``: built on its first call, then re-solved at the same step with the
         new linearisation and weights (one ProxSuite QP per row and plan, warm-started from
         the previous iteration's solution, under one time budget)."""
@@ -766,7 +761,7 @@ class QPPlanner:
         else:
             fresh = False
         if self.constraints is not None:
-            rates = rate_rows(self.constraints, self.config.horizon, previous.double().cpu().numpy())
+            assert rates is not None  # built with the constraints, once a plan
             toward = None if policy_action is None else policy_action.double().cpu().numpy()
             return self._solve_constrained(
                 program, x, reference, first, linearisation, weight, local, stats, rates, toward
@@ -816,7 +811,7 @@ class QPPlanner:
         """``condensed`` with ``filter_weight ||(u_0 - policy_action) / half_range||^2`` added to
         its cost ``1/2 U^T H U + f^T U`` (``policy_action (A,)``)."""
         A = policy_action.shape[0]
-        scale = self.config.filter_weight / self._half_range.double().cpu().numpy() ** 2
+        scale = self.config.filter_weight / self.memory.half_range.double().cpu().numpy() ** 2
         H, f = condensed.H.copy(), condensed.f.copy()
         H[np.arange(A), np.arange(A)] += 2.0 * scale
         f[:A] -= 2.0 * scale * policy_action

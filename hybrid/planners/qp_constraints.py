@@ -110,13 +110,8 @@ def rate_rows(constraints: Constraints, horizon: int, previous: np.ndarray) -> C
     if not constraints.rates:
         return ConstraintRows(np.zeros((0, n)), np.zeros(0), np.zeros(0), np.zeros(0))
     assert constraints.du_min is not None and constraints.du_max is not None
-    G = np.zeros((n, n))
+    G = np.eye(n) - np.eye(n, k=-A)  # row t A + a: u_t[a] - u_{t-1}[a]
     h = np.zeros(n)
-    for t in range(horizon):
-        for a in range(A):
-            G[t * A + a, t * A + a] = 1.0
-            if t > 0:
-                G[t * A + a, (t - 1) * A + a] = -1.0
     h[:A] = -np.nan_to_num(previous, nan=0.0)
     lower = np.tile(np.broadcast_to(constraints.du_min, (A,)), horizon)
     upper = np.tile(np.broadcast_to(constraints.du_max, (A,)), horizon)
