@@ -20,6 +20,7 @@ without it, with the default CEM and no value.
 
     python -m hybrid.eval.ceiling [--world hybrid/PendulumHeavy-v1] [--run RUN] [--episodes 20]
         [--seed 20000] [--horizon H] [--out FILE.json]
+    python -m hybrid.eval.ceiling --render FILE.json
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import typing
 from collections.abc import Callable, Sequence
@@ -205,7 +207,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=20_000)
     parser.add_argument("--horizon", type=int, default=None, help="default: the run's (or CEM's default)")
     parser.add_argument("--out", default=None, help="also write the returns and summary to this JSON")
+    parser.add_argument("--render", default=None, help="print the study of an --out file, run nothing")
     args = parser.parse_args(argv)
+    if args.render:
+        try:
+            document = json.loads(Path(args.render).read_text())
+            if not isinstance(document, dict):
+                raise ConfigError(f"expected a JSON object, got {type(document).__name__}")
+            print(render(document))
+        except (OSError, ValueError, ConfigError) as error:
+            parser.exit(2, f"hybrid.eval.ceiling: {args.render}: {error}\n")
+        return
     set_threads(1)
     try:
         sampling, value = run_planner(args.run, args.world) if args.run else (SamplingConfig(), None)
@@ -218,35 +230,53 @@ def main(argv: Sequence[str] | None = None) -> None:
         args.world, False, args.episodes, args.seed, sampling, value, progress=True
     )
     planner = f"CEM, horizon {sampling.horizon}, " + ("the run's value" if value is not None else "no value")
-    print(f"planner always on the exact model of {args.world} ({planner}):")
+    document = {
+        "command": " ".join(["python -m hybrid.eval.ceiling", *(sys.argv[1:] if argv is None else argv)]),
+        "world": args.world,
+        "planner": planner,
+        "seeds": [args.seed + j for j in range(args.episodes)],
+        "changed": changed,
+        "nominal": nominal,
+        "changed_minus_nominal": dataclasses.asdict(paired_difference(changed, nominal)),
+    }
+    print(render(document))
+    if args.out:
+        write_atomic(Path(args.out), json.dumps(document, indent=1))
+
+
+def render(document: dict[str, Any]) -> str:
+    """The study's printout from its ``--out`` document: each world's after-change returns
+    with a 95% t-interval over episodes, their paired difference, the share kept (where the
+    returns are non-negative) and the episodes the change costs more than 10."""
+    changed, nominal = document.get("changed"), document.get("nominal")
+    if not (
+        isinstance(changed, list)
+        and isinstance(nominal, list)
+        and len(changed) == len(nominal) >= 2
+        and all(isinstance(x, int | float) and math.isfinite(x) for x in changed + nominal)
+    ):
+        raise ConfigError("a ceiling file needs 'changed' and 'nominal': equal lists of >= 2 finite returns")
+    d = 3 if max(abs(float(np.mean(changed))), abs(float(np.mean(nominal)))) < 10.0 else 1
+    """Decimals: three where the returns are small (the drone's after-change returns)."""
+    lines = [f"planner always on the exact model of {document.get('world')} ({document.get('planner')}):"]
     for name, returns in (("changed world", changed), ("nominal world", nominal)):
         interval = mean_interval(returns)
-        print(
-            f"exact model, {name}: after the change {interval.mean:.1f} "
-            f"[{interval.low:.1f}, {interval.high:.1f}] (n = {interval.n} episodes)"
+        lines.append(
+            f"exact model, {name}: after the change {interval.mean:.{d}f} "
+            f"[{interval.low:.{d}f}, {interval.high:.{d}f}] (n = {interval.n} episodes)"
         )
     difference = paired_difference(changed, nominal)
-    print(
-        f"changed - nominal (paired): {difference.mean:+.1f} [{difference.low:+.1f}, "
-        f"{difference.high:+.1f}], {difference.positive}/{difference.n} episodes > 0; per episode: "
-        + " ".join(f"{c - n:+.1f}" for c, n in zip(changed, nominal, strict=True))
+    lines.append(
+        f"changed - nominal (paired): {difference.mean:+.{d}f} [{difference.low:+.{d}f}, "
+        f"{difference.high:+.{d}f}], {difference.positive}/{difference.n} episodes > 0; per episode: "
+        + " ".join(f"{c - n:+.{d}f}" for c, n in zip(changed, nominal, strict=True))
     )
     if min(np.min(changed), np.min(nominal)) >= 0 and np.mean(nominal) > 0:  # a share means something
         kept = float(np.mean(changed) / np.mean(nominal))
-        print(f"the changed world keeps {kept:.1%} of the nominal world's return (mean over mean)")
+        lines.append(f"the changed world keeps {kept:.1%} of the nominal world's return (mean over mean)")
     broken = int(np.sum(np.asarray(changed) < np.asarray(nominal) - 10.0))
-    print(f"episodes the change costs more than 10: {broken} of {len(changed)}")
-    if args.out:
-        document = {
-            "command": " ".join(["python -m hybrid.eval.ceiling", *(sys.argv[1:] if argv is None else argv)]),
-            "world": args.world,
-            "planner": planner,
-            "seeds": [args.seed + j for j in range(args.episodes)],
-            "changed": changed,
-            "nominal": nominal,
-            "changed_minus_nominal": dataclasses.asdict(difference),
-        }
-        write_atomic(Path(args.out), json.dumps(document, indent=1))
+    lines.append(f"episodes the change costs more than 10: {broken} of {len(changed)}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -251,6 +251,25 @@ def test_the_adaptation_benchmark_times_every_adaptation_the_agent_makes() -> No
     assert len(compensations) == 11 and all(ms > 0 for ms in compensations)  # from the first fit on
 
 
+def test_the_adaptation_benchmark_renders_its_file_as_it_printed_it(tmp_path, capsys) -> None:
+    from hybrid.eval.benchmarks import adaptation
+
+    file = tmp_path / "adaptation.json"
+    adaptation.main(["--steps", "4", "--out", str(file)])
+    printed = capsys.readouterr().out
+    document = json.loads(file.read_text())
+    assert set(document["kinds"]) == {"bias", "linear", "gradient"} and document["steps"] == 4
+    for row in document["kinds"].values():  # every adaptation and correction was timed
+        assert row["adapt_ms"] > 0 and row["plan_ms"] > 0 and row["compensate_ms"] > 0
+    bias = document["kinds"]["bias"]
+    assert f"{bias['adapt_ms'] / bias['plan_ms']:>13.3f}" in printed  # the ratio of the same run
+    adaptation.main(["--render", str(file)])
+    assert capsys.readouterr().out == printed
+    file.write_text(json.dumps({"kinds": {"bias": {}}}))  # not this benchmark's file
+    with pytest.raises(ConfigError, match="not a file of this benchmark"):
+        adaptation.main(["--render", str(file)])
+
+
 def test_the_record_bounds_benchmark_loads_the_largest_record_and_refuses_the_junk(trained, capsys) -> None:
     from hybrid.eval.benchmarks import record_bounds
 

@@ -3,6 +3,7 @@ built on them."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import gymnasium as gym
@@ -83,12 +84,25 @@ def test_the_ceiling_cli_refuses_fewer_than_two_episodes_and_a_bad_horizon(capsy
     assert error.startswith("hybrid.eval.ceiling: ") and "horizon" in error
 
 
-def test_the_ceiling_cli_prints_both_worlds_and_the_paired_difference(capsys) -> None:
-    ceiling.main(["--episodes", "2", "--horizon", "3"])
+def test_the_ceiling_cli_prints_both_worlds_and_the_paired_difference_and_renders_its_file(
+    capsys, tmp_path
+) -> None:
+    file = tmp_path / "ceiling.json"
+    ceiling.main(["--episodes", "2", "--horizon", "3", "--out", str(file)])
     out = capsys.readouterr().out
     assert "changed world" in out and "nominal world" in out
     assert out.count("(n = 2 episodes)") == 2
     assert "episodes > 0; per episode:" in out and "of 2" in out
+    document = json.loads(file.read_text())
+    changed, nominal = np.array(document["changed"]), np.array(document["nominal"])
+    assert f"{(changed - nominal).mean():+.1f} [" in out  # the paired mean, from the episodes kept
+    ceiling.main(["--render", str(file)])
+    assert capsys.readouterr().out == out  # the docs' render is what the study printed
+    document["changed"] = [1.0, float("nan")]  # a file hybrid did not write
+    file.write_text(json.dumps(document))
+    with pytest.raises(SystemExit):
+        ceiling.main(["--render", str(file)])
+    assert "equal lists of >= 2 finite returns" in capsys.readouterr().err
 
 
 def balancing(obs: np.ndarray) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -132,4 +134,11 @@ def test_demo_reports_settled_flight_and_writes_the_plot(tmp_path, capsys) -> No
     plot = tmp_path / "drone_mpc.png"
     assert plot.stat().st_size > 10_000
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "thrust bound violations: 0" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "thrust bound violations: 0" in printed
+    # docs/results.md quotes hybrid-demo's output: every line but the wall-clock and path ones
+    # is what the demo prints (its defaults, deterministic)
+    page = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
+    quoted = page.split("$ hybrid-demo\n", 1)[1].split("```", 1)[0].splitlines()
+    kept = [line for line in quoted if not line.startswith(("solve time:", "plot:"))]
+    assert len(kept) == 6 and all(line in printed.splitlines() for line in kept), kept

@@ -11,8 +11,9 @@ from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.perturb import ExternalForce, MassScale
+from hybrid.eval.benchmarks import gate_studies
 from hybrid.eval.cli import main
-from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER
+from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER, format_study
 from hybrid.gates import DisagreementGate, SurpriseGate
 
 pytestmark = pytest.mark.timeout(300)
@@ -102,6 +103,12 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
         )
     ]  # the tiny run's policy alone may crash before the change
     assert policy["difference"]["n"] == sum(reached) and np.isnan(policy["recovered"])
+    # the docs publish a study by rendering its file: the lines hybrid-eval printed, again
+    gate_studies.main(["--render", str(out / "perturb.json")])
+    rendered = capsys.readouterr().out.splitlines()
+    assert rendered[0] == "change-point study perturb.json"
+    study_lines = format_study(study).splitlines()
+    assert rendered[1:] == study_lines and "\n".join(study_lines) in printed
     with pytest.raises(SystemExit, match="changes Pendulum-v1"):
         main(["--run", str(trained.run), "--perturb", "hybrid/PendulumHeavy-v1", "--no-progress"])
 

@@ -1,6 +1,7 @@
 """The tables of ``hybrid-eval``'s gate studies, printed again from their files: a gate sweep
-(``RUN/sweep/sweep.json``) or an oracle (``RUN/sweep/oracle.json``), as ``RUN/report.md`` shows
-them. The docs publish a study by committing its file under ``docs/results/`` and quoting:
+(``RUN/sweep/sweep.json``), an oracle (``RUN/sweep/oracle.json``) or a change-point study in a
+changed world (``RUN/perturb/<id>/perturb.json``), as ``hybrid-eval`` printed them. The docs
+publish a study by committing its file under ``docs/results/`` and quoting:
 
     python -m hybrid.eval.benchmarks.gate_studies --render docs/results/FILE.json [--shares GATE]
 
@@ -12,7 +13,8 @@ A sweep's table: per gate and target, the return over the evaluation seeds (95% 
 control (k of n seeds > 0). ``--shares GATE`` adds, per target of that gate, the realised share
 on each seed and their standard deviation over seeds (how much a share varies between start
 states). An oracle's: each signal's AUROC against "thinking helped" at the sampled states, and its
-regret at each planning share.
+regret at each planning share. A change-point study's: each agent's return before and after the
+change, each signal's move and, with ``--adapt``, what adapting won back (paired on episodes).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from hybrid.errors import ConfigError
+from hybrid.eval.perturbation import format_study
 from hybrid.eval.plots import format_table, pareto_plot
 from hybrid.eval.report import oracle_lines
 from hybrid.eval.sweep import summarise
@@ -43,7 +46,12 @@ def render(document: dict[str, Any], name: str, figure: Path | None = None) -> s
         return f"gate sweep {name} ({len(rows)} cells, {seeds} seeds)\n" + format_table(summary)
     if isinstance(document.get("auroc"), dict) and isinstance(document.get("regret"), dict):
         return f"oracle {name}\n" + "\n".join(oracle_lines(document)).rstrip("\n")
-    raise ConfigError(f"{name}: neither a sweep (rows) nor an oracle (auroc, regret) of hybrid-eval")
+    if isinstance(document.get("agents"), dict) and isinstance(document.get("notice"), dict):
+        return f"change-point study {name}\n" + format_study(document)
+    raise ConfigError(
+        f"{name}: neither a sweep (rows), an oracle (auroc, regret) nor a change-point study (agents, "
+        "notice) of hybrid-eval"
+    )
 
 
 def share_lines(rows: list[dict[str, Any]], gate: str) -> list[str]:
@@ -69,16 +77,23 @@ def share_lines(rows: list[dict[str, Any]], gate: str) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--render", required=True, help="a sweep.json or oracle.json of hybrid-eval")
+    parser.add_argument(
+        "--render", required=True, help="a sweep.json, oracle.json or perturb.json of hybrid-eval"
+    )
     parser.add_argument("--shares", default=None, help="also each seed's realised share of this gate")
     args = parser.parse_args(argv)
     path = Path(args.render)
     document = json.loads(path.read_text())  # sweep.json keeps NaN targets (never / always rows)
     if not isinstance(document, dict):
         raise ConfigError(f"{args.render}: expected a JSON object, got {type(document).__name__}")
-    print(render(document, path.name, path.with_suffix(".png")))
-    if args.shares is not None:
-        print("\n".join(share_lines(document["rows"], args.shares)))
+    try:
+        print(render(document, path.name, path.with_suffix(".png")))
+        if args.shares is not None:
+            print("\n".join(share_lines(document["rows"], args.shares)))
+    except (KeyError, TypeError, ValueError) as error:  # a file hybrid-eval did not write
+        raise ConfigError(
+            f"{args.render}: not a study file of hybrid-eval ({type(error).__name__}: {error})"
+        ) from error
 
 
 if __name__ == "__main__":
