@@ -130,10 +130,10 @@ class AdaptationConfig:
     disturbance feedforward, e.g. 4 N more thrust against a 4 N downdraft. The planners and the
     imagined proposal are unchanged (the proposal is the uncorrected policy's), and so is the
     fallback after a failed plan (the chain's last link relies on nothing the model says). On by
-    default: the corrected policy did at least as well as the uncorrected one on every changed
-    world measured (98-99% of what the change cost the policy won back on the pushed and the
-    loaded drone) and within 0.1% of it in unchanged worlds (docs/adaptation_policy.md); ``False``: only
-    the planners and the proposal see the adapted model."""
+    default: in 0.9's measurements (retired for want of a results file, docs/adaptation_policy.md)
+    the corrected policy did at least as well as the uncorrected one on every changed world and
+    about as well in unchanged worlds; ``False``: only the planners and the proposal see the
+    adapted model."""
     gradient_steps: int = 1
     """``gradient``: Adam steps per refit."""
     learning_rate: float = 3e-4

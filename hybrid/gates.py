@@ -356,8 +356,8 @@ on ``target`` of the steps."""
 TIE_TOLERANCE = 1e-12
 """Relative difference below which two scores are a tie (rounding, and exact repeats such as a
 surprise of 0 at every episode's first step). Scores that differ further are ranked: the drone's
-hover scores differ only in the 6th significant digit, yet a threshold on them beat its matched
-random control on 10 of 10 seeds (docs/gates_measured.md)."""
+hover scores differ only in the 6th significant digit, and a threshold on them must still rank
+them (0.6's drone sweeps, retired for want of a results file: docs/gates_sweeps.md)."""
 
 
 @dataclass

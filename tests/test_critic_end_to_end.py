@@ -36,8 +36,13 @@ SHORT = dataclasses.replace(
     learned_gate_fit=BenefitFitConfig(max_states=48),  # these runs use no learned gate
     progress=False,
 )
-"""The preset cut to 3,500 steps: the planner on every step of round 0, then on a random 5% of
-the steps and every tenth (labels), a narrower critic, at most 30 epochs per model refit."""
+"""The preset cut to 3,500 steps: the planner on every step of rounds 0 and 1 (the default
+``always_plan_iterations`` of 2), then on a random 5% of the steps and every tenth (labels), a
+narrower critic, at most 30 epochs per model refit. Cheaper cuts lose the critic's lead on
+these start states (policy alone, critic term against imitation only; 2026-12-24): this cut
+244.8 against 136.6; two rounds (2,500 steps) 120.5 against 137.6; one round planning on every
+step 122.3 against 151.5. The critic's policy pulls ahead in round 2, on the data the planner
+collected in rounds 0 and 1."""
 
 
 def policy_alone(agent: HybridAgent, episodes: int = 10) -> np.ndarray:

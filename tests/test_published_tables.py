@@ -14,8 +14,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-RENDER = re.compile(r"python -m hybrid\.eval\.benchmarks\.(\w+)\s+--render\s+(docs/results/[\w./-]+\.json)")
-"""A render command as the docs name it (its words may wrap over lines)."""
+RENDER = re.compile(
+    r"python -m hybrid\.eval\.(benchmarks\.\w+|ceiling)\s+--render\s+(docs/results/[\w./-]+\.json)"
+)
+"""A render command as the docs name it (its words may wrap over lines): a benchmark's, or the
+adaptation ceiling's (``hybrid.eval.ceiling``)."""
 
 
 def references() -> list[tuple[str, str, str]]:
@@ -31,14 +34,16 @@ def references() -> list[tuple[str, str, str]]:
 def test_the_docs_name_the_render_commands_of_their_tables() -> None:
     names = {(doc, module) for doc, module, _ in references()}
     assert {
-        ("README.md", "learning"),
-        ("results_system2_training.md", "final_tables"),
-        ("results_training.md", "final_tables"),
-        ("results_training.md", "learning"),
-        ("results_system2.md", "pareto"),
-        ("critic.md", "final_tables"),
-        ("gates_sweeps.md", "budget"),
-        ("safety_measured.md", "safety"),
+        ("README.md", "benchmarks.learning"),
+        ("results_system2_training.md", "benchmarks.final_tables"),
+        ("results_training.md", "benchmarks.final_tables"),
+        ("results_training.md", "benchmarks.learning"),
+        ("results_system2.md", "benchmarks.pareto"),
+        ("critic.md", "benchmarks.final_tables"),
+        ("gates_sweeps.md", "benchmarks.budget"),
+        ("safety_measured.md", "benchmarks.safety"),
+        ("worlds_heavier_pendulum.md", "ceiling"),
+        ("adaptation_policy.md", "benchmarks.adaptation"),
     } <= names
 
 
@@ -55,7 +60,7 @@ def test_a_published_table_is_its_render_of_the_committed_file(
     shutil.copyfile(ROOT / path, copy)
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        importlib.import_module(f"hybrid.eval.benchmarks.{module}").main(["--render", str(copy)])
+        importlib.import_module(f"hybrid.eval.{module}").main(["--render", str(copy)])
     text = (ROOT / "docs" / doc if doc != "README.md" else ROOT / doc).read_text()
     lines = [line for line in printed.getvalue().splitlines()[1:] if line.strip()]
     assert lines, f"{module} --render {path} printed no table"

@@ -388,8 +388,8 @@ def pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
 def hard_pushed_pole(at_step: int, **kwargs: Any) -> gym.Env:
     """InvertedPendulum-v5 (MuJoCo) whose pole is pushed sideways by a constant 7 N at its
     centre of mass from step 20: the pole must lean about 0.14 rad into it (of the 0.2 allowed)
-    and the cart's motor must hold the push, or the cart drifts into its rail; the trained run's
-    5-step planner on this world's exact physics holds 619.3 of the 980 pushed steps over 10
+    and the cart's motor must hold the push, or the cart drifts into its rail; the preset run's
+    5-step planner on this world's exact physics holds 354.8 of the 980 pushed steps over 10
     start states (``python -m hybrid.eval.ceiling``, docs/adaptation_policy.md)."""
     return _pole_pushed_by(7.0, at_step, kwargs)
 
