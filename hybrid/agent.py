@@ -58,7 +58,13 @@ from hybrid.models.policy import Policy
 from hybrid.models.value import ValueEnsemble
 from hybrid.planners import make_planner
 from hybrid.planners.common import batch_rows
-from hybrid.record import agent_checkpoint, benefit_builder, make_recorded_env, read_record
+from hybrid.record import (
+    agent_checkpoint,
+    benefit_builder,
+    make_recorded_env,
+    read_record,
+    stored_constraints,
+)
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import checked_task, task_for
 
@@ -256,6 +262,8 @@ class HybridAgent:
         self.value, self.gate_fit = value, gate_fit
         self.constraints: Constraints | None = None
         """What :meth:`constrain` gave: the proposals' margins and the planner's constraints."""
+        self.constraint_objective: Objective = "planner"
+        """The planner's objective under :attr:`constraints` (what :meth:`save` stores with them)."""
         self.task: Task | None = None
         """What :meth:`set_task` gave (``None``: the planner's task as built)."""
         self._built_task: Task | None = None
@@ -330,6 +338,7 @@ class HybridAgent:
                 )
             constrain(constraints, objective if constraints is not None else "planner")
         self.constraints = constraints
+        self.constraint_objective = objective if constraints is not None else "planner"
         self._reset_planner(None)  # a warm start planned without them is no start under them
 
     def set_task(self, task: Task | None) -> None:
@@ -873,6 +882,9 @@ class HybridAgent:
             modules.get("gate"),
             record.gate.benefit.signals if record.gate.benefit else (),
         )
+        overridden = (
+            planner is not None or gate is not None or threshold is not None or target_rate is not None
+        )
         try:
             chosen = make_planner(
                 planner or record.planner.name,
@@ -902,9 +914,12 @@ class HybridAgent:
                     else None,
                     gate_fit,
                 )
-            return cls(policy, model, chosen, gate, action_space, record.agent, value, gate_fit)
+            agent = cls(policy, model, chosen, gate, action_space, record.agent, value, gate_fit)
+            if record.constraints is not None:
+                agent.constrain(*stored_constraints(record.constraints, S, A))
+            return agent
         except ConfigError as error:
-            if planner is not None or gate is not None or threshold is not None or target_rate is not None:
+            if overridden:  # the caller's argument, not the record, may be what is wrong
                 raise
             raise CheckpointCorruptError(f"{where}/record.json: {error}") from error
 

@@ -66,9 +66,11 @@ class EvalReport:
 
     def metrics(self, prefix: str = "eval") -> dict[str, float]:
         """``{prefix}/return_mean`` and friends, for TensorBoard; the bare names
-        (``return_mean``, ...) with ``prefix=""``, as ``evaluation.json`` holds them."""
+        (``return_mean``, ...) with ``prefix=""``, as ``evaluation.json`` holds them. Under
+        constraints also ``violating_steps_mean`` (per episode), ``violating_episodes`` (their
+        share) and ``largest_violation`` (of one step)."""
         lead = f"{prefix}/" if prefix else ""
-        return {
+        metrics = {
             f"{lead}return_mean": float(self.returns.mean()),
             f"{lead}return_std": float(self.returns.std()),
             f"{lead}planner_share": self.planner_share,
@@ -78,6 +80,11 @@ class EvalReport:
             f"{lead}model_rows_per_step": self.model_rows_per_step,
             f"{lead}faults": float(self.faults),
         }
+        if self.violations is not None and self.largest_violation is not None and len(self.violations):
+            metrics[f"{lead}violating_steps_mean"] = float(self.violations.mean())
+            metrics[f"{lead}violating_episodes"] = float((self.violations > 0).mean())
+            metrics[f"{lead}largest_violation"] = float(self.largest_violation.max())
+        return metrics
 
 
 def evaluate(

@@ -18,7 +18,8 @@ Format versions (``hybrid.checkpoint.FORMAT_VERSION``, in the manifest and the r
 Fields added within a version keep what the older records meant (:func:`migrate`): sampling
 settings without the iCEM fields are plain CEM; a planning budget without a ``controller`` is
 the proportional one it was written with; a training config's ``env_kwargs`` written as JSON
-text (before 0.9) is read as the object it holds. A field retired since is dropped on read: the QP
+text (before 0.9) is read as the object it holds; a record without ``constraints`` (before 0.12)
+is of an agent under none. A field retired since is dropped on read: the QP
 planner's ``regularization_growth`` (before 0.10, when each SQP iteration had its own line
 search).
 """
@@ -41,6 +42,7 @@ import torch
 
 from hybrid.checkpoint import Checkpoint, read_checkpoint
 from hybrid.configs import AgentConfig, from_dict, to_dict
+from hybrid.constraints import Constraints, Objective, constraints_from_record
 from hybrid.core import Actor, DynamicsModel, Gate, Planner, ValueFunction
 from hybrid.errors import CheckpointCorruptError, CheckpointIncompatibleError, ConfigError
 from hybrid.gates import (
@@ -77,6 +79,8 @@ class SavedAgent(Protocol):
     gate_fit: GateFit | None
     action_space: gym.spaces.Box
     config: AgentConfig
+    constraints: Constraints | None
+    constraint_objective: Objective
 
 
 JSONScalar = bool | int | float | str | None
@@ -242,6 +246,10 @@ class RunRecord:
     """A run's preset: its name and the overrides it applied."""
     changes: tuple[dict[str, object], ...] = ()
     """A run's settings changed on resume: ``{iteration, field, from, to}`` each."""
+    constraints: dict[str, object] | None = None
+    """The constraint set the agent acts under (:meth:`~hybrid.constraints.Constraints.to_record`
+    and its ``objective``), or none: a loaded agent is constrained again
+    (:func:`stored_constraints` reads it as untrusted input)."""
 
     def __post_init__(self) -> None:
         if not self.env_id or len(self.env_id) > 200:
@@ -334,6 +342,25 @@ def migrate(record: dict[str, Any], version: int) -> dict[str, Any]:
     if isinstance(gate, dict) and isinstance(gate.get("budget"), dict):
         record["gate"] = {**gate, "budget": {"controller": "proportional", **gate["budget"]}}
     return record
+
+
+def constraints_record(constraints: Constraints | None, objective: Objective) -> dict[str, object] | None:
+    """What :attr:`RunRecord.constraints` holds for an agent under ``constraints`` with the
+    planner's ``objective`` (``None``: none); :class:`ConfigError` for a set with state
+    functions, which no record can hold."""
+    return None if constraints is None else {**constraints.to_record(), "objective": objective}
+
+
+def stored_constraints(
+    data: dict[str, object], observation_size: int, action_size: int
+) -> tuple[Constraints, Objective]:
+    """The constraint set and objective of :attr:`RunRecord.constraints`, checked field by field
+    (:func:`~hybrid.constraints.constraints_from_record`); :class:`ConfigError` naming the field."""
+    fields = dict(data)
+    objective = fields.pop("objective", None)
+    if objective not in ("planner", "filter"):
+        raise ConfigError(f"constraints.objective must be 'planner' or 'filter', got {objective!r:.50}")
+    return constraints_from_record(fields, observation_size, action_size), objective
 
 
 def read_record(checkpoint: Checkpoint) -> RunRecord:
@@ -568,6 +595,7 @@ def agent_checkpoint(
         critic=value.critic.config if isinstance(value, PolicyValue) else None,
         threads=torch.get_num_threads(),
         versions=package_versions(),
+        constraints=constraints_record(agent.constraints, agent.constraint_objective),
     )
     tensors = {"dynamics": model.state_dict(), "policy": policy.state_dict(), **gate_tensors(agent.gate_fit)}
     if isinstance(value, ValueEnsemble):

@@ -11,7 +11,15 @@ import torch
 from hybrid.checkpoint import write_checkpoint
 from hybrid.configs import to_dict
 from hybrid.models.value import ValueEnsemble
-from hybrid.record import Counters, PlannerRecord, RunRecord, fit_record, gate_tensors, package_versions
+from hybrid.record import (
+    Counters,
+    PlannerRecord,
+    RunRecord,
+    constraints_record,
+    fit_record,
+    gate_tensors,
+    package_versions,
+)
 from hybrid.training.parts import RunParts
 from hybrid.training.presets import preset_row
 from hybrid.training.run_state import RunState, resumed_state
@@ -48,6 +56,7 @@ def run_record(parts: RunParts, state: RunState) -> RunRecord:
         counters=Counters(state.iteration, state.episodes, state.calibration_steps, state.env_steps),
         preset={"name": config.preset, "overrides": preset_row(config.preset)},
         changes=tuple(state.changes),
+        constraints=constraints_record(parts.constraints, "planner"),
     )
 
 

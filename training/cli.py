@@ -45,6 +45,13 @@ def report(result: TrainResult) -> str:
             f"{evaluation.planner_share:>13.0%} {evaluation.ms_per_step:>9.1f} "
             f"{evaluation.model_rows_per_step:>16,.0f} {evaluation.faults:>7d}"
         )
+    violations = {name: e.violations for name, e in result.evaluations.items() if e.violations is not None}
+    if violations:  # trained under --constraint: what each agent broke
+        counts = ", ".join(
+            f"{name} {steps.mean():.2f} ({(steps > 0).mean():.0%} of episodes)"
+            for name, steps in violations.items()
+        )
+        lines.append(f"under the run's constraints, violating steps per episode: {counts}")
     return "\n".join(lines)
 
 

@@ -87,6 +87,13 @@ class TrainConfig:
     (``learned_gate``), so every run can be evaluated with them."""
     target_plan_rate: float = 0.2
     """Share of steps the calibrated gate plans on (a quantile of held-out scores)."""
+    constraint: str | None = None
+    """Train under this registered constraint set (``hybrid.constraint_sets``, e.g.
+    ``vertical_speed`` for the drone): every plan keeps it (labels and acting; the planner's
+    objective, the best return that keeps it), so a policy that imitates the labels learns it;
+    every action keeps its rate bounds; the final table counts each agent's violating steps, and
+    the record stores the set, so the loaded agent acts under it. A critic's policy
+    (``use_critic``, imitation weight 0) ascends the reward alone."""
     budget: bool = False
     """Hold the gate to ``target_plan_rate`` online (:class:`~hybrid.gates.BudgetedGate`: the
     signal's score ranked among its recent scores, the realised share kept within 5 points)
@@ -262,6 +269,8 @@ class TrainConfig:
             raise ConfigError("--gate value_disagreement needs a value: add --use-value or --use-critic")
         if self.use_value and self.use_critic:
             raise ConfigError("--use-value and --use-critic are two values for one place: pick one")
+        if self.constraint is not None and not (isinstance(self.constraint, str) and self.constraint):
+            raise ConfigError(f"--constraint must name a registered constraint set, got {self.constraint!r}")
         if not (math.isfinite(self.exploration_noise) and 0.0 <= self.exploration_noise <= 10.0):
             raise ConfigError(f"--exploration-noise must be in [0, 10], got {self.exploration_noise}")
 

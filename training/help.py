@@ -16,7 +16,10 @@ from hybrid.training.config import TrainConfig
 GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("the run", ("env", "env_kwargs", "preset", "out", "resume", "overwrite", "seed")),
     ("how long", ("seed_steps", "iterations", "steps_per_iteration", "eval_episodes")),
-    ("the agent", ("planner", "gate", "target_plan_rate", "budget", "use_critic", "use_value", "labels")),
+    (
+        "the agent",
+        ("planner", "gate", "target_plan_rate", "budget", "constraint", "use_critic", "use_value", "labels"),
+    ),
     ("the machine", ("threads", "progress", "keep_checkpoints")),
 )
 """The flags ``--help`` shows, by group: what a user of the command sets."""

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 
 from hybrid.agent import HybridAgent
+from hybrid.constraint_sets import constraints_for
+from hybrid.constraints import Constraints
 from hybrid.core import DynamicsModel, Gate, Planner, Task
 from hybrid.env_faults import EnvFaults
 from hybrid.envs import make_env
@@ -85,6 +87,17 @@ def check_step_api(
         env.close()
 
 
+def run_constraints(name: str | None, env: gym.Env) -> Constraints | None:
+    """The registered set ``name`` built for ``env`` (``None``: none); :class:`ConfigError`
+    before anything is written for an unknown set, one of another env, or one a record cannot
+    hold (state functions)."""
+    if name is None:
+        return None
+    constraints = constraints_for(name, env)
+    constraints.to_record()  # a set with state functions cannot be stored with the run
+    return constraints
+
+
 @dataclass(frozen=True)
 class RunParts:
     """The env and models of one run, and the round's planner, gate and agent made from them.
@@ -115,6 +128,9 @@ class RunParts:
     """The signals every round scores (the combined gate's scales come from them)."""
     feature_signals: tuple[str, ...]
     """The signals the learned gate reads."""
+    constraints: Constraints | None = None
+    """The set the run trains under (``config.constraint``): every planner and agent of the run
+    keeps it."""
 
     @staticmethod
     def build(config: TrainConfig, env_factory: Callable[[], gym.Env] | None = None) -> RunParts:
@@ -149,7 +165,7 @@ class RunParts:
             if config.use_value
             else None
         )
-        return RunParts(
+        parts = RunParts(
             config,
             env_kwargs,
             env_factory,
@@ -166,7 +182,11 @@ class RunParts:
             value,
             scorable_signals(config.policy.heads > 1, value is not None),
             feature_signals(config.policy.heads > 1, value is not None),
+            run_constraints(config.constraint, env),
         )
+        if parts.constraints is not None:
+            parts.planner(0)  # a planner that takes no constraints is refused before any write
+        return parts
 
     @property
     def run(self) -> Path:
@@ -191,7 +211,7 @@ class RunParts:
         learned gate's labels plan on some of the members), else the run's ensemble."""
         config = self.config
         planning_value = min(config.value_from_iteration, config.iterations) <= iteration
-        return make_planner(
+        planner = make_planner(
             config.planner,
             self.model if model is None else model,
             self.task,
@@ -200,6 +220,15 @@ class RunParts:
             config.qp,
             self.value if planning_value else None,
         )
+        if self.constraints is not None:
+            constrain = getattr(planner, "constrain", None)
+            if not callable(constrain):
+                raise ConfigError(
+                    f"--constraint: the {config.planner!r} planner takes no constraints (no "
+                    "constrain(constraints, objective)): use --planner cem or qp"
+                )
+            constrain(self.constraints, "planner")
+        return planner
 
     def budget(self, state: RunState) -> Budget | None:
         """The planning budget of the gate (``budget``), seeded by the round."""
@@ -219,8 +248,9 @@ class RunParts:
         )
 
     def agent(self, gate: Gate, state: RunState) -> HybridAgent:
-        """The agent of the models as they are, with round ``state.iteration``'s planner."""
-        return HybridAgent(
+        """The agent of the models as they are, with round ``state.iteration``'s planner (under
+        the run's constraints, if any)."""
+        agent = HybridAgent(
             self.policy,
             self.model,
             self.planner(state.iteration),
@@ -230,6 +260,9 @@ class RunParts:
             self.value,
             state.gate_fit,
         )
+        if self.constraints is not None:
+            agent.constrain(self.constraints, "planner")
+        return agent
 
     def env_faults(self) -> EnvFaults:
         """The env-fault rule for one loop over the env (a round, the seed steps, calibration)."""
@@ -273,4 +306,5 @@ class RunParts:
             env_factory=self.env_factory,
             max_steps=max_steps,
             replace_faults=calibrating,
+            constraints=self.constraints,
         )
