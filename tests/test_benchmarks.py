@@ -214,6 +214,9 @@ def test_the_learning_table_reads_each_budget_at_the_last_round_within_it(tmp_pa
     lines = render({**document, "runs": [*document["runs"], late]}).splitlines()
     assert "| 150: policy alone | 2.0 [-10.7, 14.7] (n = 2) | 2.0 [-10.7, 14.7] (n = 2) |" in lines
     assert any(line.startswith("| 250: policy alone | 7.0 [") and "(n = 3)" in line for line in lines)
+    # where one seed alone has a round within the budget there is no interval, and none is printed
+    lines = render({**document, "runs": [document["runs"][0], late]}).splitlines()
+    assert "| 150: policy alone | 1.0 (n = 1, no interval) | 2.0 [-10.7, 14.7] (n = 2) |" in lines
     plot(tmp_path / "curve.png", {**document, "runs": [*document["runs"], late]})
     assert (tmp_path / "curve.png").stat().st_size > 0
 

@@ -145,8 +145,11 @@ def sac_curve(env_id: str, seed: int, steps: Sequence[int], episodes: int) -> di
 
 
 def cell(per_seed: Sequence[float]) -> str:
-    """``mean [low, high] (n = k)``: the 95% t-interval over training seeds."""
+    """``mean [low, high] (n = k)``: the 95% t-interval over training seeds (one seed has no
+    interval: ``mean (n = 1, no interval)``)."""
     interval = mean_interval(list(per_seed))
+    if interval.n < 2:
+        return f"{interval.mean:,.1f} (n = {interval.n}, no interval)"
     return f"{interval.mean:,.1f} [{interval.low:,.1f}, {interval.high:,.1f}] (n = {interval.n})"
 
 
