@@ -256,8 +256,8 @@ def render(document: dict[str, Any]) -> str:
         and all(isinstance(x, int | float) and math.isfinite(x) for x in changed + nominal)
     ):
         raise ConfigError("a ceiling file needs 'changed' and 'nominal': equal lists of >= 2 finite returns")
+    # decimals: three where the returns are small (the drone's after-change returns)
     d = 3 if max(abs(float(np.mean(changed))), abs(float(np.mean(nominal)))) < 10.0 else 1
-    """Decimals: three where the returns are small (the drone's after-change returns)."""
     lines = [f"planner always on the exact model of {document.get('world')} ({document.get('planner')}):"]
     for name, returns in (("changed world", changed), ("nominal world", nominal)):
         interval = mean_interval(returns)

@@ -31,7 +31,8 @@ and returns ``(...)``:
 Named sets for the suite's envs are in :data:`hybrid.constraint_sets.CONSTRAINT_SETS`
 (``hybrid-eval --constraint NAME``); ``register_constraints`` there adds yours.
 :meth:`Constraints.to_record` and :func:`constraints_from_record` store a set as JSON and read
-one back as untrusted input.
+one back as untrusted input (a saved agent's set, and a run's trained under one:
+``hybrid-train --constraint NAME``).
 """
 
 from __future__ import annotations
