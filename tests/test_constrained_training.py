@@ -17,12 +17,13 @@ from hybrid.constraint_sets import CONSTRAINT_SETS, constraints_for
 from hybrid.constraints import Constraints
 from hybrid.episodes import evaluate
 from hybrid.errors import CheckpointCorruptError, ConfigError
-from hybrid.planners import SamplingConfig
+from hybrid.planners import PLANNERS, SamplingConfig, register_planner
 from hybrid.training import Trainer
 from hybrid.training.cli import report
 from hybrid.training.loop import RoundEnd
 from tests.reliability.test_untrusted_checkpoints import with_record
 from tests.runs import TINY
+from tests.test_registries import HoldPlanner
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -93,6 +94,14 @@ def test_a_set_the_run_cannot_train_under_is_refused_before_anything_is_written(
     monkeypatch.setitem(CONSTRAINT_SETS, "tests_with_function", with_function)  # registered for this test
     with pytest.raises(ConfigError, match="a record cannot hold"):
         Trainer(dataclasses.replace(TINY, out=str(out), constraint="tests_with_function"))
+    register_planner("tests_hold", HoldPlanner, HoldPlanner)  # a planner of one's own, without constrain
+    try:
+        with pytest.raises(ConfigError, match="'tests_hold' planner takes no constraints"):
+            Trainer(
+                dataclasses.replace(TINY, out=str(out), constraint="vertical_speed", planner="tests_hold")
+            )
+    finally:
+        PLANNERS.pop("tests_hold")
     assert not out.exists()
 
 
