@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from hybrid.checkpoint import read_checkpoint
-from hybrid.configs import flatten_fields
+from hybrid.configs import AgentConfig, flatten_fields
 from hybrid.models.benefit import BenefitFitConfig
 from hybrid.models.critic import ActorCriticFitConfig, CriticConfig
 from hybrid.models.dynamics import EnsembleConfig
@@ -32,11 +32,15 @@ TINY = TrainConfig(
     dynamics_fit=FitConfig(max_epochs=40),
     policy=PolicyConfig(heads=3, hidden_size=64),
     policy_fit=PolicyFitConfig(max_epochs=40),
-    sampling=SamplingConfig(population=100, elites=10, iterations=3),
+    sampling=SamplingConfig(horizon=10, population=100, elites=10, iterations=2),
+    agent=AgentConfig(imagination_horizon=10),
     value=ValueConfig(ensemble_size=3, hidden_size=32),
     value_fit=ValueFitConfig(target_updates=4, max_epochs=3),
     learned_gate_fit=BenefitFitConfig(max_states=48),
 )
+"""The fast suite's run. Its plans are 2 iterations of 10 steps, and its proposals 10 steps: on
+models this small a plan's cost is its sequential model calls, and cutting them from 45 to 20
+took the fast suite from 1,082 to 916 s of test time on one worker (2026-12-24)."""
 
 
 TINY_VALUE = dataclasses.replace(TINY, use_value=True)

@@ -17,6 +17,7 @@ from hybrid.constraint_sets import CONSTRAINT_SETS, constraints_for
 from hybrid.constraints import Constraints
 from hybrid.episodes import evaluate
 from hybrid.errors import CheckpointCorruptError, ConfigError
+from hybrid.gates import AlwaysPlan
 from hybrid.planners import PLANNERS, SamplingConfig, register_planner
 from hybrid.training import Trainer
 from hybrid.training.cli import report
@@ -70,7 +71,11 @@ def test_a_run_under_a_constraint_plans_under_it_stores_it_and_loads_constrained
     rates_only = constraints_for("thrust_rate", gym.make(DRONE).unwrapped)
     played = evaluate(loaded, DRONE, 2, seed=7, constraints=rates_only, max_steps=40)
     assert played.violations is not None and played.violations.tolist() == [0, 0]
-    # the same run's agent loaded and freed of the set breaks the rate bound: the bound is the set's
+    # planning on every step (sampled sequences jump by far more than 1 N a step) it keeps the
+    # bound too, and the same agent freed of the set breaks it: the bound is the set's
+    loaded.gate = AlwaysPlan()
+    planned = evaluate(loaded, DRONE, 2, seed=7, constraints=rates_only, max_steps=40)
+    assert planned.violations is not None and planned.violations.tolist() == [0, 0]
     loaded.constrain(None)
     free = evaluate(loaded, DRONE, 2, seed=7, constraints=rates_only, max_steps=40)
     assert free.violations is not None and free.violations.sum() > 0

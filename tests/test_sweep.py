@@ -261,6 +261,7 @@ def test_the_default_sweep_studies_the_runs_own_gate(trained) -> None:
     assert run_gates(Path(__file__).parent / "fixtures" / "run_v1") == ("disagreement",)
 
 
+@ROWS
 def test_the_pareto_figure_tells_each_gate_from_its_control_on_every_panel(rows) -> None:
     """Each gate and its matched random control share a colour, the gate filled and solid, the
     control hollow and dashed; every panel has a legend."""
