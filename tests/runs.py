@@ -40,7 +40,8 @@ TINY = TrainConfig(
 )
 """The fast suite's run. Its plans are 2 iterations of 10 steps, and its proposals 10 steps: on
 models this small a plan's cost is its sequential model calls, and cutting them from 45 to 20
-took the fast suite from 1,082 to 916 s of test time on one worker (2026-12-24)."""
+(with the shared pareto sweep and the shorter tightening test) took the fast suite from 1,082 to
+812 s of test time on one worker (2026-12-24)."""
 
 
 TINY_VALUE = dataclasses.replace(TINY, use_value=True)
