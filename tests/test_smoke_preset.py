@@ -53,8 +53,8 @@ for _ in range(150):
     starts, ended_before = ended_before, terminated | truncated
 print(len(at_starts), max(at_starts), float(np.mean(elsewhere)))
 """
-"""The README's vector loop on the newcomer's env: the surprise (how far the model's prediction
-missed) at the first step of every new episode, and its mean elsewhere."""
+"""A ``gymnasium.vector`` loop as docs/api_batches.md writes it, on the newcomer's env: the surprise (how
+far the model's prediction missed) at the first step of every new episode, and its mean elsewhere."""
 
 
 def run(argv: list[str], folder: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
