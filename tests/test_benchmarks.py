@@ -125,8 +125,9 @@ def test_the_tightening_study_counts_each_kappas_violations_on_the_real_env(trai
     on the real transitions of the same start states; the written file renders its rows."""
     from hybrid.constraint_sets import constraints_for
 
+    episodes = 1  # a kappa's violating steps over one start state, checked below step by step
     with torch.no_grad():
-        results = tightening.measure(str(trained.run), "vertical_speed", [0.0, 2.0], 1, 20_000, 5)
+        results = tightening.measure(str(trained.run), "vertical_speed", [0.0, 2.0], episodes, 20_000, 5)
     assert [row["kappa"] for row in results["rows"]] == [0.0, 2.0]
     env = gym.make("hybrid/DroneAltitude-v0")
     constraints = constraints_for("vertical_speed", env)
@@ -143,7 +144,7 @@ def test_the_tightening_study_counts_each_kappas_violations_on_the_real_env(trai
         base.policy, base.model, planner, AlwaysPlan(), base.action_space, base.config, base.value
     )
     returns, counts = [], []
-    for j in range(1):
+    for j in range(episodes):
         obs, _ = env.reset(seed=20_000 + j)
         agent.reset()
         total, violating, done = 0.0, 0, False
