@@ -181,6 +181,23 @@ def safety_plot(study: dict[str, Any], path: Path) -> Path:
     return _saved(figure, path)
 
 
+def reachability_plot(results: dict[str, Any], path: Path) -> Path:
+    """The states that can reach the upright at the start states' bound, the start states on it
+    (filled: can swing up): ``path`` (PNG)."""
+    starts = results["starts"]
+    reachable = np.array([[cell == "1" for cell in row] for row in starts["map"]], dtype=float)
+    bound = starts["bound"]
+    figure, axis = plt.subplots(figsize=(6.5, 4.5))
+    axis.imshow(reachable.T, origin="lower", extent=(-math.pi, math.pi, -bound, bound), aspect="auto",
+                cmap="Greens", vmin=0.0, vmax=1.5)  # fmt: skip
+    for (angle, speed), steps in zip(starts["states"], starts["steps"], strict=True):
+        axis.plot(angle, speed, "o", color="C3", mfc="C3" if steps is not None else "none")
+    axis.set_xlabel("theta (rad, 0 upright)")
+    axis.set_ylabel("theta_dot (rad/s)")
+    axis.set_title(f"Pendulum-v1: where |theta_dot| <= {bound} still reaches the upright (green)", fontsize=9)
+    return _saved(figure, path)
+
+
 def _saved(figure: Figure, path: Path) -> Path:
     """Lay ``figure`` out, write it to ``path`` (PNG, its folder made) and close it."""
     figure.tight_layout()

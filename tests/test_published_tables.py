@@ -15,10 +15,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 RENDER = re.compile(
-    r"python -m hybrid\.eval\.(benchmarks\.\w+|ceiling)\s+--render\s+(docs/results/[\w./-]+\.json)"
+    r"python -m hybrid\.eval\.(benchmarks\.\w+|ceiling|reachability)\s+--render"
+    r"\s+(docs/results/[\w./-]+\.json)"
 )
-"""A render command as the docs name it (its words may wrap over lines): a benchmark's, or the
-adaptation ceiling's (``hybrid.eval.ceiling``)."""
+"""A render command as the docs name it (its words may wrap over lines): a benchmark's, the
+adaptation ceiling's (``hybrid.eval.ceiling``) or the swing-up ceiling's (``hybrid.eval.reachability``)."""
 
 
 def references() -> list[tuple[str, str, str]]:
@@ -43,6 +44,7 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("gates_sweeps.md", "benchmarks.budget"),
         ("safety_measured.md", "benchmarks.safety"),
         ("worlds_heavier_pendulum.md", "ceiling"),
+        ("safety_pendulum.md", "reachability"),
         ("adaptation_policy.md", "benchmarks.adaptation"),
     } <= names
 
