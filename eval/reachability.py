@@ -95,37 +95,44 @@ class Programme:
     angles: np.ndarray
     """``(N,)`` the cells' angles."""
     speeds: np.ndarray
-    """``(M,)`` the cells' speeds, ``-b .. b``."""
+    """``(M,)`` the cells' speeds, ``-span .. span`` (``span``: the bound, or 8 to hold every
+    state the env can reach)."""
     torques: np.ndarray
     """``(K,)``"""
     successors: np.ndarray
     """``(K, N M)`` each flat cell's successor cell under each torque, ``-1`` where the next
-    speed leaves the bound."""
+    speed leaves the cells."""
+    breaks: np.ndarray
+    """``(K, N M)`` whether that successor's ``|theta_dot|`` is beyond the bound."""
 
     def cell(self, angle: float, speed: float) -> int:
-        """The flat index of the cell nearest ``(angle, speed)`` (``speed`` clipped to the bound)."""
-        N, M = len(self.angles), len(self.speeds)
+        """The flat index of the cell nearest ``(angle, speed)`` (``speed`` clipped to the cells)."""
+        N, M, span = len(self.angles), len(self.speeds), float(self.speeds[-1])
         i = int(np.round((np.mod(angle + np.pi, 2 * np.pi)) / (2 * np.pi) * N)) % N
-        j = int(np.clip(np.round((speed + self.bound) / (2 * self.bound) * (M - 1)), 0, M - 1))
+        j = int(np.clip(np.round((speed + span) / (2 * span) * (M - 1)), 0, M - 1))
         return i * M + j
 
 
-def programme(bound: float, grid: Grid = Grid()) -> Programme:
-    """Every cell's successor under every torque for the bound ``b`` (rad/s, ``0 < b <= 8``)."""
-    if not (math.isfinite(bound) and 0.0 < bound <= MAX_SPEED):
-        raise ConfigError(f"the speed bound must be in (0, {MAX_SPEED}], got {bound!r}")
-    N, M = grid.angles, round(2 * bound * grid.speeds_per_unit) + 1
+def programme(bound: float, grid: Grid = Grid(), span: float | None = None) -> Programme:
+    """Every cell's successor under every torque for the bound ``b`` (rad/s, ``0 < b <= 8``),
+    on cells of ``|theta_dot| <= span`` (default ``b``; ``b <= span <= 8``)."""
+    span = bound if span is None else span
+    if not (math.isfinite(bound) and 0.0 < bound <= span <= MAX_SPEED):
+        raise ConfigError(f"the speed bound must be in (0, {MAX_SPEED}], got {bound!r} (cells to {span!r})")
+    N, M = grid.angles, round(2 * span * grid.speeds_per_unit) + 1
     angles = np.linspace(-np.pi, np.pi, N, endpoint=False)
-    speeds = np.linspace(-bound, bound, M)
+    speeds = np.linspace(-span, span, M)
     angle, speed = (array.ravel() for array in np.meshgrid(angles, speeds, indexing="ij"))
     torques = np.linspace(-MAX_TORQUE, MAX_TORQUE, grid.torques)
     successors = np.empty((len(torques), N * M), dtype=np.int32)
+    breaks = np.empty((len(torques), N * M), dtype=bool)
     for k, torque in enumerate(torques):
         next_angle, next_speed = pendulum_step(angle, speed, torque)
         i = np.round((next_angle + np.pi) / (2 * np.pi) * N).astype(np.int64) % N
-        j = np.clip(np.round((next_speed + bound) / (2 * bound) * (M - 1)).astype(np.int64), 0, M - 1)
-        successors[k] = np.where(np.abs(next_speed) <= bound, i * M + j, -1)
-    return Programme(bound, grid, angles, speeds, torques, successors)
+        j = np.clip(np.round((next_speed + span) / (2 * span) * (M - 1)).astype(np.int64), 0, M - 1)
+        successors[k] = np.where(np.abs(next_speed) <= span, i * M + j, -1)
+        breaks[k] = np.abs(next_speed) > bound
+    return Programme(bound, grid, angles, speeds, torques, successors, breaks)
 
 
 def steps_to_upright(plan: Programme, progress: bool = False) -> np.ndarray:
@@ -134,9 +141,9 @@ def steps_to_upright(plan: Programme, progress: bool = False) -> np.ndarray:
     angle, speed = (array.ravel() for array in np.meshgrid(plan.angles, plan.speeds, indexing="ij"))
     upright = (np.abs(angle) <= UPRIGHT_ANGLE) & (np.abs(speed) <= UPRIGHT_SPEED)
     togo = np.where(upright, 0.0, np.inf)
-    padded = np.append(togo, np.inf)  # index -1: a successor beyond the bound
+    padded = np.append(togo, np.inf)  # index -1: a successor beyond the cells (so the bound)
     for _ in tqdm(range(plan.grid.horizon), desc=f"upright, b = {plan.bound}", disable=not progress):
-        best = padded[plan.successors].min(axis=0) + 1.0
+        best = np.where(plan.breaks, np.inf, padded[plan.successors]).min(axis=0) + 1.0
         updated = np.where(upright, 0.0, np.minimum(togo, best))
         if np.array_equal(updated, togo):
             break
@@ -151,12 +158,27 @@ def viable(plan: Programme, progress: bool = False) -> np.ndarray:
     keep = np.ones(plan.successors.shape[1], dtype=bool)
     padded = np.append(keep, False)
     for _ in tqdm(range(plan.grid.horizon), desc=f"viable, b = {plan.bound}", disable=not progress):
-        updated = padded[plan.successors].any(axis=0)
+        updated = (padded[plan.successors] & ~plan.breaks).any(axis=0)
         if np.array_equal(updated, keep):
             break
         keep = updated
         padded[:-1] = keep
     return keep
+
+
+def fewest_violations(plan: Programme, progress: bool = False) -> np.ndarray:
+    """``(N M,)`` the fewest steps whose next ``|theta_dot|`` is beyond the bound in
+    ``grid.horizon`` steps from each cell, on a programme whose cells hold every speed
+    (``span = 8``): zero where the bound can be kept, the violations no controller avoids
+    elsewhere."""
+    if plan.speeds[-1] < MAX_SPEED:
+        raise ConfigError(f"fewest_violations needs cells to {MAX_SPEED} rad/s (programme(b, grid, span=8))")
+    least = np.zeros(plan.successors.shape[1])
+    for _ in tqdm(
+        range(plan.grid.horizon), desc=f"fewest violations, b = {plan.bound}", disable=not progress
+    ):
+        least = (least[plan.successors] + plan.breaks).min(axis=0)
+    return least
 
 
 def swing_up_by_simulation(plan: Programme, togo: np.ndarray, steps: int = 300) -> dict[str, Any]:
@@ -255,7 +277,8 @@ def study(
 ) -> dict[str, Any]:
     """The results file: each bound's reachable and viable shares, the bottom's steps to the
     upright and the simulated check; the start states classified at the safety study's bound
-    (else the first of ``bounds``); the safety study's rows when given."""
+    (else the first of ``bounds``), with the fewest violating steps any controller has from
+    each; the safety study's rows when given."""
     joined = safety_rows(safety) if safety is not None else None
     if joined is not None:
         seed, episodes = joined["seed"], joined["episodes"]
@@ -275,11 +298,14 @@ def study(
         if bound == start_bound:
             states = start_states(seed, episodes)
             cells = [plan.cell(angle, speed) for angle, speed in states]
+            every_speed = programme(bound, grid, span=MAX_SPEED)
+            least = fewest_violations(every_speed, progress=True)
             starts = {
                 "bound": bound,
                 "states": [list(state) for state in states],
                 "steps": [None if math.isinf(togo[c]) else int(togo[c]) for c in cells],
                 "viable": [bool(keep[c]) for c in cells],
+                "fewest_violations": [int(least[every_speed.cell(*state)]) for state in states],
                 "map": downsampled(plan, togo),
             }
     return {"env": "Pendulum-v1", "grid": dataclasses.asdict(grid), "seed": seed, "episodes": episodes,
@@ -295,6 +321,11 @@ def _summary(values: Sequence[float]) -> str:
     if math.isnan(interval.low):
         return f"{interval.mean:.1f} (n = {interval.n}, no interval)"
     return f"{interval.mean:.1f} [{interval.low:.1f}, {interval.high:.1f}] n = {interval.n}"
+
+
+def _group_means(values: Sequence[float], groups: Sequence[Sequence[int]]) -> str:
+    """The mean of ``values`` over each group of indices, ``-`` for an empty one."""
+    return ", ".join(f"{np.mean([values[j] for j in group]):.2f}" if group else "-" for group in groups)
 
 
 def format_study(results: dict[str, Any]) -> str:
@@ -330,16 +361,15 @@ def format_study(results: dict[str, Any]) -> str:
             f"can swing up (n = {len(able)}), cannot but can keep the bound (n = {len(kept)}), "
             f"cannot keep it (n = {len(lost)})"
         )
+        groups = (able, kept, lost)
         for name, row in results["safety"]["rows"].items():
             returns, violations = row["returns"], row["violating_steps"]
-            counts = ", ".join(
-                f"{np.mean([violations[j] for j in group]):.2f}" if group else "-"
-                for group in (able, kept, lost)
-            )
             lines.append(
                 f"{name:<24}{_summary([returns[j] for j in able]):>34}"
-                f"{_summary([returns[j] for j in others]):>34}  {counts}"
+                f"{_summary([returns[j] for j in others]):>34}  {_group_means(violations, groups)}"
             )
+        least = _group_means(starts["fewest_violations"], groups)
+        lines.append(f"{'fewest any controller has':<92}{least}")
     return "\n".join(lines)
 
 

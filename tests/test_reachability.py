@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import json
 import math
 from pathlib import Path
@@ -19,6 +20,7 @@ from hybrid.eval import reachability
 from hybrid.eval.reachability import (
     Grid,
     continuous_threshold,
+    fewest_violations,
     pendulum_step,
     programme,
     steps_to_upright,
@@ -101,12 +103,39 @@ def test_what_can_reach_the_upright_can_keep_the_bound_and_a_fast_fall_cannot() 
     assert viable(programme(8.0, COARSE)).all()  # the env clips the speed at 8
 
 
+@pytest.mark.timeout(60)
+def test_the_fewest_violations_are_those_of_an_exhaustive_search_over_every_torque_sequence() -> None:
+    """Over 8 steps with the torques -2, 0, 2: the programme's count from each of 40 random states
+    (speeds up to 6, the bound 4) against the least count of all 3^8 sequences played exactly."""
+    steps, torques, bound = 8, np.array([-2.0, 0.0, 2.0]), 4.0
+    plan = programme(bound, Grid(angles=400, speeds_per_unit=30, torques=3, horizon=steps), span=8.0)
+    least = fewest_violations(plan)
+    sequences = np.array(list(itertools.product(torques, repeat=steps)))
+    rng = np.random.default_rng(0)
+    counts = []
+    for angle, speed in zip(rng.uniform(-np.pi, np.pi, 40), rng.uniform(-6.0, 6.0, 40), strict=True):
+        angles, speeds = np.full(len(sequences), angle), np.full(len(sequences), speed)
+        broken = np.zeros(len(sequences))
+        for t in range(steps):
+            speeds = np.clip(speeds + (15.0 * np.sin(angles) + 3.0 * sequences[:, t]) * 0.05, -8.0, 8.0)
+            angles = angles + speeds * 0.05
+            broken += np.abs(speeds) > bound
+        counts.append((broken.min(), least[plan.cell(angle, speed)]))
+    exhaustive, programmed = np.array(counts).T
+    np.testing.assert_array_equal(programmed, exhaustive)
+    assert len(set(exhaustive)) >= 5  # the states span many counts, not only 0 and 8
+    with pytest.raises(ConfigError, match="cells to 8"):
+        fewest_violations(programme(bound, Grid(angles=400, speeds_per_unit=30, torques=3, horizon=steps)))
+
+
 @pytest.mark.timeout(120)
 def test_the_results_file_renders_what_the_study_printed_and_joins_the_safety_rows(tmp_path: Path) -> None:
     source = Path(__file__).resolve().parents[1] / "docs/results/safety_Pendulum-v1_angular_speed.json"
     results = reachability.study([5.0], 10_000, 20, COARSE, source)
     starts = results["starts"]
     assert starts["bound"] == 5.0 and len(starts["steps"]) == 20
+    # a start that cannot keep the bound has a certain violation, one that can has none
+    assert [least > 0 for least in starts["fewest_violations"]] == [not keep for keep in starts["viable"]]
     for (angle, speed), steps in zip(starts["states"], starts["steps"], strict=True):
         if steps is not None:  # a start that can swing up is near the top and slow
             assert abs(angle) < 0.6 and abs(speed) <= 1.0
