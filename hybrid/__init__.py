@@ -85,7 +85,7 @@ if TYPE_CHECKING:
     from hybrid.record import RunRecord, read_record
     from hybrid.tasks import Task, new_task, register_task, task_for
 
-__version__ = "0.12.0"
+__version__ = "0.13.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
 
 _EXPORTS = {

@@ -73,12 +73,12 @@ def test_iterated_to_convergence_it_finds_the_optimum_of_an_independent_bounded_
     assert -plan.expected_return == pytest.approx(best.fun, rel=1e-7)
 
 
-def test_three_iterations_get_within_a_percent_of_the_optimum_cost() -> None:
+def test_the_default_iterations_get_within_a_percent_of_the_optimum_cost() -> None:
     best = scipy.optimize.minimize(
         rollout_cost, np.zeros(HORIZON), method="L-BFGS-B", bounds=[(-U_MAX, U_MAX)] * HORIZON, tol=1e-14
     )
     plan = planner(Pendulum()).plan(torch.tensor(START))
-    assert plan.ok and plan.stats["planner/sqp_iterations"] == 3
+    assert plan.ok and plan.stats["planner/sqp_iterations"] == QPPlannerConfig().sqp_iterations
     assert best.fun * (1 - 1e-9) <= -plan.expected_return <= 1.01 * best.fun
 
 
@@ -112,12 +112,13 @@ def test_the_second_plan_warm_starts_along_the_first_without_a_rollout() -> None
     model.calls = 0  # (the planner's construction checked the model with a call)
     first = qp.plan(torch.tensor(START))
     calls_first = model.calls
-    assert calls_first == (HORIZON - 1) + 3 + HORIZON  # rollout, 3 linearisations, one scoring
+    iterations = QPPlannerConfig().sqp_iterations
+    assert calls_first == (HORIZON - 1) + iterations + HORIZON  # rollout, linearisations, one scoring
     reached = model.predict(torch.tensor(START)[None], first.actions[:1]).mean[0, 0]
     model.calls = 0
     second = qp.plan(reached)
     assert first.ok and second.ok
-    assert first.stats["planner/sqp_iterations"] == second.stats["planner/sqp_iterations"] == 3
+    assert first.stats["planner/sqp_iterations"] == second.stats["planner/sqp_iterations"] == iterations
     assert model.calls == calls_first - (HORIZON - 1)
     qp.reset()
     model.calls = 0

@@ -67,6 +67,8 @@ QP_SETTINGS: dict[str, dict[str, Any]] = {
     "qp-h10-k1": {"horizon": 10, "sqp_iterations": 1},
     "qp-h10-k2": {"horizon": 10, "sqp_iterations": 2},
     "qp-h10-k3": {"horizon": 10, "sqp_iterations": 3},
+    "qp-h15-k1": {"horizon": 15, "sqp_iterations": 1},
+    "qp-h15-k2": {"horizon": 15, "sqp_iterations": 2},
     "qp-h15-k3": {"horizon": 15, "sqp_iterations": 3},
 }
 """Setting name -> the :class:`~hybrid.planners.QPPlannerConfig` fields of a QP planner on the

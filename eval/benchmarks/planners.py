@@ -193,6 +193,10 @@ def run(plans: int) -> tuple[float, float, list[Timing]]:
         ),
         ("QP planner H10", QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10))),
         (
+            "QP planner H10, 3 rounds (0.12)",
+            QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10, sqp_iterations=3)),
+        ),
+        (
             "QP planner H10, reverse mode",
             QPPlanner(ReverseModeTimedModel(ensemble), task, env.action_space, QPPlannerConfig(horizon=10)),
         ),
@@ -300,6 +304,13 @@ def render(results: dict[str, typing.Any]) -> str:
         f"matmul rate of their own shape (>= 60%), {1 - cem.model_ms / cem.plan_ms:.0%} of the plan "
         "outside the model"
     )
+    by_name = {t.name: t for t in timings}
+    qp, before = by_name.get("QP planner H10"), by_name.get("QP planner H10, 3 rounds (0.12)")
+    if qp is not None and before is not None:
+        lines.append(
+            f"the QP planner at H 10: {qp.plan_ms:.1f} ms a plan (target <= 15 ms), "
+            f"{qp.plan_ms / before.plan_ms:.2f}x the 3 SQP rounds of 0.12 in the same run"
+        )
     return "\n".join(lines)
 
 

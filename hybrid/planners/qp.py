@@ -99,8 +99,12 @@ class QPPlannerConfig:
 
     horizon: int = 15
     """Planned steps ``H``."""
-    sqp_iterations: int = 3
-    """Linearise-and-solve rounds per plan (before the one scoring)."""
+    sqp_iterations: int = 2
+    """Linearise-and-solve rounds per plan (before the one scoring). 2 since 0.13: on the front
+    of ``hybrid.eval.benchmarks.pareto`` (Pendulum-v1 and the drone at ``H = 15``, 10 episodes
+    each, docs/results_qp_rounds.md) 1, 2 and 3 rounds return the same within 0.2, so the third
+    round, 27% of the plan's model rows, bought nothing; two rather than one, so that a plan
+    under constraints or a value is linearised again at the QP's own solution."""
     step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
     """Steps ``alpha`` from the first nominal toward the last QP solution scored with the other
     candidates (``alpha = 1`` is that solution, always scored)."""
