@@ -9,9 +9,11 @@ upright set (``|theta| <= 0.05``, ``|theta_dot| <= 0.5``, which a torque of 2 ho
 gravity's ``5 sin 0.05 = 0.25``) with every next state within the bound (the constraint is on
 ``s'``, as :class:`~hybrid.constraints.Constraints` reads it), and :func:`viable` the cells
 from which some torque keeps every next state within the bound for the whole episode (outside
-them a violation cannot be avoided). A successor is looked up at its nearest cell, so a grid
-answer near the threshold can be off by the rounding: :func:`swing_up_by_simulation` replays
-the programme's greedy torques on gymnasium's env itself, a constructive check.
+them a violation cannot be avoided), and :func:`fewest_violations` how many violating steps no
+controller avoids from each cell (on cells of every speed the env reaches). A successor is
+looked up at its nearest cell, so a grid answer near the threshold can be off by the rounding:
+:func:`swing_up_by_simulation` replays the programme's greedy torques on gymnasium's env
+itself, a constructive check.
 
 In continuous time the threshold has a closed form (:func:`continuous_threshold`): past the angle
 ``asin(2/5)`` from the bottom, gravity's torque beats the motor's until the same angle from the
@@ -24,8 +26,9 @@ most, and the motor's work ``2 (pi - 2 asin 0.4)`` on the way: ``b >= 5.21`` rad
     python -m hybrid.eval.reachability --render FILE.json
 
 ``--safety`` joins a ``hybrid-eval --constraint angular_speed`` study of the same start states
-(its bound classifies them): each agent row's return and violating steps on the start states
-that can swing up and on those that cannot.
+(its bound, seed and episodes replace ``--seed`` and ``--episodes``): each agent row's return
+and violating steps on the start states that can swing up, those that cannot but can keep the
+bound, and those that cannot keep it, beside the fewest violations any controller has there.
 """
 
 from __future__ import annotations
@@ -248,8 +251,12 @@ def safety_rows(path: Path) -> dict[str, Any]:
     matrix, low, high = (field(constraints, name, list) for name in ("output_matrix", "y_min", "y_max"))
     if matrix != [[0.0, 0.0, 1.0]] or len(low) != 1 or len(high) != 1:
         raise ConfigError(f"{path}: the set must bound theta_dot alone (output_matrix [[0, 0, 1]])")
-    bound = high[0]
-    if not (isinstance(bound, float) and 0.0 < bound <= MAX_SPEED and low[0] == -bound):
+    bound, floor = high[0], low[0]
+    if not (
+        all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (bound, floor))
+        and 0.0 < bound <= MAX_SPEED
+        and floor == -bound
+    ):
         raise ConfigError(f"{path}: the bounds must be -b <= theta_dot <= b, 0 < b <= 8, got {low}, {high}")
     episodes, seed = field(study, "episodes", int), field(study, "seed", int)
     rows = {}
@@ -261,7 +268,7 @@ def safety_rows(path: Path) -> dict[str, Any]:
             ):
                 raise ConfigError(f"{path}: row {name!r} '{key}' must be {episodes} finite numbers")
         rows[str(name)] = values
-    return {"file": str(path), "constraint": study.get("constraint"), "bound": bound,
+    return {"file": str(path), "constraint": study.get("constraint"), "bound": float(bound),
             "seed": seed, "episodes": episodes, "rows": rows}  # fmt: skip
 
 
