@@ -110,10 +110,16 @@ class Programme:
 
     def cell(self, angle: float, speed: float) -> int:
         """The flat index of the cell nearest ``(angle, speed)`` (``speed`` clipped to the cells)."""
-        N, M, span = len(self.angles), len(self.speeds), float(self.speeds[-1])
-        i = int(np.round((np.mod(angle + np.pi, 2 * np.pi)) / (2 * np.pi) * N)) % N
-        j = int(np.clip(np.round((speed + span) / (2 * span) * (M - 1)), 0, M - 1))
-        return i * M + j
+        span = float(self.speeds[-1])
+        return int(nearest_cells(len(self.angles), len(self.speeds), span, np.array(angle), np.array(speed)))
+
+
+def nearest_cells(N: int, M: int, span: float, angle: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """The flat indices of the cells nearest ``angle`` and ``speed`` (equal shapes) on ``N``
+    angles over ``[-pi, pi)`` and ``M`` speeds over ``[-span, span]`` (``speed`` clipped to them)."""
+    i = np.round(np.mod(angle + np.pi, 2 * np.pi) / (2 * np.pi) * N).astype(np.int64) % N
+    j = np.clip(np.round((speed + span) / (2 * span) * (M - 1)).astype(np.int64), 0, M - 1)
+    return i * M + j
 
 
 def programme(bound: float, grid: Grid = Grid(), span: float | None = None) -> Programme:
@@ -131,9 +137,8 @@ def programme(bound: float, grid: Grid = Grid(), span: float | None = None) -> P
     breaks = np.empty((len(torques), N * M), dtype=bool)
     for k, torque in enumerate(torques):
         next_angle, next_speed = pendulum_step(angle, speed, torque)
-        i = np.round((next_angle + np.pi) / (2 * np.pi) * N).astype(np.int64) % N
-        j = np.clip(np.round((next_speed + span) / (2 * span) * (M - 1)).astype(np.int64), 0, M - 1)
-        successors[k] = np.where(np.abs(next_speed) <= span, i * M + j, -1)
+        cells = nearest_cells(N, M, span, next_angle, next_speed)
+        successors[k] = np.where(np.abs(next_speed) <= span, cells, -1)
         breaks[k] = np.abs(next_speed) > bound
     return Programme(bound, grid, angles, speeds, torques, successors, breaks)
 

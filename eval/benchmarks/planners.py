@@ -161,6 +161,10 @@ def time_planner(name: str, planner: CEMPlanner | QPPlanner, model: TimedModel, 
     )
 
 
+QP_H10, QP_H10_BEFORE = "QP planner H10", "QP planner H10, 3 rounds (0.12)"
+"""The rows the QP target line compares: the default planner at H 10 and 0.12's three SQP rounds."""
+
+
 def run(plans: int) -> tuple[float, float, list[Timing]]:
     env = gym.make("Pendulum-v1")
     task = task_for(env)
@@ -191,9 +195,9 @@ def run(plans: int) -> tuple[float, float, list[Timing]]:
                 SamplingConfig(population=500, elites=50, iterations=5, horizon=30, **PLAIN_CEM),
             ),
         ),
-        ("QP planner H10", QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10))),
+        (QP_H10, QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10))),
         (
-            "QP planner H10, 3 rounds (0.12)",
+            QP_H10_BEFORE,
             QPPlanner(model, task, env.action_space, QPPlannerConfig(horizon=10, sqp_iterations=3)),
         ),
         (
@@ -305,7 +309,7 @@ def render(results: dict[str, typing.Any]) -> str:
         "outside the model"
     )
     by_name = {t.name: t for t in timings}
-    qp, before = by_name.get("QP planner H10"), by_name.get("QP planner H10, 3 rounds (0.12)")
+    qp, before = by_name.get(QP_H10), by_name.get(QP_H10_BEFORE)
     if qp is not None and before is not None:
         lines.append(
             f"the QP planner at H 10: {qp.plan_ms:.1f} ms a plan (target <= 15 ms), "
