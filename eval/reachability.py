@@ -53,6 +53,7 @@ from hybrid.envs.pendulum_model import MAX_SPEED, MAX_TORQUE
 from hybrid.errors import ConfigError
 from hybrid.eval.benchmarks import write_results
 from hybrid.eval.plots import reachability_plot
+from hybrid.eval.safety import study_rows
 from hybrid.eval.stats import mean_interval
 
 DT, ACCELERATION, TORQUE_GAIN = 0.05, 15.0, 3.0
@@ -237,44 +238,8 @@ def start_states(seed: int, episodes: int) -> list[tuple[float, float]]:
 
 def safety_rows(path: Path) -> dict[str, Any]:
     """The bound, start states and per-row returns and violating steps of a ``hybrid-eval
-    --constraint angular_speed`` study (read as untrusted input: a wrong field is a
-    :class:`ConfigError` naming it)."""
-    try:
-        study = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise ConfigError(f"{path}: not a readable safety.json ({error})") from error
-
-    def field(data: Any, name: str, kind: type) -> Any:
-        value = data.get(name) if isinstance(data, dict) else None
-        if not isinstance(value, kind) or isinstance(value, bool):
-            raise ConfigError(f"{path}: '{name}' must be a {kind.__name__}, got {value!r:.80}")
-        return value
-
-    if field(study, "env", str) != "Pendulum-v1":
-        raise ConfigError(f"{path}: a study of Pendulum-v1 is needed, got {study['env']!r}")
-    constraints = field(study, "constraints", dict)
-    matrix, low, high = (field(constraints, name, list) for name in ("output_matrix", "y_min", "y_max"))
-    if matrix != [[0.0, 0.0, 1.0]] or len(low) != 1 or len(high) != 1:
-        raise ConfigError(f"{path}: the set must bound theta_dot alone (output_matrix [[0, 0, 1]])")
-    bound, floor = high[0], low[0]
-    if not (
-        all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (bound, floor))
-        and 0.0 < bound <= MAX_SPEED
-        and floor == -bound
-    ):
-        raise ConfigError(f"{path}: the bounds must be -b <= theta_dot <= b, 0 < b <= 8, got {low}, {high}")
-    episodes, seed = field(study, "episodes", int), field(study, "seed", int)
-    rows = {}
-    for name, row in field(study, "rows", dict).items():
-        values = {key: field(row, key, list) for key in ("returns", "violating_steps")}
-        for key, numbers in values.items():
-            if len(numbers) != episodes or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in numbers
-            ):
-                raise ConfigError(f"{path}: row {name!r} '{key}' must be {episodes} finite numbers")
-        rows[str(name)] = values
-    return {"file": str(path), "constraint": study.get("constraint"), "bound": float(bound),
-            "seed": seed, "episodes": episodes, "rows": rows}  # fmt: skip
+    --constraint angular_speed`` study (untrusted input: :func:`~hybrid.eval.safety.study_rows`)."""
+    return study_rows(path, "Pendulum-v1", 2, 3, MAX_SPEED)
 
 
 def downsampled(plan: Programme, togo: np.ndarray, stride: int = 10) -> list[str]:

@@ -267,3 +267,46 @@ def write_study(study: dict[str, Any], out: Path) -> list[Path]:
     document = out / "safety.json"
     write_atomic(document, json.dumps(study, indent=1) + "\n")
     return [document, safety_plot(study, out / "safety.png")]
+
+
+def study_rows(path: Path, env: str, entry: int, size: int, largest: float) -> dict[str, Any]:
+    """The bound, start states and per-row returns and violating steps of a ``hybrid-eval
+    --constraint`` study of ``env`` (observations of ``size`` entries) whose set is ``-b <=
+    obs[entry] <= b`` with ``0 < b <= largest``, read as untrusted input (a file another study
+    compares against): a wrong field is a :class:`ConfigError` naming it. Returns ``{"file",
+    "constraint", "bound", "seed", "episodes", "rows": {name: {"returns", "violating_steps"}}}``."""
+    try:
+        study = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ConfigError(f"{path}: not a readable safety.json ({error})") from error
+
+    def field(data: Any, name: str, kind: type) -> Any:
+        value = data.get(name) if isinstance(data, dict) else None
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ConfigError(f"{path}: '{name}' must be a {kind.__name__}, got {value!r:.80}")
+        return value
+
+    def number(x: Any) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    if field(study, "env", str) != env:
+        raise ConfigError(f"{path}: a study of {env} is needed, got {study['env']!r}")
+    constraints = field(study, "constraints", dict)
+    matrix, low, high = (field(constraints, name, list) for name in ("output_matrix", "y_min", "y_max"))
+    if matrix != [[1.0 if i == entry else 0.0 for i in range(size)]] or len(low) != 1 or len(high) != 1:
+        raise ConfigError(f"{path}: the set must bound obs[{entry}] alone, got output_matrix {matrix!r:.80}")
+    bound, floor = high[0], low[0]
+    if not (number(bound) and number(floor) and 0.0 < bound <= largest and floor == -bound):
+        raise ConfigError(
+            f"{path}: the bounds must be -b <= obs[{entry}] <= b, 0 < b <= {largest}, got {low}, {high}"
+        )
+    episodes, seed = field(study, "episodes", int), field(study, "seed", int)
+    rows = {}
+    for name, row in field(study, "rows", dict).items():
+        values = {key: field(row, key, list) for key in ("returns", "violating_steps")}
+        for key, numbers in values.items():
+            if len(numbers) != episodes or not all(number(x) for x in numbers):
+                raise ConfigError(f"{path}: row {name!r} '{key}' must be {episodes} finite numbers")
+        rows[str(name)] = values
+    return {"file": str(path), "constraint": study.get("constraint"), "bound": float(bound),
+            "seed": seed, "episodes": episodes, "rows": rows}  # fmt: skip

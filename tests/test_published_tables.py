@@ -15,11 +15,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 RENDER = re.compile(
-    r"python -m hybrid\.eval\.(benchmarks\.\w+|ceiling|reachability)\s+--render"
+    r"python -m hybrid\.eval\.(benchmarks\.\w+|ceiling|reachability|lqr_certificate)\s+--render"
     r"\s+(docs/results/[\w./-]+\.json)"
 )
 """A render command as the docs name it (its words may wrap over lines): a benchmark's, the
-adaptation ceiling's (``hybrid.eval.ceiling``) or the swing-up ceiling's (``hybrid.eval.reachability``)."""
+adaptation ceiling's (``hybrid.eval.ceiling``), the swing-up ceiling's (``hybrid.eval.reachability``)
+or the cart bound's exact-physics LQR (``hybrid.eval.lqr_certificate``)."""
 
 
 def references() -> list[tuple[str, str, str]]:
@@ -45,6 +46,7 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("safety_measured.md", "benchmarks.safety"),
         ("worlds_heavier_pendulum.md", "ceiling"),
         ("safety_pendulum.md", "reachability"),
+        ("safety_measured.md", "lqr_certificate"),
         ("adaptation_policy.md", "benchmarks.adaptation"),
     } <= names
 
