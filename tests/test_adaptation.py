@@ -289,16 +289,21 @@ def test_the_same_transitions_give_the_same_adaptation(drone) -> None:
 
 
 def transitions(agent: HybridAgent, env: gym.Env, steps: int, seed: int) -> list[tuple[torch.Tensor, ...]]:
-    """``steps`` real transitions ``(obs, action, next_obs)`` of ``agent`` in ``env``."""
+    """``steps`` real transitions ``(obs, action, next_obs)`` of ``agent`` in ``env``, from
+    episodes reset with seeds ``seed``, ``seed + 1``, ...: an episode that ends (the tiny run's
+    drone can crash under the push within 20 steps) is followed by the next."""
+    episodes = 0
     obs, _ = env.reset(seed=seed)
     rows = []
-    for _ in range(steps):
+    while len(rows) < steps:
         action = agent.act(obs)
         next_obs, _, terminated, truncated, _ = env.step(action)
         rows.append((torch.as_tensor(obs), torch.as_tensor(action), torch.as_tensor(next_obs)))
         obs = next_obs
         if terminated or truncated:
-            break
+            episodes += 1
+            agent.reset()
+            obs, _ = env.reset(seed=seed + episodes)
     return rows
 
 
