@@ -4,7 +4,7 @@
                 [--budgeted] [--planner cem|qp] [--episodes 5] [--seeds 0 1 ... 9] [--workers 2]
                 [--out DIR/sweep] [--oracle] [--perturb ENV_ID] [--report]
                 [--constraint NAME [--constraint-margin M]] [--task NAME [--task-floor F]]
-                [--constraint-episodes N]
+                [--constraint-episodes N] [--terminal-cost NAME]
 
 Writes ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars into ``--out``
 and prints the table. ``--oracle`` instead measures the true benefit of thinking at sampled
@@ -90,6 +90,10 @@ class EvalArgs:
     """With ``--task``: the task gate plans when the imagined mean reward falls below this."""
     constraint_episodes: int = 20
     """With ``--constraint`` or ``--task``: start states per agent row."""
+    terminal_cost: str | None = None
+    """With ``--constraint`` or ``--task``: every planner adds this registered terminal cost at
+    its horizon (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr``, the Riccati value of
+    the model's linearisation at InvertedPendulum-v5's upright)."""
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
@@ -121,6 +125,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 margin=args.constraint_margin,
                 trust_env_module=args.sweep.trust_env_module,
                 planner=args.sweep.planner or "cem",
+                terminal_cost=args.terminal_cost,
             )
             name = "+".join(part for part in (args.constraint, args.task) if part)
             with output_folder(args.out or Path(args.run) / "safety" / name) as out:

@@ -6,8 +6,8 @@ independent of every learned model and planner (the ceiling of the safety study'
 The linearisation (:func:`upright_linearisation`): one env step (``frame_skip`` MuJoCo steps,
 ``dt = 0.04`` s) differentiated by central differences at the upright rest state, with the state
 set through ``set_state`` (the observation is ``(x, theta, x_dot, theta_dot)``, the qpos and
-qvel). The gain (:func:`riccati`): the discrete algebraic Riccati equation of ``(A, B, Q, R)``
-by its fixed-point iteration, ``K = (R + B' P B)^-1 B' P A``. The closed loop
+qvel). The gain (:func:`hybrid.terminal_cost.riccati`): the discrete algebraic Riccati
+equation of ``(A, B, Q, R)`` by its fixed-point iteration, ``K = (R + B' P B)^-1 B' P A``. The closed loop
 (:func:`closed_loop`): ``u = clip(-K obs, -3, 3)`` on the env from ``reset(seed=seed + j)``
 for the whole episode: the steps the pole stays up, the steps with ``|x| > b``, the largest
 ``|x|`` and the largest ``|u|`` asked for.
@@ -46,6 +46,7 @@ from hybrid.errors import ConfigError
 from hybrid.eval.benchmarks import write_results
 from hybrid.eval.safety import study_rows
 from hybrid.eval.stats import mean_interval
+from hybrid.terminal_cost import riccati
 
 ENV_ID = "InvertedPendulum-v5"
 MAX_FORCE = 3.0
@@ -88,26 +89,6 @@ def upright_linearisation(env: gym.Env, delta: float = 1e-5) -> Linearisation:
     ]
     force = (step_from(env, rest, delta) - step_from(env, rest, -delta)) / (2 * delta)
     return Linearisation(np.stack(columns, axis=1), force[:, None], step_from(env, rest, 0.0))
-
-
-def riccati(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, tolerance: float = 1e-11
-) -> tuple[np.ndarray, np.ndarray]:
-    """``P (n, n)``, the fixed point of ``P = Q + A' P (A - B K)`` with ``K = (R + B' P B)^-1 B'
-    P A`` ``(m, n)``, iterated from ``P = Q`` until an iteration moves ``P`` by less than
-    ``tolerance`` of its largest entry; a :class:`ConfigError` if it does not settle in 100,000
-    iterations (an unstabilisable pair)."""
-    P = Q.astype(np.float64)
-    with np.errstate(over="ignore", invalid="ignore"):  # a diverging P is caught as non-finite
-        for _ in range(100_000):
-            K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-            following = Q + A.T @ P @ (A - B @ K)
-            if not np.isfinite(following).all():
-                break
-            if np.abs(following - P).max() <= tolerance * max(1.0, float(np.abs(following).max())):
-                return following, np.linalg.solve(R + B.T @ following @ B, B.T @ following @ A)
-            P = following
-    raise ConfigError("the Riccati iteration did not settle: (A, B) is not stabilisable with these weights")
 
 
 def closed_loop(gain: np.ndarray, bounds: Sequence[float], seed: int, episodes: int) -> list[dict[str, Any]]:

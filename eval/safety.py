@@ -53,6 +53,7 @@ from hybrid.gates import AlwaysPlan, ConstraintGate, NeverPlan, RandomGate, Task
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
 from hybrid.tasks import new_task
+from hybrid.terminal_cost import terminal_cost_for
 
 REFERENCE_ROW = "planner always"
 """The row every other row's return is paired with."""
@@ -85,6 +86,9 @@ class SafetyConfig:
     """End every episode after this many steps (a quick look; ``None``: the env's own length)."""
     planner: str = "cem"
     """The planner of every row (``cem`` or ``qp``: both take constraints and both objectives)."""
+    terminal_cost: str | None = None
+    """A registered terminal cost every row's planner adds at the horizon
+    (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr`` for InvertedPendulum-v5), or ``None``."""
 
     def __post_init__(self) -> None:
         if isinstance(self.episodes, bool) or not 2 <= self.episodes <= 10_000:
@@ -136,12 +140,14 @@ def safety_study(
     try:
         constraints = None if config.constraint is None else constraints_for(config.constraint, env)
         task = None if config.task is None else new_task(config.task, env)
+        cost = None if config.terminal_cost is None else terminal_cost_for(config.terminal_cost, env)
     finally:
         env.close()
     agent = HybridAgent.from_checkpoint(
         run, planner=config.planner, gate="never", trust_env_module=config.trust_env_module
     )
     agent.set_task(task)
+    agent.set_terminal_cost(cost)
     rows: dict[str, dict[str, Any]] = {}
     gated_share = math.nan
     for row in _rows(config):
@@ -189,6 +195,7 @@ def safety_study(
         "planner_seed": config.planner_seed,
         "max_steps": config.max_steps,
         "planner": config.planner,
+        "terminal_cost": config.terminal_cost,
         "rows": rows,
     }
 
@@ -258,6 +265,8 @@ def _what(study: dict[str, Any]) -> str:
         parts.append(f"on the new task {study['task']!r} (task gate floor {study['task_floor']:g})")
     if study.get("planner", "cem") != "cem":  # files written before the field planned with CEM
         parts.append(f"planner {study['planner']}")
+    if study.get("terminal_cost") is not None:  # files written before the field had none
+        parts.append(f"terminal cost {study['terminal_cost']!r}")
     return ", ".join(parts)
 
 

@@ -84,8 +84,9 @@ if TYPE_CHECKING:
     )
     from hybrid.record import RunRecord, read_record
     from hybrid.tasks import Task, new_task, register_task, task_for
+    from hybrid.terminal_cost import TerminalCost, terminal_cost_for
 
-__version__ = "0.13.0"
+__version__ = "0.14.0"
 """The one source of hybrid's version (``pyproject.toml`` reads it; records store it)."""
 
 _EXPORTS = {
@@ -135,6 +136,8 @@ _EXPORTS = {
     "MPCSolution": "hybrid.mpc",
     "NeverPlan": "hybrid.gates",
     "new_task": "hybrid.tasks",
+    "TerminalCost": "hybrid.terminal_cost",
+    "terminal_cost_for": "hybrid.terminal_cost",
     "NoValidActionError": "hybrid.errors",
     "ObservationError": "hybrid.errors",
     "ObservationTypeError": "hybrid.errors",
@@ -239,6 +242,7 @@ __all__ = [
     "SurpriseGate",
     "Task",
     "TaskRewardGate",
+    "TerminalCost",
     "ValueDisagreementGate",
     "ValueFunction",
     "__version__",
@@ -258,4 +262,5 @@ __all__ = [
     "register_task",
     "set_threads",
     "task_for",
+    "terminal_cost_for",
 ]

@@ -67,6 +67,7 @@ from hybrid.record import (
 )
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import checked_task, task_for
+from hybrid.terminal_cost import TerminalCost, riccati_value
 
 Source = Literal["policy", "planner", "fallback"]
 
@@ -268,6 +269,10 @@ class HybridAgent:
         """What :meth:`set_task` gave (``None``: the planner's task as built)."""
         self._built_task: Task | None = None
         """The planner's task before the first :meth:`set_task` (what ``set_task(None)`` restores)."""
+        self.terminal_cost: TerminalCost | None = None
+        """What :meth:`set_terminal_cost` gave (``None``: the planner's terminal value as built)."""
+        self._built_value: ValueFunction | None = getattr(getattr(planner, "scorer", None), "value", None)
+        """The planner's terminal value as built (what ``set_terminal_cost(None)`` restores)."""
         self.set_gate(gate)
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
@@ -363,6 +368,24 @@ class HybridAgent:
         self.task = task
         self._reset_planner(None)
 
+    def set_terminal_cost(self, cost: TerminalCost | None) -> None:
+        """Add a Riccati terminal cost to the planner's terminal value from now on (``None``:
+        the value as built): ``weight (s - s*)' P (s - s*)`` subtracted at the horizon, ``P`` of
+        the model's own linearisation at ``cost``'s equilibrium (:mod:`hybrid.terminal_cost`),
+        what keeps a short plan under a constraint from leaning where no later plan recovers.
+        :class:`ConfigError` for a cost of other sizes, an equilibrium the linearisation cannot
+        stabilise, or a planner without ``set_value``."""
+        set_value = getattr(self.planner, "set_value", None)
+        scorer = getattr(self.planner, "scorer", None)
+        if not callable(set_value) or scorer is None:
+            raise ConfigError(f"{type(self.planner).__name__} has no set_value(value): use cem or qp")
+        if cost is None:
+            set_value(self._built_value)
+        else:
+            set_value(riccati_value(self.model, cost, self._built_value, scorer.discount))
+        self.terminal_cost = cost
+        self._reset_planner(None)  # a warm start planned for the other value
+
     def gate_of(self, row: int) -> Gate:
         """The gate that decides for env row ``row``: :attr:`gate`, or for a
         :class:`~hybrid.core.StatefulGate` that row's own (its budget's realised share, say)."""
@@ -382,8 +405,17 @@ class HybridAgent:
     def __setstate__(self, state: dict[str, Any]) -> None:
         legacy_gate = state.pop("gate", None)  # pickled before the gate was a property
         self.__dict__.update(
-            {"_width": None, "constraints": None, "task": None, "_built_task": None, **state}
+            {
+                "_width": None,
+                "constraints": None,
+                "task": None,
+                "_built_task": None,
+                "terminal_cost": None,
+                **state,
+            }
         )
+        if "_built_value" not in state:  # pickled before terminal costs
+            self._built_value = getattr(getattr(self.planner, "scorer", None), "value", None)
         self._calls = threading.Lock()
         if legacy_gate is not None:
             self.set_gate(legacy_gate)

@@ -559,6 +559,11 @@ def agent_checkpoint(
             )
         sampling, qp = PLANNERS[named[0]].settings(planner)
         planned = PlannerRecord(named[0], sampling, qp)
+    if getattr(agent, "terminal_cost", None) is not None:
+        raise ConfigError(
+            "cannot save an agent with a terminal cost given at run time (set_terminal_cost): it is "
+            "not stored; set_terminal_cost(None), save, and set it again on the loaded agent"
+        )
     if planner is not None and getattr(getattr(planner, "scorer", None), "value", value) is not value:
         raise ConfigError(
             "cannot save an agent whose planner plans without the agent's value (or with another): "

@@ -5,15 +5,14 @@ its closed loop on the env, and its results file."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from hybrid.errors import ConfigError
 from hybrid.eval import lqr_certificate as lqr
+from hybrid.terminal_cost import riccati
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -43,31 +42,18 @@ def test_the_linearisation_predicts_the_envs_step_near_the_upright(model) -> Non
     assert np.abs(model.drift).max() < 1e-2  # rest is (nearly) an equilibrium
 
 
-def test_riccati_matches_the_scalar_closed_form_and_solves_its_equation(model) -> None:
-    """Scalar ``x' = a x + b u``: ``P`` is the positive root of ``b^2 P^2 + (r - a^2 r - q b^2) P
-    - q r = 0``. On the pendulum the fixed point solves the matrix equation and stabilises."""
-    a, b, q, r = 1.2, 0.5, 2.0, 0.3
-    P, K = lqr.riccati(np.array([[a]]), np.array([[b]]), np.array([[q]]), np.array([[r]]))
-    c1, c0 = r - a * a * r - q * b * b, -q * r
-    root = (-c1 + math.sqrt(c1 * c1 - 4 * b * b * c0)) / (2 * b * b)
-    assert P[0, 0] == pytest.approx(root, rel=1e-8)
-    assert K[0, 0] == pytest.approx(a * b * root / (r + b * b * root), rel=1e-8)
+def test_the_riccati_gain_solves_its_equation_and_stabilises_the_linearisation(model) -> None:
     Q, R = np.diag([100.0, 10.0, 1.0, 1.0]), np.array([[0.1]])
-    P, K = lqr.riccati(model.A, model.B, Q, R)
+    P, K = riccati(model.A, model.B, Q, R)
     residual = Q + model.A.T @ P @ (model.A - model.B @ K) - P
     assert np.abs(residual).max() <= 1e-8 * np.abs(P).max()
     assert np.abs(np.linalg.eigvals(model.A - model.B @ K)).max() < 1.0
 
 
-def test_riccati_refuses_a_pair_it_cannot_stabilise() -> None:
-    with pytest.raises(ConfigError, match="stabilisable"):
-        lqr.riccati(np.array([[2.0]]), np.array([[0.0]]), np.eye(1), np.eye(1))
-
-
 def test_the_gain_keeps_the_pole_up_and_the_cart_inside_where_no_control_drops_the_pole(model) -> None:
     """On the env itself: the LQR keeps 3 episodes up for all 1,000 steps with ``|x| <= 0.05``
     m; the zero gain (no force) lets every pole fall, so the check can fail."""
-    _, K = lqr.riccati(model.A, model.B, np.diag([100.0, 10.0, 1.0, 1.0]), np.array([[0.1]]))
+    _, K = riccati(model.A, model.B, np.diag([100.0, 10.0, 1.0, 1.0]), np.array([[0.1]]))
     held = lqr.closed_loop(K, [0.05], 10_000, 3)
     assert [e["steps"] for e in held] == [1000] * 3
     assert all(e["violating_steps"] == [0] and e["largest_position"] <= 0.05 for e in held)

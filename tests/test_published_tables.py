@@ -46,7 +46,8 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("safety_measured.md", "benchmarks.safety"),
         ("worlds_heavier_pendulum.md", "ceiling"),
         ("safety_pendulum.md", "reachability"),
-        ("safety_measured.md", "lqr_certificate"),
+        ("safety_terminal.md", "lqr_certificate"),
+        ("safety_terminal.md", "benchmarks.safety"),
         ("adaptation_policy.md", "benchmarks.adaptation"),
     } <= names
 

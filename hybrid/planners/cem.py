@@ -344,6 +344,11 @@ class CEMPlanner:
         checks the task fits (:meth:`hybrid.agent.HybridAgent.set_task` does)."""
         self.scorer = self.scorer.rebuilt(task, self.scorer.propagation, self.constraints)
 
+    def set_value(self, value: ValueFunction | None) -> None:
+        """Add ``value`` at the horizon from now on (``None``: no terminal value), in place of
+        the one built with (:meth:`hybrid.agent.HybridAgent.set_terminal_cost` passes one)."""
+        self.scorer = self.scorer.with_value(value)
+
     def attach_policy(self, policy: PolicyFunction | None) -> None:
         """Roll ``policy`` (``states (R, S) -> actions (R, A)``) out for the policy sequences."""
         self.policy = policy

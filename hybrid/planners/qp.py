@@ -310,6 +310,15 @@ class QPPlanner:
         self.scorer = self.scorer.rebuilt(task, self.config.propagation, self.constraints)
         self.task = task
 
+    def set_value(self, value: ValueFunction | None) -> None:
+        """Quadratise and add ``value`` at the horizon from now on (``None``: none), in place of
+        the one built with; the stages' discounts follow the scorer's (a value's ``gamma``)."""
+        self.scorer = self.scorer.with_value(value)
+        discount = torch.tensor(self.scorer.discount, dtype=self.model.dtype) ** torch.arange(
+            self.config.horizon + 1
+        )
+        self._discounts = discount.to(self.model.device)
+
     def _check_work(self, S: int, A: int, members: int) -> None:
         """Refuse settings whose plan would exceed the work budget (``hybrid.models.limits``): an
         upper bound of its model rows (on every member and step: the first rollout; per SQP

@@ -219,6 +219,21 @@ class TrajectoryScorer:
             constraints,
         )
 
+    def with_value(self, value: ValueFunction | None) -> TrajectoryScorer:
+        """A scorer of this one's model, task, propagation, penalty and constraints with the
+        terminal value ``value`` (``None``: none): what a planner's ``set_value`` makes. The
+        discount stays this one's (a value of another ``gamma`` is refused, unless this one's is 1)."""
+        return TrajectoryScorer(
+            self.model,
+            self.task,
+            self.propagation,
+            self.discount,
+            self.disagreement_penalty,
+            value,
+            self.value_pessimism,
+            self.constraints,
+        )
+
     @staticmethod
     def _value_discount(value: ValueFunction, model: DynamicsModel, discount: float) -> float:
         """The value's ``gamma``, after checking that the value fits the model and the discount."""
