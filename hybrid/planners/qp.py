@@ -269,10 +269,7 @@ class QPPlanner:
         self._check_work(S, A, model.ensemble_size)
         self._output_matrix = np.vstack([np.eye(S), np.zeros((A, S))])
         self._feedthrough = np.vstack([np.zeros((S, A)), np.eye(A)])
-        discount = torch.tensor(self.scorer.discount, dtype=model.dtype) ** torch.arange(
-            self.config.horizon + 1
-        )
-        self._discounts = discount.to(model.device)
+        self._discounts = self._discount_powers()
         """``(H + 1,)`` ``gamma^t``: the stages' weights, then the terminal value's."""
         self.rows_spent = 0
         """The model's row evaluations of the linearisations and the first rollouts (forward
@@ -314,10 +311,14 @@ class QPPlanner:
         """Quadratise and add ``value`` at the horizon from now on (``None``: none), in place of
         the one built with; the stages' discounts follow the scorer's (a value's ``gamma``)."""
         self.scorer = self.scorer.with_value(value)
-        discount = torch.tensor(self.scorer.discount, dtype=self.model.dtype) ** torch.arange(
+        self._discounts = self._discount_powers()
+
+    def _discount_powers(self) -> Tensor:
+        """``(H + 1,)`` ``gamma^t`` of the scorer's discount, on the model's device and dtype."""
+        powers = torch.tensor(self.scorer.discount, dtype=self.model.dtype) ** torch.arange(
             self.config.horizon + 1
         )
-        self._discounts = discount.to(self.model.device)
+        return powers.to(self.model.device)
 
     def _check_work(self, S: int, A: int, members: int) -> None:
         """Refuse settings whose plan would exceed the work budget (``hybrid.models.limits``): an
