@@ -373,8 +373,9 @@ class HybridAgent:
         the value as built): ``weight (s - s*)' P (s - s*)`` subtracted at the horizon, ``P`` of
         the model's own linearisation at ``cost``'s equilibrium (:mod:`hybrid.terminal_cost`),
         what keeps a short plan under a constraint from leaning where no later plan recovers.
-        :class:`ConfigError` for a cost of other sizes, an equilibrium the linearisation cannot
-        stabilise, or a planner without ``set_value``."""
+        :class:`ConfigError` for a cost of other sizes, an equilibrium where the model's prediction
+        is not finite or whose linearisation cannot be stabilised, or a planner without
+        ``set_value``; the planner's value is then unchanged."""
         set_value = getattr(self.planner, "set_value", None)
         scorer = getattr(self.planner, "scorer", None)
         if not callable(set_value) or scorer is None:

@@ -61,27 +61,31 @@ class TerminalCost:
     """The env it was written for (``None``: any with these sizes)."""
 
     def __post_init__(self) -> None:
-        def finite(values: tuple[float, ...]) -> bool:
-            return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+        def finite(values: object) -> bool:
+            return isinstance(values, (tuple, list)) and all(real(v) for v in values)
 
-        S, A = len(self.state), len(self.action)
-        if S < 1 or A < 1 or not finite(self.state) or not finite(self.action):
+        def real(value: object) -> bool:
+            return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+        if not (finite(self.state) and finite(self.action) and self.state and self.action):
             raise ConfigError(
-                f"TerminalCost needs a finite state and action, got {self.state}, {self.action}"
+                f"TerminalCost needs a finite state and action, got {self.state!r:.80}, {self.action!r:.80}"
             )
-        if len(self.state_weights) != S or not finite(self.state_weights) or min(self.state_weights) < 0:
+        S, A = len(self.state), len(self.action)
+        if not finite(self.state_weights) or len(self.state_weights) != S or min(self.state_weights) < 0:
             raise ConfigError(
-                f"TerminalCost.state_weights must be {S} finite numbers >= 0, got {self.state_weights}"
+                f"TerminalCost.state_weights must be {S} finite numbers >= 0, got {self.state_weights!r:.80}"
             )
         if (
-            len(self.control_weights) != A
-            or not finite(self.control_weights)
+            not finite(self.control_weights)
+            or len(self.control_weights) != A
             or min(self.control_weights) <= 0
         ):
             raise ConfigError(
-                f"TerminalCost.control_weights must be {A} finite numbers > 0, got {self.control_weights}"
+                f"TerminalCost.control_weights must be {A} finite numbers > 0, "
+                f"got {self.control_weights!r:.80}"
             )
-        if not (math.isfinite(self.weight) and self.weight > 0.0):
+        if not (real(self.weight) and self.weight > 0.0):
             raise ConfigError(f"TerminalCost.weight must be finite and > 0, got {self.weight}")
 
 
@@ -107,14 +111,22 @@ def riccati(
 
 def linearised_mean(model: DynamicsModel, state: Tensor, action: Tensor) -> tuple[np.ndarray, np.ndarray]:
     """``A (S, S)`` and ``B (S, A)``: the Jacobians of the ensemble-mean next state at ``state
-    (S,)``, ``action (A,)``, in float64."""
+    (S,)``, ``action (A,)``, in float64; :class:`ConfigError` where the prediction or its
+    Jacobian is not finite."""
     S = model.observation_size
 
     def mean_step(joined: Tensor) -> Tensor:
         return model.predict(joined[None, :S], joined[None, S:]).mean.mean(dim=0)[0]
 
     joined = torch.cat([state, action]).to(device=model.device, dtype=model.dtype)
+    with torch.no_grad():
+        following = mean_step(joined)
     jacobian = torch.autograd.functional.jacobian(mean_step, joined)
+    if not (bool(torch.isfinite(following).all()) and bool(torch.isfinite(jacobian).all())):
+        raise ConfigError(
+            f"the model's prediction at the equilibrium is not finite (next state {following.tolist()}): "
+            "no linearisation there"
+        )
     matrix = jacobian.detach().double().cpu().numpy()
     return matrix[:, :S], matrix[:, S:]
 

@@ -30,7 +30,7 @@ from hybrid.terminal_cost import (
     riccati_value,
     terminal_cost_for,
 )
-from tests.fake_models import KnownValue
+from tests.fake_models import KnownValue, PoisonedDynamics
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -157,6 +157,9 @@ def test_a_cost_of_other_sizes_an_unknown_name_or_another_env_is_refused() -> No
         {"control_weights": (0.0,)},
         {"weight": math.nan},
         {"state": (math.inf,)},
+        {"state": 0.0},
+        {"action": (True,)},
+        {"weight": "1"},
     ):
         with pytest.raises(ConfigError):
             TerminalCost(
@@ -213,3 +216,14 @@ def test_the_safety_study_plays_every_row_with_a_registered_terminal_cost(traine
     assert all(len(row["returns"]) == 2 for row in study["rows"].values())
     with pytest.raises(ConfigError, match="is for InvertedPendulum-v5"):
         safety_study(trained.run, SafetyConfig("vertical_speed", episodes=2, terminal_cost="upright_lqr"))
+
+
+def test_a_model_that_is_not_finite_at_the_equilibrium_is_refused_before_any_plan() -> None:
+    """A NaN prediction at the equilibrium (whose autograd Jacobian is 0, not NaN) has no
+    linearisation: refused, and the agent's planner keeps the value it had."""
+    poisoned = PoisonedDynamics(LinearModel(np.eye(1), np.eye(1), np.eye(1)), threshold=0.5)
+    planner = QPPlanner(poisoned, lq_task(), ACTIONS, QPPlannerConfig(horizon=3))
+    agent = agent_on(planner)
+    with pytest.raises(ConfigError, match="not finite"):
+        agent.set_terminal_cost(TerminalCost((0.0,), (0.9,), (1.0,), (1.0,)))
+    assert planner.scorer.value is None and agent.terminal_cost is None
