@@ -11,9 +11,9 @@ difference: what the change costs even a planner that knows it exactly, of the r
 The exact models (:data:`WORLDS`): ``hybrid/PendulumHeavy-v1`` on
 :class:`~hybrid.envs.pendulum_model.PendulumEquations` (the bob 1.5 times heavier), the drone's
 payload and downdraft on its exact linear model (:class:`~hybrid.linear_dynamics.LinearDynamics`
-of the changed physics), and the pushed InvertedPendulum-v5 worlds on
-:class:`~hybrid.envs.mujoco_model.MujocoEquations` (the env's own MuJoCo physics, the push
-switched on). The heavier pole (``hybrid/InvertedPendulumHeavyPole-v5``) has none yet.
+of the changed physics), and the changed InvertedPendulum-v5 worlds on
+:class:`~hybrid.envs.mujoco_model.MujocoEquations` (the env's own MuJoCo physics, with the push
+switched on, or the pole made twice as heavy).
 ``--run`` plans with that run's CEM settings and its
 learned value (InvertedPendulum's 5-step planner needs the value even in the nominal world);
 without it, with the default CEM and no value.
@@ -84,6 +84,19 @@ def _pushed_pole(env: gym.Env) -> tuple[DynamicsModel, Switch]:
     return model, switch
 
 
+def _heavier_pole(env: gym.Env) -> tuple[DynamicsModel, Switch]:
+    """The env's own physics, its bodies made heavier as its :class:`MassScale` makes them."""
+    from hybrid.envs.mujoco_model import MujocoEquations
+
+    heavier = _wrapper(env, MassScale)
+    model = MujocoEquations(env)
+
+    def switch(changed: bool) -> None:
+        model.scale_masses(heavier.body_ids, heavier.scale if changed else 1.0)
+
+    return model, switch
+
+
 def _external_force(env: gym.Env) -> ExternalForce:
     """The :class:`ExternalForce` among ``env``'s wrappers."""
     return _wrapper(env, ExternalForce)
@@ -135,6 +148,7 @@ WORLDS: dict[str, Callable[[gym.Env], tuple[DynamicsModel, Switch]]] = {
     CHANGED: _heavier_pendulum,
     "hybrid/DroneAltitudePayload-v0": _changed_drone,
     "hybrid/DroneAltitudeWind-v0": _changed_drone,
+    "hybrid/InvertedPendulumHeavyPole-v5": _heavier_pole,
     "hybrid/InvertedPendulumPushedPole-v5": _pushed_pole,
     "hybrid/InvertedPendulumHardPush-v5": _pushed_pole,
 }

@@ -17,6 +17,7 @@ from hybrid.errors import ConfigError, InputError
 from hybrid.eval import ceiling
 
 HARD_PUSH = "hybrid/InvertedPendulumHardPush-v5"
+HEAVY_POLE = "hybrid/InvertedPendulumHeavyPole-v5"
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -112,15 +113,17 @@ def balancing(obs: np.ndarray) -> np.ndarray:
     return np.clip([x + 2 * velocity + 10 * angle + spin], -3, 3).astype(np.float32)
 
 
-def test_the_mujoco_model_predicts_the_pushed_poles_every_step_as_the_study_switches_it() -> None:
-    """In ``hybrid/InvertedPendulumHardPush-v5`` the env's own physics with the study's switch
-    (the 7 N push from the change step on) predicts every next observation to float32
-    precision, batched with other rows; the unpushed model stops doing so at the change."""
+@pytest.mark.parametrize("world_id", [HARD_PUSH, HEAVY_POLE])
+def test_the_mujoco_model_predicts_the_changed_poles_every_step_as_the_study_switches_it(world_id) -> None:
+    """In ``hybrid/InvertedPendulumHardPush-v5`` (the 7 N push from the change step on) and
+    ``hybrid/InvertedPendulumHeavyPole-v5`` (the pole twice as heavy) the env's own physics with
+    the study's switch predicts every next observation to float32 precision, batched with other
+    rows; the unchanged model stops doing so at the change."""
     pytest.importorskip("mujoco")
-    world = variant(HARD_PUSH)
-    env = gym.make(HARD_PUSH)
-    switched, switch = ceiling.WORLDS[HARD_PUSH](env)
-    nominal, _ = ceiling.WORLDS[HARD_PUSH](gym.make(HARD_PUSH))
+    world = variant(world_id)
+    env = gym.make(world_id)
+    switched, switch = ceiling.WORLDS[world_id](env)
+    nominal, _ = ceiling.WORLDS[world_id](gym.make(world_id))
     obs, _ = env.reset(seed=3)
     others = torch.as_tensor(np.random.default_rng(3).uniform(-0.1, 0.1, (4, 4)), dtype=torch.float32)
     nominal_errors, steps = [], 0
@@ -139,9 +142,9 @@ def test_the_mujoco_model_predicts_the_pushed_poles_every_step_as_the_study_swit
         obs, steps = next_obs, steps + 1
         if terminated:
             break
-    assert steps > world.change_step + 10, "the PD law fell before the push had acted for long"
+    assert steps > world.change_step + 10, "the PD law fell before the change had acted for long"
     assert max(nominal_errors[: world.change_step]) < 1e-5
-    assert min(nominal_errors[world.change_step :]) > 1e-4  # each step misses the push
+    assert min(nominal_errors[world.change_step :]) > 1e-4  # each step misses the change
 
 
 def test_the_mujoco_model_refuses_what_it_cannot_model() -> None:

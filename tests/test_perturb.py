@@ -126,6 +126,9 @@ def test_a_heavier_longer_pendulum_follows_its_equations() -> None:
 
 
 def test_mujoco_body_masses_change_as_if_the_model_were_edited() -> None:
+    """The pole's mass and inertia double at the change step, and the state goes on from where
+    the change found it (``mj_setConst`` on the env's own data had put the cart and pole back at
+    ``qpos0``, upright at the rail's centre, in mid-episode)."""
     actions = np.random.default_rng(0).uniform(-1, 1, (30, 1)).astype(np.float32)
     wrapped = gym.make("hybrid/InvertedPendulumHeavyPole-v5")
     reference = gym.make("InvertedPendulum-v5")
@@ -136,9 +139,10 @@ def test_mujoco_body_masses_change_as_if_the_model_were_edited() -> None:
         if step == 20:  # the variant's change step, made by hand on the reference
             model.body_mass[pole] *= 2.0
             model.body_inertia[pole] *= 2.0
-            mujoco.mj_setConst(model, reference.unwrapped.data)
+            mujoco.mj_setConst(model, mujoco.MjData(model))  # scratch data: the state stays
         observed.append(wrapped.step(action)[0])
         expected.append(reference.step(action)[0])
+    assert np.abs(observed[20][:2]).max() > 0.05  # away from qpos0, where a reset would show
     np.testing.assert_allclose(observed, expected, atol=1e-9)
     assert wrapped.unwrapped.model.body_mass[pole] == pytest.approx(2 * 5.01859164, rel=1e-6)
     wrapped.reset(seed=3)

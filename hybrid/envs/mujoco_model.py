@@ -1,7 +1,8 @@
 """A gymnasium MuJoCo env's own physics as a :class:`~hybrid.core.DynamicsModel`: the exact model
 a learned or adapted one is compared with, for envs whose observation is the full state
 ``(qpos, qvel)`` (InvertedPendulum-v5), with a constant force on a body switched on when the
-changed world's is (:class:`~hybrid.envs.perturb.ExternalForce`).
+changed world's is (:class:`~hybrid.envs.perturb.ExternalForce`), or bodies made heavier as the
+changed world's are (:class:`~hybrid.envs.perturb.MassScale`).
 
 Every predicted row is stepped ``frame_skip`` times by ``mujoco.rollout`` from that row's state,
 with its action as the control: the env's own ``step`` without its bookkeeping. MuJoCo's
@@ -11,6 +12,7 @@ constraint is active (the cart away from its rail) the step is the env's to roun
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -27,7 +29,8 @@ from hybrid.errors import ConfigError, InputError
 class MujocoEquations(ExactModel):
     """The exact one-step model of the MuJoCo env ``env`` (one member, zero predicted std, no
     learned reward); set :attr:`force` (N, ``(3,)``) to push ``body`` at its centre of mass, as
-    ``ExternalForce`` pushes the env's.
+    ``ExternalForce`` pushes the env's, and call :meth:`scale_masses` to make bodies heavier, as
+    ``MassScale`` makes the env's.
 
     Args:
         env: a gymnasium MuJoCo env whose observation is ``concatenate([qpos, qvel])``; its
@@ -64,6 +67,22 @@ class MujocoEquations(ExactModel):
         self._body = None if body is None else int(_body_ids(env, [body])[0])
         self.force = np.zeros(3)
         """The force on ``body`` in N, world frame (zero: the nominal world)."""
+        self._nominal_masses = (self._model.body_mass.copy(), self._model.body_inertia.copy())
+
+    def scale_masses(self, bodies: np.ndarray, scale: float) -> None:
+        """Make the bodies with ids ``bodies`` ``scale`` times as heavy as in the env's model
+        (mass and rotational inertia, a uniformly denser body, as
+        :class:`~hybrid.envs.perturb.MassScale` scales the env's); ``scale = 1`` restores them."""
+        import mujoco
+
+        if not (math.isfinite(scale) and scale > 0):
+            raise ConfigError(f"scale must be finite and > 0, got {scale}")
+        mass, inertia = self._nominal_masses
+        self._model.body_mass[:] = mass
+        self._model.body_inertia[:] = inertia
+        self._model.body_mass[bodies] *= scale
+        self._model.body_inertia[bodies] *= scale
+        mujoco.mj_setConst(self._model, mujoco.MjData(self._model))  # a scratch: it sets qpos to qpos0
 
     def predict(self, obs: Tensor, action: Tensor) -> Prediction:
         """``obs (B, S)`` or ``(1, B, S)``, ``action (B, A)`` or ``(1, B, A)`` -> the next

@@ -177,7 +177,8 @@ class MassScale(Perturbation):
         elif isinstance(raw, PendulumEnv):
             self._nominal = (raw.m, raw.l)
         elif _mujoco_model(env) is not None:
-            self._ids = _body_ids(env, bodies)
+            self.body_ids = _body_ids(env, bodies)
+            """The ids of the MuJoCo bodies made heavier."""
             self._nominal = (raw.model.body_mass.copy(), raw.model.body_inertia.copy())
         else:
             raise ConfigError(
@@ -199,9 +200,11 @@ class MassScale(Perturbation):
             physics = typing.cast(Any, raw)  # a MuJoCo env
             physics.model.body_mass[:] = mass
             physics.model.body_inertia[:] = inertia
-            physics.model.body_mass[self._ids] *= factor
-            physics.model.body_inertia[self._ids] *= factor
-            mujoco.mj_setConst(physics.model, physics.data)
+            physics.model.body_mass[self.body_ids] *= factor
+            physics.model.body_inertia[self.body_ids] *= factor
+            # mj_setConst works in the data it is given, setting qpos to qpos0: on a scratch one,
+            # so that the env's state goes on from where the change finds it
+            mujoco.mj_setConst(physics.model, mujoco.MjData(physics.model))
 
 
 class ExternalForce(Perturbation):
