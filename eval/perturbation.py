@@ -16,6 +16,12 @@ an adaptive model (``policy alone, adapted``, ``hybrid, adapted`` and ``planner 
 adapted``, one episode at a time: an adaptive model learns one env's transitions; the policy
 alone differs from its stale row only through ``AdaptationConfig.compensate``, on by default),
 and the curves add their surprise: how it falls once the model has caught up.
+
+Where the changed world has an exact model (:data:`hybrid.eval.ceiling.WORLDS`) and the run plans
+with CEM, the study with an adaptation also plays the ceiling: the run's CEM settings and value
+on the changed world's exact physics, from the same start states (``ceiling``), and reports what
+each adapted agent wins back as a share of what that exact planner wins back
+(:func:`recovery`'s ``of_ceiling``): a perfectly adapted model plans as the exact one does.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from hybrid.configs import to_dict
 from hybrid.envs.perturb import Variant
 from hybrid.episodes import EvalReport, evaluate
 from hybrid.errors import ConfigError
+from hybrid.eval import ceiling
 from hybrid.eval.stats import paired_difference
 from hybrid.record import stored_env
 
@@ -163,6 +170,7 @@ def change_point_study(
     agents = {name: _split(report, variant.change_step) for name, report in reports.items()}
     agents["hybrid, nominal world"] = _split(nominal, variant.change_step)
     agents.update({name: _split(report, variant.change_step) for name, report in nominal_reports.items()})
+    exact = exact_planner(run, variant, episodes, seed, planner) if adaptation is not None else None
     return {
         "variant": variant.env_id,
         "nominal": variant.nominal,
@@ -176,18 +184,47 @@ def change_point_study(
             name: [None if np.isnan(v) else float(v) for v in curve] for name, curve in curves.items()
         },
         "notice": {signal: notice(curves, signal, variant.change_step) for signal in SIGNALS},
-        "recovery": recovery(agents) if adaptation is not None else {},
+        "ceiling": exact,
+        "recovery": recovery(agents, exact) if adaptation is not None else {},
     }
 
 
-def recovery(agents: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def exact_planner(
+    run: str | Path, variant: Variant, episodes: int, seed: int, planner: str | None
+) -> dict[str, Any] | None:
+    """The ceiling's row (:func:`hybrid.eval.ceiling.after_change_returns`): planner always with
+    the run's CEM settings and value on the changed world's exact model, each episode's return
+    from the change step on (``returns_after``) and their mean; ``None`` for a world without an
+    exact model or a run (or ``planner``) that does not plan with CEM."""
+    if variant.env_id not in ceiling.WORLDS or planner not in (None, "cem"):
+        return None
+    try:
+        sampling, value = ceiling.run_planner(run, variant.env_id)
+    except ConfigError:  # a run that plans with the QP: the ceiling plans with CEM only
+        return None
+    returns = ceiling.after_change_returns(variant.env_id, True, episodes, seed, sampling, value)
+    return {
+        "planner": f"CEM, horizon {sampling.horizon}, " + ("the run's value" if value else "no value"),
+        "returns_after": returns,
+        "return_after": float(np.mean(returns)),
+    }
+
+
+def recovery(
+    agents: dict[str, dict[str, Any]], exact: dict[str, Any] | None = None
+) -> dict[str, dict[str, Any]]:
     """Per adapted agent (:data:`ADAPTED`): the paired difference of its after-change returns
     against the same agent on the stale model (the same episodes), and, for the hybrid and
     planner always, ``recovered``: the share of what the change cost planner always that
     adaptation won back, ``(adapted - stale) / (nominal - stale)`` with ``nominal`` planner
     always in the nominal world (1: all of it; NaN when the change cost nothing, and for the
     policy alone, which has no nominal-world row to be measured against). The nominal world's
-    own cost of adapting is the paired difference of the two nominal planner-always rows."""
+    own cost of adapting is the paired difference of the two nominal planner-always rows.
+
+    With the ceiling's row ``exact`` (:func:`exact_planner`), the hybrid and planner always
+    also get ``of_ceiling``, ``(adapted - stale) / (exact - stale)`` with ``stale`` planner
+    always on the trained model (NaN where the exact model gains nothing over it), and
+    ``versus_ceiling``, the paired difference ``adapted - exact`` over the episodes."""
 
     def after(name: str) -> np.ndarray:
         return np.array([np.nan if r is None else r for r in agents[name]["returns_after"]], dtype=np.float64)
@@ -205,6 +242,15 @@ def recovery(agents: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "difference": dataclasses.asdict(paired_difference(treated[both], control[both])),
             "recovered": float(gain / lost) if adapted in RECOVERING and abs(lost) > 1e-12 else float("nan"),
         }
+        if exact is not None and adapted in RECOVERING:
+            ceiling_gain = exact["return_after"] - stale_planner
+            best = np.asarray(exact["returns_after"], dtype=np.float64)
+            played = np.isfinite(treated)
+            share = float(gain / ceiling_gain) if ceiling_gain > 1e-12 else float("nan")
+            result[adapted]["of_ceiling"] = share
+            result[adapted]["versus_ceiling"] = dataclasses.asdict(
+                paired_difference(treated[played], best[played])
+            )
     return result
 
 
@@ -264,4 +310,19 @@ def format_study(study: dict[str, Any]) -> str:
             f"{name:<40} {d['mean']:>+10.3f} [{d['low']:+.3f}, {d['high']:+.3f}] "
             f"{d['positive']:>4}/{d['n']:<5} {_percent(row['recovered']):>10}"
         )
+    exact = study.get("ceiling")
+    if exact:
+        lines += [
+            f"ceiling: planner always on the exact model ({exact['planner']}), after the change "
+            f"{exact['return_after']:.3f} (n = {len(exact['returns_after'])} episodes)",
+            f"{'adapted - exact, after':<40} {'paired mean [95% CI]':>28} {'seeds > 0':>10} "
+            f"{'of ceiling':>10}",
+        ]
+        for name, row in study["recovery"].items():
+            if "versus_ceiling" in row:
+                d = row["versus_ceiling"]
+                lines.append(
+                    f"{name:<40} {d['mean']:>+10.3f} [{d['low']:+.3f}, {d['high']:+.3f}] "
+                    f"{d['positive']:>4}/{d['n']:<5} {_percent(row['of_ceiling']):>10}"
+                )
     return "\n".join(lines)

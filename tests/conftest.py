@@ -8,6 +8,7 @@ import gymnasium as gym
 import pytest
 
 from hybrid.envs.perturb import VARIANTS, variant
+from hybrid.eval import ceiling
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models.device import set_threads
 from hybrid.training import Trainer, TrainResult
@@ -82,4 +83,5 @@ def short_wind(monkeypatch) -> str:
     monkeypatch.setitem(
         VARIANTS, env_id, dataclasses.replace(world, env_id=env_id, change_step=30, max_episode_steps=60)
     )
+    monkeypatch.setitem(ceiling.WORLDS, env_id, ceiling.WORLDS[world.env_id])  # its exact model
     return env_id

@@ -11,6 +11,7 @@ from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.perturb import ExternalForce, MassScale
+from hybrid.eval import ceiling
 from hybrid.eval.benchmarks import gate_studies
 from hybrid.eval.cli import main
 from hybrid.eval.perturbation import NOMINAL_ADAPTED, NOMINAL_PLANNER, format_study
@@ -103,6 +104,17 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
         )
     ]  # the tiny run's policy alone may crash before the change
     assert policy["difference"]["n"] == sum(reached) and np.isnan(policy["recovered"])
+    # the ceiling: the run's CEM on the downdraft's exact model from the same start state,
+    # played again here step by step
+    exact = study["ceiling"]
+    sampling, value = ceiling.run_planner(trained.run, "hybrid/DroneAltitudeWind-v0")
+    replayed = ceiling.after_change_returns(short_wind, True, 1, 20_000, sampling, value)
+    assert exact["returns_after"] == pytest.approx(replayed)
+    exact_gain = exact["return_after"] - agents["planner always"]["return_after"]
+    assert planner["of_ceiling"] == pytest.approx(gain / exact_gain)
+    best = agents["planner always, adapted"]["returns_after"][0] - exact["returns_after"][0]
+    assert planner["versus_ceiling"]["mean"] == pytest.approx(best)
+    assert "of ceiling" in printed and "ceiling: planner always on the exact model" in printed
     # the docs publish a study by rendering its file: the lines hybrid-eval printed, again
     gate_studies.main(["--render", str(out / "perturb.json")])
     rendered = capsys.readouterr().out.splitlines()
