@@ -1,10 +1,10 @@
 """The ceiling of adaptation: planner always on the changed world's exact model.
 
 A model that adapted perfectly within the episode would plan as the planner plans on the changed
-world's true physics. This study plays planner always (CEM, no policy, no proposal) on an exact
-model that switches to the changed world at its change step, as the env does, in the changed and
-in the nominal world, episode ``j`` of both from reset seed ``seed + j`` (the change-point
-study's start states for the same seed), and prints the after-change returns and their paired
+world's true physics. This study plays planner always on an exact model that switches to the
+changed world at its change step, as the env does, in the changed and in the nominal world,
+episode ``j`` of both from reset seed ``seed + j`` (the change-point study's start states for
+the same seed), and prints the after-change returns and their paired
 difference: what the change costs even a planner that knows it exactly, of the return that
 ``recovered`` (:func:`hybrid.eval.perturbation.recovery`) measures against the nominal world.
 
@@ -14,9 +14,10 @@ payload and downdraft on its exact linear model (:class:`~hybrid.linear_dynamics
 of the changed physics), and the changed InvertedPendulum-v5 worlds on
 :class:`~hybrid.envs.mujoco_model.MujocoEquations` (the env's own MuJoCo physics, with the push
 switched on, or the pole made twice as heavy).
-``--run`` plans with that run's CEM settings and its
-learned value (InvertedPendulum's 5-step planner needs the value even in the nominal world);
-without it, with the default CEM and no value.
+``--run`` plays that run's own agent with the exact model in place of its learned one
+(:func:`run_agent`: its CEM settings, its learned value, which InvertedPendulum's 5-step planner
+needs even in the nominal world, and its policy's sequences among the samples); without it, the
+default CEM with no value and no policy (:func:`plain_cem`).
 
     python -m hybrid.eval.ceiling [--world hybrid/PendulumHeavy-v1] [--run RUN] [--episodes 20]
         [--seed 20000] [--horizon H] [--out FILE.json]
@@ -32,6 +33,7 @@ import math
 import sys
 import typing
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -47,6 +49,7 @@ from hybrid.envs.pendulum_model import PendulumEquations
 from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, ExternalForce, MassScale, variant
 from hybrid.errors import ConfigError
 from hybrid.eval.stats import mean_interval, paired_difference
+from hybrid.gates import AlwaysPlan
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models.device import set_threads
 from hybrid.outputs import write_atomic
@@ -156,30 +159,47 @@ WORLDS: dict[str, Callable[[gym.Env], tuple[DynamicsModel, Switch]]] = {
 model and of its switch."""
 
 
+Play = Callable[[DynamicsModel, gym.Env, int], Callable[[np.ndarray], np.ndarray]]
+"""``(exact model, env, episode) -> act``: what plays an episode of the ceiling on that model."""
+
+
+@dataclass(frozen=True)
+class Ceiling:
+    """The planner the ceiling plays on the exact model, and what the tables call it."""
+
+    play: Play
+    description: str
+
+
+def plain_cem(sampling: SamplingConfig, value: ValueFunction | None = None) -> Ceiling:
+    """CEM with ``sampling`` (its seed moved by the episode) and ``value``, no policy."""
+
+    def play(model: DynamicsModel, env: gym.Env, episode: int) -> Callable[[np.ndarray], np.ndarray]:
+        config = dataclasses.replace(sampling, seed=sampling.seed + episode)
+        planner = CEMPlanner(model, task_for(env), env.action_space, config, value)
+        return lambda obs: planner.plan(torch.as_tensor(obs)).actions[0].numpy()
+
+    described = f"CEM, horizon {sampling.horizon}, " + ("a value" if value is not None else "no value")
+    return Ceiling(play, described + ", no policy")
+
+
 def after_change_returns(
-    world_id: str,
-    changed: bool,
-    episodes: int,
-    seed: int,
-    sampling: SamplingConfig,
-    value: ValueFunction | None = None,
-    progress: bool = False,
+    world_id: str, changed: bool, episodes: int, seed: int, ceiling: Ceiling, progress: bool = False
 ) -> list[float]:
-    """Planner always on the exact model in the changed world ``world_id`` (``changed``) or its
-    nominal one: each episode's return from the change step on (the reward of that step's
-    transition included, as :func:`hybrid.eval.perturbation.recovery` counts it)."""
+    """Planner always (``ceiling``) on the exact model in the changed world ``world_id``
+    (``changed``) or its nominal one: each episode's return from the change step on (the reward
+    of that step's transition included, as :func:`hybrid.eval.perturbation.recovery` counts it)."""
     world = variant(world_id)
     returns = []
     for episode in tqdm(range(episodes), disable=not progress, desc="changed" if changed else "nominal"):
         env = gym.make(world_id if changed else world.nominal)
         model, switch = WORLDS[world_id](gym.make(world_id))
-        config = dataclasses.replace(sampling, seed=sampling.seed + episode)
-        planner = CEMPlanner(model, task_for(env), env.action_space, config, value)
+        act = ceiling.play(model, env, episode)
         obs, _ = env.reset(seed=seed + episode)
         after = 0.0
         for step in range(world.max_episode_steps):
             switch(changed and step >= world.change_step)
-            action = planner.plan(torch.as_tensor(obs)).actions[0].numpy()
+            action = act(obs)
             obs, reward, terminated, truncated, _ = env.step(action)
             after += float(reward) if step >= world.change_step else 0.0
             if terminated or truncated:
@@ -189,19 +209,37 @@ def after_change_returns(
     return returns
 
 
-def run_planner(run: str | Path, world_id: str) -> tuple[SamplingConfig, ValueFunction | None]:
-    """The CEM settings and the value of the run in ``run`` (trained on ``world_id``'s nominal
-    env; :class:`ConfigError` otherwise, or where its planner is not CEM)."""
+def run_agent(run: str | Path, world_id: str, horizon: int | None = None) -> Ceiling:
+    """The agent of the run in ``run`` (trained on ``world_id``'s nominal env) planning on every
+    step with the exact model in place of its learned one: its CEM settings (``horizon`` if
+    given; the seed moved by the episode), its value, and its policy, whose sequences the
+    planner samples among, as on the learned model: what a perfectly adapted model would give
+    that agent. :class:`ConfigError` for a run of another env or one whose planner is not CEM
+    (the exact models have no Jacobians for the QP planner)."""
     from hybrid.agent import HybridAgent
     from hybrid.eval.perturbation import check_variant
 
     check_variant(run, variant(world_id))
-    agent = HybridAgent.from_checkpoint(run, gate="always")
-    if not isinstance(agent.planner, CEMPlanner):
+    trained = HybridAgent.from_checkpoint(run, gate="always")
+    if not isinstance(trained.planner, CEMPlanner):
         raise ConfigError(
-            f"the ceiling plans with CEM; the run in {run} plans with {type(agent.planner).__name__}"
+            f"the ceiling plans with CEM; the run in {run} plans with {type(trained.planner).__name__}"
         )
-    return agent.planner.config, agent.value
+    sampling = trained.planner.config
+    if horizon is not None:
+        sampling = dataclasses.replace(sampling, horizon=horizon)
+
+    def play(model: DynamicsModel, env: gym.Env, episode: int) -> Callable[[np.ndarray], np.ndarray]:
+        config = dataclasses.replace(sampling, seed=sampling.seed + episode)
+        planner = CEMPlanner(model, task_for(env), env.action_space, config, trained.value)
+        box = typing.cast(gym.spaces.Box, env.action_space)
+        agent = HybridAgent(
+            trained.policy, model, planner, AlwaysPlan(), box, trained.config, trained.value, trained.gate_fit
+        )
+        return agent.act
+
+    value = "the run's value" if trained.value is not None else "no value"
+    return Ceiling(play, f"the run's CEM, horizon {sampling.horizon}, {value}, its policy")
 
 
 def _at_least_two(text: str) -> int:
@@ -234,20 +272,21 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     set_threads(1)
     try:
-        sampling, value = run_planner(args.run, args.world) if args.run else (SamplingConfig(), None)
-        if args.horizon is not None:
-            sampling = dataclasses.replace(sampling, horizon=args.horizon)
+        if args.run:
+            ceiling = run_agent(args.run, args.world, args.horizon)
+        else:
+            sampling = SamplingConfig()
+            if args.horizon is not None:
+                sampling = dataclasses.replace(sampling, horizon=args.horizon)
+            ceiling = plain_cem(sampling)
     except ConfigError as error:  # a run of another env or planner, a horizon out of bounds
         parser.exit(2, f"hybrid.eval.ceiling: {error}\n")
-    changed = after_change_returns(args.world, True, args.episodes, args.seed, sampling, value, progress=True)
-    nominal = after_change_returns(
-        args.world, False, args.episodes, args.seed, sampling, value, progress=True
-    )
-    planner = f"CEM, horizon {sampling.horizon}, " + ("the run's value" if value is not None else "no value")
+    changed = after_change_returns(args.world, True, args.episodes, args.seed, ceiling, progress=True)
+    nominal = after_change_returns(args.world, False, args.episodes, args.seed, ceiling, progress=True)
     document = {
         "command": " ".join(["python -m hybrid.eval.ceiling", *(sys.argv[1:] if argv is None else argv)]),
         "world": args.world,
-        "planner": planner,
+        "planner": ceiling.description,
         "seeds": [args.seed + j for j in range(args.episodes)],
         "changed": changed,
         "nominal": nominal,

@@ -207,6 +207,7 @@ def report_sweep(args: EvalArgs, out: Path) -> None:
             planner=args.sweep.planner,
             trust_env_module=args.sweep.trust_env_module,
             adaptation=args.sweep.adaptation,
+            progress=args.progress,
         )
         print(format_study(study))
         write_atomic(out / "perturb.json", json.dumps(study, indent=1))

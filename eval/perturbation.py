@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from hybrid.adaptation import AdaptationConfig
 from hybrid.agent import HybridAgent
@@ -113,8 +114,10 @@ def change_point_study(
     planner: str | None = None,
     trust_env_module: bool = False,
     adaptation: AdaptationConfig | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """Play the study's episodes (see the module docstring); returns a JSON-safe dict:
+    """Play the study's episodes (see the module docstring), with a tqdm bar over its agent rows
+    when ``progress``; returns a JSON-safe dict:
     ``agents`` (per agent: returns before / after, each episode's after the change in
     ``returns_after``, the same start states for every agent, terminations, planner shares, the
     longest episode's steps; the nominal world is played for the changed world's
@@ -123,12 +126,16 @@ def change_point_study(
     ``... nominal`` along the hybrid's episodes) and ``notice`` (per signal, see :func:`notice`)."""
     check_variant(run, variant)
     steps = variant.max_episode_steps
+    nominal_models = {NOMINAL_PLANNER: None} | ({NOMINAL_ADAPTED: adaptation} if adaptation else {})
+    rows = len(AGENTS) + 1 + len(nominal_models) + (len(ADAPTED) + 1 if adaptation is not None else 0)
+    bar = tqdm(total=rows, desc="change-point study", unit="row", disable=not progress)
     reports: dict[str, EvalReport] = {}
     for name in AGENTS:
         agent = HybridAgent.from_checkpoint(
             run, planner=planner, gate=GATES[name], trust_env_module=trust_env_module
         )
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
+        bar.update()
     for name in ADAPTED if adaptation is not None else ():
         agent = HybridAgent.from_checkpoint(
             run,
@@ -138,18 +145,20 @@ def change_point_study(
             adaptation=adaptation,
         )
         reports[name] = evaluate(agent, variant.env_id, episodes, seed, trace=True, signals=SIGNALS)
+        bar.update()
     nominal_agent = HybridAgent.from_checkpoint(run, planner=planner, trust_env_module=trust_env_module)
     # the nominal world as long as the changed one (a changed world may be registered shorter)
     nominal = evaluate(
         nominal_agent, variant.nominal, episodes, seed, trace=True, signals=SIGNALS, max_steps=steps
     )
-    nominal_models = {NOMINAL_PLANNER: None} | ({NOMINAL_ADAPTED: adaptation} if adaptation else {})
+    bar.update()
     nominal_reports = {}
     for name, adapts in nominal_models.items():
         agent = HybridAgent.from_checkpoint(
             run, planner=planner, gate="always", trust_env_module=trust_env_module, adaptation=adapts
         )
         nominal_reports[name] = evaluate(agent, variant.nominal, episodes, seed, trace=True, max_steps=steps)
+        bar.update()
     curves: dict[str, np.ndarray] = {"offset": np.arange(steps) - variant.change_step}
     for signal in SIGNALS:
         curves[f"score {signal} changed"] = _per_step(reports["hybrid"], f"score_{signal}", steps)
@@ -171,6 +180,8 @@ def change_point_study(
     agents["hybrid, nominal world"] = _split(nominal, variant.change_step)
     agents.update({name: _split(report, variant.change_step) for name, report in nominal_reports.items()})
     exact = exact_planner(run, variant, episodes, seed, planner) if adaptation is not None else None
+    bar.update(rows - bar.n)
+    bar.close()
     return {
         "variant": variant.env_id,
         "nominal": variant.nominal,
@@ -192,22 +203,18 @@ def change_point_study(
 def exact_planner(
     run: str | Path, variant: Variant, episodes: int, seed: int, planner: str | None
 ) -> dict[str, Any] | None:
-    """The ceiling's row (:func:`hybrid.eval.ceiling.after_change_returns`): planner always with
-    the run's CEM settings and value on the changed world's exact model, each episode's return
-    from the change step on (``returns_after``) and their mean; ``None`` for a world without an
-    exact model or a run (or ``planner``) that does not plan with CEM."""
+    """The ceiling's row (:func:`hybrid.eval.ceiling.after_change_returns`): the run's agent
+    planning on every step on the changed world's exact model (:func:`hybrid.eval.ceiling.run_agent`),
+    each episode's return from the change step on (``returns_after``) and their mean; ``None``
+    for a world without an exact model or a run (or ``planner``) that does not plan with CEM."""
     if variant.env_id not in ceiling.WORLDS or planner not in (None, "cem"):
         return None
     try:
-        sampling, value = ceiling.run_planner(run, variant.env_id)
+        exact = ceiling.run_agent(run, variant.env_id)
     except ConfigError:  # a run that plans with the QP: the ceiling plans with CEM only
         return None
-    returns = ceiling.after_change_returns(variant.env_id, True, episodes, seed, sampling, value)
-    return {
-        "planner": f"CEM, horizon {sampling.horizon}, " + ("the run's value" if value else "no value"),
-        "returns_after": returns,
-        "return_after": float(np.mean(returns)),
-    }
+    returns = ceiling.after_change_returns(variant.env_id, True, episodes, seed, exact)
+    return {"planner": exact.description, "returns_after": returns, "return_after": float(np.mean(returns))}
 
 
 def recovery(
@@ -223,7 +230,8 @@ def recovery(
 
     With the ceiling's row ``exact`` (:func:`exact_planner`), the hybrid and planner always
     also get ``of_ceiling``, ``(adapted - stale) / (exact - stale)`` with ``stale`` planner
-    always on the trained model (NaN where the exact model gains nothing over it), and
+    always on the trained model for both (how far from the stale planner towards the exact one
+    the adapted agent gets; NaN where the exact model gains nothing over it), and
     ``versus_ceiling``, the paired difference ``adapted - exact`` over the episodes."""
 
     def after(name: str) -> np.ndarray:
@@ -246,7 +254,8 @@ def recovery(
             ceiling_gain = exact["return_after"] - stale_planner
             best = np.asarray(exact["returns_after"], dtype=np.float64)
             played = np.isfinite(treated)
-            share = float(gain / ceiling_gain) if ceiling_gain > 1e-12 else float("nan")
+            won = agents[adapted]["return_after"] - stale_planner
+            share = float(won / ceiling_gain) if ceiling_gain > 1e-12 else float("nan")
             result[adapted]["of_ceiling"] = share
             result[adapted]["versus_ceiling"] = dataclasses.asdict(
                 paired_difference(treated[played], best[played])
@@ -316,13 +325,13 @@ def format_study(study: dict[str, Any]) -> str:
             f"ceiling: planner always on the exact model ({exact['planner']}), after the change "
             f"{exact['return_after']:.3f} (n = {len(exact['returns_after'])} episodes)",
             f"{'adapted - exact, after':<40} {'paired mean [95% CI]':>28} {'seeds > 0':>10} "
-            f"{'of ceiling':>10}",
+            f"{'of ceiling':>11}",
         ]
         for name, row in study["recovery"].items():
             if "versus_ceiling" in row:
                 d = row["versus_ceiling"]
                 lines.append(
                     f"{name:<40} {d['mean']:>+10.3f} [{d['low']:+.3f}, {d['high']:+.3f}] "
-                    f"{d['positive']:>4}/{d['n']:<5} {_percent(row['of_ceiling']):>10}"
+                    f"{d['positive']:>4}/{d['n']:<5} {_percent(row['of_ceiling']):>11}"
                 )
     return "\n".join(lines)

@@ -104,11 +104,12 @@ def test_hybrid_eval_perturb_writes_the_sweep_and_the_study_of_the_stale_and_the
         )
     ]  # the tiny run's policy alone may crash before the change
     assert policy["difference"]["n"] == sum(reached) and np.isnan(policy["recovered"])
-    # the ceiling: the run's CEM on the downdraft's exact model from the same start state,
+    # the ceiling: the run's agent on the downdraft's exact model from the same start state,
     # played again here step by step
     exact = study["ceiling"]
-    sampling, value = ceiling.run_planner(trained.run, "hybrid/DroneAltitudeWind-v0")
-    replayed = ceiling.after_change_returns(short_wind, True, 1, 20_000, sampling, value)
+    replayed = ceiling.after_change_returns(
+        short_wind, True, 1, 20_000, ceiling.run_agent(trained.run, "hybrid/DroneAltitudeWind-v0")
+    )
     assert exact["returns_after"] == pytest.approx(replayed)
     exact_gain = exact["return_after"] - agents["planner always"]["return_after"]
     assert planner["of_ceiling"] == pytest.approx(gain / exact_gain)
