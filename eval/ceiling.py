@@ -185,10 +185,11 @@ def plain_cem(sampling: SamplingConfig, value: ValueFunction | None = None) -> C
 
 def after_change_returns(
     world_id: str, changed: bool, episodes: int, seed: int, ceiling: Ceiling, progress: bool = False
-) -> list[float]:
+) -> list[float | None]:
     """Planner always (``ceiling``) on the exact model in the changed world ``world_id``
     (``changed``) or its nominal one: each episode's return from the change step on (the reward
-    of that step's transition included, as :func:`hybrid.eval.perturbation.recovery` counts it)."""
+    of that step's transition included, as :func:`hybrid.eval.perturbation.recovery` counts it;
+    ``None`` for an episode that ended before the change, as the change-point study has it)."""
     world = variant(world_id)
     returns = []
     for episode in tqdm(range(episodes), disable=not progress, desc="changed" if changed else "nominal"):
@@ -196,12 +197,13 @@ def after_change_returns(
         model, switch = WORLDS[world_id](gym.make(world_id))
         act = ceiling.play(model, env, episode)
         obs, _ = env.reset(seed=seed + episode)
-        after = 0.0
+        after: float | None = None
         for step in range(world.max_episode_steps):
             switch(changed and step >= world.change_step)
             action = act(obs)
             obs, reward, terminated, truncated, _ = env.step(action)
-            after += float(reward) if step >= world.change_step else 0.0
+            if step >= world.change_step:
+                after = (after or 0.0) + float(reward)
             if terminated or truncated:
                 break
         env.close()
@@ -290,11 +292,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         "seeds": [args.seed + j for j in range(args.episodes)],
         "changed": changed,
         "nominal": nominal,
-        "changed_minus_nominal": dataclasses.asdict(paired_difference(changed, nominal)),
+        "changed_minus_nominal": dataclasses.asdict(paired_difference(*paired_episodes(changed, nominal))),
     }
     print(render(document))
     if args.out:
         write_atomic(Path(args.out), json.dumps(document, indent=1))
+
+
+def paired_episodes(
+    changed: list[float | None], nominal: list[float | None]
+) -> tuple[list[float], list[float]]:
+    """The two worlds' after-change returns at the episodes that reached the change in both."""
+    pairs = [(c, n) for c, n in zip(changed, nominal, strict=True) if c is not None and n is not None]
+    return [c for c, _ in pairs], [n for _, n in pairs]
 
 
 def render(document: dict[str, Any]) -> str:
@@ -306,9 +316,12 @@ def render(document: dict[str, Any]) -> str:
         isinstance(changed, list)
         and isinstance(nominal, list)
         and len(changed) == len(nominal) >= 2
-        and all(isinstance(x, int | float) and math.isfinite(x) for x in changed + nominal)
+        and all(x is None or (isinstance(x, int | float) and math.isfinite(x)) for x in changed + nominal)
     ):
         raise ConfigError("a ceiling file needs 'changed' and 'nominal': equal lists of >= 2 finite returns")
+    changed, nominal = paired_episodes(changed, nominal)
+    if len(changed) < 2:
+        raise ConfigError("a ceiling file needs >= 2 episodes that reached the change in both worlds")
     # decimals: three where the returns are small (the drone's after-change returns)
     d = 3 if max(abs(float(np.mean(changed))), abs(float(np.mean(nominal)))) < 10.0 else 1
     lines = [f"planner always on the exact model of {document.get('world')} ({document.get('planner')}):"]

@@ -214,7 +214,9 @@ def exact_planner(
     except ConfigError:  # a run that plans with the QP: the ceiling plans with CEM only
         return None
     returns = ceiling.after_change_returns(variant.env_id, True, episodes, seed, exact)
-    return {"planner": exact.description, "returns_after": returns, "return_after": float(np.mean(returns))}
+    reached = [r for r in returns if r is not None]
+    mean = float(np.mean(reached)) if reached else float("nan")
+    return {"planner": exact.description, "returns_after": returns, "return_after": mean}
 
 
 def recovery(
@@ -252,8 +254,8 @@ def recovery(
         }
         if exact is not None and adapted in RECOVERING:
             ceiling_gain = exact["return_after"] - stale_planner
-            best = np.asarray(exact["returns_after"], dtype=np.float64)
-            played = np.isfinite(treated)
+            best = np.array([np.nan if r is None else r for r in exact["returns_after"]], dtype=np.float64)
+            played = np.isfinite(treated) & np.isfinite(best)
             won = agents[adapted]["return_after"] - stale_planner
             share = float(won / ceiling_gain) if ceiling_gain > 1e-12 else float("nan")
             result[adapted]["of_ceiling"] = share
