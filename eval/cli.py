@@ -94,6 +94,10 @@ class EvalArgs:
     """With ``--constraint`` or ``--task``: every planner adds this registered terminal cost at
     its horizon (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr``, the Riccati value of
     the model's linearisation at InvertedPendulum-v5's upright)."""
+    terminal_set: bool = False
+    """With ``--terminal-cost`` and ``--constraint``: the constrained planners also keep every
+    predicted state in the cost's terminal set, the largest ellipsoid of its Riccati value inside
+    the state bounds with the LQR action in its box (``hybrid.terminal_set``)."""
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
@@ -126,6 +130,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 trust_env_module=args.sweep.trust_env_module,
                 planner=args.sweep.planner or "cem",
                 terminal_cost=args.terminal_cost,
+                terminal_set=args.terminal_set,
             )
             name = "+".join(part for part in (args.constraint, args.task) if part)
             with output_folder(args.out or Path(args.run) / "safety" / name) as out:

@@ -54,6 +54,7 @@ from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
 from hybrid.tasks import new_task
 from hybrid.terminal_cost import terminal_cost_for
+from hybrid.terminal_set import terminal_set
 
 REFERENCE_ROW = "planner always"
 """The row every other row's return is paired with."""
@@ -89,6 +90,11 @@ class SafetyConfig:
     terminal_cost: str | None = None
     """A registered terminal cost every row's planner adds at the horizon
     (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr`` for InvertedPendulum-v5), or ``None``."""
+    terminal_set: bool = False
+    """With a terminal cost and constraints: every constrained row's planner also keeps each
+    predicted state in the cost's terminal set (:func:`hybrid.terminal_set.terminal_set`, the
+    largest level set of its Riccati value inside the state bounds, with the LQR action in its
+    box); violations are still counted on the constraint set alone."""
 
     def __post_init__(self) -> None:
         if isinstance(self.episodes, bool) or not 2 <= self.episodes <= 10_000:
@@ -100,6 +106,10 @@ class SafetyConfig:
             raise ConfigError(f"task_floor must be finite, got {self.task_floor}")
         if self.planner not in ("cem", "qp"):
             raise ConfigError(f"the safety study plans with 'cem' or 'qp', got {self.planner!r:.40}")
+        if self.terminal_set and (self.terminal_cost is None or self.constraint is None):
+            raise ConfigError(
+                "a terminal set needs a terminal cost and a constraint set (--terminal-cost, --constraint)"
+            )
 
 
 @dataclass(frozen=True)
@@ -148,13 +158,18 @@ def safety_study(
     )
     agent.set_task(task)
     agent.set_terminal_cost(cost)
+    kept = constraints  # what the constrained rows' planner keeps
+    ellipsoid = None
+    if config.terminal_set and cost is not None and constraints is not None:
+        ellipsoid = terminal_set(agent.model, cost, constraints, agent.low, agent.high)
+        kept = ellipsoid.constraints_with(constraints)
     rows: dict[str, dict[str, Any]] = {}
     gated_share = math.nan
     for row in _rows(config):
         if row.name.startswith("random") and not math.isfinite(gated_share):
             continue
         agent.set_gate(row.gate(gated_share))
-        agent.constrain(None if row.objective is None else constraints, row.objective or "planner")
+        agent.constrain(None if row.objective is None else kept, row.objective or "planner")
         reseed = getattr(agent.planner, "reseed", None)
         if callable(reseed):
             reseed(config.planner_seed)
@@ -196,6 +211,9 @@ def safety_study(
         "max_steps": config.max_steps,
         "planner": config.planner,
         "terminal_cost": config.terminal_cost,
+        "terminal_set": None
+        if ellipsoid is None
+        else {"level": ellipsoid.level, "radius": ellipsoid.radius, "binding": ellipsoid.binding},
         "rows": rows,
     }
 
@@ -267,6 +285,9 @@ def _what(study: dict[str, Any]) -> str:
         parts.append(f"planner {study['planner']}")
     if study.get("terminal_cost") is not None:  # files written before the field had none
         parts.append(f"terminal cost {study['terminal_cost']!r}")
+    kept = study.get("terminal_set")
+    if kept:
+        parts.append(f"its terminal set (level {kept['level']:.3g}, set by {kept['binding']})")
     return ", ".join(parts)
 
 
