@@ -69,7 +69,7 @@ class TerminalSet:
         """``(s - s*)' P (s - s*)``: ``obs (..., S)`` -> ``(...)``."""
         deviation = obs - torch.as_tensor(self.state, dtype=obs.dtype, device=obs.device)
         P = torch.as_tensor(self.P, dtype=obs.dtype, device=obs.device)
-        return torch.einsum("...i,ij,...j->...", deviation, P, deviation)
+        return ((deviation @ P) * deviation).sum(dim=-1)
 
     def outside(self, obs: Tensor) -> Tensor:
         """``g(s) = radius (sqrt(q(s) / level) - 1)``: ``obs (..., S)`` -> ``(...)``, ``<= 0``
