@@ -163,7 +163,7 @@ def render(document: dict[str, Any]) -> str:
         f"{'adapted - exact':>30} {'hybrid':>7} {'plans':>6}",
     ]
     gates = [
-        f"{'world':<38} {'budgeted gate':<22} {'share':>6} {'- random at its share':>32} "
+        f"{'world':<38} {'adapting':<9} {'budgeted gate':<22} {'share':>6} {'- random at its share':>32} "
         f"{'always - never':>30}"
     ]
     for world in worlds:
@@ -183,7 +183,8 @@ def render(document: dict[str, Any]) -> str:
         (gate,) = (name for name in sweep if name.startswith("budgeted:"))
         ran = sweep[gate]
         gates.append(
-            f"{world['world']:<38} {gate:<22} {_percent(float(np.mean(ran['shares']))):>6} "
+            f"{world['world']:<38} {world['adaptation']:<9} {gate:<22} "
+            f"{_percent(float(np.mean(ran['shares']))):>6} "
             f"{_difference(ran['returns'], sweep[f'random@{gate}']['returns'], 2):>32} "
             f"{_difference(sweep['always']['returns'], sweep['never']['returns'], 2):>30}"
         )
