@@ -43,7 +43,7 @@ import torch
 from tqdm import tqdm
 
 import hybrid  # noqa: F401  (registers the changed worlds)
-from hybrid.core import DynamicsModel, ValueFunction
+from hybrid.core import DynamicsModel
 from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.pendulum_model import PendulumEquations
 from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, ExternalForce, MassScale, variant
@@ -171,16 +171,15 @@ class Ceiling:
     description: str
 
 
-def plain_cem(sampling: SamplingConfig, value: ValueFunction | None = None) -> Ceiling:
-    """CEM with ``sampling`` (its seed moved by the episode) and ``value``, no policy."""
+def plain_cem(sampling: SamplingConfig) -> Ceiling:
+    """CEM with ``sampling`` (its seed moved by the episode), no value and no policy."""
 
     def play(model: DynamicsModel, env: gym.Env, episode: int) -> Callable[[np.ndarray], np.ndarray]:
         config = dataclasses.replace(sampling, seed=sampling.seed + episode)
-        planner = CEMPlanner(model, task_for(env), env.action_space, config, value)
+        planner = CEMPlanner(model, task_for(env), env.action_space, config)
         return lambda obs: planner.plan(torch.as_tensor(obs)).actions[0].numpy()
 
-    described = f"CEM, horizon {sampling.horizon}, " + ("a value" if value is not None else "no value")
-    return Ceiling(play, described + ", no policy")
+    return Ceiling(play, f"CEM, horizon {sampling.horizon}, no value, no policy")
 
 
 def after_change_returns(

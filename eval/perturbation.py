@@ -18,10 +18,11 @@ alone differs from its stale row only through ``AdaptationConfig.compensate``, o
 and the curves add their surprise: how it falls once the model has caught up.
 
 Where the changed world has an exact model (:data:`hybrid.eval.ceiling.WORLDS`) and the run plans
-with CEM, the study with an adaptation also plays the ceiling: the run's CEM settings and value
-on the changed world's exact physics, from the same start states (``ceiling``), and reports what
-each adapted agent wins back as a share of what that exact planner wins back
-(:func:`recovery`'s ``of_ceiling``): a perfectly adapted model plans as the exact one does.
+with CEM, the study with an adaptation also plays the ceiling: the run's own agent planning on
+every step with the changed world's exact physics in place of its model, from the same start
+states (``ceiling``), and reports what each adapted agent wins back as a share of what that
+exact planner wins back (:func:`recovery`'s ``of_ceiling``): a perfectly adapted model plans as
+the exact one does.
 """
 
 from __future__ import annotations
