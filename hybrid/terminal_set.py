@@ -73,7 +73,7 @@ class TerminalSet:
 
     def outside(self, obs: Tensor) -> Tensor:
         """``g(s) = radius (sqrt(q(s) / level) - 1)``: ``obs (..., S)`` -> ``(...)``, ``<= 0``
-        exactly on the set, in the binding bound's units."""
+        exactly on the set, in the units of the state bound it comes nearest (:attr:`radius`)."""
         return self.radius * (torch.sqrt(self.quadratic(obs).clamp_min(0.0) / self.level) - 1.0)
 
     def constraints_with(self, constraints: Constraints) -> Constraints:

@@ -21,8 +21,8 @@ not needed again. ``--render`` prints, per world:
   hybrid (with the hybrid's planning share after the change), and the paired difference
   ``adapted - exact`` (95% t-interval, episodes > 0 of n);
 - the budgeted gate of the sweep (every cell adapting): its realised share and its paired
-  difference to the matched random control at the same share (95% t-interval over seeds,
-  seeds > 0 of n).
+  difference to the matched random control at the same share, beside always - never, what any
+  gate there could win (95% t-intervals over seeds, seeds > 0 of n).
 """
 
 from __future__ import annotations
