@@ -48,7 +48,7 @@ from hybrid.envs.drone import DroneAltitudeEnv
 from hybrid.envs.pendulum_model import PendulumEquations
 from hybrid.envs.perturb import HEAVY_PENDULUM_SCALE, ExternalForce, MassScale, variant
 from hybrid.errors import ConfigError
-from hybrid.eval.stats import mean_interval, paired_difference
+from hybrid.eval.stats import mean_interval, paired_difference, where_all_present
 from hybrid.gates import AlwaysPlan
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.models.device import set_threads
@@ -284,6 +284,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.exit(2, f"hybrid.eval.ceiling: {error}\n")
     changed = after_change_returns(args.world, True, args.episodes, args.seed, ceiling, progress=True)
     nominal = after_change_returns(args.world, False, args.episodes, args.seed, ceiling, progress=True)
+    paired_changed, paired_nominal = where_all_present(changed, nominal)
     document = {
         "command": " ".join(["python -m hybrid.eval.ceiling", *(sys.argv[1:] if argv is None else argv)]),
         "world": args.world,
@@ -291,19 +292,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         "seeds": [args.seed + j for j in range(args.episodes)],
         "changed": changed,
         "nominal": nominal,
-        "changed_minus_nominal": dataclasses.asdict(paired_difference(*paired_episodes(changed, nominal))),
+        "changed_minus_nominal": dataclasses.asdict(paired_difference(paired_changed, paired_nominal)),
     }
     print(render(document))
     if args.out:
         write_atomic(Path(args.out), json.dumps(document, indent=1))
-
-
-def paired_episodes(
-    changed: list[float | None], nominal: list[float | None]
-) -> tuple[list[float], list[float]]:
-    """The two worlds' after-change returns at the episodes that reached the change in both."""
-    pairs = [(c, n) for c, n in zip(changed, nominal, strict=True) if c is not None and n is not None]
-    return [c for c, _ in pairs], [n for _, n in pairs]
 
 
 def render(document: dict[str, Any]) -> str:
@@ -318,7 +311,7 @@ def render(document: dict[str, Any]) -> str:
         and all(x is None or (isinstance(x, int | float) and math.isfinite(x)) for x in changed + nominal)
     ):
         raise ConfigError("a ceiling file needs 'changed' and 'nominal': equal lists of >= 2 finite returns")
-    changed, nominal = paired_episodes(changed, nominal)
+    changed, nominal = where_all_present(changed, nominal)
     if len(changed) < 2:
         raise ConfigError("a ceiling file needs >= 2 episodes that reached the change in both worlds")
     # decimals: three where the returns are small (the drone's after-change returns)

@@ -287,7 +287,8 @@ def notice(
     }
 
 
-def _percent(value: float) -> str:
+def percent(value: float) -> str:
+    """``value`` as a whole percentage, ``-`` for NaN (the study tables' shares)."""
     return "-" if np.isnan(value) else f"{value:.0%}"
 
 
@@ -301,8 +302,8 @@ def format_study(study: dict[str, Any]) -> str:
     for name, row in study["agents"].items():
         lines.append(
             f"{name:<40} {row['return_before']:>9.1f} {row['return_after']:>9.1f} {row['return']:>9.1f} "
-            f"{_percent(row['terminated_after']):>12} {_percent(row['planner_share_before']):>12} "
-            f"{_percent(row['planner_share_after']):>11}"
+            f"{percent(row['terminated_after']):>12} {percent(row['planner_share_before']):>12} "
+            f"{percent(row['planner_share_after']):>11}"
         )
     lines.append(
         f"{'signal (hybrid episodes)':<40} {'before':>9} {'after':>9} {'nominal':>9} {'first above':>12}"
@@ -320,7 +321,7 @@ def format_study(study: dict[str, Any]) -> str:
         d = row["difference"]
         lines.append(
             f"{name:<40} {d['mean']:>+10.3f} [{d['low']:+.3f}, {d['high']:+.3f}] "
-            f"{d['positive']:>4}/{d['n']:<5} {_percent(row['recovered']):>10}"
+            f"{d['positive']:>4}/{d['n']:<5} {percent(row['recovered']):>10}"
         )
     exact = study.get("ceiling")
     if exact:
@@ -335,6 +336,6 @@ def format_study(study: dict[str, Any]) -> str:
                 d = row["versus_ceiling"]
                 lines.append(
                     f"{name:<40} {d['mean']:>+10.3f} [{d['low']:+.3f}, {d['high']:+.3f}] "
-                    f"{d['positive']:>4}/{d['n']:<5} {_percent(row['of_ceiling']):>11}"
+                    f"{d['positive']:>4}/{d['n']:<5} {percent(row['of_ceiling']):>11}"
                 )
     return "\n".join(lines)

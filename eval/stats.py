@@ -6,6 +6,8 @@
 - :func:`paired_difference`: per-seed differences of two agents on the same start states, their
   mean with a t-interval, and how many of the ``n`` seeds came out positive.
 - :func:`auroc`: the area under the ROC curve, from the Mann-Whitney U statistic.
+- :func:`where_all_present`: the pairing of rows with missing entries (an episode that ended
+  before a change has no after-change return).
 
 Every result carries ``n``, and every table prints it beside the interval.
 """
@@ -13,6 +15,7 @@ Every result carries ``n``, and every table prints it beside the interval.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,3 +92,14 @@ def rank_correlation(scores: np.ndarray, benefit: np.ndarray) -> float:
     if len(scores) < 3 or np.ptp(scores) == 0.0 or np.ptp(benefit) == 0.0:
         return math.nan
     return float(stats.spearmanr(scores, benefit).statistic)
+
+
+def where_all_present(*rows: Sequence[float | None]) -> list[np.ndarray]:
+    """Each of equal-length ``rows`` (``None`` for a missing entry) at the positions where every
+    row has an entry, as float64 arrays: the pairs a paired comparison may use."""
+    if len({len(row) for row in rows}) > 1:
+        raise ValueError(f"paired rows need equal lengths, got {[len(row) for row in rows]}")
+    kept = [all(row[j] is not None for row in rows) for j in range(len(rows[0]))]
+    return [
+        np.array([v for v, keep in zip(row, kept, strict=True) if keep], dtype=np.float64) for row in rows
+    ]

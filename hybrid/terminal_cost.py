@@ -158,10 +158,7 @@ class RiccatiValue:
 
     def quadratic(self, obs: Tensor) -> Tensor:
         """``(s - s*)' P (s - s*)``: ``obs (..., S)`` -> ``(...)``."""
-        deviation = obs - self.state.to(device=obs.device, dtype=obs.dtype)
-        return torch.einsum(
-            "...i,ij,...j->...", deviation, self.P.to(device=obs.device, dtype=obs.dtype), deviation
-        )
+        return quadratic_form(obs, self.P, self.state)
 
     def values(self, obs: Tensor) -> Tensor:
         """Every member's value: ``obs (..., S)`` -> ``(E_v, ...)``; differentiable by autograd."""
@@ -171,12 +168,18 @@ class RiccatiValue:
         return self.base.values(obs) - cost.unsqueeze(0)
 
 
-def riccati_value(
-    model: DynamicsModel, cost: TerminalCost, base: ValueFunction | None, discount: float = 1.0
-) -> RiccatiValue:
-    """:class:`RiccatiValue` of ``model``'s linearisation at ``cost``'s equilibrium (``base``:
-    the value it adds to; ``discount``: its ``gamma`` without one). :class:`ConfigError` for a
-    cost of other sizes than the model's."""
+def quadratic_form(obs: Tensor, P: Tensor | np.ndarray, state: Tensor | np.ndarray) -> Tensor:
+    """``(s - s*)' P (s - s*)``: ``obs (..., S)``, ``P (S, S)``, ``state s* (S,)`` -> ``(...)``,
+    in ``obs``'s dtype and device (as ``(d P) . d``: a quarter of an einsum's time on the
+    planners' ``(E, N, S)`` batches)."""
+    deviation = obs - torch.as_tensor(state, dtype=obs.dtype, device=obs.device)
+    return ((deviation @ torch.as_tensor(P, dtype=obs.dtype, device=obs.device)) * deviation).sum(dim=-1)
+
+
+def linearised_lqr(model: DynamicsModel, cost: TerminalCost) -> tuple[np.ndarray, np.ndarray]:
+    """``P (S, S)`` and the LQR gain ``K (A, S)`` of ``model``'s ensemble-mean linearisation at
+    ``cost``'s equilibrium with its weights (:func:`linearised_mean`, :func:`riccati`);
+    :class:`ConfigError` for a cost of other sizes than the model's."""
     S, A = model.observation_size, model.action_size
     if (len(cost.state), len(cost.action)) != (S, A):
         raise ConfigError(
@@ -185,8 +188,19 @@ def riccati_value(
         )
     state = torch.tensor(cost.state, dtype=torch.float64)
     a_matrix, b_matrix = linearised_mean(model, state, torch.tensor(cost.action, dtype=torch.float64))
-    P, _ = riccati(a_matrix, b_matrix, np.diag(cost.state_weights), np.diag(cost.control_weights))
-    return RiccatiValue(torch.as_tensor(P), state, cost.weight, base, discount)
+    return riccati(a_matrix, b_matrix, np.diag(cost.state_weights), np.diag(cost.control_weights))
+
+
+def riccati_value(
+    model: DynamicsModel, cost: TerminalCost, base: ValueFunction | None, discount: float = 1.0
+) -> RiccatiValue:
+    """:class:`RiccatiValue` of ``model``'s linearisation at ``cost``'s equilibrium (``base``:
+    the value it adds to; ``discount``: its ``gamma`` without one). :class:`ConfigError` for a
+    cost of other sizes than the model's."""
+    P, _ = linearised_lqr(model, cost)
+    return RiccatiValue(
+        torch.as_tensor(P), torch.tensor(cost.state, dtype=torch.float64), cost.weight, base, discount
+    )
 
 
 TERMINAL_COSTS: dict[str, Callable[[gym.Env], TerminalCost]] = {

@@ -44,7 +44,7 @@ from torch import Tensor
 from hybrid.constraints import Constraints
 from hybrid.core import DynamicsModel
 from hybrid.errors import ConfigError
-from hybrid.terminal_cost import TerminalCost, linearised_mean, riccati
+from hybrid.terminal_cost import TerminalCost, linearised_lqr, quadratic_form
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -67,9 +67,7 @@ class TerminalSet:
 
     def quadratic(self, obs: Tensor) -> Tensor:
         """``(s - s*)' P (s - s*)``: ``obs (..., S)`` -> ``(...)``."""
-        deviation = obs - torch.as_tensor(self.state, dtype=obs.dtype, device=obs.device)
-        P = torch.as_tensor(self.P, dtype=obs.dtype, device=obs.device)
-        return ((deviation @ P) * deviation).sum(dim=-1)
+        return quadratic_form(obs, self.P, self.state)
 
     def outside(self, obs: Tensor) -> Tensor:
         """``g(s) = radius (sqrt(q(s) / level) - 1)``: ``obs (..., S)`` -> ``(...)``, ``<= 0``
@@ -111,15 +109,9 @@ def terminal_set(
     outside the bounds, a linearisation the Riccati iteration cannot stabilise or whose ``P`` is
     not positive definite (a state without weight), or constraints with no finite state bound
     and an unbounded action box (no set to bound)."""
-    S, A = model.observation_size, model.action_size
-    if (len(cost.state), len(cost.action)) != (S, A):
-        raise ConfigError(
-            f"the terminal cost is for states of {len(cost.state)} and actions of {len(cost.action)} "
-            f"entries, the model's are {S} and {A}"
-        )
+    P, K = linearised_lqr(model, cost)
+    S = model.observation_size
     state, action = np.array(cost.state, dtype=np.float64), np.array(cost.action, dtype=np.float64)
-    a_matrix, b_matrix = linearised_mean(model, torch.as_tensor(state), torch.as_tensor(action))
-    P, K = riccati(a_matrix, b_matrix, np.diag(cost.state_weights), np.diag(cost.control_weights))
     if not np.linalg.eigvalsh((P + P.T) / 2.0).min() > 1e-12 * max(1.0, float(np.abs(P).max())):
         raise ConfigError(
             "the terminal set needs a positive-definite P (an ellipsoid, bounded every way): give every "

@@ -10,7 +10,7 @@ import pytest
 
 from hybrid.eval.benchmarks import adaptation_ceilings
 from hybrid.eval.cli import main as hybrid_eval
-from hybrid.eval.stats import paired_difference
+from hybrid.eval.stats import paired_difference, where_all_present
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -40,7 +40,7 @@ def test_the_table_is_what_the_studys_episodes_give(trained, short_wind, tmp_pat
     exact = np.mean(after["exact"])
     assert world["exact"] == study["ceiling"]["returns_after"]
     share = adaptation_ceilings.share_of_ceiling(
-        *adaptation_ceilings.reached(world["adapted"], world["stale"], world["exact"])
+        *where_all_present(world["adapted"], world["stale"], world["exact"])
     )
     if exact - stale > 1e-12:
         assert share == pytest.approx((adapted - stale) / (exact - stale))

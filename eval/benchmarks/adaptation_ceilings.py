@@ -39,7 +39,8 @@ import numpy as np
 
 from hybrid.errors import ConfigError
 from hybrid.eval.benchmarks import write_results
-from hybrid.eval.stats import paired_difference
+from hybrid.eval.perturbation import percent
+from hybrid.eval.stats import paired_difference, where_all_present
 
 STALE, ADAPTED, HYBRID = "planner always", "planner always, adapted", "hybrid, adapted"
 
@@ -121,14 +122,6 @@ def collect_world(folder: Path) -> dict[str, Any]:
     }
 
 
-def reached(*rows: Sequence[float | None]) -> list[np.ndarray]:
-    """The rows' returns at the episodes where every one of them reached the change."""
-    both = [all(row[j] is not None for row in rows) for j in range(len(rows[0]))]
-    return [
-        np.array([r for r, keep in zip(row, both, strict=True) if keep], dtype=np.float64) for row in rows
-    ]
-
-
 def share_of_ceiling(adapted: np.ndarray, stale: np.ndarray, exact: np.ndarray) -> float:
     """``(mean adapted - mean stale) / (mean exact - mean stale)`` over the same episodes; NaN
     where the exact model gains nothing over the stale one (or no episode is left)."""
@@ -136,10 +129,6 @@ def share_of_ceiling(adapted: np.ndarray, stale: np.ndarray, exact: np.ndarray) 
         return math.nan
     gain = float(np.mean(exact) - np.mean(stale))
     return float(np.mean(adapted) - np.mean(stale)) / gain if gain > 1e-12 else math.nan
-
-
-def _percent(value: float) -> str:
-    return "-" if math.isnan(value) else f"{value:.0%}"
 
 
 def _difference(
@@ -167,24 +156,24 @@ def render(document: dict[str, Any]) -> str:
         f"{'always - never':>30}"
     ]
     for world in worlds:
-        stale, adapted, exact = reached(world["stale"], world["adapted"], world["exact"])
+        stale, adapted, exact = where_all_present(world["stale"], world["adapted"], world["exact"])
         if not len(stale):
             raise ConfigError(f"{world['world']}: no episode reached the change in every planner row")
         digits = 3 if max(abs(float(np.mean(exact))), abs(float(np.mean(stale)))) < 10.0 else 1
-        hybrid = share_of_ceiling(*reached(world["hybrid_adapted"], world["stale"], world["exact"]))
+        hybrid = share_of_ceiling(*where_all_present(world["hybrid_adapted"], world["stale"], world["exact"]))
         lines.append(
             f"{world['world']:<38} {world['adaptation']:<9} {len(stale):>3} {np.mean(stale):>8.{digits}f} "
             f"{np.mean(adapted):>8.{digits}f} {np.mean(exact):>8.{digits}f} "
-            f"{_percent(share_of_ceiling(adapted, stale, exact)):>10} "
-            f"{_difference(adapted, exact, digits):>30} {_percent(hybrid):>7} "
-            f"{_percent(world['hybrid_share_after']):>6}"
+            f"{percent(share_of_ceiling(adapted, stale, exact)):>10} "
+            f"{_difference(adapted, exact, digits):>30} {percent(hybrid):>7} "
+            f"{percent(world['hybrid_share_after']):>6}"
         )
         sweep = world["sweep"]
         (gate,) = (name for name in sweep if name.startswith("budgeted:"))
         ran = sweep[gate]
         gates.append(
             f"{world['world']:<38} {world['adaptation']:<9} {gate:<22} "
-            f"{_percent(float(np.mean(ran['shares']))):>6} "
+            f"{percent(float(np.mean(ran['shares']))):>6} "
             f"{_difference(ran['returns'], sweep[f'random@{gate}']['returns'], 2):>32} "
             f"{_difference(sweep['always']['returns'], sweep['never']['returns'], 2):>30}"
         )
