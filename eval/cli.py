@@ -93,7 +93,8 @@ class EvalArgs:
     terminal_cost: str | None = None
     """With ``--constraint`` or ``--task``: every planner adds this registered terminal cost at
     its horizon (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr``, the Riccati value of
-    the model's linearisation at InvertedPendulum-v5's upright)."""
+    the model's linearisation at InvertedPendulum-v5's upright; ``cart_target_lqr``, the same
+    with the cart at the new task ``cart_target``'s 0.2 m)."""
     terminal_set: bool = False
     """With ``--terminal-cost`` and ``--constraint``: the constrained planners also keep every
     predicted state in the cost's terminal set, the largest ellipsoid of its Riccati value inside

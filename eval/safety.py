@@ -89,7 +89,8 @@ class SafetyConfig:
     """The planner of every row (``cem`` or ``qp``: both take constraints and both objectives)."""
     terminal_cost: str | None = None
     """A registered terminal cost every row's planner adds at the horizon
-    (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr`` for InvertedPendulum-v5), or ``None``."""
+    (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr`` and ``cart_target_lqr`` for
+    InvertedPendulum-v5), or ``None``."""
     terminal_set: bool = False
     """With a terminal cost and constraints: every constrained row's planner also keeps each
     predicted state in the cost's terminal set (:func:`hybrid.terminal_set.terminal_set`, the

@@ -23,7 +23,13 @@ value of standing about 100).
 :data:`TERMINAL_COSTS` names the suite's: ``upright_lqr`` for InvertedPendulum-v5 (rest at the
 upright, ``Q = diag(100, 10, 1, 1)``, ``R = 0.1``, the weights of the exact-physics LQR of
 docs/safety_terminal.md, weight 1: in a probe on 3 start states of ``runs/ip0``, weight 0.1 let
-the constrained planner drop the pole within 55 steps, weight 1 held it for 1,000).
+the constrained planner drop the pole within 55 steps, weight 1 held it for 1,000), and
+``cart_target_lqr`` for the new task ``cart_target`` (``hybrid.tasks``: rest with the cart at
+``x = 0.2`` m, the same ``Q`` and ``R``, weight 0.5: its term at the task's start, the cart at
+0, is then 35, below the value of staying up, about 100. Probed for 300 steps on two of the
+study's own start states, seeds 10000-10001: 0.1 left the cart where the policy keeps it, 0.3
+and 0.5 moved it to the target, 0.7 dropped the pole from one; then for 1,000 steps on seeds
+500-502, never evaluated: 0.3 scored 745-759, 0.5 805-817, so 0.5).
 
 Shapes: ``S`` observation size, ``A`` action size, ``E_v`` value members.
 """
@@ -206,6 +212,9 @@ def riccati_value(
 TERMINAL_COSTS: dict[str, Callable[[gym.Env], TerminalCost]] = {
     "upright_lqr": lambda env: TerminalCost(
         (0.0, 0.0, 0.0, 0.0), (0.0,), (100.0, 10.0, 1.0, 1.0), (0.1,), 1.0, "InvertedPendulum-v5"
+    ),
+    "cart_target_lqr": lambda env: TerminalCost(
+        (0.2, 0.0, 0.0, 0.0), (0.0,), (100.0, 10.0, 1.0, 1.0), (0.1,), 0.5, "InvertedPendulum-v5"
     ),
 }
 """Name -> builder of a terminal cost from the env (``hybrid-eval --terminal-cost NAME``)."""

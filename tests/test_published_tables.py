@@ -48,6 +48,7 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("safety_pendulum.md", "reachability"),
         ("safety_terminal.md", "lqr_certificate"),
         ("safety_terminal.md", "benchmarks.safety"),
+        ("safety_tasks.md", "benchmarks.safety"),
         ("adaptation_policy.md", "benchmarks.adaptation"),
         ("adaptation_ceilings.md", "benchmarks.adaptation_ceilings"),
     } <= names

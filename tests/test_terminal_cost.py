@@ -176,6 +176,28 @@ def test_a_cost_of_other_sizes_an_unknown_name_or_another_env_is_refused() -> No
     assert terminal_cost_for("upright_lqr", gym.make("InvertedPendulum-v5")).state == (0.0,) * 4
 
 
+@pytest.mark.parametrize("name", sorted(TERMINAL_COSTS))
+def test_every_registered_cost_rests_where_the_envs_own_physics_rests(name: str) -> None:
+    """Each registered equilibrium is a rest state of the env's MuJoCo step (independent of any
+    learned model: it moves by under 2e-3 in a step, the drift of a pole drawn 1 mm off
+    vertical, ``fromto="0 0 0 0.001 0 0.6"``), and ``cart_target_lqr`` rests where the new task
+    ``cart_target`` pays its full reward of 1."""
+    pytest.importorskip("mujoco")
+    from hybrid.envs.mujoco_model import MujocoEquations
+    from hybrid.tasks import new_task
+
+    env = gym.make("InvertedPendulum-v5")
+    cost = terminal_cost_for(name, env)
+    state = torch.tensor([cost.state], dtype=torch.float64)
+    action = torch.tensor([cost.action], dtype=torch.float64)
+    following = MujocoEquations(env).predict(state, action).mean[0]
+    assert torch.allclose(following.double(), state, atol=2e-3)
+    if name == "cart_target_lqr":
+        reward = new_task("cart_target", env).reward
+        assert reward is not None
+        assert float(reward(state, action, following)) == pytest.approx(1.0, abs=1e-4)
+
+
 def test_a_planner_without_set_value_is_refused() -> None:
     class Fixed:
         def plan(self, obs, proposal=None):
