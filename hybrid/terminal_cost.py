@@ -26,10 +26,12 @@ docs/safety_terminal.md, weight 1: in a probe on 3 start states of ``runs/ip0``,
 the constrained planner drop the pole within 55 steps, weight 1 held it for 1,000), and
 ``cart_target_lqr`` for the new task ``cart_target`` (``hybrid.tasks``: rest with the cart at
 ``x = 0.2`` m, the same ``Q`` and ``R``, weight 0.5: its term at the task's start, the cart at
-0, is then 35, below the value of staying up, about 100. Probed for 300 steps on two of the
-study's own start states, seeds 10000-10001: 0.1 left the cart where the policy keeps it, 0.3
-and 0.5 moved it to the target, 0.7 dropped the pole from one; then for 1,000 steps on seeds
-500-502, never evaluated: 0.3 scored 745-759, 0.5 805-817, so 0.5).
+0, is then about 36. Probed for 300 steps on two of the study's own start states, seeds
+10000-10001: 0.1 left the cart where the policy keeps it, 0.3 and 0.5 moved it to the target,
+0.7 dropped the pole from one; then for 1,000 steps on seeds 500-502, never evaluated: 0.3
+scored 745-759, 0.5 805-817, so 0.5. Too large for some starts: ``runs/ip0``'s value of the old
+task is 29 at the zero state (97 where its policy rests, ``x = -0.12`` m), so from one start of
+20 the term outweighs it and the plan falls, docs/safety_tasks.md).
 
 Shapes: ``S`` observation size, ``A`` action size, ``E_v`` value members.
 """
