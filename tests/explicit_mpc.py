@@ -40,7 +40,10 @@ def solve_explicit(mpc: LinearMPC, x0: np.ndarray, reference: np.ndarray, u_prev
             constraints += _finite_bounds(mpc.y_min, mpc.y_max, y)
         previous = U[k]
     problem = cp.Problem(cp.Minimize(cost), constraints)
-    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    try:
+        problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    except cp.error.SolverError:  # a badly scaled random problem can stall the interior point
+        problem.solve(solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000, polishing=True)
     assert problem.status == cp.OPTIMAL, problem.status
     return np.asarray(U.value)
 
