@@ -211,13 +211,17 @@ def riccati_value(
     )
 
 
+def _pole_upright_at(cart: float, weight: float) -> TerminalCost:
+    """InvertedPendulum-v5 at rest with the cart at ``cart`` m and the pole upright, with the
+    exact-physics LQR's weights (module docstring)."""
+    return TerminalCost(
+        (cart, 0.0, 0.0, 0.0), (0.0,), (100.0, 10.0, 1.0, 1.0), (0.1,), weight, "InvertedPendulum-v5"
+    )
+
+
 TERMINAL_COSTS: dict[str, Callable[[gym.Env], TerminalCost]] = {
-    "upright_lqr": lambda env: TerminalCost(
-        (0.0, 0.0, 0.0, 0.0), (0.0,), (100.0, 10.0, 1.0, 1.0), (0.1,), 1.0, "InvertedPendulum-v5"
-    ),
-    "cart_target_lqr": lambda env: TerminalCost(
-        (0.2, 0.0, 0.0, 0.0), (0.0,), (100.0, 10.0, 1.0, 1.0), (0.1,), 0.5, "InvertedPendulum-v5"
-    ),
+    "upright_lqr": lambda env: _pole_upright_at(0.0, 1.0),
+    "cart_target_lqr": lambda env: _pole_upright_at(0.2, 0.5),
 }
 """Name -> builder of a terminal cost from the env (``hybrid-eval --terminal-cost NAME``)."""
 
