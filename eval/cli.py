@@ -4,7 +4,7 @@
                 [--budgeted] [--planner cem|qp] [--episodes 5] [--seeds 0 1 ... 9] [--workers 2]
                 [--out DIR/sweep] [--oracle] [--perturb ENV_ID] [--report]
                 [--constraint NAME [--constraint-margin M]] [--task NAME [--task-floor F]]
-                [--constraint-episodes N] [--terminal-cost NAME]
+                [--constraint-episodes N] [--terminal-cost NAME] [--learn-from-plans]
 
 Writes ``sweep.csv``, ``sweep.json``, ``pareto.png`` and TensorBoard scalars into ``--out``
 and prints the table. ``--oracle`` instead measures the true benefit of thinking at sampled
@@ -99,6 +99,9 @@ class EvalArgs:
     """With ``--terminal-cost`` and ``--constraint``: the constrained planners also keep every
     predicted state in the cost's terminal set, the largest ellipsoid of its Riccati value inside
     the state bounds with the LQR action in its box (``hybrid.terminal_set``)."""
+    learn_from_plans: bool = False
+    """With ``--constraint`` or ``--task``: two rows more, the gated row and its random control
+    with System 1 learning from their plans as it acts (``HybridAgent.learn_from_plans``)."""
     progress: bool = True
     """Show a tqdm bar."""
     threads: int = 1
@@ -132,6 +135,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 planner=args.sweep.planner or "cem",
                 terminal_cost=args.terminal_cost,
                 terminal_set=args.terminal_set,
+                learn_from_plans=args.learn_from_plans,
             )
             name = "+".join(part for part in (args.constraint, args.task) if part)
             with output_folder(args.out or Path(args.run) / "safety" / name) as out:

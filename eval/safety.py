@@ -31,6 +31,7 @@ always`` on the start states.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable
@@ -42,6 +43,7 @@ import gymnasium as gym
 import numpy as np
 
 from hybrid.agent import HybridAgent
+from hybrid.configs import to_dict
 from hybrid.constraint_sets import constraints_for
 from hybrid.constraints import Objective
 from hybrid.core import Gate
@@ -52,6 +54,7 @@ from hybrid.eval.stats import mean_interval, paired_difference
 from hybrid.gates import AlwaysPlan, ConstraintGate, NeverPlan, RandomGate, TaskRewardGate, checked_threshold
 from hybrid.outputs import write_atomic
 from hybrid.record import stored_env
+from hybrid.residual import ResidualConfig
 from hybrid.tasks import new_task
 from hybrid.terminal_cost import terminal_cost_for
 from hybrid.terminal_set import terminal_set
@@ -91,6 +94,10 @@ class SafetyConfig:
     """A registered terminal cost every row's planner adds at the horizon
     (``hybrid.terminal_cost.TERMINAL_COSTS``: ``upright_lqr`` and ``cart_target_lqr`` for
     InvertedPendulum-v5), or ``None``."""
+    learn_from_plans: bool = False
+    """Two rows more: the gated row and its random control with System 1 learning from their
+    plans as it acts (:meth:`~hybrid.agent.HybridAgent.learn_from_plans`, the default
+    :class:`~hybrid.residual.ResidualConfig`; each episode starts uncorrected)."""
     terminal_set: bool = False
     """With a terminal cost and constraints: every constrained row's planner also keeps each
     predicted state in the cost's terminal set (:func:`hybrid.terminal_set.terminal_set`, the
@@ -117,28 +124,44 @@ class SafetyConfig:
 class _Row:
     name: str
     gate: Callable[[float], Gate]
-    """The row's gate, given the safety gate's measured share (for the random control)."""
+    """The row's gate, given the share of the row it :attr:`matches` (for a random control)."""
     objective: Objective | None
     """The planner's objective under the constraints; ``None``: the agent is blind to them."""
+    matches: str | None = None
+    """A random control: the row whose measured share it plans at."""
+    learns: bool = False
+    """System 1 learns from the row's plans as it acts (:meth:`HybridAgent.learn_from_plans`)."""
+
+
+LEARNING = ", learning"
+"""The suffix of a row whose System 1 learns from its plans (``--learn-from-plans``)."""
 
 
 def _rows(config: SafetyConfig) -> list[_Row]:
-    margin, floor = config.margin, config.task_floor
+    margin, floor, seed = config.margin, config.task_floor, config.planner_seed
     if config.constraint is None:
-        return [
+        gated, control, objective = GATED_TASK_ROW, "random gate + planner", None
+        rows = [
             _Row("policy alone", lambda share: NeverPlan(), None),
             _Row(REFERENCE_ROW, lambda share: AlwaysPlan(), None),
-            _Row(GATED_TASK_ROW, lambda share: TaskRewardGate(floor), None),
-            _Row("random gate + planner", lambda share: RandomGate(share, config.planner_seed), None),
+            _Row(gated, lambda share: TaskRewardGate(floor), None),
         ]
-    return [
-        _Row("policy alone", lambda share: NeverPlan(), None),
-        _Row("planner always, blind", lambda share: AlwaysPlan(), None),
-        _Row(REFERENCE_ROW, lambda share: AlwaysPlan(), "planner"),
-        _Row(GATED_SAFETY_ROW, lambda share: ConstraintGate(margin), "filter"),
-        _Row("safety gate + planner", lambda share: ConstraintGate(margin), "planner"),
-        _Row("random gate + filter", lambda share: RandomGate(share, config.planner_seed), "filter"),
-    ]
+    else:
+        gated, control, objective = GATED_SAFETY_ROW, "random gate + filter", "filter"
+        rows = [
+            _Row("policy alone", lambda share: NeverPlan(), None),
+            _Row("planner always, blind", lambda share: AlwaysPlan(), None),
+            _Row(REFERENCE_ROW, lambda share: AlwaysPlan(), "planner"),
+            _Row(gated, lambda share: ConstraintGate(margin), "filter"),
+            _Row("safety gate + planner", lambda share: ConstraintGate(margin), "planner"),
+        ]
+    rows.append(_Row(control, lambda share: RandomGate(share, seed), objective, matches=gated))
+    if config.learn_from_plans:
+        learner = next(row for row in rows if row.name == gated)
+        rows.append(dataclasses.replace(learner, name=gated + LEARNING, learns=True))
+        random_gate = rows[-2].gate
+        rows.append(_Row(control + LEARNING, random_gate, objective, gated + LEARNING, learns=True))
+    return rows
 
 
 def safety_study(
@@ -165,12 +188,15 @@ def safety_study(
         ellipsoid = terminal_set(agent.model, cost, constraints, agent.low, agent.high)
         kept = ellipsoid.constraints_with(constraints)
     rows: dict[str, dict[str, Any]] = {}
-    gated_share = math.nan
-    for row in _rows(config):
-        if row.name.startswith("random") and not math.isfinite(gated_share):
+    played = _rows(config)
+    width = max([24, *(len(row.name) for row in played)])
+    for row in played:
+        share = math.nan if row.matches is None else rows.get(row.matches, {}).get("planner_share", math.nan)
+        if row.matches is not None and not math.isfinite(share):
             continue
-        agent.set_gate(row.gate(gated_share))
+        agent.set_gate(row.gate(share))
         agent.constrain(None if row.objective is None else kept, row.objective or "planner")
+        agent.learn_from_plans(ResidualConfig() if row.learns else None)
         reseed = getattr(agent.planner, "reseed", None)
         if callable(reseed):
             reseed(config.planner_seed)
@@ -195,9 +221,7 @@ def safety_study(
             "model_rows_per_step": report.model_rows_per_step,
             "faults": report.faults,
         }
-        if row.name in (GATED_SAFETY_ROW, GATED_TASK_ROW):
-            gated_share = report.planner_share
-        progress(format_row(row.name, rows[row.name]))
+        progress(format_row(row.name, rows[row.name], width))
     return {
         "run": str(run),
         "env": env_id,
@@ -212,6 +236,7 @@ def safety_study(
         "max_steps": config.max_steps,
         "planner": config.planner,
         "terminal_cost": config.terminal_cost,
+        "learn_from_plans": None if not config.learn_from_plans else to_dict(ResidualConfig()),
         "terminal_set": None
         if ellipsoid is None
         else {"level": ellipsoid.level, "radius": ellipsoid.radius, "binding": ellipsoid.binding},
@@ -219,11 +244,12 @@ def safety_study(
     }
 
 
-def format_row(name: str, row: dict[str, Any]) -> str:
-    """One line of the table: return with interval and n, share, violations, cost."""
+def format_row(name: str, row: dict[str, Any], width: int = 24) -> str:
+    """One line of the table (the name in ``width`` characters): return with interval and n,
+    share, violations, cost."""
     returns = mean_interval(row["returns"])
     line = (
-        f"{name:<24} {returns.mean:>10.1f} [{returns.low:.1f}, {returns.high:.1f}] n = {returns.n:<3} "
+        f"{name:<{width}} {returns.mean:>10.1f} [{returns.low:.1f}, {returns.high:.1f}] n = {returns.n:<3} "
         f"{row['planner_share']:>6.1%} "
     )
     if row["violating_steps"] is not None:
@@ -239,12 +265,13 @@ def format_row(name: str, row: dict[str, Any]) -> str:
 def format_safety(study: dict[str, Any]) -> str:
     """The study's table, the returns paired with ``planner always`` beneath it."""
     constrained = study["constraint"] is not None
-    header = f"{'agent':<24} {'return (95% t)':>30} {'share':>6} "
+    width = max([24, *(len(name) for name in study["rows"])])
+    header = f"{'agent':<{width}} {'return (95% t)':>30} {'share':>6} "
     if constrained:
         header += f"{'violating steps / ep':>24} {'ep.':>7} {'largest':>9} "
     lines = [f"{study['env']} {_what(study)} ({study['episodes']} start states from seed {study['seed']})"]
     lines.append(header + f"{'rows/st':>8}")
-    lines += [format_row(name, row) for name, row in study["rows"].items()]
+    lines += [format_row(name, row, width) for name, row in study["rows"].items()]
     reference = study["rows"].get(REFERENCE_ROW)
     if reference is not None:
         lines.append(f"return minus {REFERENCE_ROW!r}, paired on the start states:")
@@ -258,13 +285,15 @@ def format_safety(study: dict[str, Any]) -> str:
                 else math.nan
             )
             lines.append(
-                f"  {name:<24} {paired.mean:+.1f} [{paired.low:+.1f}, {paired.high:+.1f}] "
+                f"  {name:<{width}} {paired.mean:+.1f} [{paired.low:+.1f}, {paired.high:+.1f}] "
                 f"({share:+.1%}), n = {paired.n}"
             )
     rows = study["rows"]
     for gated, control in (
         (GATED_SAFETY_ROW, "random gate + filter"),
         (GATED_TASK_ROW, "random gate + planner"),
+        (GATED_SAFETY_ROW + LEARNING, "random gate + filter" + LEARNING),
+        (GATED_TASK_ROW + LEARNING, "random gate + planner" + LEARNING),
     ):
         if gated in rows and control in rows and len(rows[gated]["returns"]) == len(rows[control]["returns"]):
             paired = paired_difference(rows[gated]["returns"], rows[control]["returns"])

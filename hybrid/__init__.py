@@ -83,6 +83,7 @@ if TYPE_CHECKING:
         register_planner,
     )
     from hybrid.record import RunRecord, read_record
+    from hybrid.residual import PlanResidual, ResidualConfig
     from hybrid.tasks import Task, new_task, register_task, task_for
     from hybrid.terminal_cost import TerminalCost, terminal_cost_for
 
@@ -143,6 +144,7 @@ _EXPORTS = {
     "ObservationTypeError": "hybrid.errors",
     "OutputError": "hybrid.errors",
     "Plan": "hybrid.core",
+    "PlanResidual": "hybrid.residual",
     "Planner": "hybrid.core",
     "PolicyDisagreementGate": "hybrid.gates",
     "Prediction": "hybrid.core",
@@ -151,6 +153,7 @@ _EXPORTS = {
     "QPPlannerConfig": "hybrid.planners",
     "QPSettings": "hybrid.mpc",
     "RandomGate": "hybrid.gates",
+    "ResidualConfig": "hybrid.residual",
     "read_record": "hybrid.record",
     "register_constraints": "hybrid.constraint_sets",
     "register_planner": "hybrid.planners",
@@ -227,6 +230,7 @@ __all__ = [
     "ObservationTypeError",
     "OutputError",
     "Plan",
+    "PlanResidual",
     "Planner",
     "PolicyDisagreementGate",
     "Prediction",
@@ -235,6 +239,7 @@ __all__ = [
     "QPPlannerConfig",
     "QPSettings",
     "RandomGate",
+    "ResidualConfig",
     "RunFolderError",
     "RunRecord",
     "SamplingConfig",

@@ -65,11 +65,15 @@ from hybrid.record import (
     read_record,
     stored_constraints,
 )
+from hybrid.residual import PlanResidual, ResidualConfig
 from hybrid.spaces import box_bounds, observation_array, observation_batch
 from hybrid.tasks import checked_task, task_for
 from hybrid.terminal_cost import TerminalCost, riccati_value
 
 Source = Literal["policy", "planner", "fallback"]
+
+_DEFAULT_RESIDUAL = ResidualConfig()
+"""What :meth:`HybridAgent.learn_from_plans` fits with when given no config."""
 
 _SURPRISE_FLOOR = 1e-6
 """Added to the predictive std in :attr:`Proposal.surprise` (an exact model predicts std 0)."""
@@ -273,6 +277,8 @@ class HybridAgent:
         """What :meth:`set_terminal_cost` gave (``None``: the planner's terminal value as built)."""
         self._built_value: ValueFunction | None = getattr(getattr(planner, "scorer", None), "value", None)
         """The planner's terminal value as built (what ``set_terminal_cost(None)`` restores)."""
+        self.residual: PlanResidual | None = None
+        """What :meth:`learn_from_plans` set: System 1's run-time correction from the plans."""
         self.set_gate(gate)
         self.action_space = action_space
         self._propose = proposal_policy(policy, model)
@@ -387,6 +393,56 @@ class HybridAgent:
         self.terminal_cost = cost
         self._reset_planner(None)  # a warm start planned for the other value
 
+    def learn_from_plans(self, config: ResidualConfig | None = _DEFAULT_RESIDUAL) -> None:
+        """From now on, System 1 learns from the plans as it acts (``None``: stop, and forget):
+        each env row's policy action is corrected by a linear fit to that row's successful plans
+        (:mod:`hybrid.residual`), in acting and in the proposal the gate decides on (which also
+        seeds the planner); the planner's own policy sequences roll out the uncorrected policy.
+        Every row starts with no correction; :meth:`reset` forgets its rows'. The
+        features are standardised by the policy's input normaliser (else the model's, else not).
+        The fits are run-time state: :meth:`save` does not store them."""
+        if config is None:
+            self.residual = None
+            return
+        if not isinstance(config, ResidualConfig):
+            raise ConfigError(f"learn_from_plans takes a ResidualConfig or None, got {type(config).__name__}")
+        S = self.model.observation_size
+        mean, std = torch.zeros(S), torch.ones(S)
+        normalizer = getattr(
+            self.policy if isinstance(self.policy, Policy) else self.model, "input_normalizer", None
+        )
+        if normalizer is not None and bool(normalizer.fitted):
+            mean, std = normalizer.mean[:S], normalizer.std[:S]
+        self.residual = PlanResidual(config, mean, std, self.model.action_size)
+
+    def _corrected_proposal(self, slots: list[int]) -> ProposalPolicy:
+        """The proposal policy with :attr:`residual`'s correction of env rows ``slots`` (its
+        row ``n`` the state of ``slots[n]``), in the action box."""
+        residual, propose = self.residual, self._propose
+        assert residual is not None
+        low, high = torch.as_tensor(self.low), torch.as_tensor(self.high)
+
+        def corrected(states: Tensor) -> tuple[Tensor, Tensor | None]:
+            actions, spreads = propose(states)
+            delta = residual.correction(states, slots).to(actions)
+            return torch.clamp(actions + delta, low.to(actions), high.to(actions)), spreads
+
+        return corrected
+
+    def _learn_from(self, states: Tensor, slots: list[int], planned: dict[int, Choice]) -> None:
+        """Give :attr:`residual` the rows of ``planned`` whose plan succeeded: the plan's first
+        action against the uncorrected policy's at ``states[n]``."""
+        if self.residual is None:
+            return
+        rows = [n for n, choice in planned.items() if choice.source == "planner"]
+        if not rows:
+            return
+        base = self._propose(states[rows])[0].to(torch.float64)
+        for index, n in enumerate(rows):
+            planned_action = torch.as_tensor(planned[n].action, dtype=torch.float64)
+            if torch.isfinite(base[index]).all():  # a policy that failed here gives no label
+                self.residual.observe(slots[n], states[n], base[index], planned_action)
+
     def gate_of(self, row: int) -> Gate:
         """The gate that decides for env row ``row``: :attr:`gate`, or for a
         :class:`~hybrid.core.StatefulGate` that row's own (its budget's realised share, say)."""
@@ -412,6 +468,7 @@ class HybridAgent:
                 "task": None,
                 "_built_task": None,
                 "terminal_cost": None,
+                "residual": None,
                 **state,
             }
         )
@@ -461,6 +518,8 @@ class HybridAgent:
                     self.model.reset()
                 if not isinstance(self.policy, Policy):
                     self.policy.reset()
+            if self.residual is not None:
+                self.residual.reset(rows)
             for row in rows or ():
                 self._planned_last_step.discard(row)
                 self._previous_step.pop(row, None)
@@ -617,7 +676,7 @@ class HybridAgent:
                 math.inf if surprise is None else float(surprise),
             )  # fmt: skip
         proposals = imagine_batch(
-            self._propose,
+            self._propose if self.residual is None else self._corrected_proposal(slots),
             self.model,
             states,
             self.config.imagination_horizon,
@@ -656,6 +715,7 @@ class HybridAgent:
                 )  # fmt: skip
         if planning:
             planned = self._think(states, slots, planning, [decisions[n].score for n in planning])
+            self._learn_from(states, slots, planned)
             for n, choice in planned.items():
                 if not decisions[n].use_planner and planning[n][0] is not None:  # a DAgger label only
                     action = self._compensated(states[n], policy_actions[n])

@@ -23,6 +23,7 @@ from hybrid.gates import AlwaysPlan, ConstraintGate, NeverPlan, RandomGate, Task
 from hybrid.linear_dynamics import LinearDynamics
 from hybrid.planners.cem import CEMPlanner, SamplingConfig
 from hybrid.planners.rollout import TrajectoryScorer
+from hybrid.residual import ResidualConfig
 from hybrid.tasks import drone_task
 from tests.fake_models import ScaledEnsemble
 
@@ -355,6 +356,18 @@ def test_the_study_writes_its_table_and_files_and_the_random_control_matches_the
     assert abs(control["planner_share"] - gated["planner_share"]) < 0.15  # 180 draws at its share
     back = constraints_from_record(study["constraints"], 3, 1)  # the study's record reads back
     assert back.name == "vertical_speed"
+
+
+def test_the_study_with_learning_adds_the_gated_row_and_its_control_learning_from_their_plans(trained):
+    config = SafetyConfig("vertical_speed", episodes=2, max_steps=40, learn_from_plans=True)
+    study = safety_study(trained.run, config, lambda line: None)
+    rows = study["rows"]
+    assert list(rows)[-2:] == ["safety gate + filter, learning", "random gate + filter, learning"]
+    gated, control = rows["safety gate + filter, learning"], rows["random gate + filter, learning"]
+    assert abs(control["planner_share"] - gated["planner_share"]) < 0.2  # 80 draws at its share
+    assert study["learn_from_plans"]["forgetting"] == ResidualConfig().forgetting
+    table = format_safety(study)
+    assert "safety gate + filter, learning minus its matched random control" in table
 
 
 def test_the_study_with_the_qp_planner_keeps_a_rate_bound_on_every_constrained_row(trained):
