@@ -139,6 +139,7 @@ LEARNING = ", learning"
 
 def _rows(config: SafetyConfig) -> list[_Row]:
     margin, floor, seed = config.margin, config.task_floor, config.planner_seed
+    objective: Objective | None
     if config.constraint is None:
         gated, control, objective = GATED_TASK_ROW, "random gate + planner", None
         rows = [

@@ -142,11 +142,15 @@ class PlanResidual:
         dtype and device (zero for a row without ``min_labels`` labels)."""
         if len(rows) != len(states):
             raise InputError(f"{len(states)} states for {len(rows)} rows")
-        weights = [self._rows[row].weights if row in self._rows else None for row in rows]
         out = torch.zeros(len(states), self.action_size, dtype=torch.float64)
-        fitted = [n for n, w in enumerate(weights) if w is not None]
+        fitted, weights = [], []
+        for n, row in enumerate(rows):
+            fit = self._rows.get(row)
+            if fit is not None and fit.weights is not None:
+                fitted.append(n)
+                weights.append(fit.weights)
         if fitted:
-            stacked = torch.stack([weights[n] for n in fitted])  # (N', F, A)
+            stacked = torch.stack(weights)  # (N', F, A)
             out[fitted] = torch.einsum("nf,nfa->na", self._phi(states[fitted]), stacked)
         return out.to(states.dtype).to(states.device)
 
