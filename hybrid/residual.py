@@ -48,6 +48,10 @@ class ResidualConfig:
     """Labels a row needs before its correction is applied (zero before)."""
 
     def __post_init__(self) -> None:
+        for name in ("ridge", "forgetting"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"ResidualConfig.{name} must be a number, got {value!r:.40}")
         if not (math.isfinite(self.ridge) and self.ridge > 0.0):
             raise ConfigError(f"ResidualConfig.ridge must be finite and > 0, got {self.ridge!r}")
         if not (math.isfinite(self.forgetting) and 0.0 < self.forgetting <= 1.0):
@@ -63,6 +67,7 @@ class _RowFit:
     moment: Tensor
     """``sum g^(n-i) phi_i y_i^T``: ``(F, A)``."""
     labels: int
+    """Labels taken since the row's last reset."""
     weights: Tensor | None
     """``W (F, A)`` once the row has ``min_labels`` labels (refitted at each label after)."""
 
@@ -108,9 +113,7 @@ class PlanResidual:
     def observe(self, row: int, state: Tensor, policy_action: Tensor, planned_action: Tensor) -> None:
         """Add the label ``planned_action - policy_action`` (both ``(A,)``) at ``state (S,)`` to
         ``row``'s fit. A label with a non-finite entry is refused (:class:`InputError`)."""
-        label = (
-            planned_action.detach().to(torch.float64).cpu() - policy_action.detach().to(torch.float64).cpu()
-        )
+        label = _float64(planned_action) - _float64(policy_action)
         if label.shape != (self.action_size,) or state.shape != self.mean.shape:
             raise InputError(
                 f"a residual label needs state ({self.mean.shape[0]},) and actions "

@@ -83,6 +83,8 @@ def test_bad_settings_and_labels_are_refused() -> None:
         {"forgetting": 0.0},
         {"forgetting": 1.5},
         {"min_labels": 0},
+        {"ridge": "1"},
+        {"forgetting": True},
     ):
         with pytest.raises(ConfigError):
             ResidualConfig(**bad)
