@@ -51,6 +51,7 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("safety_terminal.md", "benchmarks.safety"),
         ("safety_tasks.md", "benchmarks.safety"),
         ("safety_learning.md", "benchmarks.safety"),
+        ("safety_learning_filter.md", "benchmarks.safety"),
         ("adaptation_policy.md", "benchmarks.adaptation"),
         ("adaptation_ceilings.md", "benchmarks.adaptation_ceilings"),
     } <= names
