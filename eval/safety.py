@@ -156,11 +156,14 @@ def _rows(config: SafetyConfig) -> list[_Row]:
             _Row(gated, lambda share: ConstraintGate(margin), "filter"),
             _Row("safety gate + planner", lambda share: ConstraintGate(margin), "planner"),
         ]
-    rows.append(_Row(control, lambda share: RandomGate(share, seed), objective, matches=gated))
+
+    def random_gate(share: float) -> Gate:
+        return RandomGate(share, seed)
+
+    learner = next(row for row in rows if row.name == gated)
+    rows.append(_Row(control, random_gate, objective, matches=gated))
     if config.learn_from_plans:
-        learner = next(row for row in rows if row.name == gated)
         rows.append(dataclasses.replace(learner, name=gated + LEARNING, learns=True))
-        random_gate = rows[-2].gate
         rows.append(_Row(control + LEARNING, random_gate, objective, gated + LEARNING, learns=True))
     return rows
 
