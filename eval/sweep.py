@@ -264,6 +264,11 @@ def calibration_scores(
     return {name: report.trace[f"score_{name}"] for name in gates}
 
 
+FIXED_POINT_PLAYS = 8
+"""Plays of the gated agent's calibration episodes per gate and rate at most, with
+``calibration="fixed_point"``."""
+
+
 def self_calibrated(
     run: str,
     env_id: str,
@@ -272,10 +277,12 @@ def self_calibrated(
     start: float,
     config: SweepConfig,
     env_kwargs: dict[str, Any] | None = None,
+    on_play: Callable[[], object] = lambda: None,
 ) -> float:
     """The threshold of ``gate`` for share ``rate`` calibrated on the gated agent's own
     ``calibration_episodes`` (held-out seeds; resolved by :func:`sweep`), from the
-    policy-calibrated ``start``."""
+    policy-calibrated ``start``; ``on_play`` is called after each play (at most
+    :data:`FIXED_POINT_PLAYS`)."""
     episodes = config.calibration_episodes
     assert episodes is not None  # sweep() resolved the rule's count
 
@@ -297,9 +304,10 @@ def self_calibrated(
             signals=(gate,),
         )
         assert report.trace is not None
+        on_play()
         return report.trace[f"score_{gate}"], report.trace["system2"]
 
-    return calibrate_fixed_point(play, rate, start).threshold
+    return calibrate_fixed_point(play, rate, start, iterations=FIXED_POINT_PLAYS).threshold
 
 
 def run_cell_on_one_thread(cell: Cell) -> dict[str, Any]:
@@ -407,10 +415,16 @@ def sweep(
         scores = calibration_scores(run, trained_on, config.gates, calibrating, trust, trained_kwargs)
         targets = [(g, r, calibrate(scores[g], r)) for g in config.gates for r in config.rates]
         if config.calibration == "fixed_point":
-            targets = [
-                (g, r, self_calibrated(run, trained_on, g, r, threshold, config, trained_kwargs))
-                for g, r, threshold in targets
-            ]
+            plays = tqdm(
+                total=len(targets) * FIXED_POINT_PLAYS,
+                desc="hybrid-eval: calibrating (plays, at most)",
+                disable=not show_progress,
+            )
+            with contextlib.closing(plays):
+                targets = [
+                    (g, r, self_calibrated(run, trained_on, g, r, t, config, trained_kwargs, plays.update))
+                    for g, r, t in targets
+                ]
 
     def cell(gate: str, target: float, threshold: float | None, rate: float | None, seed: int) -> Cell:
         return Cell(
