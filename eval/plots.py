@@ -198,6 +198,26 @@ def reachability_plot(results: dict[str, Any], path: Path) -> Path:
     return _saved(figure, path)
 
 
+def share_curve_plot(results: dict[str, Any], path: Path) -> Path:
+    """The gated agent's planning share against the rate each threshold was calibrated for on
+    the policy's scores (``python -m hybrid.eval.benchmarks.share_curve``): all steps' share, each
+    episode's as a dot, and the rate itself: ``path`` (PNG)."""
+    points = results["points"]
+    rates = [point["rate"] for point in points]
+    figure, axis = plt.subplots(figsize=(5.5, 4.0))
+    for point in points:
+        shares = point["episode_shares"]
+        axis.scatter([point["rate"]] * len(shares), shares, color="C0", alpha=0.3, s=12)
+    axis.plot(rates, [point["share"] for point in points], "o-", color="C0", label="gated agent, all steps")
+    axis.plot([0.0, max(rates)], [0.0, max(rates)], "--", color="grey", label="the rate itself")
+    axis.set_xlabel("rate calibrated for (a quantile of the policy-only scores)")
+    axis.set_ylabel("planning share (dots: each episode)")
+    axis.set_ylim(-0.03, 1.03)
+    axis.set_title(f"{results['env']}: {results['gate']}, n = {results['episodes']} episodes", fontsize=9)
+    axis.legend(loc="upper left", fontsize=8)
+    return _saved(figure, path)
+
+
 def _saved(figure: Figure, path: Path) -> Path:
     """Lay ``figure`` out, write it to ``path`` (PNG, its folder made) and close it."""
     figure.tight_layout()

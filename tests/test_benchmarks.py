@@ -385,3 +385,67 @@ def test_the_gate_study_lists_each_seeds_share_of_a_gate_and_their_spread() -> N
     assert share_lines(rows, "learned")[1:] == ["  20%: 0, 100, 50% (sd 50.0 points, n = 3)"]
     with pytest.raises(ConfigError, match="no rows of the gate 'combined'"):
         share_lines(rows, "combined")
+
+
+def test_the_share_curve_is_the_gated_agents_share_step_by_step_at_the_policys_quantiles(
+    trained, tmp_path, capsys
+) -> None:
+    """Each rate's threshold is the quantile of the scores the policy alone gives on the start
+    states, and the gated agent's share (all steps and per episode) is what that agent, played
+    step by step on the same start states, plans on; the file renders its rows and its figure."""
+    from hybrid.eval.benchmarks import share_curve
+    from hybrid.eval.sweep import CALIBRATION_SEED_BASE
+    from hybrid.gates import calibrate
+
+    run, episodes, rates = str(trained.run), 2, [0.2, 0.5]
+    with torch.no_grad():
+        results = share_curve.measure(run, "disagreement", rates, episodes)
+    env = gym.make("hybrid/DroneAltitude-v0")
+
+    def planned_steps(threshold: float) -> list[list[bool]]:
+        """Per episode, whether each step's action came from System 2, the gated agent played by hand."""
+        agent = HybridAgent.from_checkpoint(run, gate="disagreement", threshold=threshold)
+        planned: list[list[bool]] = []
+        for j in range(episodes):
+            obs, _ = env.reset(seed=CALIBRATION_SEED_BASE + j)
+            agent.reset()
+            planned.append([])
+            done = False
+            while not done:
+                choice = agent.choose(obs)
+                planned[-1].append(choice.source != "policy")
+                obs, _, terminated, truncated, _ = env.step(choice.action)
+                done = terminated or truncated
+        return planned
+
+    gated = HybridAgent.from_checkpoint(run, gate="disagreement", threshold=1e9)
+    policy_scores = []
+    for j in range(episodes):  # the signal's score along the policy's own episodes
+        obs, _ = env.reset(seed=CALIBRATION_SEED_BASE + j)
+        gated.reset()
+        done = False
+        while not done:
+            choice = gated.choose(obs)
+            assert choice.source == "policy"
+            policy_scores.append(choice.score)
+            obs, _, terminated, truncated, _ = env.step(choice.action)
+            done = terminated or truncated
+    assert results["policy_steps"] == len(policy_scores)
+    for point, rate in zip(results["points"], rates, strict=True):
+        assert point["threshold"] == pytest.approx(calibrate(policy_scores, rate), rel=1e-5)
+        planned = planned_steps(point["threshold"])
+        assert point["episode_shares"] == pytest.approx([np.mean(p) for p in planned])
+        assert point["share"] == pytest.approx(np.mean(np.concatenate(planned)))
+    assert 0.0 < results["points"][-1]["share"] < 1.0  # the per-step comparison above is not vacuous
+    out = tmp_path / "share_curve.json"
+    out.write_text(json.dumps(results))
+    capsys.readouterr()
+    share_curve.main(["--render", str(out)])
+    table = capsys.readouterr().out.splitlines()
+    assert len(table) == 2 + len(rates) and table[2].split()[0] == "20%"
+    assert out.with_suffix(".png").is_file()
+    with pytest.raises(ConfigError, match="episodes"):
+        share_curve.main(["--run", run, "--episodes", "1"])
+    out.write_text(json.dumps({"env": "x", "points": [{"rate": "a string"}]}))
+    with pytest.raises(ConfigError, match="not a share curve"):
+        share_curve.main(["--render", str(out)])

@@ -46,6 +46,8 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("critic_hopper.md", "benchmarks.final_tables"),
         ("critic_hopper.md", "benchmarks.gate_studies"),
         ("gates_sweeps.md", "benchmarks.budget"),
+        ("gates_calibration.md", "benchmarks.gate_studies"),
+        ("gates_calibration.md", "benchmarks.share_curve"),
         ("safety_measured.md", "benchmarks.safety"),
         ("worlds_heavier_pendulum.md", "ceiling"),
         ("safety_pendulum.md", "reachability"),
