@@ -89,6 +89,9 @@ _HOPPING: dict[str, Any] = {
     # Measured on training seed 0 with the exact termination (docs/critic_hopper.md): the
     # hybrid 588.3 at 18% planning against 311.7 at 0.99 (+276.6 [+221.9, +331.3], n = 20
     # start states), planner always 553.9 against 444.3, the policy alone 317.3 against 296.5.
+    # On training seeds 0-2 at 50,000 env steps (docs/critic_hopper_seeds.md): the policy alone
+    # 221.4 [-81.1, 524.0], planner always 390.3 [30.4, 750.2] (n = 3), against 0.16's row's
+    # 338.7 and 309.7: no change of the policy alone shown either way.
     **_LOCOMOTION,
     "critic.discount": 0.995,
 }
