@@ -39,6 +39,7 @@ def test_the_docs_name_the_render_commands_of_their_tables() -> None:
         ("README.md", "benchmarks.learning"),
         ("results_system2_training.md", "benchmarks.final_tables"),
         ("results_training.md", "benchmarks.final_tables"),
+        ("results_training_time.md", "benchmarks.final_tables"),
         ("results_training.md", "benchmarks.learning"),
         ("results_system2.md", "benchmarks.pareto"),
         ("critic.md", "benchmarks.final_tables"),

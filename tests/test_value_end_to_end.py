@@ -20,14 +20,18 @@ from hybrid.training.presets import with_preset
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
+PRESET = with_preset(TrainConfig(env="InvertedPendulum-v5"))
+
 SHORT = dataclasses.replace(
-    with_preset(TrainConfig(env="InvertedPendulum-v5")),
+    PRESET,
     seed_steps=300,
     iterations=3,
     steps_per_iteration=300,
     eval_episodes=0,
     hybrid_calibration_rounds=0,
     reanalyse="every_round",
+    labels="inline",
+    dynamics_fit=dataclasses.replace(PRESET.dynamics_fit, max_epochs=200),
     learned_gate_fit=BenefitFitConfig(max_states=48),  # these runs use no learned gate
     progress=False,
 )
@@ -35,7 +39,9 @@ SHORT = dataclasses.replace(
 relabelled every round. With the preset's one relabelling (``reanalyse="on_value"``, when the
 value joins after round 1) so short a run's policy imitates the planner of round 1's value,
 fitted to 900 steps: on 2026-12-18's installs it fell at 36 steps alone, and its hybrid at 36-39
-(docs/value.md)."""
+(docs/value.md). Every state labelled and refits of up to 200 epochs, as the preset before 0.18:
+with 0.18's every fourth state and 30 epochs, so short a run's hybrid fell at 297-306 steps
+(2026-12-25); full runs of 9,900 steps hold 1,000 either way (docs/results_training_time.md)."""
 
 
 def returns(agent: HybridAgent, steps: int, episodes: int = 3) -> np.ndarray:

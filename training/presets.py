@@ -43,6 +43,17 @@ _BALANCING: dict[str, Any] = {
 }
 """The row of the MuJoCo balancing tasks (alive bonus, termination when the pole falls)."""
 
+_INVERTED_PENDULUM: dict[str, Any] = {
+    # The balancing row, labelling every fourth state and stopping a refit of the warm-started
+    # ensemble after 30 epochs: 5.9-6.9 min of CPU on training seeds 0-2 against 9.1-9.5 for the
+    # row as it was before 0.18 (inline labels on every state, up to 200 epochs), 1000.0 on
+    # every row of the final table either way (docs/results_training_time.md).
+    **_BALANCING,
+    "labels": "stride",
+    "dynamics_fit.max_epochs": 30,
+}
+"""The row of InvertedPendulum-v5."""
+
 _DOUBLE_PENDULUM: dict[str, Any] = {
     # The balancing row with the critic of the current policy in place of the value of the data:
     # with that value the policy stalled at about 450 from 5,500 env steps on (docs/results_training.md),
@@ -98,7 +109,7 @@ _HOPPING: dict[str, Any] = {
 """The row of Hopper-v5."""
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "InvertedPendulum-v5": _BALANCING,
+    "InvertedPendulum-v5": _INVERTED_PENDULUM,
     "InvertedDoublePendulum-v5": _DOUBLE_PENDULUM,
     "Hopper-v5": _HOPPING,
     "HalfCheetah-v5": _LOCOMOTION,
