@@ -41,7 +41,8 @@ _BALANCING: dict[str, Any] = {
     "qp.horizon": 5,
     "agent.imagination_horizon": 5,
 }
-"""The row of the MuJoCo balancing tasks (alive bonus, termination when the pole falls)."""
+"""The base row of the MuJoCo balancing tasks (alive bonus, termination when the pole falls):
+InvertedPendulum-v5's and InvertedDoublePendulum-v5's rows build on it."""
 
 _INVERTED_PENDULUM: dict[str, Any] = {
     # The balancing row, labelling every fourth state and stopping a refit of the warm-started
