@@ -103,7 +103,9 @@ _HOPPING: dict[str, Any] = {
     # start states), planner always 553.9 against 444.3, the policy alone 317.3 against 296.5.
     # On training seeds 0-2 at 50,000 env steps (docs/critic_hopper_seeds.md): the policy alone
     # 221.4 [-81.1, 524.0], planner always 390.3 [30.4, 750.2] (n = 3), against 0.16's row's
-    # 338.7 and 309.7: no change of the policy alone shown either way.
+    # 338.7 and 309.7: no change of the policy alone shown either way. Seed 1 at 0.99 beat
+    # seed 1 at 0.995 (the policy alone -134.1 [-159.7, -108.4] at 0.995, paired): the choice
+    # is not supported on two seeds.
     **_LOCOMOTION,
     "critic.discount": 0.995,
 }
