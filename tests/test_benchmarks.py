@@ -402,9 +402,11 @@ def test_the_share_curve_is_the_gated_agents_share_step_by_step_at_the_policys_q
         results = share_curve.measure(run, "disagreement", rates, episodes)
     env = gym.make("hybrid/DroneAltitude-v0")
 
-    def planned_steps(threshold: float) -> list[list[bool]]:
-        """Per episode, whether each step's action came from System 2, the gated agent played by hand."""
+    def played_by_hand(threshold: float) -> tuple[list[float], list[list[bool]]]:
+        """The gate's score at every step, and per episode whether each step's action came from
+        System 2: the gated agent played step by step on the start states."""
         agent = HybridAgent.from_checkpoint(run, gate="disagreement", threshold=threshold)
+        scores: list[float] = []
         planned: list[list[bool]] = []
         for j in range(episodes):
             obs, _ = env.reset(seed=CALIBRATION_SEED_BASE + j)
@@ -413,27 +415,18 @@ def test_the_share_curve_is_the_gated_agents_share_step_by_step_at_the_policys_q
             done = False
             while not done:
                 choice = agent.choose(obs)
+                scores.append(choice.score)
                 planned[-1].append(choice.source != "policy")
                 obs, _, terminated, truncated, _ = env.step(choice.action)
                 done = terminated or truncated
-        return planned
+        return scores, planned
 
-    gated = HybridAgent.from_checkpoint(run, gate="disagreement", threshold=1e9)
-    policy_scores = []
-    for j in range(episodes):  # the signal's score along the policy's own episodes
-        obs, _ = env.reset(seed=CALIBRATION_SEED_BASE + j)
-        gated.reset()
-        done = False
-        while not done:
-            choice = gated.choose(obs)
-            assert choice.source == "policy"
-            policy_scores.append(choice.score)
-            obs, _, terminated, truncated, _ = env.step(choice.action)
-            done = terminated or truncated
+    policy_scores, never = played_by_hand(1e9)  # the signal's score along the policy's own episodes
+    assert not any(np.concatenate(never))
     assert results["policy_steps"] == len(policy_scores)
     for point, rate in zip(results["points"], rates, strict=True):
         assert point["threshold"] == pytest.approx(calibrate(policy_scores, rate), rel=1e-5)
-        planned = planned_steps(point["threshold"])
+        _, planned = played_by_hand(point["threshold"])
         assert point["episode_shares"] == pytest.approx([np.mean(p) for p in planned])
         assert point["share"] == pytest.approx(np.mean(np.concatenate(planned)))
     assert 0.0 < results["points"][-1]["share"] < 1.0  # the per-step comparison above is not vacuous
